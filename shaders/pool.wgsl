@@ -1,0 +1,93 @@
+// Pooling over channels-last tensors, one invocation per (output pixel, group of 4 channels).
+//
+//   max_pool:     k x k window, stride s, padding p; padded taps are ignored (PyTorch's -inf pad).
+//   adaptive_avg: PyTorch AdaptiveAvgPool2d bins: rows [floor(i*H/oh), ceil((i+1)*H/oh)).
+
+struct Params {
+    in_h: u32,
+    in_w: u32,
+    c4: u32,
+    out_h: u32,
+    out_w: u32,
+    batch: u32,
+    kernel: u32,
+    stride: u32,
+    pad: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+const WG: u32 = 64u; // spec
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
+
+fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.x + wid.y * nwg.x) * WG + lid;
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn max_pool(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let id = linear_id(wid, nwg, lid);
+    let total = p.batch * p.out_h * p.out_w * p.c4;
+    if (id >= total) {
+        return;
+    }
+    let c = id % p.c4;
+    let pix = id / p.c4;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    let y0 = i32(oy * p.stride) - i32(p.pad);
+    let x0 = i32(ox * p.stride) - i32(p.pad);
+    var best = vec4<f32>(-3.402823e38);
+    for (var ky = 0u; ky < p.kernel; ky++) {
+        let y = y0 + i32(ky);
+        if (y < 0 || y >= i32(p.in_h)) {
+            continue;
+        }
+        for (var kx = 0u; kx < p.kernel; kx++) {
+            let x = x0 + i32(kx);
+            if (x < 0 || x >= i32(p.in_w)) {
+                continue;
+            }
+            best = max(best, src[((b * p.in_h + u32(y)) * p.in_w + u32(x)) * p.c4 + c]);
+        }
+    }
+    dst[id] = best;
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn adaptive_avg(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let id = linear_id(wid, nwg, lid);
+    let total = p.batch * p.out_h * p.out_w * p.c4;
+    if (id >= total) {
+        return;
+    }
+    let c = id % p.c4;
+    let pix = id / p.c4;
+    let ox = pix % p.out_w;
+    let oy = (pix / p.out_w) % p.out_h;
+    let b = pix / (p.out_w * p.out_h);
+    let y_lo = (oy * p.in_h) / p.out_h;
+    let y_hi = ((oy + 1u) * p.in_h + p.out_h - 1u) / p.out_h;
+    let x_lo = (ox * p.in_w) / p.out_w;
+    let x_hi = ((ox + 1u) * p.in_w + p.out_w - 1u) / p.out_w;
+    var sum = vec4<f32>(0.0);
+    for (var y = y_lo; y < y_hi; y++) {
+        for (var x = x_lo; x < x_hi; x++) {
+            sum += src[((b * p.in_h + y) * p.in_w + x) * p.c4 + c];
+        }
+    }
+    dst[id] = sum / f32((y_hi - y_lo) * (x_hi - x_lo));
+}

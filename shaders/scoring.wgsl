@@ -1,0 +1,125 @@
+// DriveSuprim's combined score from the nine head logits of one batch row, laid out head-major:
+// logits[b, h, n] for h in (NC, DAC, TTC, EP, DDC, LK, TL, HC, IMI).
+//
+//   score = w_imi * log(softmax_n(imi)) + w_tl * log(sig(TL)) + w_nc * log(sig(NC))
+//         + w_dac * log(sig(DAC)) + w_ddc * log(sig(DDC))
+//         + w_group * log(c_ttc * sig(TTC) + c_ep * sig(EP) + c_lk * sig(LK) + c_hc * sig(HC))
+//
+// By default the logarithms are taken the way the official PyTorch code does, in two fp32 steps
+// (probability first, then log), so a probability that underflows to 0 gives -inf and vetoes the
+// candidate exactly as there. Flag bit 0 selects the numerically stable forms instead
+// (log-softmax via the log-sum-exp, log-sigmoid as -softplus(-x)).
+//
+// One workgroup per batch row: two reductions (max, sum of exp) over the imitation logits, then
+// one pass over the candidates.
+
+struct Params {
+    n: u32,
+    in_batch: u32,    // floats between batch rows of `logits`
+    out_batch: u32,   // floats between batch rows of `score`
+    flags: u32,
+    neg_inf_bits: u32, // 0xff800000: WGSL has no infinite literal
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+    w_imi: f32,
+    w_tl: f32,
+    w_nc: f32,
+    w_dac: f32,
+    w_ddc: f32,
+    w_group: f32,
+    c_ttc: f32,
+    c_ep: f32,
+    c_lk: f32,
+    c_hc: f32,
+    _pad3: f32,
+    _pad4: f32,
+}
+
+const WG: u32 = 256u;
+const NC: u32 = 0u;
+const DAC: u32 = 1u;
+const TTC: u32 = 2u;
+const EP: u32 = 3u;
+const DDC: u32 = 4u;
+const LK: u32 = 5u;
+const TL: u32 = 6u;
+const HC: u32 = 7u;
+const IMI: u32 = 8u;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> logits: array<f32>;
+@group(0) @binding(2) var<storage, read_write> score: array<f32>;
+
+var<workgroup> red: array<f32, WG>;
+
+fn logit(b: u32, head: u32, i: u32) -> f32 {
+    return logits[b * p.in_batch + head * p.n + i];
+}
+
+fn log_or_neg_inf(x: f32) -> f32 {
+    return select(log(x), bitcast<f32>(p.neg_inf_bits), x <= 0.0);
+}
+
+fn sigmoid(x: f32) -> f32 {
+    return 1.0 / (1.0 + exp(-x));
+}
+
+fn log_sigmoid(x: f32) -> f32 {
+    if ((p.flags & 1u) != 0u) {
+        return min(x, 0.0) - log(1.0 + exp(-abs(x)));
+    }
+    return log_or_neg_inf(sigmoid(x));
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let b = wid.x;
+    var mx = -3.402823e38;
+    for (var i = lid; i < p.n; i += WG) {
+        mx = max(mx, logit(b, IMI, i));
+    }
+    red[lid] = mx;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) {
+            red[lid] = max(red[lid], red[lid + s]);
+        }
+        workgroupBarrier();
+    }
+    let gmax = red[0];
+    workgroupBarrier();
+    var sum = 0.0;
+    for (var i = lid; i < p.n; i += WG) {
+        sum += exp(logit(b, IMI, i) - gmax);
+    }
+    red[lid] = sum;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) {
+            red[lid] = red[lid] + red[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let total = red[0];
+    let inv_total = 1.0 / total;
+    let log_total = log(total);
+    let stable = (p.flags & 1u) != 0u;
+    for (var i = lid; i < p.n; i += WG) {
+        let z = logit(b, IMI, i) - gmax;
+        var imi: f32;
+        if (stable) {
+            imi = z - log_total;
+        } else {
+            imi = log_or_neg_inf(exp(z) * inv_total);
+        }
+        let group = p.c_ttc * sigmoid(logit(b, TTC, i)) + p.c_ep * sigmoid(logit(b, EP, i))
+            + p.c_lk * sigmoid(logit(b, LK, i)) + p.c_hc * sigmoid(logit(b, HC, i));
+        score[b * p.out_batch + i] = p.w_imi * imi
+            + p.w_tl * log_sigmoid(logit(b, TL, i))
+            + p.w_nc * log_sigmoid(logit(b, NC, i))
+            + p.w_dac * log_sigmoid(logit(b, DAC, i))
+            + p.w_ddc * log_sigmoid(logit(b, DDC, i))
+            + p.w_group * log_or_neg_inf(group);
+    }
+}

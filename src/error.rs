@@ -1,0 +1,55 @@
+//! One error type for the library; every variant says what was expected and where.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("no usable GPU adapter: {0}")]
+    NoAdapter(String),
+
+    #[error("adapter '{adapter}' cannot provide limit {limit}: needs {needed}, has {available}")]
+    LimitTooLow {
+        adapter: String,
+        limit: &'static str,
+        needed: u64,
+        available: u64,
+    },
+
+    #[error("could not create the GPU device: {0}")]
+    RequestDevice(#[from] wgpu::RequestDeviceError),
+
+    #[error("shader '{kernel}' failed to compile: {message}")]
+    Shader { kernel: String, message: String },
+
+    #[error("GPU validation error in {context}: {message}")]
+    Validation { context: String, message: String },
+
+    #[error("GPU readback failed: {0}")]
+    Readback(String),
+
+    #[error("invalid shape for {what}: {detail}")]
+    Shape { what: String, detail: String },
+
+    #[error("{path}: {detail}")]
+    File { path: PathBuf, detail: String },
+
+    #[error("weights '{path}': {detail}")]
+    Weights { path: PathBuf, detail: String },
+
+    #[error("tensor '{name}': {detail}")]
+    Tensor { name: String, detail: String },
+
+    #[error("invalid input: {0}")]
+    Input(String),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub(crate) fn shape(what: impl Into<String>, detail: impl Into<String>) -> Self {
+        Error::Shape {
+            what: what.into(),
+            detail: detail.into(),
+        }
+    }
+}

@@ -1,0 +1,221 @@
+//! The device, its queue, and everything that is created once per device: pipelines and their
+//! bind-group layouts.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use crate::error::{Error, Result};
+use crate::gpu::adapter::{self, EngineOptions};
+use crate::gpu::shader::{specialise, Access, Kernel, Spec};
+
+/// A compiled kernel variant with the layout its bind groups must follow.
+#[derive(Debug)]
+pub struct Pipeline {
+    pub(crate) name: String,
+    pub(crate) pipeline: wgpu::ComputePipeline,
+    pub(crate) layout: wgpu::BindGroupLayout,
+}
+
+type PipelineKey = (&'static str, &'static str, Spec);
+
+/// Owns (or borrows, via [`Engine::from_device`]) a wgpu device and caches every pipeline built
+/// on it. Cloning is cheap: clones share the device and the cache.
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: Option<wgpu::AdapterInfo>,
+    pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("adapter", &self.adapter_description())
+            .finish()
+    }
+}
+
+impl Engine {
+    /// Picks an adapter (see [`EngineOptions`]) and creates a device on it.
+    pub fn new(opts: &EngineOptions) -> Result<Self> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        desc.backends = opts.backend.backends();
+        let instance = wgpu::Instance::new(desc);
+        let adapter = adapter::choose_adapter(&instance, opts)?;
+        let info = adapter.get_info();
+        let name = adapter::describe(&info);
+        let required_limits = adapter::required_limits(&name, &adapter.limits())?;
+        let required_features = adapter.features() & adapter::OPTIONAL_FEATURES;
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("dsup-wgpu"),
+            required_features,
+            required_limits,
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))?;
+        Ok(Self::wrap(device, queue, Some(info)))
+    }
+
+    /// Runs on a device the application already owns. No instance or adapter is created; the
+    /// device's own limits are checked against what the kernels need.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue) -> Result<Self> {
+        let limits = device.limits();
+        let needed = wgpu::Limits {
+            max_storage_buffers_per_shader_stage: 8,
+            max_compute_workgroup_storage_size: adapter::WORKGROUP_STORAGE_BYTES,
+            max_compute_invocations_per_workgroup: 256,
+            ..wgpu::Limits::downlevel_defaults()
+        };
+        adapter::check_limits("application device", &needed, &limits)?;
+        Ok(Self::wrap(device, queue, None))
+    }
+
+    fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: Option<wgpu::AdapterInfo>) -> Self {
+        Self {
+            inner: Arc::new(Inner {
+                device,
+                queue,
+                info,
+                pipelines: Mutex::new(HashMap::new()),
+            }),
+        }
+    }
+
+    pub fn device(&self) -> &wgpu::Device {
+        &self.inner.device
+    }
+
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.inner.queue
+    }
+
+    /// `None` when the engine was built from an application's device.
+    pub fn adapter_info(&self) -> Option<&wgpu::AdapterInfo> {
+        self.inner.info.as_ref()
+    }
+
+    pub fn adapter_description(&self) -> String {
+        match &self.inner.info {
+            Some(info) => adapter::describe(info),
+            None => "application-provided device".to_string(),
+        }
+    }
+
+    pub fn is_software(&self) -> bool {
+        matches!(&self.inner.info, Some(i) if i.device_type == wgpu::DeviceType::Cpu)
+    }
+
+    pub fn features(&self) -> wgpu::Features {
+        self.inner.device.features()
+    }
+
+    pub fn limits(&self) -> wgpu::Limits {
+        self.inner.device.limits()
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features().contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// The compiled pipeline for `kernel` specialised by `spec`, built on first request.
+    pub fn pipeline(&self, kernel: &Kernel, spec: &Spec) -> Result<Arc<Pipeline>> {
+        let key = (kernel.name, kernel.entry, spec.clone());
+        if let Some(p) = self.lock_pipelines().get(&key) {
+            return Ok(p.clone());
+        }
+        let built = Arc::new(self.build_pipeline(kernel, spec)?);
+        self.lock_pipelines().insert(key, built.clone());
+        Ok(built)
+    }
+
+    pub fn pipeline_count(&self) -> usize {
+        self.lock_pipelines().len()
+    }
+
+    fn lock_pipelines(&self) -> std::sync::MutexGuard<'_, HashMap<PipelineKey, Arc<Pipeline>>> {
+        // A panic while holding the lock leaves a map that is still consistent.
+        self.inner
+            .pipelines
+            .lock()
+            .unwrap_or_else(|poison| poison.into_inner())
+    }
+
+    fn build_pipeline(&self, kernel: &Kernel, spec: &Spec) -> Result<Pipeline> {
+        let name = if spec.is_empty() {
+            format!("{}::{}", kernel.name, kernel.entry)
+        } else {
+            let parts: Vec<String> = spec.entries().map(|(k, v)| format!("{k}={v}")).collect();
+            format!("{}::{}[{}]", kernel.name, kernel.entry, parts.join(","))
+        };
+        let source = specialise(kernel.name, kernel.source, spec).map_err(|message| {
+            Error::Shader {
+                kernel: name.clone(),
+                message,
+            }
+        })?;
+        let device = &self.inner.device;
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(&name),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        let entries: Vec<wgpu::BindGroupLayoutEntry> = kernel
+            .bindings
+            .iter()
+            .enumerate()
+            .map(|(i, access)| wgpu::BindGroupLayoutEntry {
+                binding: i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: match access {
+                    Access::Uniform => wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    Access::Read | Access::ReadWrite => wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage {
+                            read_only: *access == Access::Read,
+                        },
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                },
+                count: None,
+            })
+            .collect();
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(&name),
+            entries: &entries,
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(&name),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&name),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some(kernel.entry),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        if let Some(err) = pollster::block_on(scope.pop()) {
+            return Err(Error::Shader {
+                kernel: name,
+                message: err.to_string(),
+            });
+        }
+        Ok(Pipeline {
+            name,
+            pipeline,
+            layout,
+        })
+    }
+}

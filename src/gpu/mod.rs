@@ -1,0 +1,15 @@
+//! The wgpu runtime: adapter choice, device and pipeline cache, tensors, recorded dispatches and
+//! timestamp profiling. Nothing here knows about DriveSuprim.
+
+mod adapter;
+mod dispatch;
+mod engine;
+mod profiler;
+pub mod shader;
+mod tensor;
+
+pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
+pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
+pub use engine::{Engine, Pipeline};
+pub use profiler::{Profiler, Timing};
+pub use tensor::GpuTensor;

@@ -1,0 +1,110 @@
+//! GPU timestamps around each dispatch, for per-kernel and per-stage timing.
+
+use crate::error::Result;
+use crate::gpu::Engine;
+
+/// One timed entry: the dispatch label, its GPU time and its floating-point work.
+#[derive(Clone, Debug)]
+pub struct Timing {
+    pub label: String,
+    pub nanos: f64,
+    pub flops: f64,
+}
+
+impl Timing {
+    pub fn gflops(&self) -> f64 {
+        if self.nanos > 0.0 {
+            self.flops / self.nanos
+        } else {
+            0.0
+        }
+    }
+}
+
+pub struct Profiler {
+    queries: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    capacity: u32,
+    entries: Vec<(String, f64)>,
+    period_ns: f32,
+}
+
+impl Profiler {
+    /// `None` when the device has no timestamp queries.
+    pub fn new(engine: &Engine, max_dispatches: u32) -> Option<Self> {
+        if !engine.has_timestamps() {
+            return None;
+        }
+        let count = max_dispatches.max(1) * 2;
+        let device = engine.device();
+        let queries = device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count,
+        });
+        let bytes = u64::from(count) * 8;
+        let resolve = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("timestamps-resolve"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let staging = engine.staging(bytes);
+        Some(Self {
+            queries,
+            resolve,
+            staging,
+            capacity: max_dispatches.max(1),
+            entries: Vec::new(),
+            period_ns: engine.queue().get_timestamp_period(),
+        })
+    }
+
+    pub(crate) fn next_pass(
+        &mut self,
+        label: &str,
+        flops: f64,
+    ) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
+        let i = self.entries.len() as u32;
+        if i >= self.capacity {
+            return None;
+        }
+        self.entries.push((label.to_string(), flops));
+        Some(wgpu::ComputePassTimestampWrites {
+            query_set: &self.queries,
+            beginning_of_pass_write_index: Some(2 * i),
+            end_of_pass_write_index: Some(2 * i + 1),
+        })
+    }
+
+    pub(crate) fn resolve(&self, encoder: &mut wgpu::CommandEncoder) {
+        let n = self.entries.len() as u32 * 2;
+        if n == 0 {
+            return;
+        }
+        encoder.resolve_query_set(&self.queries, 0..n, &self.resolve, 0);
+        encoder.copy_buffer_to_buffer(&self.resolve, 0, &self.staging, 0, u64::from(n) * 8);
+    }
+
+    /// Reads the timings of the last submitted encoding (after it was submitted) and resets.
+    pub fn finish(&mut self, engine: &Engine) -> Result<Vec<Timing>> {
+        let n = self.entries.len() as u64 * 2;
+        let entries = std::mem::take(&mut self.entries);
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let bytes = engine.map_staging(&self.staging, n * 8)?;
+        let stamps: Vec<u64> = bytemuck::pod_collect_to_vec(&bytes);
+        Ok(entries
+            .into_iter()
+            .enumerate()
+            .map(|(i, (label, flops))| Timing {
+                label,
+                nanos: stamps[2 * i + 1].saturating_sub(stamps[2 * i]) as f64
+                    * f64::from(self.period_ns),
+                flops,
+            })
+            .collect())
+    }
+}

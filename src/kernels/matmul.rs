@@ -1,0 +1,259 @@
+//! `C = A·Wᵀ (+bias)(ReLU)` and `C = A·B`: every Linear layer, the fused head GEMMs and 1×1 convs.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const SOURCE: &str = include_str!("../../shaders/matmul.wgsl");
+const SCALAR_SOURCE: &str = include_str!("../../shaders/matmul_scalar.wgsl");
+const BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
+const LINEAR: Kernel = Kernel {
+    name: "matmul",
+    source: SOURCE,
+    entry: "linear",
+    bindings: BINDINGS,
+};
+const MATMUL_NN: Kernel = Kernel {
+    name: "matmul",
+    source: SOURCE,
+    entry: "matmul_nn",
+    bindings: BINDINGS,
+};
+const SCALAR: Kernel = Kernel {
+    name: "matmul_scalar",
+    source: SCALAR_SOURCE,
+    entry: "main",
+    bindings: BINDINGS,
+};
+
+/// Layout of the second operand.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum BLayout {
+    /// `[N, K]`, PyTorch's Linear weight: `C = A·Bᵀ`.
+    Transposed,
+    /// `[K, N]`: `C = A·B`.
+    RowMajor,
+}
+
+/// Register tile per invocation and workgroup shape.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Tiles {
+    pub tm: u32,
+    pub tn: u32,
+    pub wg_x: u32,
+    pub wg_y: u32,
+}
+
+impl Tiles {
+    /// Software rasterisers reward many outputs per invocation; GPUs want occupancy.
+    pub fn for_engine(engine: &Engine) -> Self {
+        if engine.is_software() {
+            Self { tm: 8, tn: 4, wg_x: 8, wg_y: 4 }
+        } else {
+            Self { tm: 4, tn: 4, wg_x: 16, wg_y: 8 }
+        }
+    }
+
+    fn spec(self) -> Spec {
+        Spec::new()
+            .with("TM", self.tm)
+            .with("TN", self.tn)
+            .with("WG_X", self.wg_x)
+            .with("WG_Y", self.wg_y)
+    }
+}
+
+/// Shape and epilogue of one product. Strides and offsets are in elements.
+#[derive(Copy, Clone, Debug)]
+pub struct Matmul {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub b_layout: BLayout,
+    pub relu: bool,
+    /// Row stride of A (defaults to K) and where A starts.
+    pub a_stride: usize,
+    pub a_offset: usize,
+    /// Row stride of C (defaults to N) and where C starts.
+    pub c_stride: usize,
+    pub c_offset: usize,
+    /// Independent products along the grid's z axis, with per-problem strides.
+    pub batch: usize,
+    pub a_batch: usize,
+    pub b_batch: usize,
+    pub c_batch: usize,
+    pub tiles: Option<Tiles>,
+}
+
+impl Matmul {
+    pub fn new(m: usize, n: usize, k: usize) -> Self {
+        Self {
+            m,
+            n,
+            k,
+            b_layout: BLayout::Transposed,
+            relu: false,
+            a_stride: k,
+            a_offset: 0,
+            c_stride: n,
+            c_offset: 0,
+            batch: 1,
+            a_batch: 0,
+            b_batch: 0,
+            c_batch: 0,
+            tiles: None,
+        }
+    }
+
+    pub fn relu(mut self, on: bool) -> Self {
+        self.relu = on;
+        self
+    }
+
+    pub fn b_layout(mut self, layout: BLayout) -> Self {
+        self.b_layout = layout;
+        self
+    }
+
+    pub fn a_view(mut self, stride: usize, offset: usize) -> Self {
+        self.a_stride = stride;
+        self.a_offset = offset;
+        self
+    }
+
+    pub fn c_view(mut self, stride: usize, offset: usize) -> Self {
+        self.c_stride = stride;
+        self.c_offset = offset;
+        self
+    }
+
+    pub fn batched(mut self, batch: usize, a_batch: usize, b_batch: usize, c_batch: usize) -> Self {
+        self.batch = batch;
+        self.a_batch = a_batch;
+        self.b_batch = b_batch;
+        self.c_batch = c_batch;
+        self
+    }
+
+    pub fn tiles(mut self, tiles: Tiles) -> Self {
+        self.tiles = Some(tiles);
+        self
+    }
+
+    pub fn flops(&self) -> f64 {
+        2.0 * self.m as f64 * self.n as f64 * self.k as f64 * self.batch as f64
+    }
+
+    /// Whether the vec4 kernels apply; otherwise the scalar kernel runs.
+    fn vectorised(&self) -> bool {
+        let n_ok = self.b_layout == BLayout::Transposed || self.n % 4 == 0;
+        self.k % 4 == 0
+            && self.a_stride % 4 == 0
+            && self.a_offset % 4 == 0
+            && self.a_batch % 4 == 0
+            && self.b_batch % 4 == 0
+            && n_ok
+    }
+
+    /// Builds the dispatch writing `c` from `a`, `b` and optionally `bias` (`[N]`).
+    pub fn build(
+        &self,
+        engine: &Engine,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        c: &GpuTensor,
+    ) -> Result<Dispatch> {
+        let what = "matmul";
+        require(self.m > 0 && self.n > 0 && self.k > 0, what, || {
+            format!("empty product {}x{}x{}", self.m, self.n, self.k)
+        })?;
+        require(self.a_stride >= self.k && self.c_stride >= self.n, what, || {
+            format!(
+                "row strides a={} c={} are shorter than k={} n={}",
+                self.a_stride, self.c_stride, self.k, self.n
+            )
+        })?;
+        let last = self.batch - 1;
+        require_len(
+            "matmul A",
+            a,
+            self.a_offset + last * self.a_batch + (self.m - 1) * self.a_stride + self.k,
+        )?;
+        require_len("matmul B", b, last * self.b_batch + self.n * self.k)?;
+        require_len(
+            "matmul C",
+            c,
+            self.c_offset + last * self.c_batch + (self.m - 1) * self.c_stride + self.n,
+        )?;
+        if let Some(bias) = bias {
+            require_len("matmul bias", bias, self.n)?;
+        }
+        let tiles = self.tiles.unwrap_or_else(|| Tiles::for_engine(engine));
+        let vec = self.vectorised();
+        let (kernel, spec, div) = match (vec, self.b_layout) {
+            (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),
+            (true, BLayout::RowMajor) => (&MATMUL_NN, tiles.spec(), 4),
+            (false, layout) => (
+                &SCALAR,
+                tiles
+                    .spec()
+                    .with("B_TRANSPOSED", layout == BLayout::Transposed),
+                1,
+            ),
+        };
+        require(tiles.tn % 4 == 0 || !vec, what, || {
+            format!("tile width {} must be a multiple of 4", tiles.tn)
+        })?;
+        let params = Params {
+            m: to_u32(what, self.m)?,
+            n: to_u32(what, self.n)?,
+            k: to_u32(what, self.k)?,
+            flags: u32::from(bias.is_some()) | (u32::from(self.relu) << 1),
+            a_stride: to_u32(what, self.a_stride / div)?,
+            a_offset: to_u32(what, self.a_offset / div)?,
+            c_stride: to_u32(what, self.c_stride)?,
+            c_offset: to_u32(what, self.c_offset)?,
+            batch: to_u32(what, self.batch)?,
+            a_batch: to_u32(what, self.a_batch / div)?,
+            b_batch: to_u32(what, self.b_batch / div)?,
+            c_batch: to_u32(what, self.c_batch)?,
+        };
+        let gx = groups(what, self.n, (tiles.tn * tiles.wg_x) as usize)?;
+        let gy = groups(what, self.m, (tiles.tm * tiles.wg_y) as usize)?;
+        engine.dispatch(DispatchDesc {
+            kernel,
+            spec,
+            params: bytemuck::bytes_of(&params),
+            tensors: &[a, b, bias.unwrap_or(b), c],
+            groups: [gx, gy, to_u32(what, self.batch)?],
+            flops: self.flops(),
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,
+    a_stride: u32,
+    a_offset: u32,
+    c_stride: u32,
+    c_offset: u32,
+    batch: u32,
+    a_batch: u32,
+    b_batch: u32,
+    c_batch: u32,
+}
