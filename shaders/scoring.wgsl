@@ -61,15 +61,29 @@ fn log_or_neg_inf(x: f32) -> f32 {
     return select(log(x), bitcast<f32>(p.neg_inf_bits), x <= 0.0);
 }
 
-fn sigmoid(x: f32) -> f32 {
-    return 1.0 / (1.0 + exp(-x));
-}
-
 fn log_sigmoid(x: f32) -> f32 {
     if ((p.flags & 1u) != 0u) {
         return min(x, 0.0) - log(1.0 + exp(-abs(x)));
     }
-    return log_or_neg_inf(sigmoid(x));
+    return log_or_neg_inf(1.0 / (1.0 + exp(-x)));
+}
+
+// log(c_ttc*sig(TTC) + c_ep*sig(EP) + c_lk*sig(LK) + c_hc*sig(HC)). The stable form adds the
+// terms in log space (log c + log sig x, then log-sum-exp), so it stays finite when every
+// sigmoid underflows.
+fn log_group(b: u32, i: u32) -> f32 {
+    let x = vec4<f32>(logit(b, TTC, i), logit(b, EP, i), logit(b, LK, i), logit(b, HC, i));
+    let c = vec4<f32>(p.c_ttc, p.c_ep, p.c_lk, p.c_hc);
+    if ((p.flags & 1u) == 0u) {
+        let s = 1.0 / (1.0 + exp(-x));
+        return log_or_neg_inf(dot(c, s));
+    }
+    let ls = min(x, vec4<f32>(0.0)) - log(1.0 + exp(-abs(x)));
+    let used = c > vec4<f32>(0.0);
+    let t = select(vec4<f32>(-3.402823e38), log(max(c, vec4<f32>(1e-30))) + ls, used);
+    let m = max(max(t.x, t.y), max(t.z, t.w));
+    let e = select(vec4<f32>(0.0), exp(t - m), used);
+    return m + log((e.x + e.y) + (e.z + e.w));
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -113,13 +127,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         } else {
             imi = log_or_neg_inf(exp(z) * inv_total);
         }
-        let group = p.c_ttc * sigmoid(logit(b, TTC, i)) + p.c_ep * sigmoid(logit(b, EP, i))
-            + p.c_lk * sigmoid(logit(b, LK, i)) + p.c_hc * sigmoid(logit(b, HC, i));
         score[b * p.out_batch + i] = p.w_imi * imi
             + p.w_tl * log_sigmoid(logit(b, TL, i))
             + p.w_nc * log_sigmoid(logit(b, NC, i))
             + p.w_dac * log_sigmoid(logit(b, DAC, i))
             + p.w_ddc * log_sigmoid(logit(b, DDC, i))
-            + p.w_group * log_or_neg_inf(group);
+            + p.w_group * log_group(b, i);
     }
 }

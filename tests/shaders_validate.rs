@@ -46,7 +46,12 @@ fn every_shader_file_validates_as_written() {
 
 #[test]
 fn specialised_variants_validate() {
-    let tiles = [(1u32, 4u32, 8u32, 8u32), (8, 4, 8, 4), (4, 8, 16, 8), (16, 16, 8, 4)];
+    let tiles = [
+        (1u32, 4u32, 8u32, 8u32),
+        (8, 4, 8, 4),
+        (4, 8, 16, 8),
+        (16, 16, 8, 4),
+    ];
     for (name, source) in SHADERS {
         if !matches!(*name, "matmul.wgsl" | "matmul_scalar.wgsl" | "conv2d.wgsl") {
             continue;

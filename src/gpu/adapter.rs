@@ -110,7 +110,10 @@ pub(crate) const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
 
 /// The limits the kernels need. Buffer sizes are raised to what the adapter offers (large frames
 /// and batches need them); everything else is the WebGPU default, which every kernel respects.
-pub(crate) fn required_limits(adapter_name: &str, available: &wgpu::Limits) -> Result<wgpu::Limits> {
+pub(crate) fn required_limits(
+    adapter_name: &str,
+    available: &wgpu::Limits,
+) -> Result<wgpu::Limits> {
     let mut needed = wgpu::Limits {
         max_storage_buffers_per_shader_stage: 8,
         max_compute_workgroup_storage_size: WORKGROUP_STORAGE_BYTES,

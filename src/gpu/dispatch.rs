@@ -72,7 +72,10 @@ impl Engine {
         if desc.groups.iter().any(|&g| g > max_groups) {
             return Err(Error::shape(
                 pipeline.name.clone(),
-                format!("grid {:?} exceeds {max_groups} workgroups per dimension", desc.groups),
+                format!(
+                    "grid {:?} exceeds {max_groups} workgroups per dimension",
+                    desc.groups
+                ),
             ));
         }
         let max_binding = self.limits().max_storage_buffer_binding_size;
@@ -132,7 +135,9 @@ impl Engine {
     pub fn run(&self, work: &[&Dispatch]) -> Result<()> {
         let mut encoder = self.device().create_command_encoder(&Default::default());
         encode(&mut encoder, work.iter().copied(), None);
-        let scope = self.device().push_error_scope(wgpu::ErrorFilter::Validation);
+        let scope = self
+            .device()
+            .push_error_scope(wgpu::ErrorFilter::Validation);
         self.queue().submit([encoder.finish()]);
         if let Some(err) = pollster::block_on(scope.pop()) {
             return Err(Error::Validation {
@@ -152,9 +157,9 @@ impl Engine {
 pub fn encode<'a>(
     encoder: &mut wgpu::CommandEncoder,
     work: impl IntoIterator<Item = &'a Dispatch>,
-    mut profiler: Option<&mut Profiler>,
+    profiler: Option<&mut Profiler>,
 ) {
-    match profiler.as_deref_mut() {
+    match profiler {
         None => {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("dsup-wgpu"),

@@ -51,14 +51,15 @@ impl Engine {
         let name = adapter::describe(&info);
         let required_limits = adapter::required_limits(&name, &adapter.limits())?;
         let required_features = adapter.features() & adapter::OPTIONAL_FEATURES;
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("dsup-wgpu"),
-            required_features,
-            required_limits,
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))?;
+        let (device, queue) =
+            pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+                label: Some("dsup-wgpu"),
+                required_features,
+                required_limits,
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            }))?;
         Ok(Self::wrap(device, queue, Some(info)))
     }
 
@@ -153,12 +154,11 @@ impl Engine {
             let parts: Vec<String> = spec.entries().map(|(k, v)| format!("{k}={v}")).collect();
             format!("{}::{}[{}]", kernel.name, kernel.entry, parts.join(","))
         };
-        let source = specialise(kernel.name, kernel.source, spec).map_err(|message| {
-            Error::Shader {
+        let source =
+            specialise(kernel.name, kernel.source, spec).map_err(|message| Error::Shader {
                 kernel: name.clone(),
                 message,
-            }
-        })?;
+            })?;
         let device = &self.inner.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {

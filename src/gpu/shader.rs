@@ -127,7 +127,11 @@ mod tests {
 
     #[test]
     fn unknown_constant_is_an_error() {
-        let err = specialise("t", "const TM: u32 = 4u; // spec\n", &Spec::new().with("TN", 2u32));
+        let err = specialise(
+            "t",
+            "const TM: u32 = 4u; // spec\n",
+            &Spec::new().with("TN", 2u32),
+        );
         assert!(err.unwrap_err().contains("'TN'"));
     }
 }

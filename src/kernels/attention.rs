@@ -1,1 +1,222 @@
+//! Flash-style multi-head attention with separate Q, K and V views.
 
+use bytemuck::{Pod, Zeroable};
+
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const KERNEL: Kernel = Kernel {
+    name: "attention",
+    source: include_str!("../../shaders/attention.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+
+/// Where rows of one operand live: `offset + b * batch_stride + row * stride` (in floats, all
+/// multiples of 4); head `h` occupies channels `h * head_dim ..`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct View {
+    pub stride: usize,
+    pub offset: usize,
+    pub batch_stride: usize,
+}
+
+impl View {
+    pub fn rows(stride: usize) -> Self {
+        Self {
+            stride,
+            offset: 0,
+            batch_stride: 0,
+        }
+    }
+
+    pub fn at(mut self, offset: usize) -> Self {
+        self.offset = offset;
+        self
+    }
+
+    pub fn batched(mut self, batch_stride: usize) -> Self {
+        self.batch_stride = batch_stride;
+        self
+    }
+}
+
+/// Queries per invocation and keys per tile.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct AttentionTiles {
+    pub tq: u32,
+    pub tk: u32,
+    pub wg: u32,
+}
+
+impl AttentionTiles {
+    pub fn for_engine(engine: &Engine) -> Self {
+        if engine.is_software() {
+            Self {
+                tq: 4,
+                tk: 8,
+                wg: 64,
+            }
+        } else {
+            Self {
+                tq: 2,
+                tk: 8,
+                wg: 64,
+            }
+        }
+    }
+}
+
+#[derive(Copy, Clone, Debug)]
+pub struct Attention {
+    pub nq: usize,
+    pub nk: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub batch: usize,
+    pub tiles: Option<AttentionTiles>,
+}
+
+impl Attention {
+    pub fn new(nq: usize, nk: usize, heads: usize, head_dim: usize) -> Self {
+        Self {
+            nq,
+            nk,
+            heads,
+            head_dim,
+            batch: 1,
+            tiles: None,
+        }
+    }
+
+    pub fn flops(&self) -> f64 {
+        4.0 * (self.batch * self.nq * self.nk * self.heads * self.head_dim) as f64
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn build(
+        &self,
+        engine: &Engine,
+        q: &GpuTensor,
+        qv: View,
+        k: &GpuTensor,
+        kv: View,
+        v: &GpuTensor,
+        vv: View,
+        o: &GpuTensor,
+        ov: View,
+    ) -> Result<Dispatch> {
+        let what = "attention";
+        require(self.nq > 0 && self.nk > 0 && self.heads > 0, what, || {
+            "empty attention".into()
+        })?;
+        require(
+            self.head_dim.is_multiple_of(4) && self.head_dim > 0,
+            what,
+            || {
+                format!(
+                    "head_dim {} must be a positive multiple of 4",
+                    self.head_dim
+                )
+            },
+        )?;
+        require(kv.batch_stride == vv.batch_stride, what, || {
+            "K and V must share their batch stride".into()
+        })?;
+        let width = self.heads * self.head_dim;
+        for (name, t, view, rows) in [
+            ("attention Q", q, qv, self.nq),
+            ("attention K", k, kv, self.nk),
+            ("attention V", v, vv, self.nk),
+            ("attention O", o, ov, self.nq),
+        ] {
+            require(
+                view.stride % 4 == 0 && view.offset % 4 == 0 && view.batch_stride % 4 == 0,
+                name,
+                || format!("strides and offsets must be multiples of 4: {view:?}"),
+            )?;
+            require(view.stride >= width, name, || {
+                format!(
+                    "row stride {} is shorter than {width} channels",
+                    view.stride
+                )
+            })?;
+            require_len(
+                name,
+                t,
+                view.offset
+                    + (self.batch - 1) * view.batch_stride
+                    + (rows - 1) * view.stride
+                    + width,
+            )?;
+        }
+        let tiles = self
+            .tiles
+            .unwrap_or_else(|| AttentionTiles::for_engine(engine));
+        let v4 = |x: usize| to_u32(what, x / 4);
+        let params = Params {
+            nq: to_u32(what, self.nq)?,
+            nk: to_u32(what, self.nk)?,
+            heads: to_u32(what, self.heads)?,
+            scale: 1.0 / (self.head_dim as f32).sqrt(),
+            q_stride: v4(qv.stride)?,
+            q_offset: v4(qv.offset)?,
+            k_stride: v4(kv.stride)?,
+            k_offset: v4(kv.offset)?,
+            v_stride: v4(vv.stride)?,
+            v_offset: v4(vv.offset)?,
+            o_stride: v4(ov.stride)?,
+            o_offset: v4(ov.offset)?,
+            q_batch: v4(qv.batch_stride)?,
+            kv_batch: v4(kv.batch_stride)?,
+            o_batch: v4(ov.batch_stride)?,
+            _pad: 0,
+        };
+        let spec = Spec::new()
+            .with("TQ", tiles.tq)
+            .with("TK", tiles.tk)
+            .with("HD4", to_u32(what, self.head_dim / 4)?)
+            .with("WG", tiles.wg);
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec,
+            params: bytemuck::bytes_of(&params),
+            tensors: &[q, k, v, o],
+            groups: [
+                groups(what, self.nq, (tiles.tq * tiles.wg) as usize)?,
+                to_u32(what, self.heads)?,
+                to_u32(what, self.batch)?,
+            ],
+            flops: self.flops(),
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    nq: u32,
+    nk: u32,
+    heads: u32,
+    scale: f32,
+    q_stride: u32,
+    q_offset: u32,
+    k_stride: u32,
+    k_offset: u32,
+    v_stride: u32,
+    v_offset: u32,
+    o_stride: u32,
+    o_offset: u32,
+    q_batch: u32,
+    kv_batch: u32,
+    o_batch: u32,
+    _pad: u32,
+}

@@ -1,1 +1,197 @@
+//! Convolution over channels-last tensors with BatchNorm folded in and a fused
+//! bias + residual + ReLU epilogue.
 
+use bytemuck::{Pod, Zeroable};
+
+use super::matmul::Tiles;
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const KERNEL: Kernel = Kernel {
+    name: "conv2d",
+    source: include_str!("../../shaders/conv2d.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+
+/// Geometry of one convolution. Input `[batch, in_h, in_w, in_c]`, weight
+/// `[out_c, kernel, kernel, in_c]`, output `[batch, out_h, out_w, out_c]`; `in_c % 4 == 0`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Conv2d {
+    pub batch: usize,
+    pub in_h: usize,
+    pub in_w: usize,
+    pub in_c: usize,
+    pub out_c: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub relu: bool,
+}
+
+impl Conv2d {
+    pub fn out_hw(&self) -> (usize, usize) {
+        let o = |x: usize| (x + 2 * self.pad - self.kernel) / self.stride + 1;
+        (o(self.in_h), o(self.in_w))
+    }
+
+    pub fn output_shape(&self) -> [usize; 4] {
+        let (h, w) = self.out_hw();
+        [self.batch, h, w, self.out_c]
+    }
+
+    pub fn weight_len(&self) -> usize {
+        self.out_c * self.kernel * self.kernel * self.in_c
+    }
+
+    pub fn flops(&self) -> f64 {
+        let (h, w) = self.out_hw();
+        2.0 * (self.batch * h * w * self.out_c) as f64
+            * (self.kernel * self.kernel * self.in_c) as f64
+    }
+
+    /// `residual`, when given, has the output's shape and is added before the ReLU.
+    #[allow(clippy::too_many_arguments)]
+    pub fn build(
+        &self,
+        engine: &Engine,
+        input: &GpuTensor,
+        weight: &GpuTensor,
+        bias: &GpuTensor,
+        residual: Option<&GpuTensor>,
+        output: &GpuTensor,
+        tiles: Option<Tiles>,
+    ) -> Result<Dispatch> {
+        let what = "conv2d";
+        require(self.in_c.is_multiple_of(4) && self.in_c > 0, what, || {
+            format!(
+                "input channels {} must be a positive multiple of 4",
+                self.in_c
+            )
+        })?;
+        require(
+            self.kernel > 0
+                && self.stride > 0
+                && self.in_h + 2 * self.pad >= self.kernel
+                && self.in_w + 2 * self.pad >= self.kernel,
+            what,
+            || {
+                format!(
+                    "kernel {} does not fit input {}x{} with pad {}",
+                    self.kernel, self.in_h, self.in_w, self.pad
+                )
+            },
+        )?;
+        let (oh, ow) = self.out_hw();
+        let out_len = self.batch * oh * ow * self.out_c;
+        require_len(
+            "conv2d input",
+            input,
+            self.batch * self.in_h * self.in_w * self.in_c,
+        )?;
+        require_len("conv2d weight", weight, self.weight_len())?;
+        require_len("conv2d bias", bias, self.out_c)?;
+        require_len("conv2d output", output, out_len)?;
+        if let Some(r) = residual {
+            require_len("conv2d residual", r, out_len)?;
+        }
+        let tiles = tiles.unwrap_or_else(|| Tiles::for_engine(engine));
+        let params = Params {
+            in_h: to_u32(what, self.in_h)?,
+            in_w: to_u32(what, self.in_w)?,
+            in_c4: to_u32(what, self.in_c / 4)?,
+            out_h: to_u32(what, oh)?,
+            out_w: to_u32(what, ow)?,
+            out_c: to_u32(what, self.out_c)?,
+            kh: to_u32(what, self.kernel)?,
+            kw: to_u32(what, self.kernel)?,
+            stride: to_u32(what, self.stride)?,
+            pad: to_u32(what, self.pad)?,
+            batch: to_u32(what, self.batch)?,
+            flags: u32::from(residual.is_some()) | (u32::from(self.relu) << 1),
+        };
+        let spec = Spec::new()
+            .with("TM", tiles.tm)
+            .with("TN", tiles.tn)
+            .with("WG_X", tiles.wg_x)
+            .with("WG_Y", tiles.wg_y);
+        let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
+        let gy = groups(what, self.batch * oh * ow, (tiles.tm * tiles.wg_y) as usize)?;
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec,
+            params: bytemuck::bytes_of(&params),
+            tensors: &[input, weight, bias, residual.unwrap_or(bias), output],
+            groups: [gx, gy, 1],
+            flops: self.flops(),
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    in_h: u32,
+    in_w: u32,
+    in_c4: u32,
+    out_h: u32,
+    out_w: u32,
+    out_c: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    batch: u32,
+    flags: u32,
+}
+
+/// Folds an eval-mode BatchNorm into the preceding bias-free conv: returns the scaled weight (in
+/// the given layout, scaled per output channel) and the new bias.
+pub fn fold_batch_norm(
+    weight: &[f32],
+    out_c: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let per = weight.len() / out_c;
+    let mut w = weight.to_vec();
+    let mut bias = vec![0.0f32; out_c];
+    for co in 0..out_c {
+        let scale = gamma[co] / (var[co] + eps).sqrt();
+        for v in &mut w[co * per..(co + 1) * per] {
+            *v *= scale;
+        }
+        bias[co] = beta[co] - mean[co] * scale;
+    }
+    (w, bias)
+}
+
+/// `[out_c, in_c, kh, kw]` (PyTorch) to `[out_c, kh, kw, in_c_padded]`, zero-filling the
+/// channels added to reach a multiple of 4.
+pub fn to_channels_last(weight: &[f32], out_c: usize, in_c: usize, k: usize) -> (Vec<f32>, usize) {
+    let in_c4 = in_c.next_multiple_of(4);
+    let mut out = vec![0.0f32; out_c * k * k * in_c4];
+    for co in 0..out_c {
+        for ci in 0..in_c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    out[((co * k + ky) * k + kx) * in_c4 + ci] =
+                        weight[((co * in_c + ci) * k + ky) * k + kx];
+                }
+            }
+        }
+    }
+    (out, in_c4)
+}

@@ -1,1 +1,105 @@
+//! Row gather by index: the top-k queries and trajectories.
 
+use bytemuck::{Pod, Zeroable};
+
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const KERNEL: Kernel = Kernel {
+    name: "gather",
+    source: include_str!("../../shaders/gather.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+const WG: usize = 64;
+
+/// Source rows and destination layout of a gather. Row lengths are in floats (multiple of 4).
+#[derive(Copy, Clone, Debug)]
+pub struct Gather {
+    pub rows: usize,
+    pub row_len: usize,
+    pub src_rows: usize,
+    pub batch: usize,
+    /// Floats between batch rows of the source; 0 when all batch rows share one source.
+    pub src_batch: usize,
+}
+
+impl Gather {
+    /// `dst[b, i] = src[b, idx[b * rows + i]]`, with `dst` rows packed.
+    pub fn build(
+        &self,
+        engine: &Engine,
+        src: &GpuTensor,
+        idx: &GpuTensor,
+        dst: &GpuTensor,
+    ) -> Result<Dispatch> {
+        let what = "gather";
+        require(
+            self.row_len.is_multiple_of(4) && self.row_len > 0,
+            what,
+            || {
+                format!(
+                    "row length {} must be a positive multiple of 4",
+                    self.row_len
+                )
+            },
+        )?;
+        require(
+            self.rows > 0 && self.src_rows > 0 && self.batch > 0,
+            what,
+            || "empty gather".into(),
+        )?;
+        require(self.src_batch.is_multiple_of(4), what, || {
+            "source batch stride must be a multiple of 4".into()
+        })?;
+        require_len(
+            "gather source",
+            src,
+            (self.batch - 1) * self.src_batch + self.src_rows * self.row_len,
+        )?;
+        require_len("gather indices", idx, self.batch * self.rows)?;
+        require_len(
+            "gather destination",
+            dst,
+            self.batch * self.rows * self.row_len,
+        )?;
+        let params = Params {
+            rows: to_u32(what, self.rows)?,
+            row4: to_u32(what, self.row_len / 4)?,
+            src_rows: to_u32(what, self.src_rows)?,
+            idx_batch: to_u32(what, self.rows)?,
+            src_batch: to_u32(what, self.src_batch / 4)?,
+            dst_batch: to_u32(what, self.rows * self.row_len / 4)?,
+            _pad: [0; 2],
+        };
+        let mut grid = grid_2d(groups(what, self.rows * self.row_len / 4, WG)?);
+        grid[2] = to_u32(what, self.batch)?;
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[src, idx, dst],
+            groups: grid,
+            flops: 0.0,
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    rows: u32,
+    row4: u32,
+    src_rows: u32,
+    idx_batch: u32,
+    src_batch: u32,
+    dst_batch: u32,
+    _pad: [u32; 2],
+}

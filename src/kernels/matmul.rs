@@ -57,9 +57,19 @@ impl Tiles {
     /// Software rasterisers reward many outputs per invocation; GPUs want occupancy.
     pub fn for_engine(engine: &Engine) -> Self {
         if engine.is_software() {
-            Self { tm: 8, tn: 4, wg_x: 8, wg_y: 4 }
+            Self {
+                tm: 8,
+                tn: 4,
+                wg_x: 8,
+                wg_y: 4,
+            }
         } else {
-            Self { tm: 4, tn: 4, wg_x: 16, wg_y: 8 }
+            Self {
+                tm: 4,
+                tn: 4,
+                wg_x: 16,
+                wg_y: 8,
+            }
         }
     }
 
@@ -155,12 +165,12 @@ impl Matmul {
 
     /// Whether the vec4 kernels apply; otherwise the scalar kernel runs.
     fn vectorised(&self) -> bool {
-        let n_ok = self.b_layout == BLayout::Transposed || self.n % 4 == 0;
-        self.k % 4 == 0
-            && self.a_stride % 4 == 0
-            && self.a_offset % 4 == 0
-            && self.a_batch % 4 == 0
-            && self.b_batch % 4 == 0
+        let n_ok = self.b_layout == BLayout::Transposed || self.n.is_multiple_of(4);
+        self.k.is_multiple_of(4)
+            && self.a_stride.is_multiple_of(4)
+            && self.a_offset.is_multiple_of(4)
+            && self.a_batch.is_multiple_of(4)
+            && self.b_batch.is_multiple_of(4)
             && n_ok
     }
 
@@ -177,12 +187,16 @@ impl Matmul {
         require(self.m > 0 && self.n > 0 && self.k > 0, what, || {
             format!("empty product {}x{}x{}", self.m, self.n, self.k)
         })?;
-        require(self.a_stride >= self.k && self.c_stride >= self.n, what, || {
-            format!(
-                "row strides a={} c={} are shorter than k={} n={}",
-                self.a_stride, self.c_stride, self.k, self.n
-            )
-        })?;
+        require(
+            self.a_stride >= self.k && self.c_stride >= self.n,
+            what,
+            || {
+                format!(
+                    "row strides a={} c={} are shorter than k={} n={}",
+                    self.a_stride, self.c_stride, self.k, self.n
+                )
+            },
+        )?;
         let last = self.batch - 1;
         require_len(
             "matmul A",
@@ -211,7 +225,7 @@ impl Matmul {
                 1,
             ),
         };
-        require(tiles.tn % 4 == 0 || !vec, what, || {
+        require(tiles.tn.is_multiple_of(4) || !vec, what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;
         let params = Params {

@@ -16,14 +16,26 @@ use crate::gpu::GpuTensor;
 
 /// Every shader file, for validation without a GPU: `(file name, source)`.
 pub const SHADERS: &[(&str, &str)] = &[
-    ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),
+    (
+        "attention.wgsl",
+        include_str!("../../shaders/attention.wgsl"),
+    ),
     ("conv2d.wgsl", include_str!("../../shaders/conv2d.wgsl")),
     ("gather.wgsl", include_str!("../../shaders/gather.wgsl")),
-    ("layernorm.wgsl", include_str!("../../shaders/layernorm.wgsl")),
+    (
+        "layernorm.wgsl",
+        include_str!("../../shaders/layernorm.wgsl"),
+    ),
     ("matmul.wgsl", include_str!("../../shaders/matmul.wgsl")),
-    ("matmul_scalar.wgsl", include_str!("../../shaders/matmul_scalar.wgsl")),
+    (
+        "matmul_scalar.wgsl",
+        include_str!("../../shaders/matmul_scalar.wgsl"),
+    ),
     ("pool.wgsl", include_str!("../../shaders/pool.wgsl")),
-    ("preprocess.wgsl", include_str!("../../shaders/preprocess.wgsl")),
+    (
+        "preprocess.wgsl",
+        include_str!("../../shaders/preprocess.wgsl"),
+    ),
     ("scoring.wgsl", include_str!("../../shaders/scoring.wgsl")),
     ("topk.wgsl", include_str!("../../shaders/topk.wgsl")),
 ];

@@ -1,1 +1,240 @@
+//! Camera bytes to the backbone input: crop, stitch, OpenCV INTER_LINEAR resize, /255.
 
+use bytemuck::{Pod, Zeroable};
+
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const KERNEL: Kernel = Kernel {
+    name: "preprocess",
+    source: include_str!("../../shaders/preprocess.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+const WG: usize = 64;
+pub const MAX_SEGMENTS: usize = 5;
+
+/// One camera's crop inside the packed pixel buffer (RGB, 3 bytes a pixel, rows packed).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Segment {
+    pub byte_offset: usize,
+    pub image_width: usize,
+    pub crop_x0: usize,
+    pub width: usize,
+}
+
+/// Crops placed side by side (all starting at row `crop_y0`, `height` rows), and the window of
+/// that strip which is resized: columns `x_origin .. x_origin + window_width`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StitchLayout {
+    pub segments: Vec<Segment>,
+    pub crop_y0: usize,
+    pub height: usize,
+    pub x_origin: usize,
+    pub window_width: usize,
+}
+
+impl StitchLayout {
+    /// Side-by-side crops covering the whole strip.
+    pub fn new(segments: Vec<Segment>, crop_y0: usize, height: usize) -> Self {
+        let window_width = segments.iter().map(|s| s.width).sum();
+        Self {
+            segments,
+            crop_y0,
+            height,
+            x_origin: 0,
+            window_width,
+        }
+    }
+
+    pub fn strip_width(&self) -> usize {
+        self.segments.iter().map(|s| s.width).sum()
+    }
+}
+
+/// OpenCV's INTER_LINEAR source index and 11-bit fixed-point weights for each destination
+/// column: coordinates in f64 then f32, `floor`, border clamping, weights rounded half to even
+/// and saturated to i16, as `cv::resize` does for 8-bit images.
+pub fn opencv_linear_coeffs(src: usize, dst: usize) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
+    let scale = 1.0 / (dst as f64 / src as f64);
+    let mut index = Vec::with_capacity(dst);
+    let mut w0 = Vec::with_capacity(dst);
+    let mut w1 = Vec::with_capacity(dst);
+    for d in 0..dst {
+        let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+        let mut sx = f.floor() as i64;
+        let mut frac = f - sx as f32;
+        if sx < 0 {
+            frac = 0.0;
+            sx = 0;
+        }
+        if sx >= src as i64 - 1 {
+            frac = 0.0;
+            sx = src as i64 - 1;
+        }
+        let fixed = |c: f32| (c * 2048.0).round_ties_even().clamp(-32768.0, 32767.0) as u32;
+        index.push(sx as u32);
+        w0.push(fixed(1.0 - frac));
+        w1.push(fixed(frac));
+    }
+    (index, w0, w1)
+}
+
+/// The load-time half of preprocessing: coefficient tables and the /255 table on the GPU.
+pub struct Preprocess {
+    layout: StitchLayout,
+    out_w: usize,
+    out_h: usize,
+    coeffs: GpuTensor,
+    to_unit: GpuTensor,
+}
+
+impl Preprocess {
+    pub fn new(engine: &Engine, layout: StitchLayout, out_w: usize, out_h: usize) -> Result<Self> {
+        let what = "preprocess";
+        require(
+            !layout.segments.is_empty() && layout.segments.len() <= MAX_SEGMENTS,
+            what,
+            || {
+                format!(
+                    "{} segments; 1 to {MAX_SEGMENTS} supported",
+                    layout.segments.len()
+                )
+            },
+        )?;
+        require(
+            layout.window_width > 0
+                && layout.height > 0
+                && layout.x_origin + layout.window_width <= layout.strip_width(),
+            what,
+            || {
+                format!(
+                    "window {}..{} lies outside the {}-pixel strip",
+                    layout.x_origin,
+                    layout.x_origin + layout.window_width,
+                    layout.strip_width()
+                )
+            },
+        )?;
+        for s in &layout.segments {
+            require(s.crop_x0 + s.width <= s.image_width, what, || {
+                format!(
+                    "crop {}..{} exceeds image width {}",
+                    s.crop_x0,
+                    s.crop_x0 + s.width,
+                    s.image_width
+                )
+            })?;
+        }
+        require(out_w > 0 && out_h > 0, what, || "empty output".into())?;
+        let (xi, x0, x1) = opencv_linear_coeffs(layout.window_width, out_w);
+        let (yi, y0, y1) = opencv_linear_coeffs(layout.height, out_h);
+        let table: Vec<u32> = [xi, x0, x1, yi, y0, y1].concat();
+        let coeffs = engine.upload_u32("resize coefficients", &table, &[table.len()])?;
+        let unit: Vec<f32> = (0..256).map(|v| v as f32 / 255.0).collect();
+        let to_unit = engine.upload_f32("u8 to unit", &unit, &[256])?;
+        Ok(Self {
+            layout,
+            out_w,
+            out_h,
+            coeffs,
+            to_unit,
+        })
+    }
+
+    pub fn output_hw(&self) -> (usize, usize) {
+        (self.out_h, self.out_w)
+    }
+
+    /// Writes `[out_h, out_w, 4]` floats starting at pixel `out_offset` of `out`.
+    pub fn build(
+        &self,
+        engine: &Engine,
+        pixels: &GpuTensor,
+        out: &GpuTensor,
+        out_offset: usize,
+    ) -> Result<Dispatch> {
+        let what = "preprocess";
+        let l = &self.layout;
+        let needed_bytes = l
+            .segments
+            .iter()
+            .map(|s| s.byte_offset + (l.crop_y0 + l.height) * s.image_width * 3)
+            .max()
+            .unwrap_or(0);
+        require_len("preprocess pixels", pixels, needed_bytes.div_ceil(4))?;
+        let pixels_out = self.out_w * self.out_h;
+        require_len("preprocess output", out, (out_offset + pixels_out) * 4)?;
+        let mut seg = [SegmentParams::zeroed(); MAX_SEGMENTS];
+        for (dst, s) in seg.iter_mut().zip(&l.segments) {
+            *dst = SegmentParams {
+                byte_offset: to_u32(what, s.byte_offset)?,
+                image_width: to_u32(what, s.image_width)?,
+                crop_x0: to_u32(what, s.crop_x0)?,
+                width: to_u32(what, s.width)?,
+            };
+        }
+        let params = Params {
+            out_w: to_u32(what, self.out_w)?,
+            out_h: to_u32(what, self.out_h)?,
+            src_w: to_u32(what, l.window_width)?,
+            src_h: to_u32(what, l.height)?,
+            segments: to_u32(what, l.segments.len())?,
+            crop_y0: to_u32(what, l.crop_y0)?,
+            x_origin: to_u32(what, l.x_origin)?,
+            out_offset: to_u32(what, out_offset)?,
+            seg,
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[pixels, &self.coeffs, &self.to_unit, out],
+            groups: grid_2d(groups(what, pixels_out, WG)?),
+            flops: (pixels_out * 30) as f64,
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct SegmentParams {
+    byte_offset: u32,
+    image_width: u32,
+    crop_x0: u32,
+    width: u32,
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    out_w: u32,
+    out_h: u32,
+    src_w: u32,
+    src_h: u32,
+    segments: u32,
+    crop_y0: u32,
+    x_origin: u32,
+    out_offset: u32,
+    seg: [SegmentParams; MAX_SEGMENTS],
+}
+
+/// Packs RGB bytes into little-endian words, zero-padding the last one.
+pub fn pack_bytes(bytes: &[u8]) -> Vec<u32> {
+    bytes
+        .chunks(4)
+        .map(|c| {
+            let mut w = [0u8; 4];
+            w[..c.len()].copy_from_slice(c);
+            u32::from_le_bytes(w)
+        })
+        .collect()
+}

@@ -1,0 +1,129 @@
+use dsup_wgpu::kernels::attention::{Attention, AttentionTiles, View};
+
+use crate::common::{assert_close, engine, Rng};
+
+/// Exact softmax attention in f64 over row-major views.
+#[allow(clippy::too_many_arguments)]
+fn reference(
+    a: &Attention,
+    q: &[f32],
+    qv: View,
+    k: &[f32],
+    kv: View,
+    v: &[f32],
+    vv: View,
+) -> Vec<f32> {
+    let width = a.heads * a.head_dim;
+    let mut out = vec![0.0f32; a.batch * a.nq * width];
+    let scale = 1.0 / (a.head_dim as f64).sqrt();
+    for b in 0..a.batch {
+        for h in 0..a.heads {
+            for i in 0..a.nq {
+                let qrow = qv.offset + b * qv.batch_stride + i * qv.stride + h * a.head_dim;
+                let scores: Vec<f64> = (0..a.nk)
+                    .map(|j| {
+                        let krow = kv.offset + b * kv.batch_stride + j * kv.stride + h * a.head_dim;
+                        (0..a.head_dim)
+                            .map(|d| f64::from(q[qrow + d]) * f64::from(k[krow + d]))
+                            .sum::<f64>()
+                            * scale
+                    })
+                    .collect();
+                let mx = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let w: Vec<f64> = scores.iter().map(|s| (s - mx).exp()).collect();
+                let total: f64 = w.iter().sum();
+                for d in 0..a.head_dim {
+                    let acc: f64 = (0..a.nk)
+                        .map(|j| {
+                            w[j] * f64::from(
+                                v[vv.offset
+                                    + b * vv.batch_stride
+                                    + j * vv.stride
+                                    + h * a.head_dim
+                                    + d],
+                            )
+                        })
+                        .sum();
+                    out[(b * a.nq + i) * width + h * a.head_dim + d] = (acc / total) as f32;
+                }
+            }
+        }
+    }
+    out
+}
+
+fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
+    let e = engine();
+    let mut rng = Rng::new(seed);
+    let width = a.heads * a.head_dim;
+    let out_len = a.batch * a.nq * width;
+    let ov = View::rows(width).batched(a.nq * width);
+    let got;
+    let want;
+    if packed_qkv {
+        // Self-attention from one [batch, n, 3 * width] buffer, as the decoder's in_proj writes it.
+        assert_eq!(a.nq, a.nk);
+        let stride = 3 * width;
+        let qkv = rng.vec(a.batch * a.nq * stride, -spread, spread);
+        let base = View::rows(stride).batched(a.nq * stride);
+        let (qv, kv, vv) = (base, base.at(width), base.at(2 * width));
+        let t = e.upload_f32("qkv", &qkv, &[qkv.len()]).unwrap();
+        let o = e.tensor("o", &[out_len]).unwrap();
+        e.run(&[&a.build(e, &t, qv, &t, kv, &t, vv, &o, ov).unwrap()])
+            .unwrap();
+        got = e.read_f32(&o).unwrap();
+        want = reference(&a, &qkv, qv, &qkv, kv, &qkv, vv);
+    } else {
+        let q = rng.vec(a.batch * a.nq * width, -spread, spread);
+        let kvs = 2 * width;
+        let kvbuf = rng.vec(a.batch * a.nk * kvs, -spread, spread);
+        let qv = View::rows(width).batched(a.nq * width);
+        let kview = View::rows(kvs).batched(a.nk * kvs);
+        let vview = kview.at(width);
+        let tq = e.upload_f32("q", &q, &[q.len()]).unwrap();
+        let tkv = e.upload_f32("kv", &kvbuf, &[kvbuf.len()]).unwrap();
+        let o = e.tensor("o", &[out_len]).unwrap();
+        e.run(&[&a
+            .build(e, &tq, qv, &tkv, kview, &tkv, vview, &o, ov)
+            .unwrap()])
+            .unwrap();
+        got = e.read_f32(&o).unwrap();
+        want = reference(&a, &q, qv, &kvbuf, kview, &kvbuf, vview);
+    }
+    assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
+}
+
+#[test]
+fn cross_attention_any_lengths() {
+    for (i, &(nq, nk)) in [(1, 1), (7, 13), (129, 65), (300, 1024), (5, 1031)]
+        .iter()
+        .enumerate()
+    {
+        check(Attention::new(nq, nk, 8, 32), false, 1.0, i as u64);
+    }
+}
+
+#[test]
+fn self_attention_from_packed_qkv() {
+    for (i, &n) in [1usize, 2, 37, 256].iter().enumerate() {
+        check(Attention::new(n, n, 8, 32), true, 1.0, 10 + i as u64);
+    }
+}
+
+#[test]
+fn batches_small_heads_and_peaked_scores() {
+    let mut a = Attention::new(19, 23, 3, 8);
+    a.batch = 3;
+    check(a, false, 1.0, 20);
+    // Large logits: the online rescaling must not overflow.
+    check(Attention::new(33, 70, 8, 32), false, 6.0, 21);
+}
+
+#[test]
+fn tile_variants() {
+    for (i, (tq, tk)) in [(1, 4), (2, 8), (8, 16), (3, 5)].into_iter().enumerate() {
+        let mut a = Attention::new(41, 77, 8, 32);
+        a.tiles = Some(AttentionTiles { tq, tk, wg: 64 });
+        check(a, false, 1.0, 30 + i as u64);
+    }
+}

@@ -1,0 +1,204 @@
+use dsup_wgpu::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d};
+use dsup_wgpu::kernels::matmul::Tiles;
+
+use crate::common::{assert_close, engine, Rng};
+
+/// Direct NHWC convolution in f64, weight `[co, ky, kx, ci]`.
+fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>) -> Vec<f32> {
+    let (oh, ow) = c.out_hw();
+    let mut out = vec![0.0f32; c.batch * oh * ow * c.out_c];
+    for b in 0..c.batch {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for co in 0..c.out_c {
+                    let mut acc = f64::from(bias[co]);
+                    for ky in 0..c.kernel {
+                        for kx in 0..c.kernel {
+                            let iy = (oy * c.stride + ky) as isize - c.pad as isize;
+                            let ix = (ox * c.stride + kx) as isize - c.pad as isize;
+                            if iy < 0 || ix < 0 || iy >= c.in_h as isize || ix >= c.in_w as isize {
+                                continue;
+                            }
+                            for ci in 0..c.in_c {
+                                let xv = x[((b * c.in_h + iy as usize) * c.in_w + ix as usize)
+                                    * c.in_c
+                                    + ci];
+                                let wv = w[((co * c.kernel + ky) * c.kernel + kx) * c.in_c + ci];
+                                acc += f64::from(xv) * f64::from(wv);
+                            }
+                        }
+                    }
+                    let at = ((b * oh + oy) * ow + ox) * c.out_c + co;
+                    let mut v = acc as f32 + res.map_or(0.0, |r| r[at]);
+                    if c.relu {
+                        v = v.max(0.0);
+                    }
+                    out[at] = v;
+                }
+            }
+        }
+    }
+    out
+}
+
+fn check(c: Conv2d, with_residual: bool, tiles: Option<Tiles>, seed: u64) {
+    let e = engine();
+    let mut rng = Rng::new(seed);
+    let x = rng.vec(c.batch * c.in_h * c.in_w * c.in_c, -1.0, 1.0);
+    let w = rng.vec(c.weight_len(), -0.5, 0.5);
+    let bias = rng.vec(c.out_c, -1.0, 1.0);
+    let out_len: usize = c.output_shape().iter().product();
+    let res = rng.vec(out_len, -1.0, 1.0);
+    let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
+    let tw = e.upload_f32("w", &w, &[w.len()]).unwrap();
+    let tb = e.upload_f32("b", &bias, &[bias.len()]).unwrap();
+    let tr = e.upload_f32("r", &res, &[out_len]).unwrap();
+    let to = e.tensor("o", &c.output_shape()).unwrap();
+    let d = c
+        .build(e, &tx, &tw, &tb, with_residual.then_some(&tr), &to, tiles)
+        .unwrap();
+    e.run(&[&d]).unwrap();
+    let got = e.read_f32(&to).unwrap();
+    let want = reference(&c, &x, &w, &bias, with_residual.then_some(&res[..]));
+    let taps = (c.kernel * c.kernel * c.in_c) as f32;
+    assert_close(&format!("{c:?}"), &got, &want, 2e-6 * taps.sqrt(), 1e-5);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv(
+    batch: usize,
+    h: usize,
+    w: usize,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    relu: bool,
+) -> Conv2d {
+    Conv2d {
+        batch,
+        in_h: h,
+        in_w: w,
+        in_c: cin,
+        out_c: cout,
+        kernel: k,
+        stride: s,
+        pad: p,
+        relu,
+    }
+}
+
+#[test]
+fn resnet_shapes() {
+    // 7x7/s2/p3 stem on an RGB input padded to 4 channels.
+    check(conv(1, 37, 53, 4, 16, 7, 2, 3, true), false, None, 1);
+    // 3x3/s1 with the residual of a BasicBlock.
+    check(conv(2, 17, 23, 8, 12, 3, 1, 1, true), true, None, 2);
+    // 3x3/s2 first conv of a stage.
+    check(conv(1, 15, 16, 16, 8, 3, 2, 1, true), false, None, 3);
+    // 1x1/s2 downsample, no ReLU.
+    check(conv(2, 9, 13, 8, 20, 1, 2, 0, false), false, None, 4);
+    // Degenerate: a single pixel and a single output channel.
+    check(conv(1, 1, 1, 4, 1, 3, 1, 1, true), true, None, 5);
+    check(conv(1, 3, 5, 4, 7, 3, 1, 0, false), true, None, 6);
+}
+
+#[test]
+fn tile_variants() {
+    for (i, t) in [
+        Tiles {
+            tm: 1,
+            tn: 4,
+            wg_x: 8,
+            wg_y: 8,
+        },
+        Tiles {
+            tm: 4,
+            tn: 4,
+            wg_x: 16,
+            wg_y: 8,
+        },
+        Tiles {
+            tm: 8,
+            tn: 8,
+            wg_x: 8,
+            wg_y: 4,
+        },
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        check(
+            conv(1, 11, 19, 12, 13, 3, 1, 1, true),
+            true,
+            Some(t),
+            10 + i as u64,
+        );
+    }
+}
+
+#[test]
+fn batch_norm_folding_matches_conv_then_bn() {
+    // PyTorch layout [co, ci, k, k] with ci = 3, folded and converted, against conv followed by
+    // an explicit eval-mode BatchNorm.
+    let mut rng = Rng::new(20);
+    let (cout, cin, k) = (6, 3, 3);
+    let w_pt = rng.vec(cout * cin * k * k, -0.5, 0.5);
+    let gamma = rng.vec(cout, 0.5, 1.5);
+    let beta = rng.vec(cout, -0.5, 0.5);
+    let mean = rng.vec(cout, -0.5, 0.5);
+    let var = rng.vec(cout, 0.2, 2.0);
+    let (folded, bias) = fold_batch_norm(&w_pt, cout, &gamma, &beta, &mean, &var, 1e-5);
+    let (w_cl, cin4) = to_channels_last(&folded, cout, cin, k);
+    assert_eq!(cin4, 4);
+    let c = conv(1, 6, 7, 4, cout, k, 1, 1, false);
+    let mut x = rng.vec(6 * 7 * 4, -1.0, 1.0);
+    for px in x.chunks_mut(4) {
+        px[3] = 0.0;
+    }
+    let e = engine();
+    let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
+    let tw = e.upload_f32("w", &w_cl, &[w_cl.len()]).unwrap();
+    let tb = e.upload_f32("b", &bias, &[cout]).unwrap();
+    let to = e.tensor("o", &c.output_shape()).unwrap();
+    e.run(&[&c.build(e, &tx, &tw, &tb, None, &to, None).unwrap()])
+        .unwrap();
+    let got = e.read_f32(&to).unwrap();
+    let mut want = Vec::new();
+    for y in 0..6isize {
+        for xx in 0..7isize {
+            for co in 0..cout {
+                let mut acc = 0.0f64;
+                for ci in 0..cin {
+                    for ky in 0..3isize {
+                        for kx in 0..3isize {
+                            let (iy, ix) = (y + ky - 1, xx + kx - 1);
+                            if iy < 0 || ix < 0 || iy >= 6 || ix >= 7 {
+                                continue;
+                            }
+                            let xv = x[((iy * 7 + ix) * 4) as usize + ci];
+                            let wv = w_pt[((co * cin + ci) * 3 + ky as usize) * 3 + kx as usize];
+                            acc += f64::from(xv) * f64::from(wv);
+                        }
+                    }
+                }
+                let bn = (acc - f64::from(mean[co])) / (f64::from(var[co]) + 1e-5).sqrt()
+                    * f64::from(gamma[co])
+                    + f64::from(beta[co]);
+                want.push(bn as f32);
+            }
+        }
+    }
+    assert_close("folded conv", &got, &want, 1e-5, 1e-5);
+}
+
+#[test]
+fn channels_not_multiple_of_four_is_an_error() {
+    let e = engine();
+    let t = e.tensor("t", &[1024]).unwrap();
+    let err = conv(1, 4, 4, 3, 4, 3, 1, 1, false)
+        .build(e, &t, &t, &t, None, &t, None)
+        .unwrap_err();
+    assert!(err.to_string().contains("multiple of 4"), "{err}");
+}

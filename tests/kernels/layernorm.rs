@@ -1,0 +1,72 @@
+use dsup_wgpu::kernels::layernorm::layer_norm;
+
+use crate::common::{assert_close, engine, Rng};
+
+#[test]
+fn residual_layer_norm_any_rows() {
+    let e = engine();
+    for (seed, &(rows, width, residual)) in [
+        (1, 4, false),
+        (7, 256, true),
+        (1000, 256, true),
+        (13, 36, false),
+        (3, 1024, true),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let mut rng = Rng::new(seed as u64);
+        let x = rng.vec(rows * width, -3.0, 3.0);
+        // An offset row mean exercises the two-pass variance.
+        let y: Vec<f32> = rng
+            .vec(rows * width, -1.0, 1.0)
+            .iter()
+            .map(|v| v + 20.0)
+            .collect();
+        let g = rng.vec(width, 0.5, 1.5);
+        let b = rng.vec(width, -0.5, 0.5);
+        let t = |name: &str, v: &[f32]| e.upload_f32(name, v, &[v.len()]).unwrap();
+        let (tx, ty, tg, tb) = (t("x", &x), t("y", &y), t("g", &g), t("b", &b));
+        let to = e.tensor("o", &[rows, width]).unwrap();
+        let d = layer_norm(
+            e,
+            rows,
+            width,
+            1e-5,
+            &tx,
+            residual.then_some(&ty),
+            &tg,
+            &tb,
+            &to,
+        )
+        .unwrap();
+        e.run(&[&d]).unwrap();
+        let got = e.read_f32(&to).unwrap();
+        let mut want = vec![0.0f32; rows * width];
+        for r in 0..rows {
+            let z: Vec<f64> = (0..width)
+                .map(|i| {
+                    f64::from(x[r * width + i])
+                        + if residual {
+                            f64::from(y[r * width + i])
+                        } else {
+                            0.0
+                        }
+                })
+                .collect();
+            let mean = z.iter().sum::<f64>() / width as f64;
+            let var = z.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / width as f64;
+            for i in 0..width {
+                want[r * width + i] = ((z[i] - mean) / (var + 1e-5).sqrt() * f64::from(g[i])
+                    + f64::from(b[i])) as f32;
+            }
+        }
+        assert_close(
+            &format!("layernorm {rows}x{width}"),
+            &got,
+            &want,
+            2e-5,
+            1e-5,
+        );
+    }
+}

@@ -1,0 +1,15 @@
+//! Every kernel against a straightforward CPU reference, on random shapes including sizes that
+//! are not multiples of any tile and degenerate ones.
+
+#[path = "../common/mod.rs"]
+mod common;
+
+mod attention;
+mod conv2d;
+mod gather;
+mod layernorm;
+mod matmul;
+mod pool;
+mod preprocess;
+mod scoring;
+mod topk;

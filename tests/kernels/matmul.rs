@@ -1,0 +1,170 @@
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, Tiles};
+
+use crate::common::{assert_close, engine, Rng};
+
+/// f64 reference of `A·B(ᵀ) + bias`, ReLU, over strided views.
+fn reference(p: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
+    for z in 0..p.batch {
+        for m in 0..p.m {
+            for n in 0..p.n {
+                let mut acc = 0.0f64;
+                for k in 0..p.k {
+                    let av = a[p.a_offset + z * p.a_batch + m * p.a_stride + k];
+                    let bv = match p.b_layout {
+                        BLayout::Transposed => b[z * p.b_batch + n * p.k + k],
+                        BLayout::RowMajor => b[z * p.b_batch + k * p.n + n],
+                    };
+                    acc += f64::from(av) * f64::from(bv);
+                }
+                let mut v = acc as f32 + bias.map_or(0.0, |b| b[n]);
+                if p.relu {
+                    v = v.max(0.0);
+                }
+                c[p.c_offset + z * p.c_batch + m * p.c_stride + n] = v;
+            }
+        }
+    }
+}
+
+fn check(p: Matmul, with_bias: bool, seed: u64) {
+    let e = engine();
+    let mut rng = Rng::new(seed);
+    let a_len = p.a_offset + (p.batch - 1) * p.a_batch + (p.m - 1) * p.a_stride + p.k;
+    let b_len = (p.batch - 1) * p.b_batch + p.n * p.k;
+    let c_len = p.c_offset + (p.batch - 1) * p.c_batch + (p.m - 1) * p.c_stride + p.n;
+    let a = rng.vec(a_len, -1.0, 1.0);
+    let b = rng.vec(b_len, -1.0, 1.0);
+    let bias = rng.vec(p.n, -1.0, 1.0);
+    // Pre-fill C so writes outside the view would be caught.
+    let c0 = rng.vec(c_len, -9.0, 9.0);
+    let ta = e.upload_f32("a", &a, &[a_len]).unwrap();
+    let tb = e.upload_f32("b", &b, &[b_len]).unwrap();
+    let tbias = e.upload_f32("bias", &bias, &[p.n]).unwrap();
+    let tc = e.upload_f32("c", &c0, &[c_len]).unwrap();
+    let d = p
+        .build(e, &ta, &tb, with_bias.then_some(&tbias), &tc)
+        .unwrap();
+    e.run(&[&d]).unwrap();
+    let got = e.read_f32(&tc).unwrap();
+    let mut want = c0.clone();
+    reference(&p, &a, &b, with_bias.then_some(&bias[..]), &mut want);
+    let tol = 1e-5 * (p.k as f32).sqrt();
+    assert_close(&format!("{p:?}"), &got, &want, tol, 1e-5);
+}
+
+const SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 4),
+    (1, 1, 1),
+    (3, 5, 7),
+    (7, 13, 8),
+    (33, 17, 64),
+    (64, 64, 64),
+    (129, 31, 100),
+    (97, 257, 36),
+    (5, 300, 257),
+    (200, 9, 1024),
+];
+
+#[test]
+fn linear_any_shape() {
+    for (i, &(m, n, k)) in SHAPES.iter().enumerate() {
+        check(Matmul::new(m, n, k), true, i as u64);
+        check(Matmul::new(m, n, k).relu(true), i % 2 == 0, 100 + i as u64);
+    }
+}
+
+#[test]
+fn plain_product_any_shape() {
+    for (i, &(m, n, k)) in SHAPES.iter().enumerate() {
+        check(
+            Matmul::new(m, n, k).b_layout(BLayout::RowMajor),
+            i % 2 == 1,
+            200 + i as u64,
+        );
+    }
+    check(
+        Matmul::new(37, 64, 48)
+            .b_layout(BLayout::RowMajor)
+            .relu(true),
+        true,
+        250,
+    );
+}
+
+#[test]
+fn every_tile_variant() {
+    let variants = [
+        Tiles {
+            tm: 1,
+            tn: 4,
+            wg_x: 8,
+            wg_y: 8,
+        },
+        Tiles {
+            tm: 8,
+            tn: 4,
+            wg_x: 8,
+            wg_y: 4,
+        },
+        Tiles {
+            tm: 4,
+            tn: 4,
+            wg_x: 16,
+            wg_y: 8,
+        },
+        Tiles {
+            tm: 8,
+            tn: 8,
+            wg_x: 8,
+            wg_y: 4,
+        },
+    ];
+    for (i, t) in variants.into_iter().enumerate() {
+        check(Matmul::new(45, 70, 132).tiles(t), true, 300 + i as u64);
+        check(
+            Matmul::new(45, 72, 132)
+                .tiles(t)
+                .b_layout(BLayout::RowMajor),
+            false,
+            310 + i as u64,
+        );
+        check(Matmul::new(19, 23, 13).tiles(t), true, 320 + i as u64);
+    }
+}
+
+#[test]
+fn strided_views_and_batches() {
+    // A column slice of a wider activation, written into a slice of a wider output.
+    check(
+        Matmul::new(40, 24, 32).a_view(96, 64).c_view(50, 9),
+        true,
+        400,
+    );
+    check(
+        Matmul::new(11, 12, 16).batched(3, 16 * 11 + 4, 12 * 16, 12 * 11 + 1),
+        true,
+        401,
+    );
+    check(
+        Matmul::new(11, 12, 16)
+            .b_layout(BLayout::RowMajor)
+            .batched(2, 176, 192, 132),
+        true,
+        402,
+    );
+    check(
+        Matmul::new(6, 5, 3).a_view(7, 2).batched(2, 50, 15, 31),
+        true,
+        403,
+    );
+}
+
+#[test]
+fn bad_shapes_are_errors_not_panics() {
+    let e = engine();
+    let t = e.tensor("small", &[8]).unwrap();
+    let err = Matmul::new(4, 4, 4).build(e, &t, &t, None, &t).unwrap_err();
+    assert!(err.to_string().contains("matmul A"), "{err}");
+    let err = Matmul::new(0, 4, 4).build(e, &t, &t, None, &t).unwrap_err();
+    assert!(err.to_string().contains("empty"), "{err}");
+}

@@ -1,0 +1,104 @@
+use dsup_wgpu::kernels::topk::top_k;
+
+use crate::common::{engine, Rng};
+
+/// Stable sort by value descending, NaN last, -0 == +0; ties keep index order.
+fn reference(v: &[f32], k: usize) -> Vec<u32> {
+    let mut idx: Vec<u32> = (0..v.len() as u32).collect();
+    idx.sort_by(|&a, &b| {
+        let (x, y) = (v[a as usize], v[b as usize]);
+        match (x.is_nan(), y.is_nan()) {
+            (true, true) => std::cmp::Ordering::Equal,
+            (true, false) => std::cmp::Ordering::Greater,
+            (false, true) => std::cmp::Ordering::Less,
+            _ => y.partial_cmp(&x).unwrap(),
+        }
+    });
+    idx.truncate(k);
+    idx
+}
+
+fn values(rng: &mut Rng, n: usize, kind: usize) -> Vec<f32> {
+    (0..n)
+        .map(|_| match kind {
+            // Continuous values.
+            0 => rng.uniform(-100.0, 100.0),
+            // Heavy ties.
+            1 => (rng.below(7) as f32) - 3.0,
+            // Scores as the official arithmetic produces them: many -inf, a few NaN, signed zeros.
+            _ => match rng.below(10) {
+                0..=2 => f32::NEG_INFINITY,
+                3 => f32::NAN,
+                4 => -0.0,
+                5 => 0.0,
+                6 => f32::INFINITY,
+                _ => rng.uniform(-3.0, 3.0),
+            },
+        })
+        .collect()
+}
+
+fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64) {
+    let e = engine();
+    let mut rng = Rng::new(seed);
+    let stride = n + 5;
+    let v: Vec<f32> = (0..batch * stride).map(|_| 0.0).collect::<Vec<_>>();
+    let mut v = v;
+    for b in 0..batch {
+        let row = values(&mut rng, n, kind);
+        v[b * stride..b * stride + n].copy_from_slice(&row);
+        // Garbage past the row must be ignored.
+        for x in &mut v[b * stride + n..(b + 1) * stride] {
+            *x = 1e30;
+        }
+    }
+    let tv = e.upload_f32("v", &v, &[v.len()]).unwrap();
+    let ti = e.tensor("i", &[batch * k]).unwrap();
+    let to = e.tensor("o", &[batch * k]).unwrap();
+    e.run(&[&top_k(e, n, k, batch, &tv, stride, &ti, &to).unwrap()])
+        .unwrap();
+    let got_i = e.read_u32(&ti).unwrap();
+    let got_v = e.read_f32(&to).unwrap();
+    for b in 0..batch {
+        let row = &v[b * stride..b * stride + n];
+        let want = reference(row, k);
+        let got = &got_i[b * k..(b + 1) * k];
+        if let Some(pos) = (0..k).find(|&i| got[i] != want[i]) {
+            panic!(
+                "n={n} k={k} kind={kind} row {b}: first difference at rank {pos}: got index {} ({}), want {} ({})",
+                got[pos], row[got[pos] as usize], want[pos], row[want[pos] as usize]
+            );
+        }
+        for i in 0..k {
+            assert_eq!(got_v[b * k + i].to_bits(), row[want[i] as usize].to_bits());
+        }
+    }
+}
+
+#[test]
+fn exact_order_against_stable_sort() {
+    let mut seed = 0;
+    for &(n, k) in &[
+        (1, 1),
+        (5, 3),
+        (300, 256),
+        (8192, 256),
+        (8192, 1024),
+        (16384, 1024),
+        (1000, 1000),
+        (257, 1),
+    ] {
+        for kind in 0..3 {
+            seed += 1;
+            check(n, k, 2, kind, seed);
+        }
+    }
+}
+
+#[test]
+fn k_out_of_range_is_an_error() {
+    let e = engine();
+    let t = e.tensor("t", &[4096]).unwrap();
+    assert!(top_k(e, 10, 11, 1, &t, 10, &t, &t).is_err());
+    assert!(top_k(e, 4000, 1025, 1, &t, 4000, &t, &t).is_err());
+}
