@@ -1,1 +1,262 @@
-fn main() {}
+//! Kernel benchmarks at DriveSuprim's real shapes. Time is GPU time from timestamp queries when
+//! the adapter has them (wall clock around submit + wait otherwise); throughput is reported as
+//! FLOP/s (criterion prints it as "elem/s") or elements/s.
+
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
+use dsup_wgpu::kernels::attention::{Attention, View};
+use dsup_wgpu::kernels::conv2d::Conv2d;
+use dsup_wgpu::kernels::layernorm::layer_norm;
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, Tiles};
+use dsup_wgpu::kernels::scoring::{score, LogMode, ScoreWeights};
+use dsup_wgpu::kernels::topk::top_k;
+use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
+
+fn engine() -> Engine {
+    let e = Engine::new(&EngineOptions::default()).expect("a wgpu adapter");
+    eprintln!(
+        "adapter: {} (timestamps: {})",
+        e.adapter_description(),
+        e.has_timestamps()
+    );
+    e
+}
+
+fn filled(e: &Engine, n: usize, seed: u32) -> GpuTensor {
+    let v: Vec<f32> = (0..n)
+        .map(|i| {
+            ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32
+                / (1u32 << 24) as f32
+                - 0.5
+        })
+        .collect();
+    e.upload_f32("bench", &v, &[n]).expect("upload")
+}
+
+/// GPU time of `iters` back-to-back runs of `d`.
+fn time(e: &Engine, d: &Dispatch, iters: u64) -> Duration {
+    let n = iters as u32;
+    if let Some(mut prof) = Profiler::new(e, n) {
+        let mut enc = e.device().create_command_encoder(&Default::default());
+        encode(
+            &mut enc,
+            std::iter::repeat_n(d, iters as usize),
+            Some(&mut prof),
+        );
+        e.queue().submit([enc.finish()]);
+        let t = prof.finish(e).expect("timestamps");
+        Duration::from_nanos(t.iter().map(|t| t.nanos).sum::<f64>() as u64)
+    } else {
+        let start = Instant::now();
+        e.run(&vec![d; iters as usize]).expect("run");
+        start.elapsed()
+    }
+}
+
+fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch, work: u64) {
+    // Warm-up outside the measurement: the first dispatch JIT-compiles on lavapipe.
+    let once = time(e, d, 1);
+    eprintln!(
+        "{group}/{id}: first timed run {:.2} ms, {:.2} G/s",
+        once.as_secs_f64() * 1e3,
+        work as f64 / once.as_secs_f64() / 1e9
+    );
+    let mut g = c.benchmark_group(group);
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(200))
+        .measurement_time(Duration::from_secs(3))
+        .throughput(Throughput::Elements(work));
+    g.bench_function(BenchmarkId::from_parameter(id), |b| {
+        b.iter_custom(|iters| time(e, d, iters))
+    });
+    g.finish();
+}
+
+fn linear(c: &mut Criterion) {
+    let e = engine();
+    let (m, k, n) = (8192, 256, 1024);
+    let a = filled(&e, m * k, 1);
+    let w = filled(&e, n * k, 2);
+    let bias = filled(&e, n, 3);
+    let out = e.tensor("c", &[m, n]).expect("alloc");
+    let tiles = [
+        ("default", None),
+        (
+            "8x4_wg8x4",
+            Some(Tiles {
+                tm: 8,
+                tn: 4,
+                wg_x: 8,
+                wg_y: 4,
+            }),
+        ),
+        (
+            "8x8_wg8x4",
+            Some(Tiles {
+                tm: 8,
+                tn: 8,
+                wg_x: 8,
+                wg_y: 4,
+            }),
+        ),
+        (
+            "4x4_wg16x8",
+            Some(Tiles {
+                tm: 4,
+                tn: 4,
+                wg_x: 16,
+                wg_y: 8,
+            }),
+        ),
+    ];
+    for (name, t) in tiles {
+        let mut p = Matmul::new(m, n, k).relu(true);
+        p.tiles = t;
+        let d = p.build(&e, &a, &w, Some(&bias), &out).expect("build");
+        bench_one(c, "linear_8192x256to1024", name, &e, &d, p.flops() as u64);
+    }
+    let wt = filled(&e, k * n, 4);
+    let p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor);
+    let d = p.build(&e, &a, &wt, Some(&bias), &out).expect("build");
+    bench_one(
+        c,
+        "linear_8192x256to1024",
+        "plain_ab",
+        &e,
+        &d,
+        p.flops() as u64,
+    );
+}
+
+fn conv(c: &mut Criterion) {
+    let e = engine();
+    // ResNet34 layer3 at a 512x2048 input: 32x128 pixels, 256 -> 256 channels, 3x3, with the
+    // block's residual and ReLU.
+    let cv = Conv2d {
+        batch: 1,
+        in_h: 32,
+        in_w: 128,
+        in_c: 256,
+        out_c: 256,
+        kernel: 3,
+        stride: 1,
+        pad: 1,
+        relu: true,
+    };
+    let x = filled(&e, 32 * 128 * 256, 1);
+    let w = filled(&e, cv.weight_len(), 2);
+    let b = filled(&e, 256, 3);
+    let r = filled(&e, 32 * 128 * 256, 4);
+    let out = e.tensor("o", &cv.output_shape()).expect("alloc");
+    let d = cv
+        .build(&e, &x, &w, &b, Some(&r), &out, None)
+        .expect("build");
+    bench_one(
+        c,
+        "conv3x3_layer3_32x128x256",
+        "default",
+        &e,
+        &d,
+        cv.flops() as u64,
+    );
+}
+
+fn attention(c: &mut Criterion) {
+    let e = engine();
+    let n = 8192;
+    let qkv = filled(&e, n * 768, 1);
+    let out = e.tensor("o", &[n, 256]).expect("alloc");
+    let base = View::rows(768);
+    let a = Attention::new(n, n, 8, 32);
+    let d = a
+        .build(
+            &e,
+            &qkv,
+            base,
+            &qkv,
+            base.at(256),
+            &qkv,
+            base.at(512),
+            &out,
+            View::rows(256),
+        )
+        .expect("build");
+    bench_one(
+        c,
+        "attention_self_8192x8192x8x32",
+        "default",
+        &e,
+        &d,
+        a.flops() as u64,
+    );
+    let mem = filled(&e, 1024 * 512, 2);
+    let q = filled(&e, n * 256, 3);
+    let kv = View::rows(512);
+    let a = Attention::new(n, 1024, 8, 32);
+    let d = a
+        .build(
+            &e,
+            &q,
+            View::rows(256),
+            &mem,
+            kv,
+            &mem,
+            kv.at(256),
+            &out,
+            View::rows(256),
+        )
+        .expect("build");
+    bench_one(
+        c,
+        "attention_cross_8192x1024x8x32",
+        "default",
+        &e,
+        &d,
+        a.flops() as u64,
+    );
+}
+
+fn small_kernels(c: &mut Criterion) {
+    let e = engine();
+    let n = 8192;
+    let scores = filled(&e, n, 1);
+    let idx = e.tensor("i", &[256]).expect("alloc");
+    let vals = e.tensor("v", &[256]).expect("alloc");
+    let d = top_k(&e, n, 256, 1, &scores, n, &idx, &vals).expect("build");
+    bench_one(c, "topk_256_of_8192", "elements", &e, &d, n as u64);
+
+    let logits = filled(&e, 9 * n, 2);
+    let out = e.tensor("s", &[n]).expect("alloc");
+    let d = score(
+        &e,
+        n,
+        1,
+        &logits,
+        9 * n,
+        &out,
+        n,
+        &ScoreWeights::default(),
+        LogMode::Official,
+    )
+    .expect("build");
+    bench_one(c, "scoring_8192", "elements", &e, &d, n as u64);
+
+    let x = filled(&e, n * 256, 3);
+    let y = filled(&e, n * 256, 4);
+    let g = filled(&e, 256, 5);
+    let o = e.tensor("o", &[n, 256]).expect("alloc");
+    let d = layer_norm(&e, n, 256, 1e-5, &x, Some(&y), &g, &g, &o).expect("build");
+    bench_one(
+        c,
+        "layernorm_residual_8192x256",
+        "elements",
+        &e,
+        &d,
+        (n * 256) as u64,
+    );
+}
+
+criterion_group!(benches, linear, conv, attention, small_kernels);
+criterion_main!(benches);

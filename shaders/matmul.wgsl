@@ -1,7 +1,8 @@
 // Register-blocked matrix products with vec4 loads along K.
 //
-//   linear:    C[m, n] = sum_k A[m, k] * W[n, k]  (+ bias[n]) (ReLU)   -- PyTorch Linear, W is [N, K]
-//   matmul_nn: C[m, n] = sum_k A[m, k] * B[k, n]  (+ bias[n]) (ReLU)   -- plain A·B, B is [K, N]
+//   linear:    C[m, n] = sum_k A[m, k] * W[n, k]  (+ bias[n]) (+ R[m, n]) (ReLU)   -- W is [N, K]
+//   matmul_nn: C[m, n] = sum_k A[m, k] * B[k, n]  (+ bias[n]) (+ R[m, n]) (ReLU)   -- B is [K, N]
+// R is an optional addend with C's row stride (per problem: r_batch, 0 to share one).
 //
 // Each invocation owns a TM x TN block of C. K must be a multiple of 4 (and N for matmul_nn);
 // matmul_scalar.wgsl covers any K. Rows and columns past M and N are clamped on load and skipped
@@ -12,7 +13,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // bit 0: add bias, bit 1: ReLU
+    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R
     a_stride: u32,    // A row stride, in vec4
     a_offset: u32,    // A start, in vec4
     c_stride: u32,    // C row stride, in floats
@@ -21,6 +22,10 @@ struct Params {
     a_batch: u32,     // A stride between problems, in vec4
     b_batch: u32,     // B stride between problems, in vec4
     c_batch: u32,     // C stride between problems, in floats
+    r_batch: u32,     // R stride between problems, in floats
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 const TM: u32 = 4u; // spec
@@ -34,12 +39,16 @@ const TN4: u32 = TN / 4u;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(4) var<storage, read> addend: array<f32>;
+@group(0) @binding(5) var<storage, read_write> c: array<f32>;
 
-fn epilogue(v: f32, col: u32) -> f32 {
+fn epilogue(v: f32, row: u32, col: u32, z: u32) -> f32 {
     var r = v;
     if ((p.flags & 1u) != 0u) {
         r = r + bias[col];
+    }
+    if ((p.flags & 4u) != 0u) {
+        r = r + addend[z * p.r_batch + row * p.c_stride + col];
     }
     if ((p.flags & 2u) != 0u) {
         r = max(r, 0.0);
@@ -88,7 +97,7 @@ fn linear(@builtin(global_invocation_id) gid: vec3<u32>) {
             let col = col0 + j;
             if (col < p.n) {
                 let s = acc[i * TN + j];
-                c[c0 + row * p.c_stride + col] = epilogue((s.x + s.y) + (s.z + s.w), col);
+                c[c0 + row * p.c_stride + col] = epilogue((s.x + s.y) + (s.z + s.w), row, col, gid.z);
             }
         }
     }
@@ -138,7 +147,7 @@ fn matmul_nn(@builtin(global_invocation_id) gid: vec3<u32>) {
         for (var j = 0u; j < TN; j++) {
             let col = col0 + j;
             if (col < p.n) {
-                c[c0 + row * p.c_stride + col] = epilogue(acc[i * TN4 + j / 4u][j % 4u], col);
+                c[c0 + row * p.c_stride + col] = epilogue(acc[i * TN4 + j / 4u][j % 4u], row, col, gid.z);
             }
         }
     }

@@ -5,7 +5,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // bit 0: add bias, bit 1: ReLU
+    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R
     a_stride: u32,    // in floats
     a_offset: u32,
     c_stride: u32,
@@ -14,6 +14,10 @@ struct Params {
     a_batch: u32,
     b_batch: u32,
     c_batch: u32,
+    r_batch: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 const TM: u32 = 4u; // spec
@@ -26,7 +30,8 @@ const B_TRANSPOSED: bool = true; // spec
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(4) var<storage, read> addend: array<f32>;
+@group(0) @binding(5) var<storage, read_write> c: array<f32>;
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -67,6 +72,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
                 var v = acc[i * TN + j];
                 if ((p.flags & 1u) != 0u) {
                     v = v + bias[col];
+                }
+                if ((p.flags & 4u) != 0u) {
+                    v = v + addend[gid.z * p.r_batch + row * p.c_stride + col];
                 }
                 if ((p.flags & 2u) != 0u) {
                     v = max(v, 0.0);

@@ -1,11 +1,13 @@
 //! DriveSuprim trajectory planning as hand-written WGSL compute kernels on wgpu.
 //!
 //! Layers, bottom up: [`gpu`] (device, pipelines, dispatch recording), [`kernels`] (one wrapper
-//! per shader under `shaders/`).
+//! per shader under `shaders/`), [`model`] (DriveSuprim built from them: [`Planner`]).
 
 pub mod error;
 pub mod gpu;
 pub mod kernels;
+pub mod model;
 
 pub use error::{Error, Result};
 pub use gpu::{BackendChoice, Engine, EngineOptions, GpuTensor};
+pub use model::{EgoStatus, Frame, FrameImages, Plan, Planner, PlannerOptions, RgbImage};

@@ -161,10 +161,25 @@ impl Engine {
             })?;
         let device = &self.inner.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(&name),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
-        });
+        // Loop bounding (a hidden counter naga adds to every loop) cost the register-tiled
+        // matmul a fifth of its speed on lavapipe (0.69 -> 0.87 GFLOP/s at 1024^3, 4x4 tiles).
+        // Every loop in shaders/ has a uniform, finite bound, so it is off; bounds checks stay
+        // on (turning them off measured no difference).
+        let checks = wgpu::ShaderRuntimeChecks {
+            bounds_checks: true,
+            force_loop_bounding: false,
+            ..wgpu::ShaderRuntimeChecks::checked()
+        };
+        // SAFETY: the only check disabled is loop bounding; see above.
+        let module = unsafe {
+            device.create_shader_module_trusted(
+                wgpu::ShaderModuleDescriptor {
+                    label: Some(&name),
+                    source: wgpu::ShaderSource::Wgsl(source.into()),
+                },
+                checks,
+            )
+        };
         let entries: Vec<wgpu::BindGroupLayoutEntry> = kernel
             .bindings
             .iter()

@@ -14,6 +14,7 @@ const BINDINGS: &[Access] = &[
     Access::Read,
     Access::Read,
     Access::Read,
+    Access::Read,
     Access::ReadWrite,
 ];
 const LINEAR: Kernel = Kernel {
@@ -183,6 +184,20 @@ impl Matmul {
         bias: Option<&GpuTensor>,
         c: &GpuTensor,
     ) -> Result<Dispatch> {
+        self.build_with_addend(engine, a, b, bias, None, c)
+    }
+
+    /// As [`Matmul::build`], adding `addend` (C's row layout; `(tensor, batch stride)`, stride 0
+    /// to share it across problems) before the ReLU.
+    pub fn build_with_addend(
+        &self,
+        engine: &Engine,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        addend: Option<(&GpuTensor, usize)>,
+        c: &GpuTensor,
+    ) -> Result<Dispatch> {
         let what = "matmul";
         require(self.m > 0 && self.n > 0 && self.k > 0, what, || {
             format!("empty product {}x{}x{}", self.m, self.n, self.k)
@@ -212,6 +227,13 @@ impl Matmul {
         if let Some(bias) = bias {
             require_len("matmul bias", bias, self.n)?;
         }
+        if let Some((r, r_batch)) = addend {
+            require_len(
+                "matmul addend",
+                r,
+                last * r_batch + (self.m - 1) * self.c_stride + self.n,
+            )?;
+        }
         let tiles = self.tiles.unwrap_or_else(|| Tiles::for_engine(engine));
         let vec = self.vectorised();
         let (kernel, spec, div) = match (vec, self.b_layout) {
@@ -232,7 +254,9 @@ impl Matmul {
             m: to_u32(what, self.m)?,
             n: to_u32(what, self.n)?,
             k: to_u32(what, self.k)?,
-            flags: u32::from(bias.is_some()) | (u32::from(self.relu) << 1),
+            flags: u32::from(bias.is_some())
+                | (u32::from(self.relu) << 1)
+                | (u32::from(addend.is_some()) << 2),
             a_stride: to_u32(what, self.a_stride / div)?,
             a_offset: to_u32(what, self.a_offset / div)?,
             c_stride: to_u32(what, self.c_stride)?,
@@ -241,6 +265,8 @@ impl Matmul {
             a_batch: to_u32(what, self.a_batch / div)?,
             b_batch: to_u32(what, self.b_batch / div)?,
             c_batch: to_u32(what, self.c_batch)?,
+            r_batch: to_u32(what, addend.map_or(0, |(_, s)| s))?,
+            _pad: [0; 3],
         };
         let gx = groups(what, self.n, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(what, self.m, (tiles.tm * tiles.wg_y) as usize)?;
@@ -248,7 +274,7 @@ impl Matmul {
             kernel,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &[a, b, bias.unwrap_or(b), c],
+            tensors: &[a, b, bias.unwrap_or(b), addend.map_or(b, |(r, _)| r), c],
             groups: [gx, gy, to_u32(what, self.batch)?],
             flops: self.flops(),
         })
@@ -270,4 +296,6 @@ struct Params {
     a_batch: u32,
     b_batch: u32,
     c_batch: u32,
+    r_batch: u32,
+    _pad: [u32; 3],
 }

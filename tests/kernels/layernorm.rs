@@ -70,3 +70,56 @@ fn residual_layer_norm_any_rows() {
         );
     }
 }
+
+#[test]
+fn broadcast_x_and_per_block_beta() {
+    // Layer 0 of the decoder: one cached query set for every batch item, and the status
+    // encoding as a beta row per batch item.
+    use dsup_wgpu::kernels::layernorm::{layer_norm_broadcast, Broadcast};
+    let e = engine();
+    let mut rng = Rng::new(90);
+    let (n, batch, width) = (37, 3, 32);
+    let rows = n * batch;
+    let x = rng.vec(n * width, -2.0, 2.0);
+    let y = rng.vec(rows * width, -2.0, 2.0);
+    let g = rng.vec(width, 0.5, 1.5);
+    let beta = rng.vec(batch * width, -1.0, 1.0);
+    let t = |v: &[f32]| e.upload_f32("t", v, &[v.len()]).unwrap();
+    let out = e.tensor("o", &[rows, width]).unwrap();
+    let d = layer_norm_broadcast(
+        e,
+        rows,
+        width,
+        1e-5,
+        &t(&x),
+        Some(&t(&y)),
+        &t(&g),
+        &t(&beta),
+        &out,
+        Broadcast {
+            x_period: n,
+            beta_period: n,
+        },
+    )
+    .unwrap();
+    e.run(&[&d]).unwrap();
+    let mut want = vec![0.0f32; rows * width];
+    for r in 0..rows {
+        let z: Vec<f64> = (0..width)
+            .map(|i| f64::from(x[(r % n) * width + i]) + f64::from(y[r * width + i]))
+            .collect();
+        let mean = z.iter().sum::<f64>() / width as f64;
+        let var = z.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / width as f64;
+        for i in 0..width {
+            want[r * width + i] = ((z[i] - mean) / (var + 1e-5).sqrt() * f64::from(g[i])
+                + f64::from(beta[(r / n) * width + i])) as f32;
+        }
+    }
+    assert_close(
+        "broadcast layernorm",
+        &e.read_f32(&out).unwrap(),
+        &want,
+        2e-5,
+        1e-5,
+    );
+}

@@ -168,3 +168,42 @@ fn bad_shapes_are_errors_not_panics() {
     let err = Matmul::new(0, 4, 4).build(e, &t, &t, None, &t).unwrap_err();
     assert!(err.to_string().contains("empty"), "{err}");
 }
+
+#[test]
+fn addend_shared_across_problems() {
+    // The stage-1 memory: per-image 1x1 conv plus one positional table for every image.
+    let e = engine();
+    let mut rng = Rng::new(500);
+    let (m, n, k, batch) = (13, 8, 12, 3);
+    let a = rng.vec(batch * m * k, -1.0, 1.0);
+    let b = rng.vec(n * k, -1.0, 1.0);
+    let bias = rng.vec(n, -1.0, 1.0);
+    let r = rng.vec(m * n, -1.0, 1.0);
+    let t = |v: &[f32]| e.upload_f32("t", v, &[v.len()]).unwrap();
+    let c = e.tensor("c", &[batch * m * n]).unwrap();
+    let p = Matmul::new(m, n, k)
+        .batched(batch, m * k, 0, m * n)
+        .relu(true);
+    let d = p
+        .build_with_addend(e, &t(&a), &t(&b), Some(&t(&bias)), Some((&t(&r), 0)), &c)
+        .unwrap();
+    e.run(&[&d]).unwrap();
+    let mut want = vec![0.0; batch * m * n];
+    reference(
+        &Matmul::new(m, n, k).batched(batch, m * k, 0, m * n),
+        &a,
+        &b,
+        Some(&bias),
+        &mut want,
+    );
+    for (i, w) in want.iter_mut().enumerate() {
+        *w = (*w + r[i % (m * n)]).max(0.0);
+    }
+    assert_close(
+        "matmul + addend",
+        &e.read_f32(&c).unwrap(),
+        &want,
+        1e-5,
+        1e-5,
+    );
+}

@@ -1,0 +1,102 @@
+//! What the planner takes and returns.
+
+use crate::error::{Error, Result};
+
+/// An 8-bit RGB image, rows packed.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
+        if data.len() != width * height * 3 {
+            return Err(Error::Input(format!(
+                "image of {width}x{height} needs {} bytes of RGB, got {}",
+                width * height * 3,
+                data.len()
+            )));
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
+    }
+}
+
+/// The camera input of one frame.
+#[derive(Clone, Debug)]
+pub enum FrameImages {
+    /// CAM_L0, CAM_F0, CAM_R0 as recorded (1920x1080), cropped and stitched as the official
+    /// feature builder does.
+    Cameras {
+        left: RgbImage,
+        front: RgbImage,
+        right: RgbImage,
+    },
+    /// An image already at the model's input size.
+    Stitched(RgbImage),
+}
+
+/// Ego status: driving command one-hot `[left, straight, right, unknown]`, velocity and
+/// acceleration `(x, y)` in the ego frame.
+#[derive(Copy, Clone, Debug, Default, PartialEq)]
+pub struct EgoStatus {
+    pub driving_command: [f32; 4],
+    pub velocity: [f32; 2],
+    pub acceleration: [f32; 2],
+}
+
+impl EgoStatus {
+    pub fn to_features(&self) -> [f32; 8] {
+        let c = self.driving_command;
+        [
+            c[0],
+            c[1],
+            c[2],
+            c[3],
+            self.velocity[0],
+            self.velocity[1],
+            self.acceleration[0],
+            self.acceleration[1],
+        ]
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.to_features().iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "ego status has a non-finite value: {self:?}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub images: FrameImages,
+    pub status: EgoStatus,
+}
+
+/// One of the top-k candidates.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct Candidate {
+    pub vocab_index: usize,
+    pub stage1_score: f32,
+    pub refinement_score: f32,
+}
+
+/// The planner's answer for one frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub vocab_index: usize,
+    /// The refinement score of the chosen candidate.
+    pub score: f32,
+    /// `(x, y, heading)` at 0.1 s .. 4.0 s in the ego frame.
+    pub trajectory: Vec<[f32; 3]>,
+    /// The top-k candidates in stage-1 order (descending stage-1 score).
+    pub top_k: Vec<Candidate>,
+}

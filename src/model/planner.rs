@@ -1,0 +1,866 @@
+//! The planner: everything built once at load, one submit and one small readback per batch.
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::gpu::{encode, Dispatch, Engine, GpuTensor, Profiler, Timing};
+use crate::kernels::gather::Gather;
+use crate::kernels::matmul::Matmul;
+use crate::kernels::pool::Pool;
+use crate::kernels::preprocess::{Preprocess, Segment, StitchLayout};
+use crate::kernels::scoring::score;
+use crate::kernels::topk::top_k;
+use crate::model::backbone::BackboneBuffers;
+use crate::model::config::{ModelConfig, Overrides};
+use crate::model::frame::{Candidate, Frame, FrameImages, Plan};
+use crate::model::graph::{resolve_config, Graph};
+use crate::model::heads::HeadScratch;
+use crate::model::layers::{
+    decoder_layer, feed_forward_block, self_attention_block, DecoderScratch, LayerIo,
+};
+use crate::model::weights::WeightFile;
+
+/// Recorded camera size and the official crops (`[28:-28]`, sides `[:, 416:-416]`).
+pub const CAMERA_WIDTH: usize = 1920;
+pub const CAMERA_HEIGHT: usize = 1080;
+const CROP_TOP: usize = 28;
+const SIDE_CROP: usize = 416;
+
+#[derive(Clone, Debug)]
+pub struct PlannerOptions {
+    /// Frames per submit.
+    pub batch: usize,
+    /// Compute the input-independent vocabulary branch once at load (default). `false` runs it
+    /// in every frame, which exists to verify the cache (batch 1 only).
+    pub cache_vocabulary: bool,
+    pub overrides: Overrides,
+}
+
+impl Default for PlannerOptions {
+    fn default() -> Self {
+        Self {
+            batch: 1,
+            cache_vocabulary: true,
+            overrides: Overrides::default(),
+        }
+    }
+}
+
+/// Intermediate tensors a caller may read after [`Planner::plan`], for debugging and tests.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Intermediate {
+    /// Backbone input, `[batch, h, w, 4]`.
+    Input,
+    /// Pooled backbone features, `[batch, rows, cols, channels]`.
+    Features,
+    /// Stage-1 memory (keyval embedding added), `[batch, tokens, d]`.
+    Memory,
+    /// Vocabulary queries after the encoder and layer 0's self-attention block, `[n, d]`.
+    VocabQueries,
+    /// Stage-1 decoder output plus status, `[batch, n, d]`.
+    Decoded,
+    /// Stage-1 head logits, `[batch, 9, n]`.
+    Logits,
+    /// Stage-1 scores, `[batch, n]`.
+    Scores,
+    /// Refinement head logits, `[batch, 9, k]`.
+    RefinementLogits,
+    /// Refinement scores, `[batch, k]`.
+    RefinementScores,
+}
+
+struct Buffers {
+    input: GpuTensor,
+    backbone: BackboneBuffers,
+    pooled: Option<GpuTensor>,
+    memory: GpuTensor,
+    refine_memory: GpuTensor,
+    status: GpuTensor,
+    beta: GpuTensor,
+    vocab_hidden: GpuTensor,
+    vocab_embed: GpuTensor,
+    vocab_x1: GpuTensor,
+    vocab_encoded: GpuTensor,
+    queries: GpuTensor,
+    cross_queries: GpuTensor,
+    stage1: DecoderScratch,
+    layer_out: [GpuTensor; 2],
+    decoded: GpuTensor,
+    head_scratch: HeadScratch,
+    logits: GpuTensor,
+    scores: GpuTensor,
+    top_idx: GpuTensor,
+    top_val: GpuTensor,
+    candidates: GpuTensor,
+    trajectories: GpuTensor,
+    refine: DecoderScratch,
+    refine_out: [GpuTensor; 2],
+    refine_head_scratch: HeadScratch,
+    refine_logits: GpuTensor,
+    refine_scores: GpuTensor,
+    best_idx: GpuTensor,
+    best_val: GpuTensor,
+    best_traj: GpuTensor,
+    staging: wgpu::Buffer,
+}
+
+pub struct Planner {
+    engine: Engine,
+    config: ModelConfig,
+    graph: Graph,
+    batch: usize,
+    bufs: Buffers,
+    /// Per-frame vocabulary work when it is not cached.
+    vocab_work: Vec<Dispatch>,
+    core: Vec<Dispatch>,
+    /// The pooled feature map (a backbone buffer when no pooling is needed).
+    features: GpuTensor,
+    camera_pixels: GpuTensor,
+    camera_pre: Vec<Dispatch>,
+    stitched_pixels: GpuTensor,
+    stitched_pre: Vec<Dispatch>,
+    peak_bytes: u64,
+}
+
+fn staged(stage: &str, work: Vec<Dispatch>) -> Vec<Dispatch> {
+    work.into_iter()
+        .map(|d| {
+            let kernel = d.label().split("::").next().unwrap_or("").to_string();
+            d.with_label(format!("{stage}/{kernel}"))
+        })
+        .collect()
+}
+
+impl Planner {
+    /// Loads `path` strictly and builds every pipeline, buffer and dispatch.
+    pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
+        let wf = WeightFile::open(path)?;
+        let config = resolve_config(&wf, &opts.overrides)?;
+        let graph = Graph::load(engine, &wf, &config)?;
+        Self::build(engine, config, graph, opts)
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    /// Parameters in the weight file that the model uses.
+    pub fn parameter_count(&self) -> usize {
+        self.graph.params
+    }
+
+    /// GPU memory of every buffer the plan allocated (weights included).
+    pub fn gpu_bytes(&self) -> u64 {
+        self.peak_bytes
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.core.len() + self.vocab_work.len() + self.camera_pre.len()
+    }
+
+    /// The vocabulary trajectory `i`, `(x, y, heading)` per pose.
+    pub fn vocabulary_entry(&self, i: usize) -> Option<Vec<[f32; 3]>> {
+        let pc = self.config.poses * 3;
+        let row = self.graph.vocab_host.get(i * pc..(i + 1) * pc)?;
+        Some(row.chunks(3).map(|c| [c[0], c[1], c[2]]).collect())
+    }
+
+    fn build(
+        engine: &Engine,
+        config: ModelConfig,
+        graph: Graph,
+        opts: &PlannerOptions,
+    ) -> Result<Self> {
+        let cfg = &config;
+        let b = opts.batch.max(1);
+        if !opts.cache_vocabulary && b != 1 {
+            return Err(Error::Input(
+                "an uncached vocabulary branch needs batch 1".into(),
+            ));
+        }
+        let (h, w) = (cfg.image_height, cfg.image_width);
+        let (d, f, n, k, t) = (
+            cfg.d_model,
+            cfg.d_ffn,
+            cfg.vocab_size,
+            cfg.top_k,
+            cfg.tokens(),
+        );
+        let pc = cfg.poses * 3;
+        if !pc.is_multiple_of(4) {
+            return Err(Error::Input(format!(
+                "{} poses x 3 must be a multiple of 4",
+                cfg.poses
+            )));
+        }
+        let c = graph.backbone.out_channels;
+        let (fh, fw) = graph.backbone.output_hw(h, w);
+        let head_chunk = graph.heads.chunk_rows(engine, n);
+        let pos_hidden = graph.pos_embed0.out_features;
+        let tensor = |label: &str, shape: &[usize]| engine.tensor(label, shape);
+        let pooled = ((fh, fw) != (cfg.anchor_rows, cfg.anchor_cols))
+            .then(|| tensor("pooled features", &[b, cfg.anchor_rows, cfg.anchor_cols, c]))
+            .transpose()?;
+        let staging_words = b * (3 * k + 2 + pc);
+        let bufs = Buffers {
+            input: tensor("backbone input", &[b, h, w, 4])?,
+            backbone: graph.backbone.buffers(engine, b, h, w)?,
+            pooled,
+            memory: tensor("memory", &[b * t, d])?,
+            refine_memory: tensor("refinement memory", &[b * t, d])?,
+            status: tensor("status", &[b, 8])?,
+            beta: tensor("status beta", &[b, d])?,
+            vocab_hidden: tensor("vocabulary hidden", &[n, pos_hidden])?,
+            vocab_embed: tensor("vocabulary embedding", &[n, d])?,
+            vocab_x1: tensor("vocabulary encoder x1", &[n, d])?,
+            vocab_encoded: tensor("vocabulary encoded", &[n, d])?,
+            queries: tensor("layer-0 queries", &[n, d])?,
+            cross_queries: tensor("layer-0 cross queries", &[n, d])?,
+            stage1: DecoderScratch::new(engine, b * n, b * t, d, f)?,
+            layer_out: [
+                tensor("stage-1 a", &[b * n, d])?,
+                tensor("stage-1 b", &[b * n, d])?,
+            ],
+            decoded: tensor("decoded", &[b * n, d])?,
+            head_scratch: graph.heads.scratch(engine, head_chunk)?,
+            logits: tensor("logits", &[b, 9, n])?,
+            scores: tensor("scores", &[b, n])?,
+            top_idx: tensor("top-k indices", &[b, k])?,
+            top_val: tensor("top-k scores", &[b, k])?,
+            candidates: tensor("candidates", &[b * k, d])?,
+            trajectories: tensor("candidate trajectories", &[b * k, pc])?,
+            refine: DecoderScratch::new(engine, b * k, b * t, d, f)?,
+            refine_out: [
+                tensor("refine a", &[b * k, d])?,
+                tensor("refine b", &[b * k, d])?,
+            ],
+            refine_head_scratch: graph.refine_heads.scratch(engine, k)?,
+            refine_logits: tensor("refinement logits", &[b, 9, k])?,
+            refine_scores: tensor("refinement scores", &[b, k])?,
+            best_idx: tensor("best", &[b])?,
+            best_val: tensor("best score", &[b])?,
+            best_traj: tensor("best trajectory", &[b, pc])?,
+            staging: engine.staging((staging_words * 4) as u64),
+        };
+        let eps = cfg.layer_norm_eps;
+        let heads = cfg.heads;
+
+        // Vocabulary branch: input-independent.
+        let mut vocab_work = staged(
+            "vocab_embedding",
+            vec![
+                graph
+                    .pos_embed0
+                    .apply(engine, n, &graph.vocab, &bufs.vocab_hidden, true)?,
+                graph
+                    .pos_embed2
+                    .apply(engine, n, &bufs.vocab_hidden, &bufs.vocab_embed, false)?,
+            ],
+        );
+        let e = &graph.encoder;
+        let mut enc = self_attention_block(
+            engine,
+            &e.qkv,
+            &e.out,
+            &e.norm1,
+            &bufs.stage1,
+            1,
+            n,
+            heads,
+            eps,
+            &bufs.vocab_embed,
+            &bufs.vocab_x1,
+        )?;
+        enc.extend(feed_forward_block(
+            engine,
+            &e.linear1,
+            &e.linear2,
+            &e.norm3,
+            &bufs.stage1,
+            n,
+            eps,
+            &bufs.vocab_x1,
+            &bufs.vocab_encoded,
+            None,
+        )?);
+        vocab_work.extend(staged("vocab_encoder", enc));
+        let l0 = &graph.decoder[0];
+        let mut sa0 = self_attention_block(
+            engine,
+            &l0.self_qkv,
+            &l0.self_out,
+            &l0.norm1,
+            &bufs.stage1,
+            1,
+            n,
+            heads,
+            eps,
+            &bufs.vocab_encoded,
+            &bufs.queries,
+        )?;
+        sa0.push(
+            l0.cross_q
+                .apply(engine, n, &bufs.queries, &bufs.cross_queries, false)?,
+        );
+        vocab_work.extend(staged("stage1.layer0/self_attention", sa0));
+        if opts.cache_vocabulary {
+            engine.run(&vocab_work.iter().collect::<Vec<_>>())?;
+            vocab_work.clear();
+        }
+
+        // Per frame: backbone and memories.
+        let mut core = Vec::new();
+        let (bb, feat) = graph
+            .backbone
+            .build(engine, &bufs.backbone, b, h, w, &bufs.input)?;
+        core.extend(staged("backbone", bb));
+        let patch = match &bufs.pooled {
+            Some(p) => {
+                let pool = Pool::AdaptiveAvg {
+                    out_h: cfg.anchor_rows,
+                    out_w: cfg.anchor_cols,
+                };
+                core.extend(staged(
+                    "backbone",
+                    vec![pool.build(engine, b, fh, fw, c, feat, p)?],
+                ));
+                p
+            }
+            None => feat,
+        };
+        let features = patch.clone();
+        core.extend(staged(
+            "memory",
+            vec![
+                Matmul::new(t, d, c)
+                    .batched(b, t * c, 0, t * d)
+                    .build_with_addend(
+                        engine,
+                        patch,
+                        &graph.downscale.weight,
+                        graph.downscale.bias.as_ref(),
+                        Some((&graph.keyval, 0)),
+                        &bufs.memory,
+                    )?,
+                graph
+                    .refine_downscale
+                    .apply(engine, b * t, patch, &bufs.refine_memory, false)?,
+                graph
+                    .status
+                    .apply(engine, b, &bufs.status, &bufs.beta, false)?,
+            ],
+        ));
+
+        // Stage-1 decoder over all n queries.
+        let layers = graph.decoder.len();
+        for (i, layer) in graph.decoder.iter().enumerate() {
+            let input = if i == 0 {
+                &bufs.queries
+            } else {
+                &bufs.layer_out[(i - 1) % 2]
+            };
+            let output = if i + 1 == layers {
+                &bufs.decoded
+            } else {
+                &bufs.layer_out[i % 2]
+            };
+            let io = LayerIo {
+                batch: b,
+                queries: n,
+                tokens: t,
+                heads,
+                eps,
+                input,
+                memory: &bufs.memory,
+                output,
+                cached_self: (i == 0).then_some((&bufs.queries, &bufs.cross_queries)),
+                norm3_beta: (i + 1 == layers).then_some(&bufs.beta),
+            };
+            core.extend(staged(
+                &format!("stage1.layer{i}"),
+                decoder_layer(engine, layer, &bufs.stage1, &io)?,
+            ));
+        }
+        core.extend(staged(
+            "stage1.heads",
+            graph.heads.build(
+                engine,
+                &bufs.head_scratch,
+                b,
+                n,
+                head_chunk,
+                &bufs.decoded,
+                &bufs.logits,
+            )?,
+        ));
+        core.extend(staged(
+            "stage1.score",
+            vec![score(
+                engine,
+                n,
+                b,
+                &bufs.logits,
+                9 * n,
+                &bufs.scores,
+                n,
+                &cfg.score,
+                cfg.log_mode(),
+            )?],
+        ));
+        core.extend(staged(
+            "topk",
+            vec![
+                top_k(
+                    engine,
+                    n,
+                    k,
+                    b,
+                    &bufs.scores,
+                    n,
+                    &bufs.top_idx,
+                    &bufs.top_val,
+                )?,
+                Gather {
+                    rows: k,
+                    row_len: d,
+                    src_rows: n,
+                    batch: b,
+                    src_batch: n * d,
+                }
+                .build(engine, &bufs.decoded, &bufs.top_idx, &bufs.candidates)?,
+                Gather {
+                    rows: k,
+                    row_len: pc,
+                    src_rows: n,
+                    batch: b,
+                    src_batch: 0,
+                }
+                .build(engine, &graph.vocab, &bufs.top_idx, &bufs.trajectories)?,
+            ],
+        ));
+
+        // Refinement over the k candidates.
+        let rlayers = graph.refine_decoder.len();
+        for (i, layer) in graph.refine_decoder.iter().enumerate() {
+            let input = if i == 0 {
+                &bufs.candidates
+            } else {
+                &bufs.refine_out[(i - 1) % 2]
+            };
+            let io = LayerIo {
+                batch: b,
+                queries: k,
+                tokens: t,
+                heads,
+                eps,
+                input,
+                memory: &bufs.refine_memory,
+                output: &bufs.refine_out[i % 2],
+                cached_self: None,
+                norm3_beta: None,
+            };
+            core.extend(staged(
+                &format!("refine.layer{i}"),
+                decoder_layer(engine, layer, &bufs.refine, &io)?,
+            ));
+        }
+        let refined = &bufs.refine_out[(rlayers - 1) % 2];
+        core.extend(staged(
+            "refine.heads",
+            graph.refine_heads.build(
+                engine,
+                &bufs.refine_head_scratch,
+                b,
+                k,
+                k,
+                refined,
+                &bufs.refine_logits,
+            )?,
+        ));
+        core.extend(staged(
+            "refine.score",
+            vec![
+                score(
+                    engine,
+                    k,
+                    b,
+                    &bufs.refine_logits,
+                    9 * k,
+                    &bufs.refine_scores,
+                    k,
+                    &cfg.score,
+                    cfg.log_mode(),
+                )?,
+                top_k(
+                    engine,
+                    k,
+                    1,
+                    b,
+                    &bufs.refine_scores,
+                    k,
+                    &bufs.best_idx,
+                    &bufs.best_val,
+                )?,
+                Gather {
+                    rows: 1,
+                    row_len: pc,
+                    src_rows: k,
+                    batch: b,
+                    src_batch: k * pc,
+                }
+                .build(
+                    engine,
+                    &bufs.trajectories,
+                    &bufs.best_idx,
+                    &bufs.best_traj,
+                )?,
+            ],
+        ));
+
+        // Inputs: per-slot preprocessing for camera frames and for stitched frames.
+        let cam_bytes = CAMERA_WIDTH * CAMERA_HEIGHT * 3;
+        let camera_pixels = tensor("camera pixels", &[b * 3 * cam_bytes / 4])?;
+        let stitched_bytes = w * h * 3;
+        let stitched_pixels = tensor("stitched pixels", &[(b * stitched_bytes).div_ceil(4)])?;
+        let mut camera_pre = Vec::with_capacity(b);
+        let mut stitched_pre = Vec::with_capacity(b);
+        for slot in 0..b {
+            let base = slot * 3 * cam_bytes;
+            let side = |i: usize| Segment {
+                byte_offset: base + i * cam_bytes,
+                image_width: CAMERA_WIDTH,
+                crop_x0: SIDE_CROP,
+                width: CAMERA_WIDTH - 2 * SIDE_CROP,
+            };
+            let front = Segment {
+                byte_offset: base + cam_bytes,
+                image_width: CAMERA_WIDTH,
+                crop_x0: 0,
+                width: CAMERA_WIDTH,
+            };
+            let layout = StitchLayout::new(
+                vec![side(0), front, side(2)],
+                CROP_TOP,
+                CAMERA_HEIGHT - 2 * CROP_TOP,
+            );
+            let pre = Preprocess::new(engine, layout, w, h)?;
+            camera_pre.push(
+                pre.build(engine, &camera_pixels, &bufs.input, slot * h * w)?
+                    .with_label("preprocess/cameras"),
+            );
+            let plain = StitchLayout::new(
+                vec![Segment {
+                    byte_offset: slot * stitched_bytes,
+                    image_width: w,
+                    crop_x0: 0,
+                    width: w,
+                }],
+                0,
+                h,
+            );
+            let pre = Preprocess::new(engine, plain, w, h)?;
+            stitched_pre.push(
+                pre.build(engine, &stitched_pixels, &bufs.input, slot * h * w)?
+                    .with_label("preprocess/stitched"),
+            );
+        }
+
+        let weights_bytes = (graph.params * 4) as u64;
+        let peak_bytes = weights_bytes
+            + Self::buffer_bytes(&bufs)
+            + camera_pixels.size_bytes()
+            + stitched_pixels.size_bytes();
+        Ok(Self {
+            engine: engine.clone(),
+            config,
+            graph,
+            batch: b,
+            bufs,
+            vocab_work,
+            core,
+            features,
+            camera_pixels,
+            camera_pre,
+            stitched_pixels,
+            stitched_pre,
+            peak_bytes,
+        })
+    }
+
+    fn buffer_bytes(b: &Buffers) -> u64 {
+        let s1 = &b.stage1;
+        let r = &b.refine;
+        let scratch = |s: &DecoderScratch| {
+            [&s.qkv, &s.attn, &s.proj, &s.x1, &s.x2, &s.hidden, &s.kv]
+                .iter()
+                .map(|t| t.size_bytes())
+                .sum::<u64>()
+        };
+        let list = [
+            &b.input,
+            &b.memory,
+            &b.refine_memory,
+            &b.status,
+            &b.beta,
+            &b.vocab_hidden,
+            &b.vocab_embed,
+            &b.vocab_x1,
+            &b.vocab_encoded,
+            &b.queries,
+            &b.cross_queries,
+            &b.layer_out[0],
+            &b.layer_out[1],
+            &b.decoded,
+            &b.logits,
+            &b.scores,
+            &b.top_idx,
+            &b.top_val,
+            &b.candidates,
+            &b.trajectories,
+            &b.refine_out[0],
+            &b.refine_out[1],
+            &b.refine_logits,
+            &b.refine_scores,
+            &b.best_idx,
+            &b.best_val,
+            &b.best_traj,
+        ];
+        list.iter().map(|t| t.size_bytes()).sum::<u64>()
+            + scratch(s1)
+            + scratch(r)
+            + b.backbone.size_bytes()
+            + b.pooled.as_ref().map_or(0, GpuTensor::size_bytes)
+            + b.head_scratch.size_bytes()
+            + b.refine_head_scratch.size_bytes()
+            + b.staging.size()
+    }
+
+    /// Checks one frame against what the planner can take.
+    pub fn validate(&self, frame: &Frame) -> Result<()> {
+        frame.status.validate()?;
+        match &frame.images {
+            FrameImages::Cameras { left, front, right } => {
+                for (name, img) in [("CAM_L0", left), ("CAM_F0", front), ("CAM_R0", right)] {
+                    if (img.width, img.height) != (CAMERA_WIDTH, CAMERA_HEIGHT)
+                        || img.data.len() != CAMERA_WIDTH * CAMERA_HEIGHT * 3
+                    {
+                        return Err(Error::Input(format!(
+                            "{name} is {}x{}; the official crop needs {CAMERA_WIDTH}x{CAMERA_HEIGHT} RGB",
+                            img.width, img.height
+                        )));
+                    }
+                }
+            }
+            FrameImages::Stitched(img) => {
+                let (w, h) = (self.config.image_width, self.config.image_height);
+                if (img.width, img.height) != (w, h) || img.data.len() != w * h * 3 {
+                    return Err(Error::Input(format!(
+                        "stitched image is {}x{}; the model takes {w}x{h} RGB",
+                        img.width, img.height
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Plans every frame; the first invalid frame is an error naming it.
+    pub fn plan(&self, frames: &[Frame]) -> Result<Vec<Plan>> {
+        for (i, f) in frames.iter().enumerate() {
+            self.validate(f)
+                .map_err(|e| Error::Input(format!("frame {i}: {e}")))?;
+        }
+        let mut out = Vec::with_capacity(frames.len());
+        for chunk in chunks_by_kind(frames, self.batch) {
+            out.extend(self.run_chunk(chunk, None)?);
+        }
+        Ok(out)
+    }
+
+    /// Plans every valid frame; invalid ones get their own error and do not affect the others.
+    pub fn plan_each(&self, frames: &[Frame]) -> Vec<Result<Plan>> {
+        let checked: Vec<Result<()>> = frames.iter().map(|f| self.validate(f)).collect();
+        let valid: Vec<Frame> = frames
+            .iter()
+            .zip(&checked)
+            .filter(|(_, c)| c.is_ok())
+            .map(|(f, _)| f.clone())
+            .collect();
+        let mut plans = match self.plan(&valid) {
+            Ok(p) => p.into_iter().map(Ok).collect::<Vec<_>>().into_iter(),
+            Err(e) => {
+                let msg = e.to_string();
+                (0..valid.len())
+                    .map(|_| Err(Error::Input(msg.clone())))
+                    .collect::<Vec<_>>()
+                    .into_iter()
+            }
+        };
+        checked
+            .into_iter()
+            .map(|c| match c {
+                Ok(()) => plans
+                    .next()
+                    .unwrap_or_else(|| Err(Error::Input("missing plan".into()))),
+                Err(e) => Err(e),
+            })
+            .collect()
+    }
+
+    /// Plans up to one batch of frames with GPU timestamps around every dispatch.
+    pub fn plan_profiled(&self, frames: &[Frame]) -> Result<(Vec<Plan>, Vec<Timing>)> {
+        for (i, f) in frames.iter().enumerate() {
+            self.validate(f)
+                .map_err(|e| Error::Input(format!("frame {i}: {e}")))?;
+        }
+        let chunk = frames.get(..self.batch.min(frames.len())).unwrap_or(&[]);
+        let mut prof = Profiler::new(&self.engine, (self.dispatch_count() + self.batch) as u32)
+            .ok_or_else(|| Error::Input("the adapter has no timestamp queries".into()))?;
+        let plans = self.run_chunk(chunk, Some(&mut prof))?;
+        let timings = prof.finish(&self.engine)?;
+        Ok((plans, timings))
+    }
+
+    fn run_chunk(&self, frames: &[Frame], profiler: Option<&mut Profiler>) -> Result<Vec<Plan>> {
+        let Some(first) = frames.first() else {
+            return Ok(Vec::new());
+        };
+        let cameras = matches!(first.images, FrameImages::Cameras { .. });
+        let mut status = vec![0.0f32; self.batch * 8];
+        for (slot, frame) in frames.iter().enumerate() {
+            status[slot * 8..slot * 8 + 8].copy_from_slice(&frame.status.to_features());
+            match &frame.images {
+                FrameImages::Cameras { left, front, right } => {
+                    let cam = (CAMERA_WIDTH * CAMERA_HEIGHT * 3) as u64;
+                    for (i, img) in [left, front, right].into_iter().enumerate() {
+                        self.engine.write(
+                            &self.camera_pixels,
+                            (slot as u64 * 3 + i as u64) * cam,
+                            &img.data,
+                        );
+                    }
+                }
+                FrameImages::Stitched(img) => {
+                    let bytes = img.data.len() as u64;
+                    self.engine
+                        .write(&self.stitched_pixels, slot as u64 * bytes, &img.data);
+                }
+            }
+        }
+        self.engine
+            .write(&self.bufs.status, 0, bytemuck::cast_slice(&status));
+        let pre = if cameras {
+            &self.camera_pre
+        } else {
+            &self.stitched_pre
+        };
+        let mut encoder = self
+            .engine
+            .device()
+            .create_command_encoder(&Default::default());
+        let work = pre[..frames.len()]
+            .iter()
+            .chain(&self.vocab_work)
+            .chain(&self.core);
+        encode(&mut encoder, work, profiler);
+        let b = self.batch as u64;
+        let k = self.config.top_k as u64;
+        let pc = (self.config.poses * 3) as u64;
+        let mut at = 0u64;
+        for (t, words) in [
+            (&self.bufs.top_idx, b * k),
+            (&self.bufs.top_val, b * k),
+            (&self.bufs.refine_scores, b * k),
+            (&self.bufs.best_idx, b),
+            (&self.bufs.best_val, b),
+            (&self.bufs.best_traj, b * pc),
+        ] {
+            encoder.copy_buffer_to_buffer(t.buffer(), 0, &self.bufs.staging, at * 4, words * 4);
+            at += words;
+        }
+        self.engine.queue().submit([encoder.finish()]);
+        let bytes = self.engine.map_staging(&self.bufs.staging, at * 4)?;
+        let words: Vec<u32> = bytemuck::pod_collect_to_vec(&bytes);
+        let (bu, ku, pcu) = (b as usize, k as usize, pc as usize);
+        let f32s = |range: std::ops::Range<usize>| -> Vec<f32> {
+            words[range].iter().map(|&w| f32::from_bits(w)).collect()
+        };
+        let top_idx = &words[..bu * ku];
+        let top_val = f32s(bu * ku..2 * bu * ku);
+        let refine = f32s(2 * bu * ku..3 * bu * ku);
+        let best = &words[3 * bu * ku..3 * bu * ku + bu];
+        let best_val = f32s(3 * bu * ku + bu..3 * bu * ku + 2 * bu);
+        let traj = f32s(3 * bu * ku + 2 * bu..3 * bu * ku + 2 * bu + bu * pcu);
+        Ok((0..frames.len())
+            .map(|s| {
+                let j = (best[s] as usize).min(ku - 1);
+                Plan {
+                    vocab_index: top_idx[s * ku + j] as usize,
+                    score: best_val[s],
+                    trajectory: traj[s * pcu..(s + 1) * pcu]
+                        .chunks(3)
+                        .map(|c| [c[0], c[1], c[2]])
+                        .collect(),
+                    top_k: (0..ku)
+                        .map(|i| Candidate {
+                            vocab_index: top_idx[s * ku + i] as usize,
+                            stage1_score: top_val[s * ku + i],
+                            refinement_score: refine[s * ku + i],
+                        })
+                        .collect(),
+                }
+            })
+            .collect())
+    }
+
+    /// Reads an intermediate tensor of the last planned batch.
+    pub fn read_intermediate(&self, what: Intermediate) -> Result<Vec<f32>> {
+        let b = &self.bufs;
+        let t = match what {
+            Intermediate::Input => &b.input,
+            Intermediate::Features => {
+                let (h, w) = (self.config.anchor_rows, self.config.anchor_cols);
+                let len = self.batch * h * w * self.graph.backbone.out_channels;
+                let bytes = self
+                    .engine
+                    .read_bytes(self.features.buffer(), 0, (len * 4) as u64)?;
+                return Ok(bytemuck::pod_collect_to_vec(&bytes));
+            }
+            Intermediate::Memory => &b.memory,
+            Intermediate::VocabQueries => &b.queries,
+            Intermediate::Decoded => &b.decoded,
+            Intermediate::Logits => &b.logits,
+            Intermediate::Scores => &b.scores,
+            Intermediate::RefinementLogits => &b.refine_logits,
+            Intermediate::RefinementScores => &b.refine_scores,
+        };
+        self.engine.read_f32(t)
+    }
+}
+
+/// Consecutive frames of the same input kind, at most `batch` at a time.
+fn chunks_by_kind(frames: &[Frame], batch: usize) -> Vec<&[Frame]> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < frames.len() {
+        let kind = std::mem::discriminant(&frames[start].images);
+        let mut end = start + 1;
+        while end < frames.len()
+            && end - start < batch
+            && std::mem::discriminant(&frames[end].images) == kind
+        {
+            end += 1;
+        }
+        out.push(&frames[start..end]);
+        start = end;
+    }
+    out
+}

@@ -1,0 +1,119 @@
+//! Strict reading of a memory-mapped safetensors weight file.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use safetensors::{Dtype, SafeTensors};
+
+use crate::error::{Error, Result};
+
+/// The tensors of one file, checked by name, shape and dtype as they are taken. Afterwards
+/// [`WeightFile::unused`] lists what nobody asked for.
+pub struct WeightFile {
+    path: PathBuf,
+    // Field order matters: `tensors` borrows from `map`.
+    tensors: SafeTensors<'static>,
+    metadata: Option<std::collections::HashMap<String, String>>,
+    taken: Mutex<BTreeSet<String>>,
+    _map: memmap2::Mmap,
+}
+
+impl WeightFile {
+    pub fn open(path: &Path) -> Result<Self> {
+        let err = |detail: String| Error::Weights {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let file = std::fs::File::open(path).map_err(|e| err(format!("cannot open: {e}")))?;
+        // SAFETY: the map is read-only and lives as long as the views into it (it is dropped
+        // after `tensors`); a file truncated underneath us is the usual mmap caveat.
+        let map =
+            unsafe { memmap2::Mmap::map(&file) }.map_err(|e| err(format!("cannot map: {e}")))?;
+        let bytes: &'static [u8] = unsafe { std::slice::from_raw_parts(map.as_ptr(), map.len()) };
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
+        let metadata = header.metadata().clone();
+        let tensors = SafeTensors::deserialize(bytes)
+            .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tensors,
+            metadata,
+            taken: Mutex::new(BTreeSet::new()),
+            _map: map,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn metadata(&self, key: &str) -> Option<&str> {
+        self.metadata.as_ref()?.get(key).map(String::as_str)
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.tensors
+            .names()
+            .into_iter()
+            .map(str::to_string)
+            .collect()
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.tensor(name).is_ok()
+    }
+
+    /// The shape of `name`, or an error naming it.
+    pub fn shape(&self, name: &str) -> Result<Vec<usize>> {
+        let view = self.tensors.tensor(name).map_err(|_| self.missing(name))?;
+        Ok(view.shape().to_vec())
+    }
+
+    /// The f32 data of `name`, which must have exactly `shape`.
+    pub fn take(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let view = self.tensors.tensor(name).map_err(|_| self.missing(name))?;
+        if view.dtype() != Dtype::F32 {
+            return Err(Error::Tensor {
+                name: name.to_string(),
+                detail: format!(
+                    "{}: dtype {:?}, expected F32",
+                    self.path.display(),
+                    view.dtype()
+                ),
+            });
+        }
+        if view.shape() != shape {
+            return Err(Error::Tensor {
+                name: name.to_string(),
+                detail: format!(
+                    "{}: shape {:?}, expected {shape:?}",
+                    self.path.display(),
+                    view.shape()
+                ),
+            });
+        }
+        self.taken
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(name.to_string());
+        Ok(bytemuck::pod_collect_to_vec(view.data()))
+    }
+
+    /// Names present in the file that were never taken.
+    pub fn unused(&self) -> Vec<String> {
+        let taken = self.taken.lock().unwrap_or_else(|p| p.into_inner());
+        self.names()
+            .into_iter()
+            .filter(|n| !taken.contains(n))
+            .collect()
+    }
+
+    fn missing(&self, name: &str) -> Error {
+        Error::Tensor {
+            name: name.to_string(),
+            detail: format!("missing from {}", self.path.display()),
+        }
+    }
+}

@@ -1,0 +1,318 @@
+//! The planner against the PyTorch reference of tools/make_golden.py (fixtures committed under
+//! tests/fixtures/golden): selected trajectory, top-k set, and intermediate tensors.
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+
+use common::{assert_close, engine};
+use dsup_wgpu::model::{
+    EgoStatus, Frame, FrameImages, Intermediate, Planner, PlannerOptions, RgbImage,
+};
+use safetensors::SafeTensors;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/golden")
+        .join(name)
+}
+
+struct Cases {
+    bytes: Vec<u8>,
+}
+
+impl Cases {
+    fn load() -> Self {
+        Self {
+            bytes: std::fs::read(fixture("cases.safetensors")).expect("golden cases"),
+        }
+    }
+
+    fn tensor(&self, name: &str) -> (Vec<usize>, Vec<u8>) {
+        let st = SafeTensors::deserialize(&self.bytes).expect("valid safetensors");
+        let t = st
+            .tensor(name)
+            .unwrap_or_else(|_| panic!("golden tensor {name}"));
+        (t.shape().to_vec(), t.data().to_vec())
+    }
+
+    fn f32(&self, name: &str) -> Vec<f32> {
+        bytemuck::pod_collect_to_vec(&self.tensor(name).1)
+    }
+
+    fn i32(&self, name: &str) -> Vec<i32> {
+        bytemuck::pod_collect_to_vec(&self.tensor(name).1)
+    }
+
+    fn frames(&self) -> Vec<Frame> {
+        let (shape, images) = self.tensor("input.images");
+        let (n, h, w) = (shape[0], shape[1], shape[2]);
+        let status = self.f32("input.status");
+        (0..n)
+            .map(|i| {
+                let s = &status[i * 8..i * 8 + 8];
+                Frame {
+                    images: FrameImages::Stitched(
+                        RgbImage::new(w, h, images[i * h * w * 3..(i + 1) * h * w * 3].to_vec())
+                            .unwrap(),
+                    ),
+                    status: EgoStatus {
+                        driving_command: [s[0], s[1], s[2], s[3]],
+                        velocity: [s[4], s[5]],
+                        acceleration: [s[6], s[7]],
+                    },
+                }
+            })
+            .collect()
+    }
+}
+
+fn planner(batch: usize, cache: bool) -> Planner {
+    let opts = PlannerOptions {
+        batch,
+        cache_vocabulary: cache,
+        ..Default::default()
+    };
+    Planner::load(engine(), &fixture("weights.safetensors"), &opts).expect("golden weights load")
+}
+
+#[test]
+fn selected_trajectory_and_top_k_match_pytorch() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    // Batch 2 over 3 frames exercises a full and a partial batch.
+    let p = planner(2, true);
+    let plans = p.plan(&frames).expect("plan");
+    let best = cases.i32("best_index");
+    let topk = cases.i32("topk_idx");
+    let traj = cases.f32("trajectory");
+    let k = p.config().top_k;
+    for (i, plan) in plans.iter().enumerate() {
+        assert_eq!(
+            plan.vocab_index as i32, best[i],
+            "frame {i}: selected vocabulary index"
+        );
+        let got: BTreeSet<usize> = plan.top_k.iter().map(|c| c.vocab_index).collect();
+        let want: BTreeSet<usize> = topk[i * k..(i + 1) * k]
+            .iter()
+            .map(|&v| v as usize)
+            .collect();
+        assert_eq!(got, want, "frame {i}: top-k set");
+        let flat: Vec<f32> = plan.trajectory.iter().flatten().copied().collect();
+        assert_eq!(
+            flat,
+            traj[i * flat.len()..(i + 1) * flat.len()],
+            "frame {i}: trajectory"
+        );
+        assert_eq!(
+            Some(plan.trajectory.clone()),
+            p.vocabulary_entry(plan.vocab_index)
+        );
+    }
+}
+
+#[test]
+fn intermediates_match_pytorch() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    let p = planner(1, true);
+    let per = |name: &str, i: usize| {
+        let all = cases.f32(name);
+        let n = all.len() / frames.len();
+        all[i * n..(i + 1) * n].to_vec()
+    };
+    assert_close(
+        "vocabulary queries",
+        &p.read_intermediate(Intermediate::VocabQueries).unwrap(),
+        &cases.f32("vocab_queries"),
+        1e-4,
+        1e-4,
+    );
+    for (i, frame) in frames.iter().enumerate() {
+        p.plan(std::slice::from_ref(frame)).unwrap();
+        let read = |what| p.read_intermediate(what).unwrap();
+        assert_close(
+            &format!("frame {i} features"),
+            &read(Intermediate::Features),
+            &per("features", i),
+            1e-4,
+            1e-4,
+        );
+        assert_close(
+            &format!("frame {i} memory"),
+            &read(Intermediate::Memory),
+            &per("memory", i),
+            1e-4,
+            1e-4,
+        );
+        assert_close(
+            &format!("frame {i} decoded"),
+            &read(Intermediate::Decoded),
+            &per("decoded", i),
+            2e-4,
+            1e-4,
+        );
+        assert_close(
+            &format!("frame {i} logits"),
+            &read(Intermediate::Logits),
+            &per("logits", i),
+            5e-4,
+            1e-4,
+        );
+        assert_close(
+            &format!("frame {i} scores"),
+            &read(Intermediate::Scores),
+            &per("scores", i),
+            1e-3,
+            1e-4,
+        );
+        // Refinement tensors follow top-k order, which only matters up to the set; compare by
+        // vocabulary index.
+        let plan = &p.plan(std::slice::from_ref(frame)).unwrap()[0];
+        let want_idx = cases.i32("topk_idx");
+        let k = plan.top_k.len();
+        let want_scores = per("refine_scores", i);
+        for c in &plan.top_k {
+            let pos = want_idx[i * k..(i + 1) * k]
+                .iter()
+                .position(|&v| v as usize == c.vocab_index)
+                .unwrap();
+            let w = want_scores[pos];
+            assert!(
+                (c.refinement_score - w).abs() <= 1e-3 + 1e-4 * w.abs(),
+                "frame {i} candidate {}: refinement score {} vs {w}",
+                c.vocab_index,
+                c.refinement_score
+            );
+        }
+    }
+}
+
+#[test]
+fn cached_vocabulary_branch_equals_per_frame_computation() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    let cached = planner(1, true);
+    let fresh = planner(1, false);
+    for f in &frames {
+        let a = cached.plan(std::slice::from_ref(f)).unwrap();
+        let b = fresh.plan(std::slice::from_ref(f)).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(
+            cached.read_intermediate(Intermediate::Decoded).unwrap(),
+            fresh.read_intermediate(Intermediate::Decoded).unwrap()
+        );
+    }
+}
+
+/// Writes the golden weights with `edit` applied to their tensor list, to a temporary file.
+fn edited_weights(
+    tag: &str,
+    edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>),
+) -> PathBuf {
+    let bytes = std::fs::read(fixture("weights.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let metadata = SafeTensors::read_metadata(&bytes)
+        .unwrap()
+        .1
+        .metadata()
+        .clone();
+    let mut list: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    edit(&mut list);
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = list
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    let out = std::env::temp_dir().join(format!("dsup-{tag}-{}.safetensors", std::process::id()));
+    safetensors::serialize_to_file(views, metadata, &out).unwrap();
+    out
+}
+
+fn load_error(path: &std::path::Path) -> String {
+    match Planner::load(engine(), path, &PlannerOptions::default()) {
+        Ok(_) => panic!("{} loaded but must not", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn loading_is_strict_and_names_the_tensor() {
+    const NAME: &str = "_trajectory_head.transformer.layers.1.linear1.weight";
+    let missing = edited_weights("missing", |l| l.retain(|t| t.0 != NAME));
+    let err = load_error(&missing);
+    assert!(err.contains(NAME) && err.contains("missing"), "{err}");
+
+    let reshaped = edited_weights("reshaped", |l| {
+        let t = l.iter_mut().find(|t| t.0 == NAME).unwrap();
+        t.2 = vec![t.2[1], t.2[0]];
+    });
+    let err = load_error(&reshaped);
+    assert!(err.contains(NAME) && err.contains("expected"), "{err}");
+
+    let half = edited_weights("f16", |l| {
+        let t = l.iter_mut().find(|t| t.0 == NAME).unwrap();
+        t.1 = safetensors::Dtype::F16;
+        t.3.truncate(t.3.len() / 2);
+    });
+    let err = load_error(&half);
+    assert!(err.contains(NAME) && err.contains("F32"), "{err}");
+
+    let extra = edited_weights("extra", |l| {
+        l.push((
+            "_trajectory_head.heads.imi.6.weight".into(),
+            safetensors::Dtype::F32,
+            vec![1],
+            vec![0; 4],
+        ));
+    });
+    let err = load_error(&extra);
+    assert!(err.contains("_trajectory_head.heads.imi.6.weight"), "{err}");
+
+    let truncated =
+        std::env::temp_dir().join(format!("dsup-truncated-{}.safetensors", std::process::id()));
+    let bytes = std::fs::read(fixture("weights.safetensors")).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let err = load_error(&truncated);
+    assert!(err.contains("safetensors"), "{err}");
+
+    let not_weights = std::env::temp_dir().join(format!("dsup-garbage-{}.bin", std::process::id()));
+    std::fs::write(&not_weights, b"this is not a weight file").unwrap();
+    assert!(load_error(&not_weights).contains("not a valid safetensors"));
+    for p in [missing, reshaped, half, extra, truncated, not_weights] {
+        let _ = std::fs::remove_file(p);
+    }
+}
+
+#[test]
+fn bad_frames_are_reported_alone() {
+    let cases = Cases::load();
+    let mut frames = cases.frames();
+    let p = planner(2, true);
+    frames[1].status.velocity[0] = f32::NAN;
+    frames.push(Frame {
+        images: FrameImages::Stitched(RgbImage::new(8, 8, vec![0; 192]).unwrap()),
+        status: EgoStatus::default(),
+    });
+    let results = p.plan_each(&frames);
+    assert!(results[0].is_ok() && results[2].is_ok());
+    assert!(results[1]
+        .as_ref()
+        .unwrap_err()
+        .to_string()
+        .contains("non-finite"));
+    assert!(results[3].as_ref().unwrap_err().to_string().contains("8x8"));
+    let best = cases.i32("best_index");
+    assert_eq!(results[0].as_ref().unwrap().vocab_index as i32, best[0]);
+    assert_eq!(results[2].as_ref().unwrap().vocab_index as i32, best[2]);
+    assert!(p.plan(&frames).is_err());
+}

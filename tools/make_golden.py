@@ -1,0 +1,295 @@
+#!/usr/bin/env python3
+"""Golden fixtures for the planner: an independent PyTorch implementation of the DriveSuprim R34
+inference path (state_dict names equal to the official ones), small random weights, and the
+intermediate and final outputs for a few frames.
+
+    /usr/bin/python3 tools/make_golden.py            # Debian's python3-torch is enough
+
+Writes tests/fixtures/golden/{weights,cases}.safetensors. Every parameter is redrawn (BatchNorm
+statistics included) so no layer is an identity. The configuration is small (narrow ResNet34,
+d_model 32, 256-entry vocabulary subsampled from the official one, top-32) to keep the fixture a
+few MB; the layer structure is the official one. Runs on the CPU in fp32, no TF32.
+"""
+import argparse
+import json
+import pathlib
+import struct
+
+import numpy as np
+import torch
+from torch import nn
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+HEADS = [  # the official ModuleDict order; the engine's logits use the same order
+    "no_at_fault_collisions", "drivable_area_compliance", "time_to_collision_within_bound",
+    "ego_progress", "driving_direction_compliance", "lane_keeping", "traffic_light_compliance",
+    "history_comfort", "imi",
+]
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin, cout, stride):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.downsample = None
+        if stride != 1 or cin != cout:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x):
+        y = torch.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return torch.relu(y + (self.downsample(x) if self.downsample is not None else x))
+
+
+class ResNet34(nn.Module):
+    """torchvision/timm resnet34 naming; `widths` scales the channels (64..512 is the real one)."""
+
+    def __init__(self, widths):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, widths[0], 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(widths[0])
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin = widths[0]
+        for i, (n, w) in enumerate(zip([3, 4, 6, 3], widths)):
+            blocks = [BasicBlock(cin if b == 0 else w, w, 2 if (b == 0 and i > 0) else 1) for b in range(n)]
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+            cin = w
+
+    def forward(self, x):
+        x = self.maxpool(torch.relu(self.bn1(self.conv1(x))))
+        return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+
+
+class Attention(nn.Module):
+    def __init__(self, d, heads):
+        super().__init__()
+        self.heads = heads
+        self.to_q = nn.Linear(d, d, bias=False)
+        self.to_k = nn.Linear(d, d, bias=False)
+        self.to_v = nn.Linear(d, d, bias=False)
+        self.to_out = nn.Linear(d, d, bias=False)
+
+    def forward(self, x):
+        b, n, d = x.shape
+        split = lambda t: t.view(b, n, self.heads, d // self.heads).transpose(1, 2)
+        q, k, v = split(self.to_q(x)), split(self.to_k(x)), split(self.to_v(x))
+        s = (q @ k.transpose(-1, -2)) * (d // self.heads) ** -0.5
+        e = torch.exp(s - s.amax(-1, keepdim=True))
+        # The official chunked kernel adds 1e-8 to the softmax denominator.
+        o = (e @ v) / (e.sum(-1, keepdim=True) + 1e-8)
+        return self.to_out(o.transpose(1, 2).reshape(b, n, d))
+
+
+class MemoryEffTransformer(nn.Module):
+    def __init__(self, d, heads, ffn):
+        super().__init__()
+        self.self_attn = Attention(d, heads)
+        self.linear1 = nn.Linear(d, ffn)
+        self.linear2 = nn.Linear(ffn, d)
+        self.norm1 = nn.LayerNorm(d)
+        self.norm3 = nn.LayerNorm(d)
+
+    def forward(self, x):
+        x = self.norm1(x + self.self_attn(x))
+        return self.norm3(x + self.linear2(torch.relu(self.linear1(x))))
+
+
+def mlp(d, ffn, imi):
+    if imi:
+        return nn.Sequential(nn.Linear(d, ffn), nn.ReLU(), nn.Linear(ffn, ffn), nn.ReLU(), nn.Linear(ffn, 1))
+    return nn.Sequential(nn.Linear(d, ffn), nn.ReLU(), nn.Linear(ffn, 1))
+
+
+def decoder(d, heads, ffn, layers):
+    layer = nn.TransformerDecoderLayer(d, heads, ffn, dropout=0.0, batch_first=True)
+    return nn.TransformerDecoder(layer, layers)
+
+
+def combined_score(logits):
+    """The official formula, with its two-step fp32 logarithms."""
+    sig = {k: v.sigmoid() for k, v in logits.items()}
+    return (0.02 * logits["imi"].softmax(-1).log()
+            + 0.1 * sig["traffic_light_compliance"].log()
+            + 0.5 * sig["no_at_fault_collisions"].log()
+            + 0.5 * sig["drivable_area_compliance"].log()
+            + 0.3 * sig["driving_direction_compliance"].log()
+            + 6.0 * (5 * sig["time_to_collision_within_bound"] + 5 * sig["ego_progress"]
+                     + 2 * sig["lane_keeping"] + sig["history_comfort"]).log())
+
+
+class DriveSuprim(nn.Module):
+    def __init__(self, cfg, vocab):
+        super().__init__()
+        d, heads, ffn = cfg["d_model"], cfg["heads"], cfg["d_ffn"]
+        tokens = cfg["anchor_rows"] * cfg["anchor_cols"]
+        self.cfg = cfg
+        self._backbone = nn.Module()
+        self._backbone.image_encoder = ResNet34(cfg["widths"])
+        c = cfg["widths"][-1]
+        self._keyval_embedding = nn.Embedding(tokens, d)
+        self.downscale_layer = nn.Conv2d(c, d, 1)
+        self._status_encoding = nn.Linear(8, d)
+        th = nn.Module()
+        th.vocab = nn.Parameter(torch.from_numpy(vocab), requires_grad=False)
+        th.pos_embed = nn.Sequential(nn.Linear(vocab.shape[1] * 3, cfg["pos_hidden"]), nn.ReLU(),
+                                     nn.Linear(cfg["pos_hidden"], d))
+        th.encoder = MemoryEffTransformer(d, heads, ffn)
+        th.transformer = decoder(d, heads, ffn, cfg["decoder_layers"])
+        th.heads = nn.ModuleDict({h: mlp(d, ffn, h == "imi") for h in HEADS})
+        self._trajectory_head = th
+        rh = nn.Module()
+        rh.downscale_layers = nn.ModuleList([nn.Conv2d(c, d, 1)])
+        rh.transformer_blocks = nn.ModuleList([decoder(d, heads, ffn, cfg["refinement_layers"])])
+        rh.multi_stage_heads = nn.ModuleList([nn.ModuleDict({h: mlp(d, ffn, h == "imi") for h in HEADS})])
+        rh.encoder = MemoryEffTransformer(d, heads, ffn)  # built but unused, as in the official model
+        self._trajectory_offset_head = rh
+
+    def forward(self, img, status):
+        cfg, th, rh = self.cfg, self._trajectory_head, self._trajectory_offset_head
+        b = img.shape[0]
+        feat = self._backbone.image_encoder(img)
+        patch = nn.functional.adaptive_avg_pool2d(feat, (cfg["anchor_rows"], cfg["anchor_cols"]))
+        memory = self.downscale_layer(patch).flatten(2).permute(0, 2, 1) + self._keyval_embedding.weight[None]
+        s = self._status_encoding(status)
+        vocab = th.vocab
+        n = vocab.shape[0]
+        queries = th.encoder(th.pos_embed(vocab.view(n, -1))[None]).repeat(b, 1, 1)
+        layer0 = th.transformer.layers[0]
+        vocab_queries = layer0.norm1(queries[:1] + layer0._sa_block(queries[:1], None, None))[0]
+        decoded = th.transformer(queries, memory) + s[:, None]
+        logits = {h: th.heads[h](decoded).squeeze(-1) for h in HEADS}
+        scores = combined_score(logits)
+        _, idx = torch.topk(scores, cfg["top_k"], dim=1)
+        rows = torch.arange(b)[:, None]
+        cand, trajs = decoded[rows, idx], vocab[idx]
+        mem2 = rh.downscale_layers[0](patch).flatten(2).permute(0, 2, 1)
+        x = cand
+        for layer in rh.transformer_blocks[0].layers:
+            x = layer(x, mem2)
+        rlogits = {h: rh.multi_stage_heads[0][h](x).squeeze(-1) for h in HEADS}
+        rscores = combined_score(rlogits)
+        j = rscores.argmax(-1)
+        return {
+            "features": patch.permute(0, 2, 3, 1).contiguous(),
+            "memory": memory,
+            "vocab_queries": vocab_queries,
+            "decoded": decoded,
+            "logits": torch.stack([logits[h] for h in HEADS], 1),
+            "scores": scores,
+            "topk_idx": idx.int(),
+            "refine_logits": torch.stack([rlogits[h] for h in HEADS], 1),
+            "refine_scores": rscores,
+            "best_index": idx[torch.arange(b), j].int(),
+            "trajectory": trajs[torch.arange(b), j],
+        }
+
+
+def randomise(model, gen):
+    """Redraw every parameter and BatchNorm statistic (nothing left at its init identity)."""
+    for name, p in model.named_parameters():
+        if name.endswith("vocab"):
+            continue
+        with torch.no_grad():
+            if p.dim() >= 2:
+                fan_in = p[0].numel()
+                p.copy_(torch.randn(p.shape, generator=gen) * (1.5 / fan_in) ** 0.5)
+            elif "norm" in name and name.endswith("weight"):
+                p.copy_(0.8 + 0.4 * torch.rand(p.shape, generator=gen))
+            elif name.endswith("bn1.weight") or name.endswith("bn2.weight") or name.endswith("1.weight"):
+                p.copy_(0.5 + torch.rand(p.shape, generator=gen))
+            else:
+                p.copy_(0.2 * (torch.rand(p.shape, generator=gen) - 0.5))
+    for name, buf in model.named_buffers():
+        with torch.no_grad():
+            if name.endswith("running_mean"):
+                buf.copy_(0.2 * (torch.rand(buf.shape, generator=gen) - 0.5))
+            elif name.endswith("running_var"):
+                buf.copy_(0.5 + 1.5 * torch.rand(buf.shape, generator=gen))
+    # With random weights the attention outputs are nearly the same for every query, and the
+    # post-norm would wash out what tells the queries apart; damp them so the decisions rest
+    # on clear score differences, and spread the head logits.
+    with torch.no_grad():
+        decoders = [model._trajectory_head.transformer, model._trajectory_offset_head.transformer_blocks[0]]
+        for dec in decoders:
+            for layer in dec.layers:
+                layer.self_attn.out_proj.weight.mul_(0.3)
+                layer.multihead_attn.out_proj.weight.mul_(0.3)
+        model._status_encoding.weight.mul_(0.3)
+        for heads in [model._trajectory_head.heads, model._trajectory_offset_head.multi_stage_heads[0]]:
+            for h in HEADS:
+                heads[h][-1].weight.mul_(12.0)
+
+
+def save_safetensors(path, tensors, metadata=None):
+    """Minimal writer of the safetensors format (8-byte header size, JSON header, raw data)."""
+    dtypes = {np.dtype("float32"): "F32", np.dtype("int32"): "I32", np.dtype("uint8"): "U8"}
+    header, blobs, offset = {}, [], 0
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name])
+        raw = a.tobytes()
+        header[name] = {"dtype": dtypes[a.dtype], "shape": list(a.shape), "data_offsets": [offset, offset + len(raw)]}
+        blobs.append(raw)
+        offset += len(raw)
+    if metadata:
+        header["__metadata__"] = metadata
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(struct.pack("<Q", len(text)) + text + b"".join(blobs))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
+    ap.add_argument("--out", default=str(ROOT / "tests" / "fixtures" / "golden"))
+    ap.add_argument("--frames", type=int, default=3)
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(1234)
+    cfg = dict(widths=[8, 16, 32, 64], d_model=32, heads=8, d_ffn=64, pos_hidden=64, decoder_layers=3,
+               refinement_layers=3, anchor_rows=4, anchor_cols=16, image_height=64, image_width=256,
+               top_k=32)
+    full = np.load(args.vocab).astype(np.float32)
+    vocab = np.ascontiguousarray(full[:: full.shape[0] // 256][:256])
+    model = DriveSuprim(cfg, vocab).eval()
+    randomise(model, gen)
+
+    # The fixture is only a test if its decisions are not near-ties: draw inputs until the
+    # margins at the top-k boundary and at the final argmax are clear (deterministic).
+    k = cfg["top_k"]
+    for seed in range(7, 200):
+        rng = np.random.default_rng(seed)
+        images = rng.integers(0, 256, size=(args.frames, cfg["image_height"], cfg["image_width"], 3), dtype=np.uint8)
+        status = np.zeros((args.frames, 8), np.float32)
+        status[np.arange(args.frames), rng.integers(0, 4, args.frames)] = 1.0
+        status[:, 4:] = rng.uniform(-3, 10, size=(args.frames, 4)).astype(np.float32)
+        img = torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255)
+        with torch.no_grad():
+            out = model(img, torch.from_numpy(status))
+        s1 = out["scores"].sort(-1, descending=True).values
+        s2 = out["refine_scores"].sort(-1, descending=True).values
+        margin1 = (s1[:, k - 1] - s1[:, k]).min().item()
+        margin2 = (s2[:, 0] - s2[:, 1]).min().item()
+        if margin1 > 1e-3 and margin2 > 1e-3:
+            break
+    else:
+        raise SystemExit("no input seed gave clear decisions")
+    print(f"input seed {seed}: top-k boundary margin {margin1:.3g}, argmax margin {margin2:.3g}")
+
+    outdir = pathlib.Path(args.out)
+    outdir.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().numpy() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+    meta = {k: cfg[k] for k in ["image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]}
+    save_safetensors(outdir / "weights.safetensors", sd, {"dsup_config": json.dumps(meta),
+                                                          "provenance": "random weights from tools/make_golden.py; untrained"})
+    cases = {k: v.detach().numpy() for k, v in out.items()}
+    cases["input.images"] = images
+    cases["input.status"] = status
+    save_safetensors(outdir / "cases.safetensors", cases)
+    print("best indices", out["best_index"].tolist(), "tensors", len(sd))
+
+
+if __name__ == "__main__":
+    main()
