@@ -316,3 +316,30 @@ fn bad_frames_are_reported_alone() {
     assert_eq!(results[2].as_ref().unwrap().vocab_index as i32, best[2]);
     assert!(p.plan(&frames).is_err());
 }
+
+#[test]
+fn input_already_on_the_gpu_gives_the_same_plans() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    let p = planner(2, true);
+    let (shape, images) = cases.tensor("input.images");
+    let mut nhwc4 = Vec::with_capacity(images.len() / 3 * 4);
+    for px in images.chunks(3) {
+        nhwc4.extend(px.iter().map(|&v| f32::from(v) / 255.0));
+        nhwc4.push(0.0);
+    }
+    let input = engine()
+        .upload_f32("app input", &nhwc4, &[shape[0], shape[1], shape[2], 4])
+        .unwrap();
+    let statuses: Vec<EgoStatus> = frames.iter().map(|f| f.status).collect();
+    let from_gpu = p.plan_gpu_input(&input, &statuses).unwrap();
+    assert_eq!(from_gpu, p.plan(&frames).unwrap());
+    let wrong = engine()
+        .upload_f32("wrong", &nhwc4, &[nhwc4.len()])
+        .unwrap();
+    assert!(p
+        .plan_gpu_input(&wrong, &statuses)
+        .unwrap_err()
+        .to_string()
+        .contains("expected"));
+}

@@ -12,7 +12,7 @@ use crate::kernels::scoring::score;
 use crate::kernels::topk::top_k;
 use crate::model::backbone::BackboneBuffers;
 use crate::model::config::{ModelConfig, Overrides};
-use crate::model::frame::{Candidate, Frame, FrameImages, Plan};
+use crate::model::frame::{Candidate, EgoStatus, Frame, FrameImages, Plan};
 use crate::model::graph::{resolve_config, Graph};
 use crate::model::heads::HeadScratch;
 use crate::model::layers::{
@@ -729,14 +729,59 @@ impl Planner {
         Ok((plans, timings))
     }
 
+    /// Plans frames whose backbone input already lives on the GPU: `input` is
+    /// `[n, image_height, image_width, 4]` f32, channels-last RGB in [0, 1] with a zero fourth
+    /// channel (what the preprocess kernel writes), for example produced by the application's
+    /// own shaders on the same device. It is copied into the planner's input on the GPU.
+    pub fn plan_gpu_input(&self, input: &GpuTensor, statuses: &[EgoStatus]) -> Result<Vec<Plan>> {
+        let (h, w) = (self.config.image_height, self.config.image_width);
+        let n = statuses.len();
+        if input.shape() != [n, h, w, 4] {
+            return Err(Error::Input(format!(
+                "GPU input has shape {:?}; expected [{n}, {h}, {w}, 4] for {n} status entries",
+                input.shape()
+            )));
+        }
+        for s in statuses {
+            s.validate()?;
+        }
+        let frame_bytes = (h * w * 4 * 4) as u64;
+        let mut out = Vec::with_capacity(n);
+        for (c, chunk) in statuses.chunks(self.batch).enumerate() {
+            let first = (c * self.batch) as u64;
+            let copy = (first * frame_bytes, chunk.len() as u64 * frame_bytes);
+            out.extend(self.run(Source::Gpu(input.buffer(), copy), chunk, None)?);
+        }
+        Ok(out)
+    }
+
     fn run_chunk(&self, frames: &[Frame], profiler: Option<&mut Profiler>) -> Result<Vec<Plan>> {
         let Some(first) = frames.first() else {
             return Ok(Vec::new());
         };
-        let cameras = matches!(first.images, FrameImages::Cameras { .. });
+        let statuses: Vec<_> = frames.iter().map(|f| f.status).collect();
+        self.run(
+            Source::Frames(frames, matches!(first.images, FrameImages::Cameras { .. })),
+            &statuses,
+            profiler,
+        )
+    }
+
+    fn run(
+        &self,
+        source: Source<'_>,
+        statuses: &[EgoStatus],
+        profiler: Option<&mut Profiler>,
+    ) -> Result<Vec<Plan>> {
         let mut status = vec![0.0f32; self.batch * 8];
+        for (slot, s) in statuses.iter().enumerate() {
+            status[slot * 8..slot * 8 + 8].copy_from_slice(&s.to_features());
+        }
+        let frames = match source {
+            Source::Frames(frames, _) => frames,
+            Source::Gpu(..) => &[],
+        };
         for (slot, frame) in frames.iter().enumerate() {
-            status[slot * 8..slot * 8 + 8].copy_from_slice(&frame.status.to_features());
             match &frame.images {
                 FrameImages::Cameras { left, front, right } => {
                     let cam = (CAMERA_WIDTH * CAMERA_HEIGHT * 3) as u64;
@@ -757,19 +802,19 @@ impl Planner {
         }
         self.engine
             .write(&self.bufs.status, 0, bytemuck::cast_slice(&status));
-        let pre = if cameras {
-            &self.camera_pre
-        } else {
-            &self.stitched_pre
-        };
         let mut encoder = self
             .engine
             .device()
             .create_command_encoder(&Default::default());
-        let work = pre[..frames.len()]
-            .iter()
-            .chain(&self.vocab_work)
-            .chain(&self.core);
+        let pre: &[Dispatch] = match source {
+            Source::Frames(frames, true) => &self.camera_pre[..frames.len()],
+            Source::Frames(frames, false) => &self.stitched_pre[..frames.len()],
+            Source::Gpu(buffer, (offset, size)) => {
+                encoder.copy_buffer_to_buffer(buffer, offset, self.bufs.input.buffer(), 0, size);
+                &[]
+            }
+        };
+        let work = pre.iter().chain(&self.vocab_work).chain(&self.core);
         encode(&mut encoder, work, profiler);
         let b = self.batch as u64;
         let k = self.config.top_k as u64;
@@ -799,7 +844,7 @@ impl Planner {
         let best = &words[3 * bu * ku..3 * bu * ku + bu];
         let best_val = f32s(3 * bu * ku + bu..3 * bu * ku + 2 * bu);
         let traj = f32s(3 * bu * ku + 2 * bu..3 * bu * ku + 2 * bu + bu * pcu);
-        Ok((0..frames.len())
+        Ok((0..statuses.len())
             .map(|s| {
                 let j = (best[s] as usize).min(ku - 1);
                 Plan {
@@ -844,6 +889,15 @@ impl Planner {
         };
         self.engine.read_f32(t)
     }
+}
+
+/// Where a batch's images come from.
+#[derive(Copy, Clone)]
+enum Source<'a> {
+    /// Host frames; `true` when they are camera triples.
+    Frames(&'a [Frame], bool),
+    /// A GPU buffer holding the backbone input: `(byte offset, byte count)` to copy.
+    Gpu(&'a wgpu::Buffer, (u64, u64)),
 }
 
 /// Consecutive frames of the same input kind, at most `batch` at a time.
