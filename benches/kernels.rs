@@ -4,7 +4,9 @@
 
 use std::time::{Duration, Instant};
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{
+    criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput,
+};
 use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
 use dsup_wgpu::kernels::attention::{Attention, View};
 use dsup_wgpu::kernels::conv2d::Conv2d;
@@ -64,7 +66,10 @@ fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch,
         work as f64 / once.as_secs_f64() / 1e9
     );
     let mut g = c.benchmark_group(group);
+    // Flat sampling: ten samples of equal iteration counts, so a kernel that takes seconds on a
+    // software adapter costs ten runs rather than fifty-five.
     g.sample_size(10)
+        .sampling_mode(SamplingMode::Flat)
         .warm_up_time(Duration::from_millis(200))
         .measurement_time(Duration::from_secs(3))
         .throughput(Throughput::Elements(work));

@@ -343,3 +343,48 @@ fn input_already_on_the_gpu_gives_the_same_plans() {
         .to_string()
         .contains("expected"));
 }
+
+#[test]
+fn refinement_heads_on_every_layer_when_asked() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    let opts = PlannerOptions {
+        refine_all_layers: true,
+        ..Default::default()
+    };
+    let p = Planner::load(engine(), &fixture("weights.safetensors"), &opts).unwrap();
+    let (shape, _) = cases.tensor("refine_layer_logits");
+    let (layers, k) = (shape[1], shape[3]);
+    let all = cases.f32("refine_layer_logits");
+    let topk = cases.i32("topk_idx");
+    for (i, f) in frames.iter().enumerate() {
+        let plan = &p.plan(std::slice::from_ref(f)).unwrap()[0];
+        for layer in 0..layers {
+            let got = p
+                .read_intermediate(Intermediate::RefinementLayerLogits(layer))
+                .unwrap();
+            // Candidates in our order, mapped to the reference's order.
+            let mut want = vec![0.0f32; 9 * k];
+            for (pos, c) in plan.top_k.iter().enumerate() {
+                let r = topk[i * k..(i + 1) * k]
+                    .iter()
+                    .position(|&v| v as usize == c.vocab_index)
+                    .unwrap();
+                for h in 0..9 {
+                    want[h * k + pos] = all[((i * layers + layer) * 9 + h) * k + r];
+                }
+            }
+            assert_close(
+                &format!("frame {i} refinement layer {layer} logits"),
+                &got,
+                &want,
+                2e-3,
+                1e-4,
+            );
+        }
+    }
+    let plain = planner(1, true);
+    assert!(plain
+        .read_intermediate(Intermediate::RefinementLayerLogits(0))
+        .is_err());
+}

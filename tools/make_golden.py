@@ -167,8 +167,10 @@ class DriveSuprim(nn.Module):
         cand, trajs = decoded[rows, idx], vocab[idx]
         mem2 = rh.downscale_layers[0](patch).flatten(2).permute(0, 2, 1)
         x = cand
+        per_layer = []
         for layer in rh.transformer_blocks[0].layers:
             x = layer(x, mem2)
+            per_layer.append(torch.stack([rh.multi_stage_heads[0][h](x).squeeze(-1) for h in HEADS], 1))
         rlogits = {h: rh.multi_stage_heads[0][h](x).squeeze(-1) for h in HEADS}
         rscores = combined_score(rlogits)
         j = rscores.argmax(-1)
@@ -181,6 +183,7 @@ class DriveSuprim(nn.Module):
             "scores": scores,
             "topk_idx": idx.int(),
             "refine_logits": torch.stack([rlogits[h] for h in HEADS], 1),
+            "refine_layer_logits": torch.stack(per_layer, 1),  # [B, layers, 9, k]
             "refine_scores": rscores,
             "best_index": idx[torch.arange(b), j].int(),
             "trajectory": trajs[torch.arange(b), j],
@@ -245,7 +248,34 @@ def main():
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
     ap.add_argument("--out", default=str(ROOT / "tests" / "fixtures" / "golden"))
     ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--full", metavar="OUT", help="instead: write a full-size (R34, 512x2048, 8192 "
+                    "vocabulary) random-weight model to OUT, for benchmarks; nothing is committed")
+    ap.add_argument("--demo", metavar="OUT", help="instead: write the small untrained demo model to OUT")
     args = ap.parse_args()
+    if args.full or args.demo:
+        if args.full:
+            cfg = dict(widths=[64, 128, 256, 512], d_model=256, heads=8, d_ffn=1024, pos_hidden=1024,
+                       decoder_layers=3, refinement_layers=3, anchor_rows=16, anchor_cols=64,
+                       image_height=512, image_width=2048, top_k=256)
+            vocab, path = np.load(args.vocab).astype(np.float32), args.full
+        else:
+            # Small enough to commit and to run in seconds on a software adapter; a 128x512
+            # input is an exact 8x resize of the stitched 1024x4096 cameras.
+            cfg = dict(widths=[8, 16, 32, 64], d_model=32, heads=8, d_ffn=64, pos_hidden=64,
+                       decoder_layers=3, refinement_layers=3, anchor_rows=4, anchor_cols=16,
+                       image_height=128, image_width=512, top_k=64)
+            full = np.load(args.vocab).astype(np.float32)
+            vocab, path = np.ascontiguousarray(full[:: full.shape[0] // 1024][:1024]), args.demo
+        torch.manual_seed(0)
+        model = DriveSuprim(cfg, vocab).eval()
+        randomise(model, torch.Generator().manual_seed(1234))
+        sd = {k: v.detach().numpy() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+        meta = {k: cfg[k] for k in ["image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]}
+        provenance = ("UNTRAINED: random weights from tools/make_golden.py (seed 1234) with the official "
+                      "R34 layer structure; vocabulary from the official test_8192_kmeans.npy")
+        save_safetensors(pathlib.Path(path), sd, {"dsup_config": json.dumps(meta), "provenance": provenance})
+        print(f"wrote {path}: {sum(v.size for v in sd.values()) / 1e6:.2f}M parameters")
+        return
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(1234)
     cfg = dict(widths=[8, 16, 32, 64], d_model=32, heads=8, d_ffn=64, pos_hidden=64, decoder_layers=3,

@@ -33,7 +33,7 @@ impl std::str::FromStr for BackendChoice {
 }
 
 impl BackendChoice {
-    pub(crate) fn backends(self) -> wgpu::Backends {
+    pub fn backends(self) -> wgpu::Backends {
         match self {
             Self::Auto => wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all()),
             Self::Vulkan => wgpu::Backends::VULKAN,

@@ -189,6 +189,16 @@ pub struct LayerIo<'a> {
     pub norm3_beta: Option<&'a GpuTensor>,
 }
 
+/// Labels dispatches `"{part}/{kernel}"` so profiles can split a layer into its sub-blocks.
+pub fn part(name: &str, work: Vec<Dispatch>) -> Vec<Dispatch> {
+    work.into_iter()
+        .map(|d| {
+            let kernel = d.label().split("::").next().unwrap_or("").to_string();
+            d.with_label(format!("{name}/{kernel}"))
+        })
+        .collect()
+}
+
 /// The self-attention sub-block `norm(x + out(SA(qkv(x))))` over `batch * n` rows into `dst`.
 #[allow(clippy::too_many_arguments)]
 pub fn self_attention_block(
@@ -290,29 +300,36 @@ pub fn decoder_layer(
     let (x1, x1_period, q, q_batch) = match io.cached_self {
         Some((x1, q)) => (x1, n, q, 0),
         None => {
-            work.extend(self_attention_block(
-                engine,
-                &l.self_qkv,
-                &l.self_out,
-                &l.norm1,
-                s,
-                b,
-                n,
-                io.heads,
-                io.eps,
-                io.input,
-                &s.x1,
-            )?);
-            work.push(l.cross_q.apply(engine, rows, &s.x1, &s.attn, false)?);
+            work.extend(part(
+                "self_attention",
+                self_attention_block(
+                    engine,
+                    &l.self_qkv,
+                    &l.self_out,
+                    &l.norm1,
+                    s,
+                    b,
+                    n,
+                    io.heads,
+                    io.eps,
+                    io.input,
+                    &s.x1,
+                )?,
+            ));
+            work.extend(part(
+                "cross_attention",
+                vec![l.cross_q.apply(engine, rows, &s.x1, &s.attn, false)?],
+            ));
             (&s.x1, 0, &s.attn, n * d)
         }
     };
     // Cross-attention to the memory tokens.
-    work.push(l.cross_kv.apply(engine, b * t, io.memory, &s.kv, false)?);
+    let mut cross_work = vec![];
+    cross_work.push(l.cross_kv.apply(engine, b * t, io.memory, &s.kv, false)?);
     let mut cross = Attention::new(n, t, io.heads, d / io.heads);
     cross.batch = b;
     let kv = View::rows(2 * d).batched(t * 2 * d);
-    work.push(cross.build(
+    cross_work.push(cross.build(
         engine,
         q,
         View::rows(d).batched(q_batch),
@@ -323,8 +340,8 @@ pub fn decoder_layer(
         &s.proj,
         View::rows(d).batched(n * d),
     )?);
-    work.push(l.cross_out.apply(engine, rows, &s.proj, &s.qkv, false)?);
-    work.push(layer_norm_broadcast(
+    cross_work.push(l.cross_out.apply(engine, rows, &s.proj, &s.qkv, false)?);
+    cross_work.push(layer_norm_broadcast(
         engine,
         rows,
         d,
@@ -339,17 +356,21 @@ pub fn decoder_layer(
             beta_period: 0,
         },
     )?);
-    work.extend(feed_forward_block(
-        engine,
-        &l.linear1,
-        &l.linear2,
-        &l.norm3,
-        s,
-        rows,
-        io.eps,
-        &s.x2,
-        io.output,
-        io.norm3_beta.map(|b| (b, n)),
-    )?);
+    work.extend(part("cross_attention", cross_work));
+    work.extend(part(
+        "ffn",
+        feed_forward_block(
+            engine,
+            &l.linear1,
+            &l.linear2,
+            &l.norm3,
+            s,
+            rows,
+            io.eps,
+            &s.x2,
+            io.output,
+            io.norm3_beta.map(|b| (b, n)),
+        )?,
+    ));
     Ok(work)
 }

@@ -33,6 +33,9 @@ pub struct PlannerOptions {
     /// Compute the input-independent vocabulary branch once at load (default). `false` runs it
     /// in every frame, which exists to verify the cache (batch 1 only).
     pub cache_vocabulary: bool,
+    /// Also run the refinement heads on every refinement layer (the official training-time
+    /// deep supervision); only the last layer decides. For debugging.
+    pub refine_all_layers: bool,
     pub overrides: Overrides,
 }
 
@@ -41,6 +44,7 @@ impl Default for PlannerOptions {
         Self {
             batch: 1,
             cache_vocabulary: true,
+            refine_all_layers: false,
             overrides: Overrides::default(),
         }
     }
@@ -67,6 +71,9 @@ pub enum Intermediate {
     RefinementLogits,
     /// Refinement scores, `[batch, k]`.
     RefinementScores,
+    /// Refinement head logits after refinement layer `i` (`[batch, 9, k]`); layers before the
+    /// last need [`PlannerOptions::refine_all_layers`].
+    RefinementLayerLogits(usize),
 }
 
 struct Buffers {
@@ -97,6 +104,8 @@ struct Buffers {
     refine_out: [GpuTensor; 2],
     refine_head_scratch: HeadScratch,
     refine_logits: GpuTensor,
+    /// Head logits of the refinement layers before the last (with `refine_all_layers`).
+    refine_layer_logits: Vec<GpuTensor>,
     refine_scores: GpuTensor,
     best_idx: GpuTensor,
     best_val: GpuTensor,
@@ -122,11 +131,17 @@ pub struct Planner {
     peak_bytes: u64,
 }
 
+/// Labels dispatches `"{stage}/{part}/{kernel}"` (or `"{stage}/{kernel}"`): the profile's keys.
 fn staged(stage: &str, work: Vec<Dispatch>) -> Vec<Dispatch> {
     work.into_iter()
         .map(|d| {
-            let kernel = d.label().split("::").next().unwrap_or("").to_string();
-            d.with_label(format!("{stage}/{kernel}"))
+            let label = d.label();
+            let inner = if label.contains("::") {
+                label.split("::").next().unwrap_or("").to_string()
+            } else {
+                label.to_string()
+            };
+            d.with_label(format!("{stage}/{inner}"))
         })
         .collect()
 }
@@ -244,6 +259,13 @@ impl Planner {
             ],
             refine_head_scratch: graph.refine_heads.scratch(engine, k)?,
             refine_logits: tensor("refinement logits", &[b, 9, k])?,
+            refine_layer_logits: (0..if opts.refine_all_layers {
+                graph.refine_decoder.len() - 1
+            } else {
+                0
+            })
+                .map(|_| tensor("refinement layer logits", &[b, 9, k]))
+                .collect::<Result<Vec<_>>>()?,
             refine_scores: tensor("refinement scores", &[b, k])?,
             best_idx: tensor("best", &[b])?,
             best_val: tensor("best score", &[b])?,
@@ -471,6 +493,18 @@ impl Planner {
                 &format!("refine.layer{i}"),
                 decoder_layer(engine, layer, &bufs.refine, &io)?,
             ));
+            if let Some(logits) = bufs.refine_layer_logits.get(i) {
+                let heads = graph.refine_heads.build(
+                    engine,
+                    &bufs.refine_head_scratch,
+                    b,
+                    k,
+                    k,
+                    &bufs.refine_out[i % 2],
+                    logits,
+                )?;
+                core.extend(staged(&format!("refine.layer{i}.heads"), heads));
+            }
         }
         let refined = &bufs.refine_out[(rlayers - 1) % 2];
         core.extend(staged(
@@ -640,6 +674,10 @@ impl Planner {
             + b.pooled.as_ref().map_or(0, GpuTensor::size_bytes)
             + b.head_scratch.size_bytes()
             + b.refine_head_scratch.size_bytes()
+            + b.refine_layer_logits
+                .iter()
+                .map(GpuTensor::size_bytes)
+                .sum::<u64>()
             + b.staging.size()
     }
 
@@ -886,6 +924,15 @@ impl Planner {
             Intermediate::Scores => &b.scores,
             Intermediate::RefinementLogits => &b.refine_logits,
             Intermediate::RefinementScores => &b.refine_scores,
+            Intermediate::RefinementLayerLogits(i) if i + 1 == self.graph.refine_decoder.len() => {
+                &b.refine_logits
+            }
+            Intermediate::RefinementLayerLogits(i) => b.refine_layer_logits.get(i).ok_or_else(|| {
+                Error::Input(format!(
+                    "refinement layer {i} logits need PlannerOptions::refine_all_layers (and i < {})",
+                    self.graph.refine_decoder.len()
+                ))
+            })?,
         };
         self.engine.read_f32(t)
     }

@@ -1,0 +1,117 @@
+//! Grouping dispatch timings into stages by label prefix.
+
+use crate::gpu::Timing;
+
+/// Total GPU time and work of the dispatches sharing a label prefix.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StageTime {
+    pub name: String,
+    pub nanos: f64,
+    pub flops: f64,
+    pub dispatches: usize,
+}
+
+impl StageTime {
+    pub fn gflops(&self) -> f64 {
+        if self.nanos > 0.0 {
+            self.flops / self.nanos
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Groups timings by the first `depth` `/`-separated components of their labels, in order of
+/// first appearance.
+pub fn group_by_stage(timings: &[Timing], depth: usize) -> Vec<StageTime> {
+    let mut out: Vec<StageTime> = Vec::new();
+    for t in timings {
+        let name: Vec<&str> = t.label.split('/').take(depth.max(1)).collect();
+        let name = name.join("/");
+        match out.iter_mut().find(|s| s.name == name) {
+            Some(s) => {
+                s.nanos += t.nanos;
+                s.flops += t.flops;
+                s.dispatches += 1;
+            }
+            None => out.push(StageTime {
+                name,
+                nanos: t.nanos,
+                flops: t.flops,
+                dispatches: 1,
+            }),
+        }
+    }
+    out
+}
+
+/// A plain-text table: stage, ms, GFLOP/s, share of the total.
+pub fn format_table(stages: &[StageTime]) -> String {
+    let total: f64 = stages.iter().map(|s| s.nanos).sum();
+    let width = stages
+        .iter()
+        .map(|s| s.name.len())
+        .max()
+        .unwrap_or(5)
+        .max(5);
+    let mut out = format!(
+        "{:<width$} {:>10} {:>9} {:>7} {:>5}\n",
+        "stage", "ms", "GFLOP/s", "%", "n"
+    );
+    for s in stages {
+        out += &format!(
+            "{:<width$} {:>10.2} {:>9.2} {:>6.1}% {:>5}\n",
+            s.name,
+            s.nanos / 1e6,
+            s.gflops(),
+            100.0 * s.nanos / total.max(1.0),
+            s.dispatches
+        );
+    }
+    out += &format!("{:<width$} {:>10.2}\n", "total", total / 1e6);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(label: &str, nanos: f64) -> Timing {
+        Timing {
+            label: label.into(),
+            nanos,
+            flops: 2.0 * nanos,
+        }
+    }
+
+    #[test]
+    fn groups_by_prefix_in_order() {
+        let timings = [
+            t("backbone/conv2d", 1.0),
+            t("stage1.layer1/ffn/matmul", 2.0),
+            t("backbone/pool", 3.0),
+            t("stage1.layer1/self_attention/attention", 4.0),
+            t("stage1.layer1/ffn/layernorm", 5.0),
+        ];
+        let one = group_by_stage(&timings, 1);
+        assert_eq!(one.len(), 2);
+        assert_eq!(
+            (one[0].name.as_str(), one[0].nanos, one[0].dispatches),
+            ("backbone", 4.0, 2)
+        );
+        assert_eq!(one[1].nanos, 11.0);
+        let two = group_by_stage(&timings, 2);
+        let names: Vec<&str> = two.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "backbone/conv2d",
+                "stage1.layer1/ffn",
+                "backbone/pool",
+                "stage1.layer1/self_attention"
+            ]
+        );
+        assert_eq!(two[1].nanos, 7.0);
+        assert!(format_table(&one).contains("total"));
+    }
+}

@@ -1,0 +1,5 @@
+//! Files in and out: frame folders, ego status, plan writers, overlays.
+
+pub mod frames;
+pub mod output;
+pub mod overlay;

@@ -1,0 +1,120 @@
+//! Plans as JSON Lines or CSV, written atomically (temporary file, then rename).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde_json::{json, Value};
+
+use crate::error::{Error, Result};
+use crate::model::Plan;
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Format {
+    Jsonl,
+    Csv,
+}
+
+/// The outcome for one frame.
+#[derive(Clone, Debug)]
+pub struct FrameResult {
+    pub frame: String,
+    pub outcome: std::result::Result<Plan, String>,
+}
+
+/// Seconds between poses of the official trajectory sampling.
+const POSE_INTERVAL_S: f32 = 0.1;
+
+/// One JSON object: the plan (`score` is `null` when it is not finite, which JSON cannot hold),
+/// or `{"frame", "error"}`.
+pub fn to_json(r: &FrameResult, with_top_k: bool) -> Value {
+    match &r.outcome {
+        Ok(p) => {
+            let mut v = json!({
+                "frame": r.frame,
+                "vocab_index": p.vocab_index,
+                "score": p.score,
+                "trajectory": p.trajectory,
+            });
+            if with_top_k {
+                v["top_k"] = p
+                    .top_k
+                    .iter()
+                    .map(|c| {
+                        json!({"vocab_index": c.vocab_index, "stage1_score": c.stage1_score,
+                               "refinement_score": c.refinement_score})
+                    })
+                    .collect();
+            }
+            v
+        }
+        Err(e) => json!({"frame": r.frame, "error": e}),
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// A flat table: one row per pose of each plan, one row per failed frame.
+pub fn to_csv(results: &[FrameResult]) -> String {
+    let mut out = String::from("frame,vocab_index,score,pose,time_s,x,y,heading,error\n");
+    for r in results {
+        let id = csv_field(&r.frame);
+        match &r.outcome {
+            Ok(p) => {
+                for (i, [x, y, h]) in p.trajectory.iter().enumerate() {
+                    let t = (i + 1) as f32 * POSE_INTERVAL_S;
+                    out += &format!(
+                        "{id},{},{},{i},{t:.1},{x},{y},{h},\n",
+                        p.vocab_index, p.score
+                    );
+                }
+            }
+            Err(e) => out += &format!("{id},,,,,,,,{}\n", csv_field(e)),
+        }
+    }
+    out
+}
+
+pub fn render(results: &[FrameResult], format: Format, with_top_k: bool) -> String {
+    match format {
+        Format::Csv => to_csv(results),
+        Format::Jsonl => results
+            .iter()
+            .map(|r| to_json(r, with_top_k).to_string() + "\n")
+            .collect(),
+    }
+}
+
+/// Writes `text` to `path` through a temporary file in the same folder, so a reader (or an
+/// interrupted run) never sees a half-written file.
+pub fn write_atomically(path: &Path, text: &str) -> Result<()> {
+    let err = |detail: String| Error::File {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| err("not a file path".into()))?
+        .to_string_lossy();
+    let tmp: PathBuf = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let result = (|| -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(text.as_bytes())?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(err(format!("cannot write: {e}")));
+    }
+    Ok(())
+}

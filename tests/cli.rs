@@ -1,0 +1,174 @@
+//! The command-line product on the committed demo model and frames.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn dsup(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dsup-wgpu"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("run dsup-wgpu")
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dsup-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn copy_frame(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn demo_end_to_end_with_overlays() {
+    let out = scratch("demo");
+    let plans = out.join("plans.jsonl");
+    let overlays = out.join("overlays");
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--output",
+        plans.to_str().unwrap(),
+        "--overlay",
+        overlays.to_str().unwrap(),
+        "--with-topk",
+    ]);
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&plans)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    for (l, id) in lines.iter().zip(["0001", "0002", "0003"]) {
+        assert_eq!(l["frame"], id);
+        assert!(l["vocab_index"].as_u64().unwrap() < 1024);
+        assert_eq!(l["trajectory"].as_array().unwrap().len(), 40);
+        assert_eq!(l["trajectory"][0].as_array().unwrap().len(), 3);
+        assert_eq!(l["top_k"].as_array().unwrap().len(), 64);
+        let png = overlays.join(format!("{id}.png"));
+        let img = image::open(&png).unwrap_or_else(|e| panic!("{}: {e}", png.display()));
+        assert!(img.width() > 480 && img.height() == 480);
+    }
+    // Nothing half-written left behind.
+    let leftovers: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty());
+    assert!(text(&o.stderr).contains("planned 3 of 3 frames"));
+}
+
+#[test]
+fn csv_is_a_flat_table() {
+    let o = dsup(&["infer", "examples/frames", "--format", "csv"]);
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    let s = text(&o.stdout);
+    let rows: Vec<&str> = s.lines().collect();
+    assert_eq!(
+        rows[0],
+        "frame,vocab_index,score,pose,time_s,x,y,heading,error"
+    );
+    assert_eq!(rows.len(), 1 + 3 * 40);
+    assert!(rows[1].starts_with("0001,") && rows[1].split(',').count() == 9);
+    assert!(rows[40].contains(",39,4.0,"));
+}
+
+#[test]
+fn bad_frames_are_reported_and_the_rest_planned() {
+    let dir = scratch("bad");
+    let good = root().join("examples/frames/0001");
+    copy_frame(&good, &dir.join("a_good"));
+    copy_frame(&good, &dir.join("b_corrupt"));
+    std::fs::write(
+        dir.join("b_corrupt/CAM_F0.jpg"),
+        &std::fs::read(good.join("CAM_F0.jpg")).unwrap()[..5000],
+    )
+    .unwrap();
+    copy_frame(&good, &dir.join("c_missing"));
+    std::fs::remove_file(dir.join("c_missing/CAM_R0.jpg")).unwrap();
+    copy_frame(&good, &dir.join("d_ego"));
+    std::fs::write(
+        dir.join("d_ego/ego.json"),
+        r#"{"driving_command":[0,1,0],"velocity":[1,0],"acceleration":[0,0]}"#,
+    )
+    .unwrap();
+    copy_frame(&good, &dir.join("e_good"));
+    let o = dsup(&["infer", dir.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "stderr: {}", text(&o.stderr));
+    let lines: Vec<serde_json::Value> = text(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let ids: Vec<&str> = lines.iter().map(|l| l["frame"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["a_good", "b_corrupt", "c_missing", "d_ego", "e_good"]);
+    assert!(lines[0]["vocab_index"].is_u64() && lines[4]["vocab_index"].is_u64());
+    assert_eq!(lines[0]["vocab_index"], lines[4]["vocab_index"]);
+    let err = |i: usize| lines[i]["error"].as_str().unwrap_or("").to_string();
+    assert!(err(1).contains("CAM_F0"), "{}", err(1));
+    assert!(err(2).contains("CAM_R0"), "{}", err(2));
+    assert!(err(3).contains("driving_command"), "{}", err(3));
+    let stderr = text(&o.stderr);
+    assert!(
+        stderr.contains("b_corrupt") && stderr.contains("3 failed"),
+        "{stderr}"
+    );
+
+    let o = dsup(&["infer", dir.to_str().unwrap(), "--fail-fast"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(
+        text(&o.stdout).lines().count(),
+        2,
+        "stops after the first failure"
+    );
+}
+
+#[test]
+fn bad_weights_are_one_clear_line() {
+    let dir = scratch("weights");
+    let bytes = std::fs::read(root().join("weights/demo.safetensors")).unwrap();
+    let truncated = dir.join("truncated.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
+    for path in [
+        truncated.to_str().unwrap(),
+        "Cargo.toml",
+        "no/such/file.safetensors",
+    ] {
+        let o = dsup(&["infer", "examples/frames", "--weights", path]);
+        assert_eq!(o.status.code(), Some(2));
+        let stderr = text(&o.stderr);
+        let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(errors.len(), 1, "{stderr}");
+        assert!(errors[0].contains(path), "{stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+}
+
+#[test]
+fn info_lists_adapters_and_the_model() {
+    let o = dsup(&["info", "--weights", "weights/demo.safetensors"]);
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    let s = text(&o.stdout);
+    assert!(
+        s.contains("adapters:") && s.contains("max storage binding"),
+        "{s}"
+    );
+    assert!(s.contains("vocabulary 1024 x 40 poses, top-64"), "{s}");
+    assert!(s.contains("parameters") && s.contains("GPU memory"), "{s}");
+}
