@@ -170,7 +170,7 @@ struct BenchArgs {
     /// Timed frames after the warm-up.
     #[arg(long, default_value_t = 5)]
     frames: usize,
-    /// Also print per-stage GPU times from timestamp queries.
+    /// Split the per-stage GPU times further, into each layer's sub-blocks.
     #[arg(long)]
     profile: bool,
 }

@@ -30,6 +30,7 @@ struct Inner {
     queue: wgpu::Queue,
     info: Option<wgpu::AdapterInfo>,
     pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
+    pool: crate::gpu::BufferPool,
 }
 
 impl std::fmt::Debug for Engine {
@@ -84,6 +85,7 @@ impl Engine {
                 queue,
                 info,
                 pipelines: Mutex::new(HashMap::new()),
+                pool: Default::default(),
             }),
         }
     }
@@ -133,6 +135,11 @@ impl Engine {
         let built = Arc::new(self.build_pipeline(kernel, spec)?);
         self.lock_pipelines().insert(key, built.clone());
         Ok(built)
+    }
+
+    /// Transient buffers (readback staging) reused across calls.
+    pub fn pool(&self) -> &crate::gpu::BufferPool {
+        &self.inner.pool
     }
 
     pub fn pipeline_count(&self) -> usize {

@@ -4,6 +4,7 @@
 mod adapter;
 mod dispatch;
 mod engine;
+mod pool;
 mod profile_table;
 mod profiler;
 pub mod shader;
@@ -12,6 +13,7 @@ mod tensor;
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
 pub use engine::{Engine, Pipeline};
+pub use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
 pub use profiler::{Profiler, Timing};
 pub use tensor::GpuTensor;

@@ -128,11 +128,14 @@ impl Engine {
             return Ok(Vec::new());
         }
         let padded = size.next_multiple_of(4);
-        let staging = self.staging(padded);
+        let usage = wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST;
+        let staging = self.pool().take(self.device(), usage, padded);
         let mut encoder = self.device().create_command_encoder(&Default::default());
         encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, padded);
         self.queue().submit([encoder.finish()]);
-        let mut out = self.map_staging(&staging, padded)?;
+        let result = self.map_staging(&staging, padded);
+        self.pool().give_back(staging);
+        let mut out = result?;
         out.truncate(size as usize);
         Ok(out)
     }

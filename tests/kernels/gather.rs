@@ -44,3 +44,14 @@ fn gathers_rows_by_index() {
         assert_close("gather", &got, &want, 0.0, 0.0);
     }
 }
+
+#[test]
+fn readback_staging_buffers_are_reused() {
+    // Its own engine: other tests share the process-wide one and its pool.
+    let e = &dsup_wgpu::Engine::new(&dsup_wgpu::EngineOptions::default()).unwrap();
+    let t = e.upload_f32("t", &[1.0, 2.0, 3.0], &[3]).unwrap();
+    for _ in 0..5 {
+        assert_eq!(e.read_f32(&t).unwrap(), [1.0, 2.0, 3.0]);
+    }
+    assert_eq!(e.pool().len(), 1, "one staging buffer, returned and reused");
+}
