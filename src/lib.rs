@@ -3,6 +3,7 @@
 //! Layers, bottom up: [`gpu`] (device, pipelines, dispatch recording), [`kernels`] (one wrapper
 //! per shader under `shaders/`), [`model`] (DriveSuprim built from them: [`Planner`]).
 
+pub mod augment;
 pub mod error;
 pub mod gpu;
 pub mod io;

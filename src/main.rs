@@ -8,10 +8,19 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use dsup_wgpu::augment::robustness::{self, Deviation, Turn};
+use dsup_wgpu::augment::rotation::{
+    into_original_frame, into_rotated_frame, max_angle_deg, panorama_layout, window_offset,
+    window_start,
+};
 use dsup_wgpu::gpu::{format_table, group_by_stage};
-use dsup_wgpu::io::frames::{find_image, list_frames, load_frame, read_rgb};
+use dsup_wgpu::io::frames::{
+    find_image, list_frames, load_frame, load_panorama, read_ego, read_rgb, read_trajectory,
+    FrameEntry,
+};
 use dsup_wgpu::io::output::{render, write_atomically, Format, FrameResult};
 use dsup_wgpu::io::overlay;
+use dsup_wgpu::kernels::preprocess::Preprocess;
 use dsup_wgpu::model::{Overrides, Planner, PlannerOptions};
 use dsup_wgpu::{BackendChoice, Engine, EngineOptions, Frame};
 
@@ -34,6 +43,60 @@ enum Command {
     Info(InfoArgs),
     /// Time the planner end to end (and per stage with --profile).
     Bench(BenchArgs),
+    /// Write rotated (crop-and-shift) views of each frame, for training pipelines.
+    Augment(AugmentArgs),
+    /// Plan on rotated views and measure how far the plan moves from the unrotated one.
+    Robustness(RobustnessArgs),
+}
+
+#[derive(Args)]
+struct AugmentArgs {
+    /// Folder of frame folders with CAM_L1, CAM_L0, CAM_F0, CAM_R0, CAM_R1 and ego.json.
+    input: PathBuf,
+    /// Rotate every frame by DEG (positive: the ego turns left).
+    #[arg(
+        long,
+        value_name = "DEG",
+        allow_hyphen_values = true,
+        conflicts_with = "random"
+    )]
+    angle: Option<f64>,
+    /// Rotate by a uniform angle in [-MAX_DEG, MAX_DEG] (with probability --prob, else 0).
+    #[arg(long, value_name = "MAX_DEG")]
+    random: Option<f64>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 1.0)]
+    prob: f64,
+    /// Output folder: one frame folder per input frame, usable with `infer --stitched`.
+    #[arg(long)]
+    output: PathBuf,
+    /// Size of the written views, WxH.
+    #[arg(long, value_parser = parse_size, default_value = "2048x512")]
+    image_size: (usize, usize),
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+#[derive(Args)]
+struct RobustnessArgs {
+    /// Folder of frame folders with all five cameras and ego.json.
+    input: PathBuf,
+    /// View rotations to test, degrees.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        default_value = "-30,-15,0,15,30"
+    )]
+    angles: Vec<f64>,
+    /// Folder for robustness.json and robustness.png.
+    #[arg(long)]
+    output: PathBuf,
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Args)]
@@ -151,6 +214,17 @@ struct InferArgs {
     /// Stop at the first frame that fails.
     #[arg(long)]
     fail_fast: bool,
+    /// Plan on the view rotated by DEG (crop-and-shift over CAM_L1..CAM_R1); the output adds
+    /// the plan rotated back into the original ego frame.
+    #[arg(long, value_name = "DEG", allow_hyphen_values = true)]
+    rotate: Option<f64>,
+}
+
+fn load_input(e: &FrameEntry, stitched: bool, rotate: Option<f64>) -> dsup_wgpu::Result<Frame> {
+    match rotate {
+        Some(theta) => load_panorama(e, theta),
+        None => load_frame(e, stitched),
+    }
 }
 
 #[derive(Args)]
@@ -190,6 +264,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Infer(a) => infer(a),
         Command::Info(a) => info(a).map(|_| ExitCode::SUCCESS),
         Command::Bench(a) => bench(a).map(|_| ExitCode::SUCCESS),
+        Command::Augment(a) => augment(a),
+        Command::Robustness(a) => robustness_cmd(a),
     }
 }
 
@@ -216,6 +292,12 @@ impl Progress {
 
 fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
     let entries = list_frames(&a.input)?;
+    if let Some(theta) = a.rotate {
+        if a.stitched {
+            bail!("--rotate needs the five camera images; it cannot be combined with --stitched");
+        }
+        window_start(theta)?;
+    }
     let engine = a.device.engine()?;
     let planner = a.model.load(&engine)?;
     if let Some(dir) = &a.overlay {
@@ -232,12 +314,12 @@ fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
         let loaded: Vec<(usize, Frame)> = chunk
             .iter()
             .enumerate()
-            .filter_map(|(i, e)| match load_frame(e, a.stitched) {
+            .filter_map(|(i, e)| match load_input(e, a.stitched, a.rotate) {
                 Ok(f) => Some((i, f)),
                 Err(err) => {
                     results.push(FrameResult {
-                        frame: e.id.clone(),
-                        outcome: Err(err.to_string()),
+                        rotation_deg: a.rotate,
+                        ..FrameResult::new(e.id.clone(), Err(err.to_string()))
                     });
                     None
                 }
@@ -253,13 +335,13 @@ fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
                         write_overlay(dir, &id, &planner, &plan, frame, &chunk[*i].dir)?;
                     }
                     results.push(FrameResult {
-                        frame: id,
-                        outcome: Ok(plan),
+                        rotation_deg: a.rotate,
+                        ..FrameResult::new(id, Ok(plan))
                     });
                 }
                 Err(e) => results.push(FrameResult {
-                    frame: id,
-                    outcome: Err(e.to_string()),
+                    rotation_deg: a.rotate,
+                    ..FrameResult::new(id, Err(e.to_string()))
                 }),
             }
         }
@@ -327,6 +409,7 @@ fn write_overlay(
         dsup_wgpu::FrameImages::Stitched(s) => find_image(frame_dir, "CAM_F0")
             .and_then(|p| read_rgb(&p).ok())
             .or_else(|| Some(s.clone())),
+        dsup_wgpu::FrameImages::Panorama { cameras, .. } => Some(cameras[2].clone()),
     };
     let img = overlay::render(plan, |i| planner.vocabulary_entry(i), front.as_ref());
     let path = dir.join(format!("{id}.png"));
@@ -492,4 +575,250 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// SplitMix64 over (seed, frame index): reproducible angles whatever the frame order.
+fn unit_random(seed: u64, index: u64, stream: u64) -> f64 {
+    let mut z = seed
+        .wrapping_add(index.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(stream.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
+fn augment(a: AugmentArgs) -> anyhow::Result<ExitCode> {
+    let pick: Box<dyn Fn(u64) -> f64> = match (a.angle, a.random) {
+        (Some(theta), None) => {
+            window_start(theta)?;
+            Box::new(move |_| theta)
+        }
+        (None, Some(max)) => {
+            if !(0.0..=max_angle_deg()).contains(&max) {
+                bail!(
+                    "--random {max}: must be in 0..={:.2} degrees",
+                    max_angle_deg()
+                );
+            }
+            if !(0.0..=1.0).contains(&a.prob) {
+                bail!("--prob {}: must be in 0..=1", a.prob);
+            }
+            let (seed, prob) = (a.seed, a.prob);
+            Box::new(move |i| {
+                if unit_random(seed, i, 0) < prob {
+                    (unit_random(seed, i, 1) * 2.0 - 1.0) * max
+                } else {
+                    0.0
+                }
+            })
+        }
+        _ => bail!("give --angle DEG or --random MAX_DEG"),
+    };
+    let entries = list_frames(&a.input)?;
+    let engine = a.device.engine()?;
+    let (w, h) = a.image_size;
+    let cam_bytes = 1920 * 1080 * 3;
+    let pixels = engine.tensor("panorama pixels", &[5 * cam_bytes / 4])?;
+    let out = engine.tensor("rotated view", &[h, w, 4])?;
+    let mut pre = Preprocess::new(&engine, panorama_layout(0, 0.0)?, w, h)?;
+    let dispatch = pre.build(&engine, &pixels, &out, 0)?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("cannot create {}", a.output.display()))?;
+    let start = Instant::now();
+    let (mut done, mut failed) = (0usize, 0usize);
+    for (i, e) in entries.iter().enumerate() {
+        let theta = pick(i as u64);
+        let result = (|| -> anyhow::Result<()> {
+            let frame = load_panorama(e, theta)?;
+            let dsup_wgpu::FrameImages::Panorama { cameras, .. } = &frame.images else {
+                bail!("internal: not a panorama");
+            };
+            for (c, img) in cameras.iter().enumerate() {
+                engine.write(&pixels, (c * cam_bytes) as u64, &img.data);
+            }
+            pre.shift(&engine, &dispatch, window_start(theta)?, 0)?;
+            engine.run(&[&dispatch])?;
+            let view = engine.read_f32(&out)?;
+            let rgb: Vec<u8> = view
+                .chunks(4)
+                .flat_map(|p| {
+                    p[..3]
+                        .iter()
+                        .map(|v| (v * 255.0).round() as u8)
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            let dir = a.output.join(&e.id);
+            std::fs::create_dir_all(&dir)?;
+            let img = image::RgbImage::from_raw(w as u32, h as u32, rgb).context("view size")?;
+            let tmp = dir.join(".stitched.png.tmp");
+            img.save_with_format(&tmp, image::ImageFormat::Png)?;
+            std::fs::rename(&tmp, dir.join("stitched.png"))?;
+            let ego = read_ego(&e.dir.join("ego.json"))?;
+            let ego_json = serde_json::json!({"driving_command": ego.driving_command,
+                "velocity": ego.velocity, "acceleration": ego.acceleration});
+            write_atomically(&dir.join("ego.json"), &(ego_json.to_string() + "\n"))?;
+            let info = serde_json::json!({"angle_deg": theta, "offset_px": window_offset(theta),
+                "window_start_px": window_start(theta)?});
+            write_atomically(&dir.join("rotation.json"), &(info.to_string() + "\n"))?;
+            let gt = e.dir.join("gt_trajectory.json");
+            if gt.is_file() {
+                let rotated = into_rotated_frame(&read_trajectory(&gt)?, theta);
+                let text = serde_json::json!({"trajectory": rotated}).to_string() + "\n";
+                write_atomically(&dir.join("gt_trajectory.json"), &text)?;
+            }
+            Ok(())
+        })();
+        match result {
+            Ok(()) => done += 1,
+            Err(err) => {
+                failed += 1;
+                eprintln!("{}: {err:#}", e.id);
+            }
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    eprintln!(
+        "wrote {done} rotated views of {} frames to {} in {secs:.1} s ({:.2} images/s) on {}{}",
+        entries.len(),
+        a.output.display(),
+        done as f64 / secs.max(1e-9),
+        engine.adapter_description(),
+        if failed > 0 {
+            format!("; {failed} failed")
+        } else {
+            String::new()
+        }
+    );
+    Ok(if failed > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+fn robustness_cmd(a: RobustnessArgs) -> anyhow::Result<ExitCode> {
+    let mut angles = a.angles.clone();
+    for &t in &angles {
+        window_start(t)?;
+    }
+    if !angles.contains(&0.0) {
+        angles.push(0.0);
+    }
+    angles.sort_by(f64::total_cmp);
+    angles.dedup();
+    let entries = list_frames(&a.input)?;
+    let engine = a.device.engine()?;
+    let planner = a.model.load(&engine)?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("cannot create {}", a.output.display()))?;
+    let mut frames_json = Vec::new();
+    let mut per_angle: Vec<Vec<(Turn, Deviation)>> = vec![Vec::new(); angles.len()];
+    let mut failed = 0usize;
+    for e in &entries {
+        let base = match load_panorama(e, 0.0) {
+            Ok(f) => f,
+            Err(err) => {
+                failed += 1;
+                eprintln!("{}: {err}", e.id);
+                frames_json.push(serde_json::json!({"frame": e.id, "error": err.to_string()}));
+                continue;
+            }
+        };
+        let frames: Vec<Frame> = angles
+            .iter()
+            .map(|&t| {
+                let mut f = base.clone();
+                if let dsup_wgpu::FrameImages::Panorama { angle_deg, .. } = &mut f.images {
+                    *angle_deg = t;
+                }
+                f
+            })
+            .collect();
+        let plans = planner
+            .plan(&frames)
+            .with_context(|| format!("frame {}", e.id))?;
+        let zero = angles.iter().position(|&t| t == 0.0).unwrap_or(0);
+        let reference = plans[zero].trajectory.clone();
+        let turn = robustness::classify(&reference);
+        let mut rows = Vec::new();
+        for (k, (&t, p)) in angles.iter().zip(&plans).enumerate() {
+            let back = into_original_frame(&p.trajectory, t);
+            let d = robustness::deviation(&back, &reference);
+            per_angle[k].push((turn, d));
+            rows.push(
+                serde_json::json!({"angle_deg": t, "vocab_index": p.vocab_index, "deviation": d}),
+            );
+        }
+        frames_json.push(serde_json::json!({"frame": e.id, "turn": turn, "plans": rows}));
+    }
+    let split = |k: usize, turn: Option<Turn>| {
+        let devs: Vec<Deviation> = per_angle[k]
+            .iter()
+            .filter(|(t, _)| turn.is_none_or(|x| x == *t))
+            .map(|(_, d)| *d)
+            .collect();
+        robustness::mean(&devs)
+    };
+    let means: Vec<serde_json::Value> = angles
+        .iter()
+        .enumerate()
+        .map(|(k, &t)| {
+            serde_json::json!({"angle_deg": t, "all": split(k, None), "left": split(k, Some(Turn::Left)),
+                "forward": split(k, Some(Turn::Forward)), "right": split(k, Some(Turn::Right))})
+        })
+        .collect();
+    let count = |turn: Turn| {
+        per_angle
+            .first()
+            .map_or(0, |v| v.iter().filter(|(t, _)| *t == turn).count())
+    };
+    let summary = serde_json::json!({
+        "weights": a.model.weights_path(),
+        "angles_deg": angles,
+        "frames": frames_json,
+        "mean": means,
+        "counts": {"left": count(Turn::Left), "forward": count(Turn::Forward), "right": count(Turn::Right)},
+        "plot": "robustness.png: x = view rotation (deg), y = mean final-pose L2 (m) from the 0-degree plan; \
+                 black: all frames, blue: left turns, green: near-forward, red: right turns",
+    });
+    write_atomically(
+        &a.output.join("robustness.json"),
+        &(serde_json::to_string_pretty(&summary)? + "\n"),
+    )?;
+    let series: Vec<([u8; 3], Vec<Option<f32>>)> = [
+        ([0, 0, 0], None),
+        ([40, 90, 220], Some(Turn::Left)),
+        ([30, 160, 60], Some(Turn::Forward)),
+        ([220, 40, 40], Some(Turn::Right)),
+    ]
+    .into_iter()
+    .map(|(c, turn)| {
+        (
+            c,
+            (0..angles.len())
+                .map(|k| split(k, turn).map(|d| d.final_l2))
+                .collect(),
+        )
+    })
+    .collect();
+    let png = robustness::plot(&angles, &series);
+    let tmp = a.output.join(".robustness.png.tmp");
+    png.save_with_format(&tmp, image::ImageFormat::Png)?;
+    std::fs::rename(&tmp, a.output.join("robustness.png"))?;
+    for (k, &t) in angles.iter().enumerate() {
+        if let Some(d) = split(k, None) {
+            println!(
+                "{t:>7.1} deg: final-pose L2 {:.3} m, mean L2 {:.3} m, heading {:.2} deg",
+                d.final_l2, d.mean_l2, d.heading_deg
+            );
+        }
+    }
+    println!("wrote {}", a.output.join("robustness.json").display());
+    Ok(if failed > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
 }

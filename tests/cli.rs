@@ -172,3 +172,117 @@ fn info_lists_adapters_and_the_model() {
     assert!(s.contains("vocabulary 1024 x 40 poses, top-64"), "{s}");
     assert!(s.contains("parameters") && s.contains("GPU memory"), "{s}");
 }
+
+#[test]
+fn augment_writes_views_that_infer_plans_like_rotate() {
+    let out = scratch("augment");
+    let views = out.join("views");
+    let o = dsup(&[
+        "augment",
+        "examples/frames",
+        "--angle",
+        "-12.5",
+        "--image-size",
+        "512x128",
+        "--output",
+        views.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    assert!(text(&o.stderr).contains("images/s"));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(views.join("0002/rotation.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["angle_deg"], -12.5);
+    assert_eq!(info["offset_px"], -417);
+    let img = image::open(views.join("0002/stitched.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (512, 128));
+
+    // The written views, planned with --stitched, give exactly the --rotate plans.
+    let a = dsup(&["infer", views.to_str().unwrap(), "--stitched"]);
+    let b = dsup(&["infer", "examples/frames", "--rotate", "-12.5"]);
+    assert!(
+        a.status.success() && b.status.success(),
+        "{} {}",
+        text(&a.stderr),
+        text(&b.stderr)
+    );
+    let parse = |o: &Output| -> Vec<serde_json::Value> {
+        text(&o.stdout)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let (pa, pb) = (parse(&a), parse(&b));
+    assert_eq!(pa.len(), 3);
+    for (x, y) in pa.iter().zip(&pb) {
+        assert_eq!(x["vocab_index"], y["vocab_index"]);
+        assert_eq!(x["trajectory"], y["trajectory"]);
+        assert_eq!(y["rotation_deg"], -12.5);
+        assert_eq!(y["trajectory_original"].as_array().unwrap().len(), 40);
+    }
+
+    let r = dsup(&[
+        "augment",
+        "examples/frames",
+        "--random",
+        "30",
+        "--seed",
+        "7",
+        "--prob",
+        "0.5",
+        "--image-size",
+        "512x128",
+        "--output",
+        out.join("random").to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "stderr: {}", text(&r.stderr));
+    let bad = dsup(&[
+        "augment",
+        "examples/frames",
+        "--angle",
+        "70",
+        "--output",
+        out.join("bad").to_str().unwrap(),
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(
+        text(&bad.stderr).contains("outside"),
+        "{}",
+        text(&bad.stderr)
+    );
+    let bad = dsup(&["infer", "examples/frames", "--rotate", "-80"]);
+    assert_eq!(bad.status.code(), Some(2));
+}
+
+#[test]
+fn robustness_report_and_plot() {
+    let out = scratch("robustness");
+    let o = dsup(&[
+        "robustness",
+        "examples/frames",
+        "--angles",
+        "-20,0,20",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("robustness.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["angles_deg"].as_array().unwrap().len(), 3);
+    assert_eq!(summary["frames"].as_array().unwrap().len(), 3);
+    let zero = &summary["mean"][1];
+    assert_eq!(zero["angle_deg"], 0.0);
+    assert_eq!(
+        zero["all"]["final_l2"], 0.0,
+        "the 0-degree plan is its own reference"
+    );
+    let counts = &summary["counts"];
+    let total = ["left", "forward", "right"]
+        .iter()
+        .map(|k| counts[k].as_u64().unwrap())
+        .sum::<u64>();
+    assert_eq!(total, 3);
+    let png = image::open(out.join("robustness.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (640, 400));
+}

@@ -21,6 +21,8 @@ pub struct Dispatch {
     pub(crate) groups: [u32; 3],
     /// Floating-point operations this dispatch performs, for GFLOP/s reports.
     pub(crate) flops: f64,
+    /// The uniform parameters, kept so a frame can change them without a new bind group.
+    pub(crate) params: Option<wgpu::Buffer>,
 }
 
 impl Dispatch {
@@ -128,7 +130,31 @@ impl Engine {
             bind_group,
             groups: desc.groups,
             flops: desc.flops,
+            params: uniform,
         })
+    }
+
+    /// Rewrites a dispatch's uniform parameters (same layout and size as when it was built);
+    /// lands before the next submit.
+    pub fn update_params(&self, d: &Dispatch, params: &[u8]) -> Result<()> {
+        let Some(buffer) = &d.params else {
+            return Err(Error::shape(
+                d.label().to_string(),
+                "kernel has no parameters",
+            ));
+        };
+        if params.len() as u64 > buffer.size() {
+            return Err(Error::shape(
+                d.label().to_string(),
+                format!(
+                    "{} parameter bytes for a {}-byte uniform",
+                    params.len(),
+                    buffer.size()
+                ),
+            ));
+        }
+        self.queue().write_buffer(buffer, 0, params);
+        Ok(())
     }
 
     /// Encodes `work` into one command buffer, submits it and waits for the GPU.

@@ -159,3 +159,52 @@ pub fn load_frame(entry: &FrameEntry, stitched: bool) -> Result<Frame> {
     };
     Ok(Frame { images, status })
 }
+
+/// The five cameras of the panorama, in order.
+pub const PANORAMA_CAMERAS: [&str; 5] = ["CAM_L1", "CAM_L0", "CAM_F0", "CAM_R0", "CAM_R1"];
+
+/// Loads the five cameras of a frame for the crop-and-shift view rotated by `angle_deg`.
+pub fn load_panorama(entry: &FrameEntry, angle_deg: f64) -> Result<Frame> {
+    let status = read_ego(&entry.dir.join("ego.json"))?;
+    let mut cams = Vec::with_capacity(5);
+    for stem in PANORAMA_CAMERAS {
+        let path = find_image(&entry.dir, stem).ok_or_else(|| Error::File {
+            path: entry.dir.clone(),
+            detail: format!("no {stem}.jpg, {stem}.jpeg or {stem}.png (the rotated view needs all five cameras)"),
+        })?;
+        let img = read_rgb(&path)?;
+        if (img.width, img.height) != (1920, 1080) {
+            return Err(Error::File {
+                path,
+                detail: format!(
+                    "{}x{} image; the panorama is defined for 1920x1080",
+                    img.width, img.height
+                ),
+            });
+        }
+        cams.push(img);
+    }
+    let cameras: Box<[RgbImage; 5]> = cams
+        .into_boxed_slice()
+        .try_into()
+        .map_err(|_| Error::Input("five cameras expected".into()))?;
+    Ok(Frame {
+        images: FrameImages::Panorama { cameras, angle_deg },
+        status,
+    })
+}
+
+/// Reads a ground-truth trajectory: a JSON array of `[x, y, heading]`, or an object with such an
+/// array under `"trajectory"`.
+pub fn read_trajectory(path: &Path) -> Result<Vec<[f32; 3]>> {
+    let err = |detail: String| Error::File {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| err(format!("malformed JSON: {e}")))?;
+    let poses = v.get("trajectory").unwrap_or(&v);
+    serde_json::from_value::<Vec<[f32; 3]>>(poses.clone())
+        .map_err(|e| err(format!("expected [[x, y, heading], ...]: {e}")))
+}

@@ -19,6 +19,19 @@ pub enum Format {
 pub struct FrameResult {
     pub frame: String,
     pub outcome: std::result::Result<Plan, String>,
+    /// The view rotation the plan was made on, if any: the trajectory is then in the rotated
+    /// frame, and JSON adds it rotated back as `trajectory_original`.
+    pub rotation_deg: Option<f64>,
+}
+
+impl FrameResult {
+    pub fn new(frame: String, outcome: std::result::Result<Plan, String>) -> Self {
+        Self {
+            frame,
+            outcome,
+            rotation_deg: None,
+        }
+    }
 }
 
 /// Seconds between poses of the official trajectory sampling.
@@ -35,6 +48,13 @@ pub fn to_json(r: &FrameResult, with_top_k: bool) -> Value {
                 "score": p.score,
                 "trajectory": p.trajectory,
             });
+            if let Some(theta) = r.rotation_deg {
+                v["rotation_deg"] = json!(theta);
+                v["trajectory_original"] = json!(crate::augment::rotation::into_original_frame(
+                    &p.trajectory,
+                    theta
+                ));
+            }
             if with_top_k {
                 v["top_k"] = p
                     .top_k

@@ -88,6 +88,23 @@ pub fn opencv_linear_coeffs(src: usize, dst: usize) -> (Vec<u32>, Vec<u32>, Vec<
     (index, w0, w1)
 }
 
+fn check_window(layout: &StitchLayout) -> Result<()> {
+    require(
+        layout.window_width > 0
+            && layout.height > 0
+            && layout.x_origin + layout.window_width <= layout.strip_width(),
+        "preprocess",
+        || {
+            format!(
+                "window {}..{} lies outside the {}-pixel strip",
+                layout.x_origin,
+                layout.x_origin + layout.window_width,
+                layout.strip_width()
+            )
+        },
+    )
+}
+
 /// The load-time half of preprocessing: coefficient tables and the /255 table on the GPU.
 pub struct Preprocess {
     layout: StitchLayout,
@@ -110,20 +127,7 @@ impl Preprocess {
                 )
             },
         )?;
-        require(
-            layout.window_width > 0
-                && layout.height > 0
-                && layout.x_origin + layout.window_width <= layout.strip_width(),
-            what,
-            || {
-                format!(
-                    "window {}..{} lies outside the {}-pixel strip",
-                    layout.x_origin,
-                    layout.x_origin + layout.window_width,
-                    layout.strip_width()
-                )
-            },
-        )?;
+        check_window(&layout)?;
         for s in &layout.segments {
             require(s.crop_x0 + s.width <= s.image_width, what, || {
                 format!(
@@ -154,6 +158,26 @@ impl Preprocess {
         (self.out_h, self.out_w)
     }
 
+    pub fn layout(&self) -> &StitchLayout {
+        &self.layout
+    }
+
+    /// Moves the window to start at `x_origin` in a dispatch built by [`Preprocess::build`]
+    /// (the panoramic crop-and-shift), without rebuilding it.
+    pub fn shift(
+        &mut self,
+        engine: &Engine,
+        d: &Dispatch,
+        x_origin: usize,
+        out_offset: usize,
+    ) -> Result<()> {
+        let mut moved = self.layout.clone();
+        moved.x_origin = x_origin;
+        check_window(&moved)?;
+        self.layout = moved;
+        engine.update_params(d, bytemuck::bytes_of(&self.params(out_offset)?))
+    }
+
     /// Writes `[out_h, out_w, 4]` floats starting at pixel `out_offset` of `out`.
     pub fn build(
         &self,
@@ -173,6 +197,20 @@ impl Preprocess {
         require_len("preprocess pixels", pixels, needed_bytes.div_ceil(4))?;
         let pixels_out = self.out_w * self.out_h;
         require_len("preprocess output", out, (out_offset + pixels_out) * 4)?;
+        let params = self.params(out_offset)?;
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[pixels, &self.coeffs, &self.to_unit, out],
+            groups: grid_2d(groups(what, pixels_out, WG)?),
+            flops: (pixels_out * 30) as f64,
+        })
+    }
+
+    fn params(&self, out_offset: usize) -> Result<Params> {
+        let what = "preprocess";
+        let l = &self.layout;
         let mut seg = [SegmentParams::zeroed(); MAX_SEGMENTS];
         for (dst, s) in seg.iter_mut().zip(&l.segments) {
             *dst = SegmentParams {
@@ -182,7 +220,7 @@ impl Preprocess {
                 width: to_u32(what, s.width)?,
             };
         }
-        let params = Params {
+        Ok(Params {
             out_w: to_u32(what, self.out_w)?,
             out_h: to_u32(what, self.out_h)?,
             src_w: to_u32(what, l.window_width)?,
@@ -192,14 +230,6 @@ impl Preprocess {
             x_origin: to_u32(what, l.x_origin)?,
             out_offset: to_u32(what, out_offset)?,
             seg,
-        };
-        engine.dispatch(DispatchDesc {
-            kernel: &KERNEL,
-            spec: Spec::new(),
-            params: bytemuck::bytes_of(&params),
-            tensors: &[pixels, &self.coeffs, &self.to_unit, out],
-            groups: grid_2d(groups(what, pixels_out, WG)?),
-            flops: (pixels_out * 30) as f64,
         })
     }
 }

@@ -39,6 +39,12 @@ pub enum FrameImages {
     },
     /// An image already at the model's input size.
     Stitched(RgbImage),
+    /// CAM_L1, CAM_L0, CAM_F0, CAM_R0, CAM_R1 as recorded (1920x1080), seen through the
+    /// panoramic crop-and-shift for a view rotated by `angle_deg` (positive: turning left).
+    Panorama {
+        cameras: Box<[RgbImage; 5]>,
+        angle_deg: f64,
+    },
 }
 
 /// Ego status: driving command one-hot `[left, straight, right, unknown]`, velocity and

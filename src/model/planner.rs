@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use crate::augment::rotation::{panorama_layout, window_start};
 use crate::error::{Error, Result};
 use crate::gpu::{encode, Dispatch, Engine, GpuTensor, Profiler, Timing};
 use crate::kernels::gather::Gather;
@@ -128,6 +129,10 @@ pub struct Planner {
     camera_pre: Vec<Dispatch>,
     stitched_pixels: GpuTensor,
     stitched_pre: Vec<Dispatch>,
+    panorama_pixels: GpuTensor,
+    /// Per slot: the crop-and-shift preprocess (its window moves per frame) and its dispatch.
+    panorama_pre: std::sync::Mutex<Vec<Preprocess>>,
+    panorama_dispatch: Vec<Dispatch>,
     peak_bytes: u64,
 }
 
@@ -564,9 +569,18 @@ impl Planner {
         let camera_pixels = tensor("camera pixels", &[b * 3 * cam_bytes / 4])?;
         let stitched_bytes = w * h * 3;
         let stitched_pixels = tensor("stitched pixels", &[(b * stitched_bytes).div_ceil(4)])?;
+        let panorama_pixels = tensor("panorama pixels", &[b * 5 * cam_bytes / 4])?;
         let mut camera_pre = Vec::with_capacity(b);
         let mut stitched_pre = Vec::with_capacity(b);
+        let mut panorama_pre = Vec::with_capacity(b);
+        let mut panorama_dispatch = Vec::with_capacity(b);
         for slot in 0..b {
+            let pano = Preprocess::new(engine, panorama_layout(slot * 5 * cam_bytes, 0.0)?, w, h)?;
+            panorama_dispatch.push(
+                pano.build(engine, &panorama_pixels, &bufs.input, slot * h * w)?
+                    .with_label("preprocess/panorama"),
+            );
+            panorama_pre.push(pano);
             let base = slot * 3 * cam_bytes;
             let side = |i: usize| Segment {
                 byte_offset: base + i * cam_bytes,
@@ -611,7 +625,8 @@ impl Planner {
         let peak_bytes = weights_bytes
             + Self::buffer_bytes(&bufs)
             + camera_pixels.size_bytes()
-            + stitched_pixels.size_bytes();
+            + stitched_pixels.size_bytes()
+            + panorama_pixels.size_bytes();
         Ok(Self {
             engine: engine.clone(),
             config,
@@ -625,6 +640,9 @@ impl Planner {
             camera_pre,
             stitched_pixels,
             stitched_pre,
+            panorama_pixels,
+            panorama_pre: std::sync::Mutex::new(panorama_pre),
+            panorama_dispatch,
             peak_bytes,
         })
     }
@@ -705,6 +723,20 @@ impl Planner {
                         img.width, img.height
                     )));
                 }
+            }
+            FrameImages::Panorama { cameras, angle_deg } => {
+                let names = ["CAM_L1", "CAM_L0", "CAM_F0", "CAM_R0", "CAM_R1"];
+                for (name, img) in names.iter().zip(cameras.iter()) {
+                    if (img.width, img.height) != (CAMERA_WIDTH, CAMERA_HEIGHT)
+                        || img.data.len() != CAMERA_WIDTH * CAMERA_HEIGHT * 3
+                    {
+                        return Err(Error::Input(format!(
+                            "{name} is {}x{}; the panorama needs {CAMERA_WIDTH}x{CAMERA_HEIGHT} RGB",
+                            img.width, img.height
+                        )));
+                    }
+                }
+                window_start(*angle_deg)?;
             }
         }
         Ok(())
@@ -799,7 +831,7 @@ impl Planner {
         };
         let statuses: Vec<_> = frames.iter().map(|f| f.status).collect();
         self.run(
-            Source::Frames(frames, matches!(first.images, FrameImages::Cameras { .. })),
+            Source::Frames(frames, InputKind::of(&first.images)),
             &statuses,
             profiler,
         )
@@ -836,6 +868,24 @@ impl Planner {
                     self.engine
                         .write(&self.stitched_pixels, slot as u64 * bytes, &img.data);
                 }
+                FrameImages::Panorama { cameras, angle_deg } => {
+                    let cam = (CAMERA_WIDTH * CAMERA_HEIGHT * 3) as u64;
+                    for (i, img) in cameras.iter().enumerate() {
+                        self.engine.write(
+                            &self.panorama_pixels,
+                            (slot as u64 * 5 + i as u64) * cam,
+                            &img.data,
+                        );
+                    }
+                    let (h, w) = (self.config.image_height, self.config.image_width);
+                    let mut pre = self.panorama_pre.lock().unwrap_or_else(|p| p.into_inner());
+                    pre[slot].shift(
+                        &self.engine,
+                        &self.panorama_dispatch[slot],
+                        window_start(*angle_deg)?,
+                        slot * h * w,
+                    )?;
+                }
             }
         }
         self.engine
@@ -845,8 +895,9 @@ impl Planner {
             .device()
             .create_command_encoder(&Default::default());
         let pre: &[Dispatch] = match source {
-            Source::Frames(frames, true) => &self.camera_pre[..frames.len()],
-            Source::Frames(frames, false) => &self.stitched_pre[..frames.len()],
+            Source::Frames(frames, InputKind::Cameras) => &self.camera_pre[..frames.len()],
+            Source::Frames(frames, InputKind::Stitched) => &self.stitched_pre[..frames.len()],
+            Source::Frames(frames, InputKind::Panorama) => &self.panorama_dispatch[..frames.len()],
             Source::Gpu(buffer, (offset, size)) => {
                 encoder.copy_buffer_to_buffer(buffer, offset, self.bufs.input.buffer(), 0, size);
                 &[]
@@ -941,10 +992,27 @@ impl Planner {
 /// Where a batch's images come from.
 #[derive(Copy, Clone)]
 enum Source<'a> {
-    /// Host frames; `true` when they are camera triples.
-    Frames(&'a [Frame], bool),
+    /// Host frames, all of one kind.
+    Frames(&'a [Frame], InputKind),
     /// A GPU buffer holding the backbone input: `(byte offset, byte count)` to copy.
     Gpu(&'a wgpu::Buffer, (u64, u64)),
+}
+
+#[derive(Copy, Clone, PartialEq, Eq)]
+enum InputKind {
+    Cameras,
+    Stitched,
+    Panorama,
+}
+
+impl InputKind {
+    fn of(images: &FrameImages) -> Self {
+        match images {
+            FrameImages::Cameras { .. } => Self::Cameras,
+            FrameImages::Stitched(_) => Self::Stitched,
+            FrameImages::Panorama { .. } => Self::Panorama,
+        }
+    }
 }
 
 /// Consecutive frames of the same input kind, at most `batch` at a time.
