@@ -412,11 +412,20 @@ fn write_overlay(
         dsup_wgpu::FrameImages::Panorama { cameras, .. } => Some(cameras[2].clone()),
     };
     let img = overlay::render(plan, |i| planner.vocabulary_entry(i), front.as_ref());
-    let path = dir.join(format!("{id}.png"));
-    let tmp = dir.join(format!(".{id}.png.tmp"));
+    save_png(&img, &dir.join(format!("{id}.png")))
+}
+
+/// Writes a PNG through a temporary file in the same folder, so no half-written image is left.
+fn save_png(img: &image::RgbImage, path: &Path) -> anyhow::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp"));
     img.save_with_format(&tmp, image::ImageFormat::Png)
         .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }
 
@@ -652,9 +661,7 @@ fn augment(a: AugmentArgs) -> anyhow::Result<ExitCode> {
             let dir = a.output.join(&e.id);
             std::fs::create_dir_all(&dir)?;
             let img = image::RgbImage::from_raw(w as u32, h as u32, rgb).context("view size")?;
-            let tmp = dir.join(".stitched.png.tmp");
-            img.save_with_format(&tmp, image::ImageFormat::Png)?;
-            std::fs::rename(&tmp, dir.join("stitched.png"))?;
+            save_png(&img, &dir.join("stitched.png"))?;
             let ego = read_ego(&e.dir.join("ego.json"))?;
             let ego_json = serde_json::json!({"driving_command": ego.driving_command,
                 "velocity": ego.velocity, "acceleration": ego.acceleration});
@@ -803,10 +810,10 @@ fn robustness_cmd(a: RobustnessArgs) -> anyhow::Result<ExitCode> {
         )
     })
     .collect();
-    let png = robustness::plot(&angles, &series);
-    let tmp = a.output.join(".robustness.png.tmp");
-    png.save_with_format(&tmp, image::ImageFormat::Png)?;
-    std::fs::rename(&tmp, a.output.join("robustness.png"))?;
+    save_png(
+        &robustness::plot(&angles, &series),
+        &a.output.join("robustness.png"),
+    )?;
     for (k, &t) in angles.iter().enumerate() {
         if let Some(d) = split(k, None) {
             println!(

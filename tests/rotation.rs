@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{engine, Rng};
+use common::{block_mean, engine, Rng};
 use dsup_wgpu::augment::rotation::{panorama_layout, window_offset, window_start, PANORAMA_WIDTH};
 use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, Segment, StitchLayout};
 
@@ -38,23 +38,6 @@ fn cpu_window(cams: &[Vec<u8>], theta: f64) -> Vec<u8> {
             pano[(y * PANORAMA_WIDTH + start) * 3..(y * PANORAMA_WIDTH + start + 4096) * 3].to_vec()
         })
         .collect()
-}
-
-/// cv2.resize at an integer ratio r in {2, 4, 8}: rounded mean of the centre 2x2 of each block.
-fn block_mean(src: &[u8], sw: usize, r: usize, dw: usize, dh: usize) -> Vec<u8> {
-    let mut out = Vec::with_capacity(dw * dh * 3);
-    for oy in 0..dh {
-        for ox in 0..dw {
-            let (y, x) = (oy * r + r / 2 - 1, ox * r + r / 2 - 1);
-            for c in 0..3 {
-                let at = |yy: usize, xx: usize| u32::from(src[(yy * sw + xx) * 3 + c]);
-                out.push(
-                    ((at(y, x) + at(y, x + 1) + at(y + 1, x) + at(y + 1, x + 1) + 2) >> 2) as u8,
-                );
-            }
-        }
-    }
-    out
 }
 
 fn gpu(layout: StitchLayout, words: &[u32], w: usize, h: usize) -> Vec<u8> {

@@ -83,3 +83,21 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
         );
     }
 }
+
+/// What cv2.resize (INTER_LINEAR, uint8) gives at an integer ratio r in {2, 4, 8}, as measured
+/// against OpenCV: the rounded mean of the 2x2 block at rows/columns (r*i + r/2 - 1, r*i + r/2).
+pub fn block_mean(src: &[u8], sw: usize, r: usize, dw: usize, dh: usize) -> Vec<u8> {
+    let mut out = Vec::with_capacity(dw * dh * 3);
+    for oy in 0..dh {
+        for ox in 0..dw {
+            let (y, x) = (oy * r + r / 2 - 1, ox * r + r / 2 - 1);
+            for c in 0..3 {
+                let at = |yy: usize, xx: usize| u32::from(src[(yy * sw + xx) * 3 + c]);
+                out.push(
+                    ((at(y, x) + at(y, x + 1) + at(y + 1, x) + at(y + 1, x + 1) + 2) >> 2) as u8,
+                );
+            }
+        }
+    }
+    out
+}

@@ -1,6 +1,6 @@
 use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, Segment, StitchLayout};
 
-use crate::common::{engine, Rng};
+use crate::common::{block_mean, engine, Rng};
 
 /// Runs the kernel over one plain image (a single full-width segment) and returns u8 levels.
 fn resize_gpu(src: &[u8], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec<u8> {
@@ -37,24 +37,6 @@ fn run(layout: StitchLayout, words: &[u32], dw: usize, dh: usize) -> Vec<u8> {
                 .collect::<Vec<_>>()
         })
         .collect()
-}
-
-/// What the reference doc measured for cv2 at integer ratios r: the rounded mean of the 2x2
-/// block at rows/columns (r*i + r/2 - 1, r*i + r/2).
-fn block_mean(src: &[u8], sw: usize, r: usize, dw: usize, dh: usize) -> Vec<u8> {
-    let mut out = Vec::with_capacity(dw * dh * 3);
-    for oy in 0..dh {
-        for ox in 0..dw {
-            let (y, x) = (oy * r + r / 2 - 1, ox * r + r / 2 - 1);
-            for c in 0..3 {
-                let at = |yy: usize, xx: usize| u32::from(src[(yy * sw + xx) * 3 + c]);
-                out.push(
-                    ((at(y, x) + at(y, x + 1) + at(y + 1, x) + at(y + 1, x + 1) + 2) >> 2) as u8,
-                );
-            }
-        }
-    }
-    out
 }
 
 /// (src_w, src_h, dst_w, dst_h, src, dst)
