@@ -383,17 +383,26 @@ fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
         entries.len(),
         (results.len() - failed) as f64 / secs.max(1e-9),
         engine.adapter_description(),
-        if failed > 0 {
-            format!("; {failed} failed")
-        } else {
-            String::new()
-        }
+        failed_suffix(failed)
     );
-    Ok(if failed > 0 {
+    Ok(exit_for(failed))
+}
+
+fn failed_suffix(failed: usize) -> String {
+    if failed > 0 {
+        format!("; {failed} failed")
+    } else {
+        String::new()
+    }
+}
+
+/// 1 when any frame failed: the run went on, but not everything was done.
+fn exit_for(failed: usize) -> ExitCode {
+    if failed > 0 {
         ExitCode::from(1)
     } else {
         ExitCode::SUCCESS
-    })
+    }
 }
 
 fn write_overlay(
@@ -692,17 +701,9 @@ fn augment(a: AugmentArgs) -> anyhow::Result<ExitCode> {
         a.output.display(),
         done as f64 / secs.max(1e-9),
         engine.adapter_description(),
-        if failed > 0 {
-            format!("; {failed} failed")
-        } else {
-            String::new()
-        }
+        failed_suffix(failed)
     );
-    Ok(if failed > 0 {
-        ExitCode::from(1)
-    } else {
-        ExitCode::SUCCESS
-    })
+    Ok(exit_for(failed))
 }
 
 fn robustness_cmd(a: RobustnessArgs) -> anyhow::Result<ExitCode> {
@@ -823,9 +824,5 @@ fn robustness_cmd(a: RobustnessArgs) -> anyhow::Result<ExitCode> {
         }
     }
     println!("wrote {}", a.output.join("robustness.json").display());
-    Ok(if failed > 0 {
-        ExitCode::from(1)
-    } else {
-        ExitCode::SUCCESS
-    })
+    Ok(exit_for(failed))
 }
