@@ -1,10 +1,13 @@
 // Multi-head attention with an online softmax (flash-style): the Nq x Nk score matrix is never
 // stored. Each invocation owns TQ queries of one head and streams the keys in tiles of TK,
-// rescaling its running output whenever the running maximum grows.
+// rescaling its running output whenever the running maximum grows. Queries, accumulators and
+// the key tile live in separate variables (`// unroll` blocks, see src/gpu/shader.rs): each K or
+// V load then serves TQ queries.
 //
 //   O[q, h] = sum_j softmax_j(scale * Q[q, h] . K[j, h]) V[j, h]
 //
-// Q, K and V are separate bindings with their own row strides and offsets (in vec4), so the same
+// Q, K and V are read through texture mirrors (much faster than storage loads on lavapipe; see
+// src/gpu/tensor.rs). They are separate bindings with their own row strides and offsets (in vec4), so the same
 // kernel reads self-attention from one packed QKV buffer and cross-attention from two.
 
 struct Params {
@@ -35,10 +38,15 @@ const WG: u32 = 64u; // spec
 const NEG_BIG: f32 = -3.0e38;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q_in: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> k_in: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> v_in: array<vec4<f32>>;
+@group(0) @binding(1) var q_in: texture_2d<f32>;
+@group(0) @binding(2) var k_in: texture_2d<f32>;
+@group(0) @binding(3) var v_in: texture_2d<f32>;
 @group(0) @binding(4) var<storage, read_write> o_out: array<vec4<f32>>;
+
+// vec4 i of a tensor is texel (i % 1024, i / 1024) of its mirror (src/gpu/tensor.rs).
+fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
+    return textureLoad(t, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -48,80 +56,66 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let h = gid.y;
     let bz = gid.z;
-    var q: array<vec4<f32>, TQ * HD4>;
-    for (var t = 0u; t < TQ; t++) {
-        let row = min(q0 + t, p.nq - 1u);
-        let base = p.q_offset + bz * p.q_batch + row * p.q_stride + h * HD4;
-        for (var d = 0u; d < HD4; d++) {
-            q[t * HD4 + d] = q_in[base + d] * p.scale;
-        }
-    }
-    var m: array<f32, TQ>;
-    var l: array<f32, TQ>;
-    var acc: array<vec4<f32>, TQ * HD4>;
-    for (var t = 0u; t < TQ; t++) {
-        m[t] = NEG_BIG;
-    }
+    // unroll t < TQ
+    let qbase{t} = p.q_offset + bz * p.q_batch + min(q0 + {t}u, p.nq - 1u) * p.q_stride + h * HD4;
+    // unroll d < HD4
+    let q{t}_{d} = texel(q_in, qbase{t} + {d}u) * p.scale;
+    var acc{t}_{d} = vec4<f32>(0.0);
+    // end unroll
+    var m{t} = NEG_BIG;
+    var l{t} = 0.0;
+    // end unroll
     let k_base = p.k_offset + bz * p.kv_batch + h * HD4;
     let v_base = p.v_offset + bz * p.kv_batch + h * HD4;
     for (var j0 = 0u; j0 < p.nk; j0 += TK) {
-        var s: array<f32, TQ * TK>;
-        for (var jj = 0u; jj < TK; jj++) {
-            let j = min(j0 + jj, p.nk - 1u);
-            var kv: array<vec4<f32>, HD4>;
-            for (var d = 0u; d < HD4; d++) {
-                kv[d] = k_in[k_base + j * p.k_stride + d];
-            }
-            let valid = j0 + jj < p.nk;
-            for (var t = 0u; t < TQ; t++) {
-                var dp = vec4<f32>(0.0);
-                for (var d = 0u; d < HD4; d++) {
-                    dp += q[t * HD4 + d] * kv[d];
-                }
-                s[t * TK + jj] = select(NEG_BIG, (dp.x + dp.y) + (dp.z + dp.w), valid);
-            }
-        }
-        for (var t = 0u; t < TQ; t++) {
-            var mx = m[t];
-            for (var jj = 0u; jj < TK; jj++) {
-                mx = max(mx, s[t * TK + jj]);
-            }
-            let corr = exp(m[t] - mx);
-            m[t] = mx;
-            var sum = l[t] * corr;
-            for (var d = 0u; d < HD4; d++) {
-                acc[t * HD4 + d] *= corr;
-            }
-            for (var jj = 0u; jj < TK; jj++) {
-                let e = select(0.0, exp(s[t * TK + jj] - mx), j0 + jj < p.nk);
-                s[t * TK + jj] = e;
-                sum += e;
-            }
-            l[t] = sum;
-        }
-        for (var jj = 0u; jj < TK; jj++) {
-            let j = min(j0 + jj, p.nk - 1u);
-            var vv: array<vec4<f32>, HD4>;
-            for (var d = 0u; d < HD4; d++) {
-                vv[d] = v_in[v_base + j * p.v_stride + d];
-            }
-            for (var t = 0u; t < TQ; t++) {
-                let e = s[t * TK + jj];
-                for (var d = 0u; d < HD4; d++) {
-                    acc[t * HD4 + d] += e * vv[d];
-                }
-            }
-        }
+        // unroll jj < TK
+        let j{jj} = min(j0 + {jj}u, p.nk - 1u);
+        let ok{jj} = j0 + {jj}u < p.nk;
+        // unroll d < HD4
+        let k{jj}_{d} = texel(k_in, k_base + j{jj} * p.k_stride + {d}u);
+        // end unroll
+        // unroll t < TQ
+        var dp{t}_{jj} = vec4<f32>(0.0);
+        // unroll d < HD4
+        dp{t}_{jj} += q{t}_{d} * k{jj}_{d};
+        // end unroll
+        let s{t}_{jj} = select(NEG_BIG, (dp{t}_{jj}.x + dp{t}_{jj}.y) + (dp{t}_{jj}.z + dp{t}_{jj}.w), ok{jj});
+        // end unroll
+        // end unroll
+        // unroll t < TQ
+        var mx{t} = m{t};
+        // unroll jj < TK
+        mx{t} = max(mx{t}, s{t}_{jj});
+        // end unroll
+        let corr{t} = exp(m{t} - mx{t});
+        m{t} = mx{t};
+        l{t} = l{t} * corr{t};
+        // unroll d < HD4
+        acc{t}_{d} = acc{t}_{d} * corr{t};
+        // end unroll
+        // unroll jj < TK
+        let e{t}_{jj} = select(0.0, exp(s{t}_{jj} - mx{t}), ok{jj});
+        l{t} = l{t} + e{t}_{jj};
+        // end unroll
+        // end unroll
+        // unroll jj < TK
+        // unroll d < HD4
+        let v{jj}_{d} = texel(v_in, v_base + j{jj} * p.v_stride + {d}u);
+        // end unroll
+        // unroll t < TQ
+        // unroll d < HD4
+        acc{t}_{d} += e{t}_{jj} * v{jj}_{d};
+        // end unroll
+        // end unroll
+        // end unroll
     }
-    for (var t = 0u; t < TQ; t++) {
-        let row = q0 + t;
-        if (row >= p.nq) {
-            break;
-        }
-        let inv = 1.0 / l[t];
-        let base = p.o_offset + bz * p.o_batch + row * p.o_stride + h * HD4;
-        for (var d = 0u; d < HD4; d++) {
-            o_out[base + d] = acc[t * HD4 + d] * inv;
-        }
+    // unroll t < TQ
+    if (q0 + {t}u < p.nq) {
+        let inv{t} = 1.0 / l{t};
+        let obase{t} = p.o_offset + bz * p.o_batch + (q0 + {t}u) * p.o_stride + h * HD4;
+        // unroll d < HD4
+        o_out[obase{t} + {d}u] = acc{t}_{d} * inv{t};
+        // end unroll
     }
+    // end unroll
 }

@@ -1,12 +1,14 @@
-// Convolution as an implicit GEMM over channels-last (NHWC) tensors whose channel count is a
-// multiple of 4, so every load is a vec4 along input channels.
+// Convolution as an implicit GEMM over channels-last (NHWC) tensors, both operands read through
+// texture mirrors (vec4 i of a tensor is texel (i % 1024, i / 1024), see src/gpu/tensor.rs):
 //
 //   out[b, y, x, co] = bias[co] + sum_{ky, kx, ci} in[b, y*s - pad + ky, x*s - pad + kx, ci]
-//                                                  * w[co, ky, kx, ci]
+//                                                  * w[ky, kx, ci, co]
 //                      (+ residual[b, y, x, co]) (ReLU)
 //
-// BatchNorm is folded into w and bias at load time. Taps outside the image read as zero. Each
-// invocation owns TM output pixels (along the flattened b*y*x axis) by TN output channels.
+// The weight is stored [kh * kw * in_c, out_c4 * 4] (out_c4 = ceil(out_c / 4), zero-padded) so
+// one texel holds four output channels; in_c is a multiple of 4. BatchNorm is folded into w and bias at load time. Taps outside the
+// image read as zero. Each invocation owns TM output pixels (along the flattened b*y*x axis) by
+// TN4 vec4 of output channels, in separate variables (`// unroll` blocks, src/gpu/shader.rs).
 
 struct Params {
     in_h: u32,
@@ -23,88 +25,106 @@ struct Params {
     flags: u32,   // bit 0: add residual, bit 1: ReLU
 }
 
-const TM: u32 = 8u; // spec
-const TN: u32 = 4u; // spec
+const TM: u32 = 16u; // spec
+const TN4: u32 = 2u; // spec
 const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> weight: array<vec4<f32>>;
+@group(0) @binding(1) var src: texture_2d<f32>;
+@group(0) @binding(2) var weight: texture_2d<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> residual: array<f32>;
 @group(0) @binding(5) var<storage, read_write> dst: array<f32>;
+
+fn texel_src(i: u32) -> vec4<f32> {
+    return textureLoad(src, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
+
+fn texel_w(i: u32) -> vec4<f32> {
+    return textureLoad(weight, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
+
+fn put(v: f32, pix: u32, co: u32) {
+    if (co >= p.out_c) {
+        return;
+    }
+    var r = v + bias[co];
+    let at = pix * p.out_c + co;
+    if ((p.flags & 1u) != 0u) {
+        r = r + residual[at];
+    }
+    if ((p.flags & 2u) != 0u) {
+        r = max(r, 0.0);
+    }
+    dst[at] = r;
+}
+
+fn put4(v: vec4<f32>, pix: u32, npix: u32, co4: u32) {
+    if (pix >= npix) {
+        return;
+    }
+    put(v.x, pix, co4 * 4u);
+    put(v.y, pix, co4 * 4u + 1u);
+    put(v.z, pix, co4 * 4u + 2u);
+    put(v.w, pix, co4 * 4u + 3u);
+}
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let plane = p.out_h * p.out_w;
     let npix = p.batch * plane;
-    let pix0 = gid.y * TM;
-    let co0 = gid.x * TN;
-    if (pix0 >= npix || co0 >= p.out_c) {
+    let out_c4 = (p.out_c + 3u) / 4u;
+    let first_pix = gid.y * TM;
+    let co40 = gid.x * TN4;
+    if (first_pix >= npix || co40 >= out_c4) {
         return;
     }
-    var iy0: array<i32, TM>;
-    var ix0: array<i32, TM>;
-    var img: array<u32, TM>;
-    for (var i = 0u; i < TM; i++) {
-        let pix = min(pix0 + i, npix - 1u);
-        let b = pix / plane;
-        let r = pix % plane;
-        iy0[i] = i32((r / p.out_w) * p.stride) - i32(p.pad);
-        ix0[i] = i32((r % p.out_w) * p.stride) - i32(p.pad);
-        img[i] = b * p.in_h * p.in_w;
-    }
-    let taps = p.kh * p.kw * p.in_c4;
-    var w_row: array<u32, TN>;
-    for (var j = 0u; j < TN; j++) {
-        w_row[j] = min(co0 + j, p.out_c - 1u) * taps;
-    }
-    var acc: array<vec4<f32>, TM * TN>;
+    // unroll i < TM
+    let pix{i} = min(first_pix + {i}u, npix - 1u);
+    let r{i} = pix{i} % plane;
+    let iy0_{i} = i32((r{i} / p.out_w) * p.stride) - i32(p.pad);
+    let ix0_{i} = i32((r{i} % p.out_w) * p.stride) - i32(p.pad);
+    let img{i} = (pix{i} / plane) * p.in_h * p.in_w;
+    // unroll j < TN4
+    var acc{i}_{j} = vec4<f32>(0.0);
+    // end unroll
+    // end unroll
+    // unroll j < TN4
+    let w_col{j} = min(co40 + {j}u, out_c4 - 1u);
+    // end unroll
     for (var ky = 0u; ky < p.kh; ky++) {
         for (var kx = 0u; kx < p.kw; kx++) {
-            var base: array<u32, TM>;
-            var inside: array<bool, TM>;
-            for (var i = 0u; i < TM; i++) {
-                let iy = iy0[i] + i32(ky);
-                let ix = ix0[i] + i32(kx);
-                inside[i] = iy >= 0 && iy < i32(p.in_h) && ix >= 0 && ix < i32(p.in_w);
-                base[i] = select(0u, (img[i] + u32(iy) * p.in_w + u32(ix)) * p.in_c4, inside[i]);
-            }
-            let tap = (ky * p.kw + kx) * p.in_c4;
+            // unroll i < TM
+            let iy{i} = iy0_{i} + i32(ky);
+            let ix{i} = ix0_{i} + i32(kx);
+            let inside{i} = iy{i} >= 0 && iy{i} < i32(p.in_h) && ix{i} >= 0 && ix{i} < i32(p.in_w);
+            let base{i} = select(0u, (img{i} + u32(iy{i}) * p.in_w + u32(ix{i})) * p.in_c4, inside{i});
+            // end unroll
+            let tap_row = (ky * p.kw + kx) * p.in_c4 * 4u;
             for (var ci = 0u; ci < p.in_c4; ci++) {
-                var w: array<vec4<f32>, TN>;
-                for (var j = 0u; j < TN; j++) {
-                    w[j] = weight[w_row[j] + tap + ci];
-                }
-                for (var i = 0u; i < TM; i++) {
-                    let x = select(vec4<f32>(0.0), src[base[i] + ci], inside[i]);
-                    for (var j = 0u; j < TN; j++) {
-                        acc[i * TN + j] += x * w[j];
-                    }
-                }
+                let w_row = (tap_row + ci * 4u) * out_c4;
+                // unroll j < TN4
+                let w0_{j} = texel_w(w_row + w_col{j});
+                let w1_{j} = texel_w(w_row + out_c4 + w_col{j});
+                let w2_{j} = texel_w(w_row + 2u * out_c4 + w_col{j});
+                let w3_{j} = texel_w(w_row + 3u * out_c4 + w_col{j});
+                // end unroll
+                // unroll i < TM
+                let x{i} = select(vec4<f32>(0.0), texel_src(base{i} + ci), inside{i});
+                // unroll j < TN4
+                acc{i}_{j} += x{i}.x * w0_{j};
+                acc{i}_{j} += x{i}.y * w1_{j};
+                acc{i}_{j} += x{i}.z * w2_{j};
+                acc{i}_{j} += x{i}.w * w3_{j};
+                // end unroll
+                // end unroll
             }
         }
     }
-    for (var i = 0u; i < TM; i++) {
-        let pix = pix0 + i;
-        if (pix >= npix) {
-            break;
-        }
-        for (var j = 0u; j < TN; j++) {
-            let co = co0 + j;
-            if (co < p.out_c) {
-                let s = acc[i * TN + j];
-                var v = (s.x + s.y) + (s.z + s.w) + bias[co];
-                let at = pix * p.out_c + co;
-                if ((p.flags & 1u) != 0u) {
-                    v = v + residual[at];
-                }
-                if ((p.flags & 2u) != 0u) {
-                    v = max(v, 0.0);
-                }
-                dst[at] = v;
-            }
-        }
-    }
+    // unroll i < TM
+    // unroll j < TN4
+    put4(acc{i}_{j}, first_pix + {i}u, npix, co40 + {j}u);
+    // end unroll
+    // end unroll
 }

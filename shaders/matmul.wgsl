@@ -1,11 +1,12 @@
-// Register-blocked matrix products with vec4 loads along K.
+// Register-blocked C = A·Wᵀ over storage buffers, with vec4 loads along K:
 //
 //   linear:    C[m, n] = sum_k A[m, k] * W[n, k]  (+ bias[n]) (+ R[m, n]) (ReLU)   -- W is [N, K]
-//   matmul_nn: C[m, n] = sum_k A[m, k] * B[k, n]  (+ bias[n]) (+ R[m, n]) (ReLU)   -- B is [K, N]
-// R is an optional addend with C's row stride (per problem: r_batch, 0 to share one).
+// R is an optional addend with C's row stride (per problem: r_batch, 0 to share one). The model
+// stores its weights as [K, N] and runs matmul_tex.wgsl, which is much faster on lavapipe; this
+// kernel serves operands that only exist in PyTorch's layout.
 //
-// Each invocation owns a TM x TN block of C. K must be a multiple of 4 (and N for matmul_nn);
-// matmul_scalar.wgsl covers any K. Rows and columns past M and N are clamped on load and skipped
+// Each invocation owns a TM x TN block of C. K must be a multiple of 4; matmul_scalar.wgsl
+// covers any K. Rows and columns past M and N are clamped on load and skipped
 // on store, so any M and N work. A and C may be strided views (row stride and offset), which lets
 // one GEMM read a column slice of another's output or write into a slice of a wider buffer.
 
@@ -98,56 +99,6 @@ fn linear(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (col < p.n) {
                 let s = acc[i * TN + j];
                 c[c0 + row * p.c_stride + col] = epilogue((s.x + s.y) + (s.z + s.w), row, col, gid.z);
-            }
-        }
-    }
-}
-
-@compute @workgroup_size(WG_X, WG_Y, 1)
-fn matmul_nn(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let row0 = gid.y * TM;
-    let col0 = gid.x * TN;
-    if (row0 >= p.m || col0 >= p.n) {
-        return;
-    }
-    let k4 = p.k / 4u;
-    let n4 = p.n / 4u;
-    let a0 = p.a_offset + gid.z * p.a_batch;
-    let b0 = gid.z * p.b_batch;
-    var a_row: array<u32, TM>;
-    for (var i = 0u; i < TM; i++) {
-        a_row[i] = a0 + min(row0 + i, p.m - 1u) * p.a_stride;
-    }
-    var b_col: array<u32, TN4>;
-    for (var j = 0u; j < TN4; j++) {
-        b_col[j] = b0 + min(col0 / 4u + j, n4 - 1u);
-    }
-    var acc: array<vec4<f32>, TM * TN4>;
-    for (var kk = 0u; kk < k4; kk++) {
-        var x: array<vec4<f32>, TM>;
-        for (var i = 0u; i < TM; i++) {
-            x[i] = a[a_row[i] + kk];
-        }
-        for (var q = 0u; q < 4u; q++) {
-            let brow = (kk * 4u + q) * n4;
-            for (var j = 0u; j < TN4; j++) {
-                let w = b[brow + b_col[j]];
-                for (var i = 0u; i < TM; i++) {
-                    acc[i * TN4 + j] += x[i][q] * w;
-                }
-            }
-        }
-    }
-    let c0 = p.c_offset + gid.z * p.c_batch;
-    for (var i = 0u; i < TM; i++) {
-        let row = row0 + i;
-        if (row >= p.m) {
-            break;
-        }
-        for (var j = 0u; j < TN; j++) {
-            let col = col0 + j;
-            if (col < p.n) {
-                c[c0 + row * p.c_stride + col] = epilogue(acc[i * TN4 + j / 4u][j % 4u], row, col, gid.z);
             }
         }
     }

@@ -15,7 +15,7 @@ struct Params {
     b_batch: u32,
     c_batch: u32,
     r_batch: u32,
-    _pad0: u32,
+    b_stride: u32,    // B row stride for [K, N] layouts, in floats (N, or more when padded)
     _pad1: u32,
     _pad2: u32,
 }
@@ -50,7 +50,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (B_TRANSPOSED) {
                 w[j] = b[b0 + col * p.k + kk];
             } else {
-                w[j] = b[b0 + kk * p.n + col];
+                w[j] = b[b0 + kk * p.b_stride + col];
             }
         }
         for (var i = 0u; i < TM; i++) {

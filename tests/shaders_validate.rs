@@ -37,10 +37,12 @@ fn validate(name: &str, source: &str) {
 }
 
 #[test]
-fn every_shader_file_validates_as_written() {
+fn every_shader_file_validates_with_its_defaults() {
     assert!(SHADERS.len() >= 10);
     for (name, source) in SHADERS {
-        validate(name, source);
+        let expanded =
+            specialise(name, source, &Spec::new()).expect("unroll blocks are well formed");
+        validate(name, &expanded);
     }
 }
 
@@ -53,13 +55,17 @@ fn specialised_variants_validate() {
         (16, 16, 8, 4),
     ];
     for (name, source) in SHADERS {
-        if !matches!(*name, "matmul.wgsl" | "matmul_scalar.wgsl" | "conv2d.wgsl") {
-            continue;
-        }
+        // The texture kernels count their tile width in vec4 columns.
+        let width = match *name {
+            "matmul.wgsl" | "matmul_scalar.wgsl" => "TN",
+            "matmul_tex.wgsl" | "conv2d.wgsl" => "TN4",
+            _ => continue,
+        };
         for (tm, tn, wx, wy) in tiles {
+            let tn = if width == "TN4" { tn.div_ceil(4) } else { tn };
             let spec = Spec::new()
                 .with("TM", tm)
-                .with("TN", tn)
+                .with(width, tn)
                 .with("WG_X", wx)
                 .with("WG_Y", wy);
             let text = specialise(name, source, &spec).expect("spec constants exist");

@@ -122,6 +122,9 @@ pub(crate) fn required_limits(
     };
     needed.max_storage_buffer_binding_size = available.max_storage_buffer_binding_size;
     needed.max_buffer_size = available.max_buffer_size;
+    // Texture mirrors are 1024 texels wide and as tall as the tensor needs (a 128 MiB binding
+    // takes 8192 rows).
+    needed.max_texture_dimension_2d = available.max_texture_dimension_2d;
     check_limits(adapter_name, &needed, available)?;
     Ok(needed)
 }

@@ -23,6 +23,8 @@ pub struct Dispatch {
     pub(crate) flops: f64,
     /// The uniform parameters, kept so a frame can change them without a new bind group.
     pub(crate) params: Option<wgpu::Buffer>,
+    /// Texture mirrors refreshed from their buffers right before the dispatch runs.
+    pub(crate) refresh: Vec<GpuTensor>,
 }
 
 impl Dispatch {
@@ -50,7 +52,7 @@ pub struct DispatchDesc<'a> {
     pub spec: Spec,
     /// Bytes of the kernel's uniform parameters, bound at binding 0 when the kernel has one.
     pub params: &'a [u8],
-    /// Storage bindings in `@binding` order after the uniform.
+    /// Storage and texture bindings in `@binding` order after the uniform.
     pub tensors: &'a [&'a GpuTensor],
     pub groups: [u32; 3],
     pub flops: f64,
@@ -65,7 +67,7 @@ impl Engine {
             return Err(Error::shape(
                 pipeline.name.clone(),
                 format!(
-                    "kernel takes {storage_count} storage bindings, {} given",
+                    "kernel takes {storage_count} tensor bindings, {} given",
                     desc.tensors.len()
                 ),
             ));
@@ -81,8 +83,9 @@ impl Engine {
             ));
         }
         let max_binding = self.limits().max_storage_buffer_binding_size;
-        for t in desc.tensors {
-            if t.size_bytes() > max_binding {
+        let accesses = &desc.kernel.bindings[usize::from(with_uniform)..];
+        for (t, access) in desc.tensors.iter().zip(accesses) {
+            if *access != Access::Texture && t.size_bytes() > max_binding {
                 return Err(Error::shape(
                     pipeline.name.clone(),
                     format!(
@@ -113,10 +116,20 @@ impl Engine {
             });
         }
         let first = entries.len() as u32;
-        for (i, t) in desc.tensors.iter().enumerate() {
+        let mut refresh = Vec::new();
+        for (i, (t, access)) in desc.tensors.iter().zip(accesses).enumerate() {
+            let resource = if *access == Access::Texture {
+                let mirror = self.mirror(&pipeline.name, t)?;
+                if !mirror.frozen && !refresh.iter().any(|r: &GpuTensor| r.buffer == t.buffer) {
+                    refresh.push((*t).clone());
+                }
+                wgpu::BindingResource::TextureView(&mirror.view)
+            } else {
+                t.buffer.as_entire_binding()
+            };
             entries.push(wgpu::BindGroupEntry {
                 binding: first + i as u32,
-                resource: t.buffer.as_entire_binding(),
+                resource,
             });
         }
         let bind_group = self.device().create_bind_group(&wgpu::BindGroupDescriptor {
@@ -131,6 +144,7 @@ impl Engine {
             groups: desc.groups,
             flops: desc.flops,
             params: uniform,
+            refresh,
         })
     }
 
@@ -178,8 +192,9 @@ impl Engine {
     }
 }
 
-/// Records `work` in order. Without a profiler everything goes into one compute pass; with one,
-/// each dispatch gets its own pass bracketed by timestamps.
+/// Records `work` in order. Without a profiler consecutive dispatches share one compute pass,
+/// broken only where a texture mirror must be refreshed (a copy cannot sit inside a pass); with
+/// one, each dispatch gets its own pass bracketed by timestamps.
 pub fn encode<'a>(
     encoder: &mut wgpu::CommandEncoder,
     work: impl IntoIterator<Item = &'a Dispatch>,
@@ -187,16 +202,25 @@ pub fn encode<'a>(
 ) {
     match profiler {
         None => {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("dsup-wgpu"),
-                timestamp_writes: None,
-            });
-            for d in work {
-                record(&mut pass, d);
+            let mut work = work.into_iter().peekable();
+            while work.peek().is_some() {
+                if let Some(d) = work.peek() {
+                    refresh_mirrors(encoder, d);
+                }
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("dsup-wgpu"),
+                    timestamp_writes: None,
+                });
+                let mut first = true;
+                while let Some(d) = work.next_if(|d| first || d.refresh.is_empty()) {
+                    record(&mut pass, d);
+                    first = false;
+                }
             }
         }
         Some(prof) => {
             for d in work {
+                refresh_mirrors(encoder, d);
                 let writes = prof.next_pass(d.label(), d.flops);
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some(d.label()),
@@ -205,6 +229,14 @@ pub fn encode<'a>(
                 record(&mut pass, d);
             }
             prof.resolve(encoder);
+        }
+    }
+}
+
+fn refresh_mirrors(encoder: &mut wgpu::CommandEncoder, d: &Dispatch) {
+    for t in &d.refresh {
+        if let Some(m) = t.mirror.get() {
+            m.record_refresh(encoder, &t.buffer);
         }
     }
 }

@@ -31,6 +31,8 @@ struct Inner {
     info: Option<wgpu::AdapterInfo>,
     pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
     pool: crate::gpu::BufferPool,
+    /// Bytes of every texture mirror created so far (they live as long as their tensors).
+    mirror_bytes: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for Engine {
@@ -86,6 +88,7 @@ impl Engine {
                 info,
                 pipelines: Mutex::new(HashMap::new()),
                 pool: Default::default(),
+                mirror_bytes: Default::default(),
             }),
         }
     }
@@ -140,6 +143,20 @@ impl Engine {
     /// Transient buffers (readback staging) reused across calls.
     pub fn pool(&self) -> &crate::gpu::BufferPool {
         &self.inner.pool
+    }
+
+    /// Bytes of all texture mirrors this engine has created; a plan's share is the growth
+    /// across its construction.
+    pub fn mirror_bytes_created(&self) -> u64 {
+        self.inner
+            .mirror_bytes
+            .load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    pub(crate) fn count_mirror(&self, bytes: u64) {
+        self.inner
+            .mirror_bytes
+            .fetch_add(bytes, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn pipeline_count(&self) -> usize {
@@ -206,6 +223,11 @@ impl Engine {
                         },
                         has_dynamic_offset: false,
                         min_binding_size: None,
+                    },
+                    Access::Texture => wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
                     },
                 },
                 count: None,

@@ -7,9 +7,21 @@
 //! const TM: u32 = 4u; // spec
 //! ```
 //!
-//! keeps its declaration, and its value is replaced when a specialisation names `TM`. Every shader
-//! file is therefore valid WGSL on its own (with the default values), which is what the naga test
-//! validates, and every variant a wrapper builds is valid by the same rules.
+//! keeps its declaration, and its value is replaced when a specialisation names `TM`.
+//!
+//! Register tiles must also be *unrolled* by hand: drivers that do not unroll a loop keep an
+//! indexed local array in scratch memory (lavapipe: 8x slower for 64 accumulators, measured), and
+//! separate variables avoid that. A block
+//!
+//! ```text
+//! // unroll i < TM
+//!     let x{i} = a[row{i} + k];
+//! // end unroll
+//! ```
+//!
+//! repeats its lines for `i = 0, 1, .., TM - 1` (TM a constant of the shader, after
+//! specialisation), writing the number in place of `{i}`; blocks nest. The naga test validates
+//! every shader expanded with its defaults and the variants the wrappers build.
 
 use std::fmt::Write as _;
 
@@ -20,6 +32,8 @@ pub enum Access {
     Uniform,
     Read,
     ReadWrite,
+    /// `texture_2d<f32>` bound to the tensor's mirror (see `gpu::tensor`).
+    Texture,
 }
 
 /// A compute entry point in one of the `.wgsl` files under `shaders/`.
@@ -99,7 +113,125 @@ pub fn specialise(kernel: &str, source: &str, spec: &Spec) -> Result<String, Str
             spec.0[i].0
         ));
     }
+    expand_unrolls(kernel, &out)
+}
+
+/// Integer constants declared as `const NAME: u32 = <value>;`, where the value is a literal
+/// (`8u`) or one binary operation on literals and earlier constants (`TN / 4u`).
+fn constants(source: &str) -> Vec<(String, usize)> {
+    let mut known: Vec<(String, usize)> = Vec::new();
+    for line in source.lines() {
+        let Some(decl) = line.trim().strip_prefix("const ") else {
+            continue;
+        };
+        let Some((name, rest)) = decl.split_once(':') else {
+            continue;
+        };
+        let Some((_, value)) = rest.split_once('=') else {
+            continue;
+        };
+        let expr = value.split(';').next().unwrap_or("").trim();
+        let term = |t: &str| -> Option<usize> {
+            let t = t.trim();
+            t.trim_end_matches('u')
+                .parse()
+                .ok()
+                .or_else(|| known.iter().find(|(n, _)| n == t).map(|(_, v)| *v))
+        };
+        let parts: Vec<&str> = expr.split_whitespace().collect();
+        let v = match parts[..] {
+            [a] => term(a),
+            [a, "/", b] => term(a).zip(term(b)).and_then(|(a, b)| a.checked_div(b)),
+            [a, "*", b] => term(a).zip(term(b)).map(|(a, b)| a * b),
+            [a, "+", b] => term(a).zip(term(b)).map(|(a, b)| a + b),
+            _ => None,
+        };
+        if let Some(v) = v {
+            known.push((name.trim().to_string(), v));
+        }
+    }
+    known
+}
+
+fn expand_unrolls(kernel: &str, source: &str) -> Result<String, String> {
+    let consts = constants(source);
+    let lines: Vec<&str> = source.lines().collect();
+    let mut out = String::with_capacity(source.len() * 2);
+    let mut at = 0;
+    expand_block(kernel, &lines, &mut at, &consts, &[], &mut out, false)?;
     Ok(out)
+}
+
+/// Expands lines from `*at` until the matching `// end unroll` (when `nested`) or the end.
+fn expand_block(
+    kernel: &str,
+    lines: &[&str],
+    at: &mut usize,
+    consts: &[(String, usize)],
+    bound: &[(String, usize)],
+    out: &mut String,
+    nested: bool,
+) -> Result<(), String> {
+    while *at < lines.len() {
+        let line = lines[*at];
+        let t = line.trim();
+        *at += 1;
+        if t == "// end unroll" {
+            return if nested {
+                Ok(())
+            } else {
+                Err(format!(
+                    "kernel '{kernel}': `// end unroll` without `// unroll`"
+                ))
+            };
+        }
+        if let Some(head) = t.strip_prefix("// unroll ") {
+            let (var, limit) = head
+                .split_once('<')
+                .map(|(v, l)| (v.trim().to_string(), l.trim()))
+                .ok_or_else(|| {
+                    format!("kernel '{kernel}': expected `// unroll i < N`, got `{t}`")
+                })?;
+            let n = match limit.parse::<usize>() {
+                Ok(n) => n,
+                Err(_) => consts
+                    .iter()
+                    .find(|(c, _)| c == limit)
+                    .map(|(_, v)| *v)
+                    .ok_or_else(|| {
+                        format!("kernel '{kernel}': unroll bound `{limit}` is not a u32 constant")
+                    })?,
+            };
+            let start = *at;
+            if n == 0 {
+                // Skip the body, still checking it is closed.
+                let mut sink = String::new();
+                let mut inner = bound.to_vec();
+                inner.push((var.clone(), 0));
+                expand_block(kernel, lines, at, consts, &inner, &mut sink, true)?;
+            }
+            for v in 0..n {
+                *at = start;
+                let mut inner = bound.to_vec();
+                inner.push((var.clone(), v));
+                expand_block(kernel, lines, at, consts, &inner, out, true)?;
+            }
+            continue;
+        }
+        let mut text = line.to_string();
+        for (var, v) in bound {
+            text = text.replace(&format!("{{{var}}}"), &v.to_string());
+        }
+        out.push_str(&text);
+        out.push('\n');
+    }
+    if nested {
+        Err(format!(
+            "kernel '{kernel}': `// unroll` without `// end unroll`"
+        ))
+    } else {
+        Ok(())
+    }
 }
 
 fn parse_spec_line(line: &str) -> Option<(&str, &str, &str)> {
@@ -123,6 +255,26 @@ mod tests {
             out,
             "const TM: u32 = 8u; // spec\n  const OK: bool = true; // spec\nconst X = 1u;\n"
         );
+    }
+
+    #[test]
+    fn unrolls_nested_blocks_with_specialised_bounds() {
+        let src = "const TM: u32 = 2u; // spec\n// unroll i < TM\n// unroll j < 2\nc{i}_{j} += x{i};\n// end unroll\n// end unroll\n";
+        let out = specialise("t", src, &Spec::new().with("TM", 3u32)).unwrap();
+        let body: Vec<&str> = out.lines().skip(1).collect();
+        assert_eq!(
+            body,
+            [
+                "c0_0 += x0;",
+                "c0_1 += x0;",
+                "c1_0 += x1;",
+                "c1_1 += x1;",
+                "c2_0 += x2;",
+                "c2_1 += x2;"
+            ]
+        );
+        assert!(specialise("t", "// unroll i < 2\nx;\n", &Spec::new()).is_err());
+        assert!(specialise("t", "// unroll i < NOPE\n// end unroll\n", &Spec::new()).is_err());
     }
 
     #[test]

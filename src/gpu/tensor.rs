@@ -1,14 +1,85 @@
-//! GPU buffers with a shape, uploads and blocking readback.
+//! GPU buffers with a shape, uploads and blocking readback, and the texture mirrors that the
+//! compute-heavy kernels read.
+//!
+//! Why mirrors: lavapipe (Mesa 22.3) loads from a storage buffer one lane and one component at a
+//! time, with a branch per element, while a `textureLoad` of an `rgba32float` texel is fetched
+//! for all eight lanes at once. Reading the GEMM operands through textures made a 1024^3 matmul
+//! 6-7x faster on the development machine (0.8-1.6 -> 4.4-8.8 GFLOP/s, one core). GPUs serve
+//! both paths from the same caches, so the kernels use textures everywhere.
+
+use std::sync::{Arc, OnceLock};
 
 use crate::error::{Error, Result};
 use crate::gpu::Engine;
 
+/// Texels per row of a mirror. The tensor's data is laid out flat, vec4 `i` at texel
+/// `(i % MIRROR_WIDTH, i / MIRROR_WIDTH)`; a power of two so kernels split `i` with a mask and a
+/// shift, and 16 KiB rows satisfy the 256-byte row alignment of buffer-to-texture copies.
+pub const MIRROR_WIDTH: u32 = 1024;
+
 /// A storage buffer holding `shape.iter().product()` 32-bit elements (f32 unless a kernel says
-/// otherwise), row-major.
+/// otherwise), row-major, and, once a texture-reading kernel asks for it, its texture mirror
+/// (shared by clones).
 #[derive(Clone, Debug)]
 pub struct GpuTensor {
     pub(crate) buffer: wgpu::Buffer,
     pub(crate) shape: Vec<usize>,
+    pub(crate) mirror: Arc<OnceLock<Mirror>>,
+}
+
+/// An `rgba32float` copy of a tensor's buffer. A frozen mirror holds constants (weights) written
+/// once; any other is refreshed from the buffer right before each dispatch that reads it.
+#[derive(Debug)]
+pub(crate) struct Mirror {
+    pub texture: wgpu::Texture,
+    pub view: wgpu::TextureView,
+    pub frozen: bool,
+    /// Texels holding data (`ceil(len / 4)`).
+    pub texels: u32,
+}
+
+impl Mirror {
+    pub fn size_bytes(&self) -> u64 {
+        let s = self.texture.size();
+        u64::from(s.width) * u64::from(s.height) * 16
+    }
+
+    /// Records the buffer-to-texture copies that refresh the mirror: the whole rows, then the
+    /// partial last row.
+    pub fn record_refresh(&self, encoder: &mut wgpu::CommandEncoder, buffer: &wgpu::Buffer) {
+        let full_rows = self.texels / MIRROR_WIDTH;
+        let rest = self.texels % MIRROR_WIDTH;
+        let row_bytes = MIRROR_WIDTH * 16;
+        let copy = |encoder: &mut wgpu::CommandEncoder, row: u32, width: u32, height: u32| {
+            encoder.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: u64::from(row) * u64::from(row_bytes),
+                        bytes_per_row: Some(row_bytes),
+                        rows_per_image: Some(height),
+                    },
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture: &self.texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d { x: 0, y: row, z: 0 },
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d {
+                    width,
+                    height,
+                    depth_or_array_layers: 1,
+                },
+            );
+        };
+        if full_rows > 0 {
+            copy(encoder, 0, MIRROR_WIDTH, full_rows);
+        }
+        if rest > 0 {
+            copy(encoder, full_rows, rest, 1);
+        }
+    }
 }
 
 const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
@@ -52,7 +123,13 @@ impl GpuTensor {
         Ok(Self {
             buffer,
             shape: shape.to_vec(),
+            mirror: Arc::default(),
         })
+    }
+
+    /// Bytes of the texture mirror, 0 while there is none.
+    pub fn mirror_bytes(&self) -> u64 {
+        self.mirror.get().map_or(0, Mirror::size_bytes)
     }
 }
 
@@ -79,6 +156,89 @@ impl Engine {
         Ok(GpuTensor {
             buffer,
             shape: shape.to_vec(),
+            mirror: Arc::default(),
+        })
+    }
+
+    /// Uploads constants (weights) and writes their texture mirror once; dispatches never
+    /// refresh it.
+    pub fn upload_frozen_f32(
+        &self,
+        label: &str,
+        data: &[f32],
+        shape: &[usize],
+    ) -> Result<GpuTensor> {
+        let t = self.upload_f32(label, data, shape)?;
+        let mirror = self.new_mirror(label, &t, true)?;
+        let mut encoder = self.device().create_command_encoder(&Default::default());
+        mirror.record_refresh(&mut encoder, &t.buffer);
+        self.queue().submit([encoder.finish()]);
+        // A concurrent first use cannot exist: the tensor is not shared yet.
+        let _ = t.mirror.set(mirror);
+        Ok(t)
+    }
+
+    /// The tensor's texture mirror, created (not yet filled) on first request.
+    pub(crate) fn mirror<'t>(&self, label: &str, t: &'t GpuTensor) -> Result<&'t Mirror> {
+        if let Some(m) = t.mirror.get() {
+            return Ok(m);
+        }
+        let m = self.new_mirror(label, t, false)?;
+        // Another thread may have won the race; either mirror is equivalent and unfilled.
+        let _ = t.mirror.set(m);
+        t.mirror
+            .get()
+            .ok_or_else(|| Error::shape(label, "texture mirror vanished"))
+    }
+
+    fn new_mirror(&self, label: &str, t: &GpuTensor, frozen: bool) -> Result<Mirror> {
+        let texels = t.len().max(1).div_ceil(4);
+        let height = texels.div_ceil(MIRROR_WIDTH as usize);
+        let max = self.limits().max_texture_dimension_2d as usize;
+        if (t.buffer.size() as usize) < texels * 16
+            || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC)
+        {
+            return Err(Error::shape(
+                label,
+                format!(
+                    "a texture-read tensor needs COPY_SRC usage and {} bytes (whole vec4s); the buffer has {:?} and {} bytes",
+                    texels * 16,
+                    t.buffer.usage(),
+                    t.buffer.size()
+                ),
+            ));
+        }
+        if height > max {
+            return Err(Error::shape(
+                label,
+                format!(
+                    "a {} element tensor needs a {}x{height} texture; the adapter allows {max} rows",
+                    t.len(),
+                    MIRROR_WIDTH
+                ),
+            ));
+        }
+        let texture = self.device().create_texture(&wgpu::TextureDescriptor {
+            label: Some(label),
+            size: wgpu::Extent3d {
+                width: MIRROR_WIDTH,
+                height: height as u32,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        let view = texture.create_view(&Default::default());
+        self.count_mirror(u64::from(MIRROR_WIDTH) * height as u64 * 16);
+        Ok(Mirror {
+            texture,
+            view,
+            frozen,
+            texels: texels as u32,
         })
     }
 

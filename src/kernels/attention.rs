@@ -13,9 +13,9 @@ const KERNEL: Kernel = Kernel {
     entry: "main",
     bindings: &[
         Access::Uniform,
-        Access::Read,
-        Access::Read,
-        Access::Read,
+        Access::Texture,
+        Access::Texture,
+        Access::Texture,
         Access::ReadWrite,
     ],
 };
@@ -58,19 +58,28 @@ pub struct AttentionTiles {
 }
 
 impl AttentionTiles {
-    pub fn for_engine(engine: &Engine) -> Self {
-        if engine.is_software() {
-            Self {
-                tq: 4,
+    /// Each K/V load serves TQ queries, and loads dominate on a software adapter: at 2048 x 2048
+    /// x 8 heads on lavapipe, TQ 4 gave 1.67 GFLOP/s, 16 gave 5.48 and 32 gave 9.12
+    /// (examples/tile_sweep.rs), but the driver's JIT time grows with the unrolled tile (tens of
+    /// seconds at 32), so the default is 8 (3.13 GFLOP/s). Short query sets get smaller
+    /// workgroups so both cores still have work.
+    pub fn for_engine(engine: &Engine, nq: usize) -> Self {
+        match (engine.is_software(), nq >= 4096) {
+            (true, true) => Self {
+                tq: 8,
                 tk: 8,
                 wg: 64,
-            }
-        } else {
-            Self {
+            },
+            (true, false) => Self {
+                tq: 8,
+                tk: 8,
+                wg: 16,
+            },
+            (false, _) => Self {
                 tq: 2,
                 tk: 8,
                 wg: 64,
-            }
+            },
         }
     }
 }
@@ -160,7 +169,7 @@ impl Attention {
         }
         let tiles = self
             .tiles
-            .unwrap_or_else(|| AttentionTiles::for_engine(engine));
+            .unwrap_or_else(|| AttentionTiles::for_engine(engine, self.nq));
         let v4 = |x: usize| to_u32(what, x / 4);
         let params = Params {
             nq: to_u32(what, self.nq)?,

@@ -3,7 +3,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::matmul::Tiles;
+use super::matmul::{BLayout, Tiles};
 use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
@@ -15,8 +15,8 @@ const KERNEL: Kernel = Kernel {
     entry: "main",
     bindings: &[
         Access::Uniform,
-        Access::Read,
-        Access::Read,
+        Access::Texture,
+        Access::Texture,
         Access::Read,
         Access::Read,
         Access::ReadWrite,
@@ -24,7 +24,9 @@ const KERNEL: Kernel = Kernel {
 };
 
 /// Geometry of one convolution. Input `[batch, in_h, in_w, in_c]`, weight
-/// `[out_c, kernel, kernel, in_c]`, output `[batch, out_h, out_w, out_c]`; `in_c % 4 == 0`.
+/// `[kernel, kernel, in_c, out_c rounded up to 4]` (what [`to_channels_last`] writes), output
+/// `[batch, out_h, out_w, out_c]`; `in_c % 4 == 0`. Input and weight are read through texture
+/// mirrors.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Conv2d {
     pub batch: usize,
@@ -50,7 +52,7 @@ impl Conv2d {
     }
 
     pub fn weight_len(&self) -> usize {
-        self.out_c * self.kernel * self.kernel * self.in_c
+        self.out_c.next_multiple_of(4) * self.kernel * self.kernel * self.in_c
     }
 
     pub fn flops(&self) -> f64 {
@@ -104,7 +106,11 @@ impl Conv2d {
         if let Some(r) = residual {
             require_len("conv2d residual", r, out_len)?;
         }
-        let tiles = tiles.unwrap_or_else(|| Tiles::for_engine(engine));
+        let tiles =
+            tiles.unwrap_or_else(|| Tiles::for_engine(engine, BLayout::RowMajor, self.out_c));
+        require(tiles.tn.is_multiple_of(4), what, || {
+            format!("tile width {} must be a multiple of 4", tiles.tn)
+        })?;
         let params = Params {
             in_h: to_u32(what, self.in_h)?,
             in_w: to_u32(what, self.in_w)?,
@@ -121,7 +127,7 @@ impl Conv2d {
         };
         let spec = Spec::new()
             .with("TM", tiles.tm)
-            .with("TN", tiles.tn)
+            .with("TN4", tiles.tn / 4)
             .with("WG_X", tiles.wg_x)
             .with("WG_Y", tiles.wg_y);
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
@@ -178,16 +184,17 @@ pub fn fold_batch_norm(
     (w, bias)
 }
 
-/// `[out_c, in_c, kh, kw]` (PyTorch) to `[out_c, kh, kw, in_c_padded]`, zero-filling the
-/// channels added to reach a multiple of 4.
+/// `[out_c, in_c, kh, kw]` (PyTorch) to the kernel's `[kh, kw, in_c4, out_c4]`, where both
+/// channel counts are rounded up to a multiple of 4 with zeros. Returns the weight and `in_c4`.
 pub fn to_channels_last(weight: &[f32], out_c: usize, in_c: usize, k: usize) -> (Vec<f32>, usize) {
     let in_c4 = in_c.next_multiple_of(4);
-    let mut out = vec![0.0f32; out_c * k * k * in_c4];
+    let out_c4 = out_c.next_multiple_of(4);
+    let mut out = vec![0.0f32; out_c4 * k * k * in_c4];
     for co in 0..out_c {
         for ci in 0..in_c {
             for ky in 0..k {
                 for kx in 0..k {
-                    out[((co * k + ky) * k + kx) * in_c4 + ci] =
+                    out[((ky * k + kx) * in_c4 + ci) * out_c4 + co] =
                         weight[((co * in_c + ci) * k + ky) * k + kx];
                 }
             }

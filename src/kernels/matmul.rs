@@ -8,6 +8,7 @@ use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const SOURCE: &str = include_str!("../../shaders/matmul.wgsl");
+const TEX_SOURCE: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const SCALAR_SOURCE: &str = include_str!("../../shaders/matmul_scalar.wgsl");
 const BINDINGS: &[Access] = &[
     Access::Uniform,
@@ -23,11 +24,18 @@ const LINEAR: Kernel = Kernel {
     entry: "linear",
     bindings: BINDINGS,
 };
-const MATMUL_NN: Kernel = Kernel {
-    name: "matmul",
-    source: SOURCE,
-    entry: "matmul_nn",
-    bindings: BINDINGS,
+const MATMUL_TEX: Kernel = Kernel {
+    name: "matmul_tex",
+    source: TEX_SOURCE,
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Texture,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
 };
 const SCALAR: Kernel = Kernel {
     name: "matmul_scalar",
@@ -41,7 +49,8 @@ const SCALAR: Kernel = Kernel {
 pub enum BLayout {
     /// `[N, K]`, PyTorch's Linear weight: `C = A·Bᵀ`.
     Transposed,
-    /// `[K, N]`: `C = A·B`.
+    /// `[K, N]`: `C = A·B`, both operands read through texture mirrors (the fast path; the
+    /// model stores its Linear weights this way).
     RowMajor,
 }
 
@@ -55,9 +64,25 @@ pub struct Tiles {
 }
 
 impl Tiles {
-    /// Software rasterisers reward many outputs per invocation; GPUs want occupancy.
-    pub fn for_engine(engine: &Engine) -> Self {
-        if engine.is_software() {
+    /// Software rasterisers reward many outputs per invocation; GPUs want occupancy. For
+    /// `BLayout::RowMajor` on lavapipe, 16x8 measured 7.5 GFLOP/s at 1024^3 on one core (8x8:
+    /// 6.0, 32x8: 8.8 but twice the JIT time).
+    pub fn for_engine(engine: &Engine, layout: BLayout, n: usize) -> Self {
+        if engine.is_software() && layout == BLayout::RowMajor && n <= 4 {
+            Self {
+                tm: 16,
+                tn: 4,
+                wg_x: 1,
+                wg_y: 32,
+            }
+        } else if engine.is_software() && layout == BLayout::RowMajor {
+            Self {
+                tm: 16,
+                tn: 8,
+                wg_x: 8,
+                wg_y: 4,
+            }
+        } else if engine.is_software() {
             Self {
                 tm: 8,
                 tn: 4,
@@ -81,6 +106,14 @@ impl Tiles {
             .with("WG_X", self.wg_x)
             .with("WG_Y", self.wg_y)
     }
+
+    fn tex_spec(self) -> Spec {
+        Spec::new()
+            .with("TM", self.tm)
+            .with("TN4", self.tn / 4)
+            .with("WG_X", self.wg_x)
+            .with("WG_Y", self.wg_y)
+    }
 }
 
 /// Shape and epilogue of one product. Strides and offsets are in elements.
@@ -90,6 +123,9 @@ pub struct Matmul {
     pub n: usize,
     pub k: usize,
     pub b_layout: BLayout,
+    /// Row stride of a `RowMajor` B (defaults to N; a multiple of 4 enables the texture kernel
+    /// for any N, with B's rows zero-padded).
+    pub b_stride: usize,
     pub relu: bool,
     /// Row stride of A (defaults to K) and where A starts.
     pub a_stride: usize,
@@ -112,6 +148,7 @@ impl Matmul {
             n,
             k,
             b_layout: BLayout::Transposed,
+            b_stride: n,
             relu: false,
             a_stride: k,
             a_offset: 0,
@@ -123,6 +160,11 @@ impl Matmul {
             c_batch: 0,
             tiles: None,
         }
+    }
+
+    pub fn b_stride(mut self, stride: usize) -> Self {
+        self.b_stride = stride;
+        self
     }
 
     pub fn relu(mut self, on: bool) -> Self {
@@ -166,7 +208,7 @@ impl Matmul {
 
     /// Whether the vec4 kernels apply; otherwise the scalar kernel runs.
     fn vectorised(&self) -> bool {
-        let n_ok = self.b_layout == BLayout::Transposed || self.n.is_multiple_of(4);
+        let n_ok = self.b_layout == BLayout::Transposed || self.b_stride.is_multiple_of(4);
         self.k.is_multiple_of(4)
             && self.a_stride.is_multiple_of(4)
             && self.a_offset.is_multiple_of(4)
@@ -218,7 +260,23 @@ impl Matmul {
             a,
             self.a_offset + last * self.a_batch + (self.m - 1) * self.a_stride + self.k,
         )?;
-        require_len("matmul B", b, last * self.b_batch + self.n * self.k)?;
+        let b_len = match self.b_layout {
+            BLayout::Transposed => self.n * self.k,
+            BLayout::RowMajor => {
+                require(self.b_stride >= self.n, what, || {
+                    format!(
+                        "B row stride {} is shorter than n={}",
+                        self.b_stride, self.n
+                    )
+                })?;
+                if self.vectorised() {
+                    self.k * self.b_stride
+                } else {
+                    (self.k - 1) * self.b_stride + self.n
+                }
+            }
+        };
+        require_len("matmul B", b, last * self.b_batch + b_len)?;
         require_len(
             "matmul C",
             c,
@@ -234,11 +292,13 @@ impl Matmul {
                 last * r_batch + (self.m - 1) * self.c_stride + self.n,
             )?;
         }
-        let tiles = self.tiles.unwrap_or_else(|| Tiles::for_engine(engine));
+        let tiles = self
+            .tiles
+            .unwrap_or_else(|| Tiles::for_engine(engine, self.b_layout, self.n));
         let vec = self.vectorised();
         let (kernel, spec, div) = match (vec, self.b_layout) {
             (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),
-            (true, BLayout::RowMajor) => (&MATMUL_NN, tiles.spec(), 4),
+            (true, BLayout::RowMajor) => (&MATMUL_TEX, tiles.tex_spec(), 4),
             (false, layout) => (
                 &SCALAR,
                 tiles
@@ -266,7 +326,8 @@ impl Matmul {
             b_batch: to_u32(what, self.b_batch / div)?,
             c_batch: to_u32(what, self.c_batch)?,
             r_batch: to_u32(what, addend.map_or(0, |(_, s)| s))?,
-            _pad: [0; 3],
+            b_stride: to_u32(what, self.b_stride / div)?,
+            _pad: [0; 2],
         };
         let gx = groups(what, self.n, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(what, self.m, (tiles.tm * tiles.wg_y) as usize)?;
@@ -297,5 +358,6 @@ struct Params {
     b_batch: u32,
     c_batch: u32,
     r_batch: u32,
-    _pad: [u32; 3],
+    b_stride: u32,
+    _pad: [u32; 2],
 }

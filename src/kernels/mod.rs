@@ -28,6 +28,10 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
     ("matmul.wgsl", include_str!("../../shaders/matmul.wgsl")),
     (
+        "matmul_tex.wgsl",
+        include_str!("../../shaders/matmul_tex.wgsl"),
+    ),
+    (
         "matmul_scalar.wgsl",
         include_str!("../../shaders/matmul_scalar.wgsl"),
     ),

@@ -2,7 +2,6 @@
 
 use crate::error::Result;
 use crate::gpu::{Dispatch, Engine, GpuTensor};
-use crate::kernels::matmul::Matmul;
 use crate::kernels::scoring::Head;
 use crate::model::layers::Linear;
 use crate::model::weights::WeightFile;
@@ -130,7 +129,7 @@ impl Heads {
                         (&s.hidden, wide, h * f)
                     };
                     work.push(
-                        Matmul::new(rows, 1, f)
+                        last.product(rows)
                             .a_view(stride, offset)
                             .c_view(1, (b * 9 + h) * n + c0)
                             .build(engine, a, &last.weight, last.bias.as_ref(), logits)?,

@@ -4,10 +4,12 @@ use crate::error::Result;
 use crate::gpu::{Dispatch, Engine, GpuTensor};
 use crate::kernels::attention::{Attention, View};
 use crate::kernels::layernorm::{layer_norm_broadcast, Broadcast};
-use crate::kernels::matmul::Matmul;
+use crate::kernels::matmul::{BLayout, Matmul};
 use crate::model::weights::WeightFile;
 
-/// A Linear layer, PyTorch layout `[out, in]`.
+/// A Linear layer. The weight is kept transposed, `[in, out]` with each row zero-padded to a
+/// multiple of 4 columns, and a frozen texture mirror: the fast GEMM reads `B` as `[K, N]`
+/// through a texture.
 pub struct Linear {
     pub weight: GpuTensor,
     pub bias: Option<GpuTensor>,
@@ -41,8 +43,15 @@ impl Linear {
         out_features: usize,
         in_features: usize,
     ) -> Result<Self> {
+        let stride = out_features.next_multiple_of(4);
+        let mut transposed = vec![0.0f32; in_features * stride];
+        for (o, row) in w.chunks_exact(in_features).enumerate() {
+            for (i, v) in row.iter().enumerate() {
+                transposed[i * stride + o] = *v;
+            }
+        }
         Ok(Self {
-            weight: engine.upload_f32(label, w, &[out_features, in_features])?,
+            weight: engine.upload_frozen_f32(label, &transposed, &[in_features, stride])?,
             bias: b
                 .map(|b| engine.upload_f32(label, b, &[out_features]))
                 .transpose()?,
@@ -53,6 +62,8 @@ impl Linear {
 
     pub fn product(&self, rows: usize) -> Matmul {
         Matmul::new(rows, self.out_features, self.in_features)
+            .b_layout(BLayout::RowMajor)
+            .b_stride(self.out_features.next_multiple_of(4))
     }
 
     /// `c = a·Wᵀ + b` over `rows` packed rows.

@@ -6,7 +6,6 @@ use crate::augment::rotation::{panorama_layout, window_start};
 use crate::error::{Error, Result};
 use crate::gpu::{encode, Dispatch, Engine, GpuTensor, Profiler, Timing};
 use crate::kernels::gather::Gather;
-use crate::kernels::matmul::Matmul;
 use crate::kernels::pool::Pool;
 use crate::kernels::preprocess::{Preprocess, Segment, StitchLayout};
 use crate::kernels::scoring::score;
@@ -156,8 +155,11 @@ impl Planner {
     pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
         let wf = WeightFile::open(path)?;
         let config = resolve_config(&wf, &opts.overrides)?;
+        let mirrors_before = engine.mirror_bytes_created();
         let graph = Graph::load(engine, &wf, &config)?;
-        Self::build(engine, config, graph, opts)
+        let mut planner = Self::build(engine, config, graph, opts)?;
+        planner.peak_bytes += engine.mirror_bytes_created() - mirrors_before;
+        Ok(planner)
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -177,7 +179,7 @@ impl Planner {
         self.graph.params
     }
 
-    /// GPU memory of every buffer the plan allocated (weights included).
+    /// GPU memory of every buffer and texture mirror the plan allocated (weights included).
     pub fn gpu_bytes(&self) -> u64 {
         self.peak_bytes
     }
@@ -367,7 +369,9 @@ impl Planner {
         core.extend(staged(
             "memory",
             vec![
-                Matmul::new(t, d, c)
+                graph
+                    .downscale
+                    .product(t)
                     .batched(b, t * c, 0, t * d)
                     .build_with_addend(
                         engine,

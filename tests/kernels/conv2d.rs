@@ -3,7 +3,7 @@ use dsup_wgpu::kernels::matmul::Tiles;
 
 use crate::common::{assert_close, engine, Rng};
 
-/// Direct NHWC convolution in f64, weight `[co, ky, kx, ci]`.
+/// Direct NHWC convolution in f64, weight in PyTorch's `[co, ci, ky, kx]`.
 fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>) -> Vec<f32> {
     let (oh, ow) = c.out_hw();
     let mut out = vec![0.0f32; c.batch * oh * ow * c.out_c];
@@ -23,7 +23,7 @@ fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>
                                 let xv = x[((b * c.in_h + iy as usize) * c.in_w + ix as usize)
                                     * c.in_c
                                     + ci];
-                                let wv = w[((co * c.kernel + ky) * c.kernel + kx) * c.in_c + ci];
+                                let wv = w[((co * c.in_c + ci) * c.kernel + ky) * c.kernel + kx];
                                 acc += f64::from(xv) * f64::from(wv);
                             }
                         }
@@ -45,12 +45,14 @@ fn check(c: Conv2d, with_residual: bool, tiles: Option<Tiles>, seed: u64) {
     let e = engine();
     let mut rng = Rng::new(seed);
     let x = rng.vec(c.batch * c.in_h * c.in_w * c.in_c, -1.0, 1.0);
-    let w = rng.vec(c.weight_len(), -0.5, 0.5);
+    let w = rng.vec(c.out_c * c.in_c * c.kernel * c.kernel, -0.5, 0.5);
+    let (w_gemm, _) = to_channels_last(&w, c.out_c, c.in_c, c.kernel);
+    assert_eq!(w_gemm.len(), c.weight_len());
     let bias = rng.vec(c.out_c, -1.0, 1.0);
     let out_len: usize = c.output_shape().iter().product();
     let res = rng.vec(out_len, -1.0, 1.0);
     let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
-    let tw = e.upload_f32("w", &w, &[w.len()]).unwrap();
+    let tw = e.upload_f32("w", &w_gemm, &[w_gemm.len()]).unwrap();
     let tb = e.upload_f32("b", &bias, &[bias.len()]).unwrap();
     let tr = e.upload_f32("r", &res, &[out_len]).unwrap();
     let to = e.tensor("o", &c.output_shape()).unwrap();
@@ -112,6 +114,12 @@ fn tile_variants() {
             tn: 4,
             wg_x: 8,
             wg_y: 8,
+        },
+        Tiles {
+            tm: 16,
+            tn: 8,
+            wg_x: 8,
+            wg_y: 4,
         },
         Tiles {
             tm: 4,

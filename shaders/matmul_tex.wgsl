@@ -1,0 +1,127 @@
+// C = A·B with both operands read through texture mirrors (see src/gpu/tensor.rs: vec4 i of a
+// tensor is texel (i % 1024, i / 1024)):
+//
+//   C[m, n] = sum_k A[m, k] * B[k, n]  (+ bias[n]) (+ R[m, n]) (ReLU)      -- B is [K, N]
+//
+// R is an optional addend with C's row stride (per problem: r_batch, 0 to share one). A may be a
+// strided view and C a strided view of a wider buffer. K must be a multiple of 4 and B's rows
+// are whole vec4s (zero-padded past N when N is not a multiple of 4); the scalar kernel covers
+// the rest.
+//
+// Each invocation owns TM rows by TN4 vec4 columns of C, held in separate variables (the
+// `// unroll` blocks of src/gpu/shader.rs): an indexed accumulator array would live in scratch
+// memory on lavapipe. Per group of 4 k, it fetches TM texels of A and 4 * TN4 of B for
+// 4 * TM * TN4 vec4 multiply-adds.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R
+    a_stride: u32,    // A row stride, in vec4
+    a_offset: u32,    // A start, in vec4
+    c_stride: u32,    // C row stride, in floats
+    c_offset: u32,    // C start, in floats
+    batch: u32,       // independent problems along grid z
+    a_batch: u32,     // A stride between problems, in vec4
+    b_batch: u32,     // B stride between problems, in vec4
+    c_batch: u32,     // C stride between problems, in floats
+    r_batch: u32,     // R stride between problems, in floats
+    b_stride4: u32,   // B row stride, in vec4 (ceil(N / 4), or more)
+    _pad1: u32,
+    _pad2: u32,
+}
+
+const TM: u32 = 16u; // spec
+const TN4: u32 = 2u; // spec
+const WG_X: u32 = 8u; // spec
+const WG_Y: u32 = 4u; // spec
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var a_tex: texture_2d<f32>;
+@group(0) @binding(2) var b_tex: texture_2d<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read> addend: array<f32>;
+@group(0) @binding(5) var<storage, read_write> c: array<f32>;
+
+fn texel_a(i: u32) -> vec4<f32> {
+    return textureLoad(a_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
+
+fn texel_b(i: u32) -> vec4<f32> {
+    return textureLoad(b_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
+
+fn put(v: f32, row: u32, col: u32, z: u32) {
+    if (col >= p.n) {
+        return;
+    }
+    var r = v;
+    if ((p.flags & 1u) != 0u) {
+        r = r + bias[col];
+    }
+    let at = row * p.c_stride + col;
+    if ((p.flags & 4u) != 0u) {
+        r = r + addend[z * p.r_batch + at];
+    }
+    if ((p.flags & 2u) != 0u) {
+        r = max(r, 0.0);
+    }
+    c[p.c_offset + z * p.c_batch + at] = r;
+}
+
+fn put4(v: vec4<f32>, row: u32, col4: u32, z: u32) {
+    if (row >= p.m) {
+        return;
+    }
+    put(v.x, row, col4 * 4u, z);
+    put(v.y, row, col4 * 4u + 1u, z);
+    put(v.z, row, col4 * 4u + 2u, z);
+    put(v.w, row, col4 * 4u + 3u, z);
+}
+
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row0 = gid.y * TM;
+    let col40 = gid.x * TN4;
+    let k4 = p.k / 4u;
+    let n4 = (p.n + 3u) / 4u;
+    let bs = p.b_stride4;
+    if (row0 >= p.m || col40 >= n4) {
+        return;
+    }
+    let a0 = p.a_offset + gid.z * p.a_batch;
+    let b0 = gid.z * p.b_batch;
+    // unroll i < TM
+    let a_row{i} = a0 + min(row0 + {i}u, p.m - 1u) * p.a_stride;
+    // unroll j < TN4
+    var acc{i}_{j} = vec4<f32>(0.0);
+    // end unroll
+    // end unroll
+    // unroll j < TN4
+    let b_col{j} = b0 + min(col40 + {j}u, n4 - 1u);
+    // end unroll
+    for (var kk = 0u; kk < k4; kk++) {
+        let b_row = kk * 4u * bs;
+        // unroll j < TN4
+        let w0_{j} = texel_b(b_row + b_col{j});
+        let w1_{j} = texel_b(b_row + bs + b_col{j});
+        let w2_{j} = texel_b(b_row + 2u * bs + b_col{j});
+        let w3_{j} = texel_b(b_row + 3u * bs + b_col{j});
+        // end unroll
+        // unroll i < TM
+        let x{i} = texel_a(a_row{i} + kk);
+        // unroll j < TN4
+        acc{i}_{j} += x{i}.x * w0_{j};
+        acc{i}_{j} += x{i}.y * w1_{j};
+        acc{i}_{j} += x{i}.z * w2_{j};
+        acc{i}_{j} += x{i}.w * w3_{j};
+        // end unroll
+        // end unroll
+    }
+    // unroll i < TM
+    // unroll j < TN4
+    put4(acc{i}_{j}, row0 + {i}u, col40 + {j}u, gid.z);
+    // end unroll
+    // end unroll
+}
