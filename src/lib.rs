@@ -11,5 +11,5 @@ pub mod kernels;
 pub mod model;
 
 pub use error::{Error, Result};
-pub use gpu::{BackendChoice, Engine, EngineOptions, GpuTensor};
+pub use gpu::{BackendChoice, Engine, EngineOptions, GpuTensor, Precision};
 pub use model::{EgoStatus, Frame, FrameImages, Plan, Planner, PlannerOptions, RgbImage};

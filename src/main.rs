@@ -13,7 +13,7 @@ use dsup_wgpu::augment::rotation::{
     into_original_frame, into_rotated_frame, max_angle_deg, panorama_layout, window_offset,
     window_start,
 };
-use dsup_wgpu::gpu::{format_table, group_by_stage};
+use dsup_wgpu::gpu::{default_cache_dir, format_table, group_by_stage, Precision};
 use dsup_wgpu::io::frames::{
     find_image, list_frames, load_frame, load_panorama, read_ego, read_rgb, read_trajectory,
     FrameEntry,
@@ -107,6 +107,10 @@ struct DeviceArgs {
     /// Case-insensitive substring of the adapter name (default: WGPU_ADAPTER_NAME).
     #[arg(long)]
     adapter: Option<String>,
+    /// Do not read or write the persisted pipeline cache (default folder: $DSUP_WGPU_CACHE_DIR,
+    /// else $XDG_CACHE_HOME/dsup-wgpu, else ~/.cache/dsup-wgpu).
+    #[arg(long)]
+    no_pipeline_cache: bool,
 }
 
 impl DeviceArgs {
@@ -115,6 +119,11 @@ impl DeviceArgs {
         let engine = Engine::new(&EngineOptions {
             backend,
             adapter_name: self.adapter.clone(),
+            pipeline_cache_dir: if self.no_pipeline_cache {
+                None
+            } else {
+                default_cache_dir()
+            },
         })?;
         if engine.is_software() {
             eprintln!(
@@ -140,6 +149,15 @@ struct ModelArgs {
     /// Frames planned per GPU submit.
     #[arg(long, default_value_t = 1)]
     batch: usize,
+    /// Storage of the GEMM, conv and attention weights; arithmetic is f32 either way.
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: PrecisionArg,
+}
+
+#[derive(Copy, Clone, ValueEnum)]
+enum PrecisionArg {
+    F32,
+    F16,
 }
 
 impl ModelArgs {
@@ -156,9 +174,17 @@ impl ModelArgs {
                 top_k: self.topk,
                 ..Default::default()
             },
+            precision: match self.precision {
+                PrecisionArg::F32 => Precision::F32,
+                PrecisionArg::F16 => Precision::F16,
+            },
             ..Default::default()
         };
-        Planner::load(engine, &path, &opts).map_err(anyhow::Error::from)
+        let planner = Planner::load(engine, &path, &opts)?;
+        if let Err(e) = engine.save_pipeline_cache() {
+            eprintln!("warning: {e}");
+        }
+        Ok(planner)
     }
 }
 

@@ -10,6 +10,7 @@ use common::{assert_close, engine};
 use dsup_wgpu::model::{
     EgoStatus, Frame, FrameImages, Intermediate, Planner, PlannerOptions, RgbImage,
 };
+use dsup_wgpu::Precision;
 use safetensors::SafeTensors;
 
 fn fixture(name: &str) -> PathBuf {
@@ -110,6 +111,34 @@ fn selected_trajectory_and_top_k_match_pytorch() {
             p.vocabulary_entry(plan.vocab_index)
         );
     }
+}
+
+#[test]
+fn f16_weights_select_the_same_trajectories_in_less_memory() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    let load = |precision| {
+        let opts = PlannerOptions {
+            batch: 3,
+            precision,
+            ..Default::default()
+        };
+        Planner::load(engine(), &fixture("weights.safetensors"), &opts)
+            .expect("golden weights load")
+    };
+    let full = load(Precision::F32);
+    let half = load(Precision::F16);
+    let best = cases.i32("best_index");
+    for (i, plan) in half.plan(&frames).expect("plan").iter().enumerate() {
+        assert_eq!(plan.vocab_index as i32, best[i], "frame {i}: f16 selection");
+    }
+    // Every GEMM, conv and attention weight halves; norms, biases and activations do not.
+    assert!(
+        half.gpu_bytes() < full.gpu_bytes(),
+        "f16 plan {} bytes, f32 plan {} bytes",
+        half.gpu_bytes(),
+        full.gpu_bytes()
+    );
 }
 
 #[test]

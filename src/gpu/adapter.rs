@@ -50,6 +50,9 @@ pub struct EngineOptions {
     pub backend: BackendChoice,
     /// Case-insensitive substring of the adapter name; `WGPU_ADAPTER_NAME` when `None`.
     pub adapter_name: Option<String>,
+    /// Folder for the persisted pipeline cache (see [`crate::gpu::default_cache_dir`]); `None`
+    /// keeps nothing on disk.
+    pub pipeline_cache_dir: Option<std::path::PathBuf>,
 }
 
 /// Ranks device types: discrete > integrated > virtual > other > software. Among equals the

@@ -124,6 +124,15 @@ impl Engine {
                     refresh.push((*t).clone());
                 }
                 wgpu::BindingResource::TextureView(&mirror.view)
+            } else if t.texture_only {
+                return Err(Error::shape(
+                    pipeline.name.clone(),
+                    format!(
+                        "binding {} needs a storage buffer, but tensor {:?} exists only as a texture (weights)",
+                        first + i as u32,
+                        t.shape()
+                    ),
+                ));
             } else {
                 t.buffer.as_entire_binding()
             };

@@ -2,11 +2,14 @@
 //! bind-group layouts.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
 use crate::gpu::adapter::{self, EngineOptions};
+use crate::gpu::pipeline_cache::DiskCache;
 use crate::gpu::shader::{specialise, Access, Kernel, Spec};
+use crate::gpu::{GpuTensor, Precision};
 
 /// A compiled kernel variant with the layout its bind groups must follow.
 #[derive(Debug)]
@@ -31,8 +34,28 @@ struct Inner {
     info: Option<wgpu::AdapterInfo>,
     pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
     pool: crate::gpu::BufferPool,
-    /// Bytes of every texture mirror created so far (they live as long as their tensors).
-    mirror_bytes: std::sync::atomic::AtomicU64,
+    /// Bytes of every tensor buffer, texture mirror and staging buffer created so far.
+    allocated: std::sync::atomic::AtomicU64,
+    disk_cache: Option<DiskCache>,
+    /// Storage of weights uploaded with [`Engine::upload_weights`] (0: f32, 1: f16); set for
+    /// the duration of a model load by [`Engine::weight_precision_scope`].
+    weight_precision: AtomicU8,
+    unused: std::sync::OnceLock<GpuTensor>,
+    /// Held by a model load, so two loads with different precisions cannot interleave.
+    loading: Mutex<()>,
+}
+
+/// Restores the previous weight precision when dropped.
+pub struct PrecisionScope<'e> {
+    engine: &'e Engine,
+    previous: Precision,
+    _lock: std::sync::MutexGuard<'e, ()>,
+}
+
+impl Drop for PrecisionScope<'_> {
+    fn drop(&mut self) {
+        self.engine.set_weight_precision(self.previous);
+    }
 }
 
 impl std::fmt::Debug for Engine {
@@ -63,7 +86,27 @@ impl Engine {
                 memory_hints: wgpu::MemoryHints::Performance,
                 trace: wgpu::Trace::Off,
             }))?;
-        Ok(Self::wrap(device, queue, Some(info)))
+        let cache = opts
+            .pipeline_cache_dir
+            .as_deref()
+            .and_then(|dir| DiskCache::open(&device, &info, dir));
+        let mut engine = Self::wrap(device, queue, Some(info));
+        if let Some(inner) = Arc::get_mut(&mut engine.inner) {
+            inner.disk_cache = cache;
+        }
+        Ok(engine)
+    }
+
+    /// Persists the driver's pipeline cache (when the engine was created with a cache folder
+    /// and the backend supports one). Returns where it went and how many bytes.
+    pub fn save_pipeline_cache(&self) -> Result<Option<(std::path::PathBuf, usize)>> {
+        match &self.inner.disk_cache {
+            Some(c) => c.save().map_err(|e| Error::File {
+                path: c.path().to_path_buf(),
+                detail: format!("could not write the pipeline cache: {e}"),
+            }),
+            None => Ok(None),
+        }
     }
 
     /// Runs on a device the application already owns. No instance or adapter is created; the
@@ -88,7 +131,11 @@ impl Engine {
                 info,
                 pipelines: Mutex::new(HashMap::new()),
                 pool: Default::default(),
-                mirror_bytes: Default::default(),
+                allocated: Default::default(),
+                disk_cache: None,
+                weight_precision: AtomicU8::new(0),
+                loading: Mutex::new(()),
+                unused: Default::default(),
             }),
         }
     }
@@ -145,18 +192,64 @@ impl Engine {
         &self.inner.pool
     }
 
-    /// Bytes of all texture mirrors this engine has created; a plan's share is the growth
-    /// across its construction.
-    pub fn mirror_bytes_created(&self) -> u64 {
-        self.inner
-            .mirror_bytes
-            .load(std::sync::atomic::Ordering::Relaxed)
+    /// Bytes of every tensor buffer, texture mirror and staging buffer this engine has
+    /// created (freed ones included); a plan's share is the growth across its construction.
+    pub fn bytes_allocated(&self) -> u64 {
+        self.inner.allocated.load(Ordering::Relaxed)
     }
 
-    pub(crate) fn count_mirror(&self, bytes: u64) {
+    /// A 16-byte storage tensor for bindings a kernel's flags leave unread.
+    pub fn unused_storage(&self) -> GpuTensor {
         self.inner
-            .mirror_bytes
-            .fetch_add(bytes, std::sync::atomic::Ordering::Relaxed);
+            .unused
+            .get_or_init(|| {
+                let buffer = self.device().create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("unused binding"),
+                    size: 16,
+                    usage: wgpu::BufferUsages::STORAGE,
+                    mapped_at_creation: false,
+                });
+                GpuTensor {
+                    buffer,
+                    shape: vec![4],
+                    mirror: Arc::default(),
+                    texture_only: false,
+                }
+            })
+            .clone()
+    }
+
+    pub(crate) fn count_allocation(&self, bytes: u64) {
+        self.inner.allocated.fetch_add(bytes, Ordering::Relaxed);
+    }
+
+    /// Sets the storage of weights uploaded with [`Engine::upload_weights`] until the guard drops.
+    /// The guard holds a lock, so concurrent model loads on one engine take turns.
+    pub fn weight_precision_scope(&self, precision: Precision) -> PrecisionScope<'_> {
+        let lock = self
+            .inner
+            .loading
+            .lock()
+            .unwrap_or_else(|poison| poison.into_inner());
+        let previous = self.weight_precision();
+        self.set_weight_precision(precision);
+        PrecisionScope {
+            engine: self,
+            previous,
+            _lock: lock,
+        }
+    }
+
+    pub(crate) fn weight_precision(&self) -> Precision {
+        match self.inner.weight_precision.load(Ordering::Relaxed) {
+            1 => Precision::F16,
+            _ => Precision::F32,
+        }
+    }
+
+    fn set_weight_precision(&self, p: Precision) {
+        let v = u8::from(p == Precision::F16);
+        self.inner.weight_precision.store(v, Ordering::Relaxed);
     }
 
     pub fn pipeline_count(&self) -> usize {
@@ -248,7 +341,7 @@ impl Engine {
             module: &module,
             entry_point: Some(kernel.entry),
             compilation_options: Default::default(),
-            cache: None,
+            cache: self.inner.disk_cache.as_ref().map(|c| &c.cache),
         });
         if let Some(err) = pollster::block_on(scope.pop()) {
             return Err(Error::Shader {

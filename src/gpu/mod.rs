@@ -4,6 +4,7 @@
 mod adapter;
 mod dispatch;
 mod engine;
+mod pipeline_cache;
 mod pool;
 mod profile_table;
 mod profiler;
@@ -12,8 +13,9 @@ mod tensor;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
-pub use engine::{Engine, Pipeline};
+pub use engine::{Engine, Pipeline, PrecisionScope};
+pub use pipeline_cache::default_cache_dir;
 pub use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
 pub use profiler::{Profiler, Timing};
-pub use tensor::GpuTensor;
+pub use tensor::{GpuTensor, Precision};

@@ -25,6 +25,19 @@ pub struct GpuTensor {
     pub(crate) buffer: wgpu::Buffer,
     pub(crate) shape: Vec<usize>,
     pub(crate) mirror: Arc<OnceLock<Mirror>>,
+    /// Weights that exist only as their frozen mirror (the buffer is a placeholder); binding
+    /// one as a storage buffer is an error.
+    pub(crate) texture_only: bool,
+}
+
+/// How weights are stored on the GPU. Kernels always compute in f32: an `rgba16float` texel is
+/// widened by the texture unit (or lavapipe's fetch code) on load, so f16 needs no shader
+/// variant and no SHADER_F16 feature.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    #[default]
+    F32,
+    F16,
 }
 
 /// An `rgba32float` copy of a tensor's buffer. A frozen mirror holds constants (weights) written
@@ -41,7 +54,8 @@ pub(crate) struct Mirror {
 impl Mirror {
     pub fn size_bytes(&self) -> u64 {
         let s = self.texture.size();
-        u64::from(s.width) * u64::from(s.height) * 16
+        let texel = self.texture.format().block_copy_size(None).unwrap_or(16);
+        u64::from(s.width) * u64::from(s.height) * u64::from(texel)
     }
 
     /// Records the buffer-to-texture copies that refresh the mirror: the whole rows, then the
@@ -124,6 +138,7 @@ impl GpuTensor {
             buffer,
             shape: shape.to_vec(),
             mirror: Arc::default(),
+            texture_only: false,
         })
     }
 
@@ -153,27 +168,65 @@ impl Engine {
             usage: STORAGE,
             mapped_at_creation: false,
         });
+        self.count_allocation(bytes);
         Ok(GpuTensor {
             buffer,
             shape: shape.to_vec(),
             mirror: Arc::default(),
+            texture_only: false,
         })
     }
 
-    /// Uploads constants (weights) and writes their texture mirror once; dispatches never
-    /// refresh it.
-    pub fn upload_frozen_f32(
-        &self,
-        label: &str,
-        data: &[f32],
-        shape: &[usize],
-    ) -> Result<GpuTensor> {
-        let t = self.upload_f32(label, data, shape)?;
-        let mirror = self.new_mirror(label, &t, true)?;
-        let mut encoder = self.device().create_command_encoder(&Default::default());
-        mirror.record_refresh(&mut encoder, &t.buffer);
-        self.queue().submit([encoder.finish()]);
-        // A concurrent first use cannot exist: the tensor is not shared yet.
+    /// Uploads weights read only through textures: a frozen mirror in the precision of the
+    /// current [`Engine::weight_precision_scope`] (f32 outside one), and no buffer copy.
+    pub fn upload_weights(&self, label: &str, data: &[f32], shape: &[usize]) -> Result<GpuTensor> {
+        let elems: usize = shape.iter().product();
+        if data.len() != elems {
+            return Err(Error::shape(
+                label,
+                format!("{} elements given for shape {shape:?}", data.len()),
+            ));
+        }
+        let precision = self.weight_precision();
+        let placeholder = self.device().create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: 16,
+            usage: STORAGE,
+            mapped_at_creation: false,
+        });
+        let t = GpuTensor {
+            buffer: placeholder,
+            shape: shape.to_vec(),
+            mirror: Arc::default(),
+            texture_only: true,
+        };
+        let mirror = self.new_mirror(label, &t, precision)?;
+        let size = mirror.texture.size();
+        let texels = (size.width * size.height) as usize;
+        let (bytes, texel_bytes) = match precision {
+            Precision::F32 => {
+                let mut padded = data.to_vec();
+                padded.resize(texels * 4, 0.0);
+                (bytemuck::cast_slice::<f32, u8>(&padded).to_vec(), 16)
+            }
+            Precision::F16 => {
+                let mut padded: Vec<half::f16> =
+                    data.iter().map(|&v| half::f16::from_f32(v)).collect();
+                padded.resize(texels * 4, half::f16::ZERO);
+                (bytemuck::cast_slice::<half::f16, u8>(&padded).to_vec(), 8)
+            }
+        };
+        self.queue().write_texture(
+            mirror.texture.as_image_copy(),
+            &bytes,
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(MIRROR_WIDTH * texel_bytes),
+                rows_per_image: Some(size.height),
+            },
+            size,
+        );
+        // The tensor is not shared yet, so nothing else can have set the mirror.
         let _ = t.mirror.set(mirror);
         Ok(t)
     }
@@ -183,7 +236,7 @@ impl Engine {
         if let Some(m) = t.mirror.get() {
             return Ok(m);
         }
-        let m = self.new_mirror(label, t, false)?;
+        let m = self.new_mirror(label, t, Precision::F32)?;
         // Another thread may have won the race; either mirror is equivalent and unfilled.
         let _ = t.mirror.set(m);
         t.mirror
@@ -191,12 +244,16 @@ impl Engine {
             .ok_or_else(|| Error::shape(label, "texture mirror vanished"))
     }
 
-    fn new_mirror(&self, label: &str, t: &GpuTensor, frozen: bool) -> Result<Mirror> {
+    /// A mirror for `t`: frozen (written once by the caller) when `t` is texture-only, else
+    /// refreshed from the buffer, which must then hold whole vec4s.
+    fn new_mirror(&self, label: &str, t: &GpuTensor, precision: Precision) -> Result<Mirror> {
         let texels = t.len().max(1).div_ceil(4);
         let height = texels.div_ceil(MIRROR_WIDTH as usize);
         let max = self.limits().max_texture_dimension_2d as usize;
-        if (t.buffer.size() as usize) < texels * 16
-            || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC)
+        let frozen = t.texture_only;
+        if !frozen
+            && ((t.buffer.size() as usize) < texels * 16
+                || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
         {
             return Err(Error::shape(
                 label,
@@ -228,12 +285,16 @@ impl Engine {
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
+            format: match precision {
+                Precision::F32 => wgpu::TextureFormat::Rgba32Float,
+                Precision::F16 => wgpu::TextureFormat::Rgba16Float,
+            },
             usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
         let view = texture.create_view(&Default::default());
-        self.count_mirror(u64::from(MIRROR_WIDTH) * height as u64 * 16);
+        let texel_bytes = if precision == Precision::F16 { 8 } else { 16 };
+        self.count_allocation(u64::from(MIRROR_WIDTH) * height as u64 * texel_bytes);
         Ok(Mirror {
             texture,
             view,
@@ -301,6 +362,7 @@ impl Engine {
     }
 
     pub(crate) fn staging(&self, size: u64) -> wgpu::Buffer {
+        self.count_allocation(size);
         self.device().create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size,

@@ -329,13 +329,21 @@ impl Matmul {
             b_stride: to_u32(what, self.b_stride / div)?,
             _pad: [0; 2],
         };
+        // Bias and addend bindings exist even when the flags leave them unread.
+        let unused = engine.unused_storage();
         let gx = groups(what, self.n, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(what, self.m, (tiles.tm * tiles.wg_y) as usize)?;
         engine.dispatch(DispatchDesc {
             kernel,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &[a, b, bias.unwrap_or(b), addend.map_or(b, |(r, _)| r), c],
+            tensors: &[
+                a,
+                b,
+                bias.unwrap_or(&unused),
+                addend.map_or(&unused, |(r, _)| r),
+                c,
+            ],
             groups: [gx, gy, to_u32(what, self.batch)?],
             flops: self.flops(),
         })

@@ -50,7 +50,7 @@ impl ConvBn {
         );
         let (cl, in_c4) = to_channels_last(&folded, out_c, in_c, k);
         Ok(Self {
-            weight: engine.upload_frozen_f32(conv, &cl, &[cl.len()])?,
+            weight: engine.upload_weights(conv, &cl, &[cl.len()])?,
             bias: engine.upload_f32(bn, &bias, &[out_c])?,
             in_c: in_c4,
             out_c,

@@ -51,7 +51,7 @@ impl Linear {
             }
         }
         Ok(Self {
-            weight: engine.upload_frozen_f32(label, &transposed, &[in_features, stride])?,
+            weight: engine.upload_weights(label, &transposed, &[in_features, stride])?,
             bias: b
                 .map(|b| engine.upload_f32(label, b, &[out_features]))
                 .transpose()?,

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use crate::augment::rotation::{panorama_layout, window_start};
 use crate::error::{Error, Result};
-use crate::gpu::{encode, Dispatch, Engine, GpuTensor, Profiler, Timing};
+use crate::gpu::{encode, Dispatch, Engine, GpuTensor, Precision, Profiler, Timing};
 use crate::kernels::gather::Gather;
 use crate::kernels::pool::Pool;
 use crate::kernels::preprocess::{Preprocess, Segment, StitchLayout};
@@ -36,6 +36,9 @@ pub struct PlannerOptions {
     /// Also run the refinement heads on every refinement layer (the official training-time
     /// deep supervision); only the last layer decides. For debugging.
     pub refine_all_layers: bool,
+    /// Storage of the GEMM, conv and attention weights (norms, biases and the vocabulary stay
+    /// f32); all arithmetic is f32 either way.
+    pub precision: Precision,
     pub overrides: Overrides,
 }
 
@@ -45,6 +48,7 @@ impl Default for PlannerOptions {
             batch: 1,
             cache_vocabulary: true,
             refine_all_layers: false,
+            precision: Precision::F32,
             overrides: Overrides::default(),
         }
     }
@@ -155,10 +159,15 @@ impl Planner {
     pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
         let wf = WeightFile::open(path)?;
         let config = resolve_config(&wf, &opts.overrides)?;
-        let mirrors_before = engine.mirror_bytes_created();
-        let graph = Graph::load(engine, &wf, &config)?;
+        let allocated_before = engine.bytes_allocated();
+        let graph = {
+            let _precision = engine.weight_precision_scope(opts.precision);
+            Graph::load(engine, &wf, &config)?
+        };
         let mut planner = Self::build(engine, config, graph, opts)?;
-        planner.peak_bytes += engine.mirror_bytes_created() - mirrors_before;
+        // Everything the load created (weights, their mirrors, activations, staging): the plan
+        // frees nothing while it lives, so this is its peak.
+        planner.peak_bytes = engine.bytes_allocated() - allocated_before;
         Ok(planner)
     }
 
@@ -625,12 +634,6 @@ impl Planner {
             );
         }
 
-        let weights_bytes = (graph.params * 4) as u64;
-        let peak_bytes = weights_bytes
-            + Self::buffer_bytes(&bufs)
-            + camera_pixels.size_bytes()
-            + stitched_pixels.size_bytes()
-            + panorama_pixels.size_bytes();
         Ok(Self {
             engine: engine.clone(),
             config,
@@ -647,60 +650,9 @@ impl Planner {
             panorama_pixels,
             panorama_pre: std::sync::Mutex::new(panorama_pre),
             panorama_dispatch,
-            peak_bytes,
+            // Set by `load`, which sees every allocation.
+            peak_bytes: 0,
         })
-    }
-
-    fn buffer_bytes(b: &Buffers) -> u64 {
-        let s1 = &b.stage1;
-        let r = &b.refine;
-        let scratch = |s: &DecoderScratch| {
-            [&s.qkv, &s.attn, &s.proj, &s.x1, &s.x2, &s.hidden, &s.kv]
-                .iter()
-                .map(|t| t.size_bytes())
-                .sum::<u64>()
-        };
-        let list = [
-            &b.input,
-            &b.memory,
-            &b.refine_memory,
-            &b.status,
-            &b.beta,
-            &b.vocab_hidden,
-            &b.vocab_embed,
-            &b.vocab_x1,
-            &b.vocab_encoded,
-            &b.queries,
-            &b.cross_queries,
-            &b.layer_out[0],
-            &b.layer_out[1],
-            &b.decoded,
-            &b.logits,
-            &b.scores,
-            &b.top_idx,
-            &b.top_val,
-            &b.candidates,
-            &b.trajectories,
-            &b.refine_out[0],
-            &b.refine_out[1],
-            &b.refine_logits,
-            &b.refine_scores,
-            &b.best_idx,
-            &b.best_val,
-            &b.best_traj,
-        ];
-        list.iter().map(|t| t.size_bytes()).sum::<u64>()
-            + scratch(s1)
-            + scratch(r)
-            + b.backbone.size_bytes()
-            + b.pooled.as_ref().map_or(0, GpuTensor::size_bytes)
-            + b.head_scratch.size_bytes()
-            + b.refine_head_scratch.size_bytes()
-            + b.refine_layer_logits
-                .iter()
-                .map(GpuTensor::size_bytes)
-                .sum::<u64>()
-            + b.staging.size()
     }
 
     /// Checks one frame against what the planner can take.
