@@ -57,13 +57,28 @@ fn time(e: &Engine, d: &Dispatch, iters: u64) -> Duration {
     }
 }
 
+/// The CPU's practical f32 peak in GFLOP/s, measured outside (`tools/cpu_peak.py`: numpy /
+/// OpenBLAS sgemm on the same cores) and given as `DSUP_CPU_PEAK_GFLOPS`.
+fn cpu_peak() -> Option<f64> {
+    std::env::var("DSUP_CPU_PEAK_GFLOPS").ok()?.parse().ok()
+}
+
 fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch, work: u64) {
     // Warm-up outside the measurement: the first dispatch JIT-compiles on lavapipe.
     let once = time(e, d, 1);
+    let second = time(e, d, 1);
+    let rate = work as f64 / second.as_secs_f64() / 1e9;
+    let share = match (cpu_peak(), d.flops() > 0.0) {
+        (Some(peak), true) => format!(
+            ", {:.1}% of the CPU's {peak} GFLOP/s sgemm",
+            100.0 * rate / peak
+        ),
+        _ => String::new(),
+    };
     eprintln!(
-        "{group}/{id}: first timed run {:.2} ms, {:.2} G/s",
+        "{group}/{id}: first run {:.2} ms (JIT included), second {:.2} ms, {rate:.2} G/s{share}",
         once.as_secs_f64() * 1e3,
-        work as f64 / once.as_secs_f64() / 1e9
+        second.as_secs_f64() * 1e3,
     );
     let mut g = c.benchmark_group(group);
     // Flat sampling: ten samples of equal iteration counts, so a kernel that takes seconds on a
@@ -86,49 +101,31 @@ fn linear(c: &mut Criterion) {
     let w = filled(&e, n * k, 2);
     let bias = filled(&e, n, 3);
     let out = e.tensor("c", &[m, n]).expect("alloc");
-    let tiles = [
-        ("default", None),
-        (
-            "8x4_wg8x4",
-            Some(Tiles {
-                tm: 8,
-                tn: 4,
-                wg_x: 8,
-                wg_y: 4,
-            }),
-        ),
-        (
-            "8x8_wg8x4",
-            Some(Tiles {
-                tm: 8,
-                tn: 8,
-                wg_x: 8,
-                wg_y: 4,
-            }),
-        ),
-        (
-            "4x4_wg16x8",
-            Some(Tiles {
-                tm: 4,
-                tn: 4,
-                wg_x: 16,
-                wg_y: 8,
-            }),
-        ),
-    ];
-    for (name, t) in tiles {
-        let mut p = Matmul::new(m, n, k).relu(true);
+    // The model's path: B = Wᵀ as [K, N], both operands through texture mirrors.
+    let wt = filled(&e, k * n, 4);
+    let tile = |tm, tn| Tiles {
+        tm,
+        tn,
+        wg_x: 8,
+        wg_y: 4,
+    };
+    for (name, t) in [
+        ("texture_default", None),
+        ("texture_16x8", Some(tile(16, 8))),
+        ("texture_8x8", Some(tile(8, 8))),
+    ] {
+        let mut p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor).relu(true);
         p.tiles = t;
-        let d = p.build(&e, &a, &w, Some(&bias), &out).expect("build");
+        let d = p.build(&e, &a, &wt, Some(&bias), &out).expect("build");
         bench_one(c, "linear_8192x256to1024", name, &e, &d, p.flops() as u64);
     }
-    let wt = filled(&e, k * n, 4);
-    let p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor);
-    let d = p.build(&e, &a, &wt, Some(&bias), &out).expect("build");
+    // PyTorch's [N, K] weight read from storage buffers, for comparison.
+    let p = Matmul::new(m, n, k).relu(true);
+    let d = p.build(&e, &a, &w, Some(&bias), &out).expect("build");
     bench_one(
         c,
         "linear_8192x256to1024",
-        "plain_ab",
+        "storage_a_wt",
         &e,
         &d,
         p.flops() as u64,

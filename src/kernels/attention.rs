@@ -58,15 +58,15 @@ pub struct AttentionTiles {
 }
 
 impl AttentionTiles {
-    /// Each K/V load serves TQ queries, and loads dominate on a software adapter: at 2048 x 2048
-    /// x 8 heads on lavapipe, TQ 4 gave 1.67 GFLOP/s, 16 gave 5.48 and 32 gave 9.12
-    /// (examples/tile_sweep.rs), but the driver's JIT time grows with the unrolled tile (tens of
-    /// seconds at 32), so the default is 8 (3.13 GFLOP/s). Short query sets get smaller
-    /// workgroups so both cores still have work.
+    /// Each K/V fetch serves TQ queries. On lavapipe (one core, 2048 x 2048 x 8 heads x 32,
+    /// texture reads): TQ 4 / TK 8 ran 5.2 GFLOP/s after 0.6 s of JIT, 8/8 7.7 after 1.4 s,
+    /// 16/8 10.2 after 4.0 s, 32/4 7.7 after 8.6 s. The 8192-query sets of a full-size model
+    /// take 16/8; short ones (refinement, tests) compile fast and get smaller workgroups so
+    /// both cores still have work.
     pub fn for_engine(engine: &Engine, nq: usize) -> Self {
         match (engine.is_software(), nq >= 4096) {
             (true, true) => Self {
-                tq: 8,
+                tq: 16,
                 tk: 8,
                 wg: 64,
             },

@@ -106,8 +106,9 @@ impl Conv2d {
         if let Some(r) = residual {
             require_len("conv2d residual", r, out_len)?;
         }
-        let tiles =
-            tiles.unwrap_or_else(|| Tiles::for_engine(engine, BLayout::RowMajor, self.out_c));
+        let tiles = tiles.unwrap_or_else(|| {
+            Tiles::for_problem(engine, BLayout::RowMajor, self.batch * oh * ow, self.out_c)
+        });
         require(tiles.tn.is_multiple_of(4), what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;

@@ -64,38 +64,20 @@ pub struct Tiles {
 }
 
 impl Tiles {
-    /// Software rasterisers reward many outputs per invocation; GPUs want occupancy. For
-    /// `BLayout::RowMajor` on lavapipe, 16x8 measured 7.5 GFLOP/s at 1024^3 on one core (8x8:
-    /// 6.0, 32x8: 8.8 but twice the JIT time).
-    pub fn for_engine(engine: &Engine, layout: BLayout, n: usize) -> Self {
-        if engine.is_software() && layout == BLayout::RowMajor && n <= 4 {
-            Self {
-                tm: 16,
-                tn: 4,
-                wg_x: 1,
-                wg_y: 32,
-            }
-        } else if engine.is_software() && layout == BLayout::RowMajor {
-            Self {
-                tm: 16,
-                tn: 8,
-                wg_x: 8,
-                wg_y: 4,
-            }
-        } else if engine.is_software() {
-            Self {
-                tm: 8,
-                tn: 4,
-                wg_x: 8,
-                wg_y: 4,
-            }
-        } else {
-            Self {
-                tm: 4,
-                tn: 4,
-                wg_x: 16,
-                wg_y: 8,
-            }
+    /// Tiles for an `m x n` output. Software rasterisers reward many outputs per invocation,
+    /// but LLVM's compile time grows faster than the tile: on lavapipe (one core, the texture
+    /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.4 s of JIT, 16x8 6.4 after 3.2 s,
+    /// 16x16 7.7 after 8.9 s. In the full-size model on two cores 16x16 gained nothing (heads
+    /// 12.2 -> 12.5 GFLOP/s, backbone 12.8 -> 11.3), so 16x8 is the large tile, and small
+    /// outputs (tests, the demo model) get 8x8, which compiles fastest. GPUs want occupancy.
+    pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
+        let tiles = |tm, tn, wg_x, wg_y| Self { tm, tn, wg_x, wg_y };
+        match (engine.is_software(), layout) {
+            (true, BLayout::RowMajor) if n <= 4 => tiles(16, 4, 1, 32),
+            (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
+            (true, BLayout::RowMajor) => tiles(8, 8, 8, 4),
+            (true, BLayout::Transposed) => tiles(8, 4, 8, 4),
+            (false, _) => tiles(4, 4, 16, 8),
         }
     }
 
@@ -294,7 +276,7 @@ impl Matmul {
         }
         let tiles = self
             .tiles
-            .unwrap_or_else(|| Tiles::for_engine(engine, self.b_layout, self.n));
+            .unwrap_or_else(|| Tiles::for_problem(engine, self.b_layout, self.m, self.n));
         let vec = self.vectorised();
         let (kernel, spec, div) = match (vec, self.b_layout) {
             (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),

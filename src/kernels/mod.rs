@@ -10,6 +10,7 @@ pub mod pool;
 pub mod preprocess;
 pub mod scoring;
 pub mod topk;
+pub mod winograd;
 
 use crate::error::{Error, Result};
 use crate::gpu::GpuTensor;
@@ -42,6 +43,14 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
     ("scoring.wgsl", include_str!("../../shaders/scoring.wgsl")),
     ("topk.wgsl", include_str!("../../shaders/topk.wgsl")),
+    (
+        "winograd_in.wgsl",
+        include_str!("../../shaders/winograd_in.wgsl"),
+    ),
+    (
+        "winograd_out.wgsl",
+        include_str!("../../shaders/winograd_out.wgsl"),
+    ),
 ];
 
 /// Fails unless `t` holds at least `needed` 32-bit elements.

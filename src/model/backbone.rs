@@ -4,16 +4,19 @@ use crate::error::{Error, Result};
 use crate::gpu::{Dispatch, Engine, GpuTensor};
 use crate::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d};
 use crate::kernels::pool::Pool;
+use crate::kernels::winograd::{transform_weights, Winograd3x3, WinogradScratch};
 use crate::model::weights::WeightFile;
 
 const PREFIX: &str = "_backbone.image_encoder";
 const BLOCKS: [usize; 4] = [3, 4, 6, 3];
 const BN_EPS: f32 = 1e-5;
 
-/// A conv + BatchNorm pair, folded: channels-last weight and bias.
+/// A conv + BatchNorm pair, folded: channels-last weight and bias, or the Winograd-transformed
+/// weight for the 3x3 / stride-1 convolutions that run as Winograd F(2x2, 3x3).
 pub struct ConvBn {
     weight: GpuTensor,
     bias: GpuTensor,
+    winograd: bool,
     pub in_c: usize,
     pub out_c: usize,
     pub kernel: usize,
@@ -22,7 +25,15 @@ pub struct ConvBn {
 }
 
 impl ConvBn {
-    fn load(engine: &Engine, wf: &WeightFile, conv: &str, bn: &str, stride: usize) -> Result<Self> {
+    /// `input_hw` is the size of the image this conv sees; a 3x3 / stride-1 conv whose
+    /// transformed image fits one storage binding runs as Winograd.
+    fn load(
+        engine: &Engine,
+        wf: &WeightFile,
+        (conv, bn): (&str, &str),
+        stride: usize,
+        input_hw: (usize, usize),
+    ) -> Result<Self> {
         let name = format!("{conv}.weight");
         let shape = wf.shape(&name)?;
         let [out_c, in_c, k, k2] = shape[..] else {
@@ -48,10 +59,30 @@ impl ConvBn {
             &bn_param("running_var")?,
             BN_EPS,
         );
-        let (cl, in_c4) = to_channels_last(&folded, out_c, in_c, k);
+        let winograd = k == 3
+            && stride == 1
+            && in_c.is_multiple_of(4)
+            && out_c.is_multiple_of(4)
+            && Winograd3x3 {
+                batch: 1,
+                h: input_hw.0,
+                w: input_hw.1,
+                in_c,
+                out_c,
+                relu: false,
+                max_images_per_pass: None,
+            }
+            .images_per_pass(engine)
+                > 0;
+        let (w_gpu, in_c4) = if winograd {
+            (transform_weights(&folded, out_c, in_c), in_c)
+        } else {
+            to_channels_last(&folded, out_c, in_c, k)
+        };
         Ok(Self {
-            weight: engine.upload_weights(conv, &cl, &[cl.len()])?,
+            weight: engine.upload_weights(conv, &w_gpu, &[w_gpu.len()])?,
             bias: engine.upload_f32(bn, &bias, &[out_c])?,
+            winograd,
             in_c: in_c4,
             out_c,
             kernel: k,
@@ -75,7 +106,53 @@ impl ConvBn {
     }
 
     pub fn params(&self) -> usize {
-        self.weight.len() + self.bias.len()
+        self.in_c * self.out_c * self.kernel * self.kernel + self.bias.len()
+    }
+
+    fn winograd(&self, batch: usize, h: usize, w: usize, relu: bool) -> Option<Winograd3x3> {
+        self.winograd.then_some(Winograd3x3 {
+            batch,
+            h,
+            w,
+            in_c: self.in_c,
+            out_c: self.out_c,
+            relu,
+            max_images_per_pass: None,
+        })
+    }
+
+    /// The dispatches of this conv on a `[batch, h, w, in_c]` input.
+    #[allow(clippy::too_many_arguments)]
+    fn build(
+        &self,
+        engine: &Engine,
+        (batch, h, w): (usize, usize, usize),
+        relu: bool,
+        input: &GpuTensor,
+        residual: Option<&GpuTensor>,
+        output: &GpuTensor,
+        scratch: &WinogradScratch,
+    ) -> Result<Vec<Dispatch>> {
+        match self.winograd(batch, h, w, relu) {
+            Some(wg) => wg.build(
+                engine,
+                input,
+                &self.weight,
+                &self.bias,
+                residual,
+                output,
+                scratch,
+            ),
+            None => Ok(vec![self.geometry(batch, h, w, relu).build(
+                engine,
+                input,
+                &self.weight,
+                &self.bias,
+                residual,
+                output,
+                None,
+            )?]),
+        }
     }
 }
 
@@ -96,6 +173,7 @@ pub struct BackboneBuffers {
     stem: GpuTensor,
     ring: [GpuTensor; 3],
     down: GpuTensor,
+    winograd: WinogradScratch,
 }
 
 impl BackboneBuffers {
@@ -103,48 +181,51 @@ impl BackboneBuffers {
         self.stem.size_bytes()
             + self.ring.iter().map(GpuTensor::size_bytes).sum::<u64>()
             + self.down.size_bytes()
+            + self.winograd.v.size_bytes()
+            + self.winograd.m.size_bytes()
     }
 }
 
 impl ResNet34 {
-    pub fn load(engine: &Engine, wf: &WeightFile) -> Result<Self> {
+    /// Loads the backbone for `h x w` inputs (the size decides which convs run as Winograd).
+    pub fn load(engine: &Engine, wf: &WeightFile, (h, w): (usize, usize)) -> Result<Self> {
         let stem = ConvBn::load(
             engine,
             wf,
-            &format!("{PREFIX}.conv1"),
-            &format!("{PREFIX}.bn1"),
+            (&format!("{PREFIX}.conv1"), &format!("{PREFIX}.bn1")),
             2,
+            (h, w),
         )?;
+        let (sh, sw) = stem.geometry(1, h, w, true).out_hw();
+        let mut hw = Pool::Max {
+            kernel: 3,
+            stride: 2,
+            pad: 1,
+        }
+        .out_hw(sh, sw);
         let mut blocks = Vec::new();
         let mut in_c = stem.out_c;
         for (stage, &count) in BLOCKS.iter().enumerate() {
             for b in 0..count {
                 let p = format!("{PREFIX}.layer{}.{b}", stage + 1);
                 let stride = if b == 0 && stage > 0 { 2 } else { 1 };
-                let conv1 = ConvBn::load(
-                    engine,
-                    wf,
-                    &format!("{p}.conv1"),
-                    &format!("{p}.bn1"),
-                    stride,
-                )?;
-                let conv2 =
-                    ConvBn::load(engine, wf, &format!("{p}.conv2"), &format!("{p}.bn2"), 1)?;
+                let names = |conv: &str, bn: &str| (format!("{p}.{conv}"), format!("{p}.{bn}"));
+                let (c1, b1) = names("conv1", "bn1");
+                let conv1 = ConvBn::load(engine, wf, (&c1, &b1), stride, hw)?;
+                let out_hw = conv1.geometry(1, hw.0, hw.1, true).out_hw();
+                let (c2, b2) = names("conv2", "bn2");
+                let conv2 = ConvBn::load(engine, wf, (&c2, &b2), 1, out_hw)?;
                 let needs_down = stride != 1 || in_c != conv2.out_c;
                 let downsample = if needs_down {
-                    let mut d = ConvBn::load(
-                        engine,
-                        wf,
-                        &format!("{p}.downsample.0"),
-                        &format!("{p}.downsample.1"),
-                        stride,
-                    )?;
+                    let (cd, bd) = names("downsample.0", "downsample.1");
+                    let mut d = ConvBn::load(engine, wf, (&cd, &bd), stride, hw)?;
                     d.pad = 0;
                     Some(d)
                 } else {
                     None
                 };
                 in_c = conv2.out_c;
+                hw = out_hw;
                 blocks.push(BasicBlock {
                     conv1,
                     conv2,
@@ -203,8 +284,18 @@ impl ResNet34 {
         .out_hw(stem[1], stem[2]);
         let mut ring_len = batch * ch * cw * self.stem.out_c;
         let mut down_len = 1;
+        let (mut v_len, mut m_len) = (1, 1);
+        let mut scratch_for = |conv: &ConvBn, h: usize, w: usize| {
+            if let Some(wg) = conv.winograd(batch, h, w, true) {
+                let (v, m) = wg.scratch_len(engine);
+                v_len = v_len.max(v);
+                m_len = m_len.max(m);
+            }
+        };
         for b in &self.blocks {
+            scratch_for(&b.conv1, ch, cw);
             (ch, cw) = b.conv1.geometry(batch, ch, cw, true).out_hw();
+            scratch_for(&b.conv2, ch, cw);
             let out = batch * ch * cw * b.conv2.out_c;
             ring_len = ring_len.max(out);
             if b.downsample.is_some() {
@@ -219,6 +310,10 @@ impl ResNet34 {
                 engine.tensor("backbone c", &[ring_len])?,
             ],
             down: engine.tensor("backbone downsample", &[down_len])?,
+            winograd: WinogradScratch {
+                v: engine.tensor("winograd transformed input", &[v_len])?,
+                m: engine.tensor("winograd products", &[m_len])?,
+            },
         })
     }
 
@@ -234,17 +329,17 @@ impl ResNet34 {
         input: &GpuTensor,
     ) -> Result<(Vec<Dispatch>, &'a GpuTensor)> {
         let mut work = Vec::new();
-        let g = self.stem.geometry(batch, h, w, true);
-        work.push(g.build(
+        let scratch = &bufs.winograd;
+        work.extend(self.stem.build(
             engine,
+            (batch, h, w),
+            true,
             input,
-            &self.stem.weight,
-            &self.stem.bias,
             None,
             &bufs.stem,
-            None,
+            scratch,
         )?);
-        let (sh, sw) = g.out_hw();
+        let (sh, sw) = self.stem.geometry(batch, h, w, true).out_hw();
         let pool = Pool::Max {
             kernel: 3,
             stride: 2,
@@ -263,42 +358,40 @@ impl ResNet34 {
         let mut x = 0usize;
         for b in &self.blocks {
             let (t, o) = ((x + 1) % 3, (x + 2) % 3);
-            let g1 = b.conv1.geometry(batch, ch, cw, true);
-            work.push(g1.build(
+            let at = (batch, ch, cw);
+            work.extend(b.conv1.build(
                 engine,
+                at,
+                true,
                 &bufs.ring[x],
-                &b.conv1.weight,
-                &b.conv1.bias,
                 None,
                 &bufs.ring[t],
-                None,
+                scratch,
             )?);
-            let (nh, nw) = g1.out_hw();
+            let (nh, nw) = b.conv1.geometry(batch, ch, cw, true).out_hw();
             let residual = match &b.downsample {
                 Some(d) => {
-                    let gd = d.geometry(batch, ch, cw, false);
-                    work.push(gd.build(
+                    work.extend(d.build(
                         engine,
+                        at,
+                        false,
                         &bufs.ring[x],
-                        &d.weight,
-                        &d.bias,
                         None,
                         &bufs.down,
-                        None,
+                        scratch,
                     )?);
                     &bufs.down
                 }
                 None => &bufs.ring[x],
             };
-            let g2 = b.conv2.geometry(batch, nh, nw, true);
-            work.push(g2.build(
+            work.extend(b.conv2.build(
                 engine,
+                (batch, nh, nw),
+                true,
                 &bufs.ring[t],
-                &b.conv2.weight,
-                &b.conv2.bias,
                 Some(residual),
                 &bufs.ring[o],
-                None,
+                scratch,
             )?);
             (ch, cw) = (nh, nw);
             x = o;

@@ -143,7 +143,7 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
 impl Graph {
     pub fn load(engine: &Engine, wf: &WeightFile, cfg: &ModelConfig) -> Result<Self> {
         let (d, f) = (cfg.d_model, cfg.d_ffn);
-        let backbone = ResNet34::load(engine, wf)?;
+        let backbone = ResNet34::load(engine, wf, (cfg.image_height, cfg.image_width))?;
         let c = backbone.out_channels;
         let conv1x1 = |name: &str| -> Result<Linear> {
             let w = wf.take(&format!("{name}.weight"), &[d, c, 1, 1])?;

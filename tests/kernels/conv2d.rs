@@ -4,7 +4,7 @@ use dsup_wgpu::kernels::matmul::Tiles;
 use crate::common::{assert_close, engine, Rng};
 
 /// Direct NHWC convolution in f64, weight in PyTorch's `[co, ci, ky, kx]`.
-fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>) -> Vec<f32> {
+pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>) -> Vec<f32> {
     let (oh, ow) = c.out_hw();
     let mut out = vec![0.0f32; c.batch * oh * ow * c.out_c];
     for b in 0..c.batch {

@@ -13,3 +13,4 @@ mod pool;
 mod preprocess;
 mod scoring;
 mod topk;
+mod winograd;

@@ -1,0 +1,89 @@
+// Winograd F(2x2, 3x3), output side: the 16 GEMM results m of a tile become its 2x2 outputs
+// Y = Aᵀ m A, with
+//
+//   Aᵀ = [1  1  1  0]
+//        [0  1 -1 -1]
+//
+// followed by the convolution's epilogue: + bias (+ residual) (ReLU). m is read through its
+// texture mirror as 16 matrices [tiles, out_c4] (vec4 i at texel (i % 1024, i / 1024)); the
+// output is NHWC, and tile pixels past the image edge are not written.
+
+struct Params {
+    h: u32,
+    w: u32,
+    out_c: u32,
+    out_c4: u32,
+    tiles_w: u32,
+    tiles_per_image: u32,
+    tiles: u32,         // tiles in this pass
+    flags: u32,         // bit 0: add residual, bit 1: ReLU
+    first_image: u32,   // a pass covers images first_image .. first_image + tiles / tiles_per_image
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var m: texture_2d<f32>;
+@group(0) @binding(2) var<storage, read> bias: array<f32>;
+@group(0) @binding(3) var<storage, read> residual: array<f32>;
+@group(0) @binding(4) var<storage, read_write> dst: array<f32>;
+
+fn product(xi: u32, at: u32) -> vec4<f32> {
+    let i = xi * p.tiles * p.out_c4 + at;
+    return textureLoad(m, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
+
+fn put(v: f32, pix: u32, co: u32) {
+    if (co >= p.out_c) {
+        return;
+    }
+    var r = v + bias[co];
+    let at = pix * p.out_c + co;
+    if ((p.flags & 1u) != 0u) {
+        r = r + residual[at];
+    }
+    if ((p.flags & 2u) != 0u) {
+        r = max(r, 0.0);
+    }
+    dst[at] = r;
+}
+
+fn put4(v: vec4<f32>, base: u32, y: u32, x: u32, c4: u32) {
+    if (y >= p.h || x >= p.w) {
+        return;
+    }
+    let pix = base + y * p.w + x;
+    put(v.x, pix, c4 * 4u);
+    put(v.y, pix, c4 * 4u + 1u);
+    put(v.z, pix, c4 * 4u + 2u);
+    put(v.w, pix, c4 * 4u + 3u);
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = gid.x + gid.y * nwg.x * 64u;
+    if (idx >= p.tiles * p.out_c4) {
+        return;
+    }
+    let c4 = idx % p.out_c4;
+    let t = idx / p.out_c4;
+    let img = p.first_image + t / p.tiles_per_image;
+    let r = t % p.tiles_per_image;
+    let y0 = (r / p.tiles_w) * 2u;
+    let x0 = (r % p.tiles_w) * 2u;
+    let at = t * p.out_c4 + c4;
+    // unroll j < 4
+    let m0_{j} = product(0u * 4u + {j}u, at);
+    let m1_{j} = product(1u * 4u + {j}u, at);
+    let m2_{j} = product(2u * 4u + {j}u, at);
+    let m3_{j} = product(3u * 4u + {j}u, at);
+    let g0_{j} = m0_{j} + m1_{j} + m2_{j};
+    let g1_{j} = m1_{j} - m2_{j} - m3_{j};
+    // end unroll
+    let base = img * p.h * p.w;
+    // unroll i < 2
+    put4(g{i}_0 + g{i}_1 + g{i}_2, base, y0 + {i}u, x0, c4);
+    put4(g{i}_1 - g{i}_2 - g{i}_3, base, y0 + {i}u, x0 + 1u, c4);
+    // end unroll
+}

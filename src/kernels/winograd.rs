@@ -1,0 +1,248 @@
+//! 3x3 / stride 1 / padding 1 convolution by Winograd F(2x2, 3x3): an input transform, 16
+//! independent GEMMs on the transformed tensors (the texture matmul, batched) and an output
+//! transform with the bias + residual + ReLU epilogue. The GEMMs do 2.25x fewer multiply-adds
+//! than the direct convolution; the transforms are additions only.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::matmul::{BLayout, Matmul};
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const INPUT: Kernel = Kernel {
+    name: "winograd_in",
+    source: include_str!("../../shaders/winograd_in.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
+};
+
+const OUTPUT: Kernel = Kernel {
+    name: "winograd_out",
+    source: include_str!("../../shaders/winograd_out.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+
+const WG: usize = 64;
+
+/// Elements of one transformed tile (4 x 4).
+const XI: usize = 16;
+
+/// Geometry: input `[batch, h, w, in_c]`, output `[batch, h, w, out_c]`, both channel counts
+/// multiples of 4; weights from [`transform_weights`].
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Winograd3x3 {
+    pub batch: usize,
+    pub h: usize,
+    pub w: usize,
+    pub in_c: usize,
+    pub out_c: usize,
+    pub relu: bool,
+    /// At most this many images per pass (`None`: as many as fit one storage binding).
+    pub max_images_per_pass: Option<usize>,
+}
+
+/// Scratch for the transformed input (`v`) and the GEMM results (`m`).
+pub struct WinogradScratch {
+    pub v: GpuTensor,
+    pub m: GpuTensor,
+}
+
+impl Winograd3x3 {
+    fn tiles_per_image(&self) -> usize {
+        self.h.div_ceil(2) * self.w.div_ceil(2)
+    }
+
+    /// Images transformed per pass: as many as keep the scratch within one storage binding
+    /// (0 when not even one does).
+    pub fn images_per_pass(&self, engine: &Engine) -> usize {
+        let limit = engine.limits().max_storage_buffer_binding_size as usize;
+        let per_image = 4 * XI * self.tiles_per_image() * self.in_c.max(self.out_c);
+        (limit / per_image.max(1))
+            .min(self.batch)
+            .min(self.max_images_per_pass.unwrap_or(usize::MAX))
+    }
+
+    /// Elements of the scratch `(v, m)` for one pass.
+    pub fn scratch_len(&self, engine: &Engine) -> (usize, usize) {
+        let tiles = self.images_per_pass(engine).max(1) * self.tiles_per_image();
+        (XI * tiles * self.in_c, XI * tiles * self.out_c)
+    }
+
+    /// Multiply-adds actually performed (the GEMMs), as FLOPs.
+    pub fn flops(&self) -> f64 {
+        2.0 * (XI * self.batch * self.tiles_per_image() * self.in_c * self.out_c) as f64
+    }
+
+    /// The three steps writing `output` from `input`: `u` comes from [`transform_weights`],
+    /// `residual` (the output's shape) is added before the ReLU.
+    #[allow(clippy::too_many_arguments)]
+    pub fn build(
+        &self,
+        engine: &Engine,
+        input: &GpuTensor,
+        u: &GpuTensor,
+        bias: &GpuTensor,
+        residual: Option<&GpuTensor>,
+        output: &GpuTensor,
+        scratch: &WinogradScratch,
+    ) -> Result<Vec<Dispatch>> {
+        let what = "winograd conv";
+        require(
+            self.in_c.is_multiple_of(4) && self.out_c.is_multiple_of(4) && self.in_c > 0,
+            what,
+            || {
+                format!(
+                    "channels {} -> {} must be positive multiples of 4",
+                    self.in_c, self.out_c
+                )
+            },
+        )?;
+        require(self.h > 0 && self.w > 0 && self.batch > 0, what, || {
+            "empty input".into()
+        })?;
+        let pixels = self.batch * self.h * self.w;
+        let per_pass = self.images_per_pass(engine);
+        require(per_pass > 0, what, || {
+            format!(
+                "the transformed {}x{}x{} image exceeds one storage binding",
+                self.h,
+                self.w,
+                self.in_c.max(self.out_c)
+            )
+        })?;
+        let (v_len, m_len) = self.scratch_len(engine);
+        require_len("winograd input", input, pixels * self.in_c)?;
+        require_len("winograd weights", u, XI * self.in_c * self.out_c)?;
+        require_len("winograd bias", bias, self.out_c)?;
+        require_len("winograd output", output, pixels * self.out_c)?;
+        require_len("winograd scratch v", &scratch.v, v_len)?;
+        require_len("winograd scratch m", &scratch.m, m_len)?;
+        if let Some(r) = residual {
+            require_len("winograd residual", r, pixels * self.out_c)?;
+        }
+        let tiles_w = self.w.div_ceil(2);
+        let per_image = self.tiles_per_image();
+        let mut work = Vec::new();
+        for first in (0..self.batch).step_by(per_pass) {
+            let images = per_pass.min(self.batch - first);
+            let tiles = images * per_image;
+            let input_params = InputParams {
+                h: to_u32(what, self.h)?,
+                w: to_u32(what, self.w)?,
+                c4: to_u32(what, self.in_c / 4)?,
+                tiles_w: to_u32(what, tiles_w)?,
+                tiles_per_image: to_u32(what, per_image)?,
+                tiles: to_u32(what, tiles)?,
+                first_image: to_u32(what, first)?,
+                _pad: 0,
+            };
+            work.push(engine.dispatch(DispatchDesc {
+                kernel: &INPUT,
+                spec: Spec::new(),
+                params: bytemuck::bytes_of(&input_params),
+                tensors: &[input, &scratch.v],
+                groups: grid_2d(groups(what, tiles * self.in_c / 4, WG)?),
+                flops: 0.0,
+            })?);
+            work.push(
+                Matmul::new(tiles, self.out_c, self.in_c)
+                    .b_layout(BLayout::RowMajor)
+                    .batched(
+                        XI,
+                        tiles * self.in_c,
+                        self.in_c * self.out_c,
+                        tiles * self.out_c,
+                    )
+                    .build(engine, &scratch.v, u, None, &scratch.m)?,
+            );
+            let output_params = OutputParams {
+                h: to_u32(what, self.h)?,
+                w: to_u32(what, self.w)?,
+                out_c: to_u32(what, self.out_c)?,
+                out_c4: to_u32(what, self.out_c / 4)?,
+                tiles_w: to_u32(what, tiles_w)?,
+                tiles_per_image: to_u32(what, per_image)?,
+                tiles: to_u32(what, tiles)?,
+                flags: u32::from(residual.is_some()) | (u32::from(self.relu) << 1),
+                first_image: to_u32(what, first)?,
+                _pad: [0; 3],
+            };
+            work.push(engine.dispatch(DispatchDesc {
+                kernel: &OUTPUT,
+                spec: Spec::new(),
+                params: bytemuck::bytes_of(&output_params),
+                tensors: &[&scratch.m, bias, residual.unwrap_or(bias), output],
+                groups: grid_2d(groups(what, tiles * self.out_c / 4, WG)?),
+                flops: 0.0,
+            })?);
+        }
+        Ok(work)
+    }
+}
+
+/// PyTorch's `[out_c, in_c, 3, 3]` weight to `U = G g Gᵀ` for every (out, in) pair, laid out
+/// `[16, in_c4, out_c]` (`in_c4` = `in_c` rounded up to 4, zero rows), computed in f64.
+pub fn transform_weights(weight: &[f32], out_c: usize, in_c: usize) -> Vec<f32> {
+    const G: [[f64; 3]; 4] = [
+        [1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+    let in_c4 = in_c.next_multiple_of(4);
+    let mut u = vec![0.0f32; XI * in_c4 * out_c];
+    for co in 0..out_c {
+        for ci in 0..in_c {
+            let g = &weight[(co * in_c + ci) * 9..(co * in_c + ci + 1) * 9];
+            for (r, gr) in G.iter().enumerate() {
+                for (s, gs) in G.iter().enumerate() {
+                    let mut acc = 0.0f64;
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            acc += gr[a] * f64::from(g[a * 3 + b]) * gs[b];
+                        }
+                    }
+                    u[((r * 4 + s) * in_c4 + ci) * out_c + co] = acc as f32;
+                }
+            }
+        }
+    }
+    u
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct InputParams {
+    h: u32,
+    w: u32,
+    c4: u32,
+    tiles_w: u32,
+    tiles_per_image: u32,
+    tiles: u32,
+    first_image: u32,
+    _pad: u32,
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct OutputParams {
+    h: u32,
+    w: u32,
+    out_c: u32,
+    out_c4: u32,
+    tiles_w: u32,
+    tiles_per_image: u32,
+    tiles: u32,
+    flags: u32,
+    first_image: u32,
+    _pad: [u32; 3],
+}

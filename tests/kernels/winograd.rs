@@ -1,0 +1,78 @@
+use dsup_wgpu::kernels::conv2d::Conv2d;
+use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradScratch};
+
+use crate::common::{assert_close, engine, Rng};
+use crate::conv2d::reference;
+
+/// Winograd F(2x2, 3x3) against the direct f64 convolution (3x3, stride 1, padding 1).
+fn check(
+    (batch, per_pass): (usize, Option<usize>),
+    (h, w): (usize, usize),
+    (in_c, out_c): (usize, usize),
+    residual: bool,
+    seed: u64,
+) {
+    let e = engine();
+    let mut rng = Rng::new(seed);
+    let direct = Conv2d {
+        batch,
+        in_h: h,
+        in_w: w,
+        in_c,
+        out_c,
+        kernel: 3,
+        stride: 1,
+        pad: 1,
+        relu: true,
+    };
+    let wino = Winograd3x3 {
+        batch,
+        h,
+        w,
+        in_c,
+        out_c,
+        relu: true,
+        max_images_per_pass: per_pass,
+    };
+    let x = rng.vec(batch * h * w * in_c, -1.0, 1.0);
+    let wt = rng.vec(out_c * in_c * 9, -0.5, 0.5);
+    let bias = rng.vec(out_c, -1.0, 1.0);
+    let out_len = batch * h * w * out_c;
+    let res = rng.vec(out_len, -1.0, 1.0);
+    let u = transform_weights(&wt, out_c, in_c);
+    let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
+    let tu = e.upload_weights("u", &u, &[u.len()]).unwrap();
+    let tb = e.upload_f32("b", &bias, &[out_c]).unwrap();
+    let tr = e.upload_f32("r", &res, &[out_len]).unwrap();
+    let to = e.tensor("o", &[out_len]).unwrap();
+    let (v_len, m_len) = wino.scratch_len(e);
+    let scratch = WinogradScratch {
+        v: e.tensor("v", &[v_len]).unwrap(),
+        m: e.tensor("m", &[m_len]).unwrap(),
+    };
+    let work = wino
+        .build(e, &tx, &tu, &tb, residual.then_some(&tr), &to, &scratch)
+        .unwrap();
+    e.run(&work.iter().collect::<Vec<_>>()).unwrap();
+    let got = e.read_f32(&to).unwrap();
+    let want = reference(&direct, &x, &wt, &bias, residual.then_some(&res[..]));
+    // The transforms add and subtract up to 16 terms before and after the products.
+    let taps = (9 * in_c) as f32;
+    assert_close(&format!("{wino:?}"), &got, &want, 1e-5 * taps.sqrt(), 1e-5);
+}
+
+#[test]
+fn matches_direct_convolution_on_odd_and_even_sizes() {
+    check((1, None), (8, 8), (4, 4), false, 1);
+    check((2, None), (7, 9), (8, 12), true, 2);
+    check((1, None), (1, 1), (4, 8), true, 3);
+    check((1, None), (13, 2), (16, 4), false, 4);
+    check((1, None), (6, 37), (12, 20), true, 5);
+}
+
+#[test]
+fn batches_split_into_passes() {
+    // Three images, one per pass, as when one image's transform fills a storage binding.
+    check((3, Some(1)), (5, 6), (8, 8), true, 6);
+    check((3, Some(2)), (4, 3), (4, 8), false, 7);
+}
