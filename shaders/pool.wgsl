@@ -21,8 +21,13 @@ struct Params {
 const WG: u32 = 64u; // spec
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
+@group(0) @binding(1) var src_tex: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
+
+// vec4 i of the input is texel (i % 1024, i / 1024) of its mirror (src/gpu/tensor.rs).
+fn src(i: u32) -> vec4<f32> {
+    return textureLoad(src_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
 
 fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.x + wid.y * nwg.x) * WG + lid;
@@ -57,7 +62,7 @@ fn max_pool(
             if (x < 0 || x >= i32(p.in_w)) {
                 continue;
             }
-            best = max(best, src[((b * p.in_h + u32(y)) * p.in_w + u32(x)) * p.c4 + c]);
+            best = max(best, src(((b * p.in_h + u32(y)) * p.in_w + u32(x)) * p.c4 + c));
         }
     }
     dst[id] = best;
@@ -86,7 +91,7 @@ fn adaptive_avg(
     var sum = vec4<f32>(0.0);
     for (var y = y_lo; y < y_hi; y++) {
         for (var x = x_lo; x < x_hi; x++) {
-            sum += src[((b * p.in_h + y) * p.in_w + x) * p.c4 + c];
+            sum += src(((b * p.in_h + y) * p.in_w + x) * p.c4 + c);
         }
     }
     dst[id] = sum / f32((y_hi - y_lo) * (x_hi - x_lo));

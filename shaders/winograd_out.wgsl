@@ -1,11 +1,13 @@
-// Winograd F(2x2, 3x3), output side: the 16 GEMM results m of a tile become its 2x2 outputs
+// Winograd F(4x4, 3x3), output side: the 36 GEMM results m of a tile become its 4x4 outputs
 // Y = Aᵀ m A, with
 //
-//   Aᵀ = [1  1  1  0]
-//        [0  1 -1 -1]
+//   Aᵀ = [1  1  1  1  1  0]
+//        [0  1 -1  2 -2  0]
+//        [0  1  1  4  4  0]
+//        [0  1 -1  8 -8  1]
 //
 // followed by the convolution's epilogue: + bias (+ residual) (ReLU). m is read through its
-// texture mirror as 16 matrices [tiles, out_c4] (vec4 i at texel (i % 1024, i / 1024)); the
+// texture mirror as 36 matrices [tiles, out_c4] (vec4 i at texel (i % 1024, i / 1024)); the
 // output is NHWC, and tile pixels past the image edge are not written.
 
 struct Params {
@@ -70,20 +72,28 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let t = idx / p.out_c4;
     let img = p.first_image + t / p.tiles_per_image;
     let r = t % p.tiles_per_image;
-    let y0 = (r / p.tiles_w) * 2u;
-    let x0 = (r % p.tiles_w) * 2u;
+    let y0 = (r / p.tiles_w) * 4u;
+    let x0 = (r % p.tiles_w) * 4u;
     let at = t * p.out_c4 + c4;
-    // unroll j < 4
-    let m0_{j} = product(0u * 4u + {j}u, at);
-    let m1_{j} = product(1u * 4u + {j}u, at);
-    let m2_{j} = product(2u * 4u + {j}u, at);
-    let m3_{j} = product(3u * 4u + {j}u, at);
-    let g0_{j} = m0_{j} + m1_{j} + m2_{j};
-    let g1_{j} = m1_{j} - m2_{j} - m3_{j};
+    // Aᵀ m, one column j at a time.
+    // unroll j < 6
+    let m0_{j} = product(0u * 6u + {j}u, at);
+    let m1_{j} = product(1u * 6u + {j}u, at);
+    let m2_{j} = product(2u * 6u + {j}u, at);
+    let m3_{j} = product(3u * 6u + {j}u, at);
+    let m4_{j} = product(4u * 6u + {j}u, at);
+    let m5_{j} = product(5u * 6u + {j}u, at);
+    let g0_{j} = m0_{j} + m1_{j} + m2_{j} + m3_{j} + m4_{j};
+    let g1_{j} = m1_{j} - m2_{j} + 2.0 * m3_{j} - 2.0 * m4_{j};
+    let g2_{j} = m1_{j} + m2_{j} + 4.0 * m3_{j} + 4.0 * m4_{j};
+    let g3_{j} = m1_{j} - m2_{j} + 8.0 * m3_{j} - 8.0 * m4_{j} + m5_{j};
     // end unroll
+    // (Aᵀ m) A, one output row i at a time.
     let base = img * p.h * p.w;
-    // unroll i < 2
-    put4(g{i}_0 + g{i}_1 + g{i}_2, base, y0 + {i}u, x0, c4);
-    put4(g{i}_1 - g{i}_2 - g{i}_3, base, y0 + {i}u, x0 + 1u, c4);
+    // unroll i < 4
+    put4(g{i}_0 + g{i}_1 + g{i}_2 + g{i}_3 + g{i}_4, base, y0 + {i}u, x0, c4);
+    put4(g{i}_1 - g{i}_2 + 2.0 * g{i}_3 - 2.0 * g{i}_4, base, y0 + {i}u, x0 + 1u, c4);
+    put4(g{i}_1 + g{i}_2 + 4.0 * g{i}_3 + 4.0 * g{i}_4, base, y0 + {i}u, x0 + 2u, c4);
+    put4(g{i}_1 - g{i}_2 + 8.0 * g{i}_3 - 8.0 * g{i}_4 + g{i}_5, base, y0 + {i}u, x0 + 3u, c4);
     // end unroll
 }

@@ -182,11 +182,14 @@ fn intermediates_match_pytorch() {
             2e-4,
             1e-4,
         );
+        // The fixture scales the heads' last layers 12x (clear decisions), which also scales
+        // the backbone's rounding: Winograd F(4x4, 3x3) features within 1e-4 measured up to
+        // 8.3e-4 here (direct or F(2x2, 3x3) convolution: within 5e-4).
         assert_close(
             &format!("frame {i} logits"),
             &read(Intermediate::Logits),
             &per("logits", i),
-            5e-4,
+            1e-3,
             1e-4,
         );
         assert_close(

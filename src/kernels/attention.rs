@@ -58,16 +58,16 @@ pub struct AttentionTiles {
 }
 
 impl AttentionTiles {
-    /// Each K/V fetch serves TQ queries. On lavapipe (one core, 2048 x 2048 x 8 heads x 32,
-    /// texture reads): TQ 4 / TK 8 ran 5.2 GFLOP/s after 0.6 s of JIT, 8/8 7.7 after 1.4 s,
-    /// 16/8 10.2 after 4.0 s, 32/4 7.7 after 8.6 s. The 8192-query sets of a full-size model
-    /// take 16/8; short ones (refinement, tests) compile fast and get smaller workgroups so
-    /// both cores still have work.
+    /// Each K/V fetch serves TQ queries. On lavapipe (two cores, 2048 x 2048 x 8 heads x 32,
+    /// texture reads): TQ 4 / TK 8 ran 10.2 GFLOP/s after 0.6 s of JIT, 8/8 13-15 after 1.4 s,
+    /// 16/8 17-20 after 4 s, 32/4 21.8 after 8.6 s. The 8192-query sets of a full-size model take
+    /// 32/4 (the JIT is paid once; Mesa's shader cache keeps it); short ones (refinement, tests)
+    /// compile fast and get smaller workgroups so both cores still have work.
     pub fn for_engine(engine: &Engine, nq: usize) -> Self {
         match (engine.is_software(), nq >= 4096) {
             (true, true) => Self {
-                tq: 16,
-                tk: 8,
+                tq: 32,
+                tk: 4,
                 wg: 64,
             },
             (true, false) => Self {

@@ -67,13 +67,15 @@ impl Tiles {
     /// Tiles for an `m x n` output. Software rasterisers reward many outputs per invocation,
     /// but LLVM's compile time grows faster than the tile: on lavapipe (one core, the texture
     /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.4 s of JIT, 16x8 6.4 after 3.2 s,
-    /// 16x16 7.7 after 8.9 s. In the full-size model on two cores 16x16 gained nothing (heads
-    /// 12.2 -> 12.5 GFLOP/s, backbone 12.8 -> 11.3), so 16x8 is the large tile, and small
-    /// outputs (tests, the demo model) get 8x8, which compiles fastest. GPUs want occupancy.
+    /// 16x16 7.7 after 8.9 s. On two cores at the heads' fused GEMM (2048x9216x256) 16x16 ran
+    /// 15.2 against 13.0 for 16x8, but gained nothing on the 1024-wide products, so only outputs
+    /// of 2^24 elements or more take it; small outputs (tests, the demo model) get 8x8, which
+    /// compiles fastest. GPUs want occupancy.
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
         let tiles = |tm, tn, wg_x, wg_y| Self { tm, tn, wg_x, wg_y };
         match (engine.is_software(), layout) {
             (true, BLayout::RowMajor) if n <= 4 => tiles(16, 4, 1, 32),
+            (true, BLayout::RowMajor) if m * n >= 1 << 24 => tiles(16, 16, 8, 4),
             (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
             (true, BLayout::RowMajor) => tiles(8, 8, 8, 4),
             (true, BLayout::Transposed) => tiles(8, 4, 8, 4),

@@ -8,7 +8,7 @@ use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const SOURCE: &str = include_str!("../../shaders/pool.wgsl");
-const BINDINGS: &[Access] = &[Access::Uniform, Access::Read, Access::ReadWrite];
+const BINDINGS: &[Access] = &[Access::Uniform, Access::Texture, Access::ReadWrite];
 const MAX: Kernel = Kernel {
     name: "pool",
     source: SOURCE,

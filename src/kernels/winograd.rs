@@ -1,7 +1,9 @@
-//! 3x3 / stride 1 / padding 1 convolution by Winograd F(2x2, 3x3): an input transform, 16
+//! 3x3 / stride 1 / padding 1 convolution by Winograd F(4x4, 3x3): an input transform, 36
 //! independent GEMMs on the transformed tensors (the texture matmul, batched) and an output
-//! transform with the bias + residual + ReLU epilogue. The GEMMs do 2.25x fewer multiply-adds
-//! than the direct convolution; the transforms are additions only.
+//! transform with the bias + residual + ReLU epilogue. The GEMMs do 4x fewer multiply-adds than
+//! the direct convolution (36 per 4x4 outputs instead of 144); the transforms are additions and
+//! small constant multiples. F(2x2, 3x3) (2.25x, better conditioned) measured 8.1 s for the
+//! full-size backbone on lavapipe.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -33,8 +35,9 @@ const OUTPUT: Kernel = Kernel {
 
 const WG: usize = 64;
 
-/// Elements of one transformed tile (4 x 4).
-const XI: usize = 16;
+/// Output pixels along one side of a tile, and elements of one transformed tile (6 x 6).
+const TILE: usize = 4;
+const XI: usize = 36;
 
 /// Geometry: input `[batch, h, w, in_c]`, output `[batch, h, w, out_c]`, both channel counts
 /// multiples of 4; weights from [`transform_weights`].
@@ -58,7 +61,7 @@ pub struct WinogradScratch {
 
 impl Winograd3x3 {
     fn tiles_per_image(&self) -> usize {
-        self.h.div_ceil(2) * self.w.div_ceil(2)
+        self.h.div_ceil(TILE) * self.w.div_ceil(TILE)
     }
 
     /// Images transformed per pass: as many as keep the scratch within one storage binding
@@ -129,7 +132,7 @@ impl Winograd3x3 {
         if let Some(r) = residual {
             require_len("winograd residual", r, pixels * self.out_c)?;
         }
-        let tiles_w = self.w.div_ceil(2);
+        let tiles_w = self.w.div_ceil(TILE);
         let per_image = self.tiles_per_image();
         let mut work = Vec::new();
         for first in (0..self.batch).step_by(per_pass) {
@@ -190,12 +193,14 @@ impl Winograd3x3 {
 }
 
 /// PyTorch's `[out_c, in_c, 3, 3]` weight to `U = G g Gᵀ` for every (out, in) pair, laid out
-/// `[16, in_c4, out_c]` (`in_c4` = `in_c` rounded up to 4, zero rows), computed in f64.
+/// `[36, in_c4, out_c]` (`in_c4` = `in_c` rounded up to 4, zero rows), computed in f64.
 pub fn transform_weights(weight: &[f32], out_c: usize, in_c: usize) -> Vec<f32> {
-    const G: [[f64; 3]; 4] = [
-        [1.0, 0.0, 0.0],
-        [0.5, 0.5, 0.5],
-        [0.5, -0.5, 0.5],
+    const G: [[f64; 3]; 6] = [
+        [1.0 / 4.0, 0.0, 0.0],
+        [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+        [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+        [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+        [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
         [0.0, 0.0, 1.0],
     ];
     let in_c4 = in_c.next_multiple_of(4);
@@ -211,7 +216,7 @@ pub fn transform_weights(weight: &[f32], out_c: usize, in_c: usize) -> Vec<f32> 
                             acc += gr[a] * f64::from(g[a * 3 + b]) * gs[b];
                         }
                     }
-                    u[((r * 4 + s) * in_c4 + ci) * out_c + co] = acc as f32;
+                    u[((r * 6 + s) * in_c4 + ci) * out_c + co] = acc as f32;
                 }
             }
         }

@@ -1,0 +1,140 @@
+//! Tile sweep for the texture kernels: JIT (first run minus steady) and steady GFLOP/s.
+//!
+//!     cargo run --release --example tile_sweep -- attention|matmul|conv
+//!
+//! GPU time from timestamp queries; run with MESA_SHADER_CACHE_DISABLE=true to see JIT cost.
+
+use std::time::Instant;
+
+use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
+use dsup_wgpu::kernels::attention::{Attention, AttentionTiles, View};
+use dsup_wgpu::kernels::conv2d::Conv2d;
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, Tiles};
+use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
+
+fn filled(e: &Engine, n: usize) -> anyhow::Result<GpuTensor> {
+    let v: Vec<f32> = (0..n)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
+    Ok(e.upload_f32("sweep", &v, &[n])?)
+}
+
+fn gpu_ms(e: &Engine, d: &Dispatch) -> anyhow::Result<f64> {
+    let mut prof = Profiler::new(e, 1).ok_or_else(|| anyhow::anyhow!("no timestamps"))?;
+    let mut enc = e.device().create_command_encoder(&Default::default());
+    encode(&mut enc, [d], Some(&mut prof));
+    e.queue().submit([enc.finish()]);
+    Ok(prof.finish(e)?.iter().map(|t| t.nanos).sum::<f64>() / 1e6)
+}
+
+fn report(e: &Engine, name: &str, d: &Dispatch) -> anyhow::Result<()> {
+    let t = Instant::now();
+    e.run(&[d])?;
+    let first = t.elapsed().as_secs_f64() * 1e3;
+    let mut ms: Vec<f64> = (0..3)
+        .map(|_| gpu_ms(e, d))
+        .collect::<anyhow::Result<_>>()?;
+    ms.sort_by(f64::total_cmp);
+    println!(
+        "{name:28} first {first:8.0} ms  steady {:8.1} ms  {:6.2} GFLOP/s",
+        ms[1],
+        d.flops() / ms[1] / 1e6
+    );
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let what = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "attention".into());
+    let e = Engine::new(&EngineOptions::default())?;
+    match what.as_str() {
+        "attention" => {
+            let (n, heads, hd) = (2048, 8, 32);
+            let qkv = filled(&e, n * 3 * heads * hd)?;
+            let o = e.tensor("o", &[n * heads * hd])?;
+            let d = heads * hd;
+            for (tq, tk, wg) in [
+                (4, 8, 64),
+                (8, 8, 64),
+                (8, 4, 64),
+                (16, 4, 64),
+                (16, 8, 64),
+                (32, 4, 64),
+            ] {
+                let mut a = Attention::new(n, n, heads, hd);
+                a.tiles = Some(AttentionTiles { tq, tk, wg });
+                let disp = a.build(
+                    &e,
+                    &qkv,
+                    View::rows(3 * d),
+                    &qkv,
+                    View::rows(3 * d).at(d),
+                    &qkv,
+                    View::rows(3 * d).at(2 * d),
+                    &o,
+                    View::rows(d),
+                )?;
+                report(&e, &format!("attention tq{tq} tk{tk} wg{wg}"), &disp)?;
+            }
+        }
+        "matmul" => {
+            let (m, n, k) = (2048, 9216, 256);
+            let a = filled(&e, m * k)?;
+            let b = filled(&e, k * n)?;
+            let c = e.tensor("c", &[m * n])?;
+            for (tm, tn, wx, wy) in [
+                (8, 8, 8, 4),
+                (16, 8, 8, 4),
+                (16, 16, 8, 4),
+                (32, 8, 8, 4),
+                (8, 16, 8, 4),
+            ] {
+                let mm = Matmul::new(m, n, k)
+                    .b_layout(BLayout::RowMajor)
+                    .tiles(Tiles {
+                        tm,
+                        tn,
+                        wg_x: wx,
+                        wg_y: wy,
+                    });
+                let disp = mm.build(&e, &a, &b, None, &c)?;
+                report(&e, &format!("matmul {tm}x{tn} wg{wx}x{wy}"), &disp)?;
+            }
+        }
+        _ => {
+            let cv = Conv2d {
+                batch: 1,
+                in_h: 32,
+                in_w: 128,
+                in_c: 128,
+                out_c: 128,
+                kernel: 3,
+                stride: 1,
+                pad: 1,
+                relu: true,
+            };
+            let x = filled(&e, 32 * 128 * 128)?;
+            let w = filled(&e, cv.weight_len())?;
+            let b = filled(&e, 128)?;
+            let o = e.tensor("o", &cv.output_shape())?;
+            for (tm, tn, wx, wy) in [
+                (8, 8, 8, 4),
+                (16, 8, 8, 4),
+                (16, 16, 8, 4),
+                (32, 8, 8, 4),
+                (8, 16, 8, 4),
+            ] {
+                let t = Tiles {
+                    tm,
+                    tn,
+                    wg_x: wx,
+                    wg_y: wy,
+                };
+                let disp = cv.build(&e, &x, &w, &b, None, &o, Some(t))?;
+                report(&e, &format!("conv {tm}x{tn} wg{wx}x{wy}"), &disp)?;
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Full-size benchmark and per-stage profile on a real GPU through Vulkan.
+#
+#   tools/gpu_bench.sh [WEIGHTS.safetensors]
+#
+# Without an argument the random-weight R34 model (512x2048 input, 8192 vocabulary, top-256) is
+# written by tools/make_golden.py --full, which needs python3 with torch and numpy. Prints the
+# adapter, frame time and FPS at batch 1, the stage table, and frames/s at batch 4 and 8, for
+# f32 and f16 weights. Fails if only a software adapter is found.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+weights="${1:-target/r34_full.safetensors}"
+if [[ ! -f "$weights" ]]; then
+    python3 tools/make_golden.py --full "$weights"
+fi
+cargo build --release --locked ${CARGO_OFFLINE:+--offline}
+bin=target/release/dsup-wgpu
+
+if ! "$bin" info --backend vulkan | tee /dev/stderr | grep -qE "DiscreteGpu|IntegratedGpu"; then
+    echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
+    exit 1
+fi
+
+for precision in f32 f16; do
+    echo "== batch 1, $precision weights"
+    "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --frames 30 --profile
+    for batch in 4 8; do
+        echo "== batch $batch, $precision weights"
+        "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --batch "$batch" --frames 10
+    done
+done
