@@ -23,8 +23,11 @@ pub struct Dispatch {
     pub(crate) flops: f64,
     /// The uniform parameters, kept so a frame can change them without a new bind group.
     pub(crate) params: Option<wgpu::Buffer>,
-    /// Texture mirrors refreshed from their buffers right before the dispatch runs.
+    /// Tensors read through texture mirrors, refreshed from their buffers before the dispatch
+    /// runs unless nothing has written them since their last refresh in the same encoding.
     pub(crate) refresh: Vec<GpuTensor>,
+    /// Buffers the dispatch writes (its read-write bindings), which make their mirrors stale.
+    pub(crate) writes: Vec<wgpu::Buffer>,
 }
 
 impl Dispatch {
@@ -117,7 +120,11 @@ impl Engine {
         }
         let first = entries.len() as u32;
         let mut refresh = Vec::new();
+        let mut writes = Vec::new();
         for (i, (t, access)) in desc.tensors.iter().zip(accesses).enumerate() {
+            if *access == Access::ReadWrite {
+                writes.push(t.buffer.clone());
+            }
             let resource = if *access == Access::Texture {
                 let mirror = self.mirror(&pipeline.name, t)?;
                 if !mirror.frozen && !refresh.iter().any(|r: &GpuTensor| r.buffer == t.buffer) {
@@ -154,6 +161,7 @@ impl Engine {
             flops: desc.flops,
             params: uniform,
             refresh,
+            writes,
         })
     }
 
@@ -209,27 +217,28 @@ pub fn encode<'a>(
     work: impl IntoIterator<Item = &'a Dispatch>,
     profiler: Option<&mut Profiler>,
 ) {
+    let work: Vec<&Dispatch> = work.into_iter().collect();
+    let copies = stale_mirrors(&work);
     match profiler {
         None => {
-            let mut work = work.into_iter().peekable();
-            while work.peek().is_some() {
-                if let Some(d) = work.peek() {
-                    refresh_mirrors(encoder, d);
-                }
+            let mut at = 0;
+            while at < work.len() {
+                record_refreshes(encoder, &copies[at]);
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some("dsup-wgpu"),
                     timestamp_writes: None,
                 });
-                let mut first = true;
-                while let Some(d) = work.next_if(|d| first || d.refresh.is_empty()) {
-                    record(&mut pass, d);
-                    first = false;
+                record(&mut pass, work[at]);
+                at += 1;
+                while at < work.len() && copies[at].is_empty() {
+                    record(&mut pass, work[at]);
+                    at += 1;
                 }
             }
         }
         Some(prof) => {
-            for d in work {
-                refresh_mirrors(encoder, d);
+            for (d, stale) in work.iter().zip(&copies) {
+                record_refreshes(encoder, stale);
                 let writes = prof.next_pass(d.label(), d.flops);
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some(d.label()),
@@ -242,8 +251,27 @@ pub fn encode<'a>(
     }
 }
 
-fn refresh_mirrors(encoder: &mut wgpu::CommandEncoder, d: &Dispatch) {
-    for t in &d.refresh {
+/// For each dispatch, the mirrors to refresh before it: those it reads that are not known to
+/// match their buffer. At the start of an encoding nothing is known (the queue may have written
+/// any buffer); a refresh makes a mirror current and a dispatch writing a buffer makes it stale.
+fn stale_mirrors<'a>(work: &[&'a Dispatch]) -> Vec<Vec<&'a GpuTensor>> {
+    let mut current: Vec<&wgpu::Buffer> = Vec::new();
+    work.iter()
+        .map(|d| {
+            let stale: Vec<&GpuTensor> = d
+                .refresh
+                .iter()
+                .filter(|t| !current.contains(&&t.buffer))
+                .collect();
+            current.extend(stale.iter().map(|t| &t.buffer));
+            current.retain(|b| !d.writes.contains(b));
+            stale
+        })
+        .collect()
+}
+
+fn record_refreshes(encoder: &mut wgpu::CommandEncoder, stale: &[&GpuTensor]) {
+    for t in stale {
         if let Some(m) = t.mirror.get() {
             m.record_refresh(encoder, &t.buffer);
         }

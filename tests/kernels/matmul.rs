@@ -207,3 +207,60 @@ fn addend_shared_across_problems() {
         1e-5,
     );
 }
+
+/// `[m, k] x [k, n]` in f64, row-major.
+fn product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+    let mut c = vec![0.0f32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            c[i * n + j] = (0..k)
+                .map(|q| f64::from(a[i * k + q]) * f64::from(b[q * n + j]))
+                .sum::<f64>() as f32;
+        }
+    }
+    c
+}
+
+#[test]
+fn texture_mirrors_follow_writes_within_one_submit() {
+    // C1 = A·B; A = X·Y (overwriting A); C2 = A·B; C3 = A·B, all in one command buffer. C2 and C3
+    // must see the new A: the mirror is refreshed after the write, once.
+    let e = engine();
+    let mut rng = Rng::new(40);
+    let (m, k, n) = (12, 8, 16);
+    let a = rng.vec(m * k, -1.0, 1.0);
+    let b = rng.vec(k * n, -1.0, 1.0);
+    let x = rng.vec(m * 4, -1.0, 1.0);
+    let y = rng.vec(4 * k, -1.0, 1.0);
+    let ta = e.upload_f32("a", &a, &[m * k]).unwrap();
+    let tb = e.upload_f32("b", &b, &[k * n]).unwrap();
+    let tx = e.upload_f32("x", &x, &[m * 4]).unwrap();
+    let ty = e.upload_f32("y", &y, &[4 * k]).unwrap();
+    let outs: Vec<_> = (0..3).map(|_| e.tensor("c", &[m * n]).unwrap()).collect();
+    let ab = Matmul::new(m, n, k).b_layout(BLayout::RowMajor);
+    let d1 = ab.build(e, &ta, &tb, None, &outs[0]).unwrap();
+    let overwrite = Matmul::new(m, k, 4)
+        .b_layout(BLayout::RowMajor)
+        .build(e, &tx, &ty, None, &ta)
+        .unwrap();
+    let d2 = ab.build(e, &ta, &tb, None, &outs[1]).unwrap();
+    let d3 = ab.build(e, &ta, &tb, None, &outs[2]).unwrap();
+    e.run(&[&d1, &overwrite, &d2, &d3]).unwrap();
+    let new_a = product(&x, &y, m, 4, k);
+    assert_close(
+        "before the write",
+        &e.read_f32(&outs[0]).unwrap(),
+        &product(&a, &b, m, k, n),
+        1e-5,
+        1e-5,
+    );
+    for (i, out) in outs[1..].iter().enumerate() {
+        assert_close(
+            &format!("read {} after the write", i + 1),
+            &e.read_f32(out).unwrap(),
+            &product(&new_a, &b, m, k, n),
+            1e-5,
+            1e-5,
+        );
+    }
+}
