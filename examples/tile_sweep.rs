@@ -54,14 +54,17 @@ fn main() -> anyhow::Result<()> {
             let qkv = filled(&e, n * 3 * heads * hd)?;
             let o = e.tensor("o", &[n * heads * hd])?;
             let d = heads * hd;
-            for (tq, tk, wg) in [
-                (4, 8, 64),
-                (8, 8, 64),
-                (8, 4, 64),
-                (16, 4, 64),
-                (16, 8, 64),
-                (32, 4, 64),
-            ] {
+            let sets: Vec<(u32, u32, u32)> = match std::env::args().nth(2) {
+                Some(list) => list
+                    .split(',')
+                    .map(|t| {
+                        let v: Vec<u32> = t.split('x').filter_map(|x| x.parse().ok()).collect();
+                        (v[0], v[1], v.get(2).copied().unwrap_or(64))
+                    })
+                    .collect(),
+                None => vec![(4, 8, 64), (8, 8, 64), (16, 8, 64), (32, 4, 64)],
+            };
+            for (tq, tk, wg) in sets {
                 let mut a = Attention::new(n, n, heads, hd);
                 a.tiles = Some(AttentionTiles { tq, tk, wg });
                 let disp = a.build(
@@ -79,7 +82,13 @@ fn main() -> anyhow::Result<()> {
             }
         }
         "matmul" => {
-            let (m, n, k) = (2048, 9216, 256);
+            let dims: Vec<usize> = std::env::args()
+                .nth(2)
+                .unwrap_or_else(|| "2048x9216x256".into())
+                .split('x')
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            let (m, n, k) = (dims[0], dims[1], dims[2]);
             let a = filled(&e, m * k)?;
             let b = filled(&e, k * n)?;
             let c = e.tensor("c", &[m * n])?;

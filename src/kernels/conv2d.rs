@@ -61,6 +61,17 @@ impl Conv2d {
             * (self.kernel * self.kernel * self.in_c) as f64
     }
 
+    /// Unlike the GEMMs, the direct convolution lost with 16x16 tiles in the full-size backbone
+    /// on lavapipe (11.3 against 12.8 GFLOP/s for 16x8), so large outputs keep 16x8.
+    fn tiles_for(engine: &Engine, pixels: usize, out_c: usize) -> Tiles {
+        let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, out_c.max(8));
+        if tiles.tm == 16 && tiles.tn == 16 {
+            Tiles { tn: 8, ..tiles }
+        } else {
+            tiles
+        }
+    }
+
     /// `residual`, when given, has the output's shape and is added before the ReLU.
     #[allow(clippy::too_many_arguments)]
     pub fn build(
@@ -106,9 +117,8 @@ impl Conv2d {
         if let Some(r) = residual {
             require_len("conv2d residual", r, out_len)?;
         }
-        let tiles = tiles.unwrap_or_else(|| {
-            Tiles::for_problem(engine, BLayout::RowMajor, self.batch * oh * ow, self.out_c)
-        });
+        let tiles =
+            tiles.unwrap_or_else(|| Self::tiles_for(engine, self.batch * oh * ow, self.out_c));
         require(tiles.tn.is_multiple_of(4), what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;

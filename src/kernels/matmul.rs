@@ -67,15 +67,16 @@ impl Tiles {
     /// Tiles for an `m x n` output. Software rasterisers reward many outputs per invocation,
     /// but LLVM's compile time grows faster than the tile: on lavapipe (one core, the texture
     /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.4 s of JIT, 16x8 6.4 after 3.2 s,
-    /// 16x16 7.7 after 8.9 s. On two cores at the heads' fused GEMM (2048x9216x256) 16x16 ran
-    /// 15.2 against 13.0 for 16x8, but gained nothing on the 1024-wide products, so only outputs
-    /// of 2^24 elements or more take it; small outputs (tests, the demo model) get 8x8, which
-    /// compiles fastest. GPUs want occupancy.
+    /// 16x16 7.7 after 8.9 s. On two cores 16x16 beat 16x8 at every full-size shape (GFLOP/s:
+    /// heads 2048x9216x256 15.2 vs 13.0, imitation 2730x1024x1024 17.7 vs 14.6, FFN
+    /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), so outputs of 2^21
+    /// elements or more take it (the JIT is paid once; Mesa's shader cache keeps it); small
+    /// outputs (tests, the demo model) get 8x8, which compiles fastest. GPUs want occupancy.
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
         let tiles = |tm, tn, wg_x, wg_y| Self { tm, tn, wg_x, wg_y };
         match (engine.is_software(), layout) {
             (true, BLayout::RowMajor) if n <= 4 => tiles(16, 4, 1, 32),
-            (true, BLayout::RowMajor) if m * n >= 1 << 24 => tiles(16, 16, 8, 4),
+            (true, BLayout::RowMajor) if m * n >= 1 << 21 => tiles(16, 16, 8, 4),
             (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
             (true, BLayout::RowMajor) => tiles(8, 8, 8, 4),
             (true, BLayout::Transposed) => tiles(8, 4, 8, 4),
