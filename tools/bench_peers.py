@@ -130,7 +130,7 @@ def main():
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
     ap.add_argument("--binary", default=str(ROOT / "target" / "release" / "dsup-wgpu"))
     ap.add_argument("--skip-wgpu", action="store_true", help="time the peers only")
-    ap.add_argument("--wgpu-args", default="", help="extra arguments for dsup-wgpu bench, e.g. '--batch 2'")
+    ap.add_argument("--wgpu-args", default="", help="extra arguments for dsup-wgpu bench, as one string: --wgpu-args='--batch 2 --profile'")
     args = ap.parse_args()
     width, height = (int(v) for v in args.image_size.lower().split("x"))
     torch.set_num_threads(args.threads)

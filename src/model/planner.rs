@@ -128,11 +128,13 @@ pub struct Planner {
     core: Vec<Dispatch>,
     /// The pooled feature map (a backbone buffer when no pooling is needed).
     features: GpuTensor,
-    camera_pixels: GpuTensor,
+    /// Raw input bytes, one buffer per batch slot (eight slots of three cameras would exceed a
+    /// storage binding as one buffer).
+    camera_pixels: Vec<GpuTensor>,
     camera_pre: Vec<Dispatch>,
-    stitched_pixels: GpuTensor,
+    stitched_pixels: Vec<GpuTensor>,
     stitched_pre: Vec<Dispatch>,
-    panorama_pixels: GpuTensor,
+    panorama_pixels: Vec<GpuTensor>,
     /// Per slot: the crop-and-shift preprocess (its window moves per frame) and its dispatch.
     panorama_pre: std::sync::Mutex<Vec<Preprocess>>,
     panorama_dispatch: Vec<Dispatch>,
@@ -579,30 +581,32 @@ impl Planner {
 
         // Inputs: per-slot preprocessing for camera frames and for stitched frames.
         let cam_bytes = CAMERA_WIDTH * CAMERA_HEIGHT * 3;
-        let camera_pixels = tensor("camera pixels", &[b * 3 * cam_bytes / 4])?;
         let stitched_bytes = w * h * 3;
-        let stitched_pixels = tensor("stitched pixels", &[(b * stitched_bytes).div_ceil(4)])?;
-        let panorama_pixels = tensor("panorama pixels", &[b * 5 * cam_bytes / 4])?;
+        let per_slot = |label: &str, words: usize| -> Result<Vec<GpuTensor>> {
+            (0..b).map(|_| tensor(label, &[words])).collect()
+        };
+        let camera_pixels = per_slot("camera pixels", 3 * cam_bytes / 4)?;
+        let stitched_pixels = per_slot("stitched pixels", stitched_bytes.div_ceil(4))?;
+        let panorama_pixels = per_slot("panorama pixels", 5 * cam_bytes / 4)?;
         let mut camera_pre = Vec::with_capacity(b);
         let mut stitched_pre = Vec::with_capacity(b);
         let mut panorama_pre = Vec::with_capacity(b);
         let mut panorama_dispatch = Vec::with_capacity(b);
         for slot in 0..b {
-            let pano = Preprocess::new(engine, panorama_layout(slot * 5 * cam_bytes, 0.0)?, w, h)?;
+            let pano = Preprocess::new(engine, panorama_layout(0, 0.0)?, w, h)?;
             panorama_dispatch.push(
-                pano.build(engine, &panorama_pixels, &bufs.input, slot * h * w)?
+                pano.build(engine, &panorama_pixels[slot], &bufs.input, slot * h * w)?
                     .with_label("preprocess/panorama"),
             );
             panorama_pre.push(pano);
-            let base = slot * 3 * cam_bytes;
             let side = |i: usize| Segment {
-                byte_offset: base + i * cam_bytes,
+                byte_offset: i * cam_bytes,
                 image_width: CAMERA_WIDTH,
                 crop_x0: SIDE_CROP,
                 width: CAMERA_WIDTH - 2 * SIDE_CROP,
             };
             let front = Segment {
-                byte_offset: base + cam_bytes,
+                byte_offset: cam_bytes,
                 image_width: CAMERA_WIDTH,
                 crop_x0: 0,
                 width: CAMERA_WIDTH,
@@ -614,12 +618,12 @@ impl Planner {
             );
             let pre = Preprocess::new(engine, layout, w, h)?;
             camera_pre.push(
-                pre.build(engine, &camera_pixels, &bufs.input, slot * h * w)?
+                pre.build(engine, &camera_pixels[slot], &bufs.input, slot * h * w)?
                     .with_label("preprocess/cameras"),
             );
             let plain = StitchLayout::new(
                 vec![Segment {
-                    byte_offset: slot * stitched_bytes,
+                    byte_offset: 0,
                     image_width: w,
                     crop_x0: 0,
                     width: w,
@@ -629,7 +633,7 @@ impl Planner {
             );
             let pre = Preprocess::new(engine, plain, w, h)?;
             stitched_pre.push(
-                pre.build(engine, &stitched_pixels, &bufs.input, slot * h * w)?
+                pre.build(engine, &stitched_pixels[slot], &bufs.input, slot * h * w)?
                     .with_label("preprocess/stitched"),
             );
         }
@@ -812,26 +816,18 @@ impl Planner {
                 FrameImages::Cameras { left, front, right } => {
                     let cam = (CAMERA_WIDTH * CAMERA_HEIGHT * 3) as u64;
                     for (i, img) in [left, front, right].into_iter().enumerate() {
-                        self.engine.write(
-                            &self.camera_pixels,
-                            (slot as u64 * 3 + i as u64) * cam,
-                            &img.data,
-                        );
+                        self.engine
+                            .write(&self.camera_pixels[slot], i as u64 * cam, &img.data);
                     }
                 }
                 FrameImages::Stitched(img) => {
-                    let bytes = img.data.len() as u64;
-                    self.engine
-                        .write(&self.stitched_pixels, slot as u64 * bytes, &img.data);
+                    self.engine.write(&self.stitched_pixels[slot], 0, &img.data);
                 }
                 FrameImages::Panorama { cameras, angle_deg } => {
                     let cam = (CAMERA_WIDTH * CAMERA_HEIGHT * 3) as u64;
                     for (i, img) in cameras.iter().enumerate() {
-                        self.engine.write(
-                            &self.panorama_pixels,
-                            (slot as u64 * 5 + i as u64) * cam,
-                            &img.data,
-                        );
+                        self.engine
+                            .write(&self.panorama_pixels[slot], i as u64 * cam, &img.data);
                     }
                     let (h, w) = (self.config.image_height, self.config.image_width);
                     let mut pre = self.panorama_pre.lock().unwrap_or_else(|p| p.into_inner());
