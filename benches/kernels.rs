@@ -68,7 +68,8 @@ fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch,
     let once = time(e, d, 1);
     let second = time(e, d, 1);
     let rate = work as f64 / second.as_secs_f64() / 1e9;
-    let share = match (cpu_peak(), d.flops() > 0.0) {
+    // Only arithmetic kernels: top-k, scoring and LayerNorm are bound by memory, not FLOPs.
+    let share = match (cpu_peak(), d.flops() > 1e8) {
         (Some(peak), true) => format!(
             ", {:.1}% of the CPU's {peak} GFLOP/s sgemm",
             100.0 * rate / peak
