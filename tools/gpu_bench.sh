@@ -6,7 +6,9 @@
 # Without an argument the random-weight R34 model (512x2048 input, 8192 vocabulary, top-256) is
 # written by tools/make_golden.py --full, which needs python3 with torch and numpy. Prints the
 # adapter, frame time and FPS at batch 1, the stage table, and frames/s at batch 4 and 8, for
-# f32 and f16 weights. Fails if only a software adapter is found.
+# f32 and f16 weights. Fails if only a software adapter is found. On a machine without network
+# or Rust, set DSUP_WGPU_BIN to a prebuilt binary (target/release/dsup-wgpu from a machine like
+# it) and pass a weight file.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -14,8 +16,12 @@ weights="${1:-target/r34_full.safetensors}"
 if [[ ! -f "$weights" ]]; then
     python3 tools/make_golden.py --full "$weights"
 fi
-cargo build --release --locked ${CARGO_OFFLINE:+--offline}
-bin=target/release/dsup-wgpu
+if [[ -n "${DSUP_WGPU_BIN:-}" ]]; then
+    bin="$DSUP_WGPU_BIN"
+else
+    cargo build --release --locked ${CARGO_OFFLINE:+--offline}
+    bin=target/release/dsup-wgpu
+fi
 
 if ! "$bin" info --backend vulkan | tee /dev/stderr | grep -qE "DiscreteGpu|IntegratedGpu"; then
     echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
