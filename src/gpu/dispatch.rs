@@ -127,7 +127,7 @@ impl Engine {
             }
             let resource = if *access == Access::Texture {
                 let mirror = self.mirror(&pipeline.name, t)?;
-                if !mirror.frozen && !refresh.iter().any(|r: &GpuTensor| r.buffer == t.buffer) {
+                if !t.texture_only && !refresh.iter().any(|r: &GpuTensor| r.buffer == t.buffer) {
                     refresh.push((*t).clone());
                 }
                 wgpu::BindingResource::TextureView(&mirror.view)

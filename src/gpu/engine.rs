@@ -198,7 +198,8 @@ impl Engine {
         self.inner.allocated.load(Ordering::Relaxed)
     }
 
-    /// A 16-byte storage tensor for bindings a kernel's flags leave unread.
+    /// A 16-byte storage tensor for bindings a kernel's flags leave unread; its buffer is also
+    /// the placeholder of texture-only weights.
     pub fn unused_storage(&self) -> GpuTensor {
         self.inner
             .unused

@@ -4,7 +4,8 @@
 //! Why mirrors: lavapipe (Mesa 22.3) loads from a storage buffer one lane and one component at a
 //! time, with a branch per element, while a `textureLoad` of an `rgba32float` texel is fetched
 //! for all eight lanes at once. Reading the GEMM operands through textures made a 1024^3 matmul
-//! 6-7x faster on the development machine (0.8-1.6 -> 4.4-8.8 GFLOP/s, one core). GPUs serve
+//! 6.6-7.5x faster on the development machine at equal tiles (0.6-1.3 -> 4.4-8.8 GFLOP/s, one
+//! core). GPUs serve
 //! both paths from the same caches, so the kernels use textures everywhere.
 
 use std::sync::{Arc, OnceLock};
@@ -40,24 +41,18 @@ pub enum Precision {
     F16,
 }
 
-/// An `rgba32float` copy of a tensor's buffer. A frozen mirror holds constants (weights) written
-/// once; any other is refreshed from the buffer right before each dispatch that reads it.
+/// A texture copy of a tensor's buffer (`rgba32float`, or `rgba16float` for f16 weights). The
+/// mirror of a texture-only tensor holds constants written once; any other is refreshed from the
+/// buffer before a dispatch reads it, when the buffer was written since.
 #[derive(Debug)]
 pub(crate) struct Mirror {
     pub texture: wgpu::Texture,
     pub view: wgpu::TextureView,
-    pub frozen: bool,
     /// Texels holding data (`ceil(len / 4)`).
     pub texels: u32,
 }
 
 impl Mirror {
-    pub fn size_bytes(&self) -> u64 {
-        let s = self.texture.size();
-        let texel = self.texture.format().block_copy_size(None).unwrap_or(16);
-        u64::from(s.width) * u64::from(s.height) * u64::from(texel)
-    }
-
     /// Records the buffer-to-texture copies that refresh the mirror: the whole rows, then the
     /// partial last row.
     pub fn record_refresh(&self, encoder: &mut wgpu::CommandEncoder, buffer: &wgpu::Buffer) {
@@ -141,11 +136,6 @@ impl GpuTensor {
             texture_only: false,
         })
     }
-
-    /// Bytes of the texture mirror, 0 while there is none.
-    pub fn mirror_bytes(&self) -> u64 {
-        self.mirror.get().map_or(0, Mirror::size_bytes)
-    }
 }
 
 impl Engine {
@@ -188,14 +178,8 @@ impl Engine {
             ));
         }
         let precision = self.weight_precision();
-        let placeholder = self.device().create_buffer(&wgpu::BufferDescriptor {
-            label: Some(label),
-            size: 16,
-            usage: STORAGE,
-            mapped_at_creation: false,
-        });
         let t = GpuTensor {
-            buffer: placeholder,
+            buffer: self.unused_storage().buffer,
             shape: shape.to_vec(),
             mirror: Arc::default(),
             texture_only: true,
@@ -250,8 +234,7 @@ impl Engine {
         let texels = t.len().max(1).div_ceil(4);
         let height = texels.div_ceil(MIRROR_WIDTH as usize);
         let max = self.limits().max_texture_dimension_2d as usize;
-        let frozen = t.texture_only;
-        if !frozen
+        if !t.texture_only
             && ((t.buffer.size() as usize) < texels * 16
                 || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
         {
@@ -298,7 +281,6 @@ impl Engine {
         Ok(Mirror {
             texture,
             view,
-            frozen,
             texels: texels as u32,
         })
     }

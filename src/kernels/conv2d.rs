@@ -62,7 +62,7 @@ impl Conv2d {
     }
 
     /// Unlike the GEMMs, the direct convolution lost with 16x16 tiles in the full-size backbone
-    /// on lavapipe (11.3 against 12.8 GFLOP/s for 16x8), so large outputs keep 16x8.
+    /// on lavapipe (11.5 against 12.8 GFLOP/s for 16x8), so large outputs keep 16x8.
     fn tiles_for(engine: &Engine, pixels: usize, out_c: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, out_c.max(8));
         if tiles.tm == 16 && tiles.tn == 16 {

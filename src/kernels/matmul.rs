@@ -66,7 +66,7 @@ pub struct Tiles {
 impl Tiles {
     /// Tiles for an `m x n` output. Software rasterisers reward many outputs per invocation,
     /// but LLVM's compile time grows faster than the tile: on lavapipe (one core, the texture
-    /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.4 s of JIT, 16x8 6.4 after 3.2 s,
+    /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.3 s of JIT, 16x8 6.4 after 3.2 s,
     /// 16x16 7.7 after 8.9 s. On two cores 16x16 beat 16x8 at every full-size shape (GFLOP/s:
     /// heads 2048x9216x256 15.2 vs 13.0, imitation 2730x1024x1024 17.7 vs 14.6, FFN
     /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), so outputs of 2^21

@@ -80,11 +80,6 @@ impl Winograd3x3 {
         (XI * tiles * self.in_c, XI * tiles * self.out_c)
     }
 
-    /// Multiply-adds actually performed (the GEMMs), as FLOPs.
-    pub fn flops(&self) -> f64 {
-        2.0 * (XI * self.batch * self.tiles_per_image() * self.in_c * self.out_c) as f64
-    }
-
     /// The three steps writing `output` from `input`: `u` comes from [`transform_weights`],
     /// `residual` (the output's shape) is added before the ReLU.
     #[allow(clippy::too_many_arguments)]

@@ -176,16 +176,6 @@ pub struct BackboneBuffers {
     winograd: WinogradScratch,
 }
 
-impl BackboneBuffers {
-    pub fn size_bytes(&self) -> u64 {
-        self.stem.size_bytes()
-            + self.ring.iter().map(GpuTensor::size_bytes).sum::<u64>()
-            + self.down.size_bytes()
-            + self.winograd.v.size_bytes()
-            + self.winograd.m.size_bytes()
-    }
-}
-
 impl ResNet34 {
     /// Loads the backbone for `h x w` inputs (the size decides which convs run as Winograd).
     pub fn load(engine: &Engine, wf: &WeightFile, (h, w): (usize, usize)) -> Result<Self> {

@@ -21,12 +21,6 @@ pub struct HeadScratch {
     imi_hidden: GpuTensor,
 }
 
-impl HeadScratch {
-    pub fn size_bytes(&self) -> u64 {
-        self.hidden.size_bytes() + self.imi_hidden.size_bytes()
-    }
-}
-
 impl Heads {
     pub fn load(engine: &Engine, wf: &WeightFile, prefix: &str, d: usize) -> Result<Self> {
         let ffn = wf
