@@ -74,12 +74,19 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // unroll d < HD4
         let k{jj}_{d} = texel(k_in, k_base + j{jj} * p.k_stride + {d}u);
         // end unroll
-        // unroll t < TQ
-        var dp{t}_{jj} = vec4<f32>(0.0);
-        // unroll d < HD4
-        dp{t}_{jj} += q{t}_{d} * k{jj}_{d};
         // end unroll
-        let s{t}_{jj} = select(NEG_BIG, (dp{t}_{jj}.x + dp{t}_{jj}.y) + (dp{t}_{jj}.z + dp{t}_{jj}.w), ok{jj});
+        // Query-major: each query vec4 is loaded once for all TK keys.
+        // unroll t < TQ
+        // unroll jj < TK
+        var dp{t}_{jj} = 0.0;
+        // end unroll
+        // unroll d < HD4
+        // unroll jj < TK
+        dp{t}_{jj} += dot(q{t}_{d}, k{jj}_{d});
+        // end unroll
+        // end unroll
+        // unroll jj < TK
+        let s{t}_{jj} = select(NEG_BIG, dp{t}_{jj}, ok{jj});
         // end unroll
         // end unroll
         // unroll t < TQ
@@ -90,9 +97,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         let corr{t} = exp(m{t} - mx{t});
         m{t} = mx{t};
         l{t} = l{t} * corr{t};
-        // unroll d < HD4
-        acc{t}_{d} = acc{t}_{d} * corr{t};
-        // end unroll
         // unroll jj < TK
         let e{t}_{jj} = select(0.0, exp(s{t}_{jj} - mx{t}), ok{jj});
         l{t} = l{t} + e{t}_{jj};
@@ -102,10 +106,16 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // unroll d < HD4
         let v{jj}_{d} = texel(v_in, v_base + j{jj} * p.v_stride + {d}u);
         // end unroll
+        // end unroll
+        // Accumulator-major: each accumulator is rescaled and takes all TK keys while it sits in
+        // a register, instead of one spill round trip per key.
         // unroll t < TQ
         // unroll d < HD4
-        acc{t}_{d} += e{t}_{jj} * v{jj}_{d};
+        var pv{t}_{d} = acc{t}_{d} * corr{t};
+        // unroll jj < TK
+        pv{t}_{d} += e{t}_{jj} * v{jj}_{d};
         // end unroll
+        acc{t}_{d} = pv{t}_{d};
         // end unroll
         // end unroll
     }
