@@ -14,6 +14,7 @@ runs an export of the same model with every graph optimisation enabled (it const
 branch). Nothing here is needed by the tests.
 """
 import argparse
+import contextlib
 import json
 import pathlib
 import re
@@ -83,21 +84,103 @@ def exportable_adaptive_avg_pool2d(original):
     return pool
 
 
+def exportable_multihead_attention(self, query, key, value, key_padding_mask=None, need_weights=True,
+                                   attn_mask=None, **_):
+    """nn.MultiheadAttention's batch-first forward written out with plain tensor ops. torch 1.13's
+    exporter fails inside the library's own attention function (IndexError in its transpose
+    symbolic); the decoder layers pass no masks, so this is the same arithmetic."""
+    if key_padding_mask is not None or attn_mask is not None:
+        raise ValueError("the exportable attention takes no masks")
+    b, nq, d = query.shape
+    nk = key.shape[1]
+    heads = self.num_heads
+    w_q, w_k, w_v = self.in_proj_weight.chunk(3)
+    b_q, b_k, b_v = self.in_proj_bias.chunk(3)
+    q = torch.nn.functional.linear(query, w_q, b_q).reshape(b, nq, heads, d // heads).permute(0, 2, 1, 3)
+    k = torch.nn.functional.linear(key, w_k, b_k).reshape(b, nk, heads, d // heads).permute(0, 2, 3, 1)
+    v = torch.nn.functional.linear(value, w_v, b_v).reshape(b, nk, heads, d // heads).permute(0, 2, 1, 3)
+    weights = torch.softmax(torch.matmul(q, k) * (d // heads) ** -0.5, dim=-1)
+    o = torch.matmul(weights, v).permute(0, 2, 1, 3).reshape(b, nq, d)
+    return self.out_proj(o), None
+
+
+def exportable_squeeze(original):
+    """The exporter's Squeeze symbolic loses track of the head outputs' rank (IndexError in
+    _get_tensor_dim_size); dropping a trailing axis of size 1 is the same as a reshape."""
+
+    def squeeze(x, *dims):
+        if dims == (-1,) and x.shape[-1] == 1:
+            return x.reshape(x.shape[:-1])
+        return original(x, *dims)
+
+    return squeeze
+
+
+def with_nonnegative_dim(original):
+    """Without constant folding the exporter resolves dim=-1 of softmax and argmax against ranks
+    it mis-infers (axis 3 on the 2-D score rows, which ONNX Runtime then rejects); a non-negative
+    axis taken from the traced tensor is exact."""
+
+    def op(x, dim, *args, **kwargs):
+        return original(x, dim % x.dim(), *args, **kwargs)
+
+    return op
+
+
+def with_explicit_sizes(original):
+    """view(n, -1) of the vocabulary is exported as a reshape to [n, 3] (torch 1.13 infers the
+    wrong size for the -1); spelling every size out at trace time exports the intended shape."""
+
+    def view(x, *shape):
+        if len(shape) == 1 and isinstance(shape[0], (tuple, list, torch.Size)):
+            shape = tuple(shape[0])
+        # Sizes read from .shape are 0-d tensors while tracing; the export has fixed shapes.
+        shape = tuple(int(d) for d in shape)
+        if -1 in shape:
+            known = 1
+            for d in shape:
+                if d != -1:
+                    known *= d
+            shape = tuple(x.numel() // known if d == -1 else d for d in shape)
+        return original(x, *shape)
+
+    return view
+
+
+@contextlib.contextmanager
+def exportable_ops():
+    """Swap in the export-friendly forms above for the duration of one export."""
+    swaps = [
+        (torch.nn.functional, "adaptive_avg_pool2d", exportable_adaptive_avg_pool2d),
+        (torch.Tensor, "squeeze", exportable_squeeze),
+        (torch.Tensor, "softmax", with_nonnegative_dim),
+        (torch.Tensor, "argmax", with_nonnegative_dim),
+        (torch.Tensor, "view", with_explicit_sizes),
+    ]
+    saved = [(owner, name, getattr(owner, name)) for owner, name, _ in swaps]
+    saved.append((torch.nn.MultiheadAttention, "forward", torch.nn.MultiheadAttention.forward))
+    try:
+        for owner, name, wrap in swaps:
+            setattr(owner, name, wrap(getattr(owner, name)))
+        torch.nn.MultiheadAttention.forward = exportable_multihead_attention
+        yield
+    finally:
+        for owner, name, original in saved:
+            setattr(owner, name, original)
+
+
 def bench_onnx(model, img, status, frames, threads, workdir):
     try:
         import onnxruntime as ort
     except ImportError:
         return None
     path = workdir / "model.onnx"
-    original = torch.nn.functional.adaptive_avg_pool2d
-    torch.nn.functional.adaptive_avg_pool2d = exportable_adaptive_avg_pool2d(original)
-    try:
-        # Outside no_grad, so nn.MultiheadAttention takes its composite path (the fused inference
-        # kernel has no ONNX form).
+    with exportable_ops(), torch.no_grad():
+        # torch 1.13's own constant folding mis-shapes an index into the vocabulary
+        # ("shape '[256, 3]' is invalid"); ONNX Runtime folds constants itself.
         torch.onnx.export(Traced(model), (img, status), str(path), opset_version=17,
-                          input_names=["img", "status"], output_names=["trajectory"])
-    finally:
-        torch.nn.functional.adaptive_avg_pool2d = original
+                          input_names=["img", "status"], output_names=["trajectory"],
+                          do_constant_folding=False)
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.intra_op_num_threads = threads
