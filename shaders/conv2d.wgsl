@@ -45,11 +45,11 @@ fn texel_w(i: u32) -> vec4<f32> {
     return textureLoad(weight, vec2<u32>(i & 1023u, i >> 10u), 0);
 }
 
-fn put(v: f32, pix: u32, co: u32) {
+fn put(v: f32, b: f32, pix: u32, co: u32) {
     if (co >= p.out_c) {
         return;
     }
-    var r = v + bias[co];
+    var r = v + b;
     let at = pix * p.out_c + co;
     if ((p.flags & 1u) != 0u) {
         r = r + residual[at];
@@ -60,14 +60,23 @@ fn put(v: f32, pix: u32, co: u32) {
     dst[at] = r;
 }
 
-fn put4(v: vec4<f32>, pix: u32, npix: u32, co4: u32) {
+fn put4(v: vec4<f32>, b: vec4<f32>, pix: u32, npix: u32, co4: u32) {
     if (pix >= npix) {
         return;
     }
-    put(v.x, pix, co4 * 4u);
-    put(v.y, pix, co4 * 4u + 1u);
-    put(v.z, pix, co4 * 4u + 2u);
-    put(v.w, pix, co4 * 4u + 3u);
+    put(v.x, b.x, pix, co4 * 4u);
+    put(v.y, b.y, pix, co4 * 4u + 1u);
+    put(v.z, b.z, pix, co4 * 4u + 2u);
+    put(v.w, b.w, pix, co4 * 4u + 3u);
+}
+
+// The bias of four output channels, loaded once for all TM pixels (each storage load is a
+// per-lane loop on lavapipe); channels past out_c repeat the last one and are never stored.
+fn bias4(co4: u32) -> vec4<f32> {
+    let co = co4 * 4u;
+    let last = p.out_c - 1u;
+    return vec4<f32>(bias[min(co, last)], bias[min(co + 1u, last)], bias[min(co + 2u, last)],
+                     bias[min(co + 3u, last)]);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -122,9 +131,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             }
         }
     }
+    // unroll j < TN4
+    let bias{j} = bias4(co40 + {j}u);
+    // end unroll
     // unroll i < TM
     // unroll j < TN4
-    put4(acc{i}_{j}, first_pix + {i}u, npix, co40 + {j}u);
+    put4(acc{i}_{j}, bias{j}, first_pix + {i}u, npix, co40 + {j}u);
     // end unroll
     // end unroll
 }

@@ -52,14 +52,11 @@ fn texel_b(i: u32) -> vec4<f32> {
     return textureLoad(b_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
 }
 
-fn put(v: f32, row: u32, col: u32, z: u32) {
+fn put(v: f32, b: f32, row: u32, col: u32, z: u32) {
     if (col >= p.n) {
         return;
     }
-    var r = v;
-    if ((p.flags & 1u) != 0u) {
-        r = r + bias[col];
-    }
+    var r = v + b;
     let at = row * p.c_stride + col;
     if ((p.flags & 4u) != 0u) {
         r = r + addend[z * p.r_batch + at];
@@ -70,14 +67,27 @@ fn put(v: f32, row: u32, col: u32, z: u32) {
     c[p.c_offset + z * p.c_batch + at] = r;
 }
 
-fn put4(v: vec4<f32>, row: u32, col4: u32, z: u32) {
+fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) {
     if (row >= p.m) {
         return;
     }
-    put(v.x, row, col4 * 4u, z);
-    put(v.y, row, col4 * 4u + 1u, z);
-    put(v.z, row, col4 * 4u + 2u, z);
-    put(v.w, row, col4 * 4u + 3u, z);
+    put(v.x, b.x, row, col4 * 4u, z);
+    put(v.y, b.y, row, col4 * 4u + 1u, z);
+    put(v.z, b.z, row, col4 * 4u + 2u, z);
+    put(v.w, b.w, row, col4 * 4u + 3u, z);
+}
+
+// The bias of four columns, loaded once for all TM rows (each storage load is a per-lane loop on
+// lavapipe); zero past N and without the bias flag.
+fn bias4(col4: u32) -> vec4<f32> {
+    var b = vec4<f32>(0.0);
+    if ((p.flags & 1u) != 0u) {
+        let col = col4 * 4u;
+        let last = p.n - 1u;
+        b = vec4<f32>(bias[min(col, last)], bias[min(col + 1u, last)], bias[min(col + 2u, last)],
+                      bias[min(col + 3u, last)]);
+    }
+    return b;
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -119,9 +129,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // end unroll
         // end unroll
     }
+    // unroll j < TN4
+    let bias{j} = bias4(col40 + {j}u);
+    // end unroll
     // unroll i < TM
     // unroll j < TN4
-    put4(acc{i}_{j}, row0 + {i}u, col40 + {j}u, gid.z);
+    put4(acc{i}_{j}, bias{j}, row0 + {i}u, col40 + {j}u, gid.z);
     // end unroll
     // end unroll
 }

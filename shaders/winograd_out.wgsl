@@ -7,8 +7,11 @@
 //        [0  1 -1  8 -8  1]
 //
 // followed by the convolution's epilogue: + bias (+ residual) (ReLU). m is read through its
-// texture mirror as 36 matrices [tiles, out_c4] (vec4 i at texel (i % 1024, i / 1024)); the
-// output is NHWC, and tile pixels past the image edge are not written.
+// texture mirror as 36 matrices [tiles, out_c4] (vec4 i at texel (i % 1024, i / 1024)), and so
+// is the residual (NHWC like the output): on lavapipe one texel fetch costs far less than four
+// storage loads. The bias of the invocation's four channels is loaded once. The output is NHWC
+// with out_c a multiple of 4, written a vec4 at a time; tile pixels past the image edge are not
+// written.
 
 struct Params {
     h: u32,
@@ -28,38 +31,30 @@ struct Params {
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var m: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
-@group(0) @binding(3) var<storage, read> residual: array<f32>;
-@group(0) @binding(4) var<storage, read_write> dst: array<f32>;
+@group(0) @binding(3) var residual: texture_2d<f32>;
+@group(0) @binding(4) var<storage, read_write> dst: array<vec4<f32>>;
+
+fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
+    return textureLoad(t, vec2<u32>(i & 1023u, i >> 10u), 0);
+}
 
 fn product(xi: u32, at: u32) -> vec4<f32> {
-    let i = xi * p.tiles * p.out_c4 + at;
-    return textureLoad(m, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return texel(m, xi * p.tiles * p.out_c4 + at);
 }
 
-fn put(v: f32, pix: u32, co: u32) {
-    if (co >= p.out_c) {
-        return;
-    }
-    var r = v + bias[co];
-    let at = pix * p.out_c + co;
-    if ((p.flags & 1u) != 0u) {
-        r = r + residual[at];
-    }
-    if ((p.flags & 2u) != 0u) {
-        r = max(r, 0.0);
-    }
-    dst[at] = r;
-}
-
-fn put4(v: vec4<f32>, base: u32, y: u32, x: u32, c4: u32) {
+fn put4(v: vec4<f32>, b: vec4<f32>, base: u32, y: u32, x: u32, c4: u32) {
     if (y >= p.h || x >= p.w) {
         return;
     }
-    let pix = base + y * p.w + x;
-    put(v.x, pix, c4 * 4u);
-    put(v.y, pix, c4 * 4u + 1u);
-    put(v.z, pix, c4 * 4u + 2u);
-    put(v.w, pix, c4 * 4u + 3u);
+    let at = (base + y * p.w + x) * p.out_c4 + c4;
+    var r = v + b;
+    if ((p.flags & 1u) != 0u) {
+        r = r + texel(residual, at);
+    }
+    if ((p.flags & 2u) != 0u) {
+        r = max(r, vec4<f32>(0.0));
+    }
+    dst[at] = r;
 }
 
 @compute @workgroup_size(64, 1, 1)
@@ -90,10 +85,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     // end unroll
     // (Aᵀ m) A, one output row i at a time.
     let base = img * p.h * p.w;
+    let b = vec4<f32>(bias[c4 * 4u], bias[c4 * 4u + 1u], bias[c4 * 4u + 2u], bias[c4 * 4u + 3u]);
     // unroll i < 4
-    put4(g{i}_0 + g{i}_1 + g{i}_2 + g{i}_3 + g{i}_4, base, y0 + {i}u, x0, c4);
-    put4(g{i}_1 - g{i}_2 + 2.0 * g{i}_3 - 2.0 * g{i}_4, base, y0 + {i}u, x0 + 1u, c4);
-    put4(g{i}_1 + g{i}_2 + 4.0 * g{i}_3 + 4.0 * g{i}_4, base, y0 + {i}u, x0 + 2u, c4);
-    put4(g{i}_1 - g{i}_2 + 8.0 * g{i}_3 - 8.0 * g{i}_4 + g{i}_5, base, y0 + {i}u, x0 + 3u, c4);
+    put4(g{i}_0 + g{i}_1 + g{i}_2 + g{i}_3 + g{i}_4, b, base, y0 + {i}u, x0, c4);
+    put4(g{i}_1 - g{i}_2 + 2.0 * g{i}_3 - 2.0 * g{i}_4, b, base, y0 + {i}u, x0 + 1u, c4);
+    put4(g{i}_1 + g{i}_2 + 4.0 * g{i}_3 + 4.0 * g{i}_4, b, base, y0 + {i}u, x0 + 2u, c4);
+    put4(g{i}_1 - g{i}_2 + 8.0 * g{i}_3 - 8.0 * g{i}_4 + g{i}_5, b, base, y0 + {i}u, x0 + 3u, c4);
     // end unroll
 }

@@ -28,7 +28,7 @@ const OUTPUT: Kernel = Kernel {
         Access::Uniform,
         Access::Texture,
         Access::Read,
-        Access::Read,
+        Access::Texture,
         Access::ReadWrite,
     ],
 };
@@ -178,7 +178,8 @@ impl Winograd3x3 {
                 kernel: &OUTPUT,
                 spec: Spec::new(),
                 params: bytemuck::bytes_of(&output_params),
-                tensors: &[&scratch.m, bias, residual.unwrap_or(bias), output],
+                // Without a residual the binding still needs a texture: m's, already fresh.
+                tensors: &[&scratch.m, bias, residual.unwrap_or(&scratch.m), output],
                 groups: grid_2d(groups(what, tiles * self.out_c / 4, WG)?),
                 flops: 0.0,
             })?);
