@@ -8,11 +8,16 @@ fn root() -> PathBuf {
 }
 
 fn dsup(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dsup-wgpu"))
-        .args(args)
-        .current_dir(root())
-        .output()
-        .expect("run dsup-wgpu")
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dsup-wgpu"));
+    cmd.args(args).current_dir(root());
+    // Without XDG_RUNTIME_DIR the Vulkan loader's Wayland probe prints its own "error:" line,
+    // which the error-format tests would count as ours.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let runtime = std::env::temp_dir().join(format!("dsup-cli-runtime-{}", std::process::id()));
+        std::fs::create_dir_all(&runtime).unwrap();
+        cmd.env("XDG_RUNTIME_DIR", runtime);
+    }
+    cmd.output().expect("run dsup-wgpu")
 }
 
 fn text(b: &[u8]) -> String {
