@@ -536,8 +536,19 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
         "  GPU memory of the plan (batch 1): {:.1} MiB",
         planner.gpu_bytes() as f64 / (1 << 20) as f64
     );
+    println!("  {}", intermediates_line(&planner));
     println!("  dispatches per frame: {}", planner.dispatch_count());
     Ok(())
+}
+
+fn intermediates_line(planner: &Planner) -> String {
+    let (separate, shared) = planner.intermediate_bytes();
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    format!(
+        "intermediate buffers: {:.1} MiB, shared by liveness ({:.1} MiB if each had its own; texture mirrors extra)",
+        mib(shared),
+        mib(separate)
+    )
 }
 
 fn synthetic_frame(planner: &Planner) -> anyhow::Result<Frame> {
@@ -580,6 +591,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         planner.batch(),
         planner.gpu_bytes() as f64 / (1 << 20) as f64
     );
+    println!("{}", intermediates_line(&planner));
     let frames = vec![synthetic_frame(&planner)?; planner.batch()];
     let t1 = Instant::now();
     planner.plan(&frames)?;

@@ -84,6 +84,12 @@ fn selected_trajectory_and_top_k_match_pytorch() {
     let frames = cases.frames();
     // Batch 2 over 3 frames exercises a full and a partial batch.
     let p = planner(2, true);
+    // The selections below are made with scratch buffers shared by liveness.
+    let (separate, shared) = p.intermediate_bytes();
+    assert!(
+        shared < separate,
+        "intermediates {shared} bytes shared, {separate} separate"
+    );
     let plans = p.plan(&frames).expect("plan");
     let best = cases.i32("best_index");
     let topk = cases.i32("topk_idx");

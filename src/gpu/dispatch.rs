@@ -273,7 +273,7 @@ fn stale_mirrors<'a>(work: &[&'a Dispatch]) -> Vec<Vec<&'a GpuTensor>> {
 fn record_refreshes(encoder: &mut wgpu::CommandEncoder, stale: &[&GpuTensor]) {
     for t in stale {
         if let Some(m) = t.mirror.get() {
-            m.record_refresh(encoder, &t.buffer);
+            m.record_refresh(encoder, &t.buffer, t.len().div_ceil(4) as u32);
         }
     }
 }

@@ -2,6 +2,7 @@
 //! timestamp profiling. Nothing here knows about DriveSuprim.
 
 mod adapter;
+pub mod arena;
 mod dispatch;
 mod engine;
 mod pipeline_cache;
@@ -12,6 +13,7 @@ pub mod shader;
 mod tensor;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
+pub use arena::{Lifetime, TensorAllocator};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
 pub use engine::{Engine, Pipeline, PrecisionScope};
 pub use pipeline_cache::default_cache_dir;

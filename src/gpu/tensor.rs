@@ -53,11 +53,18 @@ pub(crate) struct Mirror {
 }
 
 impl Mirror {
-    /// Records the buffer-to-texture copies that refresh the mirror: the whole rows, then the
-    /// partial last row.
-    pub fn record_refresh(&self, encoder: &mut wgpu::CommandEncoder, buffer: &wgpu::Buffer) {
-        let full_rows = self.texels / MIRROR_WIDTH;
-        let rest = self.texels % MIRROR_WIDTH;
+    /// Records the buffer-to-texture copies that refresh the first `texels` of the mirror (the
+    /// reading tensor's extent; tensors sharing a buffer may be shorter than it): the whole rows,
+    /// then the partial last row.
+    pub fn record_refresh(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        buffer: &wgpu::Buffer,
+        texels: u32,
+    ) {
+        let texels = texels.min(self.texels);
+        let full_rows = texels / MIRROR_WIDTH;
+        let rest = texels % MIRROR_WIDTH;
         let row_bytes = MIRROR_WIDTH * 16;
         let copy = |encoder: &mut wgpu::CommandEncoder, row: u32, width: u32, height: u32| {
             encoder.copy_buffer_to_texture(
@@ -229,20 +236,26 @@ impl Engine {
     }
 
     /// A mirror for `t`: frozen (written once by the caller) when `t` is texture-only, else
-    /// refreshed from the buffer, which must then hold whole vec4s.
+    /// refreshed from the buffer.
     fn new_mirror(&self, label: &str, t: &GpuTensor, precision: Precision) -> Result<Mirror> {
-        let texels = t.len().max(1).div_ceil(4);
+        let needed = t.len().max(1).div_ceil(4);
+        // A storage-backed mirror covers the whole buffer, which tensors sharing it (see
+        // gpu::arena) may each fill only in part.
+        let texels = if t.texture_only {
+            needed
+        } else {
+            (t.buffer.size() / 16) as usize
+        };
         let height = texels.div_ceil(MIRROR_WIDTH as usize);
         let max = self.limits().max_texture_dimension_2d as usize;
         if !t.texture_only
-            && ((t.buffer.size() as usize) < texels * 16
-                || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
+            && (texels < needed || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
         {
             return Err(Error::shape(
                 label,
                 format!(
                     "a texture-read tensor needs COPY_SRC usage and {} bytes (whole vec4s); the buffer has {:?} and {} bytes",
-                    texels * 16,
+                    needed * 16,
                     t.buffer.usage(),
                     t.buffer.size()
                 ),

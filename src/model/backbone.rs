@@ -1,7 +1,7 @@
 //! ResNet34 (torchvision/timm naming) with BatchNorm folded into each conv at load.
 
 use crate::error::{Error, Result};
-use crate::gpu::{Dispatch, Engine, GpuTensor};
+use crate::gpu::{Dispatch, Engine, GpuTensor, Lifetime, TensorAllocator};
 use crate::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d};
 use crate::kernels::pool::Pool;
 use crate::kernels::winograd::{transform_weights, Winograd3x3, WinogradScratch};
@@ -258,13 +258,17 @@ impl ResNet34 {
         hw
     }
 
+    /// The backbone's intermediates, live for the allocator's current lifetime; the ring, which
+    /// ends up holding the last feature map, for `ring_lifetime`.
     pub fn buffers(
         &self,
-        engine: &Engine,
+        alloc: &mut TensorAllocator,
         batch: usize,
         h: usize,
         w: usize,
+        ring_lifetime: Lifetime,
     ) -> Result<BackboneBuffers> {
+        let engine = alloc.engine();
         let stem = self.stem.geometry(batch, h, w, true).output_shape();
         let (mut ch, mut cw) = Pool::Max {
             kernel: 3,
@@ -292,18 +296,25 @@ impl ResNet34 {
                 down_len = down_len.max(out);
             }
         }
+        let scratch = alloc.lifetime();
+        let stem = alloc.tensor("stem", &stem)?;
+        let down = alloc.tensor("backbone downsample", &[down_len])?;
+        let winograd = WinogradScratch {
+            v: alloc.tensor("winograd transformed input", &[v_len])?,
+            m: alloc.tensor("winograd products", &[m_len])?,
+        };
+        alloc.live(ring_lifetime);
+        let ring = [
+            alloc.tensor("backbone a", &[ring_len])?,
+            alloc.tensor("backbone b", &[ring_len])?,
+            alloc.tensor("backbone c", &[ring_len])?,
+        ];
+        alloc.live(scratch);
         Ok(BackboneBuffers {
-            stem: engine.tensor("stem", &stem)?,
-            ring: [
-                engine.tensor("backbone a", &[ring_len])?,
-                engine.tensor("backbone b", &[ring_len])?,
-                engine.tensor("backbone c", &[ring_len])?,
-            ],
-            down: engine.tensor("backbone downsample", &[down_len])?,
-            winograd: WinogradScratch {
-                v: engine.tensor("winograd transformed input", &[v_len])?,
-                m: engine.tensor("winograd products", &[m_len])?,
-            },
+            stem,
+            ring,
+            down,
+            winograd,
         })
     }
 

@@ -1,7 +1,7 @@
 //! The nine scoring heads, with their first Linear layers fused into one GEMM.
 
 use crate::error::Result;
-use crate::gpu::{Dispatch, Engine, GpuTensor};
+use crate::gpu::{Dispatch, Engine, GpuTensor, TensorAllocator};
 use crate::kernels::scoring::Head;
 use crate::model::layers::Linear;
 use crate::model::weights::WeightFile;
@@ -62,10 +62,10 @@ impl Heads {
         (limit / (9 * self.ffn * 4)).clamp(1, n.max(1))
     }
 
-    pub fn scratch(&self, engine: &Engine, chunk: usize) -> Result<HeadScratch> {
+    pub fn scratch(&self, alloc: &mut TensorAllocator, chunk: usize) -> Result<HeadScratch> {
         Ok(HeadScratch {
-            hidden: engine.tensor("head hidden", &[chunk, 9 * self.ffn])?,
-            imi_hidden: engine.tensor("imitation hidden", &[chunk, self.ffn])?,
+            hidden: alloc.tensor("head hidden", &[chunk, 9 * self.ffn])?,
+            imi_hidden: alloc.tensor("imitation hidden", &[chunk, self.ffn])?,
         })
     }
 

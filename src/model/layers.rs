@@ -1,7 +1,7 @@
 //! Weights of the building blocks on the GPU, and the dispatches that apply them.
 
 use crate::error::Result;
-use crate::gpu::{Dispatch, Engine, GpuTensor};
+use crate::gpu::{Dispatch, Engine, GpuTensor, TensorAllocator};
 use crate::kernels::attention::{Attention, View};
 use crate::kernels::layernorm::{layer_norm_broadcast, Broadcast};
 use crate::kernels::matmul::{BLayout, Matmul};
@@ -162,20 +162,20 @@ pub struct DecoderScratch {
 
 impl DecoderScratch {
     pub fn new(
-        engine: &Engine,
+        alloc: &mut TensorAllocator,
         rows: usize,
         mem_rows: usize,
         d: usize,
         ffn: usize,
     ) -> Result<Self> {
         Ok(Self {
-            qkv: engine.tensor("decoder qkv", &[rows, 3 * d])?,
-            attn: engine.tensor("decoder attention", &[rows, d])?,
-            proj: engine.tensor("decoder projection", &[rows, d])?,
-            x1: engine.tensor("decoder x1", &[rows, d])?,
-            x2: engine.tensor("decoder x2", &[rows, d])?,
-            hidden: engine.tensor("decoder hidden", &[rows, ffn])?,
-            kv: engine.tensor("decoder memory kv", &[mem_rows, 2 * d])?,
+            qkv: alloc.tensor("decoder qkv", &[rows, 3 * d])?,
+            attn: alloc.tensor("decoder attention", &[rows, d])?,
+            proj: alloc.tensor("decoder projection", &[rows, d])?,
+            x1: alloc.tensor("decoder x1", &[rows, d])?,
+            x2: alloc.tensor("decoder x2", &[rows, d])?,
+            hidden: alloc.tensor("decoder hidden", &[rows, ffn])?,
+            kv: alloc.tensor("decoder memory kv", &[mem_rows, 2 * d])?,
         })
     }
 }

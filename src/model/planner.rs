@@ -4,7 +4,9 @@ use std::path::Path;
 
 use crate::augment::rotation::{panorama_layout, window_start};
 use crate::error::{Error, Result};
-use crate::gpu::{encode, Dispatch, Engine, GpuTensor, Precision, Profiler, Timing};
+use crate::gpu::{
+    encode, Dispatch, Engine, GpuTensor, Lifetime, Precision, Profiler, TensorAllocator, Timing,
+};
 use crate::kernels::gather::Gather;
 use crate::kernels::pool::Pool;
 use crate::kernels::preprocess::{Preprocess, Segment, StitchLayout};
@@ -114,7 +116,6 @@ struct Buffers {
     best_idx: GpuTensor,
     best_val: GpuTensor,
     best_traj: GpuTensor,
-    staging: wgpu::Buffer,
 }
 
 pub struct Planner {
@@ -138,6 +139,10 @@ pub struct Planner {
     /// Per slot: the crop-and-shift preprocess (its window moves per frame) and its dispatch.
     panorama_pre: std::sync::Mutex<Vec<Preprocess>>,
     panorama_dispatch: Vec<Dispatch>,
+    /// Readback of the selections (top-k, refinement scores, best index, score and trajectory).
+    staging: wgpu::Buffer,
+    /// Intermediate buffers' bytes, each on its own and as shared by liveness (mirrors apart).
+    intermediate_bytes: (u64, u64),
     peak_bytes: u64,
 }
 
@@ -156,6 +161,158 @@ fn staged(stage: &str, work: Vec<Dispatch>) -> Vec<Dispatch> {
         .collect()
 }
 
+/// The plan's steps in frame order, for the lifetimes of its intermediates. The vocabulary
+/// branch runs once at load (or first in every frame when it is not cached).
+mod step {
+    pub const VOCAB: u32 = 0;
+    pub const BACKBONE: u32 = 1;
+    pub const MEMORY: u32 = 2;
+    pub const STAGE1: u32 = 3;
+    pub const HEADS: u32 = 4;
+    pub const SELECT: u32 = 5;
+    pub const REFINE: u32 = 6;
+}
+
+/// The sizes the plan's buffers derive from.
+struct BufferSizes {
+    b: usize,
+    h: usize,
+    w: usize,
+    d: usize,
+    f: usize,
+    n: usize,
+    k: usize,
+    t: usize,
+    pc: usize,
+    c: usize,
+    feature_hw: (usize, usize),
+    head_chunk: usize,
+    pos_hidden: usize,
+    refine_layer_logits: usize,
+}
+
+/// Requests every buffer of the plan with its lifetime. Tensors that [`Intermediate`] exposes,
+/// that the host writes or reads back, or that the cached vocabulary branch leaves for every
+/// frame live always; scratch lives for the steps that use it.
+fn request_buffers(
+    alloc: &mut TensorAllocator,
+    graph: &Graph,
+    cfg: &ModelConfig,
+    z: &BufferSizes,
+) -> Result<Buffers> {
+    use step::*;
+    let BufferSizes {
+        b,
+        h,
+        w,
+        d,
+        f,
+        n,
+        k,
+        t,
+        pc,
+        c,
+        ..
+    } = *z;
+    let pooling = z.feature_hw != (cfg.anchor_rows, cfg.anchor_cols);
+    alloc.live(Lifetime::ALWAYS);
+    let input = alloc.tensor("backbone input", &[b, h, w, 4])?;
+    let pooled = pooling
+        .then(|| alloc.tensor("pooled features", &[b, cfg.anchor_rows, cfg.anchor_cols, c]))
+        .transpose()?;
+    let memory = alloc.tensor("memory", &[b * t, d])?;
+    let status = alloc.tensor("status", &[b, 8])?;
+    let queries = alloc.tensor("layer-0 queries", &[n, d])?;
+    let cross_queries = alloc.tensor("layer-0 cross queries", &[n, d])?;
+    let decoded = alloc.tensor("decoded", &[b * n, d])?;
+    let logits = alloc.tensor("logits", &[b, 9, n])?;
+    let scores = alloc.tensor("scores", &[b, n])?;
+    let top_idx = alloc.tensor("top-k indices", &[b, k])?;
+    let top_val = alloc.tensor("top-k scores", &[b, k])?;
+    let refine_logits = alloc.tensor("refinement logits", &[b, 9, k])?;
+    let refine_layer_logits = (0..z.refine_layer_logits)
+        .map(|_| alloc.tensor("refinement layer logits", &[b, 9, k]))
+        .collect::<Result<Vec<_>>>()?;
+    let refine_scores = alloc.tensor("refinement scores", &[b, k])?;
+    let best_idx = alloc.tensor("best", &[b])?;
+    let best_val = alloc.tensor("best score", &[b])?;
+    let best_traj = alloc.tensor("best trajectory", &[b, pc])?;
+
+    alloc.live(Lifetime::step(VOCAB));
+    let vocab_hidden = alloc.tensor("vocabulary hidden", &[n, z.pos_hidden])?;
+    let vocab_embed = alloc.tensor("vocabulary embedding", &[n, d])?;
+    let vocab_x1 = alloc.tensor("vocabulary encoder x1", &[n, d])?;
+    let vocab_encoded = alloc.tensor("vocabulary encoded", &[n, d])?;
+    alloc.live(Lifetime::step(BACKBONE));
+    // Without pooling the last feature map stays in the ring: read by the memory step and
+    // exposed as the features.
+    let ring = if pooling {
+        Lifetime::step(BACKBONE)
+    } else {
+        Lifetime::ALWAYS
+    };
+    let backbone = graph.backbone.buffers(alloc, b, h, w, ring)?;
+    alloc.live(Lifetime::steps(MEMORY, REFINE));
+    let refine_memory = alloc.tensor("refinement memory", &[b * t, d])?;
+    alloc.live(Lifetime::steps(MEMORY, STAGE1));
+    let beta = alloc.tensor("status beta", &[b, d])?;
+    // The vocabulary branch's self-attention and stage 1 use the same scratch, and nothing
+    // passes through it from one to the other.
+    alloc.live(Lifetime::step(VOCAB).and(Lifetime::step(STAGE1)));
+    let stage1 = DecoderScratch::new(alloc, b * n, b * t, d, f)?;
+    alloc.live(Lifetime::step(STAGE1));
+    let layer_out = [
+        alloc.tensor("stage-1 a", &[b * n, d])?,
+        alloc.tensor("stage-1 b", &[b * n, d])?,
+    ];
+    alloc.live(Lifetime::step(HEADS));
+    let head_scratch = graph.heads.scratch(alloc, z.head_chunk)?;
+    alloc.live(Lifetime::steps(SELECT, REFINE));
+    let candidates = alloc.tensor("candidates", &[b * k, d])?;
+    let trajectories = alloc.tensor("candidate trajectories", &[b * k, pc])?;
+    alloc.live(Lifetime::step(REFINE));
+    let refine = DecoderScratch::new(alloc, b * k, b * t, d, f)?;
+    let refine_out = [
+        alloc.tensor("refine a", &[b * k, d])?,
+        alloc.tensor("refine b", &[b * k, d])?,
+    ];
+    let refine_head_scratch = graph.refine_heads.scratch(alloc, k)?;
+    Ok(Buffers {
+        input,
+        backbone,
+        pooled,
+        memory,
+        refine_memory,
+        status,
+        beta,
+        vocab_hidden,
+        vocab_embed,
+        vocab_x1,
+        vocab_encoded,
+        queries,
+        cross_queries,
+        stage1,
+        layer_out,
+        decoded,
+        head_scratch,
+        logits,
+        scores,
+        top_idx,
+        top_val,
+        candidates,
+        trajectories,
+        refine,
+        refine_out,
+        refine_head_scratch,
+        refine_logits,
+        refine_layer_logits,
+        refine_scores,
+        best_idx,
+        best_val,
+        best_traj,
+    })
+}
+
 impl Planner {
     /// Loads `path` strictly and builds every pipeline, buffer and dispatch.
     pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
@@ -167,8 +324,8 @@ impl Planner {
             Graph::load(engine, &wf, &config)?
         };
         let mut planner = Self::build(engine, config, graph, opts)?;
-        // Everything the load created (weights, their mirrors, activations, staging): the plan
-        // frees nothing while it lives, so this is its peak.
+        // Everything the load created (weights, their mirrors, the shared activation buffers and
+        // theirs, staging): the plan frees nothing while it lives, so this is its peak.
         planner.peak_bytes = engine.bytes_allocated() - allocated_before;
         Ok(planner)
     }
@@ -193,6 +350,12 @@ impl Planner {
     /// GPU memory of every buffer and texture mirror the plan allocated (weights included).
     pub fn gpu_bytes(&self) -> u64 {
         self.peak_bytes
+    }
+
+    /// Bytes of the intermediate buffers if each had its own, and as allocated, sharing buffers
+    /// between tensors whose lifetimes do not overlap (texture mirrors not included).
+    pub fn intermediate_bytes(&self) -> (u64, u64) {
+        self.intermediate_bytes
     }
 
     pub fn dispatch_count(&self) -> usize {
@@ -238,58 +401,31 @@ impl Planner {
         let (fh, fw) = graph.backbone.output_hw(h, w);
         let head_chunk = graph.heads.chunk_rows(engine, n);
         let pos_hidden = graph.pos_embed0.out_features;
-        let tensor = |label: &str, shape: &[usize]| engine.tensor(label, shape);
-        let pooled = ((fh, fw) != (cfg.anchor_rows, cfg.anchor_cols))
-            .then(|| tensor("pooled features", &[b, cfg.anchor_rows, cfg.anchor_cols, c]))
-            .transpose()?;
-        let staging_words = b * (3 * k + 2 + pc);
-        let bufs = Buffers {
-            input: tensor("backbone input", &[b, h, w, 4])?,
-            backbone: graph.backbone.buffers(engine, b, h, w)?,
-            pooled,
-            memory: tensor("memory", &[b * t, d])?,
-            refine_memory: tensor("refinement memory", &[b * t, d])?,
-            status: tensor("status", &[b, 8])?,
-            beta: tensor("status beta", &[b, d])?,
-            vocab_hidden: tensor("vocabulary hidden", &[n, pos_hidden])?,
-            vocab_embed: tensor("vocabulary embedding", &[n, d])?,
-            vocab_x1: tensor("vocabulary encoder x1", &[n, d])?,
-            vocab_encoded: tensor("vocabulary encoded", &[n, d])?,
-            queries: tensor("layer-0 queries", &[n, d])?,
-            cross_queries: tensor("layer-0 cross queries", &[n, d])?,
-            stage1: DecoderScratch::new(engine, b * n, b * t, d, f)?,
-            layer_out: [
-                tensor("stage-1 a", &[b * n, d])?,
-                tensor("stage-1 b", &[b * n, d])?,
-            ],
-            decoded: tensor("decoded", &[b * n, d])?,
-            head_scratch: graph.heads.scratch(engine, head_chunk)?,
-            logits: tensor("logits", &[b, 9, n])?,
-            scores: tensor("scores", &[b, n])?,
-            top_idx: tensor("top-k indices", &[b, k])?,
-            top_val: tensor("top-k scores", &[b, k])?,
-            candidates: tensor("candidates", &[b * k, d])?,
-            trajectories: tensor("candidate trajectories", &[b * k, pc])?,
-            refine: DecoderScratch::new(engine, b * k, b * t, d, f)?,
-            refine_out: [
-                tensor("refine a", &[b * k, d])?,
-                tensor("refine b", &[b * k, d])?,
-            ],
-            refine_head_scratch: graph.refine_heads.scratch(engine, k)?,
-            refine_logits: tensor("refinement logits", &[b, 9, k])?,
-            refine_layer_logits: (0..if opts.refine_all_layers {
+        let sizes = BufferSizes {
+            b,
+            h,
+            w,
+            d,
+            f,
+            n,
+            k,
+            t,
+            pc,
+            c,
+            feature_hw: (fh, fw),
+            head_chunk,
+            pos_hidden,
+            refine_layer_logits: if opts.refine_all_layers {
                 graph.refine_decoder.len() - 1
             } else {
                 0
-            })
-                .map(|_| tensor("refinement layer logits", &[b, 9, k]))
-                .collect::<Result<Vec<_>>>()?,
-            refine_scores: tensor("refinement scores", &[b, k])?,
-            best_idx: tensor("best", &[b])?,
-            best_val: tensor("best score", &[b])?,
-            best_traj: tensor("best trajectory", &[b, pc])?,
-            staging: engine.staging((staging_words * 4) as u64),
+            },
         };
+        let mut alloc = TensorAllocator::recording(engine);
+        drop(request_buffers(&mut alloc, &graph, cfg, &sizes)?);
+        let (separate, shared) = alloc.footprint();
+        let mut alloc = alloc.pack()?;
+        let bufs = request_buffers(&mut alloc, &graph, cfg, &sizes)?;
         let eps = cfg.layer_norm_eps;
         let heads = cfg.heads;
 
@@ -583,7 +719,7 @@ impl Planner {
         let cam_bytes = CAMERA_WIDTH * CAMERA_HEIGHT * 3;
         let stitched_bytes = w * h * 3;
         let per_slot = |label: &str, words: usize| -> Result<Vec<GpuTensor>> {
-            (0..b).map(|_| tensor(label, &[words])).collect()
+            (0..b).map(|_| engine.tensor(label, &[words])).collect()
         };
         let camera_pixels = per_slot("camera pixels", 3 * cam_bytes / 4)?;
         let stitched_pixels = per_slot("stitched pixels", stitched_bytes.div_ceil(4))?;
@@ -654,6 +790,8 @@ impl Planner {
             panorama_pixels,
             panorama_pre: std::sync::Mutex::new(panorama_pre),
             panorama_dispatch,
+            staging: engine.staging((b * (3 * k + 2 + pc) * 4) as u64),
+            intermediate_bytes: (separate, shared),
             // Set by `load`, which sees every allocation.
             peak_bytes: 0,
         })
@@ -869,11 +1007,11 @@ impl Planner {
             (&self.bufs.best_val, b),
             (&self.bufs.best_traj, b * pc),
         ] {
-            encoder.copy_buffer_to_buffer(t.buffer(), 0, &self.bufs.staging, at * 4, words * 4);
+            encoder.copy_buffer_to_buffer(t.buffer(), 0, &self.staging, at * 4, words * 4);
             at += words;
         }
         self.engine.queue().submit([encoder.finish()]);
-        let bytes = self.engine.map_staging(&self.bufs.staging, at * 4)?;
+        let bytes = self.engine.map_staging(&self.staging, at * 4)?;
         let words: Vec<u32> = bytemuck::pod_collect_to_vec(&bytes);
         let (bu, ku, pcu) = (b as usize, k as usize, pc as usize);
         let f32s = |range: std::ops::Range<usize>| -> Vec<f32> {
