@@ -17,7 +17,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R
+    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R, bit 3: rows of whole vec4s
     a_stride: u32,    // A row stride, in vec4
     a_offset: u32,    // A start, in vec4
     c_stride: u32,    // C row stride, in floats
@@ -41,8 +41,10 @@ const WG_Y: u32 = 4u; // spec
 @group(0) @binding(1) var a_tex: texture_2d<f32>;
 @group(0) @binding(2) var b_tex: texture_2d<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read> addend: array<f32>;
-@group(0) @binding(5) var<storage, read_write> c: array<f32>;
+// C and R are float arrays viewed as vec4s: a vec4 store is one per-lane loop on lavapipe where
+// four scalar stores are four. Unaligned outputs index single components.
+@group(0) @binding(4) var<storage, read> addend: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> c: array<vec4<f32>>;
 
 fn texel_a(i: u32) -> vec4<f32> {
     return textureLoad(a_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
@@ -59,16 +61,33 @@ fn put(v: f32, b: f32, row: u32, col: u32, z: u32) {
     var r = v + b;
     let at = row * p.c_stride + col;
     if ((p.flags & 4u) != 0u) {
-        r = r + addend[z * p.r_batch + at];
+        let ra = z * p.r_batch + at;
+        r = r + addend[ra >> 2u][ra & 3u];
     }
     if ((p.flags & 2u) != 0u) {
         r = max(r, 0.0);
     }
-    c[p.c_offset + z * p.c_batch + at] = r;
+    let ca = p.c_offset + z * p.c_batch + at;
+    c[ca >> 2u][ca & 3u] = r;
 }
 
 fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) {
     if (row >= p.m) {
+        return;
+    }
+    if ((p.flags & 8u) != 0u) {
+        if (col4 * 4u >= p.n) {
+            return;
+        }
+        let at = row * p.c_stride + col4 * 4u;
+        var r = v + b;
+        if ((p.flags & 4u) != 0u) {
+            r = r + addend[(z * p.r_batch + at) >> 2u];
+        }
+        if ((p.flags & 2u) != 0u) {
+            r = max(r, vec4<f32>(0.0));
+        }
+        c[(p.c_offset + z * p.c_batch + at) >> 2u] = r;
         return;
     }
     put(v.x, b.x, row, col4 * 4u, z);

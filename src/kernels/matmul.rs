@@ -301,7 +301,8 @@ impl Matmul {
             k: to_u32(what, self.k)?,
             flags: u32::from(bias.is_some())
                 | (u32::from(self.relu) << 1)
-                | (u32::from(addend.is_some()) << 2),
+                | (u32::from(addend.is_some()) << 2)
+                | (u32::from(vec && self.whole_vec4_rows(addend.map(|(_, s)| s))) << 3),
             a_stride: to_u32(what, self.a_stride / div)?,
             a_offset: to_u32(what, self.a_offset / div)?,
             c_stride: to_u32(what, self.c_stride)?,
@@ -332,6 +333,22 @@ impl Matmul {
             groups: [gx, gy, to_u32(what, self.batch)?],
             flops: self.flops(),
         })
+    }
+}
+
+impl Matmul {
+    /// Whether every row of C (and of the addend) starts on a vec4 and holds whole vec4s, so
+    /// the texture kernel can store four columns at once.
+    fn whole_vec4_rows(&self, r_batch: Option<usize>) -> bool {
+        [
+            self.n,
+            self.c_stride,
+            self.c_offset,
+            self.c_batch,
+            r_batch.unwrap_or(0),
+        ]
+        .iter()
+        .all(|v| v.is_multiple_of(4))
     }
 }
 
