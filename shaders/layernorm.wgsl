@@ -1,10 +1,12 @@
-// Post-norm residual LayerNorm over rows of C = 4*c4 channels:
+// Post-norm residual LayerNorm over rows of C = 4*C4 channels:
 //   out[r] = (z - mean(z)) / sqrt(var(z) + eps) * gamma + beta[r / beta_period],
 //   z = x[r % x_period] (+ y[r])
 // `x_period` lets one x (an input-independent query set) serve every batch item; a beta row per
 // batch item is how the planner adds the ego-status encoding for free.
-// One invocation per row; the row is read three times (mean, variance, output), which stays in
-// cache for C = 256, and the two-pass variance avoids the cancellation of E[z^2] - E[z]^2.
+// One invocation per row. The row is read once, through texture mirrors (vec4 i at texel
+// (i % 1024, i / 1024)), into C4 separate variables (`// unroll`, src/gpu/shader.rs): on lavapipe
+// each storage load is a per-lane loop, and the three passes (mean, two-pass variance, output)
+// used to read it three times. The two-pass variance avoids the cancellation of E[z^2] - E[z]^2.
 
 struct Params {
     rows: u32,
@@ -18,20 +20,17 @@ struct Params {
 }
 
 const WG: u32 = 64u; // spec
+const C4: u32 = 64u; // spec
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> y: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> gamma: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read> beta: array<vec4<f32>>;
+@group(0) @binding(1) var x: texture_2d<f32>;
+@group(0) @binding(2) var y: texture_2d<f32>;
+@group(0) @binding(3) var gamma: texture_2d<f32>;
+@group(0) @binding(4) var beta: texture_2d<f32>;
 @group(0) @binding(5) var<storage, read_write> dst: array<vec4<f32>>;
 
-fn load(row: u32, i: u32) -> vec4<f32> {
-    let v = x[(row % p.x_period) * p.c4 + i];
-    if ((p.flags & 1u) != 0u) {
-        return v + y[row * p.c4 + i];
-    }
-    return v;
+fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
+    return textureLoad(t, vec2<u32>(i & 1023u, i >> 10u), 0);
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -44,22 +43,28 @@ fn main(
     if (row >= p.rows) {
         return;
     }
-    let base = row * p.c4;
-    let inv_c = 1.0 / f32(p.c4 * 4u);
+    let x_row = (row % p.x_period) * C4;
+    let y_row = row * C4;
+    let add_y = (p.flags & 1u) != 0u;
     var sum = vec4<f32>(0.0);
-    for (var i = 0u; i < p.c4; i++) {
-        sum += load(row, i);
+    // unroll i < C4
+    var z{i} = texel(x, x_row + {i}u);
+    if (add_y) {
+        z{i} += texel(y, y_row + {i}u);
     }
+    sum += z{i};
+    // end unroll
+    let inv_c = 1.0 / f32(C4 * 4u);
     let mean = ((sum.x + sum.y) + (sum.z + sum.w)) * inv_c;
     var sq = vec4<f32>(0.0);
-    for (var i = 0u; i < p.c4; i++) {
-        let d = load(row, i) - mean;
-        sq += d * d;
-    }
+    // unroll i < C4
+    let d{i} = z{i} - mean;
+    sq += d{i} * d{i};
+    // end unroll
     let variance = ((sq.x + sq.y) + (sq.z + sq.w)) * inv_c;
     let rstd = 1.0 / sqrt(variance + p.eps);
-    let beta_row = (row / p.beta_period) * p.c4;
-    for (var i = 0u; i < p.c4; i++) {
-        dst[base + i] = (load(row, i) - mean) * rstd * gamma[i] + beta[beta_row + i];
-    }
+    let beta_row = (row / p.beta_period) * C4;
+    // unroll i < C4
+    dst[y_row + {i}u] = d{i} * rstd * texel(gamma, {i}u) + texel(beta, beta_row + {i}u);
+    // end unroll
 }

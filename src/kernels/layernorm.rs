@@ -13,10 +13,10 @@ const KERNEL: Kernel = Kernel {
     entry: "main",
     bindings: &[
         Access::Uniform,
-        Access::Read,
-        Access::Read,
-        Access::Read,
-        Access::Read,
+        Access::Texture,
+        Access::Texture,
+        Access::Texture,
+        Access::Texture,
         Access::ReadWrite,
     ],
 };
@@ -103,7 +103,8 @@ pub fn layer_norm_broadcast(
     };
     engine.dispatch(DispatchDesc {
         kernel: &KERNEL,
-        spec: Spec::new(),
+        // The row is unrolled: one pipeline per width.
+        spec: Spec::new().with("C4", to_u32(what, width / 4)?),
         params: bytemuck::bytes_of(&params),
         tensors: &[x, y.unwrap_or(x), gamma, beta, out],
         groups: grid_2d(groups(what, rows, WG)?),
