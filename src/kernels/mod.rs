@@ -9,6 +9,7 @@ pub mod matmul;
 pub mod pool;
 pub mod preprocess;
 pub mod scoring;
+pub mod space_to_depth;
 pub mod topk;
 pub mod winograd;
 
@@ -37,6 +38,10 @@ pub const SHADERS: &[(&str, &str)] = &[
         include_str!("../../shaders/matmul_scalar.wgsl"),
     ),
     ("pool.wgsl", include_str!("../../shaders/pool.wgsl")),
+    (
+        "space_to_depth.wgsl",
+        include_str!("../../shaders/space_to_depth.wgsl"),
+    ),
     (
         "preprocess.wgsl",
         include_str!("../../shaders/preprocess.wgsl"),

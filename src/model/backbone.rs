@@ -4,6 +4,7 @@ use crate::error::{Error, Result};
 use crate::gpu::{Dispatch, Engine, GpuTensor, Lifetime, TensorAllocator};
 use crate::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d};
 use crate::kernels::pool::Pool;
+use crate::kernels::space_to_depth::BlockConv;
 use crate::kernels::winograd::{transform_weights, Winograd3x3, WinogradScratch};
 use crate::model::weights::WeightFile;
 
@@ -11,12 +12,24 @@ const PREFIX: &str = "_backbone.image_encoder";
 const BLOCKS: [usize; 4] = [3, 4, 6, 3];
 const BN_EPS: f32 = 1e-5;
 
-/// A conv + BatchNorm pair, folded: channels-last weight and bias, or the Winograd-transformed
-/// weight for the 3x3 / stride-1 convolutions that run as Winograd F(2x2, 3x3).
+/// How a conv runs.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+enum Lowering {
+    Direct,
+    /// Winograd F(4x4, 3x3), for 3x3 / stride-1 convs.
+    Winograd,
+    /// Space-to-depth, then a stride-1 conv over 2x2 pixel blocks (the RGB stem).
+    Blocks(BlockConv),
+}
+
+/// A conv + BatchNorm pair, folded: channels-last weight and bias (in the geometry the lowering
+/// runs: for `Blocks`, the block conv's), or the Winograd-transformed weight.
 pub struct ConvBn {
     weight: GpuTensor,
     bias: GpuTensor,
-    winograd: bool,
+    lowering: Lowering,
+    /// Weights in the file (before padding and transforms).
+    file_params: usize,
     pub in_c: usize,
     pub out_c: usize,
     pub kernel: usize,
@@ -74,28 +87,57 @@ impl ConvBn {
             }
             .images_per_pass(engine)
                 > 0;
-        let (w_gpu, in_c4) = if winograd {
-            (transform_weights(&folded, out_c, in_c), in_c)
+        let lowering = if winograd {
+            Lowering::Winograd
+        } else if BlockConv::applies(in_c, k, stride, k / 2) {
+            Lowering::Blocks(BlockConv {
+                channels: in_c,
+                kernel: k,
+                pad: k / 2,
+            })
         } else {
-            to_channels_last(&folded, out_c, in_c, k)
+            Lowering::Direct
+        };
+        let (w_gpu, in_c4, kernel, stride, pad) = match lowering {
+            Lowering::Winograd => (transform_weights(&folded, out_c, in_c), in_c, k, 1, 1),
+            Lowering::Blocks(bc) => {
+                let (w, c4) = to_channels_last(
+                    &bc.weights(&folded, out_c),
+                    out_c,
+                    bc.block_channels(),
+                    bc.block_kernel(),
+                );
+                (w, c4, bc.block_kernel(), 1, bc.block_pad())
+            }
+            Lowering::Direct => {
+                let (w, c4) = to_channels_last(&folded, out_c, in_c, k);
+                (w, c4, k, stride, k / 2)
+            }
         };
         Ok(Self {
             weight: engine.upload_weights(conv, &w_gpu, &[w_gpu.len()])?,
             bias: engine.upload_f32(bn, &bias, &[out_c])?,
-            winograd,
+            lowering,
+            file_params: w.len(),
             in_c: in_c4,
             out_c,
-            kernel: k,
+            kernel,
             stride,
-            pad: k / 2,
+            pad,
         })
     }
 
+    /// The convolution that runs on an `h x w` input (for `Blocks`, the block conv on the block
+    /// grid; its output is the original conv's).
     fn geometry(&self, batch: usize, h: usize, w: usize, relu: bool) -> Conv2d {
+        let (in_h, in_w) = match self.lowering {
+            Lowering::Blocks(bc) => bc.blocks_hw(h, w),
+            _ => (h, w),
+        };
         Conv2d {
             batch,
-            in_h: h,
-            in_w: w,
+            in_h,
+            in_w,
             in_c: self.in_c,
             out_c: self.out_c,
             kernel: self.kernel,
@@ -105,12 +147,23 @@ impl ConvBn {
         }
     }
 
+    /// Elements of the block image the `Blocks` lowering writes for a batch of `h x w` inputs.
+    fn block_image_len(&self, batch: usize, h: usize, w: usize) -> usize {
+        match self.lowering {
+            Lowering::Blocks(bc) => {
+                let (bh, bw) = bc.blocks_hw(h, w);
+                batch * bh * bw * bc.block_channels()
+            }
+            _ => 0,
+        }
+    }
+
     pub fn params(&self) -> usize {
-        self.in_c * self.out_c * self.kernel * self.kernel + self.bias.len()
+        self.file_params + self.bias.len()
     }
 
     fn winograd(&self, batch: usize, h: usize, w: usize, relu: bool) -> Option<Winograd3x3> {
-        self.winograd.then_some(Winograd3x3 {
+        (self.lowering == Lowering::Winograd).then_some(Winograd3x3 {
             batch,
             h,
             w,
@@ -131,28 +184,37 @@ impl ConvBn {
         input: &GpuTensor,
         residual: Option<&GpuTensor>,
         output: &GpuTensor,
-        scratch: &WinogradScratch,
+        scratch: &ConvScratch,
     ) -> Result<Vec<Dispatch>> {
-        match self.winograd(batch, h, w, relu) {
-            Some(wg) => wg.build(
+        if let Some(wg) = self.winograd(batch, h, w, relu) {
+            return wg.build(
                 engine,
                 input,
                 &self.weight,
                 &self.bias,
                 residual,
                 output,
-                scratch,
-            ),
-            None => Ok(vec![self.geometry(batch, h, w, relu).build(
-                engine,
-                input,
-                &self.weight,
-                &self.bias,
-                residual,
-                output,
-                None,
-            )?]),
+                &scratch.winograd,
+            );
         }
+        let mut work = Vec::new();
+        let conv_input = match self.lowering {
+            Lowering::Blocks(bc) => {
+                work.push(bc.build(engine, batch, (h, w), input, &scratch.blocks)?);
+                &scratch.blocks
+            }
+            _ => input,
+        };
+        work.push(self.geometry(batch, h, w, relu).build(
+            engine,
+            conv_input,
+            &self.weight,
+            &self.bias,
+            residual,
+            output,
+            None,
+        )?);
+        Ok(work)
     }
 }
 
@@ -173,7 +235,13 @@ pub struct BackboneBuffers {
     stem: GpuTensor,
     ring: [GpuTensor; 3],
     down: GpuTensor,
+    scratch: ConvScratch,
+}
+
+/// Scratch of the lowered convs: the Winograd transforms and the stem's block image.
+struct ConvScratch {
     winograd: WinogradScratch,
+    blocks: GpuTensor,
 }
 
 impl ResNet34 {
@@ -297,11 +365,15 @@ impl ResNet34 {
             }
         }
         let scratch = alloc.lifetime();
+        let blocks_len = self.stem.block_image_len(batch, h, w).max(1);
         let stem = alloc.tensor("stem", &stem)?;
         let down = alloc.tensor("backbone downsample", &[down_len])?;
-        let winograd = WinogradScratch {
-            v: alloc.tensor("winograd transformed input", &[v_len])?,
-            m: alloc.tensor("winograd products", &[m_len])?,
+        let conv_scratch = ConvScratch {
+            winograd: WinogradScratch {
+                v: alloc.tensor("winograd transformed input", &[v_len])?,
+                m: alloc.tensor("winograd products", &[m_len])?,
+            },
+            blocks: alloc.tensor("stem block image", &[blocks_len])?,
         };
         alloc.live(ring_lifetime);
         let ring = [
@@ -314,7 +386,7 @@ impl ResNet34 {
             stem,
             ring,
             down,
-            winograd,
+            scratch: conv_scratch,
         })
     }
 
@@ -330,7 +402,7 @@ impl ResNet34 {
         input: &GpuTensor,
     ) -> Result<(Vec<Dispatch>, &'a GpuTensor)> {
         let mut work = Vec::new();
-        let scratch = &bufs.winograd;
+        let scratch = &bufs.scratch;
         work.extend(self.stem.build(
             engine,
             (batch, h, w),

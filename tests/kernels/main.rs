@@ -12,5 +12,6 @@ mod matmul;
 mod pool;
 mod preprocess;
 mod scoring;
+mod space_to_depth;
 mod topk;
 mod winograd;

@@ -1,0 +1,148 @@
+//! A stride-2 convolution over few input channels (the ResNet stem: 7x7 over RGB) rewritten as a
+//! stride-1 convolution over 2x2 pixel blocks. Same multiply-adds, but three texels per tap
+//! instead of one and 16 taps instead of 49: on lavapipe the per-tap work dominated the 7x7 stem
+//! (a 3x3 conv at 1024x256 ran at 4.6 GFLOP/s with 4 input channels and 8.7 with 12).
+//!
+//! Block `(by, bx)` holds pixels `(2 by - s + ry, 2 bx - s + rx)`, `ry, rx` in `0..2`, as channels
+//! `(ry * 2 + rx) * C + c`, with `s = pad % 2`. The stride-2 `k x k` conv with padding `pad` is
+//! then a `ceil(k / 2)`-square conv with padding `pad / 2` and weight
+//! `W'[co, (ry * 2 + rx) * C + c, ty, tx] = W[co, c, 2 ty + ry, 2 tx + rx]` (zero past `k`).
+
+use bytemuck::{Pod, Zeroable};
+
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const KERNEL: Kernel = Kernel {
+    name: "space_to_depth",
+    source: include_str!("../../shaders/space_to_depth.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
+};
+const WG: usize = 64;
+
+/// The rewrite of one stride-2 convolution; `channels` (1 to 4) are the input's real channels,
+/// stored in the first lanes of 4-channel pixels.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct BlockConv {
+    pub channels: usize,
+    pub kernel: usize,
+    pub pad: usize,
+}
+
+impl BlockConv {
+    /// Whether the rewrite applies: stride 2, an odd kernel, at most 4 input channels.
+    pub fn applies(channels: usize, kernel: usize, stride: usize, pad: usize) -> bool {
+        stride == 2 && kernel % 2 == 1 && kernel >= 3 && (1..=4).contains(&channels) && pad < kernel
+    }
+
+    pub fn block_kernel(&self) -> usize {
+        self.kernel.div_ceil(2)
+    }
+
+    pub fn block_pad(&self) -> usize {
+        self.pad / 2
+    }
+
+    /// Channels of a block pixel (a multiple of 4).
+    pub fn block_channels(&self) -> usize {
+        4 * self.channels
+    }
+
+    /// The output of the original convolution on an `h x w` input.
+    pub fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        let o = |x: usize| (x + 2 * self.pad - self.kernel) / 2 + 1;
+        (o(h), o(w))
+    }
+
+    /// The block grid over which the stride-1 block conv (symmetric padding) has that output.
+    pub fn blocks_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        let (oh, ow) = self.out_hw(h, w);
+        let grid = |o: usize| o + self.block_kernel() - 1 - 2 * self.block_pad();
+        (grid(oh), grid(ow))
+    }
+
+    /// PyTorch's `[out_c, channels, k, k]` weight as the block conv's
+    /// `[out_c, 4 * channels, ceil(k / 2), ceil(k / 2)]`.
+    pub fn weights(&self, weight: &[f32], out_c: usize) -> Vec<f32> {
+        let (c, k, bk) = (self.channels, self.kernel, self.block_kernel());
+        let bc = self.block_channels();
+        let mut out = vec![0.0; out_c * bc * bk * bk];
+        for co in 0..out_c {
+            for (ry, rx, ch) in
+                (0..2).flat_map(|ry| (0..2).flat_map(move |rx| (0..c).map(move |ch| (ry, rx, ch))))
+            {
+                let j = (ry * 2 + rx) * c + ch;
+                for ty in 0..bk {
+                    for tx in 0..bk {
+                        let (ky, kx) = (2 * ty + ry, 2 * tx + rx);
+                        if ky < k && kx < k {
+                            out[((co * bc + j) * bk + ty) * bk + tx] =
+                                weight[((co * c + ch) * k + ky) * k + kx];
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Writes the block image of `input` (`[batch, h, w, 4]`) into `output`
+    /// (`[batch, blocks_hw, 4 * channels]`).
+    pub fn build(
+        &self,
+        engine: &Engine,
+        batch: usize,
+        (h, w): (usize, usize),
+        input: &GpuTensor,
+        output: &GpuTensor,
+    ) -> Result<Dispatch> {
+        let what = "space_to_depth";
+        require(
+            Self::applies(self.channels, self.kernel, 2, self.pad) && h > 0 && w > 0,
+            what,
+            || format!("{self:?} on a {h}x{w} input"),
+        )?;
+        let (bh, bw) = self.blocks_hw(h, w);
+        require_len("space_to_depth input", input, batch * h * w * 4)?;
+        let blocks = batch * bh * bw;
+        require_len(
+            "space_to_depth output",
+            output,
+            blocks * self.block_channels(),
+        )?;
+        let params = Params {
+            in_h: to_u32(what, h)?,
+            in_w: to_u32(what, w)?,
+            out_h: to_u32(what, bh)?,
+            out_w: to_u32(what, bw)?,
+            batch: to_u32(what, batch)?,
+            shift: to_u32(what, self.pad % 2)?,
+            _pad: [0; 2],
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec: Spec::new()
+                .with("C", to_u32(what, self.channels)?)
+                .with("OUT_C4", to_u32(what, self.channels)?),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[input, output],
+            groups: grid_2d(groups(what, blocks, WG)?),
+            flops: 0.0,
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    in_h: u32,
+    in_w: u32,
+    out_h: u32,
+    out_w: u32,
+    batch: u32,
+    shift: u32,
+    _pad: [u32; 2],
+}
