@@ -69,14 +69,18 @@ impl Tiles {
     /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.3 s of JIT, 16x8 6.4 after 3.2 s,
     /// 16x16 7.7 after 8.9 s. On two cores 16x16 beat 16x8 at every full-size shape (GFLOP/s:
     /// heads 2048x9216x256 15.2 vs 13.0, imitation 2730x1024x1024 17.7 vs 14.6, FFN
-    /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), so outputs of 2^21
-    /// elements or more take it (the JIT is paid once; Mesa's shader cache keeps it); small
-    /// outputs (tests, the demo model) get 8x8, which compiles fastest. GPUs want occupancy.
+    /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), and so did the batched
+    /// Winograd GEMMs of the backbone's later stages (as one 9216x256x256 product 16.0 vs 13.5,
+    /// 2304x512x512 17.3 vs 14.4; against 11.2 and 11.6 for the 8x8 they used to get), so
+    /// outputs of 2^20 elements or more, all problems of a batch counted, take it (the JIT is
+    /// paid once; Mesa's shader cache keeps it) when N fills the workgroup's 8 x 16 columns (at
+    /// N = 64, 16x16 ran 5.0 against 9.5 for 16x8); small outputs (tests, the demo model) get
+    /// 8x8, which compiles fastest. GPUs want occupancy. `m` counts the rows of every problem.
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
         let tiles = |tm, tn, wg_x, wg_y| Self { tm, tn, wg_x, wg_y };
         match (engine.is_software(), layout) {
             (true, BLayout::RowMajor) if n <= 4 => tiles(16, 4, 1, 32),
-            (true, BLayout::RowMajor) if m * n >= 1 << 21 => tiles(16, 16, 8, 4),
+            (true, BLayout::RowMajor) if m * n >= 1 << 20 && n >= 128 => tiles(16, 16, 8, 4),
             (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
             (true, BLayout::RowMajor) => tiles(8, 8, 8, 4),
             (true, BLayout::Transposed) => tiles(8, 4, 8, 4),
@@ -277,9 +281,9 @@ impl Matmul {
                 last * r_batch + (self.m - 1) * self.c_stride + self.n,
             )?;
         }
-        let tiles = self
-            .tiles
-            .unwrap_or_else(|| Tiles::for_problem(engine, self.b_layout, self.m, self.n));
+        let tiles = self.tiles.unwrap_or_else(|| {
+            Tiles::for_problem(engine, self.b_layout, self.m * self.batch, self.n)
+        });
         let vec = self.vectorised();
         let (kernel, spec, div) = match (vec, self.b_layout) {
             (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),
