@@ -61,14 +61,28 @@ impl Conv2d {
             * (self.kernel * self.kernel * self.in_c) as f64
     }
 
-    /// Unlike the GEMMs, the direct convolution lost with 16x16 tiles in the full-size backbone
-    /// on lavapipe (11.5 against 12.8 GFLOP/s for 16x8), so large outputs keep 16x8.
-    fn tiles_for(engine: &Engine, pixels: usize, out_c: usize) -> Tiles {
-        let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, out_c.max(8));
-        if tiles.tm == 16 && tiles.tn == 16 {
-            Tiles { tn: 8, ..tiles }
+    /// Large convs on a software adapter, measured on lavapipe (examples/tile_sweep.rs, GFLOP/s
+    /// for 16x16 / 32x8 / 16x8): stride-2 3x3 at 256x64 out, 64->128: 16.6 / 15.1 / 13.4, and at
+    /// 64x16 out, 256->512: 17.6 / 16.3 / 14.4; 1x1 stride 2: 11.0 / 10.1 / 9.2; stride-1 3x3
+    /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
+    /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
+    /// Everything else follows the GEMM policy.
+    fn tiles_for(engine: &Engine, c: &Conv2d, pixels: usize) -> Tiles {
+        let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, c.out_c.max(8));
+        if !engine.is_software() || pixels * c.out_c < 1 << 19 {
+            return tiles;
+        }
+        let strided = c.stride == 2 || c.kernel == 1;
+        let (tm, tn) = if strided && c.out_c >= 128 {
+            (16, 16)
         } else {
-            tiles
+            (32, 8)
+        };
+        Tiles {
+            tm,
+            tn,
+            wg_x: 8,
+            wg_y: 4,
         }
     }
 
@@ -117,8 +131,7 @@ impl Conv2d {
         if let Some(r) = residual {
             require_len("conv2d residual", r, out_len)?;
         }
-        let tiles =
-            tiles.unwrap_or_else(|| Self::tiles_for(engine, self.batch * oh * ow, self.out_c));
+        let tiles = tiles.unwrap_or_else(|| Self::tiles_for(engine, self, self.batch * oh * ow));
         require(tiles.tn.is_multiple_of(4), what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;
