@@ -1,6 +1,8 @@
 //! Tile sweep for the texture kernels: JIT (first run minus steady) and steady GFLOP/s.
 //!
-//!     cargo run --release --example tile_sweep -- attention|matmul|conv
+//!     cargo run --release --example tile_sweep -- attention [TQxTK,...]
+//!     cargo run --release --example tile_sweep -- matmul [MxNxK]
+//!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN,...]]
 //!
 //! GPU time from timestamp queries; run with MESA_SHADER_CACHE_DISABLE=true to see JIT cost.
 
@@ -112,28 +114,40 @@ fn main() -> anyhow::Result<()> {
             }
         }
         _ => {
+            // HxWxCIxCOxKxS of the input; default a layer-3 3x3 conv.
+            let dims: Vec<usize> = std::env::args()
+                .nth(2)
+                .unwrap_or_else(|| "32x128x128x128x3x1".into())
+                .split('x')
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            anyhow::ensure!(dims.len() == 6, "conv shape is HxWxCIxCOxKxS");
             let cv = Conv2d {
                 batch: 1,
-                in_h: 32,
-                in_w: 128,
-                in_c: 128,
-                out_c: 128,
-                kernel: 3,
-                stride: 1,
-                pad: 1,
+                in_h: dims[0],
+                in_w: dims[1],
+                in_c: dims[2],
+                out_c: dims[3],
+                kernel: dims[4],
+                stride: dims[5],
+                pad: dims[4] / 2,
                 relu: true,
             };
-            let x = filled(&e, 32 * 128 * 128)?;
+            let x = filled(&e, dims[0] * dims[1] * dims[2])?;
             let w = filled(&e, cv.weight_len())?;
-            let b = filled(&e, 128)?;
+            let b = filled(&e, dims[3])?;
             let o = e.tensor("o", &cv.output_shape())?;
-            for (tm, tn, wx, wy) in [
-                (8, 8, 8, 4),
-                (16, 8, 8, 4),
-                (16, 16, 8, 4),
-                (32, 8, 8, 4),
-                (8, 16, 8, 4),
-            ] {
+            let tiles: Vec<(u32, u32)> = match std::env::args().nth(3) {
+                Some(list) => list
+                    .split(',')
+                    .filter_map(|t| {
+                        let (a, b) = t.split_once('x')?;
+                        Some((a.parse().ok()?, b.parse().ok()?))
+                    })
+                    .collect(),
+                None => vec![(8, 8), (16, 8), (16, 16), (32, 8), (32, 4), (8, 16)],
+            };
+            for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
                 let t = Tiles {
                     tm,
                     tn,
