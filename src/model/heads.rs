@@ -54,12 +54,16 @@ impl Heads {
     }
 
     /// Rows per chunk: the fused hidden layer (`rows x 9 * ffn`) must fit one storage binding.
+    /// The rows are spread evenly over the fewest chunks (8192 rows in 96 MiB: four chunks of
+    /// 2048, not three of 2730 and one of 2).
     pub fn chunk_rows(&self, engine: &Engine, n: usize) -> usize {
         let limit = engine
             .limits()
             .max_storage_buffer_binding_size
             .min(96 << 20) as usize;
-        (limit / (9 * self.ffn * 4)).clamp(1, n.max(1))
+        let most = (limit / (9 * self.ffn * 4)).clamp(1, n.max(1));
+        let chunks = n.max(1).div_ceil(most);
+        n.max(1).div_ceil(chunks)
     }
 
     pub fn scratch(&self, alloc: &mut TensorAllocator, chunk: usize) -> Result<HeadScratch> {
