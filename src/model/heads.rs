@@ -3,7 +3,7 @@
 use crate::error::Result;
 use crate::gpu::{Dispatch, Engine, GpuTensor, TensorAllocator};
 use crate::kernels::scoring::Head;
-use crate::model::layers::Linear;
+use crate::model::layers::{part, Linear};
 use crate::model::weights::WeightFile;
 
 pub struct Heads {
@@ -94,45 +94,47 @@ impl Heads {
         for b in 0..batch {
             for c0 in (0..n).step_by(chunk) {
                 let rows = chunk.min(n - c0);
-                work.push(
-                    self.first
-                        .product(rows)
-                        .relu(true)
-                        .a_view(d, (b * n + c0) * d)
-                        .build(
-                            engine,
-                            x,
-                            &self.first.weight,
-                            self.first.bias.as_ref(),
-                            &s.hidden,
-                        )?,
-                );
-                work.push(
-                    self.imi_mid
-                        .product(rows)
-                        .relu(true)
-                        .a_view(wide, imi * f)
-                        .build(
-                            engine,
-                            &s.hidden,
-                            &self.imi_mid.weight,
-                            self.imi_mid.bias.as_ref(),
-                            &s.imi_hidden,
-                        )?,
-                );
+                let hidden = vec![self
+                    .first
+                    .product(rows)
+                    .relu(true)
+                    .a_view(d, (b * n + c0) * d)
+                    .build(
+                        engine,
+                        x,
+                        &self.first.weight,
+                        self.first.bias.as_ref(),
+                        &s.hidden,
+                    )?];
+                let imitation = vec![self
+                    .imi_mid
+                    .product(rows)
+                    .relu(true)
+                    .a_view(wide, imi * f)
+                    .build(
+                        engine,
+                        &s.hidden,
+                        &self.imi_mid.weight,
+                        self.imi_mid.bias.as_ref(),
+                        &s.imi_hidden,
+                    )?];
+                let mut gemvs = Vec::with_capacity(self.last.len());
                 for (h, last) in self.last.iter().enumerate() {
                     let (a, stride, offset) = if h == imi {
                         (&s.imi_hidden, f, 0)
                     } else {
                         (&s.hidden, wide, h * f)
                     };
-                    work.push(
+                    gemvs.push(
                         last.product(rows)
                             .a_view(stride, offset)
                             .c_view(1, (b * 9 + h) * n + c0)
                             .build(engine, a, &last.weight, last.bias.as_ref(), logits)?,
                     );
                 }
+                work.extend(part("hidden", hidden));
+                work.extend(part("imitation", imitation));
+                work.extend(part("logits", gemvs));
             }
         }
         Ok(work)
