@@ -28,14 +28,15 @@ struct Params {
     c_batch: u32,     // C stride between problems, in floats
     r_batch: u32,     // R stride between problems, in floats
     b_stride4: u32,   // B row stride, in vec4 (ceil(N / 4), or more)
-    _pad1: u32,
-    _pad2: u32,
+    partial_stride: u32, // with ROW_PARTIALS: partials per row (grid width in invocations)
+    _pad: u32,
 }
 
 const TM: u32 = 16u; // spec
 const TN4: u32 = 2u; // spec
 const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
+const ROW_PARTIALS: u32 = 0u; // spec
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var a_tex: texture_2d<f32>;
@@ -45,6 +46,31 @@ const WG_Y: u32 = 4u; // spec
 // four scalar stores are four. Unaligned outputs index single components.
 @group(0) @binding(4) var<storage, read> addend: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> c: array<vec4<f32>>;
+
+// With ROW_PARTIALS = 1 (an `// unroll` of one, so the bindings exist only then), each
+// invocation also dots its finished outputs of every row with `head_weight` (one weight per
+// column of C) and stores the sum: partials[row, gid.x] for problem gid.z. A following N -> 1
+// layer per column group then only has to add the partials of its columns (head_logits.wgsl)
+// instead of reading C back.
+// unroll q < ROW_PARTIALS
+@group(0) @binding(6) var<storage, read> head_weight: array<f32>;
+@group(0) @binding(7) var<storage, read_write> partials: array<f32>;
+
+fn head_weight4(col4: u32) -> vec4<f32> {
+    let col = col4 * 4u;
+    let last = p.n - 1u;
+    let w = vec4<f32>(head_weight[min(col, last)], head_weight[min(col + 1u, last)],
+                      head_weight[min(col + 2u, last)], head_weight[min(col + 3u, last)]);
+    return select(vec4<f32>(0.0), w, vec4<u32>(col, col + 1u, col + 2u, col + 3u) < vec4<u32>(p.n));
+}
+
+fn finished(v: vec4<f32>) -> vec4<f32> {
+    if ((p.flags & 2u) != 0u) {
+        return max(v, vec4<f32>(0.0));
+    }
+    return v;
+}
+// end unroll
 
 fn texel_a(i: u32) -> vec4<f32> {
     return textureLoad(a_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
@@ -154,6 +180,20 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     // unroll i < TM
     // unroll j < TN4
     put4(acc{i}_{j}, bias{j}, row0 + {i}u, col40 + {j}u, gid.z);
+    // end unroll
+    // end unroll
+    // unroll q < ROW_PARTIALS
+    // unroll j < TN4
+    let hw{j} = head_weight4(col40 + {j}u);
+    // end unroll
+    // unroll i < TM
+    var part{i} = 0.0;
+    // unroll j < TN4
+    part{i} += dot(finished(acc{i}_{j} + bias{j}), hw{j});
+    // end unroll
+    if (row0 + {i}u < p.m) {
+        partials[(gid.z * p.m + row0 + {i}u) * p.partial_stride + gid.x] = part{i};
+    }
     // end unroll
     // end unroll
 }

@@ -37,6 +37,22 @@ const MATMUL_TEX: Kernel = Kernel {
         Access::ReadWrite,
     ],
 };
+/// The texture kernel with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
+const MATMUL_TEX_PARTIALS: Kernel = Kernel {
+    name: "matmul_tex",
+    source: TEX_SOURCE,
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Texture,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
 const SCALAR: Kernel = Kernel {
     name: "matmul_scalar",
     source: SCALAR_SOURCE,
@@ -103,6 +119,14 @@ impl Tiles {
             .with("WG_X", self.wg_x)
             .with("WG_Y", self.wg_y)
     }
+}
+
+/// The partial sums [`Matmul::build_with_row_partials`] writes: `stride` per row of C, each
+/// summing `columns` consecutive columns (partial `t` covers columns `t * columns ..`).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct RowPartials {
+    pub stride: usize,
+    pub columns: usize,
 }
 
 /// Shape and epilogue of one product. Strides and offsets are in elements.
@@ -229,6 +253,58 @@ impl Matmul {
         addend: Option<(&GpuTensor, usize)>,
         c: &GpuTensor,
     ) -> Result<Dispatch> {
+        self.build_full(engine, a, b, bias, addend, None, c)
+    }
+
+    /// Where [`Matmul::build_with_row_partials`] writes: `None` unless the texture kernel runs.
+    pub fn row_partials(&self, engine: &Engine) -> Option<RowPartials> {
+        if !self.vectorised() || self.b_layout != BLayout::RowMajor {
+            return None;
+        }
+        let tiles = self.effective_tiles(engine);
+        let per_group = (tiles.tn * tiles.wg_x) as usize;
+        Some(RowPartials {
+            stride: self.n.div_ceil(per_group) * tiles.wg_x as usize,
+            columns: tiles.tn as usize,
+        })
+    }
+
+    /// As [`Matmul::build`], also writing, for every row of C, the dot product of each tile's
+    /// finished outputs (bias, ReLU) with `head_weight` (`[N]`) into `partials`
+    /// (`[batch * M, stride]`, laid out as [`Matmul::row_partials`] says). A following N -> 1
+    /// layer over a group of columns is then a sum of partials ([`PartialSums`](super::partial_sums::PartialSums)).
+    #[allow(clippy::too_many_arguments)]
+    pub fn build_with_row_partials(
+        &self,
+        engine: &Engine,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        head_weight: &GpuTensor,
+        partials: &GpuTensor,
+        c: &GpuTensor,
+    ) -> Result<Dispatch> {
+        self.build_full(engine, a, b, bias, None, Some((head_weight, partials)), c)
+    }
+
+    /// The tiles the product runs with: those set, else the policy of [`Tiles::for_problem`].
+    pub fn effective_tiles(&self, engine: &Engine) -> Tiles {
+        self.tiles.unwrap_or_else(|| {
+            Tiles::for_problem(engine, self.b_layout, self.m * self.batch, self.n)
+        })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn build_full(
+        &self,
+        engine: &Engine,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        bias: Option<&GpuTensor>,
+        addend: Option<(&GpuTensor, usize)>,
+        row_partials: Option<(&GpuTensor, &GpuTensor)>,
+        c: &GpuTensor,
+    ) -> Result<Dispatch> {
         let what = "matmul";
         require(self.m > 0 && self.n > 0 && self.k > 0, what, || {
             format!("empty product {}x{}x{}", self.m, self.n, self.k)
@@ -281,12 +357,36 @@ impl Matmul {
                 last * r_batch + (self.m - 1) * self.c_stride + self.n,
             )?;
         }
-        let tiles = self.tiles.unwrap_or_else(|| {
-            Tiles::for_problem(engine, self.b_layout, self.m * self.batch, self.n)
-        });
+        let tiles = self.effective_tiles(engine);
         let vec = self.vectorised();
+        let partial_stride = match (row_partials, self.row_partials(engine)) {
+            (None, _) => 0,
+            (Some((w, out)), Some(layout)) => {
+                require(addend.is_none(), what, || {
+                    "row partials take no addend".into()
+                })?;
+                require_len("matmul head weight", w, self.n)?;
+                require_len(
+                    "matmul row partials",
+                    out,
+                    self.batch * self.m * layout.stride,
+                )?;
+                layout.stride
+            }
+            (Some(_), None) => {
+                return Err(crate::error::Error::shape(
+                    what,
+                    "row partials need the texture kernel (vec4-aligned A and K, row-major B)",
+                ))
+            }
+        };
         let (kernel, spec, div) = match (vec, self.b_layout) {
             (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),
+            (true, BLayout::RowMajor) if row_partials.is_some() => (
+                &MATMUL_TEX_PARTIALS,
+                tiles.tex_spec().with("ROW_PARTIALS", 1u32),
+                4,
+            ),
             (true, BLayout::RowMajor) => (&MATMUL_TEX, tiles.tex_spec(), 4),
             (false, layout) => (
                 &SCALAR,
@@ -317,7 +417,8 @@ impl Matmul {
             c_batch: to_u32(what, self.c_batch)?,
             r_batch: to_u32(what, addend.map_or(0, |(_, s)| s))?,
             b_stride: to_u32(what, self.b_stride / div)?,
-            _pad: [0; 2],
+            partial_stride: to_u32(what, partial_stride)?,
+            _pad: 0,
         };
         // Bias and addend bindings exist even when the flags leave them unread.
         let unused = engine.unused_storage();
@@ -327,13 +428,16 @@ impl Matmul {
             kernel,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &[
-                a,
-                b,
-                bias.unwrap_or(&unused),
-                addend.map_or(&unused, |(r, _)| r),
-                c,
-            ],
+            tensors: &match row_partials {
+                None => vec![
+                    a,
+                    b,
+                    bias.unwrap_or(&unused),
+                    addend.map_or(&unused, |(r, _)| r),
+                    c,
+                ],
+                Some((w, out)) => vec![a, b, bias.unwrap_or(&unused), &unused, c, w, out],
+            },
             groups: [gx, gy, to_u32(what, self.batch)?],
             flops: self.flops(),
         })
@@ -373,5 +477,6 @@ struct Params {
     c_batch: u32,
     r_batch: u32,
     b_stride: u32,
-    _pad: [u32; 2],
+    partial_stride: u32,
+    _pad: u32,
 }

@@ -6,6 +6,7 @@ pub mod conv2d;
 pub mod gather;
 pub mod layernorm;
 pub mod matmul;
+pub mod partial_sums;
 pub mod pool;
 pub mod preprocess;
 pub mod scoring;
@@ -36,6 +37,10 @@ pub const SHADERS: &[(&str, &str)] = &[
     (
         "matmul_scalar.wgsl",
         include_str!("../../shaders/matmul_scalar.wgsl"),
+    ),
+    (
+        "partial_sums.wgsl",
+        include_str!("../../shaders/partial_sums.wgsl"),
     ),
     ("pool.wgsl", include_str!("../../shaders/pool.wgsl")),
     (

@@ -264,3 +264,112 @@ fn texture_mirrors_follow_writes_within_one_submit() {
         );
     }
 }
+
+/// A GEMM with per-row partials, then the partial sums: equal to C itself and to the `N -> 1`
+/// layer of every column group over relu(C), computed in f64.
+fn check_row_partials(
+    m: usize,
+    k: usize,
+    group_cols: usize,
+    groups: usize,
+    tiles: Option<Tiles>,
+    seed: u64,
+) {
+    use dsup_wgpu::kernels::partial_sums::PartialSums;
+    let e = engine();
+    let mut rng = Rng::new(seed);
+    let n = group_cols * groups;
+    let a = rng.vec(m * k, -1.0, 1.0);
+    let b = rng.vec(k * n, -1.0, 1.0);
+    let bias = rng.vec(n, -1.0, 1.0);
+    let head_w = rng.vec(n, -1.0, 1.0);
+    let head_b = rng.vec(groups, -1.0, 1.0);
+    let mut p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor).relu(true);
+    if let Some(t) = tiles {
+        p = p.tiles(t);
+    }
+    let layout = p.row_partials(e).expect("texture kernel");
+    assert_eq!(
+        group_cols % layout.columns,
+        0,
+        "test shape: groups must not straddle tiles"
+    );
+    let t = |v: &[f32]| e.upload_f32("t", v, &[v.len()]).unwrap();
+    let c = e.tensor("c", &[m * n]).unwrap();
+    let partials = e.tensor("partials", &[m * layout.stride]).unwrap();
+    // Output rows of `groups` logits, `m` apart, after one padding element.
+    let out = e
+        .upload_f32("out", &vec![7.0; 1 + groups * m], &[1 + groups * m])
+        .unwrap();
+    let gemm = p
+        .build_with_row_partials(
+            e,
+            &t(&a),
+            &t(&b),
+            Some(&t(&bias)),
+            &t(&head_w),
+            &partials,
+            &c,
+        )
+        .unwrap();
+    let sums = PartialSums {
+        rows: m,
+        stride: layout.stride,
+        group: group_cols / layout.columns,
+        groups,
+        out_stride: m,
+        out_offset: 1,
+    }
+    .build(e, &partials, &t(&head_b), &out)
+    .unwrap();
+    e.run(&[&gemm, &sums]).unwrap();
+    let mut want_c = vec![0.0; m * n];
+    reference(&p, &a, &b, Some(&bias), &mut want_c);
+    let tol = 1e-5 * (k as f32).sqrt();
+    assert_close(
+        "row-partials GEMM output",
+        &e.read_f32(&c).unwrap(),
+        &want_c,
+        tol,
+        1e-5,
+    );
+    let mut want = vec![7.0f32; 1 + groups * m];
+    for g in 0..groups {
+        for r in 0..m {
+            let s: f64 = (g * group_cols..(g + 1) * group_cols)
+                .map(|col| f64::from(want_c[r * n + col]) * f64::from(head_w[col]))
+                .sum();
+            want[1 + g * m + r] = (s + f64::from(head_b[g])) as f32;
+        }
+    }
+    let tol = tol * (group_cols as f32).sqrt();
+    assert_close("partial sums", &e.read_f32(&out).unwrap(), &want, tol, 1e-4);
+}
+
+#[test]
+fn row_partials_finish_the_following_gemv() {
+    // The default small tiles, odd rows.
+    check_row_partials(37, 20, 24, 3, None, 600);
+    // The full-size heads' tiles: 16 columns per partial, rows not a multiple of 64.
+    let wide = Tiles {
+        tm: 16,
+        tn: 16,
+        wg_x: 8,
+        wg_y: 4,
+    };
+    check_row_partials(70, 32, 64, 4, Some(wide), 601);
+    // One group, as the imitation head's last layer.
+    check_row_partials(
+        9,
+        16,
+        32,
+        1,
+        Some(Tiles {
+            tm: 4,
+            tn: 8,
+            wg_x: 8,
+            wg_y: 4,
+        }),
+        602,
+    );
+}

@@ -1,0 +1,91 @@
+//! The last step of N -> 1 layers fused into the GEMM before them (see `Matmul::row_partials`):
+//! adds each row's partial dot products per group of columns, plus the layer's bias.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::{groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const KERNEL: Kernel = Kernel {
+    name: "partial_sums",
+    source: include_str!("../../shaders/partial_sums.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+};
+const WG: usize = 64;
+
+/// `out[out_offset + g * out_stride + row] = bias[g] + sum of partials[row, g * group ..][..group]`
+/// for `rows` rows of `stride` partials and `bias.len()` groups.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct PartialSums {
+    pub rows: usize,
+    pub stride: usize,
+    pub group: usize,
+    pub groups: usize,
+    pub out_stride: usize,
+    pub out_offset: usize,
+}
+
+impl PartialSums {
+    pub fn build(
+        &self,
+        engine: &Engine,
+        partials: &GpuTensor,
+        bias: &GpuTensor,
+        out: &GpuTensor,
+    ) -> Result<Dispatch> {
+        let what = "partial_sums";
+        require(
+            self.rows > 0 && self.group > 0 && self.groups > 0,
+            what,
+            || format!("empty {self:?}"),
+        )?;
+        require(self.groups * self.group <= self.stride, what, || {
+            format!(
+                "{} groups of {} exceed a row of {}",
+                self.groups, self.group, self.stride
+            )
+        })?;
+        require_len("partial sums input", partials, self.rows * self.stride)?;
+        require_len("partial sums bias", bias, self.groups)?;
+        require_len(
+            "partial sums output",
+            out,
+            self.out_offset + (self.groups - 1) * self.out_stride + self.rows,
+        )?;
+        let params = Params {
+            rows: to_u32(what, self.rows)?,
+            stride: to_u32(what, self.stride)?,
+            group: to_u32(what, self.group)?,
+            out_stride: to_u32(what, self.out_stride)?,
+            out_offset: to_u32(what, self.out_offset)?,
+            _pad: [0; 3],
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &KERNEL,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[partials, bias, out],
+            groups: [groups(what, self.rows, WG)?, to_u32(what, self.groups)?, 1],
+            flops: (self.rows * self.groups * self.group) as f64,
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    rows: u32,
+    stride: u32,
+    group: u32,
+    out_stride: u32,
+    out_offset: u32,
+    _pad: [u32; 3],
+}
