@@ -1,7 +1,7 @@
 //! Tile sweep for the texture kernels: JIT (first run minus steady) and steady GFLOP/s.
 //!
 //!     cargo run --release --example tile_sweep -- attention [TQxTK,...]
-//!     cargo run --release --example tile_sweep -- matmul [MxNxK]
+//!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN,...]]
 //!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN,...]]
 //!
 //! GPU time from timestamp queries; run with MESA_SHADER_CACHE_DISABLE=true to see JIT cost.
@@ -94,13 +94,17 @@ fn main() -> anyhow::Result<()> {
             let a = filled(&e, m * k)?;
             let b = filled(&e, k * n)?;
             let c = e.tensor("c", &[m * n])?;
-            for (tm, tn, wx, wy) in [
-                (8, 8, 8, 4),
-                (16, 8, 8, 4),
-                (16, 16, 8, 4),
-                (32, 8, 8, 4),
-                (8, 16, 8, 4),
-            ] {
+            let tiles: Vec<(u32, u32)> = match std::env::args().nth(3) {
+                Some(list) => list
+                    .split(',')
+                    .filter_map(|t| {
+                        let (a, b) = t.split_once('x')?;
+                        Some((a.parse().ok()?, b.parse().ok()?))
+                    })
+                    .collect(),
+                None => vec![(8, 8), (16, 8), (16, 16), (32, 8), (8, 16)],
+            };
+            for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
                 let mm = Matmul::new(m, n, k)
                     .b_layout(BLayout::RowMajor)
                     .tiles(Tiles {
