@@ -225,6 +225,19 @@ impl Engine {
     /// The tensor's texture mirror, created (not yet filled) on first request.
     pub(crate) fn mirror<'t>(&self, label: &str, t: &'t GpuTensor) -> Result<&'t Mirror> {
         if let Some(m) = t.mirror.get() {
+            // A shared buffer's mirror may have been capped at the texture limit for a shorter
+            // tenant; a longer one cannot be read through it.
+            let needed = t.len().max(1).div_ceil(4);
+            if (m.texels as usize) < needed {
+                return Err(Error::shape(
+                    label,
+                    format!(
+                        "a {} element tensor needs {needed} texels; its buffer's mirror holds {} (the adapter's texture limit)",
+                        t.len(),
+                        m.texels
+                    ),
+                ));
+            }
             return Ok(m);
         }
         let m = self.new_mirror(label, t, Precision::F32)?;
@@ -241,15 +254,18 @@ impl Engine {
         let needed = t.len().max(1).div_ceil(4);
         // A storage-backed mirror covers the whole buffer, which tensors sharing it (see
         // gpu::arena) may each fill only in part.
+        let max = self.limits().max_texture_dimension_2d as usize;
+        let buffer_texels = (t.buffer.size() / 16) as usize;
         let texels = if t.texture_only {
             needed
         } else {
-            (t.buffer.size() / 16) as usize
+            // At most what one texture holds: a buffer shared with a larger tenant (one that
+            // no kernel reads through a texture) may exceed it.
+            buffer_texels.min(max * MIRROR_WIDTH as usize).max(needed)
         };
         let height = texels.div_ceil(MIRROR_WIDTH as usize);
-        let max = self.limits().max_texture_dimension_2d as usize;
         if !t.texture_only
-            && (texels < needed || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
+            && (buffer_texels < needed || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
         {
             return Err(Error::shape(
                 label,

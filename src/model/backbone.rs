@@ -327,14 +327,15 @@ impl ResNet34 {
     }
 
     /// The backbone's intermediates, live for the allocator's current lifetime; the ring, which
-    /// ends up holding the last feature map, for `ring_lifetime`.
+    /// ends up holding the last feature map, for `output_lifetime` (the rest of the ring for the
+    /// current one).
     pub fn buffers(
         &self,
         alloc: &mut TensorAllocator,
         batch: usize,
         h: usize,
         w: usize,
-        ring_lifetime: Lifetime,
+        output_lifetime: Lifetime,
     ) -> Result<BackboneBuffers> {
         let engine = alloc.engine();
         let stem = self.stem.geometry(batch, h, w, true).output_shape();
@@ -375,11 +376,15 @@ impl ResNet34 {
             },
             blocks: alloc.tensor("stem block image", &[blocks_len])?,
         };
-        alloc.live(ring_lifetime);
+        let out = self.output_ring_index();
+        let mut ring_buffer = |i: usize, label: &str| {
+            alloc.live(if i == out { output_lifetime } else { scratch });
+            alloc.tensor(label, &[ring_len])
+        };
         let ring = [
-            alloc.tensor("backbone a", &[ring_len])?,
-            alloc.tensor("backbone b", &[ring_len])?,
-            alloc.tensor("backbone c", &[ring_len])?,
+            ring_buffer(0, "backbone a")?,
+            ring_buffer(1, "backbone b")?,
+            ring_buffer(2, "backbone c")?,
         ];
         alloc.live(scratch);
         Ok(BackboneBuffers {
@@ -388,6 +393,12 @@ impl ResNet34 {
             down,
             scratch: conv_scratch,
         })
+    }
+
+    /// Which ring buffer holds the last feature map: the pool writes buffer 0 and each block
+    /// moves its output two buffers on (the third holds its first conv's output).
+    fn output_ring_index(&self) -> usize {
+        (2 * self.blocks.len()) % 3
     }
 
     /// The dispatches from `input` (`[batch, h, w, 4]`) to the last feature map, and the buffer
@@ -468,6 +479,15 @@ impl ResNet34 {
             )?);
             (ch, cw) = (nh, nw);
             x = o;
+        }
+        if x != self.output_ring_index() {
+            return Err(Error::shape(
+                "backbone",
+                format!(
+                    "output landed in ring buffer {x}, its lifetime was given to buffer {}",
+                    self.output_ring_index()
+                ),
+            ));
         }
         Ok((work, &bufs.ring[x]))
     }

@@ -244,14 +244,14 @@ fn request_buffers(
     let vocab_x1 = alloc.tensor("vocabulary encoder x1", &[n, d])?;
     let vocab_encoded = alloc.tensor("vocabulary encoded", &[n, d])?;
     alloc.live(Lifetime::step(BACKBONE));
-    // Without pooling the last feature map stays in the ring: read by the memory step and
-    // exposed as the features.
-    let ring = if pooling {
+    // Without pooling the last feature map stays in its ring buffer: read by the memory step
+    // and exposed as the features.
+    let features = if pooling {
         Lifetime::step(BACKBONE)
     } else {
         Lifetime::ALWAYS
     };
-    let backbone = graph.backbone.buffers(alloc, b, h, w, ring)?;
+    let backbone = graph.backbone.buffers(alloc, b, h, w, features)?;
     alloc.live(Lifetime::steps(MEMORY, REFINE));
     let refine_memory = alloc.tensor("refinement memory", &[b * t, d])?;
     alloc.live(Lifetime::steps(MEMORY, STAGE1));
