@@ -91,6 +91,10 @@ def exportable_multihead_attention(self, query, key, value, key_padding_mask=Non
     symbolic); the decoder layers pass no masks, so this is the same arithmetic."""
     if key_padding_mask is not None or attn_mask is not None:
         raise ValueError("the exportable attention takes no masks")
+    if not (self.batch_first and self._qkv_same_embed_dim and self.in_proj_bias is not None
+            and self.bias_k is None and not self.add_zero_attn and self.dropout == 0.0):
+        raise ValueError("the exportable attention covers batch-first, biased, dropout-free "
+                         "nn.MultiheadAttention with equal q/k/v widths only")
     b, nq, d = query.shape
     nk = key.shape[1]
     heads = self.num_heads
