@@ -45,6 +45,20 @@ fn report(e: &Engine, name: &str, d: &Dispatch) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `TMxTN,...` from the third argument, else `default`.
+fn tile_list(default: &[(u32, u32)]) -> Vec<(u32, u32)> {
+    match std::env::args().nth(3) {
+        Some(list) => list
+            .split(',')
+            .filter_map(|t| {
+                let (a, b) = t.split_once('x')?;
+                Some((a.parse().ok()?, b.parse().ok()?))
+            })
+            .collect(),
+        None => default.to_vec(),
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     let what = std::env::args()
         .nth(1)
@@ -94,16 +108,7 @@ fn main() -> anyhow::Result<()> {
             let a = filled(&e, m * k)?;
             let b = filled(&e, k * n)?;
             let c = e.tensor("c", &[m * n])?;
-            let tiles: Vec<(u32, u32)> = match std::env::args().nth(3) {
-                Some(list) => list
-                    .split(',')
-                    .filter_map(|t| {
-                        let (a, b) = t.split_once('x')?;
-                        Some((a.parse().ok()?, b.parse().ok()?))
-                    })
-                    .collect(),
-                None => vec![(8, 8), (16, 8), (16, 16), (32, 8), (8, 16)],
-            };
+            let tiles = tile_list(&[(8, 8), (16, 8), (16, 16), (32, 8), (8, 16)]);
             for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
                 let mm = Matmul::new(m, n, k)
                     .b_layout(BLayout::RowMajor)
@@ -141,16 +146,7 @@ fn main() -> anyhow::Result<()> {
             let w = filled(&e, cv.weight_len())?;
             let b = filled(&e, dims[3])?;
             let o = e.tensor("o", &cv.output_shape())?;
-            let tiles: Vec<(u32, u32)> = match std::env::args().nth(3) {
-                Some(list) => list
-                    .split(',')
-                    .filter_map(|t| {
-                        let (a, b) = t.split_once('x')?;
-                        Some((a.parse().ok()?, b.parse().ok()?))
-                    })
-                    .collect(),
-                None => vec![(8, 8), (16, 8), (16, 16), (32, 8), (32, 4), (8, 16)],
-            };
+            let tiles = tile_list(&[(8, 8), (16, 8), (16, 16), (32, 8), (32, 4), (8, 16)]);
             for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
                 let t = Tiles {
                     tm,
