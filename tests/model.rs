@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use common::{assert_close, engine};
 use dsup_wgpu::model::{
-    EgoStatus, Frame, FrameImages, Intermediate, Planner, PlannerOptions, RgbImage,
+    EgoStatus, Frame, FrameImages, Intermediate, Overrides, Planner, PlannerOptions, RgbImage,
 };
 use dsup_wgpu::Precision;
 use safetensors::SafeTensors;
@@ -425,4 +425,70 @@ fn refinement_heads_on_every_layer_when_asked() {
     assert!(plain
         .read_intermediate(Intermediate::RefinementLayerLogits(0))
         .is_err());
+}
+
+#[test]
+fn features_left_in_a_backbone_buffer_survive_the_frame() {
+    // At 512x128 the fixture's backbone ends on the 4x16 anchor grid, so nothing pools and the
+    // features stay in a backbone buffer (as at full size): liveness must keep that one buffer
+    // out of the sharing. Check it after the whole frame, against the memory step that read it:
+    // memory = downscale(features) + keyval embedding, recomputed here in f64.
+    let opts = PlannerOptions {
+        overrides: Overrides {
+            image_size: Some((128, 512)),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let weights = fixture("weights.safetensors");
+    let p = Planner::load(engine(), &weights, &opts).expect("golden weights load at 512x128");
+    let mut seed = 99u32;
+    let pixels: Vec<u8> = (0..512 * 128 * 3)
+        .map(|_| {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 24) as u8
+        })
+        .collect();
+    let frame = Frame {
+        images: FrameImages::Stitched(RgbImage::new(512, 128, pixels).unwrap()),
+        status: EgoStatus {
+            driving_command: [0.0, 1.0, 0.0, 0.0],
+            velocity: [4.0, 0.2],
+            acceleration: [0.1, 0.0],
+        },
+    };
+    p.plan(&[frame]).unwrap();
+    let features = p.read_intermediate(Intermediate::Features).unwrap();
+    let memory = p.read_intermediate(Intermediate::Memory).unwrap();
+    let bytes = std::fs::read(&weights).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let get = |name: &str| -> (Vec<usize>, Vec<f32>) {
+        let t = st.tensor(name).unwrap();
+        (t.shape().to_vec(), bytemuck::pod_collect_to_vec(t.data()))
+    };
+    let (wshape, w) = get("downscale_layer.weight");
+    let (_, bias) = get("downscale_layer.bias");
+    let (kshape, keyval) = get("_keyval_embedding.weight");
+    let (d, c, tokens) = (wshape[0], wshape[1], kshape[0]);
+    assert_eq!(
+        features.len(),
+        tokens * c,
+        "features are the 4x16 grid, unpooled"
+    );
+    let want: Vec<f32> = (0..tokens * d)
+        .map(|i| {
+            let (tok, o) = (i / d, i % d);
+            let dot: f64 = (0..c)
+                .map(|ch| f64::from(w[o * c + ch]) * f64::from(features[tok * c + ch]))
+                .sum();
+            (dot + f64::from(bias[o]) + f64::from(keyval[i])) as f32
+        })
+        .collect();
+    assert_close(
+        "memory from the features read after the frame",
+        &memory,
+        &want,
+        1e-4,
+        1e-4,
+    );
 }
