@@ -28,8 +28,6 @@ pub struct ConvBn {
     weight: GpuTensor,
     bias: GpuTensor,
     lowering: Lowering,
-    /// Weights in the file (before padding and transforms).
-    file_params: usize,
     pub in_c: usize,
     pub out_c: usize,
     pub kernel: usize,
@@ -118,7 +116,6 @@ impl ConvBn {
             weight: engine.upload_weights(conv, &w_gpu, &[w_gpu.len()])?,
             bias: engine.upload_f32(bn, &bias, &[out_c])?,
             lowering,
-            file_params: w.len(),
             in_c: in_c4,
             out_c,
             kernel,
@@ -156,10 +153,6 @@ impl ConvBn {
             }
             _ => 0,
         }
-    }
-
-    pub fn params(&self) -> usize {
-        self.file_params + self.bias.len()
     }
 
     fn winograd(&self, batch: usize, h: usize, w: usize, relu: bool) -> Option<Winograd3x3> {
@@ -296,19 +289,6 @@ impl ResNet34 {
             blocks,
             out_channels: in_c,
         })
-    }
-
-    pub fn params(&self) -> usize {
-        self.stem.params()
-            + self
-                .blocks
-                .iter()
-                .map(|b| {
-                    b.conv1.params()
-                        + b.conv2.params()
-                        + b.downsample.as_ref().map_or(0, ConvBn::params)
-                })
-                .sum::<usize>()
     }
 
     /// Spatial size of the final feature map for an `h x w` input.
