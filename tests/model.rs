@@ -190,7 +190,8 @@ fn intermediates_match_pytorch() {
         );
         // The fixture scales the heads' last layers 12x (clear decisions), which also scales
         // the backbone's rounding: Winograd F(4x4, 3x3) features within 1e-4 measured up to
-        // 8.3e-4 here (direct or F(2x2, 3x3) convolution: within 5e-4).
+        // 8.3e-4 here, 6.4e-4 with the block-conv stem and fused logit layers (direct or
+        // F(2x2, 3x3) convolution: within 5e-4).
         assert_close(
             &format!("frame {i} logits"),
             &read(Intermediate::Logits),
