@@ -8,13 +8,14 @@ use criterion::{
     criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput,
 };
 use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
-use dsup_wgpu::kernels::attention::{Attention, View};
-use dsup_wgpu::kernels::conv2d::Conv2d;
-use dsup_wgpu::kernels::layernorm::layer_norm;
-use dsup_wgpu::kernels::matmul::{BLayout, Matmul, Tiles};
-use dsup_wgpu::kernels::scoring::{score, LogMode, ScoreWeights};
-use dsup_wgpu::kernels::topk::top_k;
-use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
+use dsup_wgpu::kernels::attention::{Attention, AttentionIo, View};
+use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
+use dsup_wgpu::kernels::layernorm::{LayerNorm, LayerNormIo};
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
+use dsup_wgpu::kernels::scoring::{Score, ScoreIo};
+use dsup_wgpu::kernels::topk::{TopK, TopKIo};
+use dsup_wgpu::model::ScoreWeights;
+use dsup_wgpu::{Engine, EngineOptions, GpuTensor, Size};
 
 fn engine() -> Engine {
     let e = Engine::new(&EngineOptions::default()).expect("a wgpu adapter");
@@ -43,10 +44,12 @@ fn time(e: &Engine, d: &Dispatch, iters: u64) -> Duration {
     if let Some(mut prof) = Profiler::new(e, n) {
         let mut enc = e.device().create_command_encoder(&Default::default());
         encode(
+            e,
             &mut enc,
             std::iter::repeat_n(d, iters as usize),
             Some(&mut prof),
-        );
+        )
+        .expect("encode");
         e.queue().submit([enc.finish()]);
         let t = prof.finish(e).expect("timestamps");
         Duration::from_nanos(t.iter().map(|t| t.nanos).sum::<f64>() as u64)
@@ -117,12 +120,15 @@ fn linear(c: &mut Criterion) {
     ] {
         let mut p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor).relu(true);
         p.tiles = t;
-        let d = p.build(&e, &a, &wt, Some(&bias), &out).expect("build");
+        let io = MatmulIo::new(&a, &wt, &out).bias(Some(&bias));
+        let d = p.build(&e, io).expect("build");
         bench_one(c, "linear_8192x256to1024", name, &e, &d, p.flops() as u64);
     }
     // PyTorch's [N, K] weight read from storage buffers, for comparison.
     let p = Matmul::new(m, n, k).relu(true);
-    let d = p.build(&e, &a, &w, Some(&bias), &out).expect("build");
+    let d = p
+        .build(&e, MatmulIo::new(&a, &w, &out).bias(Some(&bias)))
+        .expect("build");
     bench_one(
         c,
         "linear_8192x256to1024",
@@ -139,23 +145,28 @@ fn conv(c: &mut Criterion) {
     // block's residual and ReLU.
     let cv = Conv2d {
         batch: 1,
-        in_h: 32,
-        in_w: 128,
+        input: Size::new(128, 32),
         in_c: 256,
         out_c: 256,
         kernel: 3,
         stride: 1,
         pad: 1,
         relu: true,
+        tiles: None,
     };
     let x = filled(&e, 32 * 128 * 256, 1);
     let w = filled(&e, cv.weight_len(), 2);
     let b = filled(&e, 256, 3);
     let r = filled(&e, 32 * 128 * 256, 4);
     let out = e.tensor("o", &cv.output_shape()).expect("alloc");
-    let d = cv
-        .build(&e, &x, &w, &b, Some(&r), &out, None)
-        .expect("build");
+    let io = ConvIo {
+        input: &x,
+        weight: &w,
+        bias: &b,
+        residual: Some(&r),
+        output: &out,
+    };
+    let d = cv.build(&e, io).expect("build");
     bench_one(
         c,
         "conv3x3_layer3_32x128x256",
@@ -172,20 +183,14 @@ fn attention(c: &mut Criterion) {
     let qkv = filled(&e, n * 768, 1);
     let out = e.tensor("o", &[n, 256]).expect("alloc");
     let base = View::rows(768);
-    let a = Attention::new(n, n, 8, 32);
-    let d = a
-        .build(
-            &e,
-            &qkv,
-            base,
-            &qkv,
-            base.at(256),
-            &qkv,
-            base.at(512),
-            &out,
-            View::rows(256),
-        )
-        .expect("build");
+    let a = Attention::new(n, n, 8, 32).views(base, base.at(256), base.at(512), View::rows(256));
+    let io = AttentionIo {
+        q: &qkv,
+        k: &qkv,
+        v: &qkv,
+        o: &out,
+    };
+    let d = a.build(&e, io).expect("build");
     bench_one(
         c,
         "attention_self_8192x8192x8x32",
@@ -197,20 +202,14 @@ fn attention(c: &mut Criterion) {
     let mem = filled(&e, 1024 * 512, 2);
     let q = filled(&e, n * 256, 3);
     let kv = View::rows(512);
-    let a = Attention::new(n, 1024, 8, 32);
-    let d = a
-        .build(
-            &e,
-            &q,
-            View::rows(256),
-            &mem,
-            kv,
-            &mem,
-            kv.at(256),
-            &out,
-            View::rows(256),
-        )
-        .expect("build");
+    let a = Attention::new(n, 1024, 8, 32).views(View::rows(256), kv, kv.at(256), View::rows(256));
+    let io = AttentionIo {
+        q: &q,
+        k: &mem,
+        v: &mem,
+        o: &out,
+    };
+    let d = a.build(&e, io).expect("build");
     bench_one(
         c,
         "attention_cross_8192x1024x8x32",
@@ -227,30 +226,49 @@ fn small_kernels(c: &mut Criterion) {
     let scores = filled(&e, n, 1);
     let idx = e.tensor("i", &[256]).expect("alloc");
     let vals = e.tensor("v", &[256]).expect("alloc");
-    let d = top_k(&e, n, 256, 1, &scores, n, &idx, &vals).expect("build");
+    let top = TopK {
+        n,
+        k: 256,
+        batch: 1,
+        in_batch: n,
+    };
+    let io = TopKIo {
+        values: &scores,
+        indices: &idx,
+        top_values: &vals,
+    };
+    let d = top.build(&e, io).expect("build");
     bench_one(c, "topk_256_of_8192", "elements", &e, &d, n as u64);
 
     let logits = filled(&e, 9 * n, 2);
     let out = e.tensor("s", &[n]).expect("alloc");
-    let d = score(
-        &e,
+    let scoring = Score {
         n,
-        1,
-        &logits,
-        9 * n,
-        &out,
-        n,
-        &ScoreWeights::default(),
-        LogMode::Official,
-    )
-    .expect("build");
+        batch: 1,
+        in_batch: 9 * n,
+        out_batch: n,
+        coefficients: ScoreWeights::default().coefficients(),
+        stable: false,
+    };
+    let io = ScoreIo {
+        logits: &logits,
+        scores: &out,
+    };
+    let d = scoring.build(&e, io).expect("build");
     bench_one(c, "scoring_8192", "elements", &e, &d, n as u64);
 
     let x = filled(&e, n * 256, 3);
     let y = filled(&e, n * 256, 4);
     let g = filled(&e, 256, 5);
     let o = e.tensor("o", &[n, 256]).expect("alloc");
-    let d = layer_norm(&e, n, 256, 1e-5, &x, Some(&y), &g, &g, &o).expect("build");
+    let io = LayerNormIo {
+        x: &x,
+        y: Some(&y),
+        gamma: &g,
+        beta: &g,
+        out: &o,
+    };
+    let d = LayerNorm::new(n, 256, 1e-5).build(&e, io).expect("build");
     bench_one(
         c,
         "layernorm_residual_8192x256",

@@ -9,9 +9,10 @@
 use std::time::Instant;
 
 use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
-use dsup_wgpu::kernels::attention::{Attention, AttentionTiles, View};
-use dsup_wgpu::kernels::conv2d::Conv2d;
-use dsup_wgpu::kernels::matmul::{BLayout, Matmul, Tiles};
+use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
+use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
+use dsup_wgpu::Size;
 use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
 
 fn filled(e: &Engine, n: usize) -> anyhow::Result<GpuTensor> {
@@ -24,7 +25,7 @@ fn filled(e: &Engine, n: usize) -> anyhow::Result<GpuTensor> {
 fn gpu_ms(e: &Engine, d: &Dispatch) -> anyhow::Result<f64> {
     let mut prof = Profiler::new(e, 1).ok_or_else(|| anyhow::anyhow!("no timestamps"))?;
     let mut enc = e.device().create_command_encoder(&Default::default());
-    encode(&mut enc, [d], Some(&mut prof));
+    encode(e, &mut enc, [d], Some(&mut prof))?;
     e.queue().submit([enc.finish()]);
     Ok(prof.finish(e)?.iter().map(|t| t.nanos).sum::<f64>() / 1e6)
 }
@@ -81,19 +82,17 @@ fn main() -> anyhow::Result<()> {
                 None => vec![(4, 8, 64), (8, 8, 64), (16, 8, 64), (32, 4, 64)],
             };
             for (tq, tk, wg) in sets {
-                let mut a = Attention::new(n, n, heads, hd);
-                a.tiles = Some(AttentionTiles { tq, tk, wg });
-                let disp = a.build(
-                    &e,
-                    &qkv,
-                    View::rows(3 * d),
-                    &qkv,
-                    View::rows(3 * d).at(d),
-                    &qkv,
-                    View::rows(3 * d).at(2 * d),
-                    &o,
-                    View::rows(d),
-                )?;
+                let qkv_rows = View::rows(3 * d);
+                let a = Attention::new(n, n, heads, hd)
+                    .with_tiles(AttentionTiles { tq, tk, wg })
+                    .views(qkv_rows, qkv_rows.at(d), qkv_rows.at(2 * d), View::rows(d));
+                let io = AttentionIo {
+                    q: &qkv,
+                    k: &qkv,
+                    v: &qkv,
+                    o: &o,
+                };
+                let disp = a.build(&e, io)?;
                 report(&e, &format!("attention tq{tq} tk{tk} wg{wg}"), &disp)?;
             }
         }
@@ -112,13 +111,13 @@ fn main() -> anyhow::Result<()> {
             for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
                 let mm = Matmul::new(m, n, k)
                     .b_layout(BLayout::RowMajor)
-                    .tiles(Tiles {
+                    .with_tiles(Tiles {
                         tm,
                         tn,
                         wg_x: wx,
                         wg_y: wy,
                     });
-                let disp = mm.build(&e, &a, &b, None, &c)?;
+                let disp = mm.build(&e, MatmulIo::new(&a, &b, &c))?;
                 report(&e, &format!("matmul {tm}x{tn} wg{wx}x{wy}"), &disp)?;
             }
         }
@@ -133,14 +132,14 @@ fn main() -> anyhow::Result<()> {
             anyhow::ensure!(dims.len() == 6, "conv shape is HxWxCIxCOxKxS");
             let cv = Conv2d {
                 batch: 1,
-                in_h: dims[0],
-                in_w: dims[1],
+                input: Size::new(dims[1], dims[0]),
                 in_c: dims[2],
                 out_c: dims[3],
                 kernel: dims[4],
                 stride: dims[5],
                 pad: dims[4] / 2,
                 relu: true,
+                tiles: None,
             };
             let x = filled(&e, dims[0] * dims[1] * dims[2])?;
             let w = filled(&e, cv.weight_len())?;
@@ -154,7 +153,14 @@ fn main() -> anyhow::Result<()> {
                     wg_x: wx,
                     wg_y: wy,
                 };
-                let disp = cv.build(&e, &x, &w, &b, None, &o, Some(t))?;
+                let io = ConvIo {
+                    input: &x,
+                    weight: &w,
+                    bias: &b,
+                    residual: None,
+                    output: &o,
+                };
+                let disp = cv.with_tiles(t).build(&e, io)?;
                 report(&e, &format!("conv {tm}x{tn} wg{wx}x{wy}"), &disp)?;
             }
         }

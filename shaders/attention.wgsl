@@ -37,15 +37,18 @@ const WG: u32 = 64u; // spec
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;
 
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var q_in: texture_2d<f32>;
 @group(0) @binding(2) var k_in: texture_2d<f32>;
 @group(0) @binding(3) var v_in: texture_2d<f32>;
 @group(0) @binding(4) var<storage, read_write> o_out: array<vec4<f32>>;
 
-// vec4 i of a tensor is texel (i % 1024, i / 1024) of its mirror (src/gpu/tensor.rs).
+// vec4 i of a tensor is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH) of its mirror (src/gpu/tensor.rs).
 fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 @compute @workgroup_size(WG, 1, 1)

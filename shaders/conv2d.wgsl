@@ -1,5 +1,5 @@
 // Convolution as an implicit GEMM over channels-last (NHWC) tensors, both operands read through
-// texture mirrors (vec4 i of a tensor is texel (i % 1024, i / 1024), see src/gpu/tensor.rs):
+// texture mirrors (vec4 i of a tensor is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH), see src/gpu/tensor.rs):
 //
 //   out[b, y, x, co] = bias[co] + sum_{ky, kx, ci} in[b, y*s - pad + ky, x*s - pad + kx, ci]
 //                                                  * w[ky, kx, ci, co]
@@ -22,13 +22,19 @@ struct Params {
     stride: u32,
     pad: u32,
     batch: u32,
-    flags: u32,   // bit 0: add residual, bit 1: ReLU
+    flags: u32,   // FLAG_RESIDUAL, FLAG_RELU
 }
 
 const TM: u32 = 16u; // spec
 const TN4: u32 = 2u; // spec
 const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
+
+const FLAG_RESIDUAL: u32 = host;
+const FLAG_RELU: u32 = host;
+
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var src: texture_2d<f32>;
@@ -38,11 +44,11 @@ const WG_Y: u32 = 4u; // spec
 @group(0) @binding(5) var<storage, read_write> dst: array<f32>;
 
 fn texel_src(i: u32) -> vec4<f32> {
-    return textureLoad(src, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 fn texel_w(i: u32) -> vec4<f32> {
-    return textureLoad(weight, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(weight, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 fn put(v: f32, b: f32, pix: u32, co: u32) {
@@ -51,10 +57,10 @@ fn put(v: f32, b: f32, pix: u32, co: u32) {
     }
     var r = v + b;
     let at = pix * p.out_c + co;
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & FLAG_RESIDUAL) != 0u) {
         r = r + residual[at];
     }
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         r = max(r, 0.0);
     }
     dst[at] = r;

@@ -4,14 +4,14 @@
 // `x_period` lets one x (an input-independent query set) serve every batch item; a beta row per
 // batch item is how the planner adds the ego-status encoding for free.
 // One invocation per row. The row is read once, through texture mirrors (vec4 i at texel
-// (i % 1024, i / 1024)), into C4 separate variables (`// unroll`, src/gpu/shader.rs): on lavapipe
+// (i % MIRROR_WIDTH, i / MIRROR_WIDTH)), into C4 separate variables (`// unroll`, src/gpu/shader.rs): on lavapipe
 // each storage load is a per-lane loop, and the three passes (mean, two-pass variance, output)
 // used to read it three times. The two-pass variance avoids the cancellation of E[z^2] - E[z]^2.
 
 struct Params {
     rows: u32,
     c4: u32,
-    flags: u32,   // bit 0: add y
+    flags: u32,   // FLAG_ADD_Y
     eps: f32,
     x_period: u32,
     beta_period: u32,
@@ -22,6 +22,11 @@ struct Params {
 const WG: u32 = 64u; // spec
 const C4: u32 = 64u; // spec
 
+const FLAG_ADD_Y: u32 = host;
+
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var x: texture_2d<f32>;
 @group(0) @binding(2) var y: texture_2d<f32>;
@@ -30,7 +35,7 @@ const C4: u32 = 64u; // spec
 @group(0) @binding(5) var<storage, read_write> dst: array<vec4<f32>>;
 
 fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -45,7 +50,7 @@ fn main(
     }
     let x_row = (row % p.x_period) * C4;
     let y_row = row * C4;
-    let add_y = (p.flags & 1u) != 0u;
+    let add_y = (p.flags & FLAG_ADD_Y) != 0u;
     var sum = vec4<f32>(0.0);
     // unroll i < C4
     var z{i} = texel(x, x_row + {i}u);

@@ -14,7 +14,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R
+    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_ADDEND (R)
     a_stride: u32,    // A row stride, in vec4
     a_offset: u32,    // A start, in vec4
     c_stride: u32,    // C row stride, in floats
@@ -36,6 +36,10 @@ const WG_Y: u32 = 8u; // spec
 
 const TN4: u32 = TN / 4u;
 
+const FLAG_BIAS: u32 = host;
+const FLAG_RELU: u32 = host;
+const FLAG_ADDEND: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
@@ -45,13 +49,13 @@ const TN4: u32 = TN / 4u;
 
 fn epilogue(v: f32, row: u32, col: u32, z: u32) -> f32 {
     var r = v;
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & FLAG_BIAS) != 0u) {
         r = r + bias[col];
     }
-    if ((p.flags & 4u) != 0u) {
+    if ((p.flags & FLAG_ADDEND) != 0u) {
         r = r + addend[z * p.r_batch + row * p.c_stride + col];
     }
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         r = max(r, 0.0);
     }
     return r;

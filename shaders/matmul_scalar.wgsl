@@ -5,7 +5,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R
+    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_ADDEND (R)
     a_stride: u32,    // in floats
     a_offset: u32,
     c_stride: u32,
@@ -25,6 +25,10 @@ const TN: u32 = 4u; // spec
 const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 8u; // spec
 const B_TRANSPOSED: bool = true; // spec
+
+const FLAG_BIAS: u32 = host;
+const FLAG_RELU: u32 = host;
+const FLAG_ADDEND: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
@@ -70,13 +74,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             let col = col0 + j;
             if (col < p.n) {
                 var v = acc[i * TN + j];
-                if ((p.flags & 1u) != 0u) {
+                if ((p.flags & FLAG_BIAS) != 0u) {
                     v = v + bias[col];
                 }
-                if ((p.flags & 4u) != 0u) {
+                if ((p.flags & FLAG_ADDEND) != 0u) {
                     v = v + addend[gid.z * p.r_batch + row * p.c_stride + col];
                 }
-                if ((p.flags & 2u) != 0u) {
+                if ((p.flags & FLAG_RELU) != 0u) {
                     v = max(v, 0.0);
                 }
                 c[c0 + row * p.c_stride + col] = v;

@@ -1,5 +1,5 @@
 // C = A·B with both operands read through texture mirrors (see src/gpu/tensor.rs: vec4 i of a
-// tensor is texel (i % 1024, i / 1024)):
+// tensor is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH)):
 //
 //   C[m, n] = sum_k A[m, k] * B[k, n]  (+ bias[n]) (+ R[m, n]) (ReLU)      -- B is [K, N]
 //
@@ -17,7 +17,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // bit 0: add bias, bit 1: ReLU, bit 2: add R, bit 3: rows of whole vec4s
+    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_ADDEND (R), FLAG_VEC4_ROWS (rows of whole vec4s)
     a_stride: u32,    // A row stride, in vec4
     a_offset: u32,    // A start, in vec4
     c_stride: u32,    // C row stride, in floats
@@ -38,6 +38,14 @@ const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
 const ROW_PARTIALS: u32 = 0u; // spec
 
+const FLAG_BIAS: u32 = host;
+const FLAG_RELU: u32 = host;
+const FLAG_ADDEND: u32 = host;
+const FLAG_VEC4_ROWS: u32 = host;
+
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var a_tex: texture_2d<f32>;
 @group(0) @binding(2) var b_tex: texture_2d<f32>;
@@ -50,7 +58,7 @@ const ROW_PARTIALS: u32 = 0u; // spec
 // With ROW_PARTIALS = 1 (an `// unroll` of one, so the bindings exist only then), each
 // invocation also dots its finished outputs of every row with `head_weight` (one weight per
 // column of C) and stores the sum: partials[row, gid.x] for problem gid.z. A following N -> 1
-// layer per column group then only has to add the partials of its columns (head_logits.wgsl)
+// layer per column group then only has to add the partials of its columns (partial_sums.wgsl)
 // instead of reading C back.
 // unroll q < ROW_PARTIALS
 @group(0) @binding(6) var<storage, read> head_weight: array<f32>;
@@ -65,7 +73,7 @@ fn head_weight4(col4: u32) -> vec4<f32> {
 }
 
 fn finished(v: vec4<f32>) -> vec4<f32> {
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         return max(v, vec4<f32>(0.0));
     }
     return v;
@@ -73,11 +81,11 @@ fn finished(v: vec4<f32>) -> vec4<f32> {
 // end unroll
 
 fn texel_a(i: u32) -> vec4<f32> {
-    return textureLoad(a_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(a_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 fn texel_b(i: u32) -> vec4<f32> {
-    return textureLoad(b_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(b_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 fn put(v: f32, b: f32, row: u32, col: u32, z: u32) {
@@ -86,11 +94,11 @@ fn put(v: f32, b: f32, row: u32, col: u32, z: u32) {
     }
     var r = v + b;
     let at = row * p.c_stride + col;
-    if ((p.flags & 4u) != 0u) {
+    if ((p.flags & FLAG_ADDEND) != 0u) {
         let ra = z * p.r_batch + at;
         r = r + addend[ra >> 2u][ra & 3u];
     }
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         r = max(r, 0.0);
     }
     let ca = p.c_offset + z * p.c_batch + at;
@@ -101,16 +109,16 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) {
     if (row >= p.m) {
         return;
     }
-    if ((p.flags & 8u) != 0u) {
+    if ((p.flags & FLAG_VEC4_ROWS) != 0u) {
         if (col4 * 4u >= p.n) {
             return;
         }
         let at = row * p.c_stride + col4 * 4u;
         var r = v + b;
-        if ((p.flags & 4u) != 0u) {
+        if ((p.flags & FLAG_ADDEND) != 0u) {
             r = r + addend[(z * p.r_batch + at) >> 2u];
         }
-        if ((p.flags & 2u) != 0u) {
+        if ((p.flags & FLAG_RELU) != 0u) {
             r = max(r, vec4<f32>(0.0));
         }
         c[(p.c_offset + z * p.c_batch + at) >> 2u] = r;
@@ -126,7 +134,7 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) {
 // lavapipe); zero past N and without the bias flag.
 fn bias4(col4: u32) -> vec4<f32> {
     var b = vec4<f32>(0.0);
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & FLAG_BIAS) != 0u) {
         let col = col4 * 4u;
         let last = p.n - 1u;
         b = vec4<f32>(bias[min(col, last)], bias[min(col + 1u, last)], bias[min(col + 2u, last)],

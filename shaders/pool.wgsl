@@ -20,13 +20,16 @@ struct Params {
 
 const WG: u32 = 64u; // spec
 
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var src_tex: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
 
-// vec4 i of the input is texel (i % 1024, i / 1024) of its mirror (src/gpu/tensor.rs).
+// vec4 i of the input is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH) of its mirror (src/gpu/tensor.rs).
 fn src(i: u32) -> vec4<f32> {
-    return textureLoad(src_tex, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(src_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {

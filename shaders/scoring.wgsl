@@ -7,7 +7,7 @@
 //
 // By default the logarithms are taken the way the official PyTorch code does, in two fp32 steps
 // (probability first, then log), so a probability that underflows to 0 gives -inf and vetoes the
-// candidate exactly as there. Flag bit 0 selects the numerically stable forms instead
+// candidate exactly as there. FLAG_STABLE selects the numerically stable forms instead
 // (log-softmax via the log-sum-exp, log-sigmoid as -softplus(-x)).
 //
 // One workgroup per batch row: two reductions (max, sum of exp) over the imitation logits, then
@@ -17,7 +17,7 @@ struct Params {
     n: u32,
     in_batch: u32,    // floats between batch rows of `logits`
     out_batch: u32,   // floats between batch rows of `score`
-    flags: u32,
+    flags: u32,   // FLAG_STABLE: log-sum-exp forms
     neg_inf_bits: u32, // 0xff800000: WGSL has no infinite literal
     _pad0: u32,
     _pad1: u32,
@@ -47,6 +47,8 @@ const TL: u32 = 6u;
 const HC: u32 = 7u;
 const IMI: u32 = 8u;
 
+const FLAG_STABLE: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> logits: array<f32>;
 @group(0) @binding(2) var<storage, read_write> score: array<f32>;
@@ -62,7 +64,7 @@ fn log_or_neg_inf(x: f32) -> f32 {
 }
 
 fn log_sigmoid(x: f32) -> f32 {
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & FLAG_STABLE) != 0u) {
         return min(x, 0.0) - log(1.0 + exp(-abs(x)));
     }
     return log_or_neg_inf(1.0 / (1.0 + exp(-x)));
@@ -74,7 +76,7 @@ fn log_sigmoid(x: f32) -> f32 {
 fn log_group(b: u32, i: u32) -> f32 {
     let x = vec4<f32>(logit(b, TTC, i), logit(b, EP, i), logit(b, LK, i), logit(b, HC, i));
     let c = vec4<f32>(p.c_ttc, p.c_ep, p.c_lk, p.c_hc);
-    if ((p.flags & 1u) == 0u) {
+    if ((p.flags & FLAG_STABLE) == 0u) {
         let s = 1.0 / (1.0 + exp(-x));
         return log_or_neg_inf(dot(c, s));
     }
@@ -118,7 +120,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let total = red[0];
     let inv_total = 1.0 / total;
     let log_total = log(total);
-    let stable = (p.flags & 1u) != 0u;
+    let stable = (p.flags & FLAG_STABLE) != 0u;
     for (var i = lid; i < p.n; i += WG) {
         let z = logit(b, IMI, i) - gmax;
         var imi: f32;

@@ -7,7 +7,7 @@
 // src/kernels/space_to_depth.rs).
 //
 // Input [batch, in_h, in_w, 4] (the first C channels used) through its texture mirror (vec4 i at
-// texel (i % 1024, i / 1024)); output [batch, out_h, out_w, OUT_C4 * 4], zero-padded channels.
+// texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH)); output [batch, out_h, out_w, OUT_C4 * 4], zero-padded channels.
 
 struct Params {
     in_h: u32,
@@ -24,6 +24,9 @@ const C: u32 = 3u; // spec
 const OUT_C4: u32 = 3u; // spec
 const WG: u32 = 64u; // spec
 
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var src: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
@@ -33,7 +36,7 @@ fn pixel(img: u32, y: i32, x: i32) -> vec4<f32> {
         return vec4<f32>(0.0);
     }
     let i = (img * p.in_h + u32(y)) * p.in_w + u32(x);
-    return textureLoad(src, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 @compute @workgroup_size(WG, 1, 1)

@@ -14,7 +14,7 @@ struct Params {
 }
 
 const WG: u32 = 256u;
-const KMAX: u32 = 1024u;
+const KMAX: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> values: array<f32>;

@@ -9,7 +9,7 @@
 //        [0  4  0 -5  0  1]
 //
 // Input: NHWC with C a multiple of 4, read through its texture mirror (vec4 i at texel
-// (i % 1024, i / 1024), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
+// (i % MIRROR_WIDTH, i / MIRROR_WIDTH), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
 // Output: V as 36 matrices [tiles, C], element xi = 6 * row + col of the transformed patch, so
 // that the product with the transformed weights is 36 independent GEMMs.
 
@@ -24,6 +24,9 @@ struct Params {
     _pad1: u32,
 }
 
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
+
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var src: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
@@ -33,7 +36,7 @@ fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
     let yy = u32(clamp(y, 0, i32(p.h) - 1));
     let xx = u32(clamp(x, 0, i32(p.w) - 1));
     let i = (base + yy * p.w + xx) * p.c4 + c;
-    let d = textureLoad(src, vec2<u32>(i & 1023u, i >> 10u), 0);
+    let d = textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
     return select(vec4<f32>(0.0), d, inside);
 }
 

@@ -7,7 +7,7 @@
 //        [0  1 -1  8 -8  1]
 //
 // followed by the convolution's epilogue: + bias (+ residual) (ReLU). m is read through its
-// texture mirror as 36 matrices [tiles, out_c4] (vec4 i at texel (i % 1024, i / 1024)), and so
+// texture mirror as 36 matrices [tiles, out_c4] (vec4 i at texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH)), and so
 // is the residual (NHWC like the output): on lavapipe one texel fetch costs far less than four
 // storage loads. The bias of the invocation's four channels is loaded once. The output is NHWC
 // with out_c a multiple of 4, written a vec4 at a time; tile pixels past the image edge are not
@@ -21,12 +21,18 @@ struct Params {
     tiles_w: u32,
     tiles_per_image: u32,
     tiles: u32,         // tiles in this pass
-    flags: u32,         // bit 0: add residual, bit 1: ReLU
+    flags: u32,         // FLAG_RESIDUAL, FLAG_RELU
     first_image: u32,   // a pass covers images first_image .. first_image + tiles / tiles_per_image
     _pad0: u32,
     _pad1: u32,
     _pad2: u32,
 }
+
+const FLAG_RESIDUAL: u32 = host;
+const FLAG_RELU: u32 = host;
+
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var m: texture_2d<f32>;
@@ -35,7 +41,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> dst: array<vec4<f32>>;
 
 fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & 1023u, i >> 10u), 0);
+    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 fn product(xi: u32, at: u32) -> vec4<f32> {
@@ -48,10 +54,10 @@ fn put4(v: vec4<f32>, b: vec4<f32>, base: u32, y: u32, x: u32, c4: u32) {
     }
     let at = (base + y * p.w + x) * p.out_c4 + c4;
     var r = v + b;
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & FLAG_RESIDUAL) != 0u) {
         r = r + texel(residual, at);
     }
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         r = max(r, vec4<f32>(0.0));
     }
     dst[at] = r;

@@ -436,7 +436,7 @@ fn features_left_in_a_backbone_buffer_survive_the_frame() {
     // memory = downscale(features) + keyval embedding, recomputed here in f64.
     let opts = PlannerOptions {
         overrides: Overrides {
-            image_size: Some((128, 512)),
+            image_size: Some(dsup_wgpu::Size::new(512, 128)),
             ..Default::default()
         },
         ..Default::default()

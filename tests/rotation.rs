@@ -5,8 +5,10 @@
 mod common;
 
 use common::{block_mean, engine, Rng};
-use dsup_wgpu::augment::rotation::{panorama_layout, window_offset, window_start, PANORAMA_WIDTH};
-use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, Segment, StitchLayout};
+use dsup_wgpu::augment::rotation::{window_offset, window_start};
+use dsup_wgpu::camera::{panorama_layout, three_camera_layout, PANORAMA_WIDTH};
+use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, PreprocessIo, Segment, StitchLayout};
+use dsup_wgpu::Size;
 
 const W: usize = 1920;
 const H: usize = 1080;
@@ -42,10 +44,14 @@ fn cpu_window(cams: &[Vec<u8>], theta: f64) -> Vec<u8> {
 
 fn gpu(layout: StitchLayout, words: &[u32], w: usize, h: usize) -> Vec<u8> {
     let e = engine();
-    let pre = Preprocess::new(e, layout, w, h).unwrap();
+    let pre = Preprocess::new(e, layout, Size::new(w, h), 0).unwrap();
     let px = e.upload_u32("pixels", words, &[words.len()]).unwrap();
     let out = e.tensor("out", &[h, w, 4]).unwrap();
-    e.run(&[&pre.build(e, &px, &out, 0).unwrap()]).unwrap();
+    let io = PreprocessIo {
+        pixels: &px,
+        out: &out,
+    };
+    e.run(&[&pre.build(e, io).unwrap()]).unwrap();
     e.read_f32(&out)
         .unwrap()
         .chunks(4)
@@ -65,14 +71,24 @@ fn bit_exact_at_several_angles() {
     // 0.1 and -7.33 truncate (3.34 and -244.99 px), 57.4 is at the edge.
     for theta in [0.0, 0.1, -7.33, 15.0, -30.0, 30.0, 57.4, -57.4] {
         let want = block_mean(&cpu_window(&cams, theta), 4096, 2, 2048, 512);
-        let got = gpu(panorama_layout(0, theta).unwrap(), &words, 2048, 512);
+        let got = gpu(
+            panorama_layout(window_start(theta).unwrap()),
+            &words,
+            2048,
+            512,
+        );
         let diff = got.iter().zip(&want).filter(|(a, b)| a != b).count();
         assert_eq!(diff, 0, "theta {theta}: {diff} bytes differ");
     }
     // The ViT input size (4x).
     let want = block_mean(&cpu_window(&cams, -12.0), 4096, 4, 1024, 256);
     assert_eq!(
-        gpu(panorama_layout(0, -12.0).unwrap(), &words, 1024, 256),
+        gpu(
+            panorama_layout(window_start(-12.0).unwrap()),
+            &words,
+            1024,
+            256
+        ),
         want
     );
 }
@@ -81,7 +97,7 @@ fn bit_exact_at_several_angles() {
 fn zero_rotation_is_the_plain_three_camera_input() {
     let cams = cameras(2);
     let pano = gpu(
-        panorama_layout(0, 0.0).unwrap(),
+        panorama_layout(window_start(0.0).unwrap()),
         &pack_bytes(&cams.concat()),
         2048,
         512,
@@ -108,16 +124,18 @@ fn zero_rotation_is_the_plain_three_camera_input() {
         28,
         1024,
     );
+    // The planner's three-camera input is exactly this layout.
+    assert_eq!(three_camera_layout(), layout);
     assert_eq!(pano, gpu(layout, &pack_bytes(&three), 2048, 512));
 }
 
 #[test]
 fn out_of_range_angle_is_a_clear_error() {
     assert!(window_start(57.4).is_ok());
-    let err = panorama_layout(0, 58.0).unwrap_err().to_string();
+    let err = window_start(58.0).unwrap_err().to_string();
     assert!(
         err.contains("58") && err.contains("outside") && err.contains("57.4"),
         "{err}"
     );
-    assert!(panorama_layout(0, -90.0).is_err());
+    assert!(window_start(-90.0).is_err());
 }

@@ -1,11 +1,11 @@
-//! Every shader parses and validates with naga, and stays inside the portable workgroup limits.
-//! Needs no GPU.
+//! Every shader parses and validates with naga, stays inside the portable workgroup limits, and
+//! declares a uniform the size of its wrapper's Rust `Params`. Needs no GPU.
 
-use dsup_wgpu::gpu::shader::{specialise, Spec};
+use dsup_wgpu::gpu::shader::{fill_host_constants, specialise, Kernel, Spec};
 use dsup_wgpu::gpu::WORKGROUP_STORAGE_BYTES;
-use dsup_wgpu::kernels::SHADERS;
+use dsup_wgpu::kernels::ALL;
 
-fn validate(name: &str, source: &str) {
+fn validate(name: &str, source: &str) -> naga::Module {
     let module = naga::front::wgsl::parse_str(source)
         .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(source)));
     let info = naga::valid::Validator::new(
@@ -34,15 +34,47 @@ fn validate(name: &str, source: &str) {
             ep.name
         );
     }
+    module
+}
+
+fn expand(k: &Kernel, spec: &Spec) -> String {
+    specialise(k, spec).unwrap_or_else(|e| panic!("{}: {e}", k.name))
 }
 
 #[test]
-fn every_shader_file_validates_with_its_defaults() {
-    assert!(SHADERS.len() >= 10);
-    for (name, source) in SHADERS {
-        let expanded =
-            specialise(name, source, &Spec::new()).expect("unroll blocks are well formed");
-        validate(name, &expanded);
+fn every_kernel_validates_with_its_defaults() {
+    assert!(ALL.len() >= 15);
+    for k in ALL {
+        let module = validate(
+            &format!("{}::{}", k.name, k.entry),
+            &expand(k, &Spec::new()),
+        );
+        assert!(
+            module.entry_points.iter().any(|e| e.name == k.entry),
+            "{}: no entry point {}",
+            k.name,
+            k.entry
+        );
+    }
+}
+
+#[test]
+fn uniforms_match_their_rust_twins() {
+    for k in ALL {
+        let module = validate(k.name, &expand(k, &Spec::new()));
+        let uniforms: Vec<u32> = module
+            .global_variables
+            .iter()
+            .filter(|(_, v)| v.space == naga::AddressSpace::Uniform)
+            .map(|(_, v)| module.types[v.ty].inner.size(module.to_ctx()))
+            .collect();
+        assert_eq!(
+            uniforms,
+            [k.params_bytes as u32],
+            "{}::{}: the WGSL uniform and the Rust Params differ in size",
+            k.name,
+            k.entry
+        );
     }
 }
 
@@ -54,36 +86,43 @@ fn specialised_variants_validate() {
         (4, 8, 16, 8),
         (16, 16, 8, 4),
     ];
-    for (name, source) in SHADERS {
+    for k in ALL {
         // The texture kernels count their tile width in vec4 columns.
-        let width = match *name {
-            "matmul.wgsl" | "matmul_scalar.wgsl" => "TN",
-            "matmul_tex.wgsl" | "conv2d.wgsl" => "TN4",
+        let width = match k.name {
+            "matmul" | "matmul_scalar" => "TN",
+            "matmul_tex" | "conv2d" => "TN4",
             _ => continue,
         };
         for (tm, tn, wx, wy) in tiles {
             let tn = if width == "TN4" { tn.div_ceil(4) } else { tn };
-            let spec = Spec::new()
+            let mut spec = Spec::new()
                 .with("TM", tm)
                 .with(width, tn)
                 .with("WG_X", wx)
                 .with("WG_Y", wy);
-            let text = specialise(name, source, &spec).expect("spec constants exist");
-            validate(&format!("{name}[{tm}x{tn},{wx}x{wy}]"), &text);
-        }
-    }
-    for (name, source) in SHADERS {
-        if *name != "attention.wgsl" {
-            continue;
-        }
-        for (tq, tk) in [(1u32, 4u32), (2, 8), (8, 16)] {
-            let spec = Spec::new().with("TQ", tq).with("TK", tk);
+            if k.name == "matmul_tex" && k.bindings.len() == 8 {
+                spec = spec.with("ROW_PARTIALS", 1u32);
+            }
             validate(
-                &format!("{name}[{tq}x{tk}]"),
-                &specialise(name, source, &spec).expect("spec constants exist"),
+                &format!("{}[{tm}x{tn},{wx}x{wy}]", k.name),
+                &expand(k, &spec),
             );
         }
     }
+    for k in ALL.iter().filter(|k| k.name == "attention") {
+        for (tq, tk) in [(1u32, 4u32), (2, 8), (8, 16)] {
+            let spec = Spec::new().with("TQ", tq).with("TK", tk);
+            validate(&format!("attention[{tq}x{tk}]"), &expand(k, &spec));
+        }
+    }
+}
+
+#[test]
+fn host_constants_are_checked() {
+    // Every `= host;` value comes from the Rust side: a kernel missing one does not expand.
+    let topk = ALL.iter().find(|k| k.name == "topk").expect("topk kernel");
+    assert!(fill_host_constants(topk.name, topk.source, &[]).is_err());
+    assert!(expand(topk, &Spec::new()).contains("const KMAX: u32 = 1024u;"));
 }
 
 #[test]

@@ -1,23 +1,16 @@
-//! The official crop-and-shift geometry. The five native crops `l1, l0, f0, r0, r1` make a
-//! 1024 x 7936 panorama; the span from the centre of L1 to the centre of R1 (6016 pixels) is
-//! taken as 180 degrees, and a rotation by `theta` (positive: the ego turns left) moves the
-//! 4096-pixel window by `int(6016 / 180 * theta)` pixels toward the left cameras.
+//! The official crop-and-shift rotation. The span from the centre of CAM_L1 to the centre of
+//! CAM_R1 in the five-camera panorama (6016 pixels, see `camera`) is taken as 180 degrees, and a
+//! rotation by `theta` (positive: the ego turns left) moves the window by
+//! `int(6016 / 180 * theta)` pixels toward the left cameras. Trajectories rotate with it.
 
 use nalgebra::{Rotation2, Vector2};
 
+use crate::camera::{CAMERA_SIZE, CENTRED_WINDOW, PANORAMA_WIDTH, WINDOW_WIDTH};
 use crate::error::{Error, Result};
-use crate::kernels::preprocess::{Segment, StitchLayout};
 
-pub const CAMERA_WIDTH: usize = 1920;
-pub const CAMERA_HEIGHT: usize = 1080;
-/// Columns of the stitched five-camera panorama: 1920 + 1088 + 1920 + 1088 + 1920.
-pub const PANORAMA_WIDTH: usize = 7936;
-/// The three-camera window, as in the unrotated input.
-pub const WINDOW_WIDTH: usize = 4096;
-/// Pixels the official code treats as 180 degrees.
-pub const HALF_VIEW: f64 = 6016.0;
-const CROP_TOP: usize = 28;
-const SIDE_CROP: usize = 416;
+/// Pixels the official code treats as 180 degrees: from the centre of the first panorama camera
+/// to the centre of the last.
+pub const HALF_VIEW: f64 = (PANORAMA_WIDTH - CAMERA_SIZE.width) as f64;
 
 /// The window shift for `theta_deg`, truncated toward zero as Python's `int` does.
 pub fn window_offset(theta_deg: f64) -> i64 {
@@ -26,15 +19,13 @@ pub fn window_offset(theta_deg: f64) -> i64 {
 
 /// Largest |theta| whose window stays inside the panorama.
 pub fn max_angle_deg() -> f64 {
-    let room = ((PANORAMA_WIDTH - WINDOW_WIDTH) / 2) as f64;
-    room * 180.0 / HALF_VIEW
+    CENTRED_WINDOW as f64 * 180.0 / HALF_VIEW
 }
 
 /// First panorama column of the window for `theta_deg`, or an error when the window would leave
 /// the panorama.
 pub fn window_start(theta_deg: f64) -> Result<usize> {
-    let centre = (PANORAMA_WIDTH / 2) as i64;
-    let start = centre - window_offset(theta_deg) - (WINDOW_WIDTH / 2) as i64;
+    let start = CENTRED_WINDOW as i64 - window_offset(theta_deg);
     if !theta_deg.is_finite() || start < 0 || start as usize + WINDOW_WIDTH > PANORAMA_WIDTH {
         return Err(Error::Input(format!(
             "rotation {theta_deg} deg moves the {WINDOW_WIDTH}-pixel window outside the \
@@ -43,31 +34,6 @@ pub fn window_start(theta_deg: f64) -> Result<usize> {
         )));
     }
     Ok(start as usize)
-}
-
-/// The panorama of five 1920x1080 cameras stored one after another from `base` (bytes) in the
-/// order L1, L0, F0, R0, R1, with the window for `theta_deg`.
-pub fn panorama_layout(base: usize, theta_deg: f64) -> Result<StitchLayout> {
-    let cam = CAMERA_WIDTH * CAMERA_HEIGHT * 3;
-    let full = |i: usize| Segment {
-        byte_offset: base + i * cam,
-        image_width: CAMERA_WIDTH,
-        crop_x0: 0,
-        width: CAMERA_WIDTH,
-    };
-    let side = |i: usize| Segment {
-        crop_x0: SIDE_CROP,
-        width: CAMERA_WIDTH - 2 * SIDE_CROP,
-        ..full(i)
-    };
-    let mut layout = StitchLayout::new(
-        vec![full(0), side(1), full(2), side(3), full(4)],
-        CROP_TOP,
-        CAMERA_HEIGHT - 2 * CROP_TOP,
-    );
-    layout.x_origin = window_start(theta_deg)?;
-    layout.window_width = WINDOW_WIDTH;
-    Ok(layout)
 }
 
 /// Wraps an angle into [-pi, pi).
@@ -113,6 +79,7 @@ mod tests {
 
     #[test]
     fn offsets_truncate_toward_zero() {
+        assert_eq!(HALF_VIEW, 6016.0);
         assert_eq!(window_offset(30.0), 1002);
         assert_eq!(window_offset(-30.0), -1002);
         // 6016/180 * 0.1 = 3.342: truncated, not rounded.

@@ -1,261 +1,412 @@
-//! Intermediates that share storage when their lifetimes do not overlap.
+//! The memory planner: intermediates whose lifetimes do not overlap share a buffer, with the
+//! lifetimes derived from the recorded dispatches.
 //!
-//! A plan's buffers are requested twice by the same code. The first pass only records each
-//! request (size and lifetime) and hands out shape-only placeholders; [`TensorAllocator::pack`]
-//! then assigns every request to a shared buffer that no request with an overlapping lifetime
-//! uses, largest first; the second pass hands out views of those buffers in the same order.
-//! Lifetimes are sets of the plan's steps (a tensor may be dead between two uses, as scratch
-//! reused by two stages is), so sharing follows liveness rather than a fixed grouping.
+//! A plan asks the [`Arena`] for every intermediate tensor (no memory yet), builds all its
+//! dispatches on them, and lists the work as a [`Schedule`]: the steps run once at load, then the
+//! steps of one frame (which repeats), each step with the tensors it reads and writes (a
+//! dispatch's bindings, or the host uploading inputs and reading results). From that schedule
+//! each tensor gets its [`Liveness`]:
+//!
+//! - in each phase, from its first access to its last;
+//! - throughout (`Always`) when a frame reads it before the frame writes it: the value is
+//!   carried in from the load phase or the previous frame (the cached vocabulary branch).
+//!
+//! The packer then gives tensors with disjoint lifetimes one buffer (largest first, best fit),
+//! and a check replays the schedule (load, then two frames) over the packing: every read must
+//! see the tensor's own last write, not another tenant's. The check runs on every plan; it
+//! fails on a lifetime that is too short for what the dispatches do.
 //!
 //! Tensors sharing a buffer share its texture mirror too. A dispatch writing the buffer through
 //! any of them makes the mirror stale, so a later reader refreshes it before reading.
 
-use std::sync::Arc;
+use std::collections::HashMap;
 
 use crate::error::{Error, Result};
-use crate::gpu::{Engine, GpuTensor};
+use crate::gpu::tensor::{Storage, TensorId};
+use crate::gpu::{Dispatch, Engine, GpuTensor};
 
-/// The steps of a plan during which a tensor holds data that a later step (or the host) reads:
-/// a bit set over up to 32 steps.
-#[derive(Copy, Clone, Debug, PartialEq, Eq)]
-pub struct Lifetime(u32);
+/// Hands out a plan's intermediates before any of them has memory.
+#[derive(Default)]
+pub struct Arena {
+    requested: Vec<GpuTensor>,
+}
 
-impl Lifetime {
-    /// Live throughout: never shares its buffer.
-    pub const ALWAYS: Self = Self(u32::MAX);
-
-    /// Live during `step` only.
-    pub const fn step(step: u32) -> Self {
-        Self(1 << step)
+impl Arena {
+    pub fn new() -> Self {
+        Self::default()
     }
 
-    /// Live from `first` through `last`.
-    pub const fn steps(first: u32, last: u32) -> Self {
-        Self((u32::MAX >> (31 - last)) & (u32::MAX << first))
+    /// A `shape` tensor that gets memory in [`Arena::place`].
+    pub fn tensor(&mut self, label: &str, shape: &[usize]) -> GpuTensor {
+        let t = GpuTensor::unplaced(label, shape);
+        self.requested.push(t.clone());
+        t
     }
 
-    /// Live during both.
-    pub const fn and(self, other: Self) -> Self {
-        Self(self.0 | other.0)
-    }
-
-    fn overlaps(self, other: Self) -> bool {
-        self.0 & other.0 != 0
+    /// Derives every tensor's lifetime from `schedule`, packs, checks the packing against the
+    /// schedule and allocates the shared buffers.
+    pub fn place(self, engine: &Engine, schedule: &Schedule) -> Result<MemoryPlan> {
+        let live = schedule.liveness();
+        let tensors = self
+            .requested
+            .iter()
+            .map(|t| PlannedTensor {
+                id: t.id(),
+                label: t.label().to_string(),
+                bytes: t.size_bytes(),
+                live: live.get(&t.id()).cloned().unwrap_or_default(),
+            })
+            .collect();
+        let plan = MemoryPlan::pack(tensors);
+        plan.verify(schedule)?;
+        let buffers = plan
+            .buffer_bytes
+            .iter()
+            .enumerate()
+            .map(|(b, &bytes)| {
+                let label = plan
+                    .tensors
+                    .iter()
+                    .zip(&plan.buffer_of)
+                    .filter(|(_, &at)| at == b)
+                    .map(|(t, _)| t.label.as_str())
+                    .collect::<Vec<_>>()
+                    .join(" | ");
+                Ok(Storage::new(Some(engine.storage_buffer(&label, bytes)?)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for (t, &b) in self.requested.iter().zip(&plan.buffer_of) {
+            t.place(buffers[b].clone())?;
+        }
+        Ok(plan)
     }
 }
 
-#[derive(Debug)]
-struct Request {
-    label: String,
-    bytes: u64,
-    lifetime: Lifetime,
+/// One step of a schedule: what it reads and writes.
+#[derive(Clone, Debug)]
+pub struct Step {
+    pub label: String,
+    pub reads: Vec<TensorId>,
+    pub writes: Vec<TensorId>,
 }
 
-enum Mode {
-    Recording,
-    Handing {
-        /// A shared buffer per slot, and each request's slot.
-        slots: Vec<GpuTensor>,
-        slot_of: Vec<usize>,
-    },
-}
-
-/// Hands out a plan's intermediate tensors; see the module notes for the two passes.
-pub struct TensorAllocator<'e> {
-    engine: &'e Engine,
-    lifetime: Lifetime,
-    requests: Vec<Request>,
-    next: usize,
-    mode: Mode,
-}
-
-impl<'e> TensorAllocator<'e> {
-    /// The recording pass: no GPU memory is allocated.
-    pub fn recording(engine: &'e Engine) -> Self {
+impl Step {
+    pub fn of(d: &Dispatch) -> Self {
         Self {
-            engine,
-            lifetime: Lifetime::ALWAYS,
-            requests: Vec::new(),
-            next: 0,
-            mode: Mode::Recording,
+            label: d.label().to_string(),
+            reads: d.reads().map(GpuTensor::id).collect(),
+            writes: d.writes().map(GpuTensor::id).collect(),
         }
     }
 
-    pub fn engine(&self) -> &'e Engine {
-        self.engine
+    /// The host writing `tensors` before the frame's first dispatch (uploads).
+    pub fn host_writes(label: &str, tensors: &[&GpuTensor]) -> Self {
+        Self {
+            label: label.to_string(),
+            reads: Vec::new(),
+            writes: tensors.iter().map(|t| t.id()).collect(),
+        }
     }
 
-    pub fn lifetime(&self) -> Lifetime {
-        self.lifetime
+    /// The host reading `tensors` after the frame (readback, intermediates a caller may ask
+    /// for).
+    pub fn host_reads(label: &str, tensors: &[&GpuTensor]) -> Self {
+        Self {
+            label: label.to_string(),
+            reads: tensors.iter().map(|t| t.id()).collect(),
+            writes: Vec::new(),
+        }
+    }
+}
+
+/// The steps run once when the plan is built, then those of every frame.
+#[derive(Clone, Debug, Default)]
+pub struct Schedule {
+    pub load: Vec<Step>,
+    pub frame: Vec<Step>,
+}
+
+/// When a tensor holds a value some later step reads: closed ranges of schedule positions
+/// (load steps first, then one frame's), or always.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub enum Liveness {
+    #[default]
+    Never,
+    Spans(Vec<(usize, usize)>),
+    Always,
+}
+
+impl Liveness {
+    pub fn overlaps(&self, other: &Liveness) -> bool {
+        match (self, other) {
+            (Liveness::Never, _) | (_, Liveness::Never) => false,
+            (Liveness::Always, _) | (_, Liveness::Always) => true,
+            (Liveness::Spans(a), Liveness::Spans(b)) => a
+                .iter()
+                .any(|&(s, e)| b.iter().any(|&(t, f)| s <= f && t <= e)),
+        }
     }
 
-    /// The lifetime of the tensors requested from now on.
-    pub fn live(&mut self, lifetime: Lifetime) -> &mut Self {
-        self.lifetime = lifetime;
-        self
-    }
-
-    /// A `shape` tensor: a placeholder while recording, a view of its shared buffer after
-    /// [`TensorAllocator::pack`].
-    pub fn tensor(&mut self, label: &str, shape: &[usize]) -> Result<GpuTensor> {
-        let bytes = (shape.iter().product::<usize>().max(1) * 4).next_multiple_of(16) as u64;
-        match &self.mode {
-            Mode::Recording => {
-                self.requests.push(Request {
-                    label: label.to_string(),
-                    bytes,
-                    lifetime: self.lifetime,
-                });
-                Ok(GpuTensor {
-                    buffer: self.engine.unused_storage().buffer,
-                    shape: shape.to_vec(),
-                    mirror: Arc::default(),
-                    texture_only: false,
-                })
+    fn with(self, span: (usize, usize)) -> Self {
+        match self {
+            Liveness::Never => Liveness::Spans(vec![span]),
+            Liveness::Spans(mut v) => {
+                v.push(span);
+                Liveness::Spans(v)
             }
-            Mode::Handing { slots, slot_of } => {
-                let i = self.next;
-                let matches = self
-                    .requests
-                    .get(i)
-                    .is_some_and(|r| r.label == label && r.bytes == bytes);
-                if !matches {
+            Liveness::Always => Liveness::Always,
+        }
+    }
+}
+
+impl Schedule {
+    /// Every accessed tensor's lifetime (see the module notes).
+    pub fn liveness(&self) -> HashMap<TensorId, Liveness> {
+        let mut live: HashMap<TensorId, Liveness> = HashMap::new();
+        let phases = [(&self.load, 0, false), (&self.frame, self.load.len(), true)];
+        for (steps, base, repeats) in phases {
+            // First and last position, and whether the first access was a read.
+            let mut seen: HashMap<TensorId, (usize, usize, bool)> = HashMap::new();
+            let mut order = Vec::new();
+            for (i, step) in steps.iter().enumerate() {
+                let at = base + i;
+                for (&id, read) in step
+                    .reads
+                    .iter()
+                    .map(|id| (id, true))
+                    .chain(step.writes.iter().map(|id| (id, false)))
+                {
+                    seen.entry(id).and_modify(|e| e.1 = at).or_insert_with(|| {
+                        order.push(id);
+                        (at, at, read)
+                    });
+                }
+            }
+            for id in order {
+                let (first, last, read_first) = seen[&id];
+                let entry = live.remove(&id).unwrap_or_default();
+                let next = if repeats && read_first {
+                    Liveness::Always
+                } else {
+                    entry.with((first, last))
+                };
+                live.insert(id, next);
+            }
+        }
+        live
+    }
+}
+
+/// A tensor as the planner sees it.
+#[derive(Clone, Debug)]
+pub struct PlannedTensor {
+    pub id: TensorId,
+    pub label: String,
+    pub bytes: u64,
+    pub live: Liveness,
+}
+
+/// The packing: each tensor's buffer and each buffer's size.
+#[derive(Clone, Debug)]
+pub struct MemoryPlan {
+    pub tensors: Vec<PlannedTensor>,
+    pub buffer_of: Vec<usize>,
+    pub buffer_bytes: Vec<u64>,
+}
+
+impl MemoryPlan {
+    /// Largest tensors first, each into the smallest buffer that holds it among those whose
+    /// tenants are all dead while it lives; failing that, the largest such buffer grows;
+    /// failing that, a new buffer.
+    pub fn pack(tensors: Vec<PlannedTensor>) -> Self {
+        let mut order: Vec<usize> = (0..tensors.len()).collect();
+        order.sort_by_key(|&i| std::cmp::Reverse(tensors[i].bytes));
+        let mut sizes: Vec<u64> = Vec::new();
+        let mut tenants: Vec<Vec<usize>> = Vec::new();
+        let mut buffer_of = vec![0; tensors.len()];
+        for i in order {
+            let t = &tensors[i];
+            let free: Vec<usize> = (0..sizes.len())
+                .filter(|&b| {
+                    tenants[b]
+                        .iter()
+                        .all(|&j| !tensors[j].live.overlaps(&t.live))
+                })
+                .collect();
+            let fitting = free
+                .iter()
+                .copied()
+                .filter(|&b| sizes[b] >= t.bytes)
+                .min_by_key(|&b| sizes[b]);
+            let b = match fitting.or_else(|| free.iter().copied().max_by_key(|&b| sizes[b])) {
+                Some(b) => b,
+                None => {
+                    sizes.push(0);
+                    tenants.push(Vec::new());
+                    sizes.len() - 1
+                }
+            };
+            sizes[b] = sizes[b].max(t.bytes);
+            tenants[b].push(i);
+            buffer_of[i] = b;
+        }
+        Self {
+            tensors,
+            buffer_of,
+            buffer_bytes: sizes,
+        }
+    }
+
+    /// The same tensors packed again after `edit` changed them (for tests of the check).
+    pub fn repacked(&self, edit: impl FnOnce(&mut [PlannedTensor])) -> Self {
+        let mut tensors = self.tensors.clone();
+        edit(&mut tensors);
+        Self::pack(tensors)
+    }
+
+    /// Bytes the tensors would take each in its own buffer, and as packed.
+    pub fn footprint(&self) -> (u64, u64) {
+        (
+            self.tensors.iter().map(|t| t.bytes).sum(),
+            self.buffer_bytes.iter().sum(),
+        )
+    }
+
+    /// Replays `schedule` (load, then two frames, so values carried between frames are
+    /// checked too) and fails at the first read of a tensor whose buffer another tensor wrote
+    /// after it.
+    pub fn verify(&self, schedule: &Schedule) -> Result<()> {
+        let at: HashMap<TensorId, usize> = self
+            .tensors
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (t.id, i))
+            .collect();
+        let label = |id: TensorId| at.get(&id).map_or("?", |&i| self.tensors[i].label.as_str());
+        let mut last_writer: Vec<Option<TensorId>> = vec![None; self.buffer_bytes.len()];
+        let steps = schedule
+            .load
+            .iter()
+            .chain(&schedule.frame)
+            .chain(&schedule.frame);
+        for step in steps {
+            for id in &step.reads {
+                let Some(&i) = at.get(id) else { continue };
+                let b = self.buffer_of[i];
+                if let Some(w) = last_writer[b].filter(|w| w != id) {
                     return Err(Error::shape(
-                        label,
+                        "memory plan",
                         format!(
-                            "request {i} differs between the recording and the allocating pass"
+                            "'{}' reads '{}' after '{}' was written into the same buffer: a lifetime is too short",
+                            step.label,
+                            label(*id),
+                            label(w)
                         ),
                     ));
                 }
-                self.next += 1;
-                let slot = &slots[slot_of[i]];
-                Ok(GpuTensor {
-                    buffer: slot.buffer.clone(),
-                    shape: shape.to_vec(),
-                    mirror: slot.mirror.clone(),
-                    texture_only: false,
-                })
+            }
+            for id in &step.writes {
+                if let Some(&i) = at.get(id) {
+                    last_writer[self.buffer_of[i]] = Some(*id);
+                }
             }
         }
+        Ok(())
     }
-
-    /// Ends the recording pass: creates the shared buffers and rewinds, so the same requests
-    /// can be made again.
-    pub fn pack(self) -> Result<Self> {
-        if !matches!(self.mode, Mode::Recording) {
-            return Err(Error::shape("tensor allocator", "packed twice"));
-        }
-        let (sizes, slot_of) = assign(&self.requests);
-        let slots = sizes
-            .iter()
-            .enumerate()
-            .map(|(s, &bytes)| {
-                let label = self
-                    .requests
-                    .iter()
-                    .zip(&slot_of)
-                    .filter(|(_, &at)| at == s)
-                    .map(|(r, _)| r.label.as_str())
-                    .collect::<Vec<_>>()
-                    .join(" | ");
-                self.engine.tensor(&label, &[(bytes / 4) as usize])
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            mode: Mode::Handing { slots, slot_of },
-            next: 0,
-            lifetime: Lifetime::ALWAYS,
-            ..self
-        })
-    }
-
-    /// Bytes the requests would take each in its own buffer, and in the shared ones.
-    pub fn footprint(&self) -> (u64, u64) {
-        let separate = self.requests.iter().map(|r| r.bytes).sum();
-        let (sizes, _) = assign(&self.requests);
-        (separate, sizes.iter().sum())
-    }
-}
-
-/// Slot sizes and each request's slot. Largest requests first, each into the smallest slot that
-/// holds it among those whose tenants are all dead while it lives; failing that, the largest
-/// such slot grows; failing that, a new slot.
-fn assign(requests: &[Request]) -> (Vec<u64>, Vec<usize>) {
-    let mut order: Vec<usize> = (0..requests.len()).collect();
-    order.sort_by_key(|&i| std::cmp::Reverse(requests[i].bytes));
-    let mut sizes: Vec<u64> = Vec::new();
-    let mut tenants: Vec<Lifetime> = Vec::new();
-    let mut slot_of = vec![0; requests.len()];
-    for i in order {
-        let r = &requests[i];
-        let free: Vec<usize> = (0..sizes.len())
-            .filter(|&s| !tenants[s].overlaps(r.lifetime))
-            .collect();
-        let fitting = free
-            .iter()
-            .copied()
-            .filter(|&s| sizes[s] >= r.bytes)
-            .min_by_key(|&s| sizes[s]);
-        let slot = match fitting.or_else(|| free.iter().copied().max_by_key(|&s| sizes[s])) {
-            Some(s) => s,
-            None => {
-                sizes.push(0);
-                tenants.push(Lifetime(0));
-                sizes.len() - 1
-            }
-        };
-        sizes[slot] = sizes[slot].max(r.bytes);
-        tenants[slot] = tenants[slot].and(r.lifetime);
-        slot_of[i] = slot;
-    }
-    (sizes, slot_of)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn req(bytes: u64, lifetime: Lifetime) -> Request {
-        Request {
-            label: String::new(),
-            bytes,
-            lifetime,
+    fn ids(n: usize) -> Vec<GpuTensor> {
+        (0..n)
+            .map(|i| GpuTensor::unplaced(&format!("t{i}"), &[64]))
+            .collect()
+    }
+
+    fn step(label: &str, reads: &[&GpuTensor], writes: &[&GpuTensor]) -> Step {
+        Step {
+            label: label.into(),
+            reads: reads.iter().map(|t| t.id()).collect(),
+            writes: writes.iter().map(|t| t.id()).collect(),
+        }
+    }
+
+    fn planned(t: &GpuTensor, live: &HashMap<TensorId, Liveness>) -> PlannedTensor {
+        PlannedTensor {
+            id: t.id(),
+            label: t.label().into(),
+            bytes: t.size_bytes(),
+            live: live.get(&t.id()).cloned().unwrap_or_default(),
         }
     }
 
     #[test]
-    fn lifetimes_are_step_sets() {
-        assert_eq!(Lifetime::steps(1, 3), Lifetime(0b1110));
-        assert_eq!(Lifetime::steps(0, 31), Lifetime::ALWAYS);
-        assert!(!Lifetime::step(0)
-            .and(Lifetime::step(2))
-            .overlaps(Lifetime::step(1)));
-        assert!(Lifetime::steps(0, 2).overlaps(Lifetime::step(2)));
+    fn lifetimes_follow_the_accesses() {
+        let t = ids(4);
+        let schedule = Schedule {
+            load: vec![step("l0", &[], &[&t[0]]), step("l1", &[&t[0]], &[&t[3]])],
+            frame: vec![
+                step("f0", &[], &[&t[1]]),
+                step("f1", &[&t[1], &t[3]], &[&t[2]]),
+                step("f2", &[&t[2]], &[&t[0]]),
+                step("f3", &[&t[0]], &[]),
+            ],
+        };
+        let live = schedule.liveness();
+        // Load-time scratch reused in the frame: two separate spans.
+        assert_eq!(live[&t[0].id()], Liveness::Spans(vec![(0, 1), (4, 5)]));
+        assert_eq!(live[&t[1].id()], Liveness::Spans(vec![(2, 3)]));
+        assert_eq!(live[&t[2].id()], Liveness::Spans(vec![(3, 4)]));
+        // Written at load, read by every frame before any frame writes it.
+        assert_eq!(live[&t[3].id()], Liveness::Always);
+        assert!(!live[&t[1].id()].overlaps(&live[&t[0].id()]));
+        assert!(live[&t[3].id()].overlaps(&live[&t[1].id()]));
+        assert!(!Liveness::Never.overlaps(&Liveness::Always));
     }
 
     #[test]
-    fn only_disjoint_lifetimes_share() {
-        let requests = [
-            req(100, Lifetime::step(0)),
-            req(60, Lifetime::step(1)),
-            req(50, Lifetime::steps(0, 1)),
-            req(40, Lifetime::step(1)),
-            req(30, Lifetime::ALWAYS),
-            req(20, Lifetime::step(0)),
-        ];
-        let (sizes, slot_of) = assign(&requests);
-        for (i, a) in requests.iter().enumerate() {
-            for (j, b) in requests.iter().enumerate() {
-                if i != j && slot_of[i] == slot_of[j] {
-                    assert!(!a.lifetime.overlaps(b.lifetime), "{i} and {j} share");
-                }
-            }
-            assert!(sizes[slot_of[i]] >= a.bytes);
-        }
-        // 60 moves into 100's buffer, 20 into 40's; 50 (live in both steps) and the always-live
-        // 30 get their own.
-        assert_eq!(slot_of[0], slot_of[1]);
-        assert_eq!(slot_of[3], slot_of[5]);
-        assert_eq!(sizes.iter().sum::<u64>(), 100 + 50 + 40 + 30);
+    fn disjoint_lifetimes_share_and_the_check_passes() {
+        let t = ids(3);
+        let schedule = Schedule {
+            load: vec![],
+            frame: vec![
+                step("a", &[], &[&t[0]]),
+                step("b", &[&t[0]], &[&t[1]]),
+                step("c", &[&t[1]], &[&t[2]]),
+                step("d", &[&t[2]], &[]),
+            ],
+        };
+        let live = schedule.liveness();
+        let plan = MemoryPlan::pack(t.iter().map(|x| planned(x, &live)).collect());
+        // t0 and t2 are never live at once; t1 overlaps both.
+        assert_eq!(plan.buffer_of[0], plan.buffer_of[2]);
+        assert_ne!(plan.buffer_of[0], plan.buffer_of[1]);
+        assert_eq!(plan.footprint(), (3 * 256, 2 * 256));
+        plan.verify(&schedule).unwrap();
+    }
+
+    #[test]
+    fn a_shortened_lifetime_fails_the_check() {
+        let t = ids(2);
+        // t0 is read twice; t1 is written between the reads.
+        let schedule = Schedule {
+            load: vec![],
+            frame: vec![
+                step("write t0", &[], &[&t[0]]),
+                step("first read", &[&t[0]], &[&t[1]]),
+                step("read t1", &[&t[1]], &[]),
+                step("second read", &[&t[0]], &[]),
+            ],
+        };
+        let live = schedule.liveness();
+        let plan = MemoryPlan::pack(t.iter().map(|x| planned(x, &live)).collect());
+        assert_ne!(plan.buffer_of[0], plan.buffer_of[1]);
+        plan.verify(&schedule).unwrap();
+        let short = plan.repacked(|ts| ts[0].live = Liveness::Spans(vec![(0, 0)]));
+        assert_eq!(short.buffer_of[0], short.buffer_of[1]);
+        let err = short.verify(&schedule).unwrap_err().to_string();
+        assert!(err.contains("'second read' reads 't0' after 't1'"), "{err}");
     }
 }

@@ -1,11 +1,17 @@
-//! Recorded work: a dispatch is a pipeline, its bind group and a grid, all built ahead of time,
-//! so encoding a frame only replays them.
+//! Recorded work: a dispatch is a pipeline, its tensors and a grid, all built ahead of time, so
+//! encoding a frame only replays them.
+//!
+//! A dispatch records *which* tensors it reads and writes before any of them has memory: a plan
+//! builds all its dispatches first, derives every intermediate's lifetime from these lists,
+//! places the tensors (see `gpu::arena`), and only then binds. Binding creates the bind group
+//! and the texture mirrors; a dispatch built on tensors that already have memory binds on first
+//! use.
 
-use std::borrow::Cow;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use crate::error::{Error, Result};
 use crate::gpu::engine::Pipeline;
+use crate::gpu::label::Label;
 use crate::gpu::profiler::Profiler;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Engine, GpuTensor};
@@ -15,24 +21,36 @@ pub const MAX_GROUPS_PER_DIM: u32 = 65535;
 
 #[derive(Debug)]
 pub struct Dispatch {
-    pub(crate) label: Cow<'static, str>,
+    pub(crate) label: Label,
     pub(crate) pipeline: Arc<Pipeline>,
-    pub(crate) bind_group: wgpu::BindGroup,
+    /// The tensors after the uniform, in `@binding` order, with how the kernel uses each.
+    pub(crate) bindings: Vec<(Access, GpuTensor)>,
     pub(crate) groups: [u32; 3],
     /// Floating-point operations this dispatch performs, for GFLOP/s reports.
     pub(crate) flops: f64,
     /// The uniform parameters, kept so a frame can change them without a new bind group.
     pub(crate) params: Option<wgpu::Buffer>,
+    bound: OnceLock<Bound>,
+}
+
+#[derive(Debug)]
+struct Bound {
+    bind_group: wgpu::BindGroup,
     /// Tensors read through texture mirrors, refreshed from their buffers before the dispatch
     /// runs unless nothing has written them since their last refresh in the same encoding.
-    pub(crate) refresh: Vec<GpuTensor>,
+    refresh: Vec<GpuTensor>,
     /// Buffers the dispatch writes (its read-write bindings), which make their mirrors stale.
-    pub(crate) writes: Vec<wgpu::Buffer>,
+    writes: Vec<wgpu::Buffer>,
 }
 
 impl Dispatch {
-    pub fn label(&self) -> &str {
+    pub fn label(&self) -> &Label {
         &self.label
+    }
+
+    /// The compiled variant, e.g. `matmul_tex::main[TM=8u,TN4=2u,WG_X=8u,WG_Y=4u]`.
+    pub fn variant(&self) -> &str {
+        &self.pipeline.name
     }
 
     pub fn flops(&self) -> f64 {
@@ -43,9 +61,116 @@ impl Dispatch {
         self.groups
     }
 
-    pub fn with_label(mut self, label: impl Into<Cow<'static, str>>) -> Self {
-        self.label = label.into();
+    /// The tensors the dispatch reads (storage or texture) and writes.
+    pub fn reads(&self) -> impl Iterator<Item = &GpuTensor> {
+        self.bindings
+            .iter()
+            .filter(|(a, _)| *a != Access::ReadWrite)
+            .map(|(_, t)| t)
+    }
+
+    pub fn writes(&self) -> impl Iterator<Item = &GpuTensor> {
+        self.bindings
+            .iter()
+            .filter(|(a, _)| *a == Access::ReadWrite)
+            .map(|(_, t)| t)
+    }
+
+    /// Places the dispatch in a plan stage (replacing an earlier one).
+    pub fn in_stage(mut self, stage: impl Into<std::borrow::Cow<'static, str>>) -> Self {
+        self.label.stage = Some(stage.into());
         self
+    }
+
+    /// Places the dispatch in a part of a layer (replacing an earlier one).
+    pub fn in_part(mut self, part: impl Into<std::borrow::Cow<'static, str>>) -> Self {
+        self.label.part = Some(part.into());
+        self
+    }
+
+    /// Creates the bind group (and any texture mirror it needs); every tensor must have memory
+    /// by now. Binding twice does nothing.
+    pub fn bind(&self, engine: &Engine) -> Result<()> {
+        if self.bound.get().is_some() {
+            return Ok(());
+        }
+        let bound = self.make_bind_group(engine)?;
+        // A concurrent bind built an equivalent group; either serves.
+        let _ = self.bound.set(bound);
+        Ok(())
+    }
+
+    fn make_bind_group(&self, engine: &Engine) -> Result<Bound> {
+        let name = &self.pipeline.name;
+        let mut entries = Vec::with_capacity(self.bindings.len() + 1);
+        if let Some(u) = &self.params {
+            entries.push(wgpu::BindGroupEntry {
+                binding: 0,
+                resource: u.as_entire_binding(),
+            });
+        }
+        let first = entries.len() as u32;
+        let mut refresh: Vec<GpuTensor> = Vec::new();
+        let mut writes = Vec::new();
+        for (i, (access, t)) in self.bindings.iter().enumerate() {
+            let storage = t.storage()?;
+            if *access == Access::ReadWrite {
+                writes.push(t.buffer()?.clone());
+            }
+            let resource = if *access == Access::Texture {
+                let mirror = engine.mirror(name, t)?;
+                let shares_mirror =
+                    |r: &GpuTensor| r.storage().is_ok_and(|s| Arc::ptr_eq(s, storage));
+                if !t.is_texture_only() && !refresh.iter().any(shares_mirror) {
+                    refresh.push(t.clone());
+                }
+                wgpu::BindingResource::TextureView(&mirror.view)
+            } else {
+                let buffer = t.buffer().map_err(|_| {
+                    Error::shape(
+                        name.clone(),
+                        format!(
+                            "binding {} needs a storage buffer, but tensor '{}' {:?} exists only as a texture (weights)",
+                            first + i as u32,
+                            t.label(),
+                            t.shape()
+                        ),
+                    )
+                })?;
+                // Bound to its own extent: a tensor sharing its buffer with a larger one sees
+                // only its own bytes.
+                wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer,
+                    offset: 0,
+                    size: std::num::NonZeroU64::new(t.size_bytes()),
+                })
+            };
+            entries.push(wgpu::BindGroupEntry {
+                binding: first + i as u32,
+                resource,
+            });
+        }
+        let bind_group = engine
+            .device()
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(name),
+                layout: &self.pipeline.layout,
+                entries: &entries,
+            });
+        Ok(Bound {
+            bind_group,
+            refresh,
+            writes,
+        })
+    }
+
+    fn bound(&self) -> Result<&Bound> {
+        self.bound.get().ok_or_else(|| {
+            Error::shape(
+                self.pipeline.name.clone(),
+                "dispatch encoded before it was bound",
+            )
+        })
     }
 }
 
@@ -62,23 +187,36 @@ pub struct DispatchDesc<'a> {
 }
 
 impl Engine {
+    /// Checks `desc` and records the dispatch; its bind group is made by [`Dispatch::bind`].
     pub fn dispatch(&self, desc: DispatchDesc<'_>) -> Result<Dispatch> {
         let pipeline = self.pipeline(desc.kernel, &desc.spec)?;
+        let name = &pipeline.name;
         let with_uniform = desc.kernel.bindings.first() == Some(&Access::Uniform);
-        let storage_count = desc.kernel.bindings.len() - usize::from(with_uniform);
-        if desc.tensors.len() != storage_count {
+        let accesses = &desc.kernel.bindings[usize::from(with_uniform)..];
+        if desc.tensors.len() != accesses.len() {
             return Err(Error::shape(
-                pipeline.name.clone(),
+                name.clone(),
                 format!(
-                    "kernel takes {storage_count} tensor bindings, {} given",
+                    "kernel takes {} tensor bindings, {} given",
+                    accesses.len(),
                     desc.tensors.len()
+                ),
+            ));
+        }
+        if with_uniform && desc.params.len() != desc.kernel.params_bytes {
+            return Err(Error::shape(
+                name.clone(),
+                format!(
+                    "{} parameter bytes; the kernel's uniform has {}",
+                    desc.params.len(),
+                    desc.kernel.params_bytes
                 ),
             ));
         }
         let max_groups = self.limits().max_compute_workgroups_per_dimension;
         if desc.groups.iter().any(|&g| g > max_groups) {
             return Err(Error::shape(
-                pipeline.name.clone(),
+                name.clone(),
                 format!(
                     "grid {:?} exceeds {max_groups} workgroups per dimension",
                     desc.groups
@@ -86,19 +224,32 @@ impl Engine {
             ));
         }
         let max_binding = self.limits().max_storage_buffer_binding_size;
-        let accesses = &desc.kernel.bindings[usize::from(with_uniform)..];
         for (t, access) in desc.tensors.iter().zip(accesses) {
-            if *access != Access::Texture && t.size_bytes() > max_binding {
+            if *access == Access::Texture {
+                continue;
+            }
+            if t.size_bytes() > max_binding {
                 return Err(Error::shape(
-                    pipeline.name.clone(),
+                    name.clone(),
                     format!(
-                        "a {} byte buffer exceeds max_storage_buffer_binding_size {max_binding}",
+                        "tensor '{}' of {} bytes exceeds max_storage_buffer_binding_size {max_binding}",
+                        t.label(),
                         t.size_bytes()
                     ),
                 ));
             }
+            if t.is_texture_only() {
+                return Err(Error::shape(
+                    name.clone(),
+                    format!(
+                        "a storage binding needs a buffer, but tensor '{}' {:?} exists only as a texture (weights)",
+                        t.label(),
+                        t.shape()
+                    ),
+                ));
+            }
         }
-        let uniform = with_uniform.then(|| {
+        let params = with_uniform.then(|| {
             let size = (desc.params.len().max(16)).next_multiple_of(16);
             let mut bytes = desc.params.to_vec();
             bytes.resize(size, 0);
@@ -111,57 +262,18 @@ impl Engine {
             self.queue().write_buffer(&buffer, 0, &bytes);
             buffer
         });
-        let mut entries = Vec::with_capacity(desc.kernel.bindings.len());
-        if let Some(u) = &uniform {
-            entries.push(wgpu::BindGroupEntry {
-                binding: 0,
-                resource: u.as_entire_binding(),
-            });
-        }
-        let first = entries.len() as u32;
-        let mut refresh = Vec::new();
-        let mut writes = Vec::new();
-        for (i, (t, access)) in desc.tensors.iter().zip(accesses).enumerate() {
-            if *access == Access::ReadWrite {
-                writes.push(t.buffer.clone());
-            }
-            let resource = if *access == Access::Texture {
-                let mirror = self.mirror(&pipeline.name, t)?;
-                if !t.texture_only && !refresh.iter().any(|r: &GpuTensor| r.buffer == t.buffer) {
-                    refresh.push((*t).clone());
-                }
-                wgpu::BindingResource::TextureView(&mirror.view)
-            } else if t.texture_only {
-                return Err(Error::shape(
-                    pipeline.name.clone(),
-                    format!(
-                        "binding {} needs a storage buffer, but tensor {:?} exists only as a texture (weights)",
-                        first + i as u32,
-                        t.shape()
-                    ),
-                ));
-            } else {
-                t.buffer.as_entire_binding()
-            };
-            entries.push(wgpu::BindGroupEntry {
-                binding: first + i as u32,
-                resource,
-            });
-        }
-        let bind_group = self.device().create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(&pipeline.name),
-            layout: &pipeline.layout,
-            entries: &entries,
-        });
         Ok(Dispatch {
-            label: Cow::Owned(pipeline.name.clone()),
+            label: Label::kernel(desc.kernel.name),
+            bindings: accesses
+                .iter()
+                .zip(desc.tensors)
+                .map(|(a, t)| (*a, (*t).clone()))
+                .collect(),
             pipeline,
-            bind_group,
             groups: desc.groups,
             flops: desc.flops,
-            params: uniform,
-            refresh,
-            writes,
+            params,
+            bound: OnceLock::new(),
         })
     }
 
@@ -170,13 +282,13 @@ impl Engine {
     pub fn update_params(&self, d: &Dispatch, params: &[u8]) -> Result<()> {
         let Some(buffer) = &d.params else {
             return Err(Error::shape(
-                d.label().to_string(),
+                d.variant().to_string(),
                 "kernel has no parameters",
             ));
         };
         if params.len() as u64 > buffer.size() {
             return Err(Error::shape(
-                d.label().to_string(),
+                d.variant().to_string(),
                 format!(
                     "{} parameter bytes for a {}-byte uniform",
                     params.len(),
@@ -191,7 +303,7 @@ impl Engine {
     /// Encodes `work` into one command buffer, submits it and waits for the GPU.
     pub fn run(&self, work: &[&Dispatch]) -> Result<()> {
         let mut encoder = self.device().create_command_encoder(&Default::default());
-        encode(&mut encoder, work.iter().copied(), None);
+        encode(self, &mut encoder, work.iter().copied(), None)?;
         let scope = self
             .device()
             .push_error_scope(wgpu::ErrorFilter::Validation);
@@ -209,16 +321,23 @@ impl Engine {
     }
 }
 
-/// Records `work` in order. Without a profiler consecutive dispatches share one compute pass,
-/// broken only where a texture mirror must be refreshed (a copy cannot sit inside a pass); with
-/// one, each dispatch gets its own pass bracketed by timestamps.
+/// Records `work` in order, binding what is not bound yet. Without a profiler consecutive
+/// dispatches share one compute pass, broken only where a texture mirror must be refreshed (a
+/// copy cannot sit inside a pass); with one, each dispatch gets its own pass bracketed by
+/// timestamps.
 pub fn encode<'a>(
+    engine: &Engine,
     encoder: &mut wgpu::CommandEncoder,
     work: impl IntoIterator<Item = &'a Dispatch>,
     profiler: Option<&mut Profiler>,
-) {
+) -> Result<()> {
     let work: Vec<&Dispatch> = work.into_iter().collect();
-    let copies = stale_mirrors(&work);
+    let mut bound = Vec::with_capacity(work.len());
+    for d in &work {
+        d.bind(engine)?;
+        bound.push(d.bound()?);
+    }
+    let copies = stale_mirrors(&bound);
     match profiler {
         None => {
             let mut at = 0;
@@ -228,42 +347,44 @@ pub fn encode<'a>(
                     label: Some("dsup-wgpu"),
                     timestamp_writes: None,
                 });
-                record(&mut pass, work[at]);
+                record(&mut pass, work[at], bound[at]);
                 at += 1;
                 while at < work.len() && copies[at].is_empty() {
-                    record(&mut pass, work[at]);
+                    record(&mut pass, work[at], bound[at]);
                     at += 1;
                 }
             }
         }
         Some(prof) => {
-            for (d, stale) in work.iter().zip(&copies) {
+            for ((d, b), stale) in work.iter().zip(&bound).zip(&copies) {
                 record_refreshes(encoder, stale);
-                let writes = prof.next_pass(d.label(), d.flops);
+                let name = d.label.to_string();
+                let writes = prof.next_pass(&d.label, d.flops);
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some(d.label()),
+                    label: Some(&name),
                     timestamp_writes: writes,
                 });
-                record(&mut pass, d);
+                record(&mut pass, d, b);
             }
             prof.resolve(encoder);
         }
     }
+    Ok(())
 }
 
 /// For each dispatch, the mirrors to refresh before it: those it reads that are not known to
 /// match their buffer. At the start of an encoding nothing is known (the queue may have written
 /// any buffer); a refresh makes a mirror current and a dispatch writing a buffer makes it stale.
-fn stale_mirrors<'a>(work: &[&'a Dispatch]) -> Vec<Vec<&'a GpuTensor>> {
+fn stale_mirrors<'a>(work: &[&'a Bound]) -> Vec<Vec<&'a GpuTensor>> {
     let mut current: Vec<&wgpu::Buffer> = Vec::new();
     work.iter()
         .map(|d| {
             let stale: Vec<&GpuTensor> = d
                 .refresh
                 .iter()
-                .filter(|t| !current.contains(&&t.buffer))
+                .filter(|t| t.buffer().is_ok_and(|b| !current.contains(&b)))
                 .collect();
-            current.extend(stale.iter().map(|t| &t.buffer));
+            current.extend(stale.iter().filter_map(|t| t.buffer().ok()));
             current.retain(|b| !d.writes.contains(b));
             stale
         })
@@ -272,18 +393,19 @@ fn stale_mirrors<'a>(work: &[&'a Dispatch]) -> Vec<Vec<&'a GpuTensor>> {
 
 fn record_refreshes(encoder: &mut wgpu::CommandEncoder, stale: &[&GpuTensor]) {
     for t in stale {
-        if let Some(m) = t.mirror.get() {
-            m.record_refresh(encoder, &t.buffer, t.len().div_ceil(4) as u32);
+        let Ok(storage) = t.storage() else { continue };
+        if let (Some(m), Some(buffer)) = (storage.mirror.get(), &storage.buffer) {
+            m.record_refresh(encoder, buffer, t.len().div_ceil(4) as u32);
         }
     }
 }
 
-fn record(pass: &mut wgpu::ComputePass<'_>, d: &Dispatch) {
+fn record(pass: &mut wgpu::ComputePass<'_>, d: &Dispatch, bound: &Bound) {
     if d.groups.contains(&0) {
         return;
     }
     pass.set_pipeline(&d.pipeline.pipeline);
-    pass.set_bind_group(0, &d.bind_group, &[]);
+    pass.set_bind_group(0, &bound.bind_group, &[]);
     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
 }
 

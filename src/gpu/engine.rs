@@ -2,14 +2,15 @@
 //! bind-group layouts.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
 use crate::gpu::adapter::{self, EngineOptions};
 use crate::gpu::pipeline_cache::DiskCache;
 use crate::gpu::shader::{specialise, Access, Kernel, Spec};
-use crate::gpu::{GpuTensor, Precision};
+use crate::gpu::GpuTensor;
 
 /// A compiled kernel variant with the layout its bind groups must follow.
 #[derive(Debug)]
@@ -37,25 +38,10 @@ struct Inner {
     /// Bytes of every tensor buffer, texture mirror and staging buffer created so far.
     allocated: std::sync::atomic::AtomicU64,
     disk_cache: Option<DiskCache>,
-    /// Storage of weights uploaded with [`Engine::upload_weights`] (0: f32, 1: f16); set for
-    /// the duration of a model load by [`Engine::weight_precision_scope`].
-    weight_precision: AtomicU8,
     unused: std::sync::OnceLock<GpuTensor>,
-    /// Held by a model load, so two loads with different precisions cannot interleave.
-    loading: Mutex<()>,
-}
-
-/// Restores the previous weight precision when dropped.
-pub struct PrecisionScope<'e> {
-    engine: &'e Engine,
-    previous: Precision,
-    _lock: std::sync::MutexGuard<'e, ()>,
-}
-
-impl Drop for PrecisionScope<'_> {
-    fn drop(&mut self) {
-        self.engine.set_weight_precision(self.previous);
-    }
+    /// `$DSUP_DUMP_SHADERS`: where every expanded shader source is written before it compiles,
+    /// so a compiler message's line number can be read against it.
+    dump_dir: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -133,9 +119,10 @@ impl Engine {
                 pool: Default::default(),
                 allocated: Default::default(),
                 disk_cache: None,
-                weight_precision: AtomicU8::new(0),
-                loading: Mutex::new(()),
                 unused: Default::default(),
+                dump_dir: std::env::var_os("DSUP_DUMP_SHADERS")
+                    .filter(|d| !d.is_empty())
+                    .map(PathBuf::from),
             }),
         }
     }
@@ -198,59 +185,17 @@ impl Engine {
         self.inner.allocated.load(Ordering::Relaxed)
     }
 
-    /// A 16-byte storage tensor for bindings a kernel's flags leave unread; its buffer is also
-    /// the placeholder of texture-only weights.
-    pub fn unused_storage(&self) -> GpuTensor {
-        self.inner
-            .unused
-            .get_or_init(|| {
-                let buffer = self.device().create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("unused binding"),
-                    size: 16,
-                    usage: wgpu::BufferUsages::STORAGE,
-                    mapped_at_creation: false,
-                });
-                GpuTensor {
-                    buffer,
-                    shape: vec![4],
-                    mirror: Arc::default(),
-                    texture_only: false,
-                }
-            })
-            .clone()
+    /// A 16-byte storage tensor for bindings a kernel's flags leave unread.
+    pub fn unused_storage(&self) -> Result<GpuTensor> {
+        if let Some(t) = self.inner.unused.get() {
+            return Ok(t.clone());
+        }
+        let t = self.tensor("unused binding", &[4])?;
+        Ok(self.inner.unused.get_or_init(|| t).clone())
     }
 
     pub(crate) fn count_allocation(&self, bytes: u64) {
         self.inner.allocated.fetch_add(bytes, Ordering::Relaxed);
-    }
-
-    /// Sets the storage of weights uploaded with [`Engine::upload_weights`] until the guard drops.
-    /// The guard holds a lock, so concurrent model loads on one engine take turns.
-    pub fn weight_precision_scope(&self, precision: Precision) -> PrecisionScope<'_> {
-        let lock = self
-            .inner
-            .loading
-            .lock()
-            .unwrap_or_else(|poison| poison.into_inner());
-        let previous = self.weight_precision();
-        self.set_weight_precision(precision);
-        PrecisionScope {
-            engine: self,
-            previous,
-            _lock: lock,
-        }
-    }
-
-    pub(crate) fn weight_precision(&self) -> Precision {
-        match self.inner.weight_precision.load(Ordering::Relaxed) {
-            1 => Precision::F16,
-            _ => Precision::F32,
-        }
-    }
-
-    fn set_weight_precision(&self, p: Precision) {
-        let v = u8::from(p == Precision::F16);
-        self.inner.weight_precision.store(v, Ordering::Relaxed);
     }
 
     pub fn pipeline_count(&self) -> usize {
@@ -272,11 +217,14 @@ impl Engine {
             let parts: Vec<String> = spec.entries().map(|(k, v)| format!("{k}={v}")).collect();
             format!("{}::{}[{}]", kernel.name, kernel.entry, parts.join(","))
         };
-        let source =
-            specialise(kernel.name, kernel.source, spec).map_err(|message| Error::Shader {
-                kernel: name.clone(),
-                message,
-            })?;
+        let source = specialise(kernel, spec).map_err(|message| Error::Shader {
+            kernel: name.clone(),
+            message,
+        })?;
+        let dumped = match &self.inner.dump_dir {
+            Some(dir) => Some(dump_shader(dir, &name, &source)?),
+            None => None,
+        };
         let device = &self.inner.device;
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         // Loop bounding (a hidden counter naga adds to every loop) cost the register-tiled
@@ -345,9 +293,13 @@ impl Engine {
             cache: self.inner.disk_cache.as_ref().map(|c| &c.cache),
         });
         if let Some(err) = pollster::block_on(scope.pop()) {
+            let message = match dumped {
+                Some(path) => format!("{err} (expanded source: {})", path.display()),
+                None => format!("{err} (set DSUP_DUMP_SHADERS=DIR to keep the expanded source)"),
+            };
             return Err(Error::Shader {
                 kernel: name,
-                message: err.to_string(),
+                message,
             });
         }
         Ok(Pipeline {
@@ -356,4 +308,26 @@ impl Engine {
             layout,
         })
     }
+}
+
+/// Writes `source` to `dir/<name>.wgsl`, the variant's name made file-safe.
+fn dump_shader(dir: &Path, name: &str, source: &str) -> Result<PathBuf> {
+    let file: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "=_-".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let path = dir.join(format!("{file}.wgsl"));
+    std::fs::create_dir_all(dir)
+        .and_then(|()| std::fs::write(&path, source))
+        .map_err(|e| Error::File {
+            path: path.clone(),
+            detail: format!("cannot dump the expanded shader (DSUP_DUMP_SHADERS): {e}"),
+        })?;
+    Ok(path)
 }

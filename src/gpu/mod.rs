@@ -1,10 +1,11 @@
-//! The wgpu runtime: adapter choice, device and pipeline cache, tensors, recorded dispatches and
-//! timestamp profiling. Nothing here knows about DriveSuprim.
+//! The wgpu runtime: adapter choice, device and pipeline cache, tensors, the memory planner,
+//! recorded dispatches and timestamp profiling. Nothing here knows about DriveSuprim.
 
 mod adapter;
 pub mod arena;
 mod dispatch;
 mod engine;
+mod label;
 mod pipeline_cache;
 mod pool;
 mod profile_table;
@@ -13,11 +14,12 @@ pub mod shader;
 mod tensor;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
-pub use arena::{Lifetime, TensorAllocator};
+pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
-pub use engine::{Engine, Pipeline, PrecisionScope};
+pub use engine::{Engine, Pipeline};
+pub use label::Label;
 pub use pipeline_cache::default_cache_dir;
 pub use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
 pub use profiler::{Profiler, Timing};
-pub use tensor::{GpuTensor, Precision};
+pub use tensor::{GpuTensor, Precision, TensorId, MIRROR_SHIFT, MIRROR_WIDTH};

@@ -21,13 +21,12 @@ impl StageTime {
     }
 }
 
-/// Groups timings by the first `depth` `/`-separated components of their labels, in order of
+/// Groups timings by the first `depth` of stage, part and kernel of their labels, in order of
 /// first appearance.
 pub fn group_by_stage(timings: &[Timing], depth: usize) -> Vec<StageTime> {
     let mut out: Vec<StageTime> = Vec::new();
     for t in timings {
-        let name: Vec<&str> = t.label.split('/').take(depth.max(1)).collect();
-        let name = name.join("/");
+        let name = t.label.prefix(depth);
         match out.iter_mut().find(|s| s.name == name) {
             Some(s) => {
                 s.nanos += t.nanos;
@@ -75,10 +74,20 @@ pub fn format_table(stages: &[StageTime]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gpu::Label;
 
-    fn t(label: &str, nanos: f64) -> Timing {
+    fn t(
+        stage: &'static str,
+        part: Option<&'static str>,
+        kernel: &'static str,
+        nanos: f64,
+    ) -> Timing {
         Timing {
-            label: label.into(),
+            label: Label {
+                stage: Some(stage.into()),
+                part: part.map(Into::into),
+                kernel: kernel.into(),
+            },
             nanos,
             flops: 2.0 * nanos,
         }
@@ -87,11 +96,11 @@ mod tests {
     #[test]
     fn groups_by_prefix_in_order() {
         let timings = [
-            t("backbone/conv2d", 1.0),
-            t("stage1.layer1/ffn/matmul", 2.0),
-            t("backbone/pool", 3.0),
-            t("stage1.layer1/self_attention/attention", 4.0),
-            t("stage1.layer1/ffn/layernorm", 5.0),
+            t("backbone", None, "conv2d", 1.0),
+            t("stage1.layer1", Some("ffn"), "matmul", 2.0),
+            t("backbone", None, "pool", 3.0),
+            t("stage1.layer1", Some("self_attention"), "attention", 4.0),
+            t("stage1.layer1", Some("ffn"), "layernorm", 5.0),
         ];
         let one = group_by_stage(&timings, 1);
         assert_eq!(one.len(), 2);

@@ -1,12 +1,12 @@
 //! GPU timestamps around each dispatch, for per-kernel and per-stage timing.
 
 use crate::error::Result;
-use crate::gpu::Engine;
+use crate::gpu::{Engine, Label};
 
 /// One timed entry: the dispatch label, its GPU time and its floating-point work.
 #[derive(Clone, Debug)]
 pub struct Timing {
-    pub label: String,
+    pub label: Label,
     pub nanos: f64,
     pub flops: f64,
 }
@@ -26,7 +26,7 @@ pub struct Profiler {
     resolve: wgpu::Buffer,
     staging: wgpu::Buffer,
     capacity: u32,
-    entries: Vec<(String, f64)>,
+    entries: Vec<(Label, f64)>,
     period_ns: f32,
 }
 
@@ -63,14 +63,14 @@ impl Profiler {
 
     pub(crate) fn next_pass(
         &mut self,
-        label: &str,
+        label: &Label,
         flops: f64,
     ) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
         let i = self.entries.len() as u32;
         if i >= self.capacity {
             return None;
         }
-        self.entries.push((label.to_string(), flops));
+        self.entries.push((label.clone(), flops));
         Some(wgpu::ComputePassTimestampWrites {
             query_set: &self.queries,
             beginning_of_pass_write_index: Some(2 * i),

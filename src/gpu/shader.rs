@@ -22,6 +22,16 @@
 //! repeats its lines for `i = 0, 1, .., TM - 1` (TM a constant of the shader, after
 //! specialisation), writing the number in place of `{i}`; blocks nest. The naga test validates
 //! every shader expanded with its defaults and the variants the wrappers build.
+//!
+//! Values the Rust side owns (flag bits of a uniform, the texture-mirror layout, array bounds a
+//! wrapper checks against) are declared in the shader without a value,
+//!
+//! ```text
+//! const FLAG_RELU: u32 = host;
+//! ```
+//!
+//! and filled from [`Kernel::host`] (or, for the mirror layout, from [`GLOBAL_HOST`]); a missing
+//! or unused value is an error, so the two sides cannot drift apart.
 
 use std::fmt::Write as _;
 
@@ -43,7 +53,17 @@ pub struct Kernel {
     pub source: &'static str,
     pub entry: &'static str,
     pub bindings: &'static [Access],
+    /// Size of the Rust twin of the shader's uniform struct (0 without a uniform).
+    pub params_bytes: usize,
+    /// The shader's `= host;` constants that are particular to it.
+    pub host: &'static [(&'static str, u32)],
 }
+
+/// `= host;` constants any shader may declare: the texture-mirror layout of `gpu::tensor`.
+pub const GLOBAL_HOST: &[(&str, u32)] = &[
+    ("MIRROR_SHIFT", crate::gpu::tensor::MIRROR_SHIFT),
+    ("MIRROR_MASK", crate::gpu::tensor::MIRROR_WIDTH - 1),
+];
 
 /// Values substituted for `// spec` constants. Kept sorted so equal sets give equal cache keys.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -88,9 +108,65 @@ impl SpecValue for bool {
     }
 }
 
+/// The kernel's source with its host constants filled in and `spec` applied.
+pub fn specialise(kernel: &Kernel, spec: &Spec) -> Result<String, String> {
+    let filled = fill_host_constants(kernel.name, kernel.source, kernel.host)?;
+    specialise_source(kernel.name, &filled, spec)
+}
+
+/// Replaces every `const NAME: TYPE = host;` with the value from `own` or [`GLOBAL_HOST`].
+/// Fails for a declaration without a value and for an entry of `own` the shader does not
+/// declare.
+pub fn fill_host_constants(
+    kernel: &str,
+    source: &str,
+    own: &[(&str, u32)],
+) -> Result<String, String> {
+    let mut used = vec![false; own.len()];
+    let mut out = String::with_capacity(source.len() + 64);
+    for line in source.lines() {
+        let decl = line
+            .trim()
+            .strip_prefix("const ")
+            .and_then(|d| d.strip_suffix("= host;"))
+            .and_then(|d| d.split_once(':'));
+        match decl {
+            Some((name, ty)) => {
+                let name = name.trim();
+                let value = match own.iter().position(|(n, _)| *n == name) {
+                    Some(i) => {
+                        used[i] = true;
+                        own[i].1
+                    }
+                    None => GLOBAL_HOST
+                        .iter()
+                        .find(|(n, _)| *n == name)
+                        .map(|(_, v)| *v)
+                        .ok_or_else(|| {
+                            format!("kernel '{kernel}' declares host constant '{name}', which has no value")
+                        })?,
+                };
+                let indent = &line[..line.len() - line.trim_start().len()];
+                let _ = writeln!(out, "{indent}const {name}: {} = {value}u;", ty.trim());
+            }
+            None => {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+    }
+    if let Some(i) = used.iter().position(|u| !u) {
+        return Err(format!(
+            "kernel '{kernel}' has no `= host;` constant named '{}'",
+            own[i].0
+        ));
+    }
+    Ok(out)
+}
+
 /// Applies `spec` to `source`. Fails if a named constant is not a `// spec` line of the shader,
 /// so a typo cannot silently leave the default in place.
-pub fn specialise(kernel: &str, source: &str, spec: &Spec) -> Result<String, String> {
+pub fn specialise_source(kernel: &str, source: &str, spec: &Spec) -> Result<String, String> {
     let mut used = vec![false; spec.0.len()];
     let mut out = String::with_capacity(source.len() + 64);
     for line in source.lines() {
@@ -250,7 +326,8 @@ mod tests {
     #[test]
     fn replaces_only_named_constants() {
         let src = "const TM: u32 = 4u; // spec\n  const OK: bool = false; // spec\nconst X = 1u;\n";
-        let out = specialise("t", src, &Spec::new().with("TM", 8u32).with("OK", true)).unwrap();
+        let out =
+            specialise_source("t", src, &Spec::new().with("TM", 8u32).with("OK", true)).unwrap();
         assert_eq!(
             out,
             "const TM: u32 = 8u; // spec\n  const OK: bool = true; // spec\nconst X = 1u;\n"
@@ -260,7 +337,7 @@ mod tests {
     #[test]
     fn unrolls_nested_blocks_with_specialised_bounds() {
         let src = "const TM: u32 = 2u; // spec\n// unroll i < TM\n// unroll j < 2\nc{i}_{j} += x{i};\n// end unroll\n// end unroll\n";
-        let out = specialise("t", src, &Spec::new().with("TM", 3u32)).unwrap();
+        let out = specialise_source("t", src, &Spec::new().with("TM", 3u32)).unwrap();
         let body: Vec<&str> = out.lines().skip(1).collect();
         assert_eq!(
             body,
@@ -273,17 +350,33 @@ mod tests {
                 "c2_1 += x2;"
             ]
         );
-        assert!(specialise("t", "// unroll i < 2\nx;\n", &Spec::new()).is_err());
-        assert!(specialise("t", "// unroll i < NOPE\n// end unroll\n", &Spec::new()).is_err());
+        assert!(specialise_source("t", "// unroll i < 2\nx;\n", &Spec::new()).is_err());
+        assert!(
+            specialise_source("t", "// unroll i < NOPE\n// end unroll\n", &Spec::new()).is_err()
+        );
     }
 
     #[test]
     fn unknown_constant_is_an_error() {
-        let err = specialise(
+        let err = specialise_source(
             "t",
             "const TM: u32 = 4u; // spec\n",
             &Spec::new().with("TN", 2u32),
         );
         assert!(err.unwrap_err().contains("'TN'"));
+    }
+
+    #[test]
+    fn host_constants_come_from_rust_and_must_match() {
+        let src = "const FLAG_A: u32 = host;\n  const MIRROR_SHIFT: u32 = host;\nlet x = 1u;\n";
+        let out = fill_host_constants("t", src, &[("FLAG_A", 4)]).unwrap();
+        assert_eq!(
+            out,
+            "const FLAG_A: u32 = 4u;\n  const MIRROR_SHIFT: u32 = 10u;\nlet x = 1u;\n"
+        );
+        let missing = fill_host_constants("t", src, &[]).unwrap_err();
+        assert!(missing.contains("'FLAG_A'"), "{missing}");
+        let unused = fill_host_constants("t", "let x = 1u;\n", &[("FLAG_B", 1)]).unwrap_err();
+        assert!(unused.contains("'FLAG_B'"), "{unused}");
     }
 }

@@ -1,13 +1,14 @@
-//! GPU buffers with a shape, uploads and blocking readback, and the texture mirrors that the
-//! compute-heavy kernels read.
+//! GPU tensors: a shape over storage that is either allocated at once or placed later by a
+//! plan's memory planner (see `gpu::arena`), uploads and blocking readback, and the texture
+//! mirrors that the compute-heavy kernels read.
 //!
 //! Why mirrors: lavapipe (Mesa 22.3) loads from a storage buffer one lane and one component at a
 //! time, with a branch per element, while a `textureLoad` of an `rgba32float` texel is fetched
 //! for all eight lanes at once. Reading the GEMM operands through textures made a 1024^3 matmul
 //! 6.6-7.5x faster on the development machine at equal tiles (0.6-1.3 -> 4.4-8.8 GFLOP/s, one
-//! core). GPUs serve
-//! both paths from the same caches, so the kernels use textures everywhere.
+//! core). GPUs serve both paths from the same caches, so the kernels use textures everywhere.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use crate::error::{Error, Result};
@@ -15,20 +16,55 @@ use crate::gpu::Engine;
 
 /// Texels per row of a mirror. The tensor's data is laid out flat, vec4 `i` at texel
 /// `(i % MIRROR_WIDTH, i / MIRROR_WIDTH)`; a power of two so kernels split `i` with a mask and a
-/// shift, and 16 KiB rows satisfy the 256-byte row alignment of buffer-to-texture copies.
-pub const MIRROR_WIDTH: u32 = 1024;
+/// shift (the shaders get both from here, see `gpu::shader`), and 16 KiB rows satisfy the
+/// 256-byte row alignment of buffer-to-texture copies.
+pub const MIRROR_WIDTH: u32 = 1 << MIRROR_SHIFT;
+pub const MIRROR_SHIFT: u32 = 10;
 
-/// A storage buffer holding `shape.iter().product()` 32-bit elements (f32 unless a kernel says
-/// otherwise), row-major, and, once a texture-reading kernel asks for it, its texture mirror
-/// (shared by clones).
+/// Identifies one requested tensor (clones share it); the memory planner reasons about these.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TensorId(u64);
+
+impl TensorId {
+    fn fresh() -> Self {
+        static NEXT: AtomicU64 = AtomicU64::new(0);
+        Self(NEXT.fetch_add(1, Ordering::Relaxed))
+    }
+}
+
+/// `shape.iter().product()` 32-bit elements (f32 unless a kernel says otherwise), row-major,
+/// and, once a texture-reading kernel asks for it, a texture mirror of its storage.
 #[derive(Clone, Debug)]
 pub struct GpuTensor {
-    pub(crate) buffer: wgpu::Buffer,
+    pub(crate) memory: Arc<Memory>,
     pub(crate) shape: Vec<usize>,
-    pub(crate) mirror: Arc<OnceLock<Mirror>>,
-    /// Weights that exist only as their frozen mirror (the buffer is a placeholder); binding
-    /// one as a storage buffer is an error.
-    pub(crate) texture_only: bool,
+}
+
+/// What one tensor request owns: its extent, and the storage it was placed in.
+#[derive(Debug)]
+pub(crate) struct Memory {
+    pub(crate) id: TensorId,
+    pub(crate) label: String,
+    /// The tensor's extent: its elements as bytes, rounded up to whole vec4s.
+    pub(crate) bytes: u64,
+    storage: OnceLock<Arc<Storage>>,
+}
+
+/// A buffer (absent for weights that exist only as their frozen mirror) and its texture mirror,
+/// shared by every tensor placed in it.
+#[derive(Debug)]
+pub(crate) struct Storage {
+    pub(crate) buffer: Option<wgpu::Buffer>,
+    pub(crate) mirror: OnceLock<Mirror>,
+}
+
+impl Storage {
+    pub(crate) fn new(buffer: Option<wgpu::Buffer>) -> Arc<Self> {
+        Arc::new(Self {
+            buffer,
+            mirror: OnceLock::new(),
+        })
+    }
 }
 
 /// How weights are stored on the GPU. Kernels always compute in f32: an `rgba16float` texel is
@@ -41,8 +77,8 @@ pub enum Precision {
     F16,
 }
 
-/// A texture copy of a tensor's buffer (`rgba32float`, or `rgba16float` for f16 weights). The
-/// mirror of a texture-only tensor holds constants written once; any other is refreshed from the
+/// A texture copy of a tensor's storage (`rgba32float`, or `rgba16float` for f16 weights). The
+/// mirror of texture-only weights holds constants written once; any other is refreshed from the
 /// buffer before a dispatch reads it, when the buffer was written since.
 #[derive(Debug)]
 pub(crate) struct Mirror {
@@ -102,7 +138,50 @@ const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
     .union(wgpu::BufferUsages::COPY_DST)
     .union(wgpu::BufferUsages::COPY_SRC);
 
+/// Bytes of a tensor of `shape`: whole vec4s, at least one.
+pub(crate) fn extent_bytes(shape: &[usize]) -> u64 {
+    (shape.iter().product::<usize>().max(1) * 4).next_multiple_of(16) as u64
+}
+
 impl GpuTensor {
+    /// A tensor whose storage is placed later ([`GpuTensor::place`]).
+    pub(crate) fn unplaced(label: &str, shape: &[usize]) -> Self {
+        Self {
+            memory: Arc::new(Memory {
+                id: TensorId::fresh(),
+                label: label.to_string(),
+                bytes: extent_bytes(shape),
+                storage: OnceLock::new(),
+            }),
+            shape: shape.to_vec(),
+        }
+    }
+
+    fn placed(label: &str, shape: &[usize], storage: Arc<Storage>) -> Self {
+        let t = Self::unplaced(label, shape);
+        // Just created: nothing else can have placed it.
+        let _ = t.memory.storage.set(storage);
+        t
+    }
+
+    /// Puts the tensor into `storage`; fails if it already has storage.
+    pub(crate) fn place(&self, storage: Arc<Storage>) -> Result<()> {
+        self.memory.storage.set(storage).map_err(|_| {
+            Error::shape(
+                self.memory.label.clone(),
+                "tensor was placed twice".to_string(),
+            )
+        })
+    }
+
+    pub fn id(&self) -> TensorId {
+        self.memory.id
+    }
+
+    pub fn label(&self) -> &str {
+        &self.memory.label
+    }
+
     pub fn shape(&self) -> &[usize] {
         &self.shape
     }
@@ -115,12 +194,37 @@ impl GpuTensor {
         self.len() == 0
     }
 
-    pub fn buffer(&self) -> &wgpu::Buffer {
-        &self.buffer
+    /// Bytes this tensor occupies (whole vec4s); its storage may be larger when shared.
+    pub fn size_bytes(&self) -> u64 {
+        self.memory.bytes
     }
 
-    pub fn size_bytes(&self) -> u64 {
-        self.buffer.size()
+    pub(crate) fn storage(&self) -> Result<&Arc<Storage>> {
+        self.memory.storage.get().ok_or_else(|| {
+            Error::shape(
+                self.memory.label.clone(),
+                "tensor used before its plan placed it in memory".to_string(),
+            )
+        })
+    }
+
+    /// Whether the tensor exists only as a frozen texture (weights).
+    pub(crate) fn is_texture_only(&self) -> bool {
+        self.memory
+            .storage
+            .get()
+            .is_some_and(|s| s.buffer.is_none())
+    }
+
+    /// The buffer holding the tensor (from byte 0), once placed; weights that exist only as
+    /// textures have none.
+    pub fn buffer(&self) -> Result<&wgpu::Buffer> {
+        self.storage()?.buffer.as_ref().ok_or_else(|| {
+            Error::shape(
+                self.memory.label.clone(),
+                "exists only as a texture (weights), not as a buffer".to_string(),
+            )
+        })
     }
 
     /// Wraps a buffer the application owns (it needs STORAGE usage and room for `shape`).
@@ -136,20 +240,17 @@ impl GpuTensor {
                 ),
             ));
         }
-        Ok(Self {
-            buffer,
-            shape: shape.to_vec(),
-            mirror: Arc::default(),
-            texture_only: false,
-        })
+        Ok(Self::placed(
+            "application buffer",
+            shape,
+            Storage::new(Some(buffer)),
+        ))
     }
 }
 
 impl Engine {
-    /// An uninitialised (zeroed by wgpu) tensor.
-    pub fn tensor(&self, label: &str, shape: &[usize]) -> Result<GpuTensor> {
-        let elems: usize = shape.iter().product();
-        let bytes = (elems.max(1) * 4).next_multiple_of(16) as u64;
+    /// A storage buffer of `bytes` (tensor usage), counted in [`Engine::bytes_allocated`].
+    pub(crate) fn storage_buffer(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
         if bytes > self.limits().max_buffer_size {
             return Err(Error::shape(
                 label,
@@ -166,17 +267,24 @@ impl Engine {
             mapped_at_creation: false,
         });
         self.count_allocation(bytes);
-        Ok(GpuTensor {
-            buffer,
-            shape: shape.to_vec(),
-            mirror: Arc::default(),
-            texture_only: false,
-        })
+        Ok(buffer)
     }
 
-    /// Uploads weights read only through textures: a frozen mirror in the precision of the
-    /// current [`Engine::weight_precision_scope`] (f32 outside one), and no buffer copy.
-    pub fn upload_weights(&self, label: &str, data: &[f32], shape: &[usize]) -> Result<GpuTensor> {
+    /// A tensor with its own zeroed buffer.
+    pub fn tensor(&self, label: &str, shape: &[usize]) -> Result<GpuTensor> {
+        let buffer = self.storage_buffer(label, extent_bytes(shape))?;
+        Ok(GpuTensor::placed(label, shape, Storage::new(Some(buffer))))
+    }
+
+    /// Uploads weights read only through textures: a frozen mirror in `precision`, and no
+    /// buffer.
+    pub fn upload_weights(
+        &self,
+        label: &str,
+        data: &[f32],
+        shape: &[usize],
+        precision: Precision,
+    ) -> Result<GpuTensor> {
         let elems: usize = shape.iter().product();
         if data.len() != elems {
             return Err(Error::shape(
@@ -184,13 +292,7 @@ impl Engine {
                 format!("{} elements given for shape {shape:?}", data.len()),
             ));
         }
-        let precision = self.weight_precision();
-        let t = GpuTensor {
-            buffer: self.unused_storage().buffer,
-            shape: shape.to_vec(),
-            mirror: Arc::default(),
-            texture_only: true,
-        };
+        let t = GpuTensor::placed(label, shape, Storage::new(None));
         let mirror = self.new_mirror(label, &t, precision)?;
         let size = mirror.texture.size();
         let texels = (size.width * size.height) as usize;
@@ -217,14 +319,16 @@ impl Engine {
             },
             size,
         );
+        let storage = t.storage()?;
         // The tensor is not shared yet, so nothing else can have set the mirror.
-        let _ = t.mirror.set(mirror);
+        let _ = storage.mirror.set(mirror);
         Ok(t)
     }
 
-    /// The tensor's texture mirror, created (not yet filled) on first request.
+    /// The texture mirror of the tensor's storage, created (not yet filled) on first request.
     pub(crate) fn mirror<'t>(&self, label: &str, t: &'t GpuTensor) -> Result<&'t Mirror> {
-        if let Some(m) = t.mirror.get() {
+        let storage = t.storage()?;
+        if let Some(m) = storage.mirror.get() {
             // A shared buffer's mirror may have been capped at the texture limit for a shorter
             // tenant; a longer one cannot be read through it.
             let needed = t.len().max(1).div_ceil(4);
@@ -242,41 +346,43 @@ impl Engine {
         }
         let m = self.new_mirror(label, t, Precision::F32)?;
         // Another thread may have won the race; either mirror is equivalent and unfilled.
-        let _ = t.mirror.set(m);
-        t.mirror
+        let _ = storage.mirror.set(m);
+        storage
+            .mirror
             .get()
             .ok_or_else(|| Error::shape(label, "texture mirror vanished"))
     }
 
-    /// A mirror for `t`: frozen (written once by the caller) when `t` is texture-only, else
-    /// refreshed from the buffer.
+    /// A mirror for `t`'s storage: frozen (written once by the caller) when `t` is texture-only,
+    /// else refreshed from the buffer.
     fn new_mirror(&self, label: &str, t: &GpuTensor, precision: Precision) -> Result<Mirror> {
         let needed = t.len().max(1).div_ceil(4);
-        // A storage-backed mirror covers the whole buffer, which tensors sharing it (see
-        // gpu::arena) may each fill only in part.
         let max = self.limits().max_texture_dimension_2d as usize;
-        let buffer_texels = (t.buffer.size() / 16) as usize;
-        let texels = if t.texture_only {
-            needed
-        } else {
-            // At most what one texture holds: a buffer shared with a larger tenant (one that
-            // no kernel reads through a texture) may exceed it.
-            buffer_texels.min(max * MIRROR_WIDTH as usize).max(needed)
+        let texels = match &t.storage()?.buffer {
+            None => needed,
+            Some(buffer) => {
+                if (buffer.size() / 16) < needed as u64
+                    || !buffer.usage().contains(wgpu::BufferUsages::COPY_SRC)
+                {
+                    return Err(Error::shape(
+                        label,
+                        format!(
+                            "a texture-read tensor needs COPY_SRC usage and {} bytes (whole vec4s); the buffer has {:?} and {} bytes",
+                            needed * 16,
+                            buffer.usage(),
+                            buffer.size()
+                        ),
+                    ));
+                }
+                // A storage-backed mirror covers the whole buffer, which tensors sharing it
+                // each fill only in part; at most what one texture holds (a buffer shared with
+                // a larger tenant that no kernel reads through a texture may exceed it).
+                ((buffer.size() / 16) as usize)
+                    .min(max * MIRROR_WIDTH as usize)
+                    .max(needed)
+            }
         };
         let height = texels.div_ceil(MIRROR_WIDTH as usize);
-        if !t.texture_only
-            && (buffer_texels < needed || !t.buffer.usage().contains(wgpu::BufferUsages::COPY_SRC))
-        {
-            return Err(Error::shape(
-                label,
-                format!(
-                    "a texture-read tensor needs COPY_SRC usage and {} bytes (whole vec4s); the buffer has {:?} and {} bytes",
-                    needed * 16,
-                    t.buffer.usage(),
-                    t.buffer.size()
-                ),
-            ));
-        }
         if height > max {
             return Err(Error::shape(
                 label,
@@ -331,26 +437,27 @@ impl Engine {
             ));
         }
         let t = self.tensor(label, shape)?;
-        self.write(&t, 0, bytes);
+        self.write(&t, 0, bytes)?;
         Ok(t)
     }
 
     /// Queues a write of `bytes` at byte `offset`; it lands before the next submit.
-    pub fn write(&self, t: &GpuTensor, offset: u64, bytes: &[u8]) {
+    pub fn write(&self, t: &GpuTensor, offset: u64, bytes: &[u8]) -> Result<()> {
         if bytes.is_empty() {
-            return;
+            return Ok(());
         }
         // wgpu requires 4-byte multiples; callers pass 32-bit words, images are padded.
-        self.queue().write_buffer(&t.buffer, offset, bytes);
+        self.queue().write_buffer(t.buffer()?, offset, bytes);
+        Ok(())
     }
 
     pub fn read_f32(&self, t: &GpuTensor) -> Result<Vec<f32>> {
-        let bytes = self.read_bytes(&t.buffer, 0, (t.len() * 4) as u64)?;
+        let bytes = self.read_bytes(t.buffer()?, 0, (t.len() * 4) as u64)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 
     pub fn read_u32(&self, t: &GpuTensor) -> Result<Vec<u32>> {
-        let bytes = self.read_bytes(&t.buffer, 0, (t.len() * 4) as u64)?;
+        let bytes = self.read_bytes(t.buffer()?, 0, (t.len() * 4) as u64)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 

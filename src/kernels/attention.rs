@@ -7,7 +7,7 @@ use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
-const KERNEL: Kernel = Kernel {
+pub(crate) const KERNEL: Kernel = Kernel {
     name: "attention",
     source: include_str!("../../shaders/attention.wgsl"),
     entry: "main",
@@ -18,6 +18,8 @@ const KERNEL: Kernel = Kernel {
         Access::Texture,
         Access::ReadWrite,
     ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
 
 /// Where rows of one operand live: `offset + b * batch_stride + row * stride` (in floats, all
@@ -84,6 +86,8 @@ impl AttentionTiles {
     }
 }
 
+/// `o = softmax(scale · q kᵀ) v` per head, for `batch` independent problems; each operand is a
+/// [`View`] into its tensor.
 #[derive(Copy, Clone, Debug)]
 pub struct Attention {
     pub nq: usize,
@@ -91,38 +95,60 @@ pub struct Attention {
     pub heads: usize,
     pub head_dim: usize,
     pub batch: usize,
+    pub q: View,
+    pub k: View,
+    pub v: View,
+    pub o: View,
     pub tiles: Option<AttentionTiles>,
 }
 
+/// The tensors one attention reads (`q`, `k`, `v`: through texture mirrors) and writes.
+#[derive(Copy, Clone)]
+pub struct AttentionIo<'a> {
+    pub q: &'a GpuTensor,
+    pub k: &'a GpuTensor,
+    pub v: &'a GpuTensor,
+    pub o: &'a GpuTensor,
+}
+
 impl Attention {
+    /// Packed rows of `heads * head_dim` channels for every operand, one problem.
     pub fn new(nq: usize, nk: usize, heads: usize, head_dim: usize) -> Self {
+        let rows = View::rows(heads * head_dim);
         Self {
             nq,
             nk,
             heads,
             head_dim,
             batch: 1,
+            q: rows,
+            k: rows,
+            v: rows,
+            o: rows,
             tiles: None,
         }
+    }
+
+    pub fn views(mut self, q: View, k: View, v: View, o: View) -> Self {
+        (self.q, self.k, self.v, self.o) = (q, k, v, o);
+        self
+    }
+
+    pub fn batched(mut self, batch: usize) -> Self {
+        self.batch = batch;
+        self
+    }
+
+    pub fn with_tiles(mut self, tiles: AttentionTiles) -> Self {
+        self.tiles = Some(tiles);
+        self
     }
 
     pub fn flops(&self) -> f64 {
         4.0 * (self.batch * self.nq * self.nk * self.heads * self.head_dim) as f64
     }
 
-    #[allow(clippy::too_many_arguments)]
-    pub fn build(
-        &self,
-        engine: &Engine,
-        q: &GpuTensor,
-        qv: View,
-        k: &GpuTensor,
-        kv: View,
-        v: &GpuTensor,
-        vv: View,
-        o: &GpuTensor,
-        ov: View,
-    ) -> Result<Dispatch> {
+    pub fn build(&self, engine: &Engine, io: AttentionIo<'_>) -> Result<Dispatch> {
         let what = "attention";
         require(self.nq > 0 && self.nk > 0 && self.heads > 0, what, || {
             "empty attention".into()
@@ -137,15 +163,15 @@ impl Attention {
                 )
             },
         )?;
-        require(kv.batch_stride == vv.batch_stride, what, || {
+        require(self.k.batch_stride == self.v.batch_stride, what, || {
             "K and V must share their batch stride".into()
         })?;
         let width = self.heads * self.head_dim;
         for (name, t, view, rows) in [
-            ("attention Q", q, qv, self.nq),
-            ("attention K", k, kv, self.nk),
-            ("attention V", v, vv, self.nk),
-            ("attention O", o, ov, self.nq),
+            ("attention Q", io.q, self.q, self.nq),
+            ("attention K", io.k, self.k, self.nk),
+            ("attention V", io.v, self.v, self.nk),
+            ("attention O", io.o, self.o, self.nq),
         ] {
             require(
                 view.stride % 4 == 0 && view.offset % 4 == 0 && view.batch_stride % 4 == 0,
@@ -176,17 +202,17 @@ impl Attention {
             nk: to_u32(what, self.nk)?,
             heads: to_u32(what, self.heads)?,
             scale: 1.0 / (self.head_dim as f32).sqrt(),
-            q_stride: v4(qv.stride)?,
-            q_offset: v4(qv.offset)?,
-            k_stride: v4(kv.stride)?,
-            k_offset: v4(kv.offset)?,
-            v_stride: v4(vv.stride)?,
-            v_offset: v4(vv.offset)?,
-            o_stride: v4(ov.stride)?,
-            o_offset: v4(ov.offset)?,
-            q_batch: v4(qv.batch_stride)?,
-            kv_batch: v4(kv.batch_stride)?,
-            o_batch: v4(ov.batch_stride)?,
+            q_stride: v4(self.q.stride)?,
+            q_offset: v4(self.q.offset)?,
+            k_stride: v4(self.k.stride)?,
+            k_offset: v4(self.k.offset)?,
+            v_stride: v4(self.v.stride)?,
+            v_offset: v4(self.v.offset)?,
+            o_stride: v4(self.o.stride)?,
+            o_offset: v4(self.o.offset)?,
+            q_batch: v4(self.q.batch_stride)?,
+            kv_batch: v4(self.k.batch_stride)?,
+            o_batch: v4(self.o.batch_stride)?,
             _pad: 0,
         };
         let spec = Spec::new()
@@ -198,7 +224,7 @@ impl Attention {
             kernel: &KERNEL,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &[q, k, v, o],
+            tensors: &[io.q, io.k, io.v, io.o],
             groups: [
                 groups(what, self.nq, (tiles.tq * tiles.wg) as usize)?,
                 to_u32(what, self.heads)?,

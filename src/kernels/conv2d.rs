@@ -4,12 +4,21 @@
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{BLayout, Tiles};
-use super::{groups, require, require_len, to_u32};
+use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::Size;
 
-const KERNEL: Kernel = Kernel {
+/// Bits of `Params::flags` (shared with the Winograd output transform's epilogue).
+pub(crate) mod flag {
+    pub const RESIDUAL: u32 = 1 << 0;
+    pub const RELU: u32 = 1 << 1;
+}
+pub(crate) const EPILOGUE_HOST: &[(&str, u32)] =
+    &[("FLAG_RESIDUAL", flag::RESIDUAL), ("FLAG_RELU", flag::RELU)];
+
+pub(crate) const KERNEL: Kernel = Kernel {
     name: "conv2d",
     source: include_str!("../../shaders/conv2d.wgsl"),
     entry: "main",
@@ -21,34 +30,47 @@ const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: EPILOGUE_HOST,
 };
 
-/// Geometry of one convolution. Input `[batch, in_h, in_w, in_c]`, weight
+/// Geometry of one convolution. Input `[batch, input.height, input.width, in_c]`, weight
 /// `[kernel, kernel, in_c, out_c rounded up to 4]` (what [`to_channels_last`] writes), output
 /// `[batch, out_h, out_w, out_c]`; `in_c % 4 == 0`. Input and weight are read through texture
 /// mirrors.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Conv2d {
     pub batch: usize,
-    pub in_h: usize,
-    pub in_w: usize,
+    pub input: Size,
     pub in_c: usize,
     pub out_c: usize,
     pub kernel: usize,
     pub stride: usize,
     pub pad: usize,
     pub relu: bool,
+    pub tiles: Option<Tiles>,
+}
+
+/// The tensors of one convolution; `residual`, when given, has the output's shape and is added
+/// before the ReLU.
+#[derive(Copy, Clone)]
+pub struct ConvIo<'a> {
+    pub input: &'a GpuTensor,
+    pub weight: &'a GpuTensor,
+    pub bias: &'a GpuTensor,
+    pub residual: Option<&'a GpuTensor>,
+    pub output: &'a GpuTensor,
 }
 
 impl Conv2d {
-    pub fn out_hw(&self) -> (usize, usize) {
+    pub fn out_size(&self) -> Size {
         let o = |x: usize| (x + 2 * self.pad - self.kernel) / self.stride + 1;
-        (o(self.in_h), o(self.in_w))
+        Size::new(o(self.input.width), o(self.input.height))
     }
 
     pub fn output_shape(&self) -> [usize; 4] {
-        let (h, w) = self.out_hw();
-        [self.batch, h, w, self.out_c]
+        let o = self.out_size();
+        [self.batch, o.height, o.width, self.out_c]
     }
 
     pub fn weight_len(&self) -> usize {
@@ -56,9 +78,13 @@ impl Conv2d {
     }
 
     pub fn flops(&self) -> f64 {
-        let (h, w) = self.out_hw();
-        2.0 * (self.batch * h * w * self.out_c) as f64
+        2.0 * (self.batch * self.out_size().pixels() * self.out_c) as f64
             * (self.kernel * self.kernel * self.in_c) as f64
+    }
+
+    pub fn with_tiles(mut self, tiles: Tiles) -> Self {
+        self.tiles = Some(tiles);
+        self
     }
 
     /// Large convs on a software adapter, measured on lavapipe (examples/tile_sweep.rs, GFLOP/s
@@ -67,13 +93,13 @@ impl Conv2d {
     /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
     /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
     /// Everything else follows the GEMM policy.
-    fn tiles_for(engine: &Engine, c: &Conv2d, pixels: usize) -> Tiles {
-        let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, c.out_c.max(8));
-        if !engine.is_software() || pixels * c.out_c < 1 << 19 {
+    fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
+        let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
+        if !engine.is_software() || pixels * self.out_c < 1 << 19 {
             return tiles;
         }
-        let strided = c.stride == 2 || c.kernel == 1;
-        let (tm, tn) = if strided && c.out_c >= 128 {
+        let strided = self.stride == 2 || self.kernel == 1;
+        let (tm, tn) = if strided && self.out_c >= 128 {
             (16, 16)
         } else {
             (32, 8)
@@ -86,19 +112,9 @@ impl Conv2d {
         }
     }
 
-    /// `residual`, when given, has the output's shape and is added before the ReLU.
-    #[allow(clippy::too_many_arguments)]
-    pub fn build(
-        &self,
-        engine: &Engine,
-        input: &GpuTensor,
-        weight: &GpuTensor,
-        bias: &GpuTensor,
-        residual: Option<&GpuTensor>,
-        output: &GpuTensor,
-        tiles: Option<Tiles>,
-    ) -> Result<Dispatch> {
+    pub fn build(&self, engine: &Engine, io: ConvIo<'_>) -> Result<Dispatch> {
         let what = "conv2d";
+        let (in_h, in_w) = (self.input.height, self.input.width);
         require(self.in_c.is_multiple_of(4) && self.in_c > 0, what, || {
             format!(
                 "input channels {} must be a positive multiple of 4",
@@ -108,46 +124,48 @@ impl Conv2d {
         require(
             self.kernel > 0
                 && self.stride > 0
-                && self.in_h + 2 * self.pad >= self.kernel
-                && self.in_w + 2 * self.pad >= self.kernel,
+                && in_h + 2 * self.pad >= self.kernel
+                && in_w + 2 * self.pad >= self.kernel,
             what,
             || {
                 format!(
-                    "kernel {} does not fit input {}x{} with pad {}",
-                    self.kernel, self.in_h, self.in_w, self.pad
+                    "kernel {} does not fit input {} with pad {}",
+                    self.kernel, self.input, self.pad
                 )
             },
         )?;
-        let (oh, ow) = self.out_hw();
-        let out_len = self.batch * oh * ow * self.out_c;
+        let out = self.out_size();
+        let out_len = self.batch * out.pixels() * self.out_c;
         require_len(
             "conv2d input",
-            input,
-            self.batch * self.in_h * self.in_w * self.in_c,
+            io.input,
+            self.batch * self.input.pixels() * self.in_c,
         )?;
-        require_len("conv2d weight", weight, self.weight_len())?;
-        require_len("conv2d bias", bias, self.out_c)?;
-        require_len("conv2d output", output, out_len)?;
-        if let Some(r) = residual {
+        require_len("conv2d weight", io.weight, self.weight_len())?;
+        require_len("conv2d bias", io.bias, self.out_c)?;
+        require_len("conv2d output", io.output, out_len)?;
+        if let Some(r) = io.residual {
             require_len("conv2d residual", r, out_len)?;
         }
-        let tiles = tiles.unwrap_or_else(|| Self::tiles_for(engine, self, self.batch * oh * ow));
+        let tiles = self
+            .tiles
+            .unwrap_or_else(|| self.default_tiles(engine, self.batch * out.pixels()));
         require(tiles.tn.is_multiple_of(4), what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;
         let params = Params {
-            in_h: to_u32(what, self.in_h)?,
-            in_w: to_u32(what, self.in_w)?,
+            in_h: to_u32(what, in_h)?,
+            in_w: to_u32(what, in_w)?,
             in_c4: to_u32(what, self.in_c / 4)?,
-            out_h: to_u32(what, oh)?,
-            out_w: to_u32(what, ow)?,
+            out_h: to_u32(what, out.height)?,
+            out_w: to_u32(what, out.width)?,
             out_c: to_u32(what, self.out_c)?,
             kh: to_u32(what, self.kernel)?,
             kw: to_u32(what, self.kernel)?,
             stride: to_u32(what, self.stride)?,
             pad: to_u32(what, self.pad)?,
             batch: to_u32(what, self.batch)?,
-            flags: u32::from(residual.is_some()) | (u32::from(self.relu) << 1),
+            flags: bit(io.residual.is_some(), flag::RESIDUAL) | bit(self.relu, flag::RELU),
         };
         let spec = Spec::new()
             .with("TM", tiles.tm)
@@ -155,12 +173,23 @@ impl Conv2d {
             .with("WG_X", tiles.wg_x)
             .with("WG_Y", tiles.wg_y);
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
-        let gy = groups(what, self.batch * oh * ow, (tiles.tm * tiles.wg_y) as usize)?;
+        let gy = groups(
+            what,
+            self.batch * out.pixels(),
+            (tiles.tm * tiles.wg_y) as usize,
+        )?;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &[input, weight, bias, residual.unwrap_or(bias), output],
+            // Without a residual the binding still needs a buffer: the bias, unread.
+            tensors: &[
+                io.input,
+                io.weight,
+                io.bias,
+                io.residual.unwrap_or(io.bias),
+                io.output,
+            ],
             groups: [gx, gy, 1],
             flops: self.flops(),
         })

@@ -7,7 +7,7 @@ use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
-const KERNEL: Kernel = Kernel {
+pub(crate) const KERNEL: Kernel = Kernel {
     name: "gather",
     source: include_str!("../../shaders/gather.wgsl"),
     entry: "main",
@@ -17,6 +17,8 @@ const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
 const WG: usize = 64;
 
@@ -31,15 +33,21 @@ pub struct Gather {
     pub src_batch: usize,
 }
 
+/// `dst[b, i] = src[b, indices[b * rows + i]]`, with `dst` rows packed.
+#[derive(Copy, Clone)]
+pub struct GatherIo<'a> {
+    pub src: &'a GpuTensor,
+    pub indices: &'a GpuTensor,
+    pub dst: &'a GpuTensor,
+}
+
 impl Gather {
-    /// `dst[b, i] = src[b, idx[b * rows + i]]`, with `dst` rows packed.
-    pub fn build(
-        &self,
-        engine: &Engine,
-        src: &GpuTensor,
-        idx: &GpuTensor,
-        dst: &GpuTensor,
-    ) -> Result<Dispatch> {
+    pub fn build(&self, engine: &Engine, io: GatherIo<'_>) -> Result<Dispatch> {
+        let GatherIo {
+            src,
+            indices: idx,
+            dst,
+        } = io;
         let what = "gather";
         require(
             self.row_len.is_multiple_of(4) && self.row_len > 0,

@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{groups, require, require_len, to_u32};
+use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -10,6 +10,27 @@ use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 const SOURCE: &str = include_str!("../../shaders/matmul.wgsl");
 const TEX_SOURCE: &str = include_str!("../../shaders/matmul_tex.wgsl");
 const SCALAR_SOURCE: &str = include_str!("../../shaders/matmul_scalar.wgsl");
+
+/// Bits of `Params::flags`.
+mod flag {
+    pub const BIAS: u32 = 1 << 0;
+    pub const RELU: u32 = 1 << 1;
+    pub const ADDEND: u32 = 1 << 2;
+    /// Rows of C (and the addend) are whole vec4s: the texture kernel stores four columns.
+    pub const VEC4_ROWS: u32 = 1 << 3;
+}
+const HOST: &[(&str, u32)] = &[
+    ("FLAG_BIAS", flag::BIAS),
+    ("FLAG_RELU", flag::RELU),
+    ("FLAG_ADDEND", flag::ADDEND),
+];
+const TEX_HOST: &[(&str, u32)] = &[
+    ("FLAG_BIAS", flag::BIAS),
+    ("FLAG_RELU", flag::RELU),
+    ("FLAG_ADDEND", flag::ADDEND),
+    ("FLAG_VEC4_ROWS", flag::VEC4_ROWS),
+];
+const PARAMS: usize = std::mem::size_of::<Params>();
 const BINDINGS: &[Access] = &[
     Access::Uniform,
     Access::Read,
@@ -18,13 +39,15 @@ const BINDINGS: &[Access] = &[
     Access::Read,
     Access::ReadWrite,
 ];
-const LINEAR: Kernel = Kernel {
+pub(crate) const LINEAR: Kernel = Kernel {
     name: "matmul",
     source: SOURCE,
     entry: "linear",
     bindings: BINDINGS,
+    params_bytes: PARAMS,
+    host: HOST,
 };
-const MATMUL_TEX: Kernel = Kernel {
+pub(crate) const MATMUL_TEX: Kernel = Kernel {
     name: "matmul_tex",
     source: TEX_SOURCE,
     entry: "main",
@@ -36,9 +59,11 @@ const MATMUL_TEX: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    params_bytes: PARAMS,
+    host: TEX_HOST,
 };
 /// The texture kernel with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
-const MATMUL_TEX_PARTIALS: Kernel = Kernel {
+pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
     name: "matmul_tex",
     source: TEX_SOURCE,
     entry: "main",
@@ -52,12 +77,16 @@ const MATMUL_TEX_PARTIALS: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    params_bytes: PARAMS,
+    host: TEX_HOST,
 };
-const SCALAR: Kernel = Kernel {
+pub(crate) const SCALAR: Kernel = Kernel {
     name: "matmul_scalar",
     source: SCALAR_SOURCE,
     entry: "main",
     bindings: BINDINGS,
+    params_bytes: PARAMS,
+    host: HOST,
 };
 
 /// Layout of the second operand.
@@ -146,12 +175,62 @@ pub struct Matmul {
     /// Row stride of C (defaults to N) and where C starts.
     pub c_stride: usize,
     pub c_offset: usize,
-    /// Independent products along the grid's z axis, with per-problem strides.
+    /// Independent products along the grid's z axis, with per-problem strides (the addend's:
+    /// 0 shares one addend across problems).
     pub batch: usize,
     pub a_batch: usize,
     pub b_batch: usize,
     pub c_batch: usize,
+    pub addend_batch: usize,
     pub tiles: Option<Tiles>,
+}
+
+/// The tensors of one product. `addend` (C's row layout) is added before the ReLU;
+/// `row_partials` asks for per-row partial dot products of the finished outputs (see
+/// [`Matmul::row_partials`]).
+#[derive(Copy, Clone)]
+pub struct MatmulIo<'a> {
+    pub a: &'a GpuTensor,
+    pub b: &'a GpuTensor,
+    pub c: &'a GpuTensor,
+    pub bias: Option<&'a GpuTensor>,
+    pub addend: Option<&'a GpuTensor>,
+    pub row_partials: Option<RowPartialsIo<'a>>,
+}
+
+/// `weight` (`[N]`): the following N -> 1 layer's weight; `out`: `[batch * M, stride]` partials.
+#[derive(Copy, Clone)]
+pub struct RowPartialsIo<'a> {
+    pub weight: &'a GpuTensor,
+    pub out: &'a GpuTensor,
+}
+
+impl<'a> MatmulIo<'a> {
+    pub fn new(a: &'a GpuTensor, b: &'a GpuTensor, c: &'a GpuTensor) -> Self {
+        Self {
+            a,
+            b,
+            c,
+            bias: None,
+            addend: None,
+            row_partials: None,
+        }
+    }
+
+    pub fn bias(mut self, bias: Option<&'a GpuTensor>) -> Self {
+        self.bias = bias;
+        self
+    }
+
+    pub fn addend(mut self, addend: &'a GpuTensor) -> Self {
+        self.addend = Some(addend);
+        self
+    }
+
+    pub fn row_partials(mut self, weight: &'a GpuTensor, out: &'a GpuTensor) -> Self {
+        self.row_partials = Some(RowPartialsIo { weight, out });
+        self
+    }
 }
 
 impl Matmul {
@@ -171,6 +250,7 @@ impl Matmul {
             a_batch: 0,
             b_batch: 0,
             c_batch: 0,
+            addend_batch: 0,
             tiles: None,
         }
     }
@@ -210,7 +290,12 @@ impl Matmul {
         self
     }
 
-    pub fn tiles(mut self, tiles: Tiles) -> Self {
+    pub fn addend_batch(mut self, stride: usize) -> Self {
+        self.addend_batch = stride;
+        self
+    }
+
+    pub fn with_tiles(mut self, tiles: Tiles) -> Self {
         self.tiles = Some(tiles);
         self
     }
@@ -230,33 +315,7 @@ impl Matmul {
             && n_ok
     }
 
-    /// Builds the dispatch writing `c` from `a`, `b` and optionally `bias` (`[N]`).
-    pub fn build(
-        &self,
-        engine: &Engine,
-        a: &GpuTensor,
-        b: &GpuTensor,
-        bias: Option<&GpuTensor>,
-        c: &GpuTensor,
-    ) -> Result<Dispatch> {
-        self.build_with_addend(engine, a, b, bias, None, c)
-    }
-
-    /// As [`Matmul::build`], adding `addend` (C's row layout; `(tensor, batch stride)`, stride 0
-    /// to share it across problems) before the ReLU.
-    pub fn build_with_addend(
-        &self,
-        engine: &Engine,
-        a: &GpuTensor,
-        b: &GpuTensor,
-        bias: Option<&GpuTensor>,
-        addend: Option<(&GpuTensor, usize)>,
-        c: &GpuTensor,
-    ) -> Result<Dispatch> {
-        self.build_full(engine, a, b, bias, addend, None, c)
-    }
-
-    /// Where [`Matmul::build_with_row_partials`] writes: `None` unless the texture kernel runs.
+    /// Where row partials go: `None` unless the texture kernel runs.
     pub fn row_partials(&self, engine: &Engine) -> Option<RowPartials> {
         if !self.vectorised() || self.b_layout != BLayout::RowMajor {
             return None;
@@ -269,24 +328,6 @@ impl Matmul {
         })
     }
 
-    /// As [`Matmul::build`], also writing, for every row of C, the dot product of each tile's
-    /// finished outputs (bias, ReLU) with `head_weight` (`[N]`) into `partials`
-    /// (`[batch * M, stride]`, laid out as [`Matmul::row_partials`] says). A following N -> 1
-    /// layer over a group of columns is then a sum of partials ([`PartialSums`](super::partial_sums::PartialSums)).
-    #[allow(clippy::too_many_arguments)]
-    pub fn build_with_row_partials(
-        &self,
-        engine: &Engine,
-        a: &GpuTensor,
-        b: &GpuTensor,
-        bias: Option<&GpuTensor>,
-        head_weight: &GpuTensor,
-        partials: &GpuTensor,
-        c: &GpuTensor,
-    ) -> Result<Dispatch> {
-        self.build_full(engine, a, b, bias, None, Some((head_weight, partials)), c)
-    }
-
     /// The tiles the product runs with: those set, else the policy of [`Tiles::for_problem`].
     pub fn effective_tiles(&self, engine: &Engine) -> Tiles {
         self.tiles.unwrap_or_else(|| {
@@ -294,17 +335,11 @@ impl Matmul {
         })
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn build_full(
-        &self,
-        engine: &Engine,
-        a: &GpuTensor,
-        b: &GpuTensor,
-        bias: Option<&GpuTensor>,
-        addend: Option<(&GpuTensor, usize)>,
-        row_partials: Option<(&GpuTensor, &GpuTensor)>,
-        c: &GpuTensor,
-    ) -> Result<Dispatch> {
+    /// The dispatch writing `io.c`. With row partials, every row of C also gets the dot product
+    /// of each tile's finished outputs (bias, ReLU) with the partials' weight, laid out as
+    /// [`Matmul::row_partials`] says; a following N -> 1 layer over a group of columns is then
+    /// a sum of partials ([`PartialSums`](super::partial_sums::PartialSums)).
+    pub fn build(&self, engine: &Engine, io: MatmulIo<'_>) -> Result<Dispatch> {
         let what = "matmul";
         require(self.m > 0 && self.n > 0 && self.k > 0, what, || {
             format!("empty product {}x{}x{}", self.m, self.n, self.k)
@@ -322,7 +357,7 @@ impl Matmul {
         let last = self.batch - 1;
         require_len(
             "matmul A",
-            a,
+            io.a,
             self.a_offset + last * self.a_batch + (self.m - 1) * self.a_stride + self.k,
         )?;
         let b_len = match self.b_layout {
@@ -341,34 +376,34 @@ impl Matmul {
                 }
             }
         };
-        require_len("matmul B", b, last * self.b_batch + b_len)?;
+        require_len("matmul B", io.b, last * self.b_batch + b_len)?;
         require_len(
             "matmul C",
-            c,
+            io.c,
             self.c_offset + last * self.c_batch + (self.m - 1) * self.c_stride + self.n,
         )?;
-        if let Some(bias) = bias {
+        if let Some(bias) = io.bias {
             require_len("matmul bias", bias, self.n)?;
         }
-        if let Some((r, r_batch)) = addend {
+        if let Some(r) = io.addend {
             require_len(
                 "matmul addend",
                 r,
-                last * r_batch + (self.m - 1) * self.c_stride + self.n,
+                last * self.addend_batch + (self.m - 1) * self.c_stride + self.n,
             )?;
         }
         let tiles = self.effective_tiles(engine);
         let vec = self.vectorised();
-        let partial_stride = match (row_partials, self.row_partials(engine)) {
+        let partial_stride = match (io.row_partials, self.row_partials(engine)) {
             (None, _) => 0,
-            (Some((w, out)), Some(layout)) => {
-                require(addend.is_none(), what, || {
+            (Some(rp), Some(layout)) => {
+                require(io.addend.is_none(), what, || {
                     "row partials take no addend".into()
                 })?;
-                require_len("matmul head weight", w, self.n)?;
+                require_len("matmul head weight", rp.weight, self.n)?;
                 require_len(
                     "matmul row partials",
-                    out,
+                    rp.out,
                     self.batch * self.m * layout.stride,
                 )?;
                 layout.stride
@@ -382,7 +417,7 @@ impl Matmul {
         };
         let (kernel, spec, div) = match (vec, self.b_layout) {
             (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),
-            (true, BLayout::RowMajor) if row_partials.is_some() => (
+            (true, BLayout::RowMajor) if io.row_partials.is_some() => (
                 &MATMUL_TEX_PARTIALS,
                 tiles.tex_spec().with("ROW_PARTIALS", 1u32),
                 4,
@@ -399,14 +434,16 @@ impl Matmul {
         require(tiles.tn.is_multiple_of(4) || !vec, what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;
+        let addend_batch = io.addend.map_or(0, |_| self.addend_batch);
+        let vec4_rows = vec && self.whole_vec4_rows(io.addend.map(|_| addend_batch));
         let params = Params {
             m: to_u32(what, self.m)?,
             n: to_u32(what, self.n)?,
             k: to_u32(what, self.k)?,
-            flags: u32::from(bias.is_some())
-                | (u32::from(self.relu) << 1)
-                | (u32::from(addend.is_some()) << 2)
-                | (u32::from(vec && self.whole_vec4_rows(addend.map(|(_, s)| s))) << 3),
+            flags: bit(io.bias.is_some(), flag::BIAS)
+                | bit(self.relu, flag::RELU)
+                | bit(io.addend.is_some(), flag::ADDEND)
+                | bit(vec4_rows, flag::VEC4_ROWS),
             a_stride: to_u32(what, self.a_stride / div)?,
             a_offset: to_u32(what, self.a_offset / div)?,
             c_stride: to_u32(what, self.c_stride)?,
@@ -415,36 +452,29 @@ impl Matmul {
             a_batch: to_u32(what, self.a_batch / div)?,
             b_batch: to_u32(what, self.b_batch / div)?,
             c_batch: to_u32(what, self.c_batch)?,
-            r_batch: to_u32(what, addend.map_or(0, |(_, s)| s))?,
+            r_batch: to_u32(what, addend_batch)?,
             b_stride: to_u32(what, self.b_stride / div)?,
             partial_stride: to_u32(what, partial_stride)?,
             _pad: 0,
         };
         // Bias and addend bindings exist even when the flags leave them unread.
-        let unused = engine.unused_storage();
+        let unused = engine.unused_storage()?;
         let gx = groups(what, self.n, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(what, self.m, (tiles.tm * tiles.wg_y) as usize)?;
+        let bias = io.bias.unwrap_or(&unused);
         engine.dispatch(DispatchDesc {
             kernel,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &match row_partials {
-                None => vec![
-                    a,
-                    b,
-                    bias.unwrap_or(&unused),
-                    addend.map_or(&unused, |(r, _)| r),
-                    c,
-                ],
-                Some((w, out)) => vec![a, b, bias.unwrap_or(&unused), &unused, c, w, out],
+            tensors: &match io.row_partials {
+                None => vec![io.a, io.b, bias, io.addend.unwrap_or(&unused), io.c],
+                Some(rp) => vec![io.a, io.b, bias, &unused, io.c, rp.weight, rp.out],
             },
             groups: [gx, gy, to_u32(what, self.batch)?],
             flops: self.flops(),
         })
     }
-}
 
-impl Matmul {
     /// Whether every row of C (and of the addend) starts on a vec4 and holds whole vec4s, so
     /// the texture kernel can store four columns at once.
     fn whole_vec4_rows(&self, r_batch: Option<usize>) -> bool {

@@ -1,5 +1,10 @@
-//! One thin wrapper per shader: its uniform layout, its checks and its grid. Wrappers build a
-//! [`Dispatch`](crate::gpu::Dispatch) once; running it is the caller's business.
+//! One thin wrapper per shader: its uniform layout, its checks and its grid.
+//!
+//! Every wrapper has the same shape: a plain struct of the problem's geometry (sizes, strides,
+//! flags; tile sizes as `tiles: Option<..>`, set with `with_tiles`), a `..Io` struct naming the
+//! tensors it reads and writes, and `build(&self, engine, io)`, which checks both and records a
+//! [`Dispatch`](crate::gpu::Dispatch) (Winograd, three steps, records a `Vec`). Running it is
+//! the caller's business.
 
 pub mod attention;
 pub mod conv2d;
@@ -15,53 +20,38 @@ pub mod topk;
 pub mod winograd;
 
 use crate::error::{Error, Result};
+use crate::gpu::shader::Kernel;
 use crate::gpu::GpuTensor;
 
-/// Every shader file, for validation without a GPU: `(file name, source)`.
-pub const SHADERS: &[(&str, &str)] = &[
-    (
-        "attention.wgsl",
-        include_str!("../../shaders/attention.wgsl"),
-    ),
-    ("conv2d.wgsl", include_str!("../../shaders/conv2d.wgsl")),
-    ("gather.wgsl", include_str!("../../shaders/gather.wgsl")),
-    (
-        "layernorm.wgsl",
-        include_str!("../../shaders/layernorm.wgsl"),
-    ),
-    ("matmul.wgsl", include_str!("../../shaders/matmul.wgsl")),
-    (
-        "matmul_tex.wgsl",
-        include_str!("../../shaders/matmul_tex.wgsl"),
-    ),
-    (
-        "matmul_scalar.wgsl",
-        include_str!("../../shaders/matmul_scalar.wgsl"),
-    ),
-    (
-        "partial_sums.wgsl",
-        include_str!("../../shaders/partial_sums.wgsl"),
-    ),
-    ("pool.wgsl", include_str!("../../shaders/pool.wgsl")),
-    (
-        "space_to_depth.wgsl",
-        include_str!("../../shaders/space_to_depth.wgsl"),
-    ),
-    (
-        "preprocess.wgsl",
-        include_str!("../../shaders/preprocess.wgsl"),
-    ),
-    ("scoring.wgsl", include_str!("../../shaders/scoring.wgsl")),
-    ("topk.wgsl", include_str!("../../shaders/topk.wgsl")),
-    (
-        "winograd_in.wgsl",
-        include_str!("../../shaders/winograd_in.wgsl"),
-    ),
-    (
-        "winograd_out.wgsl",
-        include_str!("../../shaders/winograd_out.wgsl"),
-    ),
+/// Every kernel, for validation without a GPU (each shader file at least once).
+pub const ALL: &[&Kernel] = &[
+    &attention::KERNEL,
+    &conv2d::KERNEL,
+    &gather::KERNEL,
+    &layernorm::KERNEL,
+    &matmul::LINEAR,
+    &matmul::MATMUL_TEX,
+    &matmul::MATMUL_TEX_PARTIALS,
+    &matmul::SCALAR,
+    &partial_sums::KERNEL,
+    &pool::MAX,
+    &pool::ADAPTIVE,
+    &preprocess::KERNEL,
+    &scoring::KERNEL,
+    &space_to_depth::KERNEL,
+    &topk::KERNEL,
+    &winograd::INPUT,
+    &winograd::OUTPUT,
 ];
+
+/// `flag` when `on`: one bit of a uniform's `flags`.
+pub(crate) fn bit(on: bool, flag: u32) -> u32 {
+    if on {
+        flag
+    } else {
+        0
+    }
+}
 
 /// Fails unless `t` holds at least `needed` 32-bit elements.
 pub(crate) fn require_len(what: &str, t: &GpuTensor, needed: usize) -> Result<()> {

@@ -8,7 +8,7 @@ use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
-const KERNEL: Kernel = Kernel {
+pub(crate) const KERNEL: Kernel = Kernel {
     name: "partial_sums",
     source: include_str!("../../shaders/partial_sums.wgsl"),
     entry: "main",
@@ -18,6 +18,8 @@ const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
 const WG: usize = 64;
 
@@ -33,14 +35,20 @@ pub struct PartialSums {
     pub out_offset: usize,
 }
 
+#[derive(Copy, Clone)]
+pub struct PartialSumsIo<'a> {
+    pub partials: &'a GpuTensor,
+    pub bias: &'a GpuTensor,
+    pub out: &'a GpuTensor,
+}
+
 impl PartialSums {
-    pub fn build(
-        &self,
-        engine: &Engine,
-        partials: &GpuTensor,
-        bias: &GpuTensor,
-        out: &GpuTensor,
-    ) -> Result<Dispatch> {
+    pub fn build(&self, engine: &Engine, io: PartialSumsIo<'_>) -> Result<Dispatch> {
+        let PartialSumsIo {
+            partials,
+            bias,
+            out,
+        } = io;
         let what = "partial_sums";
         require(
             self.rows > 0 && self.group > 0 && self.groups > 0,

@@ -6,110 +6,134 @@ use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::Size;
 
 const SOURCE: &str = include_str!("../../shaders/pool.wgsl");
 const BINDINGS: &[Access] = &[Access::Uniform, Access::Texture, Access::ReadWrite];
-const MAX: Kernel = Kernel {
+pub(crate) const MAX: Kernel = Kernel {
     name: "pool",
     source: SOURCE,
     entry: "max_pool",
     bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
-const ADAPTIVE: Kernel = Kernel {
+pub(crate) const ADAPTIVE: Kernel = Kernel {
     name: "pool",
     source: SOURCE,
     entry: "adaptive_avg",
     bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
 const WG: usize = 64;
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
-pub enum Pool {
+pub enum PoolOp {
     Max {
         kernel: usize,
         stride: usize,
         pad: usize,
     },
     AdaptiveAvg {
-        out_h: usize,
-        out_w: usize,
+        out: Size,
     },
 }
 
-impl Pool {
-    pub fn out_hw(&self, in_h: usize, in_w: usize) -> (usize, usize) {
+impl PoolOp {
+    /// The ResNet stem's 3x3 / stride-2 / pad-1 max pool.
+    pub const STEM: PoolOp = PoolOp::Max {
+        kernel: 3,
+        stride: 2,
+        pad: 1,
+    };
+
+    pub fn out_size(&self, input: Size) -> Size {
         match *self {
-            Pool::Max {
+            PoolOp::Max {
                 kernel,
                 stride,
                 pad,
             } => {
                 let o = |x: usize| (x + 2 * pad - kernel) / stride + 1;
-                (o(in_h), o(in_w))
+                Size::new(o(input.width), o(input.height))
             }
-            Pool::AdaptiveAvg { out_h, out_w } => (out_h, out_w),
+            PoolOp::AdaptiveAvg { out } => out,
         }
     }
+}
 
-    /// Input `[batch, in_h, in_w, c]` channels-last, `c % 4 == 0`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn build(
-        &self,
-        engine: &Engine,
-        batch: usize,
-        in_h: usize,
-        in_w: usize,
-        c: usize,
-        input: &GpuTensor,
-        output: &GpuTensor,
-    ) -> Result<Dispatch> {
+/// `op` over `batch` channels-last images of `input` size with `channels % 4 == 0`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Pool {
+    pub op: PoolOp,
+    pub batch: usize,
+    pub input: Size,
+    pub channels: usize,
+}
+
+#[derive(Copy, Clone)]
+pub struct PoolIo<'a> {
+    pub input: &'a GpuTensor,
+    pub output: &'a GpuTensor,
+}
+
+impl Pool {
+    pub fn out_size(&self) -> Size {
+        self.op.out_size(self.input)
+    }
+
+    pub fn build(&self, engine: &Engine, io: PoolIo<'_>) -> Result<Dispatch> {
         let what = "pool";
+        let (c, input) = (self.channels, self.input);
         require(c.is_multiple_of(4) && c > 0, what, || {
             format!("channels {c} must be a positive multiple of 4")
         })?;
-        let (kernel, stride, pad, k) = match *self {
-            Pool::Max {
+        let (kernel, stride, pad, k) = match self.op {
+            PoolOp::Max {
                 kernel,
                 stride,
                 pad,
             } => {
                 require(
-                    pad < kernel && in_h + 2 * pad >= kernel && in_w + 2 * pad >= kernel,
+                    pad < kernel
+                        && input.height + 2 * pad >= kernel
+                        && input.width + 2 * pad >= kernel,
                     what,
-                    || format!("window {kernel} pad {pad} does not fit {in_h}x{in_w}"),
+                    || format!("window {kernel} pad {pad} does not fit {input}"),
                 )?;
                 (kernel, stride, pad, &MAX)
             }
-            Pool::AdaptiveAvg { out_h, out_w } => {
-                require(out_h > 0 && out_w > 0, what, || "empty output grid".into())?;
+            PoolOp::AdaptiveAvg { out } => {
+                require(out.pixels() > 0, what, || "empty output grid".into())?;
                 (0, 1, 0, &ADAPTIVE)
             }
         };
-        let (oh, ow) = self.out_hw(in_h, in_w);
-        require_len("pool input", input, batch * in_h * in_w * c)?;
-        let total = batch * oh * ow * c / 4;
-        require_len("pool output", output, total * 4)?;
+        let out = self.out_size();
+        require_len("pool input", io.input, self.batch * input.pixels() * c)?;
+        let total = self.batch * out.pixels() * c / 4;
+        require_len("pool output", io.output, total * 4)?;
         let params = Params {
-            in_h: to_u32(what, in_h)?,
-            in_w: to_u32(what, in_w)?,
+            in_h: to_u32(what, input.height)?,
+            in_w: to_u32(what, input.width)?,
             c4: to_u32(what, c / 4)?,
-            out_h: to_u32(what, oh)?,
-            out_w: to_u32(what, ow)?,
-            batch: to_u32(what, batch)?,
+            out_h: to_u32(what, out.height)?,
+            out_w: to_u32(what, out.width)?,
+            batch: to_u32(what, self.batch)?,
             kernel: to_u32(what, kernel)?,
             stride: to_u32(what, stride)?,
             pad: to_u32(what, pad)?,
             _pad: [0; 3],
         };
-        let flops = match *self {
-            Pool::Max { kernel, .. } => (total * 4 * kernel * kernel) as f64,
-            Pool::AdaptiveAvg { .. } => (batch * in_h * in_w * c) as f64,
+        let flops = match self.op {
+            PoolOp::Max { kernel, .. } => (total * 4 * kernel * kernel) as f64,
+            PoolOp::AdaptiveAvg { .. } => (self.batch * input.pixels() * c) as f64,
         };
         engine.dispatch(DispatchDesc {
             kernel: k,
             spec: Spec::new(),
             params: bytemuck::bytes_of(&params),
-            tensors: &[input, output],
+            tensors: &[io.input, io.output],
             groups: grid_2d(groups(what, total, WG)?),
             flops,
         })

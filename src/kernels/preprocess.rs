@@ -6,8 +6,9 @@ use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::Size;
 
-const KERNEL: Kernel = Kernel {
+pub(crate) const KERNEL: Kernel = Kernel {
     name: "preprocess",
     source: include_str!("../../shaders/preprocess.wgsl"),
     entry: "main",
@@ -18,6 +19,8 @@ const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
 const WG: usize = 64;
 pub const MAX_SEGMENTS: usize = 5;
@@ -105,17 +108,31 @@ fn check_window(layout: &StitchLayout) -> Result<()> {
     )
 }
 
-/// The load-time half of preprocessing: coefficient tables and the /255 table on the GPU.
+/// Resizes the layout's window to `out` pixels, written from pixel `out_offset` of the output
+/// (a batch slot); building it uploads the coefficient tables.
 pub struct Preprocess {
     layout: StitchLayout,
-    out_w: usize,
-    out_h: usize,
+    out: Size,
+    out_offset: usize,
     coeffs: GpuTensor,
     to_unit: GpuTensor,
 }
 
+/// `pixels`: the packed RGB bytes the layout's segments point into; `out`: `[.., h, w, 4]`
+/// floats.
+#[derive(Copy, Clone)]
+pub struct PreprocessIo<'a> {
+    pub pixels: &'a GpuTensor,
+    pub out: &'a GpuTensor,
+}
+
 impl Preprocess {
-    pub fn new(engine: &Engine, layout: StitchLayout, out_w: usize, out_h: usize) -> Result<Self> {
+    pub fn new(
+        engine: &Engine,
+        layout: StitchLayout,
+        out: Size,
+        out_offset: usize,
+    ) -> Result<Self> {
         let what = "preprocess";
         require(
             !layout.segments.is_empty() && layout.segments.len() <= MAX_SEGMENTS,
@@ -138,24 +155,24 @@ impl Preprocess {
                 )
             })?;
         }
-        require(out_w > 0 && out_h > 0, what, || "empty output".into())?;
-        let (xi, x0, x1) = opencv_linear_coeffs(layout.window_width, out_w);
-        let (yi, y0, y1) = opencv_linear_coeffs(layout.height, out_h);
+        require(out.pixels() > 0, what, || "empty output".into())?;
+        let (xi, x0, x1) = opencv_linear_coeffs(layout.window_width, out.width);
+        let (yi, y0, y1) = opencv_linear_coeffs(layout.height, out.height);
         let table: Vec<u32> = [xi, x0, x1, yi, y0, y1].concat();
         let coeffs = engine.upload_u32("resize coefficients", &table, &[table.len()])?;
         let unit: Vec<f32> = (0..256).map(|v| v as f32 / 255.0).collect();
         let to_unit = engine.upload_f32("u8 to unit", &unit, &[256])?;
         Ok(Self {
             layout,
-            out_w,
-            out_h,
+            out,
+            out_offset,
             coeffs,
             to_unit,
         })
     }
 
-    pub fn output_hw(&self) -> (usize, usize) {
-        (self.out_h, self.out_w)
+    pub fn out_size(&self) -> Size {
+        self.out
     }
 
     pub fn layout(&self) -> &StitchLayout {
@@ -164,28 +181,16 @@ impl Preprocess {
 
     /// Moves the window to start at `x_origin` in a dispatch built by [`Preprocess::build`]
     /// (the panoramic crop-and-shift), without rebuilding it.
-    pub fn shift(
-        &mut self,
-        engine: &Engine,
-        d: &Dispatch,
-        x_origin: usize,
-        out_offset: usize,
-    ) -> Result<()> {
+    pub fn shift(&mut self, engine: &Engine, d: &Dispatch, x_origin: usize) -> Result<()> {
         let mut moved = self.layout.clone();
         moved.x_origin = x_origin;
         check_window(&moved)?;
         self.layout = moved;
-        engine.update_params(d, bytemuck::bytes_of(&self.params(out_offset)?))
+        engine.update_params(d, bytemuck::bytes_of(&self.params()?))
     }
 
-    /// Writes `[out_h, out_w, 4]` floats starting at pixel `out_offset` of `out`.
-    pub fn build(
-        &self,
-        engine: &Engine,
-        pixels: &GpuTensor,
-        out: &GpuTensor,
-        out_offset: usize,
-    ) -> Result<Dispatch> {
+    /// Writes `[out.height, out.width, 4]` floats starting at pixel `out_offset` of `io.out`.
+    pub fn build(&self, engine: &Engine, io: PreprocessIo<'_>) -> Result<Dispatch> {
         let what = "preprocess";
         let l = &self.layout;
         let needed_bytes = l
@@ -194,21 +199,25 @@ impl Preprocess {
             .map(|s| s.byte_offset + (l.crop_y0 + l.height) * s.image_width * 3)
             .max()
             .unwrap_or(0);
-        require_len("preprocess pixels", pixels, needed_bytes.div_ceil(4))?;
-        let pixels_out = self.out_w * self.out_h;
-        require_len("preprocess output", out, (out_offset + pixels_out) * 4)?;
-        let params = self.params(out_offset)?;
+        require_len("preprocess pixels", io.pixels, needed_bytes.div_ceil(4))?;
+        let pixels_out = self.out.pixels();
+        require_len(
+            "preprocess output",
+            io.out,
+            (self.out_offset + pixels_out) * 4,
+        )?;
+        let params = self.params()?;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
             spec: Spec::new(),
             params: bytemuck::bytes_of(&params),
-            tensors: &[pixels, &self.coeffs, &self.to_unit, out],
+            tensors: &[io.pixels, &self.coeffs, &self.to_unit, io.out],
             groups: grid_2d(groups(what, pixels_out, WG)?),
             flops: (pixels_out * 30) as f64,
         })
     }
 
-    fn params(&self, out_offset: usize) -> Result<Params> {
+    fn params(&self) -> Result<Params> {
         let what = "preprocess";
         let l = &self.layout;
         let mut seg = [SegmentParams::zeroed(); MAX_SEGMENTS];
@@ -221,14 +230,14 @@ impl Preprocess {
             };
         }
         Ok(Params {
-            out_w: to_u32(what, self.out_w)?,
-            out_h: to_u32(what, self.out_h)?,
+            out_w: to_u32(what, self.out.width)?,
+            out_h: to_u32(what, self.out.height)?,
             src_w: to_u32(what, l.window_width)?,
             src_h: to_u32(what, l.height)?,
             segments: to_u32(what, l.segments.len())?,
             crop_y0: to_u32(what, l.crop_y0)?,
             x_origin: to_u32(what, l.x_origin)?,
-            out_offset: to_u32(what, out_offset)?,
+            out_offset: to_u32(what, self.out_offset)?,
             seg,
         })
     }

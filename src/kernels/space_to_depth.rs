@@ -14,12 +14,15 @@ use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::Size;
 
-const KERNEL: Kernel = Kernel {
+pub(crate) const KERNEL: Kernel = Kernel {
     name: "space_to_depth",
     source: include_str!("../../shaders/space_to_depth.wgsl"),
     entry: "main",
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
 };
 const WG: usize = 64;
 
@@ -51,17 +54,17 @@ impl BlockConv {
         4 * self.channels
     }
 
-    /// The output of the original convolution on an `h x w` input.
-    pub fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+    /// The output of the original convolution on an `input`-sized image.
+    pub fn out_size(&self, input: Size) -> Size {
         let o = |x: usize| (x + 2 * self.pad - self.kernel) / 2 + 1;
-        (o(h), o(w))
+        Size::new(o(input.width), o(input.height))
     }
 
     /// The block grid over which the stride-1 block conv (symmetric padding) has that output.
-    pub fn blocks_hw(&self, h: usize, w: usize) -> (usize, usize) {
-        let (oh, ow) = self.out_hw(h, w);
+    pub fn blocks(&self, input: Size) -> Size {
+        let out = self.out_size(input);
         let grid = |o: usize| o + self.block_kernel() - 1 - 2 * self.block_pad();
-        (grid(oh), grid(ow))
+        Size::new(grid(out.width), grid(out.height))
     }
 
     /// PyTorch's `[out_c, channels, k, k]` weight as the block conv's
@@ -88,47 +91,60 @@ impl BlockConv {
         }
         out
     }
+}
 
-    /// Writes the block image of `input` (`[batch, h, w, 4]`) into `output`
-    /// (`[batch, blocks_hw, 4 * channels]`).
-    pub fn build(
-        &self,
-        engine: &Engine,
-        batch: usize,
-        (h, w): (usize, usize),
-        input: &GpuTensor,
-        output: &GpuTensor,
-    ) -> Result<Dispatch> {
+/// Writes the block image of `batch` images of `input` size (`[batch, h, w, 4]`) as
+/// `[batch, blocks, 4 * channels]`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct SpaceToDepth {
+    pub block: BlockConv,
+    pub batch: usize,
+    pub input: Size,
+}
+
+#[derive(Copy, Clone)]
+pub struct SpaceToDepthIo<'a> {
+    pub input: &'a GpuTensor,
+    pub output: &'a GpuTensor,
+}
+
+impl SpaceToDepth {
+    pub fn build(&self, engine: &Engine, io: SpaceToDepthIo<'_>) -> Result<Dispatch> {
         let what = "space_to_depth";
+        let b = self.block;
         require(
-            Self::applies(self.channels, self.kernel, 2, self.pad) && h > 0 && w > 0,
+            BlockConv::applies(b.channels, b.kernel, 2, b.pad) && self.input.pixels() > 0,
             what,
-            || format!("{self:?} on a {h}x{w} input"),
+            || format!("{b:?} on a {} input", self.input),
         )?;
-        let (bh, bw) = self.blocks_hw(h, w);
-        require_len("space_to_depth input", input, batch * h * w * 4)?;
-        let blocks = batch * bh * bw;
+        let grid = b.blocks(self.input);
+        require_len(
+            "space_to_depth input",
+            io.input,
+            self.batch * self.input.pixels() * 4,
+        )?;
+        let blocks = self.batch * grid.pixels();
         require_len(
             "space_to_depth output",
-            output,
-            blocks * self.block_channels(),
+            io.output,
+            blocks * b.block_channels(),
         )?;
         let params = Params {
-            in_h: to_u32(what, h)?,
-            in_w: to_u32(what, w)?,
-            out_h: to_u32(what, bh)?,
-            out_w: to_u32(what, bw)?,
-            batch: to_u32(what, batch)?,
-            shift: to_u32(what, self.pad % 2)?,
+            in_h: to_u32(what, self.input.height)?,
+            in_w: to_u32(what, self.input.width)?,
+            out_h: to_u32(what, grid.height)?,
+            out_w: to_u32(what, grid.width)?,
+            batch: to_u32(what, self.batch)?,
+            shift: to_u32(what, b.pad % 2)?,
             _pad: [0; 2],
         };
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
             spec: Spec::new()
-                .with("C", to_u32(what, self.channels)?)
-                .with("OUT_C4", to_u32(what, self.channels)?),
+                .with("C", to_u32(what, b.channels)?)
+                .with("OUT_C4", to_u32(what, b.channels)?),
             params: bytemuck::bytes_of(&params),
-            tensors: &[input, output],
+            tensors: &[io.input, io.output],
             groups: grid_2d(groups(what, blocks, WG)?),
             flops: 0.0,
         })

@@ -7,20 +7,24 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::matmul::{BLayout, Matmul};
-use super::{groups, require, require_len, to_u32};
+use super::conv2d::{flag, ConvIo, EPILOGUE_HOST};
+use super::matmul::{BLayout, Matmul, MatmulIo};
+use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::Size;
 
-const INPUT: Kernel = Kernel {
+pub(crate) const INPUT: Kernel = Kernel {
     name: "winograd_in",
     source: include_str!("../../shaders/winograd_in.wgsl"),
     entry: "main",
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
+    params_bytes: std::mem::size_of::<InputParams>(),
+    host: &[],
 };
 
-const OUTPUT: Kernel = Kernel {
+pub(crate) const OUTPUT: Kernel = Kernel {
     name: "winograd_out",
     source: include_str!("../../shaders/winograd_out.wgsl"),
     entry: "main",
@@ -31,6 +35,8 @@ const OUTPUT: Kernel = Kernel {
         Access::Texture,
         Access::ReadWrite,
     ],
+    params_bytes: std::mem::size_of::<OutputParams>(),
+    host: EPILOGUE_HOST,
 };
 
 const WG: usize = 64;
@@ -39,13 +45,12 @@ const WG: usize = 64;
 const TILE: usize = 4;
 const XI: usize = 36;
 
-/// Geometry: input `[batch, h, w, in_c]`, output `[batch, h, w, out_c]`, both channel counts
-/// multiples of 4; weights from [`transform_weights`].
+/// Geometry: input `[batch, size.height, size.width, in_c]`, output the same with `out_c`
+/// channels, both channel counts multiples of 4; weights from [`transform_weights`].
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Winograd3x3 {
     pub batch: usize,
-    pub h: usize,
-    pub w: usize,
+    pub size: Size,
     pub in_c: usize,
     pub out_c: usize,
     pub relu: bool,
@@ -59,9 +64,16 @@ pub struct WinogradScratch {
     pub m: GpuTensor,
 }
 
+/// The convolution's tensors (`weight` from [`transform_weights`]) and the scratch.
+#[derive(Copy, Clone)]
+pub struct WinogradIo<'a> {
+    pub conv: ConvIo<'a>,
+    pub scratch: &'a WinogradScratch,
+}
+
 impl Winograd3x3 {
     fn tiles_per_image(&self) -> usize {
-        self.h.div_ceil(TILE) * self.w.div_ceil(TILE)
+        self.size.height.div_ceil(TILE) * self.size.width.div_ceil(TILE)
     }
 
     /// Images transformed per pass: as many as keep the scratch within one storage binding
@@ -80,20 +92,19 @@ impl Winograd3x3 {
         (XI * tiles * self.in_c, XI * tiles * self.out_c)
     }
 
-    /// The three steps writing `output` from `input`: `u` comes from [`transform_weights`],
-    /// `residual` (the output's shape) is added before the ReLU.
-    #[allow(clippy::too_many_arguments)]
-    pub fn build(
-        &self,
-        engine: &Engine,
-        input: &GpuTensor,
-        u: &GpuTensor,
-        bias: &GpuTensor,
-        residual: Option<&GpuTensor>,
-        output: &GpuTensor,
-        scratch: &WinogradScratch,
-    ) -> Result<Vec<Dispatch>> {
+    /// The steps writing `output` from `input` (three per pass): `residual` (the output's
+    /// shape) is added before the ReLU.
+    pub fn build(&self, engine: &Engine, io: WinogradIo<'_>) -> Result<Vec<Dispatch>> {
         let what = "winograd conv";
+        let ConvIo {
+            input,
+            weight: u,
+            bias,
+            residual,
+            output,
+        } = io.conv;
+        let scratch = io.scratch;
+        let (h, w) = (self.size.height, self.size.width);
         require(
             self.in_c.is_multiple_of(4) && self.out_c.is_multiple_of(4) && self.in_c > 0,
             what,
@@ -104,16 +115,15 @@ impl Winograd3x3 {
                 )
             },
         )?;
-        require(self.h > 0 && self.w > 0 && self.batch > 0, what, || {
+        require(h > 0 && w > 0 && self.batch > 0, what, || {
             "empty input".into()
         })?;
-        let pixels = self.batch * self.h * self.w;
+        let pixels = self.batch * self.size.pixels();
         let per_pass = self.images_per_pass(engine);
         require(per_pass > 0, what, || {
             format!(
-                "the transformed {}x{}x{} image exceeds one storage binding",
-                self.h,
-                self.w,
+                "the transformed {} image with {} channels exceeds one storage binding",
+                self.size,
                 self.in_c.max(self.out_c)
             )
         })?;
@@ -127,15 +137,15 @@ impl Winograd3x3 {
         if let Some(r) = residual {
             require_len("winograd residual", r, pixels * self.out_c)?;
         }
-        let tiles_w = self.w.div_ceil(TILE);
+        let tiles_w = w.div_ceil(TILE);
         let per_image = self.tiles_per_image();
         let mut work = Vec::new();
         for first in (0..self.batch).step_by(per_pass) {
             let images = per_pass.min(self.batch - first);
             let tiles = images * per_image;
             let input_params = InputParams {
-                h: to_u32(what, self.h)?,
-                w: to_u32(what, self.w)?,
+                h: to_u32(what, h)?,
+                w: to_u32(what, w)?,
                 c4: to_u32(what, self.in_c / 4)?,
                 tiles_w: to_u32(what, tiles_w)?,
                 tiles_per_image: to_u32(what, per_image)?,
@@ -160,17 +170,17 @@ impl Winograd3x3 {
                         self.in_c * self.out_c,
                         tiles * self.out_c,
                     )
-                    .build(engine, &scratch.v, u, None, &scratch.m)?,
+                    .build(engine, MatmulIo::new(&scratch.v, u, &scratch.m))?,
             );
             let output_params = OutputParams {
-                h: to_u32(what, self.h)?,
-                w: to_u32(what, self.w)?,
+                h: to_u32(what, h)?,
+                w: to_u32(what, w)?,
                 out_c: to_u32(what, self.out_c)?,
                 out_c4: to_u32(what, self.out_c / 4)?,
                 tiles_w: to_u32(what, tiles_w)?,
                 tiles_per_image: to_u32(what, per_image)?,
                 tiles: to_u32(what, tiles)?,
-                flags: u32::from(residual.is_some()) | (u32::from(self.relu) << 1),
+                flags: bit(residual.is_some(), flag::RESIDUAL) | bit(self.relu, flag::RELU),
                 first_image: to_u32(what, first)?,
                 _pad: [0; 3],
             };

@@ -1,12 +1,13 @@
 //! ResNet34 (torchvision/timm naming) with BatchNorm folded into each conv at load.
 
 use crate::error::{Error, Result};
-use crate::gpu::{Dispatch, Engine, GpuTensor, Lifetime, TensorAllocator};
-use crate::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d};
-use crate::kernels::pool::Pool;
-use crate::kernels::space_to_depth::BlockConv;
-use crate::kernels::winograd::{transform_weights, Winograd3x3, WinogradScratch};
-use crate::model::weights::WeightFile;
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
+use crate::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d, ConvIo};
+use crate::kernels::pool::{Pool, PoolIo, PoolOp};
+use crate::kernels::space_to_depth::{BlockConv, SpaceToDepth, SpaceToDepthIo};
+use crate::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
+use crate::model::weights::Loader;
+use crate::Size;
 
 const PREFIX: &str = "_backbone.image_encoder";
 const BLOCKS: [usize; 4] = [3, 4, 6, 3];
@@ -35,18 +36,26 @@ pub struct ConvBn {
     pub pad: usize,
 }
 
+/// A conv step of one backbone run: the conv on an `input`-sized image, its tensors.
+struct ConvStep<'a> {
+    batch: usize,
+    input: Size,
+    relu: bool,
+    io: ConvIo<'a>,
+}
+
 impl ConvBn {
-    /// `input_hw` is the size of the image this conv sees; a 3x3 / stride-1 conv whose
+    /// `input` is the size of the image this conv sees; a 3x3 / stride-1 conv whose
     /// transformed image fits one storage binding runs as Winograd.
     fn load(
-        engine: &Engine,
-        wf: &WeightFile,
+        l: &Loader<'_>,
         (conv, bn): (&str, &str),
         stride: usize,
-        input_hw: (usize, usize),
+        pad: usize,
+        input: Size,
     ) -> Result<Self> {
         let name = format!("{conv}.weight");
-        let shape = wf.shape(&name)?;
+        let shape = l.file.shape(&name)?;
         let [out_c, in_c, k, k2] = shape[..] else {
             return Err(Error::Tensor {
                 name,
@@ -59,8 +68,8 @@ impl ConvBn {
                 detail: format!("shape {shape:?}: kernel must be square"),
             });
         }
-        let w = wf.take(&name, &shape)?;
-        let bn_param = |p: &str| wf.take(&format!("{bn}.{p}"), &[out_c]);
+        let w = l.take(&name, &shape)?;
+        let bn_param = |p: &str| l.take(&format!("{bn}.{p}"), &[out_c]);
         let (folded, bias) = fold_batch_norm(
             &w,
             out_c,
@@ -76,22 +85,21 @@ impl ConvBn {
             && out_c.is_multiple_of(4)
             && Winograd3x3 {
                 batch: 1,
-                h: input_hw.0,
-                w: input_hw.1,
+                size: input,
                 in_c,
                 out_c,
                 relu: false,
                 max_images_per_pass: None,
             }
-            .images_per_pass(engine)
+            .images_per_pass(l.engine)
                 > 0;
         let lowering = if winograd {
             Lowering::Winograd
-        } else if BlockConv::applies(in_c, k, stride, k / 2) {
+        } else if BlockConv::applies(in_c, k, stride, pad) {
             Lowering::Blocks(BlockConv {
                 channels: in_c,
                 kernel: k,
-                pad: k / 2,
+                pad,
             })
         } else {
             Lowering::Direct
@@ -109,12 +117,12 @@ impl ConvBn {
             }
             Lowering::Direct => {
                 let (w, c4) = to_channels_last(&folded, out_c, in_c, k);
-                (w, c4, k, stride, k / 2)
+                (w, c4, k, stride, pad)
             }
         };
         Ok(Self {
-            weight: engine.upload_weights(conv, &w_gpu, &[w_gpu.len()])?,
-            bias: engine.upload_f32(bn, &bias, &[out_c])?,
+            weight: l.weights(conv, &w_gpu, &[w_gpu.len()])?,
+            bias: l.f32(bn, &bias, &[out_c])?,
             lowering,
             in_c: in_c4,
             out_c,
@@ -124,42 +132,42 @@ impl ConvBn {
         })
     }
 
-    /// The convolution that runs on an `h x w` input (for `Blocks`, the block conv on the block
-    /// grid; its output is the original conv's).
-    fn geometry(&self, batch: usize, h: usize, w: usize, relu: bool) -> Conv2d {
-        let (in_h, in_w) = match self.lowering {
-            Lowering::Blocks(bc) => bc.blocks_hw(h, w),
-            _ => (h, w),
+    /// The convolution that runs on an `input`-sized image (for `Blocks`, the block conv on the
+    /// block grid; its output is the original conv's).
+    fn geometry(&self, batch: usize, input: Size, relu: bool) -> Conv2d {
+        let input = match self.lowering {
+            Lowering::Blocks(bc) => bc.blocks(input),
+            _ => input,
         };
         Conv2d {
             batch,
-            in_h,
-            in_w,
+            input,
             in_c: self.in_c,
             out_c: self.out_c,
             kernel: self.kernel,
             stride: self.stride,
             pad: self.pad,
             relu,
+            tiles: None,
         }
     }
 
-    /// Elements of the block image the `Blocks` lowering writes for a batch of `h x w` inputs.
-    fn block_image_len(&self, batch: usize, h: usize, w: usize) -> usize {
+    fn out_size(&self, input: Size) -> Size {
+        self.geometry(1, input, false).out_size()
+    }
+
+    /// Elements of the block image the `Blocks` lowering writes for a batch of `input` images.
+    fn block_image_len(&self, batch: usize, input: Size) -> usize {
         match self.lowering {
-            Lowering::Blocks(bc) => {
-                let (bh, bw) = bc.blocks_hw(h, w);
-                batch * bh * bw * bc.block_channels()
-            }
+            Lowering::Blocks(bc) => batch * bc.blocks(input).pixels() * bc.block_channels(),
             _ => 0,
         }
     }
 
-    fn winograd(&self, batch: usize, h: usize, w: usize, relu: bool) -> Option<Winograd3x3> {
+    fn winograd(&self, batch: usize, size: Size, relu: bool) -> Option<Winograd3x3> {
         (self.lowering == Lowering::Winograd).then_some(Winograd3x3 {
             batch,
-            h,
-            w,
+            size,
             in_c: self.in_c,
             out_c: self.out_c,
             relu,
@@ -167,46 +175,67 @@ impl ConvBn {
         })
     }
 
-    /// The dispatches of this conv on a `[batch, h, w, in_c]` input.
-    #[allow(clippy::too_many_arguments)]
+    /// The tensors of this conv: reading `input`, adding `residual`, writing `output`.
+    fn io<'a>(
+        &'a self,
+        input: &'a GpuTensor,
+        residual: Option<&'a GpuTensor>,
+        output: &'a GpuTensor,
+    ) -> ConvIo<'a> {
+        ConvIo {
+            input,
+            weight: &self.weight,
+            bias: &self.bias,
+            residual,
+            output,
+        }
+    }
+
+    /// The dispatches of this conv.
     fn build(
         &self,
         engine: &Engine,
-        (batch, h, w): (usize, usize, usize),
-        relu: bool,
-        input: &GpuTensor,
-        residual: Option<&GpuTensor>,
-        output: &GpuTensor,
+        step: ConvStep<'_>,
         scratch: &ConvScratch,
     ) -> Result<Vec<Dispatch>> {
-        if let Some(wg) = self.winograd(batch, h, w, relu) {
+        let ConvStep {
+            batch,
+            input,
+            relu,
+            io,
+        } = step;
+        if let Some(wg) = self.winograd(batch, input, relu) {
             return wg.build(
                 engine,
-                input,
-                &self.weight,
-                &self.bias,
-                residual,
-                output,
-                &scratch.winograd,
+                WinogradIo {
+                    conv: io,
+                    scratch: &scratch.winograd,
+                },
             );
         }
         let mut work = Vec::new();
-        let conv_input = match self.lowering {
-            Lowering::Blocks(bc) => {
-                work.push(bc.build(engine, batch, (h, w), input, &scratch.blocks)?);
-                &scratch.blocks
+        let io = match self.lowering {
+            Lowering::Blocks(block) => {
+                let s2d = SpaceToDepth {
+                    block,
+                    batch,
+                    input,
+                };
+                work.push(s2d.build(
+                    engine,
+                    SpaceToDepthIo {
+                        input: io.input,
+                        output: &scratch.blocks,
+                    },
+                )?);
+                ConvIo {
+                    input: &scratch.blocks,
+                    ..io
+                }
             }
-            _ => input,
+            _ => io,
         };
-        work.push(self.geometry(batch, h, w, relu).build(
-            engine,
-            conv_input,
-            &self.weight,
-            &self.bias,
-            residual,
-            output,
-            None,
-        )?);
+        work.push(self.geometry(batch, input, relu).build(engine, io)?);
         Ok(work)
     }
 }
@@ -238,22 +267,17 @@ struct ConvScratch {
 }
 
 impl ResNet34 {
-    /// Loads the backbone for `h x w` inputs (the size decides which convs run as Winograd).
-    pub fn load(engine: &Engine, wf: &WeightFile, (h, w): (usize, usize)) -> Result<Self> {
+    /// Loads the backbone for `input`-sized images (the size decides which convs run as
+    /// Winograd).
+    pub fn load(l: &Loader<'_>, input: Size) -> Result<Self> {
         let stem = ConvBn::load(
-            engine,
-            wf,
+            l,
             (&format!("{PREFIX}.conv1"), &format!("{PREFIX}.bn1")),
             2,
-            (h, w),
+            3,
+            input,
         )?;
-        let (sh, sw) = stem.geometry(1, h, w, true).out_hw();
-        let mut hw = Pool::Max {
-            kernel: 3,
-            stride: 2,
-            pad: 1,
-        }
-        .out_hw(sh, sw);
+        let mut size = PoolOp::STEM.out_size(stem.out_size(input));
         let mut blocks = Vec::new();
         let mut in_c = stem.out_c;
         for (stage, &count) in BLOCKS.iter().enumerate() {
@@ -262,21 +286,19 @@ impl ResNet34 {
                 let stride = if b == 0 && stage > 0 { 2 } else { 1 };
                 let names = |conv: &str, bn: &str| (format!("{p}.{conv}"), format!("{p}.{bn}"));
                 let (c1, b1) = names("conv1", "bn1");
-                let conv1 = ConvBn::load(engine, wf, (&c1, &b1), stride, hw)?;
-                let out_hw = conv1.geometry(1, hw.0, hw.1, true).out_hw();
+                let conv1 = ConvBn::load(l, (&c1, &b1), stride, 1, size)?;
+                let out = conv1.out_size(size);
                 let (c2, b2) = names("conv2", "bn2");
-                let conv2 = ConvBn::load(engine, wf, (&c2, &b2), 1, out_hw)?;
+                let conv2 = ConvBn::load(l, (&c2, &b2), 1, 1, out)?;
                 let needs_down = stride != 1 || in_c != conv2.out_c;
                 let downsample = if needs_down {
                     let (cd, bd) = names("downsample.0", "downsample.1");
-                    let mut d = ConvBn::load(engine, wf, (&cd, &bd), stride, hw)?;
-                    d.pad = 0;
-                    Some(d)
+                    Some(ConvBn::load(l, (&cd, &bd), stride, 0, size)?)
                 } else {
                     None
                 };
                 in_c = conv2.out_c;
-                hw = out_hw;
+                size = out;
                 blocks.push(BasicBlock {
                     conv1,
                     conv2,
@@ -291,94 +313,58 @@ impl ResNet34 {
         })
     }
 
-    /// Spatial size of the final feature map for an `h x w` input.
-    pub fn output_hw(&self, h: usize, w: usize) -> (usize, usize) {
-        let mut hw = self.stem.geometry(1, h, w, true).out_hw();
-        hw = Pool::Max {
-            kernel: 3,
-            stride: 2,
-            pad: 1,
-        }
-        .out_hw(hw.0, hw.1);
+    /// Size of the final feature map for an `input`-sized image.
+    pub fn output_size(&self, input: Size) -> Size {
+        let mut size = PoolOp::STEM.out_size(self.stem.out_size(input));
         for b in &self.blocks {
-            hw = b.conv1.geometry(1, hw.0, hw.1, true).out_hw();
+            size = b.conv1.out_size(size);
         }
-        hw
+        size
     }
 
-    /// The backbone's intermediates, live for the allocator's current lifetime; the ring, which
-    /// ends up holding the last feature map, for `output_lifetime` (the rest of the ring for the
-    /// current one).
+    /// The backbone's intermediates for a batch of `input`-sized images.
     pub fn buffers(
         &self,
-        alloc: &mut TensorAllocator,
+        engine: &Engine,
+        arena: &mut Arena,
         batch: usize,
-        h: usize,
-        w: usize,
-        output_lifetime: Lifetime,
-    ) -> Result<BackboneBuffers> {
-        let engine = alloc.engine();
-        let stem = self.stem.geometry(batch, h, w, true).output_shape();
-        let (mut ch, mut cw) = Pool::Max {
-            kernel: 3,
-            stride: 2,
-            pad: 1,
-        }
-        .out_hw(stem[1], stem[2]);
-        let mut ring_len = batch * ch * cw * self.stem.out_c;
+        input: Size,
+    ) -> BackboneBuffers {
+        let stem = self.stem.geometry(batch, input, true).output_shape();
+        let mut size = PoolOp::STEM.out_size(Size::new(stem[2], stem[1]));
+        let mut ring_len = batch * size.pixels() * self.stem.out_c;
         let mut down_len = 1;
         let (mut v_len, mut m_len) = (1, 1);
-        let mut scratch_for = |conv: &ConvBn, h: usize, w: usize| {
-            if let Some(wg) = conv.winograd(batch, h, w, true) {
+        let mut scratch_for = |conv: &ConvBn, size: Size| {
+            if let Some(wg) = conv.winograd(batch, size, true) {
                 let (v, m) = wg.scratch_len(engine);
                 v_len = v_len.max(v);
                 m_len = m_len.max(m);
             }
         };
         for b in &self.blocks {
-            scratch_for(&b.conv1, ch, cw);
-            (ch, cw) = b.conv1.geometry(batch, ch, cw, true).out_hw();
-            scratch_for(&b.conv2, ch, cw);
-            let out = batch * ch * cw * b.conv2.out_c;
+            scratch_for(&b.conv1, size);
+            size = b.conv1.out_size(size);
+            scratch_for(&b.conv2, size);
+            let out = batch * size.pixels() * b.conv2.out_c;
             ring_len = ring_len.max(out);
             if b.downsample.is_some() {
                 down_len = down_len.max(out);
             }
         }
-        let scratch = alloc.lifetime();
-        let blocks_len = self.stem.block_image_len(batch, h, w).max(1);
-        let stem = alloc.tensor("stem", &stem)?;
-        let down = alloc.tensor("backbone downsample", &[down_len])?;
-        let conv_scratch = ConvScratch {
-            winograd: WinogradScratch {
-                v: alloc.tensor("winograd transformed input", &[v_len])?,
-                m: alloc.tensor("winograd products", &[m_len])?,
+        let blocks_len = self.stem.block_image_len(batch, input).max(1);
+        BackboneBuffers {
+            stem: arena.tensor("stem", &stem),
+            ring: ["backbone a", "backbone b", "backbone c"].map(|l| arena.tensor(l, &[ring_len])),
+            down: arena.tensor("backbone downsample", &[down_len]),
+            scratch: ConvScratch {
+                winograd: WinogradScratch {
+                    v: arena.tensor("winograd transformed input", &[v_len]),
+                    m: arena.tensor("winograd products", &[m_len]),
+                },
+                blocks: arena.tensor("stem block image", &[blocks_len]),
             },
-            blocks: alloc.tensor("stem block image", &[blocks_len])?,
-        };
-        let out = self.output_ring_index();
-        let mut ring_buffer = |i: usize, label: &str| {
-            alloc.live(if i == out { output_lifetime } else { scratch });
-            alloc.tensor(label, &[ring_len])
-        };
-        let ring = [
-            ring_buffer(0, "backbone a")?,
-            ring_buffer(1, "backbone b")?,
-            ring_buffer(2, "backbone c")?,
-        ];
-        alloc.live(scratch);
-        Ok(BackboneBuffers {
-            stem,
-            ring,
-            down,
-            scratch: conv_scratch,
-        })
-    }
-
-    /// Which ring buffer holds the last feature map: the pool writes buffer 0 and each block
-    /// moves its output two buffers on (the third holds its first conv's output).
-    fn output_ring_index(&self) -> usize {
-        (2 * self.blocks.len()) % 3
+        }
     }
 
     /// The dispatches from `input` (`[batch, h, w, 4]`) to the last feature map, and the buffer
@@ -388,86 +374,68 @@ impl ResNet34 {
         engine: &Engine,
         bufs: &'a BackboneBuffers,
         batch: usize,
-        h: usize,
-        w: usize,
+        size: Size,
         input: &GpuTensor,
     ) -> Result<(Vec<Dispatch>, &'a GpuTensor)> {
         let mut work = Vec::new();
         let scratch = &bufs.scratch;
-        work.extend(self.stem.build(
-            engine,
-            (batch, h, w),
+        let conv = |conv: &ConvBn, input: Size, relu, io| -> Result<Vec<Dispatch>> {
+            conv.build(
+                engine,
+                ConvStep {
+                    batch,
+                    input,
+                    relu,
+                    io,
+                },
+                scratch,
+            )
+        };
+        work.extend(conv(
+            &self.stem,
+            size,
             true,
-            input,
-            None,
-            &bufs.stem,
-            scratch,
+            self.stem.io(input, None, &bufs.stem),
         )?);
-        let (sh, sw) = self.stem.geometry(batch, h, w, true).out_hw();
-        let pool = Pool::Max {
-            kernel: 3,
-            stride: 2,
-            pad: 1,
+        let pool = Pool {
+            op: PoolOp::STEM,
+            batch,
+            input: self.stem.out_size(size),
+            channels: self.stem.out_c,
         };
         work.push(pool.build(
             engine,
-            batch,
-            sh,
-            sw,
-            self.stem.out_c,
-            &bufs.stem,
-            &bufs.ring[0],
+            PoolIo {
+                input: &bufs.stem,
+                output: &bufs.ring[0],
+            },
         )?);
-        let (mut ch, mut cw) = pool.out_hw(sh, sw);
+        let mut size = pool.out_size();
         let mut x = 0usize;
         for b in &self.blocks {
             let (t, o) = ((x + 1) % 3, (x + 2) % 3);
-            let at = (batch, ch, cw);
-            work.extend(b.conv1.build(
-                engine,
-                at,
+            let (ring_x, ring_t, ring_o) = (&bufs.ring[x], &bufs.ring[t], &bufs.ring[o]);
+            work.extend(conv(
+                &b.conv1,
+                size,
                 true,
-                &bufs.ring[x],
-                None,
-                &bufs.ring[t],
-                scratch,
+                b.conv1.io(ring_x, None, ring_t),
             )?);
-            let (nh, nw) = b.conv1.geometry(batch, ch, cw, true).out_hw();
             let residual = match &b.downsample {
                 Some(d) => {
-                    work.extend(d.build(
-                        engine,
-                        at,
-                        false,
-                        &bufs.ring[x],
-                        None,
-                        &bufs.down,
-                        scratch,
-                    )?);
+                    work.extend(conv(d, size, false, d.io(ring_x, None, &bufs.down))?);
                     &bufs.down
                 }
-                None => &bufs.ring[x],
+                None => ring_x,
             };
-            work.extend(b.conv2.build(
-                engine,
-                (batch, nh, nw),
+            size = b.conv1.out_size(size);
+            work.extend(conv(
+                &b.conv2,
+                size,
                 true,
-                &bufs.ring[t],
-                Some(residual),
-                &bufs.ring[o],
-                scratch,
+                b.conv2.io(ring_t, Some(residual), ring_o),
             )?);
-            (ch, cw) = (nh, nw);
             x = o;
-        }
-        if x != self.output_ring_index() {
-            return Err(Error::shape(
-                "backbone",
-                format!(
-                    "output landed in ring buffer {x}, its lifetime was given to buffer {}",
-                    self.output_ring_index()
-                ),
-            ));
         }
         Ok((work, &bufs.ring[x]))
     }

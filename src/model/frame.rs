@@ -1,5 +1,6 @@
 //! What the planner takes and returns.
 
+use crate::camera::InputKind;
 use crate::error::{Error, Result};
 
 /// An 8-bit RGB image, rows packed.
@@ -47,6 +48,25 @@ pub enum FrameImages {
     },
 }
 
+impl FrameImages {
+    pub fn kind(&self) -> InputKind {
+        match self {
+            FrameImages::Cameras { .. } => InputKind::Cameras,
+            FrameImages::Stitched(_) => InputKind::Stitched,
+            FrameImages::Panorama { .. } => InputKind::Panorama,
+        }
+    }
+
+    /// The images in upload order ([`InputKind::names`]).
+    pub fn images(&self) -> Vec<&RgbImage> {
+        match self {
+            FrameImages::Cameras { left, front, right } => vec![left, front, right],
+            FrameImages::Stitched(img) => vec![img],
+            FrameImages::Panorama { cameras, .. } => cameras.iter().collect(),
+        }
+    }
+}
+
 /// Ego status: driving command one-hot `[left, straight, right, unknown]`, velocity and
 /// acceleration `(x, y)` in the ego frame.
 #[derive(Copy, Clone, Debug, Default, PartialEq)]
@@ -57,7 +77,10 @@ pub struct EgoStatus {
 }
 
 impl EgoStatus {
-    pub fn to_features(&self) -> [f32; 8] {
+    /// Values the status encoding takes: the command's four, then velocity and acceleration.
+    pub const FEATURES: usize = 8;
+
+    pub fn to_features(&self) -> [f32; Self::FEATURES] {
         let c = self.driving_command;
         [
             c[0],

@@ -7,12 +7,58 @@
 //! one output column leaves seven of eight lanes of every texel fetch without work.
 
 use crate::error::Result;
-use crate::gpu::{Dispatch, Engine, GpuTensor, TensorAllocator};
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
 use crate::kernels::matmul::{Matmul, RowPartials, Tiles};
-use crate::kernels::partial_sums::PartialSums;
-use crate::kernels::scoring::Head;
-use crate::model::layers::{part, Linear};
-use crate::model::weights::WeightFile;
+use crate::kernels::partial_sums::{PartialSums, PartialSumsIo};
+use crate::kernels::scoring::LOGIT_ROWS;
+use crate::model::layers::Linear;
+use crate::model::weights::Loader;
+
+/// The nine heads, in the order of the official state_dict, which is also the order of the
+/// logit rows the scoring kernel reads.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Head {
+    NoAtFaultCollisions,
+    DrivableAreaCompliance,
+    TimeToCollision,
+    EgoProgress,
+    DrivingDirectionCompliance,
+    LaneKeeping,
+    TrafficLightCompliance,
+    HistoryComfort,
+    Imitation,
+}
+
+impl Head {
+    pub const COUNT: usize = LOGIT_ROWS;
+
+    pub const ALL: [Head; Head::COUNT] = [
+        Head::NoAtFaultCollisions,
+        Head::DrivableAreaCompliance,
+        Head::TimeToCollision,
+        Head::EgoProgress,
+        Head::DrivingDirectionCompliance,
+        Head::LaneKeeping,
+        Head::TrafficLightCompliance,
+        Head::HistoryComfort,
+        Head::Imitation,
+    ];
+
+    /// The key of this head in the official `heads` ModuleDict.
+    pub fn key(self) -> &'static str {
+        match self {
+            Head::NoAtFaultCollisions => "no_at_fault_collisions",
+            Head::DrivableAreaCompliance => "drivable_area_compliance",
+            Head::TimeToCollision => "time_to_collision_within_bound",
+            Head::EgoProgress => "ego_progress",
+            Head::DrivingDirectionCompliance => "driving_direction_compliance",
+            Head::LaneKeeping => "lane_keeping",
+            Head::TrafficLightCompliance => "traffic_light_compliance",
+            Head::HistoryComfort => "history_comfort",
+            Head::Imitation => "imi",
+        }
+    }
+}
 
 pub struct Heads {
     /// `[9 * ffn, d]`: every head's first layer, in [`Head::ALL`] order.
@@ -45,29 +91,39 @@ struct Fused {
     imi: (Tiles, RowPartials),
 }
 
-const IMI: usize = Head::ALL.len() - 1;
+const IMI: usize = Head::COUNT - 1;
+
+/// Which rows the heads run over: `n` rows per batch item, `chunk` rows per GEMM.
+#[derive(Copy, Clone, Debug)]
+pub struct HeadRows {
+    pub batch: usize,
+    pub n: usize,
+    pub chunk: usize,
+}
 
 impl Heads {
-    pub fn load(engine: &Engine, wf: &WeightFile, prefix: &str, d: usize) -> Result<Self> {
-        let ffn = wf
+    pub fn load(l: &Loader<'_>, prefix: &str, d: usize) -> Result<Self> {
+        let ffn = l
+            .file
             .shape(&format!("{prefix}.imi.0.weight"))?
             .first()
             .copied()
             .unwrap_or(0);
-        let mut w = Vec::with_capacity(9 * ffn * d);
-        let mut b = Vec::with_capacity(9 * ffn);
-        let mut last = Vec::with_capacity(9);
-        let mut logit_weight = vec![0.0f32; 9 * ffn];
+        let heads = Head::COUNT;
+        let mut w = Vec::with_capacity(heads * ffn * d);
+        let mut b = Vec::with_capacity(heads * ffn);
+        let mut last = Vec::with_capacity(heads);
+        let mut logit_weight = vec![0.0f32; heads * ffn];
         let mut logit_bias = Vec::with_capacity(IMI);
         let (mut imi_weight, mut imi_bias) = (Vec::new(), Vec::new());
         for (h, head) in Head::ALL.into_iter().enumerate() {
             let p = format!("{prefix}.{}", head.key());
-            w.extend(wf.take(&format!("{p}.0.weight"), &[ffn, d])?);
-            b.extend(wf.take(&format!("{p}.0.bias"), &[ffn])?);
+            w.extend(l.take(&format!("{p}.0.weight"), &[ffn, d])?);
+            b.extend(l.take(&format!("{p}.0.bias"), &[ffn])?);
             let out = format!("{p}.{}", if head == Head::Imitation { "4" } else { "2" });
-            let lw = wf.take(&format!("{out}.weight"), &[1, ffn])?;
-            let lb = wf.take(&format!("{out}.bias"), &[1])?;
-            last.push(Linear::from_data(engine, &out, &lw, Some(&lb), 1, ffn)?);
+            let lw = l.take(&format!("{out}.weight"), &[1, ffn])?;
+            let lb = l.take(&format!("{out}.bias"), &[1])?;
+            last.push(Linear::from_data(l, &out, &lw, Some(&lb), 1, ffn)?);
             if h == IMI {
                 (imi_weight, imi_bias) = (lw, lb);
             } else {
@@ -76,13 +132,13 @@ impl Heads {
             }
         }
         Ok(Self {
-            first: Linear::from_data(engine, prefix, &w, Some(&b), 9 * ffn, d)?,
-            imi_mid: Linear::load(engine, wf, &format!("{prefix}.imi.2"), ffn, ffn, true)?,
+            first: Linear::from_data(l, prefix, &w, Some(&b), heads * ffn, d)?,
+            imi_mid: Linear::load(l, &format!("{prefix}.imi.2"), ffn, ffn, true)?,
             last,
-            logit_weight: engine.upload_f32("head logit weights", &logit_weight, &[9 * ffn])?,
-            logit_bias: engine.upload_f32("head logit biases", &logit_bias, &[IMI])?,
-            imi_logit_weight: engine.upload_f32("imitation logit weight", &imi_weight, &[ffn])?,
-            imi_logit_bias: engine.upload_f32("imitation logit bias", &imi_bias, &[1])?,
+            logit_weight: l.f32("head logit weights", &logit_weight, &[heads * ffn])?,
+            logit_bias: l.f32("head logit biases", &logit_bias, &[IMI])?,
+            imi_logit_weight: l.f32("imitation logit weight", &imi_weight, &[ffn])?,
+            imi_logit_bias: l.f32("imitation logit bias", &imi_bias, &[1])?,
             ffn,
         })
     }
@@ -95,7 +151,7 @@ impl Heads {
             .limits()
             .max_storage_buffer_binding_size
             .min(96 << 20) as usize;
-        let most = (limit / (9 * self.ffn * 4)).clamp(1, n.max(1));
+        let most = (limit / (Head::COUNT * self.ffn * 4)).clamp(1, n.max(1));
         let chunks = n.max(1).div_ceil(most);
         n.max(1).div_ceil(chunks)
     }
@@ -108,7 +164,7 @@ impl Heads {
         self.imi_mid
             .product(rows)
             .relu(true)
-            .a_view(9 * self.ffn, IMI * self.ffn)
+            .a_view(Head::COUNT * self.ffn, IMI * self.ffn)
     }
 
     /// The fused path, when both GEMMs run the texture kernel with tiles that do not straddle
@@ -125,31 +181,30 @@ impl Heads {
         })
     }
 
-    pub fn scratch(&self, alloc: &mut TensorAllocator, chunk: usize) -> Result<HeadScratch> {
-        let (p, pi) = self.fused(alloc.engine(), chunk).map_or((1, 1), |f| {
+    pub fn scratch(&self, engine: &Engine, arena: &mut Arena, chunk: usize) -> HeadScratch {
+        let (p, pi) = self.fused(engine, chunk).map_or((1, 1), |f| {
             (chunk * f.first.1.stride, chunk * f.imi.1.stride)
         });
-        Ok(HeadScratch {
-            hidden: alloc.tensor("head hidden", &[chunk, 9 * self.ffn])?,
-            imi_hidden: alloc.tensor("imitation hidden", &[chunk, self.ffn])?,
-            partials: alloc.tensor("head partials", &[p])?,
-            imi_partials: alloc.tensor("imitation partials", &[pi])?,
-        })
+        HeadScratch {
+            hidden: arena.tensor("head hidden", &[chunk, Head::COUNT * self.ffn]),
+            imi_hidden: arena.tensor("imitation hidden", &[chunk, self.ffn]),
+            partials: arena.tensor("head partials", &[p]),
+            imi_partials: arena.tensor("imitation partials", &[pi]),
+        }
     }
 
     /// Logits `[batch, 9, n]` (head-major, as the scoring kernel reads them) from `x`
-    /// (`[batch * n, d]`), `chunk` rows at a time.
-    #[allow(clippy::too_many_arguments)]
+    /// (`[batch * n, d]`), `rows.chunk` rows at a time; each dispatch labelled with its part
+    /// (`hidden`, `imitation`, `logits`).
     pub fn build(
         &self,
         engine: &Engine,
         s: &HeadScratch,
-        batch: usize,
-        n: usize,
-        chunk: usize,
+        rows: HeadRows,
         x: &GpuTensor,
         logits: &GpuTensor,
     ) -> Result<Vec<Dispatch>> {
+        let HeadRows { batch, n, chunk } = rows;
         let f = self.ffn;
         let d = self.first.in_features;
         let fused = self.fused(engine, chunk);
@@ -159,36 +214,22 @@ impl Heads {
                 let rows = chunk.min(n - c0);
                 let first = self.first_product(rows).a_view(d, (b * n + c0) * d);
                 let imi = self.imi_product(rows);
-                let (w1, b1) = (&self.first.weight, self.first.bias.as_ref());
-                let (w2, b2) = (&self.imi_mid.weight, self.imi_mid.bias.as_ref());
+                let first_io = self.first.io(x, &s.hidden);
+                let imi_io = self.imi_mid.io(&s.hidden, &s.imi_hidden);
                 let Some(fu) = fused else {
-                    let hidden = first.build(engine, x, w1, b1, &s.hidden)?;
-                    let imitation = imi.build(engine, &s.hidden, w2, b2, &s.imi_hidden)?;
-                    work.extend(part("hidden", vec![hidden]));
-                    work.extend(part("imitation", vec![imitation]));
-                    work.extend(part(
-                        "logits",
-                        self.gemvs(engine, s, (b, n, c0, rows), logits)?,
-                    ));
+                    work.push(first.build(engine, first_io)?.in_part("hidden"));
+                    work.push(imi.build(engine, imi_io)?.in_part("imitation"));
+                    let gemvs = self.gemvs(engine, s, (b, n, c0, rows), logits)?;
+                    work.extend(gemvs.into_iter().map(|d| d.in_part("logits")));
                     continue;
                 };
-                let hidden = first.tiles(fu.first.0).build_with_row_partials(
+                let hidden = first.with_tiles(fu.first.0).build(
                     engine,
-                    x,
-                    w1,
-                    b1,
-                    &self.logit_weight,
-                    &s.partials,
-                    &s.hidden,
+                    first_io.row_partials(&self.logit_weight, &s.partials),
                 )?;
-                let imitation = imi.tiles(fu.imi.0).build_with_row_partials(
+                let imitation = imi.with_tiles(fu.imi.0).build(
                     engine,
-                    &s.hidden,
-                    w2,
-                    b2,
-                    &self.imi_logit_weight,
-                    &s.imi_partials,
-                    &s.imi_hidden,
+                    imi_io.row_partials(&self.imi_logit_weight, &s.imi_partials),
                 )?;
                 let sums = |rp: RowPartials, groups, head: usize| PartialSums {
                     rows,
@@ -196,25 +237,29 @@ impl Heads {
                     group: f / rp.columns,
                     groups,
                     out_stride: n,
-                    out_offset: (b * 9 + head) * n + c0,
+                    out_offset: (b * Head::COUNT + head) * n + c0,
                 };
-                let logit_sums = vec![
+                let logit_sums = [
                     sums(fu.first.1, IMI, 0).build(
                         engine,
-                        &s.partials,
-                        &self.logit_bias,
-                        logits,
+                        PartialSumsIo {
+                            partials: &s.partials,
+                            bias: &self.logit_bias,
+                            out: logits,
+                        },
                     )?,
                     sums(fu.imi.1, 1, IMI).build(
                         engine,
-                        &s.imi_partials,
-                        &self.imi_logit_bias,
-                        logits,
+                        PartialSumsIo {
+                            partials: &s.imi_partials,
+                            bias: &self.imi_logit_bias,
+                            out: logits,
+                        },
                     )?,
                 ];
-                work.extend(part("hidden", vec![hidden]));
-                work.extend(part("imitation", vec![imitation]));
-                work.extend(part("logits", logit_sums));
+                work.push(hidden.in_part("hidden"));
+                work.push(imitation.in_part("imitation"));
+                work.extend(logit_sums.into_iter().map(|d| d.in_part("logits")));
             }
         }
         Ok(work)
@@ -236,12 +281,12 @@ impl Heads {
                 let (a, stride, offset) = if h == IMI {
                     (&s.imi_hidden, f, 0)
                 } else {
-                    (&s.hidden, 9 * f, h * f)
+                    (&s.hidden, Head::COUNT * f, h * f)
                 };
                 last.product(rows)
                     .a_view(stride, offset)
-                    .c_view(1, (b * 9 + h) * n + c0)
-                    .build(engine, a, &last.weight, last.bias.as_ref(), logits)
+                    .c_view(1, (b * Head::COUNT + h) * n + c0)
+                    .build(engine, last.io(a, logits))
             })
             .collect()
     }

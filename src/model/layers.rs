@@ -1,15 +1,15 @@
 //! Weights of the building blocks on the GPU, and the dispatches that apply them.
 
 use crate::error::Result;
-use crate::gpu::{Dispatch, Engine, GpuTensor, TensorAllocator};
-use crate::kernels::attention::{Attention, View};
-use crate::kernels::layernorm::{layer_norm_broadcast, Broadcast};
-use crate::kernels::matmul::{BLayout, Matmul};
-use crate::model::weights::WeightFile;
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
+use crate::kernels::attention::{Attention, AttentionIo, View};
+use crate::kernels::layernorm::{LayerNorm, LayerNormIo};
+use crate::kernels::matmul::{BLayout, Matmul, MatmulIo};
+use crate::model::weights::Loader;
 
 /// A Linear layer. The weight is kept transposed, `[in, out]` with each row zero-padded to a
-/// multiple of 4 columns, and a frozen texture mirror: the fast GEMM reads `B` as `[K, N]`
-/// through a texture.
+/// multiple of 4 columns, as a frozen texture: the fast GEMM reads `B` as `[K, N]` through a
+/// texture.
 pub struct Linear {
     pub weight: GpuTensor,
     pub bias: Option<GpuTensor>,
@@ -19,24 +19,24 @@ pub struct Linear {
 
 impl Linear {
     pub fn load(
-        engine: &Engine,
-        wf: &WeightFile,
+        l: &Loader<'_>,
         prefix: &str,
         out_features: usize,
         in_features: usize,
         bias: bool,
     ) -> Result<Self> {
-        let w = wf.take(&format!("{prefix}.weight"), &[out_features, in_features])?;
+        let w = l.take(&format!("{prefix}.weight"), &[out_features, in_features])?;
         let b = if bias {
-            Some(wf.take(&format!("{prefix}.bias"), &[out_features])?)
+            Some(l.take(&format!("{prefix}.bias"), &[out_features])?)
         } else {
             None
         };
-        Self::from_data(engine, prefix, &w, b.as_deref(), out_features, in_features)
+        Self::from_data(l, prefix, &w, b.as_deref(), out_features, in_features)
     }
 
+    /// From PyTorch's `[out, in]` weight.
     pub fn from_data(
-        engine: &Engine,
+        l: &Loader<'_>,
         label: &str,
         w: &[f32],
         b: Option<&[f32]>,
@@ -51,10 +51,8 @@ impl Linear {
             }
         }
         Ok(Self {
-            weight: engine.upload_weights(label, &transposed, &[in_features, stride])?,
-            bias: b
-                .map(|b| engine.upload_f32(label, b, &[out_features]))
-                .transpose()?,
+            weight: l.weights(label, &transposed, &[in_features, stride])?,
+            bias: b.map(|b| l.f32(label, b, &[out_features])).transpose()?,
             out_features,
             in_features,
         })
@@ -66,6 +64,11 @@ impl Linear {
             .b_stride(self.out_features.next_multiple_of(4))
     }
 
+    /// The tensors of `c = a·Wᵀ + b`.
+    pub fn io<'a>(&'a self, a: &'a GpuTensor, c: &'a GpuTensor) -> MatmulIo<'a> {
+        MatmulIo::new(a, &self.weight, c).bias(self.bias.as_ref())
+    }
+
     /// `c = a·Wᵀ + b` over `rows` packed rows.
     pub fn apply(
         &self,
@@ -75,9 +78,7 @@ impl Linear {
         c: &GpuTensor,
         relu: bool,
     ) -> Result<Dispatch> {
-        self.product(rows)
-            .relu(relu)
-            .build(engine, a, &self.weight, self.bias.as_ref(), c)
+        self.product(rows).relu(relu).build(engine, self.io(a, c))
     }
 }
 
@@ -87,12 +88,12 @@ pub struct Norm {
 }
 
 impl Norm {
-    pub fn load(engine: &Engine, wf: &WeightFile, prefix: &str, width: usize) -> Result<Self> {
-        let g = wf.take(&format!("{prefix}.weight"), &[width])?;
-        let b = wf.take(&format!("{prefix}.bias"), &[width])?;
+    pub fn load(l: &Loader<'_>, prefix: &str, width: usize) -> Result<Self> {
+        let g = l.take(&format!("{prefix}.weight"), &[width])?;
+        let b = l.take(&format!("{prefix}.bias"), &[width])?;
         Ok(Self {
-            gamma: engine.upload_f32(prefix, &g, &[width])?,
-            beta: engine.upload_f32(prefix, &b, &[width])?,
+            gamma: l.f32(prefix, &g, &[width])?,
+            beta: l.f32(prefix, &b, &[width])?,
         })
     }
 }
@@ -114,38 +115,41 @@ pub struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    pub fn load(
-        engine: &Engine,
-        wf: &WeightFile,
-        prefix: &str,
-        d: usize,
-        ffn: usize,
-    ) -> Result<Self> {
+    pub fn load(l: &Loader<'_>, prefix: &str, d: usize, ffn: usize) -> Result<Self> {
         let sa = format!("{prefix}.self_attn");
         let ca = format!("{prefix}.multihead_attn");
-        let cross_w = wf.take(&format!("{ca}.in_proj_weight"), &[3 * d, d])?;
-        let cross_b = wf.take(&format!("{ca}.in_proj_bias"), &[3 * d])?;
-        let self_w = wf.take(&format!("{sa}.in_proj_weight"), &[3 * d, d])?;
-        let self_b = wf.take(&format!("{sa}.in_proj_bias"), &[3 * d])?;
+        let cross_w = l.take(&format!("{ca}.in_proj_weight"), &[3 * d, d])?;
+        let cross_b = l.take(&format!("{ca}.in_proj_bias"), &[3 * d])?;
+        let self_w = l.take(&format!("{sa}.in_proj_weight"), &[3 * d, d])?;
+        let self_b = l.take(&format!("{sa}.in_proj_bias"), &[3 * d])?;
         Ok(Self {
-            self_qkv: Linear::from_data(engine, &sa, &self_w, Some(&self_b), 3 * d, d)?,
-            self_out: Linear::load(engine, wf, &format!("{sa}.out_proj"), d, d, true)?,
-            cross_q: Linear::from_data(engine, &ca, &cross_w[..d * d], Some(&cross_b[..d]), d, d)?,
-            cross_kv: Linear::from_data(
-                engine,
-                &ca,
-                &cross_w[d * d..],
-                Some(&cross_b[d..]),
-                2 * d,
-                d,
-            )?,
-            cross_out: Linear::load(engine, wf, &format!("{ca}.out_proj"), d, d, true)?,
-            linear1: Linear::load(engine, wf, &format!("{prefix}.linear1"), ffn, d, true)?,
-            linear2: Linear::load(engine, wf, &format!("{prefix}.linear2"), d, ffn, true)?,
-            norm1: Norm::load(engine, wf, &format!("{prefix}.norm1"), d)?,
-            norm2: Norm::load(engine, wf, &format!("{prefix}.norm2"), d)?,
-            norm3: Norm::load(engine, wf, &format!("{prefix}.norm3"), d)?,
+            self_qkv: Linear::from_data(l, &sa, &self_w, Some(&self_b), 3 * d, d)?,
+            self_out: Linear::load(l, &format!("{sa}.out_proj"), d, d, true)?,
+            cross_q: Linear::from_data(l, &ca, &cross_w[..d * d], Some(&cross_b[..d]), d, d)?,
+            cross_kv: Linear::from_data(l, &ca, &cross_w[d * d..], Some(&cross_b[d..]), 2 * d, d)?,
+            cross_out: Linear::load(l, &format!("{ca}.out_proj"), d, d, true)?,
+            linear1: Linear::load(l, &format!("{prefix}.linear1"), ffn, d, true)?,
+            linear2: Linear::load(l, &format!("{prefix}.linear2"), d, ffn, true)?,
+            norm1: Norm::load(l, &format!("{prefix}.norm1"), d)?,
+            norm2: Norm::load(l, &format!("{prefix}.norm2"), d)?,
+            norm3: Norm::load(l, &format!("{prefix}.norm3"), d)?,
         })
+    }
+
+    pub fn self_attention(&self) -> SelfAttentionBlock<'_> {
+        SelfAttentionBlock {
+            qkv: &self.self_qkv,
+            out: &self.self_out,
+            norm: &self.norm1,
+        }
+    }
+
+    pub fn feed_forward(&self) -> FeedForwardBlock<'_> {
+        FeedForwardBlock {
+            linear1: &self.linear1,
+            linear2: &self.linear2,
+            norm: &self.norm3,
+        }
     }
 }
 
@@ -161,34 +165,128 @@ pub struct DecoderScratch {
 }
 
 impl DecoderScratch {
-    pub fn new(
-        alloc: &mut TensorAllocator,
-        rows: usize,
-        mem_rows: usize,
-        d: usize,
-        ffn: usize,
-    ) -> Result<Self> {
-        Ok(Self {
-            qkv: alloc.tensor("decoder qkv", &[rows, 3 * d])?,
-            attn: alloc.tensor("decoder attention", &[rows, d])?,
-            proj: alloc.tensor("decoder projection", &[rows, d])?,
-            x1: alloc.tensor("decoder x1", &[rows, d])?,
-            x2: alloc.tensor("decoder x2", &[rows, d])?,
-            hidden: alloc.tensor("decoder hidden", &[rows, ffn])?,
-            kv: alloc.tensor("decoder memory kv", &[mem_rows, 2 * d])?,
-        })
+    /// For `rows` query rows and `mem_rows` memory rows (all batch items together).
+    pub fn new(arena: &mut Arena, rows: usize, mem_rows: usize, d: usize, ffn: usize) -> Self {
+        Self {
+            qkv: arena.tensor("decoder qkv", &[rows, 3 * d]),
+            attn: arena.tensor("decoder attention", &[rows, d]),
+            proj: arena.tensor("decoder projection", &[rows, d]),
+            x1: arena.tensor("decoder x1", &[rows, d]),
+            x2: arena.tensor("decoder x2", &[rows, d]),
+            hidden: arena.tensor("decoder hidden", &[rows, ffn]),
+            kv: arena.tensor("decoder memory kv", &[mem_rows, 2 * d]),
+        }
+    }
+}
+
+/// The query rows a block runs over: `batch` items of `queries` rows.
+#[derive(Copy, Clone, Debug)]
+pub struct Rows {
+    pub batch: usize,
+    pub queries: usize,
+    pub heads: usize,
+    pub eps: f32,
+}
+
+impl Rows {
+    pub fn total(&self) -> usize {
+        self.batch * self.queries
+    }
+}
+
+/// `norm(x + out(SA(qkv(x))))`.
+pub struct SelfAttentionBlock<'w> {
+    pub qkv: &'w Linear,
+    pub out: &'w Linear,
+    pub norm: &'w Norm,
+}
+
+impl SelfAttentionBlock<'_> {
+    pub fn build(
+        &self,
+        engine: &Engine,
+        rows: Rows,
+        s: &DecoderScratch,
+        x: &GpuTensor,
+        dst: &GpuTensor,
+    ) -> Result<Vec<Dispatch>> {
+        let d = self.out.out_features;
+        let n = rows.queries;
+        let qkv = View::rows(3 * d).batched(n * 3 * d);
+        let attention = Attention::new(n, n, rows.heads, d / rows.heads)
+            .batched(rows.batch)
+            .views(qkv, qkv.at(d), qkv.at(2 * d), View::rows(d).batched(n * d));
+        let io = AttentionIo {
+            q: &s.qkv,
+            k: &s.qkv,
+            v: &s.qkv,
+            o: &s.attn,
+        };
+        Ok(vec![
+            self.qkv.apply(engine, rows.total(), x, &s.qkv, false)?,
+            attention.build(engine, io)?,
+            self.out
+                .apply(engine, rows.total(), &s.attn, &s.proj, false)?,
+            LayerNorm::new(rows.total(), d, rows.eps).build(
+                engine,
+                LayerNormIo {
+                    x,
+                    y: Some(&s.proj),
+                    gamma: &self.norm.gamma,
+                    beta: &self.norm.beta,
+                    out: dst,
+                },
+            )?,
+        ])
+    }
+}
+
+/// `norm(x + lin2(relu(lin1(x))))`.
+pub struct FeedForwardBlock<'w> {
+    pub linear1: &'w Linear,
+    pub linear2: &'w Linear,
+    pub norm: &'w Norm,
+}
+
+impl FeedForwardBlock<'_> {
+    /// `beta`, when given, replaces the norm's beta with one row per `rows.queries` rows.
+    pub fn build(
+        &self,
+        engine: &Engine,
+        rows: Rows,
+        s: &DecoderScratch,
+        (x, dst): (&GpuTensor, &GpuTensor),
+        beta: Option<&GpuTensor>,
+    ) -> Result<Vec<Dispatch>> {
+        let d = self.linear2.out_features;
+        let mut norm = LayerNorm::new(rows.total(), d, rows.eps);
+        if beta.is_some() {
+            norm.beta_period = rows.queries;
+        }
+        Ok(vec![
+            self.linear1
+                .apply(engine, rows.total(), x, &s.hidden, true)?,
+            self.linear2
+                .apply(engine, rows.total(), &s.hidden, &s.proj, false)?,
+            norm.build(
+                engine,
+                LayerNormIo {
+                    x,
+                    y: Some(&s.proj),
+                    gamma: &self.norm.gamma,
+                    beta: beta.unwrap_or(&self.norm.beta),
+                    out: dst,
+                },
+            )?,
+        ])
     }
 }
 
 /// What one decoder layer reads and writes.
 pub struct LayerIo<'a> {
-    pub batch: usize,
-    /// Queries per batch item.
-    pub queries: usize,
+    pub rows: Rows,
     /// Memory tokens per batch item.
     pub tokens: usize,
-    pub heads: usize,
-    pub eps: f32,
     pub input: &'a GpuTensor,
     pub memory: &'a GpuTensor,
     pub output: &'a GpuTensor,
@@ -200,103 +298,12 @@ pub struct LayerIo<'a> {
     pub norm3_beta: Option<&'a GpuTensor>,
 }
 
-/// Labels dispatches `"{part}/{kernel}"` so profiles can split a layer into its sub-blocks.
-pub fn part(name: &str, work: Vec<Dispatch>) -> Vec<Dispatch> {
-    work.into_iter()
-        .map(|d| {
-            let kernel = d.label().split("::").next().unwrap_or("").to_string();
-            d.with_label(format!("{name}/{kernel}"))
-        })
-        .collect()
+fn in_part(part: &'static str, work: Vec<Dispatch>) -> impl Iterator<Item = Dispatch> {
+    work.into_iter().map(move |d| d.in_part(part))
 }
 
-/// The self-attention sub-block `norm(x + out(SA(qkv(x))))` over `batch * n` rows into `dst`.
-#[allow(clippy::too_many_arguments)]
-pub fn self_attention_block(
-    engine: &Engine,
-    qkv_proj: &Linear,
-    out_proj: &Linear,
-    norm: &Norm,
-    s: &DecoderScratch,
-    batch: usize,
-    n: usize,
-    heads: usize,
-    eps: f32,
-    x: &GpuTensor,
-    dst: &GpuTensor,
-) -> Result<Vec<Dispatch>> {
-    let d = out_proj.out_features;
-    let rows = batch * n;
-    let qkv = View::rows(3 * d).batched(n * 3 * d);
-    let mut attn = Attention::new(n, n, heads, d / heads);
-    attn.batch = batch;
-    Ok(vec![
-        qkv_proj.apply(engine, rows, x, &s.qkv, false)?,
-        attn.build(
-            engine,
-            &s.qkv,
-            qkv,
-            &s.qkv,
-            qkv.at(d),
-            &s.qkv,
-            qkv.at(2 * d),
-            &s.attn,
-            View::rows(d).batched(n * d),
-        )?,
-        out_proj.apply(engine, rows, &s.attn, &s.proj, false)?,
-        layer_norm_broadcast(
-            engine,
-            rows,
-            d,
-            eps,
-            x,
-            Some(&s.proj),
-            &norm.gamma,
-            &norm.beta,
-            dst,
-            Broadcast::default(),
-        )?,
-    ])
-}
-
-/// The feed-forward sub-block `norm(x + lin2(relu(lin1(x))))`; `beta` replaces the norm's beta
-/// with one row per `beta_period` rows when given.
-#[allow(clippy::too_many_arguments)]
-pub fn feed_forward_block(
-    engine: &Engine,
-    lin1: &Linear,
-    lin2: &Linear,
-    norm: &Norm,
-    s: &DecoderScratch,
-    rows: usize,
-    eps: f32,
-    x: &GpuTensor,
-    dst: &GpuTensor,
-    beta: Option<(&GpuTensor, usize)>,
-) -> Result<Vec<Dispatch>> {
-    let d = lin2.out_features;
-    let (beta, beta_period) = beta.unwrap_or((&norm.beta, 0));
-    Ok(vec![
-        lin1.apply(engine, rows, x, &s.hidden, true)?,
-        lin2.apply(engine, rows, &s.hidden, &s.proj, false)?,
-        layer_norm_broadcast(
-            engine,
-            rows,
-            d,
-            eps,
-            x,
-            Some(&s.proj),
-            &norm.gamma,
-            beta,
-            dst,
-            Broadcast {
-                x_period: 0,
-                beta_period,
-            },
-        )?,
-    ])
-}
-
+/// The layer's dispatches, each labelled with its sub-block (`self_attention`,
+/// `cross_attention`, `ffn`).
 pub fn decoder_layer(
     engine: &Engine,
     l: &DecoderLayer,
@@ -304,84 +311,64 @@ pub fn decoder_layer(
     io: &LayerIo<'_>,
 ) -> Result<Vec<Dispatch>> {
     let d = l.self_out.out_features;
-    let (b, n, t) = (io.batch, io.queries, io.tokens);
-    let rows = b * n;
+    let (rows, n, t) = (io.rows, io.rows.queries, io.tokens);
+    let b = rows.batch;
     let mut work = Vec::new();
     // Self-attention, unless it was cached at load.
     let (x1, x1_period, q, q_batch) = match io.cached_self {
         Some((x1, q)) => (x1, n, q, 0),
         None => {
-            work.extend(part(
-                "self_attention",
-                self_attention_block(
-                    engine,
-                    &l.self_qkv,
-                    &l.self_out,
-                    &l.norm1,
-                    s,
-                    b,
-                    n,
-                    io.heads,
-                    io.eps,
-                    io.input,
-                    &s.x1,
-                )?,
-            ));
-            work.extend(part(
-                "cross_attention",
-                vec![l.cross_q.apply(engine, rows, &s.x1, &s.attn, false)?],
-            ));
+            let sa = l.self_attention().build(engine, rows, s, io.input, &s.x1)?;
+            work.extend(in_part("self_attention", sa));
+            let cross_q = l
+                .cross_q
+                .apply(engine, rows.total(), &s.x1, &s.attn, false)?;
+            work.push(cross_q.in_part("cross_attention"));
             (&s.x1, 0, &s.attn, n * d)
         }
     };
     // Cross-attention to the memory tokens.
-    let mut cross_work = vec![];
-    cross_work.push(l.cross_kv.apply(engine, b * t, io.memory, &s.kv, false)?);
-    let mut cross = Attention::new(n, t, io.heads, d / io.heads);
-    cross.batch = b;
     let kv = View::rows(2 * d).batched(t * 2 * d);
-    cross_work.push(cross.build(
-        engine,
-        q,
-        View::rows(d).batched(q_batch),
-        &s.kv,
-        kv,
-        &s.kv,
-        kv.at(d),
-        &s.proj,
-        View::rows(d).batched(n * d),
-    )?);
-    cross_work.push(l.cross_out.apply(engine, rows, &s.proj, &s.qkv, false)?);
-    cross_work.push(layer_norm_broadcast(
-        engine,
-        rows,
-        d,
-        io.eps,
-        x1,
-        Some(&s.qkv),
-        &l.norm2.gamma,
-        &l.norm2.beta,
-        &s.x2,
-        Broadcast {
-            x_period: x1_period,
-            beta_period: 0,
-        },
-    )?);
-    work.extend(part("cross_attention", cross_work));
-    work.extend(part(
-        "ffn",
-        feed_forward_block(
+    let cross = Attention::new(n, t, rows.heads, d / rows.heads)
+        .batched(b)
+        .views(
+            View::rows(d).batched(q_batch),
+            kv,
+            kv.at(d),
+            View::rows(d).batched(n * d),
+        );
+    let norm2 = LayerNorm {
+        x_period: x1_period,
+        ..LayerNorm::new(rows.total(), d, rows.eps)
+    };
+    let cross_work = vec![
+        l.cross_kv.apply(engine, b * t, io.memory, &s.kv, false)?,
+        cross.build(
             engine,
-            &l.linear1,
-            &l.linear2,
-            &l.norm3,
-            s,
-            rows,
-            io.eps,
-            &s.x2,
-            io.output,
-            io.norm3_beta.map(|b| (b, n)),
+            AttentionIo {
+                q,
+                k: &s.kv,
+                v: &s.kv,
+                o: &s.proj,
+            },
         )?,
-    ));
+        l.cross_out
+            .apply(engine, rows.total(), &s.proj, &s.qkv, false)?,
+        norm2.build(
+            engine,
+            LayerNormIo {
+                x: x1,
+                y: Some(&s.qkv),
+                gamma: &l.norm2.gamma,
+                beta: &l.norm2.beta,
+                out: &s.x2,
+            },
+        )?,
+    ];
+    work.extend(in_part("cross_attention", cross_work));
+    let ffn = l
+        .feed_forward()
+        .build(engine, rows, s, (&s.x2, io.output), io.norm3_beta)?;
+    work.extend(in_part("ffn", ffn));
     Ok(work)
 }

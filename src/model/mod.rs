@@ -1,4 +1,5 @@
-//! DriveSuprim: weights, configuration and the graph, built once at load from the kernels.
+//! DriveSuprim: configuration, strict weight loading, the graph's weights on the GPU, and the
+//! planner built once at load from the kernels.
 
 pub mod backbone;
 pub mod config;
@@ -6,9 +7,10 @@ pub mod frame;
 pub mod graph;
 pub mod heads;
 pub mod layers;
-pub mod planner;
+pub mod plan;
 pub mod weights;
 
-pub use config::{ModelConfig, Overrides};
+pub use config::{ModelConfig, Overrides, ScoreWeights};
 pub use frame::{Candidate, EgoStatus, Frame, FrameImages, Plan, RgbImage};
-pub use planner::{Intermediate, Planner, PlannerOptions};
+pub use heads::Head;
+pub use plan::{Intermediate, Planner, PlannerOptions};

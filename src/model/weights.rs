@@ -7,6 +7,34 @@ use std::sync::Mutex;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
+use crate::gpu::{Engine, GpuTensor, Precision};
+
+/// Takes tensors from a weight file and puts them on the GPU: GEMM, convolution and attention
+/// operands as frozen textures in `precision`, everything else (norms, biases, tables) as f32.
+#[derive(Copy, Clone)]
+pub struct Loader<'a> {
+    pub engine: &'a Engine,
+    pub file: &'a WeightFile,
+    pub precision: Precision,
+}
+
+impl Loader<'_> {
+    /// The f32 data of `name`, which must have exactly `shape`.
+    pub fn take(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        self.file.take(name, shape)
+    }
+
+    /// An operand read only through textures (a weight matrix or kernel).
+    pub fn weights(&self, label: &str, data: &[f32], shape: &[usize]) -> Result<GpuTensor> {
+        self.engine
+            .upload_weights(label, data, shape, self.precision)
+    }
+
+    /// A small f32 tensor read from storage (a bias, a norm parameter).
+    pub fn f32(&self, label: &str, data: &[f32], shape: &[usize]) -> Result<GpuTensor> {
+        self.engine.upload_f32(label, data, shape)
+    }
+}
 
 /// The tensors of one file, checked by name, shape and dtype as they are taken. Afterwards
 /// [`WeightFile::unused`] lists what nobody asked for.

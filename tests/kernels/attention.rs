@@ -1,18 +1,10 @@
-use dsup_wgpu::kernels::attention::{Attention, AttentionTiles, View};
+use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
 
 use crate::common::{assert_close, engine, Rng};
 
-/// Exact softmax attention in f64 over row-major views.
-#[allow(clippy::too_many_arguments)]
-fn reference(
-    a: &Attention,
-    q: &[f32],
-    qv: View,
-    k: &[f32],
-    kv: View,
-    v: &[f32],
-    vv: View,
-) -> Vec<f32> {
+/// Exact softmax attention in f64 over the row-major views of `a`.
+fn reference(a: &Attention, q: &[f32], k: &[f32], v: &[f32]) -> Vec<f32> {
+    let (qv, kv, vv) = (a.q, a.k, a.v);
     let width = a.heads * a.head_dim;
     let mut out = vec![0.0f32; a.batch * a.nq * width];
     let scale = 1.0 / (a.head_dim as f64).sqrt();
@@ -69,10 +61,16 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
         let (qv, kv, vv) = (base, base.at(width), base.at(2 * width));
         let t = e.upload_f32("qkv", &qkv, &[qkv.len()]).unwrap();
         let o = e.tensor("o", &[out_len]).unwrap();
-        e.run(&[&a.build(e, &t, qv, &t, kv, &t, vv, &o, ov).unwrap()])
-            .unwrap();
+        let io = AttentionIo {
+            q: &t,
+            k: &t,
+            v: &t,
+            o: &o,
+        };
+        let a = a.views(qv, kv, vv, ov);
+        e.run(&[&a.build(e, io).unwrap()]).unwrap();
         got = e.read_f32(&o).unwrap();
-        want = reference(&a, &qkv, qv, &qkv, kv, &qkv, vv);
+        want = reference(&a, &qkv, &qkv, &qkv);
     } else {
         let q = rng.vec(a.batch * a.nq * width, -spread, spread);
         let kvs = 2 * width;
@@ -83,12 +81,16 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
         let tq = e.upload_f32("q", &q, &[q.len()]).unwrap();
         let tkv = e.upload_f32("kv", &kvbuf, &[kvbuf.len()]).unwrap();
         let o = e.tensor("o", &[out_len]).unwrap();
-        e.run(&[&a
-            .build(e, &tq, qv, &tkv, kview, &tkv, vview, &o, ov)
-            .unwrap()])
-            .unwrap();
+        let io = AttentionIo {
+            q: &tq,
+            k: &tkv,
+            v: &tkv,
+            o: &o,
+        };
+        let a = a.views(qv, kview, vview, ov);
+        e.run(&[&a.build(e, io).unwrap()]).unwrap();
         got = e.read_f32(&o).unwrap();
-        want = reference(&a, &q, qv, &kvbuf, kview, &kvbuf, vview);
+        want = reference(&a, &q, &kvbuf, &kvbuf);
     }
     assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
 }
@@ -112,9 +114,7 @@ fn self_attention_from_packed_qkv() {
 
 #[test]
 fn batches_small_heads_and_peaked_scores() {
-    let mut a = Attention::new(19, 23, 3, 8);
-    a.batch = 3;
-    check(a, false, 1.0, 20);
+    check(Attention::new(19, 23, 3, 8).batched(3), false, 1.0, 20);
     // Large logits: the online rescaling must not overflow.
     check(Attention::new(33, 70, 8, 32), false, 6.0, 21);
 }
@@ -122,8 +122,7 @@ fn batches_small_heads_and_peaked_scores() {
 #[test]
 fn tile_variants() {
     for (i, (tq, tk)) in [(1, 4), (2, 8), (8, 16), (3, 5)].into_iter().enumerate() {
-        let mut a = Attention::new(41, 77, 8, 32);
-        a.tiles = Some(AttentionTiles { tq, tk, wg: 64 });
+        let a = Attention::new(41, 77, 8, 32).with_tiles(AttentionTiles { tq, tk, wg: 64 });
         check(a, false, 1.0, 30 + i as u64);
     }
 }

@@ -1,11 +1,13 @@
-use dsup_wgpu::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d};
+use dsup_wgpu::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d, ConvIo};
 use dsup_wgpu::kernels::matmul::Tiles;
+use dsup_wgpu::Size;
 
 use crate::common::{assert_close, engine, Rng};
 
 /// Direct NHWC convolution in f64, weight in PyTorch's `[co, ci, ky, kx]`.
 pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>) -> Vec<f32> {
-    let (oh, ow) = c.out_hw();
+    let (oh, ow) = (c.out_size().height, c.out_size().width);
+    let (in_h, in_w) = (c.input.height, c.input.width);
     let mut out = vec![0.0f32; c.batch * oh * ow * c.out_c];
     for b in 0..c.batch {
         for oy in 0..oh {
@@ -16,13 +18,12 @@ pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f
                         for kx in 0..c.kernel {
                             let iy = (oy * c.stride + ky) as isize - c.pad as isize;
                             let ix = (ox * c.stride + kx) as isize - c.pad as isize;
-                            if iy < 0 || ix < 0 || iy >= c.in_h as isize || ix >= c.in_w as isize {
+                            if iy < 0 || ix < 0 || iy >= in_h as isize || ix >= in_w as isize {
                                 continue;
                             }
                             for ci in 0..c.in_c {
-                                let xv = x[((b * c.in_h + iy as usize) * c.in_w + ix as usize)
-                                    * c.in_c
-                                    + ci];
+                                let xv = x
+                                    [((b * in_h + iy as usize) * in_w + ix as usize) * c.in_c + ci];
                                 let wv = w[((co * c.in_c + ci) * c.kernel + ky) * c.kernel + kx];
                                 acc += f64::from(xv) * f64::from(wv);
                             }
@@ -41,10 +42,10 @@ pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f
     out
 }
 
-fn check(c: Conv2d, with_residual: bool, tiles: Option<Tiles>, seed: u64) {
+fn check(c: Conv2d, with_residual: bool, seed: u64) {
     let e = engine();
     let mut rng = Rng::new(seed);
-    let x = rng.vec(c.batch * c.in_h * c.in_w * c.in_c, -1.0, 1.0);
+    let x = rng.vec(c.batch * c.input.pixels() * c.in_c, -1.0, 1.0);
     let w = rng.vec(c.out_c * c.in_c * c.kernel * c.kernel, -0.5, 0.5);
     let (w_gemm, _) = to_channels_last(&w, c.out_c, c.in_c, c.kernel);
     assert_eq!(w_gemm.len(), c.weight_len());
@@ -56,9 +57,14 @@ fn check(c: Conv2d, with_residual: bool, tiles: Option<Tiles>, seed: u64) {
     let tb = e.upload_f32("b", &bias, &[bias.len()]).unwrap();
     let tr = e.upload_f32("r", &res, &[out_len]).unwrap();
     let to = e.tensor("o", &c.output_shape()).unwrap();
-    let d = c
-        .build(e, &tx, &tw, &tb, with_residual.then_some(&tr), &to, tiles)
-        .unwrap();
+    let io = ConvIo {
+        input: &tx,
+        weight: &tw,
+        bias: &tb,
+        residual: with_residual.then_some(&tr),
+        output: &to,
+    };
+    let d = c.build(e, io).unwrap();
     e.run(&[&d]).unwrap();
     let got = e.read_f32(&to).unwrap();
     let want = reference(&c, &x, &w, &bias, with_residual.then_some(&res[..]));
@@ -66,44 +72,46 @@ fn check(c: Conv2d, with_residual: bool, tiles: Option<Tiles>, seed: u64) {
     assert_close(&format!("{c:?}"), &got, &want, 2e-6 * taps.sqrt(), 1e-5);
 }
 
-#[allow(clippy::too_many_arguments)]
-fn conv(
-    batch: usize,
-    h: usize,
-    w: usize,
-    cin: usize,
-    cout: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    relu: bool,
-) -> Conv2d {
+/// Batch 1, no ReLU: `Conv2d { batch, relu, ..conv(..) }` for others.
+fn conv(h: usize, w: usize, cin: usize, cout: usize, k: usize, s: usize, p: usize) -> Conv2d {
     Conv2d {
-        batch,
-        in_h: h,
-        in_w: w,
+        batch: 1,
+        input: Size::new(w, h),
         in_c: cin,
         out_c: cout,
         kernel: k,
         stride: s,
         pad: p,
-        relu,
+        relu: false,
+        tiles: None,
     }
+}
+
+fn relu(c: Conv2d) -> Conv2d {
+    Conv2d { relu: true, ..c }
 }
 
 #[test]
 fn resnet_shapes() {
     // 7x7/s2/p3 stem on an RGB input padded to 4 channels.
-    check(conv(1, 37, 53, 4, 16, 7, 2, 3, true), false, None, 1);
+    check(relu(conv(37, 53, 4, 16, 7, 2, 3)), false, 1);
     // 3x3/s1 with the residual of a BasicBlock.
-    check(conv(2, 17, 23, 8, 12, 3, 1, 1, true), true, None, 2);
+    let block = relu(conv(17, 23, 8, 12, 3, 1, 1));
+    check(Conv2d { batch: 2, ..block }, true, 2);
     // 3x3/s2 first conv of a stage.
-    check(conv(1, 15, 16, 16, 8, 3, 2, 1, true), false, None, 3);
+    check(relu(conv(15, 16, 16, 8, 3, 2, 1)), false, 3);
     // 1x1/s2 downsample, no ReLU.
-    check(conv(2, 9, 13, 8, 20, 1, 2, 0, false), false, None, 4);
+    check(
+        Conv2d {
+            batch: 2,
+            ..conv(9, 13, 8, 20, 1, 2, 0)
+        },
+        false,
+        4,
+    );
     // Degenerate: a single pixel and a single output channel.
-    check(conv(1, 1, 1, 4, 1, 3, 1, 1, true), true, None, 5);
-    check(conv(1, 3, 5, 4, 7, 3, 1, 0, false), true, None, 6);
+    check(relu(conv(1, 1, 4, 1, 3, 1, 1)), true, 5);
+    check(conv(3, 5, 4, 7, 3, 1, 0), true, 6);
 }
 
 #[test]
@@ -138,9 +146,8 @@ fn tile_variants() {
     .enumerate()
     {
         check(
-            conv(1, 11, 19, 12, 13, 3, 1, 1, true),
+            relu(conv(11, 19, 12, 13, 3, 1, 1)).with_tiles(t),
             true,
-            Some(t),
             10 + i as u64,
         );
     }
@@ -160,7 +167,7 @@ fn batch_norm_folding_matches_conv_then_bn() {
     let (folded, bias) = fold_batch_norm(&w_pt, cout, &gamma, &beta, &mean, &var, 1e-5);
     let (w_cl, cin4) = to_channels_last(&folded, cout, cin, k);
     assert_eq!(cin4, 4);
-    let c = conv(1, 6, 7, 4, cout, k, 1, 1, false);
+    let c = conv(6, 7, 4, cout, k, 1, 1);
     let mut x = rng.vec(6 * 7 * 4, -1.0, 1.0);
     for px in x.chunks_mut(4) {
         px[3] = 0.0;
@@ -170,8 +177,14 @@ fn batch_norm_folding_matches_conv_then_bn() {
     let tw = e.upload_f32("w", &w_cl, &[w_cl.len()]).unwrap();
     let tb = e.upload_f32("b", &bias, &[cout]).unwrap();
     let to = e.tensor("o", &c.output_shape()).unwrap();
-    e.run(&[&c.build(e, &tx, &tw, &tb, None, &to, None).unwrap()])
-        .unwrap();
+    let io = ConvIo {
+        input: &tx,
+        weight: &tw,
+        bias: &tb,
+        residual: None,
+        output: &to,
+    };
+    e.run(&[&c.build(e, io).unwrap()]).unwrap();
     let got = e.read_f32(&to).unwrap();
     let mut want = Vec::new();
     for y in 0..6isize {
@@ -205,8 +218,13 @@ fn batch_norm_folding_matches_conv_then_bn() {
 fn channels_not_multiple_of_four_is_an_error() {
     let e = engine();
     let t = e.tensor("t", &[1024]).unwrap();
-    let err = conv(1, 4, 4, 3, 4, 3, 1, 1, false)
-        .build(e, &t, &t, &t, None, &t, None)
-        .unwrap_err();
+    let io = ConvIo {
+        input: &t,
+        weight: &t,
+        bias: &t,
+        residual: None,
+        output: &t,
+    };
+    let err = conv(4, 4, 3, 4, 3, 1, 1).build(e, io).unwrap_err();
     assert!(err.to_string().contains("multiple of 4"), "{err}");
 }

@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::gather::Gather;
+use dsup_wgpu::kernels::gather::{Gather, GatherIo};
 
 use crate::common::{assert_close, engine, Rng};
 
@@ -31,7 +31,12 @@ fn gathers_rows_by_index() {
             batch,
             src_batch,
         };
-        e.run(&[&g.build(e, &ts, &ti, &td).unwrap()]).unwrap();
+        let io = GatherIo {
+            src: &ts,
+            indices: &ti,
+            dst: &td,
+        };
+        e.run(&[&g.build(e, io).unwrap()]).unwrap();
         let got = e.read_f32(&td).unwrap();
         let mut want = Vec::new();
         for b in 0..batch {

@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::layernorm::layer_norm;
+use dsup_wgpu::kernels::layernorm::{LayerNorm, LayerNormIo};
 
 use crate::common::{assert_close, engine, Rng};
 
@@ -28,18 +28,14 @@ fn residual_layer_norm_any_rows() {
         let t = |name: &str, v: &[f32]| e.upload_f32(name, v, &[v.len()]).unwrap();
         let (tx, ty, tg, tb) = (t("x", &x), t("y", &y), t("g", &g), t("b", &b));
         let to = e.tensor("o", &[rows, width]).unwrap();
-        let d = layer_norm(
-            e,
-            rows,
-            width,
-            1e-5,
-            &tx,
-            residual.then_some(&ty),
-            &tg,
-            &tb,
-            &to,
-        )
-        .unwrap();
+        let io = LayerNormIo {
+            x: &tx,
+            y: residual.then_some(&ty),
+            gamma: &tg,
+            beta: &tb,
+            out: &to,
+        };
+        let d = LayerNorm::new(rows, width, 1e-5).build(e, io).unwrap();
         e.run(&[&d]).unwrap();
         let got = e.read_f32(&to).unwrap();
         let mut want = vec![0.0f32; rows * width];
@@ -75,7 +71,6 @@ fn residual_layer_norm_any_rows() {
 fn broadcast_x_and_per_block_beta() {
     // Layer 0 of the decoder: one cached query set for every batch item, and the status
     // encoding as a beta row per batch item.
-    use dsup_wgpu::kernels::layernorm::{layer_norm_broadcast, Broadcast};
     let e = engine();
     let mut rng = Rng::new(90);
     let (n, batch, width) = (37, 3, 32);
@@ -86,22 +81,20 @@ fn broadcast_x_and_per_block_beta() {
     let beta = rng.vec(batch * width, -1.0, 1.0);
     let t = |v: &[f32]| e.upload_f32("t", v, &[v.len()]).unwrap();
     let out = e.tensor("o", &[rows, width]).unwrap();
-    let d = layer_norm_broadcast(
-        e,
-        rows,
-        width,
-        1e-5,
-        &t(&x),
-        Some(&t(&y)),
-        &t(&g),
-        &t(&beta),
-        &out,
-        Broadcast {
-            x_period: n,
-            beta_period: n,
-        },
-    )
-    .unwrap();
+    let (tx, ty, tg, tbeta) = (t(&x), t(&y), t(&g), t(&beta));
+    let norm = LayerNorm {
+        x_period: n,
+        beta_period: n,
+        ..LayerNorm::new(rows, width, 1e-5)
+    };
+    let io = LayerNormIo {
+        x: &tx,
+        y: Some(&ty),
+        gamma: &tg,
+        beta: &tbeta,
+        out: &out,
+    };
+    let d = norm.build(e, io).unwrap();
     e.run(&[&d]).unwrap();
     let mut want = vec![0.0f32; rows * width];
     for r in 0..rows {

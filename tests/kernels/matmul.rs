@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::matmul::{BLayout, Matmul, Tiles};
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
 
 use crate::common::{assert_close, engine, Rng};
 
@@ -42,7 +42,10 @@ fn check(p: Matmul, with_bias: bool, seed: u64) {
     let tbias = e.upload_f32("bias", &bias, &[p.n]).unwrap();
     let tc = e.upload_f32("c", &c0, &[c_len]).unwrap();
     let d = p
-        .build(e, &ta, &tb, with_bias.then_some(&tbias), &tc)
+        .build(
+            e,
+            MatmulIo::new(&ta, &tb, &tc).bias(with_bias.then_some(&tbias)),
+        )
         .unwrap();
     e.run(&[&d]).unwrap();
     let got = e.read_f32(&tc).unwrap();
@@ -120,15 +123,15 @@ fn every_tile_variant() {
         },
     ];
     for (i, t) in variants.into_iter().enumerate() {
-        check(Matmul::new(45, 70, 132).tiles(t), true, 300 + i as u64);
+        check(Matmul::new(45, 70, 132).with_tiles(t), true, 300 + i as u64);
         check(
             Matmul::new(45, 72, 132)
-                .tiles(t)
+                .with_tiles(t)
                 .b_layout(BLayout::RowMajor),
             false,
             310 + i as u64,
         );
-        check(Matmul::new(19, 23, 13).tiles(t), true, 320 + i as u64);
+        check(Matmul::new(19, 23, 13).with_tiles(t), true, 320 + i as u64);
     }
 }
 
@@ -163,9 +166,10 @@ fn strided_views_and_batches() {
 fn bad_shapes_are_errors_not_panics() {
     let e = engine();
     let t = e.tensor("small", &[8]).unwrap();
-    let err = Matmul::new(4, 4, 4).build(e, &t, &t, None, &t).unwrap_err();
+    let io = MatmulIo::new(&t, &t, &t);
+    let err = Matmul::new(4, 4, 4).build(e, io).unwrap_err();
     assert!(err.to_string().contains("matmul A"), "{err}");
-    let err = Matmul::new(0, 4, 4).build(e, &t, &t, None, &t).unwrap_err();
+    let err = Matmul::new(0, 4, 4).build(e, io).unwrap_err();
     assert!(err.to_string().contains("empty"), "{err}");
 }
 
@@ -184,8 +188,12 @@ fn addend_shared_across_problems() {
     let p = Matmul::new(m, n, k)
         .batched(batch, m * k, 0, m * n)
         .relu(true);
+    let (ta, tb, tbias, tr) = (t(&a), t(&b), t(&bias), t(&r));
     let d = p
-        .build_with_addend(e, &t(&a), &t(&b), Some(&t(&bias)), Some((&t(&r), 0)), &c)
+        .build(
+            e,
+            MatmulIo::new(&ta, &tb, &c).bias(Some(&tbias)).addend(&tr),
+        )
         .unwrap();
     e.run(&[&d]).unwrap();
     let mut want = vec![0.0; batch * m * n];
@@ -238,13 +246,13 @@ fn texture_mirrors_follow_writes_within_one_submit() {
     let ty = e.upload_f32("y", &y, &[4 * k]).unwrap();
     let outs: Vec<_> = (0..3).map(|_| e.tensor("c", &[m * n]).unwrap()).collect();
     let ab = Matmul::new(m, n, k).b_layout(BLayout::RowMajor);
-    let d1 = ab.build(e, &ta, &tb, None, &outs[0]).unwrap();
+    let d1 = ab.build(e, MatmulIo::new(&ta, &tb, &outs[0])).unwrap();
     let overwrite = Matmul::new(m, k, 4)
         .b_layout(BLayout::RowMajor)
-        .build(e, &tx, &ty, None, &ta)
+        .build(e, MatmulIo::new(&tx, &ty, &ta))
         .unwrap();
-    let d2 = ab.build(e, &ta, &tb, None, &outs[1]).unwrap();
-    let d3 = ab.build(e, &ta, &tb, None, &outs[2]).unwrap();
+    let d2 = ab.build(e, MatmulIo::new(&ta, &tb, &outs[1])).unwrap();
+    let d3 = ab.build(e, MatmulIo::new(&ta, &tb, &outs[2])).unwrap();
     e.run(&[&d1, &overwrite, &d2, &d3]).unwrap();
     let new_a = product(&x, &y, m, 4, k);
     assert_close(
@@ -275,7 +283,7 @@ fn check_row_partials(
     tiles: Option<Tiles>,
     seed: u64,
 ) {
-    use dsup_wgpu::kernels::partial_sums::PartialSums;
+    use dsup_wgpu::kernels::partial_sums::{PartialSums, PartialSumsIo};
     let e = engine();
     let mut rng = Rng::new(seed);
     let n = group_cols * groups;
@@ -286,7 +294,7 @@ fn check_row_partials(
     let head_b = rng.vec(groups, -1.0, 1.0);
     let mut p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor).relu(true);
     if let Some(t) = tiles {
-        p = p.tiles(t);
+        p = p.with_tiles(t);
     }
     let layout = p.row_partials(e).expect("texture kernel");
     assert_eq!(
@@ -301,15 +309,13 @@ fn check_row_partials(
     let out = e
         .upload_f32("out", &vec![7.0; 1 + groups * m], &[1 + groups * m])
         .unwrap();
+    let (ta, tb, tbias, tw, thb) = (t(&a), t(&b), t(&bias), t(&head_w), t(&head_b));
     let gemm = p
-        .build_with_row_partials(
+        .build(
             e,
-            &t(&a),
-            &t(&b),
-            Some(&t(&bias)),
-            &t(&head_w),
-            &partials,
-            &c,
+            MatmulIo::new(&ta, &tb, &c)
+                .bias(Some(&tbias))
+                .row_partials(&tw, &partials),
         )
         .unwrap();
     let sums = PartialSums {
@@ -320,7 +326,14 @@ fn check_row_partials(
         out_stride: m,
         out_offset: 1,
     }
-    .build(e, &partials, &t(&head_b), &out)
+    .build(
+        e,
+        PartialSumsIo {
+            partials: &partials,
+            bias: &thb,
+            out: &out,
+        },
+    )
     .unwrap();
     e.run(&[&gemm, &sums]).unwrap();
     let mut want_c = vec![0.0; m * n];

@@ -1,14 +1,24 @@
-use dsup_wgpu::kernels::pool::Pool;
+use dsup_wgpu::kernels::pool::{Pool, PoolIo, PoolOp};
+use dsup_wgpu::Size;
 
 use crate::common::{assert_close, engine, Rng};
 
-fn run(pool: Pool, batch: usize, h: usize, w: usize, c: usize, x: &[f32]) -> Vec<f32> {
+fn run(op: PoolOp, batch: usize, h: usize, w: usize, c: usize, x: &[f32]) -> Vec<f32> {
     let e = engine();
-    let (oh, ow) = pool.out_hw(h, w);
+    let pool = Pool {
+        op,
+        batch,
+        input: Size::new(w, h),
+        channels: c,
+    };
+    let out = pool.out_size();
     let tx = e.upload_f32("x", x, &[x.len()]).unwrap();
-    let to = e.tensor("o", &[batch, oh, ow, c]).unwrap();
-    e.run(&[&pool.build(e, batch, h, w, c, &tx, &to).unwrap()])
-        .unwrap();
+    let to = e.tensor("o", &[batch, out.height, out.width, c]).unwrap();
+    let io = PoolIo {
+        input: &tx,
+        output: &to,
+    };
+    e.run(&[&pool.build(e, io).unwrap()]).unwrap();
     e.read_f32(&to).unwrap()
 }
 
@@ -20,13 +30,14 @@ fn max_pool_3x3_s2_p1() {
     {
         let mut rng = Rng::new(seed as u64);
         let x = rng.vec(b * h * w * c, -5.0, 5.0);
-        let pool = Pool::Max {
+        let pool = PoolOp::Max {
             kernel: 3,
             stride: 2,
             pad: 1,
         };
         let got = run(pool, b, h, w, c, &x);
-        let (oh, ow) = pool.out_hw(h, w);
+        let out = pool.out_size(Size::new(w, h));
+        let (oh, ow) = (out.height, out.width);
         let mut want = vec![f32::NEG_INFINITY; b * oh * ow * c];
         for bi in 0..b {
             for oy in 0..oh {
@@ -67,9 +78,8 @@ fn adaptive_average_bins() {
         let c = 8;
         let x = rng.vec(h * w * c, -2.0, 2.0);
         let got = run(
-            Pool::AdaptiveAvg {
-                out_h: oh,
-                out_w: ow,
+            PoolOp::AdaptiveAvg {
+                out: Size::new(ow, oh),
             },
             1,
             h,

@@ -1,4 +1,5 @@
-use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, Segment, StitchLayout};
+use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, PreprocessIo, Segment, StitchLayout};
+use dsup_wgpu::Size;
 
 use crate::common::{block_mean, engine, Rng};
 
@@ -19,10 +20,14 @@ fn resize_gpu(src: &[u8], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec<u8>
 
 fn run(layout: StitchLayout, words: &[u32], dw: usize, dh: usize) -> Vec<u8> {
     let e = engine();
-    let pre = Preprocess::new(e, layout, dw, dh).unwrap();
+    let pre = Preprocess::new(e, layout, Size::new(dw, dh), 0).unwrap();
     let px = e.upload_u32("pixels", words, &[words.len()]).unwrap();
     let out = e.tensor("out", &[dh, dw, 4]).unwrap();
-    e.run(&[&pre.build(e, &px, &out, 0).unwrap()]).unwrap();
+    let io = PreprocessIo {
+        pixels: &px,
+        out: &out,
+    };
+    e.run(&[&pre.build(e, io).unwrap()]).unwrap();
     let v = e.read_f32(&out).unwrap();
     v.chunks(4)
         .flat_map(|p| {
@@ -160,7 +165,7 @@ fn window_outside_the_strip_is_an_error() {
         x_origin: 4,
         window_width: 8,
     };
-    let err = Preprocess::new(engine(), layout, 4, 2)
+    let err = Preprocess::new(engine(), layout, Size::new(4, 2), 0)
         .err()
         .expect("must fail");
     assert!(err.to_string().contains("outside"), "{err}");

@@ -1,4 +1,11 @@
-use dsup_wgpu::kernels::scoring::{score, Head, LogMode, ScoreWeights};
+use dsup_wgpu::kernels::scoring::{Score, ScoreIo};
+use dsup_wgpu::model::{Head, ScoreWeights};
+
+#[derive(Copy, Clone, PartialEq)]
+enum LogMode {
+    Official,
+    Stable,
+}
 
 use crate::common::{assert_close, engine, Rng};
 
@@ -99,7 +106,19 @@ fn run(n: usize, batch: usize, l: &[f32], w: &ScoreWeights, mode: LogMode) -> Ve
     let tl = e.upload_f32("logits", l, &[l.len()]).unwrap();
     let out_batch = n + 3;
     let ts = e.tensor("scores", &[batch * out_batch]).unwrap();
-    let d = score(e, n, batch, &tl, 9 * n, &ts, out_batch, w, mode).unwrap();
+    let score = Score {
+        n,
+        batch,
+        in_batch: 9 * n,
+        out_batch,
+        coefficients: w.coefficients(),
+        stable: mode == LogMode::Stable,
+    };
+    let io = ScoreIo {
+        logits: &tl,
+        scores: &ts,
+    };
+    let d = score.build(e, io).unwrap();
     e.run(&[&d]).unwrap();
     let all = e.read_f32(&ts).unwrap();
     (0..batch)

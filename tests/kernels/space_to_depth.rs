@@ -1,5 +1,6 @@
-use dsup_wgpu::kernels::conv2d::{to_channels_last, Conv2d};
-use dsup_wgpu::kernels::space_to_depth::BlockConv;
+use dsup_wgpu::kernels::conv2d::{to_channels_last, Conv2d, ConvIo};
+use dsup_wgpu::kernels::space_to_depth::{BlockConv, SpaceToDepth, SpaceToDepthIo};
+use dsup_wgpu::Size;
 
 use crate::common::{assert_close, engine, Rng};
 use crate::conv2d::reference;
@@ -30,32 +31,33 @@ fn check(
         .collect();
     let weight = rng.vec(out_c * channels * kernel * kernel, -0.5, 0.5);
     let bias = rng.vec(out_c, -1.0, 1.0);
+    let size = Size::new(w, h);
     let direct = Conv2d {
         batch,
-        in_h: h,
-        in_w: w,
+        input: size,
         in_c: channels,
         out_c,
         kernel,
         stride: 2,
         pad,
         relu: true,
+        tiles: None,
     };
     let want = reference(&direct, &image, &weight, &bias, None);
 
-    let (bh, bw) = bc.blocks_hw(h, w);
+    let grid = bc.blocks(size);
     let blocks = Conv2d {
         batch,
-        in_h: bh,
-        in_w: bw,
+        input: grid,
         in_c: bc.block_channels(),
         out_c,
         kernel: bc.block_kernel(),
         stride: 1,
         pad: bc.block_pad(),
         relu: true,
+        tiles: None,
     };
-    assert_eq!(blocks.out_hw(), direct.out_hw(), "{bc:?} on {h}x{w}");
+    assert_eq!(blocks.out_size(), direct.out_size(), "{bc:?} on {size}");
     let (w_blocks, _) = to_channels_last(
         &bc.weights(&weight, out_c),
         out_c,
@@ -64,15 +66,32 @@ fn check(
     );
     let tx = e.upload_f32("x", &pixels, &[pixels.len()]).unwrap();
     let tblocks = e
-        .tensor("blocks", &[batch * bh * bw * bc.block_channels()])
+        .tensor("blocks", &[batch * grid.pixels() * bc.block_channels()])
         .unwrap();
     let tw = e.upload_f32("w", &w_blocks, &[w_blocks.len()]).unwrap();
     let tb = e.upload_f32("b", &bias, &[out_c]).unwrap();
     let to = e.tensor("o", &blocks.output_shape()).unwrap();
-    let s2d = bc.build(e, batch, (h, w), &tx, &tblocks).unwrap();
-    let conv = blocks
-        .build(e, &tblocks, &tw, &tb, None, &to, None)
-        .unwrap();
+    let s2d = SpaceToDepth {
+        block: bc,
+        batch,
+        input: size,
+    }
+    .build(
+        e,
+        SpaceToDepthIo {
+            input: &tx,
+            output: &tblocks,
+        },
+    )
+    .unwrap();
+    let io = ConvIo {
+        input: &tblocks,
+        weight: &tw,
+        bias: &tb,
+        residual: None,
+        output: &to,
+    };
+    let conv = blocks.build(e, io).unwrap();
     e.run(&[&s2d, &conv]).unwrap();
     let got = e.read_f32(&to).unwrap();
     let taps = (kernel * kernel * channels) as f32;

@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::topk::top_k;
+use dsup_wgpu::kernels::topk::{TopK, TopKIo};
 
 use crate::common::{engine, Rng};
 
@@ -55,8 +55,18 @@ fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64) {
     let tv = e.upload_f32("v", &v, &[v.len()]).unwrap();
     let ti = e.tensor("i", &[batch * k]).unwrap();
     let to = e.tensor("o", &[batch * k]).unwrap();
-    e.run(&[&top_k(e, n, k, batch, &tv, stride, &ti, &to).unwrap()])
-        .unwrap();
+    let top = TopK {
+        n,
+        k,
+        batch,
+        in_batch: stride,
+    };
+    let io = TopKIo {
+        values: &tv,
+        indices: &ti,
+        top_values: &to,
+    };
+    e.run(&[&top.build(e, io).unwrap()]).unwrap();
     let got_i = e.read_u32(&ti).unwrap();
     let got_v = e.read_f32(&to).unwrap();
     for b in 0..batch {
@@ -99,6 +109,17 @@ fn exact_order_against_stable_sort() {
 fn k_out_of_range_is_an_error() {
     let e = engine();
     let t = e.tensor("t", &[4096]).unwrap();
-    assert!(top_k(e, 10, 11, 1, &t, 10, &t, &t).is_err());
-    assert!(top_k(e, 4000, 1025, 1, &t, 4000, &t, &t).is_err());
+    let io = TopKIo {
+        values: &t,
+        indices: &t,
+        top_values: &t,
+    };
+    let top = |n, k| TopK {
+        n,
+        k,
+        batch: 1,
+        in_batch: n,
+    };
+    assert!(top(10, 11).build(e, io).is_err());
+    assert!(top(4000, 1025).build(e, io).is_err());
 }

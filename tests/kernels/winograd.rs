@@ -1,10 +1,11 @@
-use dsup_wgpu::kernels::conv2d::Conv2d;
-use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradScratch};
+use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
+use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
+use dsup_wgpu::{Precision, Size};
 
 use crate::common::{assert_close, engine, Rng};
 use crate::conv2d::reference;
 
-/// Winograd F(2x2, 3x3) against the direct f64 convolution (3x3, stride 1, padding 1).
+/// Winograd F(4x4, 3x3) against the direct f64 convolution (3x3, stride 1, padding 1).
 fn check(
     (batch, per_pass): (usize, Option<usize>),
     (h, w): (usize, usize),
@@ -14,21 +15,21 @@ fn check(
 ) {
     let e = engine();
     let mut rng = Rng::new(seed);
+    let size = Size::new(w, h);
     let direct = Conv2d {
         batch,
-        in_h: h,
-        in_w: w,
+        input: size,
         in_c,
         out_c,
         kernel: 3,
         stride: 1,
         pad: 1,
         relu: true,
+        tiles: None,
     };
     let wino = Winograd3x3 {
         batch,
-        h,
-        w,
+        size,
         in_c,
         out_c,
         relu: true,
@@ -41,7 +42,9 @@ fn check(
     let res = rng.vec(out_len, -1.0, 1.0);
     let u = transform_weights(&wt, out_c, in_c);
     let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
-    let tu = e.upload_weights("u", &u, &[u.len()]).unwrap();
+    let tu = e
+        .upload_weights("u", &u, &[u.len()], Precision::F32)
+        .unwrap();
     let tb = e.upload_f32("b", &bias, &[out_c]).unwrap();
     let tr = e.upload_f32("r", &res, &[out_len]).unwrap();
     let to = e.tensor("o", &[out_len]).unwrap();
@@ -50,9 +53,17 @@ fn check(
         v: e.tensor("v", &[v_len]).unwrap(),
         m: e.tensor("m", &[m_len]).unwrap(),
     };
-    let work = wino
-        .build(e, &tx, &tu, &tb, residual.then_some(&tr), &to, &scratch)
-        .unwrap();
+    let io = WinogradIo {
+        conv: ConvIo {
+            input: &tx,
+            weight: &tu,
+            bias: &tb,
+            residual: residual.then_some(&tr),
+            output: &to,
+        },
+        scratch: &scratch,
+    };
+    let work = wino.build(e, io).unwrap();
     e.run(&work.iter().collect::<Vec<_>>()).unwrap();
     let got = e.read_f32(&to).unwrap();
     let want = reference(&direct, &x, &wt, &bias, residual.then_some(&res[..]));

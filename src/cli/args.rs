@@ -1,0 +1,137 @@
+//! Arguments shared by several commands: the device, the model, value enums.
+
+use std::path::{Path, PathBuf};
+
+use clap::{Args, ValueEnum};
+use dsup_wgpu::gpu::default_cache_dir;
+use dsup_wgpu::model::{Overrides, Planner, PlannerOptions};
+use dsup_wgpu::{BackendChoice, Engine, EngineOptions, Precision, Size};
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+pub enum BackendArg {
+    /// WGPU_BACKEND if set, else every backend wgpu was built with.
+    Auto,
+    Vulkan,
+    Metal,
+    Dx12,
+    Gl,
+}
+
+impl From<BackendArg> for BackendChoice {
+    fn from(b: BackendArg) -> Self {
+        match b {
+            BackendArg::Auto => BackendChoice::Auto,
+            BackendArg::Vulkan => BackendChoice::Vulkan,
+            BackendArg::Metal => BackendChoice::Metal,
+            BackendArg::Dx12 => BackendChoice::Dx12,
+            BackendArg::Gl => BackendChoice::Gl,
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct DeviceArgs {
+    /// Graphics API (auto honours WGPU_BACKEND).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendArg,
+    /// Case-insensitive substring of the adapter name (default: WGPU_ADAPTER_NAME).
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// Do not read or write the persisted pipeline cache (default folder: $DSUP_WGPU_CACHE_DIR,
+    /// else $XDG_CACHE_HOME/dsup-wgpu, else ~/.cache/dsup-wgpu).
+    #[arg(long)]
+    pub no_pipeline_cache: bool,
+}
+
+impl DeviceArgs {
+    pub fn engine(&self) -> anyhow::Result<Engine> {
+        let engine = Engine::new(&EngineOptions {
+            backend: self.backend.into(),
+            adapter_name: self.adapter.clone(),
+            pipeline_cache_dir: if self.no_pipeline_cache {
+                None
+            } else {
+                default_cache_dir()
+            },
+        })?;
+        if engine.is_software() {
+            eprintln!(
+                "note: running on the software adapter {} (no hardware GPU found or chosen); expect seconds per frame",
+                engine.adapter_description()
+            );
+        }
+        Ok(engine)
+    }
+}
+
+#[derive(Copy, Clone, ValueEnum)]
+pub enum PrecisionArg {
+    F32,
+    F16,
+}
+
+#[derive(Args)]
+pub struct ModelArgs {
+    /// Weight file (.safetensors); default: the untrained demo model in weights/.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Backbone input size, WxH (default: from the weight file).
+    #[arg(long, value_parser = parse_size)]
+    pub image_size: Option<Size>,
+    /// Candidates kept for refinement (default: from the weight file).
+    #[arg(long)]
+    pub topk: Option<usize>,
+    /// Frames planned per GPU submit.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Storage of the GEMM, conv and attention weights; arithmetic is f32 either way.
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: PrecisionArg,
+}
+
+impl ModelArgs {
+    pub fn weights_path(&self) -> PathBuf {
+        self.weights.clone().unwrap_or_else(default_weights)
+    }
+
+    pub fn load(&self, engine: &Engine) -> anyhow::Result<Planner> {
+        let path = self.weights_path();
+        let opts = PlannerOptions {
+            batch: self.batch.max(1),
+            overrides: Overrides {
+                image_size: self.image_size,
+                top_k: self.topk,
+                ..Default::default()
+            },
+            precision: match self.precision {
+                PrecisionArg::F32 => Precision::F32,
+                PrecisionArg::F16 => Precision::F16,
+            },
+            ..Default::default()
+        };
+        let planner = Planner::load(engine, &path, &opts)?;
+        if let Err(e) = engine.save_pipeline_cache() {
+            eprintln!("warning: {e}");
+        }
+        Ok(planner)
+    }
+}
+
+pub fn default_weights() -> PathBuf {
+    let local = PathBuf::from("weights/demo.safetensors");
+    if local.is_file() {
+        local
+    } else {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo.safetensors")
+    }
+}
+
+pub fn parse_size(s: &str) -> Result<Size, String> {
+    s.parse().map_err(|_| format!("'{s}' is not WxH"))
+}
+
+#[derive(Copy, Clone, ValueEnum)]
+pub enum FormatArg {
+    Jsonl,
+    Csv,
+}

@@ -1,0 +1,105 @@
+//! `dsup-wgpu info`: the adapters, and with --weights the model and the GPU memory it needs.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+use dsup_wgpu::model::{Planner, PlannerOptions};
+use dsup_wgpu::BackendChoice;
+
+use super::args::DeviceArgs;
+
+#[derive(Args)]
+pub struct InfoArgs {
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+pub fn run(a: InfoArgs) -> anyhow::Result<()> {
+    let backends = BackendChoice::from(a.device.backend).backends();
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapters = pollster::block_on(instance.enumerate_adapters(backends));
+    println!("adapters:");
+    if adapters.is_empty() {
+        println!("  none (install a Vulkan/Metal/DX12 driver, or lavapipe: apt-get install mesa-vulkan-drivers)");
+    }
+    for ad in &adapters {
+        let i = ad.get_info();
+        let l = ad.limits();
+        let f = ad.features();
+        let has = |x: wgpu::Features, n: &str| {
+            if f.contains(x) {
+                n.to_string()
+            } else {
+                format!("no {n}")
+            }
+        };
+        println!(
+            "  {} [{:?}, {:?}] driver {} {}\n    max storage binding {} MiB, max buffer {} MiB, workgroup memory {} KiB; {}, {}, {}",
+            i.name,
+            i.backend,
+            i.device_type,
+            i.driver,
+            i.driver_info,
+            l.max_storage_buffer_binding_size >> 20,
+            l.max_buffer_size >> 20,
+            l.max_compute_workgroup_storage_size >> 10,
+            has(wgpu::Features::SHADER_F16, "f16"),
+            has(wgpu::Features::SUBGROUP, "subgroups"),
+            has(wgpu::Features::TIMESTAMP_QUERY, "timestamps"),
+        );
+    }
+    let Some(weights) = a.weights else {
+        return Ok(());
+    };
+    let engine = a.device.engine()?;
+    println!("chosen: {}", engine.adapter_description());
+    let t0 = Instant::now();
+    let planner = Planner::load(&engine, &weights, &PlannerOptions::default())?;
+    let c = planner.config();
+    println!(
+        "model {} (loaded in {:.1} s):",
+        weights.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    println!(
+        "  input {}x{}, anchors {}x{} ({} tokens), d_model {}, ffn {}, heads {}, decoder {} + refinement {} layers",
+        c.image_width, c.image_height, c.anchor_rows, c.anchor_cols, c.tokens(), c.d_model, c.d_ffn, c.heads,
+        c.decoder_layers, c.refinement_layers
+    );
+    println!(
+        "  vocabulary {} x {} poses, top-{}, scores: {}",
+        c.vocab_size,
+        c.poses,
+        c.top_k,
+        if c.stable_scores {
+            "stable log forms"
+        } else {
+            "official two-step fp32 logs"
+        }
+    );
+    println!(
+        "  parameters {:.2}M",
+        planner.parameter_count() as f64 / 1e6
+    );
+    println!(
+        "  GPU memory of the plan (batch 1): {:.1} MiB",
+        planner.gpu_bytes() as f64 / (1 << 20) as f64
+    );
+    println!("  {}", intermediates_line(&planner));
+    println!("  dispatches per frame: {}", planner.dispatch_count());
+    Ok(())
+}
+
+pub fn intermediates_line(planner: &Planner) -> String {
+    let (separate, shared) = planner.intermediate_bytes();
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    format!(
+        "intermediate buffers: {:.1} MiB, shared by liveness ({:.1} MiB if each had its own; texture mirrors extra)",
+        mib(shared),
+        mib(separate)
+    )
+}

@@ -1,0 +1,138 @@
+//! Assembling a plan: every stage builds its dispatches on tensors that have no memory yet; the
+//! schedule of load and frame steps then decides which tensors share memory (see `gpu::arena`),
+//! the tensors are placed, every dispatch is bound, and the cached vocabulary branch runs.
+
+use super::features::{self, Features};
+use super::inputs::Inputs;
+use super::readback::ReadbackLayout;
+use super::refine::{self, Refinement};
+use super::select::{self, Selection};
+use super::stage1::{self, Stage1};
+use super::vocabulary::{self, Vocabulary};
+use super::{Ctx, PlannerOptions};
+use crate::error::{Error, Result};
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, MemoryPlan, Schedule, Step};
+use crate::model::config::ModelConfig;
+use crate::model::graph::Graph;
+
+/// Everything a built plan holds.
+pub(super) struct Built {
+    pub inputs: Inputs,
+    pub vocab: Vocabulary,
+    pub feats: Features,
+    pub stage1: Stage1,
+    pub sel: Selection,
+    pub refine: Refinement,
+    /// The vocabulary branch when it runs per frame (empty when cached at load).
+    pub frame_vocab: Vec<Dispatch>,
+    /// The frame after preprocessing: backbone through refinement.
+    pub core: Vec<Dispatch>,
+    pub readback: ReadbackLayout,
+    pub schedule: Schedule,
+    pub memory: MemoryPlan,
+}
+
+impl Built {
+    /// Tensors a caller may read after a frame ([`super::Intermediate`]) or the readback copies.
+    fn host_read(&self) -> Vec<&GpuTensor> {
+        let mut t = vec![
+            &self.inputs.input,
+            &self.feats.features,
+            &self.feats.memory,
+            &self.vocab.queries,
+            &self.stage1.decoded,
+            &self.sel.logits,
+            &self.sel.scores,
+            &self.refine.logits,
+            &self.refine.scores,
+        ];
+        t.extend(&self.refine.layer_logits);
+        t.extend(self.readback.tensors());
+        t
+    }
+}
+
+pub(super) fn build(
+    engine: &Engine,
+    cfg: &ModelConfig,
+    graph: &Graph,
+    opts: &PlannerOptions,
+) -> Result<Built> {
+    let batch = opts.batch.max(1);
+    if !opts.cache_vocabulary && batch != 1 {
+        return Err(Error::Input(
+            "an uncached vocabulary branch needs batch 1".into(),
+        ));
+    }
+    let mut ctx = Ctx {
+        engine,
+        cfg,
+        graph,
+        batch,
+        arena: Arena::new(),
+    };
+    let inputs = Inputs::new(&mut ctx)?;
+    let mut vocab = vocabulary::build(&mut ctx)?;
+    let mut feats = features::build(&mut ctx, &inputs.input, &inputs.status)?;
+    let mut stage1 = stage1::build(&mut ctx, &vocab, &feats)?;
+    let mut sel = select::build(&mut ctx, &stage1.decoded)?;
+    let mut refine = refine::build(&mut ctx, &sel, &feats.refine_memory, opts.refine_all_layers)?;
+    let readback = ReadbackLayout::new(engine, &sel, &refine);
+    let vocab_work = std::mem::take(&mut vocab.work);
+    let (load, frame_vocab) = if opts.cache_vocabulary {
+        (vocab_work, Vec::new())
+    } else {
+        (Vec::new(), vocab_work)
+    };
+    let core: Vec<Dispatch> = [
+        &mut feats.work,
+        &mut stage1.work,
+        &mut sel.work,
+        &mut refine.work,
+    ]
+    .into_iter()
+    .flat_map(std::mem::take)
+    .collect();
+    let mut built = Built {
+        inputs,
+        vocab,
+        feats,
+        stage1,
+        sel,
+        refine,
+        frame_vocab,
+        core,
+        readback,
+        schedule: Schedule::default(),
+        memory: MemoryPlan::pack(Vec::new()),
+    };
+    built.schedule = schedule(&built, &load);
+    built.memory = ctx.arena.place(engine, &built.schedule)?;
+    for d in load.iter().chain(&built.frame_vocab).chain(&built.core) {
+        d.bind(engine)?;
+    }
+    for d in built.inputs.lock().all_dispatches() {
+        d.bind(engine)?;
+    }
+    if !load.is_empty() {
+        engine.run(&load.iter().collect::<Vec<_>>())?;
+    }
+    Ok(built)
+}
+
+/// Load: the cached vocabulary branch. A frame: the host's uploads, every input kind's
+/// preprocessing, the per-frame vocabulary branch if any, the core, the host's reads.
+fn schedule(b: &Built, load: &[Dispatch]) -> Schedule {
+    let inputs = b.inputs.lock();
+    let mut frame = vec![Step::host_writes("upload", &[&b.inputs.status])];
+    frame.extend(inputs.all_dispatches().map(Step::of));
+    frame.extend(b.frame_vocab.iter().chain(&b.core).map(Step::of));
+    frame.push(Step::host_reads(
+        "readback and intermediates",
+        &b.host_read(),
+    ));
+    Schedule {
+        load: load.iter().map(Step::of).collect(),
+        frame,
+    }
+}

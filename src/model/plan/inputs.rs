@@ -1,0 +1,126 @@
+//! Input slots: per batch slot, an upload and preprocess for each input kind, all writing the
+//! backbone input; the ego status; and what a frame must look like to be planned.
+
+use std::sync::{Mutex, MutexGuard};
+
+use super::Ctx;
+use crate::augment::rotation::window_start;
+use crate::camera::{CameraUpload, InputKind};
+use crate::error::{Error, Result};
+use crate::gpu::{Dispatch, Engine, GpuTensor};
+use crate::model::frame::{EgoStatus, Frame, FrameImages};
+use crate::Size;
+
+pub(super) struct Inputs {
+    /// The backbone input, `[batch, h, w, 4]`.
+    pub input: GpuTensor,
+    /// `[batch, 8]` status features, written by the host.
+    pub status: GpuTensor,
+    model: Size,
+    /// Per slot, one upload per kind (in [`InputKind::ALL`] order). Locked for a whole run: a
+    /// panorama's window moves per frame, and the upload buffers are shared by every run.
+    slots: Mutex<Vec<Vec<CameraUpload>>>,
+}
+
+/// The input slots, locked for one run.
+pub(super) struct Locked<'a> {
+    slots: MutexGuard<'a, Vec<Vec<CameraUpload>>>,
+}
+
+fn kind_index(kind: InputKind) -> usize {
+    InputKind::ALL.iter().position(|&k| k == kind).unwrap_or(0)
+}
+
+impl Inputs {
+    pub fn new(ctx: &mut Ctx<'_>) -> Result<Self> {
+        let model = ctx.cfg.image_size();
+        let b = ctx.batch;
+        let input = ctx
+            .arena
+            .tensor("backbone input", &[b, model.height, model.width, 4]);
+        let status = ctx.arena.tensor("status", &[b, EgoStatus::FEATURES]);
+        let slots = (0..b)
+            .map(|slot| {
+                InputKind::ALL
+                    .iter()
+                    .map(|&kind| CameraUpload::new(ctx.engine, kind, model, &input, slot))
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            input,
+            status,
+            model,
+            slots: Mutex::new(slots),
+        })
+    }
+
+    pub fn lock(&self) -> Locked<'_> {
+        Locked {
+            slots: self.slots.lock().unwrap_or_else(|p| p.into_inner()),
+        }
+    }
+
+    /// Checks one frame against what the planner can take.
+    pub fn validate(&self, frame: &Frame) -> Result<()> {
+        frame.status.validate()?;
+        let kind = frame.images.kind();
+        let want = kind.image_size(self.model);
+        for (name, img) in kind.names().iter().zip(frame.images.images()) {
+            if (img.width, img.height) != (want.width, want.height)
+                || img.data.len() != want.pixels() * 3
+            {
+                let needs = match kind {
+                    InputKind::Cameras => "the official crop needs",
+                    InputKind::Stitched => "the model takes",
+                    InputKind::Panorama => "the panorama needs",
+                };
+                return Err(Error::Input(format!(
+                    "{name} is {}x{}; {needs} {want} RGB",
+                    img.width, img.height
+                )));
+            }
+        }
+        if let FrameImages::Panorama { angle_deg, .. } = &frame.images {
+            window_start(*angle_deg)?;
+        }
+        Ok(())
+    }
+}
+
+impl Locked<'_> {
+    /// Every preprocess dispatch, for the schedule.
+    pub fn all_dispatches(&self) -> impl Iterator<Item = &Dispatch> {
+        self.slots.iter().flatten().map(CameraUpload::dispatch)
+    }
+
+    /// Queues `frame`'s images for `slot` (and moves a panorama's window).
+    pub fn upload(&mut self, engine: &Engine, slot: usize, frame: &Frame) -> Result<()> {
+        let kind = frame.images.kind();
+        let upload = self
+            .slots
+            .get_mut(slot)
+            .and_then(|s| s.get_mut(kind_index(kind)))
+            .ok_or_else(|| Error::Input(format!("no input slot {slot}")))?;
+        let bytes: Vec<&[u8]> = frame
+            .images
+            .images()
+            .iter()
+            .map(|i| i.data.as_slice())
+            .collect();
+        upload.upload(engine, &bytes)?;
+        if let FrameImages::Panorama { angle_deg, .. } = &frame.images {
+            upload.shift(engine, window_start(*angle_deg)?)?;
+        }
+        Ok(())
+    }
+
+    /// The preprocess dispatches of the first `frames.len()` slots (after [`Locked::upload`]).
+    pub fn dispatches(&self, frames: &[Frame]) -> Vec<&Dispatch> {
+        frames
+            .iter()
+            .zip(self.slots.iter())
+            .map(|(f, slot)| slot[kind_index(f.images.kind())].dispatch())
+            .collect()
+    }
+}

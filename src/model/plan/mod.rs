@@ -1,0 +1,356 @@
+//! The planner: everything built once at load, one submit and one small readback per batch.
+//!
+//! A frame's data path, one module per stage: [`inputs`] (uploads, preprocessing, status) →
+//! [`features`] (backbone, pooling, memory tokens) → [`stage1`] (the decoder over the cached
+//! [`vocabulary`] queries) → [`select`] (heads, score, top-k, gathers) → [`refine`]
+//! (refinement decoder, heads, argmax) → [`readback`]. [`build`] assembles them and lets the
+//! memory planner derive which intermediates share buffers.
+
+mod build;
+mod features;
+mod inputs;
+mod readback;
+mod refine;
+mod select;
+mod stage1;
+mod vocabulary;
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::gpu::{encode, Arena, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule};
+use crate::gpu::{Dispatch, Timing};
+use crate::model::config::{resolve_config, ModelConfig, Overrides};
+use crate::model::frame::{EgoStatus, Frame, Plan};
+use crate::model::graph::{parameter_count, Graph};
+use crate::model::weights::{Loader, WeightFile};
+
+#[derive(Clone, Debug)]
+pub struct PlannerOptions {
+    /// Frames per submit.
+    pub batch: usize,
+    /// Compute the input-independent vocabulary branch once at load (default). `false` runs it
+    /// in every frame, which exists to verify the cache (batch 1 only).
+    pub cache_vocabulary: bool,
+    /// Also run the refinement heads on every refinement layer (the official training-time
+    /// deep supervision); only the last layer decides. For debugging.
+    pub refine_all_layers: bool,
+    /// Storage of the GEMM, conv and attention weights (norms, biases and the vocabulary stay
+    /// f32); all arithmetic is f32 either way.
+    pub precision: Precision,
+    pub overrides: Overrides,
+}
+
+impl Default for PlannerOptions {
+    fn default() -> Self {
+        Self {
+            batch: 1,
+            cache_vocabulary: true,
+            refine_all_layers: false,
+            precision: Precision::F32,
+            overrides: Overrides::default(),
+        }
+    }
+}
+
+/// Intermediate tensors a caller may read after [`Planner::plan`], for debugging and tests.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Intermediate {
+    /// Backbone input, `[batch, h, w, 4]`.
+    Input,
+    /// Pooled backbone features, `[batch, rows, cols, channels]`.
+    Features,
+    /// Stage-1 memory (keyval embedding added), `[batch, tokens, d]`.
+    Memory,
+    /// Vocabulary queries after the encoder and layer 0's self-attention block, `[n, d]`.
+    VocabQueries,
+    /// Stage-1 decoder output plus status, `[batch, n, d]`.
+    Decoded,
+    /// Stage-1 head logits, `[batch, 9, n]`.
+    Logits,
+    /// Stage-1 scores, `[batch, n]`.
+    Scores,
+    /// Refinement head logits, `[batch, 9, k]`.
+    RefinementLogits,
+    /// Refinement scores, `[batch, k]`.
+    RefinementScores,
+    /// Refinement head logits after refinement layer `i` (`[batch, 9, k]`); layers before the
+    /// last need [`PlannerOptions::refine_all_layers`].
+    RefinementLayerLogits(usize),
+}
+
+/// What the stages build from: the device, the model, the batch, and the memory planner that
+/// hands out their intermediates.
+struct Ctx<'a> {
+    engine: &'a Engine,
+    cfg: &'a ModelConfig,
+    graph: &'a Graph,
+    batch: usize,
+    arena: Arena,
+}
+
+pub struct Planner {
+    engine: Engine,
+    config: ModelConfig,
+    graph: Graph,
+    batch: usize,
+    plan: build::Built,
+    parameters: usize,
+    peak_bytes: u64,
+}
+
+impl Planner {
+    /// Loads `path` strictly and builds every pipeline, buffer and dispatch.
+    pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
+        let file = WeightFile::open(path)?;
+        let config = resolve_config(&file, &opts.overrides)?;
+        let allocated_before = engine.bytes_allocated();
+        let loader = Loader {
+            engine,
+            file: &file,
+            precision: opts.precision,
+        };
+        let graph = Graph::load(&loader, &config)?;
+        let plan = build::build(engine, &config, &graph, opts)?;
+        Ok(Self {
+            engine: engine.clone(),
+            batch: opts.batch.max(1),
+            parameters: parameter_count(&file),
+            // Everything the load created (weights, their mirrors, the shared activation
+            // buffers and theirs, staging): the plan frees nothing while it lives, so this is
+            // its peak.
+            peak_bytes: engine.bytes_allocated() - allocated_before,
+            config,
+            graph,
+            plan,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    /// Parameters in the weight file that the model uses.
+    pub fn parameter_count(&self) -> usize {
+        self.parameters
+    }
+
+    /// GPU memory of every buffer and texture mirror the plan allocated (weights included).
+    pub fn gpu_bytes(&self) -> u64 {
+        self.peak_bytes
+    }
+
+    /// Bytes of the intermediate buffers if each had its own, and as allocated, sharing buffers
+    /// between tensors whose lifetimes do not overlap (texture mirrors not included).
+    pub fn intermediate_bytes(&self) -> (u64, u64) {
+        self.plan.memory.footprint()
+    }
+
+    /// The schedule the intermediates' lifetimes were derived from, and the packing.
+    pub fn memory_plan(&self) -> (&Schedule, &MemoryPlan) {
+        (&self.plan.schedule, &self.plan.memory)
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.plan.core.len() + self.plan.frame_vocab.len() + self.batch
+    }
+
+    /// The vocabulary trajectory `i`, `(x, y, heading)` per pose.
+    pub fn vocabulary_entry(&self, i: usize) -> Option<Vec<[f32; 3]>> {
+        let pc = self.config.pose_floats();
+        let row = self.graph.vocab_host.get(i * pc..(i + 1) * pc)?;
+        Some(row.chunks(3).map(|c| [c[0], c[1], c[2]]).collect())
+    }
+
+    /// Checks one frame against what the planner can take.
+    pub fn validate(&self, frame: &Frame) -> Result<()> {
+        self.plan.inputs.validate(frame)
+    }
+
+    fn validate_all(&self, frames: &[Frame]) -> Result<()> {
+        for (i, f) in frames.iter().enumerate() {
+            self.validate(f)
+                .map_err(|e| Error::Input(format!("frame {i}: {e}")))?;
+        }
+        Ok(())
+    }
+
+    /// Plans every frame; the first invalid frame is an error naming it.
+    pub fn plan(&self, frames: &[Frame]) -> Result<Vec<Plan>> {
+        self.validate_all(frames)?;
+        let mut out = Vec::with_capacity(frames.len());
+        for chunk in frames.chunks(self.batch) {
+            out.extend(self.run(Source::Frames(chunk), chunk_statuses(chunk), None)?);
+        }
+        Ok(out)
+    }
+
+    /// Plans every valid frame; invalid ones get their own error and do not affect the others.
+    pub fn plan_each(&self, frames: &[Frame]) -> Vec<Result<Plan>> {
+        let checked: Vec<Result<()>> = frames.iter().map(|f| self.validate(f)).collect();
+        let valid: Vec<Frame> = frames
+            .iter()
+            .zip(&checked)
+            .filter(|(_, c)| c.is_ok())
+            .map(|(f, _)| f.clone())
+            .collect();
+        let mut plans = match self.plan(&valid) {
+            Ok(p) => p.into_iter().map(Ok).collect::<Vec<_>>().into_iter(),
+            Err(e) => {
+                let msg = e.to_string();
+                (0..valid.len())
+                    .map(|_| Err(Error::Input(msg.clone())))
+                    .collect::<Vec<_>>()
+                    .into_iter()
+            }
+        };
+        checked
+            .into_iter()
+            .map(|c| match c {
+                Ok(()) => plans
+                    .next()
+                    .unwrap_or_else(|| Err(Error::Input("missing plan".into()))),
+                Err(e) => Err(e),
+            })
+            .collect()
+    }
+
+    /// Plans every frame with GPU timestamps around every dispatch: the timings of all batches,
+    /// in order.
+    pub fn plan_profiled(&self, frames: &[Frame]) -> Result<(Vec<Plan>, Vec<Timing>)> {
+        self.validate_all(frames)?;
+        let mut prof = Profiler::new(&self.engine, (self.dispatch_count() + self.batch) as u32)
+            .ok_or_else(|| Error::Input("the adapter has no timestamp queries".into()))?;
+        let (mut plans, mut timings) = (Vec::new(), Vec::new());
+        for chunk in frames.chunks(self.batch) {
+            plans.extend(self.run(
+                Source::Frames(chunk),
+                chunk_statuses(chunk),
+                Some(&mut prof),
+            )?);
+            timings.extend(prof.finish(&self.engine)?);
+        }
+        Ok((plans, timings))
+    }
+
+    /// Plans frames whose backbone input already lives on the GPU: `input` is
+    /// `[n, image_height, image_width, 4]` f32, channels-last RGB in [0, 1] with a zero fourth
+    /// channel (what the preprocess kernel writes), for example produced by the application's
+    /// own shaders on the same device. It is copied into the planner's input on the GPU.
+    pub fn plan_gpu_input(&self, input: &GpuTensor, statuses: &[EgoStatus]) -> Result<Vec<Plan>> {
+        let size = self.config.image_size();
+        let n = statuses.len();
+        let shape = [n, size.height, size.width, 4];
+        if input.shape() != shape {
+            return Err(Error::Input(format!(
+                "GPU input has shape {:?}; expected {shape:?} for {n} status entries",
+                input.shape()
+            )));
+        }
+        for s in statuses {
+            s.validate()?;
+        }
+        let frame_bytes = (size.pixels() * 4 * 4) as u64;
+        let mut out = Vec::with_capacity(n);
+        for (c, chunk) in statuses.chunks(self.batch).enumerate() {
+            let first = (c * self.batch) as u64;
+            let copy = (first * frame_bytes, chunk.len() as u64 * frame_bytes);
+            out.extend(self.run(Source::Gpu(input.buffer()?, copy), chunk.to_vec(), None)?);
+        }
+        Ok(out)
+    }
+
+    /// One batch: uploads, one encoder (preprocessing or the GPU input copy, the frame, the
+    /// readback copies), one submit, one readback. Mixed input kinds are fine: each slot runs
+    /// its own kind's preprocess.
+    fn run(
+        &self,
+        source: Source<'_>,
+        statuses: Vec<EgoStatus>,
+        profiler: Option<&mut Profiler>,
+    ) -> Result<Vec<Plan>> {
+        let mut status = vec![0.0f32; self.batch * EgoStatus::FEATURES];
+        for (slot, s) in status.chunks_mut(EgoStatus::FEATURES).zip(&statuses) {
+            slot.copy_from_slice(&s.to_features());
+        }
+        let plan = &self.plan;
+        let mut inputs = plan.inputs.lock();
+        let mut encoder = self
+            .engine
+            .device()
+            .create_command_encoder(&Default::default());
+        let pre: Vec<&Dispatch> = match source {
+            Source::Frames(frames) => {
+                for (slot, frame) in frames.iter().enumerate() {
+                    inputs.upload(&self.engine, slot, frame)?;
+                }
+                inputs.dispatches(frames)
+            }
+            Source::Gpu(buffer, (offset, size)) => {
+                let target = plan.inputs.input.buffer()?;
+                encoder.copy_buffer_to_buffer(buffer, offset, target, 0, size);
+                Vec::new()
+            }
+        };
+        self.engine
+            .write(&plan.inputs.status, 0, bytemuck::cast_slice(&status))?;
+        let work = pre.into_iter().chain(&plan.frame_vocab).chain(&plan.core);
+        encode(&self.engine, &mut encoder, work, profiler)?;
+        plan.readback.record(&mut encoder)?;
+        self.engine.queue().submit([encoder.finish()]);
+        plan.readback.read(&self.engine, statuses.len())
+    }
+
+    /// Reads an intermediate tensor of the last planned batch.
+    pub fn read_intermediate(&self, what: Intermediate) -> Result<Vec<f32>> {
+        let p = &self.plan;
+        let t = match what {
+            Intermediate::Input => &p.inputs.input,
+            Intermediate::Features => {
+                // Unpooled features stay in a backbone buffer, which may be longer.
+                let len = self.batch * self.config.tokens() * self.graph.backbone.out_channels;
+                let buffer = p.feats.features.buffer()?;
+                let bytes = self.engine.read_bytes(buffer, 0, (len * 4) as u64)?;
+                return Ok(bytemuck::pod_collect_to_vec(&bytes));
+            }
+            Intermediate::Memory => &p.feats.memory,
+            Intermediate::VocabQueries => &p.vocab.queries,
+            Intermediate::Decoded => &p.stage1.decoded,
+            Intermediate::Logits => &p.sel.logits,
+            Intermediate::Scores => &p.sel.scores,
+            Intermediate::RefinementLogits => &p.refine.logits,
+            Intermediate::RefinementScores => &p.refine.scores,
+            Intermediate::RefinementLayerLogits(i) if i + 1 == self.config.refinement_layers => {
+                &p.refine.logits
+            }
+            Intermediate::RefinementLayerLogits(i) => p.refine.layer_logits.get(i).ok_or_else(|| {
+                Error::Input(format!(
+                    "refinement layer {i} logits need PlannerOptions::refine_all_layers (and i < {})",
+                    self.config.refinement_layers
+                ))
+            })?,
+        };
+        self.engine.read_f32(t)
+    }
+}
+
+fn chunk_statuses(frames: &[Frame]) -> Vec<EgoStatus> {
+    frames.iter().map(|f| f.status).collect()
+}
+
+/// Where a batch's images come from.
+#[derive(Copy, Clone)]
+enum Source<'a> {
+    /// Host frames, each uploaded to its slot.
+    Frames(&'a [Frame]),
+    /// A GPU buffer holding the backbone input: `(byte offset, byte count)` to copy.
+    Gpu(&'a wgpu::Buffer, (u64, u64)),
+}

@@ -1,0 +1,131 @@
+//! The one small readback per batch: where each selection lands in the staging buffer, the
+//! copies that put it there, and the plans parsed back out of it.
+
+use super::refine::Refinement;
+use super::select::Selection;
+use crate::error::Result;
+use crate::gpu::{Engine, GpuTensor};
+use crate::model::frame::{Candidate, Plan};
+
+/// What is read back, in staging order.
+pub(super) struct ReadbackLayout {
+    top_idx: Part,
+    top_val: Part,
+    refine_scores: Part,
+    best_idx: Part,
+    best_val: Part,
+    best_traj: Part,
+    staging: wgpu::Buffer,
+    words: u64,
+    k: usize,
+    pose_floats: usize,
+}
+
+/// One tensor's words at `offset` words into the staging buffer.
+struct Part {
+    tensor: GpuTensor,
+    offset: usize,
+    words: usize,
+}
+
+impl ReadbackLayout {
+    pub fn new(engine: &Engine, sel: &Selection, refine: &Refinement) -> Self {
+        let mut at = 0;
+        let mut part = |t: &GpuTensor| {
+            let p = Part {
+                tensor: t.clone(),
+                offset: at,
+                words: t.len(),
+            };
+            at += t.len();
+            p
+        };
+        let (top_idx, top_val, refine_scores) =
+            (part(&sel.top_idx), part(&sel.top_val), part(&refine.scores));
+        let (best_idx, best_val, best_traj) = (
+            part(&refine.best_idx),
+            part(&refine.best_val),
+            part(&refine.best_traj),
+        );
+        let batch = best_idx.words;
+        let words = at as u64;
+        Self {
+            k: top_idx.words / batch.max(1),
+            pose_floats: best_traj.words / batch.max(1),
+            top_idx,
+            top_val,
+            refine_scores,
+            best_idx,
+            best_val,
+            best_traj,
+            staging: engine.staging(words * 4),
+            words,
+        }
+    }
+
+    fn parts(&self) -> [&Part; 6] {
+        [
+            &self.top_idx,
+            &self.top_val,
+            &self.refine_scores,
+            &self.best_idx,
+            &self.best_val,
+            &self.best_traj,
+        ]
+    }
+
+    /// The tensors the host reads after a frame.
+    pub fn tensors(&self) -> impl Iterator<Item = &GpuTensor> {
+        self.parts().into_iter().map(|p| &p.tensor)
+    }
+
+    /// Copies every part into the staging buffer, after the frame's dispatches.
+    pub fn record(&self, encoder: &mut wgpu::CommandEncoder) -> Result<()> {
+        for p in self.parts() {
+            encoder.copy_buffer_to_buffer(
+                p.tensor.buffer()?,
+                0,
+                &self.staging,
+                p.offset as u64 * 4,
+                p.words as u64 * 4,
+            );
+        }
+        Ok(())
+    }
+
+    /// Maps the staging buffer (after the submit) and parses the plans of the first `frames`
+    /// batch slots.
+    pub fn read(&self, engine: &Engine, frames: usize) -> Result<Vec<Plan>> {
+        let bytes = engine.map_staging(&self.staging, self.words * 4)?;
+        let words: Vec<u32> = bytemuck::pod_collect_to_vec(&bytes);
+        let slice = |p: &Part, slot: usize, per: usize| {
+            let start = p.offset + slot * per;
+            &words[start..start + per]
+        };
+        let f32s = |w: &[u32]| -> Vec<f32> { w.iter().map(|&v| f32::from_bits(v)).collect() };
+        let (k, pc) = (self.k, self.pose_floats);
+        Ok((0..frames)
+            .map(|s| {
+                let top_idx = slice(&self.top_idx, s, k);
+                let top_val = f32s(slice(&self.top_val, s, k));
+                let refine = f32s(slice(&self.refine_scores, s, k));
+                let best = (slice(&self.best_idx, s, 1)[0] as usize).min(k - 1);
+                Plan {
+                    vocab_index: top_idx[best] as usize,
+                    score: f32s(slice(&self.best_val, s, 1))[0],
+                    trajectory: f32s(slice(&self.best_traj, s, pc))
+                        .chunks(3)
+                        .map(|c| [c[0], c[1], c[2]])
+                        .collect(),
+                    top_k: (0..k)
+                        .map(|i| Candidate {
+                            vocab_index: top_idx[i] as usize,
+                            stage1_score: top_val[i],
+                            refinement_score: refine[i],
+                        })
+                        .collect(),
+                }
+            })
+            .collect())
+    }
+}

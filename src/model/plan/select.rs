@@ -1,0 +1,113 @@
+//! From stage 1 to the candidates: the nine heads over every query, the combined score, the
+//! top-k, and the gathers of the chosen queries and vocabulary trajectories.
+
+use super::Ctx;
+use crate::error::Result;
+use crate::gpu::{Dispatch, GpuTensor};
+use crate::kernels::gather::{Gather, GatherIo};
+use crate::kernels::scoring::{Score, ScoreIo};
+use crate::kernels::topk::{TopK, TopKIo};
+use crate::model::heads::{Head, HeadRows};
+
+pub(super) struct Selection {
+    /// Stage-1 head logits `[batch, 9, n]` and scores `[batch, n]`.
+    pub logits: GpuTensor,
+    pub scores: GpuTensor,
+    /// The top-k per frame (vocabulary indices, descending score), `[batch, k]`.
+    pub top_idx: GpuTensor,
+    pub top_val: GpuTensor,
+    /// Their decoder rows `[batch * k, d]` and vocabulary trajectories `[batch * k, poses * 3]`.
+    pub candidates: GpuTensor,
+    pub trajectories: GpuTensor,
+    pub work: Vec<Dispatch>,
+}
+
+pub(super) fn build(ctx: &mut Ctx<'_>, decoded: &GpuTensor) -> Result<Selection> {
+    let (g, cfg, engine, b) = (ctx.graph, ctx.cfg, ctx.engine, ctx.batch);
+    let (n, k, d, pc) = (cfg.vocab_size, cfg.top_k, cfg.d_model, cfg.pose_floats());
+    let chunk = g.heads.chunk_rows(engine, n);
+    let arena = &mut ctx.arena;
+    let scratch = g.heads.scratch(engine, arena, chunk);
+    let logits = arena.tensor("logits", &[b, Head::COUNT, n]);
+    let scores = arena.tensor("scores", &[b, n]);
+    let top_idx = arena.tensor("top-k indices", &[b, k]);
+    let top_val = arena.tensor("top-k scores", &[b, k]);
+    let candidates = arena.tensor("candidates", &[b * k, d]);
+    let trajectories = arena.tensor("candidate trajectories", &[b * k, pc]);
+    let heads = g.heads.build(
+        engine,
+        &scratch,
+        HeadRows { batch: b, n, chunk },
+        decoded,
+        &logits,
+    )?;
+    let score = Score {
+        n,
+        batch: b,
+        in_batch: Head::COUNT * n,
+        out_batch: n,
+        coefficients: cfg.score.coefficients(),
+        stable: cfg.stable_scores,
+    }
+    .build(
+        engine,
+        ScoreIo {
+            logits: &logits,
+            scores: &scores,
+        },
+    )?;
+    let top = TopK {
+        n,
+        k,
+        batch: b,
+        in_batch: n,
+    }
+    .build(
+        engine,
+        TopKIo {
+            values: &scores,
+            indices: &top_idx,
+            top_values: &top_val,
+        },
+    )?;
+    let gather = |row_len, src_batch, src, dst| {
+        Gather {
+            rows: k,
+            row_len,
+            src_rows: n,
+            batch: b,
+            src_batch,
+        }
+        .build(
+            engine,
+            GatherIo {
+                src,
+                indices: &top_idx,
+                dst,
+            },
+        )
+    };
+    let gathers = [
+        gather(d, n * d, decoded, &candidates)?,
+        gather(pc, 0, &g.vocab, &trajectories)?,
+    ];
+    let work = heads
+        .into_iter()
+        .map(|d| d.in_stage("stage1.heads"))
+        .chain(std::iter::once(score.in_stage("stage1.score")))
+        .chain(
+            std::iter::once(top)
+                .chain(gathers)
+                .map(|d| d.in_stage("topk")),
+        )
+        .collect();
+    Ok(Selection {
+        logits,
+        scores,
+        top_idx,
+        top_val,
+        candidates,
+        trajectories,
+        work,
+    })
+}
