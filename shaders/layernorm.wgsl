@@ -4,9 +4,10 @@
 // `x_period` lets one x (an input-independent query set) serve every batch item; a beta row per
 // batch item is how the planner adds the ego-status encoding for free.
 // One invocation per row. The row is read once, through texture mirrors (vec4 i at texel
-// (i % MIRROR_WIDTH, i / MIRROR_WIDTH)), into C4 separate variables (`// unroll`, src/gpu/shader.rs): on lavapipe
-// each storage load is a per-lane loop, and the three passes (mean, two-pass variance, output)
-// used to read it three times. The two-pass variance avoids the cancellation of E[z^2] - E[z]^2.
+// (i % MIRROR_WIDTH, i / MIRROR_WIDTH)), into C4 separate variables (`// unroll`,
+// src/gpu/shader.rs), which the three passes (mean, two-pass variance, output) then share: on
+// lavapipe each storage load is a per-lane loop. The two-pass variance avoids the cancellation of
+// E[z^2] - E[z]^2.
 
 struct Params {
     rows: u32,

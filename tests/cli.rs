@@ -8,8 +8,15 @@ fn root() -> PathBuf {
 }
 
 fn dsup(args: &[&str]) -> Output {
+    dsup_with(args, &[])
+}
+
+fn dsup_with(args: &[&str], env: &[(&str, &Path)]) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_dsup-wgpu"));
     cmd.args(args).current_dir(root());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
     // Without XDG_RUNTIME_DIR the Vulkan loader's Wayland probe prints its own "error:" line,
     // which the error-format tests would count as ours.
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
@@ -176,6 +183,47 @@ fn info_lists_adapters_and_the_model() {
     );
     assert!(s.contains("vocabulary 1024 x 40 poses, top-64"), "{s}");
     assert!(s.contains("parameters") && s.contains("GPU memory"), "{s}");
+}
+
+#[test]
+fn expanded_shaders_are_dumped_on_request() {
+    let dir = scratch("shaders");
+    let o = dsup_with(
+        &["info", "--weights", "weights/demo.safetensors"],
+        &[("DSUP_DUMP_SHADERS", &dir)],
+    );
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    let dumped: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert!(dumped.len() >= 10, "{} shaders dumped", dumped.len());
+    assert!(dumped
+        .iter()
+        .any(|p| p.to_string_lossy().contains("matmul_tex__main")));
+    for path in &dumped {
+        // What the driver compiles: host constants filled in, unroll blocks expanded.
+        let source = std::fs::read_to_string(path).unwrap();
+        let left = |marker: &str| source.lines().any(|l| l.trim_start().starts_with(marker));
+        assert!(
+            !source.contains("= host;") && !left("// unroll") && !left("// end unroll"),
+            "{}",
+            path.display()
+        );
+        naga::front::wgsl::parse_str(&source)
+            .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&source)));
+    }
+}
+
+#[test]
+fn unknown_backend_lists_the_choices() {
+    let o = dsup(&["info", "--backend", "nonsense"]);
+    assert_eq!(o.status.code(), Some(2));
+    let stderr = text(&o.stderr);
+    assert!(
+        stderr.contains("vulkan") && stderr.contains("metal") && stderr.contains("dx12"),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -7,6 +7,7 @@ use std::collections::BTreeSet;
 use std::path::PathBuf;
 
 use common::{assert_close, engine};
+use dsup_wgpu::gpu::Liveness;
 use dsup_wgpu::model::{
     EgoStatus, Frame, FrameImages, Intermediate, Overrides, Planner, PlannerOptions, RgbImage,
 };
@@ -189,9 +190,8 @@ fn intermediates_match_pytorch() {
             1e-4,
         );
         // The fixture scales the heads' last layers 12x (clear decisions), which also scales
-        // the backbone's rounding: Winograd F(4x4, 3x3) features within 1e-4 measured up to
-        // 8.3e-4 here, 6.4e-4 with the block-conv stem and fused logit layers (direct or
-        // F(2x2, 3x3) convolution: within 5e-4).
+        // the backbone's rounding: with Winograd F(4x4, 3x3) features within 1e-4, the logits
+        // differ by up to 6.4e-4 here.
         assert_close(
             &format!("frame {i} logits"),
             &read(Intermediate::Logits),
@@ -492,4 +492,84 @@ fn features_left_in_a_backbone_buffer_survive_the_frame() {
         1e-4,
         1e-4,
     );
+}
+
+#[test]
+fn intermediates_share_memory_by_lifetimes_the_dispatches_imply() {
+    let p = planner(2, true);
+    let (schedule, plan) = p.memory_plan();
+    // The check the planner ran at load passes on its own packing, which shares.
+    plan.verify(schedule).expect("the planner's packing");
+    let (separate, shared) = plan.footprint();
+    assert!(
+        shared < separate,
+        "{shared} bytes shared, {separate} separate"
+    );
+    // Tensors read well after they are written: ending their lifetime at their first access
+    // lets the packer give their buffer to a tensor written in between, which the check must
+    // catch, naming the tensor.
+    for label in [
+        "memory",
+        "refinement memory",
+        "decoded",
+        "candidate trajectories",
+    ] {
+        let short = plan.repacked(|ts| {
+            let t = ts
+                .iter_mut()
+                .find(|t| t.label == label)
+                .unwrap_or_else(|| panic!("no tensor '{label}'"));
+            let Liveness::Spans(spans) = &t.live else {
+                panic!("'{label}' is not a per-frame tensor: {:?}", t.live)
+            };
+            t.live = Liveness::Spans(vec![(spans[0].0, spans[0].0)]);
+        });
+        let err = short
+            .verify(schedule)
+            .expect_err(&format!("shortened '{label}' passed the check"))
+            .to_string();
+        assert!(err.contains(&format!("'{label}'")), "{err}");
+    }
+}
+
+#[test]
+fn profiled_planning_covers_every_batch_and_mixed_inputs() {
+    let cases = Cases::load();
+    let mut frames = cases.frames();
+    // A camera frame between the stitched ones: the batch of two mixes input kinds.
+    let mut rng = common::Rng::new(5);
+    let mut camera = || {
+        let data: Vec<u8> = (0..1920 * 1080 * 3).map(|_| rng.below(256) as u8).collect();
+        RgbImage::new(1920, 1080, data).unwrap()
+    };
+    let cameras = Frame {
+        images: FrameImages::Cameras {
+            left: camera(),
+            front: camera(),
+            right: camera(),
+        },
+        status: frames[0].status,
+    };
+    frames.insert(1, cameras);
+    let single = planner(1, true);
+    let want: Vec<_> = frames
+        .iter()
+        .map(|f| single.plan(std::slice::from_ref(f)).unwrap().remove(0))
+        .collect();
+    let p = planner(2, true);
+    assert_eq!(p.plan(&frames).unwrap(), want, "batched plans");
+    let (plans, timings) = p.plan_profiled(&frames).unwrap();
+    assert_eq!(plans, want, "profiled plans");
+    // Two batches: every dispatch of the frame twice, plus one preprocess per frame.
+    let per_batch = p.dispatch_count() - p.batch();
+    assert_eq!(timings.len(), 2 * per_batch + frames.len());
+    let parts: Vec<_> = timings
+        .iter()
+        .filter(|t| t.label.stage.as_deref() == Some("preprocess"))
+        .map(|t| t.label.part.as_deref().unwrap_or(""))
+        .collect();
+    assert_eq!(parts, ["stitched", "cameras", "stitched", "stitched"]);
+    assert!(timings
+        .iter()
+        .any(|t| t.label.to_string() == "stage1.layer1/self_attention/attention"));
 }

@@ -116,7 +116,7 @@ impl Tiles {
     /// heads 2048x9216x256 15.2 vs 13.0, imitation 2730x1024x1024 17.7 vs 14.6, FFN
     /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), and so did the batched
     /// Winograd GEMMs of the backbone's later stages (as one 9216x256x256 product 16.0 vs 13.5,
-    /// 2304x512x512 17.3 vs 14.4; against 11.2 and 11.6 for the 8x8 they used to get), so
+    /// 2304x512x512 17.3 vs 14.4; 8x8 gave 11.2 and 11.6), so
     /// outputs of 2^20 elements or more, all problems of a batch counted, take it (the JIT is
     /// paid once; Mesa's shader cache keeps it) when N fills the workgroup's 8 x 16 columns (at
     /// N = 64, 16x16 ran 5.0 against 9.5 for 16x8); small outputs (tests, the demo model) get
