@@ -4,10 +4,10 @@
 
 mod common;
 
-use common::{block_mean, engine, Rng};
+use common::{block_mean, preprocess, Rng};
 use dsup_wgpu::augment::rotation::{window_offset, window_start};
 use dsup_wgpu::camera::{panorama_layout, three_camera_layout, PANORAMA_WIDTH};
-use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, PreprocessIo, Segment, StitchLayout};
+use dsup_wgpu::kernels::preprocess::{pack_bytes, Segment, StitchLayout};
 use dsup_wgpu::Size;
 
 const W: usize = 1920;
@@ -43,17 +43,7 @@ fn cpu_window(cams: &[Vec<u8>], theta: f64) -> Vec<u8> {
 }
 
 fn gpu(layout: StitchLayout, words: &[u32], w: usize, h: usize) -> Vec<u8> {
-    let e = engine();
-    let pre = Preprocess::new(e, layout, Size::new(w, h), 0).unwrap();
-    let px = e.upload_u32("pixels", words, &[words.len()]).unwrap();
-    let out = e.tensor("out", &[h, w, 4]).unwrap();
-    let io = PreprocessIo {
-        pixels: &px,
-        out: &out,
-    };
-    e.run(&[&pre.build(e, io).unwrap()]).unwrap();
-    e.read_f32(&out)
-        .unwrap()
+    preprocess(layout, words, Size::new(w, h))
         .chunks(4)
         .flat_map(|p| {
             p[..3]

@@ -4,7 +4,8 @@
 
 use std::sync::OnceLock;
 
-use dsup_wgpu::{Engine, EngineOptions};
+use dsup_wgpu::kernels::preprocess::{Preprocess, PreprocessIo, StitchLayout};
+use dsup_wgpu::{Engine, EngineOptions, Size};
 
 /// The engine on whatever adapter this machine has (lavapipe on CI). A machine without any
 /// adapter fails the GPU tests rather than skipping them.
@@ -100,4 +101,19 @@ pub fn block_mean(src: &[u8], sw: usize, r: usize, dw: usize, dh: usize) -> Vec<
         }
     }
     out
+}
+
+/// Runs the preprocess kernel over packed RGB `words` with `layout`, resizing to `out`: the
+/// `[h, w, 4]` floats it writes.
+pub fn preprocess(layout: StitchLayout, words: &[u32], out: Size) -> Vec<f32> {
+    let e = engine();
+    let pre = Preprocess::new(e, layout, out, 0).unwrap();
+    let px = e.upload_u32("pixels", words, &[words.len()]).unwrap();
+    let dst = e.tensor("out", &[out.height, out.width, 4]).unwrap();
+    let io = PreprocessIo {
+        pixels: &px,
+        out: &dst,
+    };
+    e.run(&[&pre.build(e, io).unwrap()]).unwrap();
+    e.read_f32(&dst).unwrap()
 }

@@ -1,7 +1,7 @@
-use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, PreprocessIo, Segment, StitchLayout};
+use dsup_wgpu::kernels::preprocess::{pack_bytes, Preprocess, Segment, StitchLayout};
 use dsup_wgpu::Size;
 
-use crate::common::{block_mean, engine, Rng};
+use crate::common::{block_mean, engine, preprocess, Rng};
 
 /// Runs the kernel over one plain image (a single full-width segment) and returns u8 levels.
 fn resize_gpu(src: &[u8], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec<u8> {
@@ -19,17 +19,8 @@ fn resize_gpu(src: &[u8], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec<u8>
 }
 
 fn run(layout: StitchLayout, words: &[u32], dw: usize, dh: usize) -> Vec<u8> {
-    let e = engine();
-    let pre = Preprocess::new(e, layout, Size::new(dw, dh), 0).unwrap();
-    let px = e.upload_u32("pixels", words, &[words.len()]).unwrap();
-    let out = e.tensor("out", &[dh, dw, 4]).unwrap();
-    let io = PreprocessIo {
-        pixels: &px,
-        out: &out,
-    };
-    e.run(&[&pre.build(e, io).unwrap()]).unwrap();
-    let v = e.read_f32(&out).unwrap();
-    v.chunks(4)
+    preprocess(layout, words, Size::new(dw, dh))
+        .chunks(4)
         .flat_map(|p| {
             assert_eq!(p[3], 0.0, "padding channel must be zero");
             p[..3]

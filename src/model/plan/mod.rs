@@ -20,9 +20,11 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::gpu::{encode, Arena, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule};
 use crate::gpu::{Dispatch, Timing};
+use crate::kernels::scoring::{Score, ScoreIo};
 use crate::model::config::{resolve_config, ModelConfig, Overrides};
 use crate::model::frame::{EgoStatus, Frame, Plan};
 use crate::model::graph::{parameter_count, Graph};
+use crate::model::heads::Head;
 use crate::model::weights::{Loader, WeightFile};
 
 #[derive(Clone, Debug)]
@@ -87,6 +89,21 @@ struct Ctx<'a> {
     graph: &'a Graph,
     batch: usize,
     arena: Arena,
+}
+
+impl Ctx<'_> {
+    /// The combined score of `n` candidates per frame from their `[batch, 9, n]` logits.
+    fn score(&self, n: usize, logits: &GpuTensor, scores: &GpuTensor) -> Result<Dispatch> {
+        Score {
+            n,
+            batch: self.batch,
+            in_batch: Head::COUNT * n,
+            out_batch: n,
+            coefficients: self.cfg.score.coefficients(),
+            stable: self.cfg.stable_scores,
+        }
+        .build(self.engine, ScoreIo { logits, scores })
+    }
 }
 
 pub struct Planner {

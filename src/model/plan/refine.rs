@@ -6,7 +6,6 @@ use super::Ctx;
 use crate::error::Result;
 use crate::gpu::{Dispatch, GpuTensor};
 use crate::kernels::gather::{Gather, GatherIo};
-use crate::kernels::scoring::{Score, ScoreIo};
 use crate::kernels::topk::{TopK, TopKIo};
 use crate::model::heads::{Head, HeadRows};
 use crate::model::layers::{decoder_layer, DecoderScratch, LayerIo, Rows};
@@ -91,21 +90,7 @@ pub(super) fn build(
         .refine_heads
         .build(engine, &head_scratch, head_rows, refined, &logits)?;
     work.extend(heads.into_iter().map(|d| d.in_stage("refine.heads")));
-    let score = Score {
-        n: k,
-        batch: b,
-        in_batch: Head::COUNT * k,
-        out_batch: k,
-        coefficients: cfg.score.coefficients(),
-        stable: cfg.stable_scores,
-    }
-    .build(
-        engine,
-        ScoreIo {
-            logits: &logits,
-            scores: &scores,
-        },
-    )?;
+    let score = ctx.score(k, &logits, &scores)?;
     let argmax = TopK {
         n: k,
         k: 1,

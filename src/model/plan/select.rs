@@ -5,7 +5,6 @@ use super::Ctx;
 use crate::error::Result;
 use crate::gpu::{Dispatch, GpuTensor};
 use crate::kernels::gather::{Gather, GatherIo};
-use crate::kernels::scoring::{Score, ScoreIo};
 use crate::kernels::topk::{TopK, TopKIo};
 use crate::model::heads::{Head, HeadRows};
 
@@ -41,21 +40,7 @@ pub(super) fn build(ctx: &mut Ctx<'_>, decoded: &GpuTensor) -> Result<Selection>
         decoded,
         &logits,
     )?;
-    let score = Score {
-        n,
-        batch: b,
-        in_batch: Head::COUNT * n,
-        out_batch: n,
-        coefficients: cfg.score.coefficients(),
-        stable: cfg.stable_scores,
-    }
-    .build(
-        engine,
-        ScoreIo {
-            logits: &logits,
-            scores: &scores,
-        },
-    )?;
+    let score = ctx.score(n, &logits, &scores)?;
     let top = TopK {
         n,
         k,
