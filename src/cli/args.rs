@@ -90,6 +90,13 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
+    pub fn precision_name(&self) -> &'static str {
+        match self.precision {
+            PrecisionArg::F32 => "f32",
+            PrecisionArg::F16 => "f16",
+        }
+    }
+
     pub fn weights_path(&self) -> PathBuf {
         self.weights.clone().unwrap_or_else(default_weights)
     }

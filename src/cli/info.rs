@@ -1,18 +1,18 @@
 //! `dsup-wgpu info`: the adapters, and with --weights the model and the GPU memory it needs.
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Args;
-use dsup_wgpu::model::{Planner, PlannerOptions};
+use dsup_wgpu::model::Planner;
 use dsup_wgpu::BackendChoice;
 
-use super::args::DeviceArgs;
+use super::args::{DeviceArgs, ModelArgs};
 
 #[derive(Args)]
 pub struct InfoArgs {
-    #[arg(long)]
-    weights: Option<PathBuf>,
+    /// The model is described when --weights is given, planned with the other model options.
+    #[command(flatten)]
+    model: ModelArgs,
     #[command(flatten)]
     device: DeviceArgs,
 }
@@ -52,13 +52,14 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
             has(wgpu::Features::TIMESTAMP_QUERY, "timestamps"),
         );
     }
-    let Some(weights) = a.weights else {
+    if a.model.weights.is_none() {
         return Ok(());
-    };
+    }
+    let weights = a.model.weights_path();
     let engine = a.device.engine()?;
     println!("chosen: {}", engine.adapter_description());
     let t0 = Instant::now();
-    let planner = Planner::load(&engine, &weights, &PlannerOptions::default())?;
+    let planner = a.model.load(&engine)?;
     let c = planner.config();
     println!(
         "model {} (loaded in {:.1} s):",
@@ -86,7 +87,9 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
         planner.parameter_count() as f64 / 1e6
     );
     println!(
-        "  GPU memory of the plan (batch 1): {:.1} MiB",
+        "  GPU memory of the plan (batch {}, {} weights): {:.1} MiB",
+        planner.batch(),
+        a.model.precision_name(),
         planner.gpu_bytes() as f64 / (1 << 20) as f64
     );
     println!("  {}", intermediates_line(&planner));

@@ -12,6 +12,7 @@ mod profile_table;
 mod profiler;
 pub mod shader;
 mod tensor;
+mod transfer;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
