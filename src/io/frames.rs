@@ -3,10 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::camera::{CAMERA_SIZE, FRONT_CAMERAS, PANORAMA_CAMERAS};
 use crate::error::{Error, Result};
 use crate::model::{EgoStatus, Frame, FrameImages, RgbImage};
 
-pub const CAMERAS: [&str; 3] = ["CAM_L0", "CAM_F0", "CAM_R0"];
 const EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
 
 /// One frame folder.
@@ -135,14 +135,14 @@ pub fn load_frame(entry: &FrameEntry, stitched: bool) -> Result<Frame> {
         FrameImages::Stitched(read_rgb(&path)?)
     } else {
         let mut cams = Vec::with_capacity(3);
-        for stem in CAMERAS {
+        for stem in FRONT_CAMERAS {
             let path = find_image(&entry.dir, stem).ok_or_else(|| missing(stem))?;
             let img = read_rgb(&path)?;
-            if (img.width, img.height) != (1920, 1080) {
+            if (img.width, img.height) != (CAMERA_SIZE.width, CAMERA_SIZE.height) {
                 return Err(Error::File {
                     path,
                     detail: format!(
-                        "{}x{} image; the official crop is defined for 1920x1080 (use --stitched for pre-stitched input)",
+                        "{}x{} image; the official crop is defined for {CAMERA_SIZE} (use --stitched for pre-stitched input)",
                         img.width, img.height
                     ),
                 });
@@ -160,9 +160,6 @@ pub fn load_frame(entry: &FrameEntry, stitched: bool) -> Result<Frame> {
     Ok(Frame { images, status })
 }
 
-/// The five cameras of the panorama, in order.
-pub const PANORAMA_CAMERAS: [&str; 5] = ["CAM_L1", "CAM_L0", "CAM_F0", "CAM_R0", "CAM_R1"];
-
 /// Loads the five cameras of a frame for the crop-and-shift view rotated by `angle_deg`.
 pub fn load_panorama(entry: &FrameEntry, angle_deg: f64) -> Result<Frame> {
     let status = read_ego(&entry.dir.join("ego.json"))?;
@@ -173,11 +170,11 @@ pub fn load_panorama(entry: &FrameEntry, angle_deg: f64) -> Result<Frame> {
             detail: format!("no {stem}.jpg, {stem}.jpeg or {stem}.png (the rotated view needs all five cameras)"),
         })?;
         let img = read_rgb(&path)?;
-        if (img.width, img.height) != (1920, 1080) {
+        if (img.width, img.height) != (CAMERA_SIZE.width, CAMERA_SIZE.height) {
             return Err(Error::File {
                 path,
                 detail: format!(
-                    "{}x{} image; the panorama is defined for 1920x1080",
+                    "{}x{} image; the panorama is defined for {CAMERA_SIZE}",
                     img.width, img.height
                 ),
             });
