@@ -93,7 +93,7 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
         planner.gpu_bytes() as f64 / (1 << 20) as f64
     );
     println!("  {}", intermediates_line(&planner));
-    println!("  dispatches per frame: {}", planner.dispatch_count());
+    println!("  dispatches per batch: {}", planner.dispatch_count());
     Ok(())
 }
 

@@ -11,10 +11,11 @@
 //! - throughout (`Always`) when a frame reads it before the frame writes it: the value is
 //!   carried in from the load phase or the previous frame (the cached vocabulary branch).
 //!
-//! The packer then gives tensors with disjoint lifetimes one buffer (largest first, best fit),
-//! and a check replays the schedule (load, then two frames) over the packing: every read must
-//! see the tensor's own last write, not another tenant's. The check runs on every plan; it
-//! fails on a lifetime that is too short for what the dispatches do.
+//! The packer then gives tensors with disjoint lifetimes one buffer (largest first, best fit;
+//! a tensor no step touches gets none), and a check replays the schedule (load, then two
+//! frames) over the packing: every read must see the tensor's own last write, not another
+//! tenant's. The check runs on every plan and guards the packer; that the schedule lists every
+//! access the frame makes is the plan's job (see `model::plan::build`).
 //!
 //! Tensors sharing a buffer share its texture mirror too. A dispatch writing the buffer through
 //! any of them makes the mirror stale, so a later reader refreshes it before reading.
@@ -68,15 +69,24 @@ impl Arena {
                     .tensors
                     .iter()
                     .zip(&plan.buffer_of)
-                    .filter(|(_, &at)| at == b)
+                    .filter(|(t, &at)| at == b && t.live != Liveness::Never)
                     .map(|(t, _)| t.label.as_str())
                     .collect::<Vec<_>>()
                     .join(" | ");
                 Ok(Storage::new(Some(engine.storage_buffer(&label, bytes)?)))
             })
             .collect::<Result<Vec<_>>>()?;
-        for (t, &b) in self.requested.iter().zip(&plan.buffer_of) {
-            t.place(buffers[b].clone())?;
+        for ((t, &b), planned) in self
+            .requested
+            .iter()
+            .zip(&plan.buffer_of)
+            .zip(&plan.tensors)
+        {
+            // A tensor no step touches (scratch a configuration leaves unused) gets no memory;
+            // binding it would be an error naming it.
+            if planned.live != Liveness::Never {
+                t.place(buffers[b].clone())?;
+            }
         }
         Ok(plan)
     }
@@ -219,7 +229,9 @@ impl MemoryPlan {
     /// tenants are all dead while it lives; failing that, the largest such buffer grows;
     /// failing that, a new buffer.
     pub fn pack(tensors: Vec<PlannedTensor>) -> Self {
-        let mut order: Vec<usize> = (0..tensors.len()).collect();
+        let mut order: Vec<usize> = (0..tensors.len())
+            .filter(|&i| tensors[i].live != Liveness::Never)
+            .collect();
         order.sort_by_key(|&i| std::cmp::Reverse(tensors[i].bytes));
         let mut sizes: Vec<u64> = Vec::new();
         let mut tenants: Vec<Vec<usize>> = Vec::new();
@@ -264,12 +276,10 @@ impl MemoryPlan {
         Self::pack(tensors)
     }
 
-    /// Bytes the tensors would take each in its own buffer, and as packed.
+    /// Bytes the tensors some step touches would take each in its own buffer, and as packed.
     pub fn footprint(&self) -> (u64, u64) {
-        (
-            self.tensors.iter().map(|t| t.bytes).sum(),
-            self.buffer_bytes.iter().sum(),
-        )
+        let used = self.tensors.iter().filter(|t| t.live != Liveness::Never);
+        (used.map(|t| t.bytes).sum(), self.buffer_bytes.iter().sum())
     }
 
     /// Replays `schedule` (load, then two frames, so values carried between frames are
@@ -385,6 +395,10 @@ mod tests {
         assert_ne!(plan.buffer_of[0], plan.buffer_of[1]);
         assert_eq!(plan.footprint(), (3 * 256, 2 * 256));
         plan.verify(&schedule).unwrap();
+        // A tensor no step touches takes no memory.
+        let mut with_idle: Vec<PlannedTensor> = t.iter().map(|x| planned(x, &live)).collect();
+        with_idle.push(planned(&GpuTensor::unplaced("idle", &[4096]), &live));
+        assert_eq!(MemoryPlan::pack(with_idle).footprint(), (3 * 256, 2 * 256));
     }
 
     #[test]

@@ -61,18 +61,19 @@ impl Dispatch {
         self.groups
     }
 
-    /// The tensors the dispatch reads (storage or texture) and writes.
+    /// The tensors whose contents the dispatch reads (storage or texture).
     pub fn reads(&self) -> impl Iterator<Item = &GpuTensor> {
         self.bindings
             .iter()
-            .filter(|(a, _)| *a != Access::ReadWrite)
+            .filter(|(a, _)| a.reads())
             .map(|(_, t)| t)
     }
 
+    /// The tensors the dispatch writes.
     pub fn writes(&self) -> impl Iterator<Item = &GpuTensor> {
         self.bindings
             .iter()
-            .filter(|(a, _)| *a == Access::ReadWrite)
+            .filter(|(a, _)| a.writes())
             .map(|(_, t)| t)
     }
 
@@ -114,7 +115,7 @@ impl Dispatch {
         let mut writes = Vec::new();
         for (i, (access, t)) in self.bindings.iter().enumerate() {
             let storage = t.storage()?;
-            if *access == Access::ReadWrite {
+            if access.writes() {
                 writes.push(t.buffer()?.clone());
             }
             let resource = if *access == Access::Texture {
@@ -373,19 +374,31 @@ pub fn encode<'a>(
 }
 
 /// For each dispatch, the mirrors to refresh before it: those it reads that are not known to
-/// match their buffer. At the start of an encoding nothing is known (the queue may have written
-/// any buffer); a refresh makes a mirror current and a dispatch writing a buffer makes it stale.
+/// match their buffer over the reader's extent. At the start of an encoding nothing is known
+/// (the queue may have written any buffer); a refresh makes the refreshed texels current (a
+/// shorter tenant's refresh leaves a longer one's tail stale) and a dispatch writing a buffer
+/// makes all of its mirror stale.
 fn stale_mirrors<'a>(work: &[&'a Bound]) -> Vec<Vec<&'a GpuTensor>> {
-    let mut current: Vec<&wgpu::Buffer> = Vec::new();
+    let mut current: Vec<(&wgpu::Buffer, usize)> = Vec::new();
     work.iter()
         .map(|d| {
-            let stale: Vec<&GpuTensor> = d
-                .refresh
-                .iter()
-                .filter(|t| t.buffer().is_ok_and(|b| !current.contains(&b)))
-                .collect();
-            current.extend(stale.iter().filter_map(|t| t.buffer().ok()));
-            current.retain(|b| !d.writes.contains(b));
+            let mut stale = Vec::new();
+            for t in &d.refresh {
+                let Ok(buffer) = t.buffer() else { continue };
+                let texels = t.len().div_ceil(4);
+                match current.iter_mut().find(|(b, _)| *b == buffer) {
+                    Some((_, fresh)) if *fresh >= texels => {}
+                    Some((_, fresh)) => {
+                        *fresh = texels;
+                        stale.push(t);
+                    }
+                    None => {
+                        current.push((buffer, texels));
+                        stale.push(t);
+                    }
+                }
+            }
+            current.retain(|(b, _)| !d.writes.contains(b));
             stale
         })
         .collect()

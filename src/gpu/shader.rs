@@ -41,9 +41,26 @@ use std::fmt::Write as _;
 pub enum Access {
     Uniform,
     Read,
+    /// A `read_write` storage binding the kernel only writes: what was there before is never
+    /// read (every output in `shaders/`). The memory planner relies on that.
     ReadWrite,
+    /// A `read_write` storage binding whose previous contents the kernel reads (an
+    /// accumulation): a read and a write for the memory planner.
+    Update,
     /// `texture_2d<f32>` bound to the tensor's mirror (see `gpu::tensor`).
     Texture,
+}
+
+impl Access {
+    /// Whether the dispatch reads the tensor's contents.
+    pub fn reads(self) -> bool {
+        matches!(self, Access::Read | Access::Texture | Access::Update)
+    }
+
+    /// Whether the dispatch writes the tensor.
+    pub fn writes(self) -> bool {
+        matches!(self, Access::ReadWrite | Access::Update)
+    }
 }
 
 /// A compute entry point in one of the `.wgsl` files under `shaders/`.
@@ -114,9 +131,9 @@ pub fn specialise(kernel: &Kernel, spec: &Spec) -> Result<String, String> {
     specialise_source(kernel.name, &filled, spec)
 }
 
-/// Replaces every `const NAME: TYPE = host;` with the value from `own` or [`GLOBAL_HOST`].
-/// Fails for a declaration without a value and for an entry of `own` the shader does not
-/// declare.
+/// Replaces every `const NAME: u32 = host;` with the value from `own` or [`GLOBAL_HOST`].
+/// Fails for a declaration without a value, for one not of that exact form (another type, a
+/// trailing comment) and for an entry of `own` the shader does not declare.
 pub fn fill_host_constants(
     kernel: &str,
     source: &str,
@@ -124,36 +141,43 @@ pub fn fill_host_constants(
 ) -> Result<String, String> {
     let mut used = vec![false; own.len()];
     let mut out = String::with_capacity(source.len() + 64);
-    for line in source.lines() {
-        let decl = line
+    for (number, line) in source.lines().enumerate() {
+        let code = line.split("//").next().unwrap_or("");
+        if !code.contains("= host") {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let name = code
             .trim()
             .strip_prefix("const ")
             .and_then(|d| d.strip_suffix("= host;"))
-            .and_then(|d| d.split_once(':'));
-        match decl {
-            Some((name, ty)) => {
-                let name = name.trim();
-                let value = match own.iter().position(|(n, _)| *n == name) {
-                    Some(i) => {
-                        used[i] = true;
-                        own[i].1
-                    }
-                    None => GLOBAL_HOST
-                        .iter()
-                        .find(|(n, _)| *n == name)
-                        .map(|(_, v)| *v)
-                        .ok_or_else(|| {
-                            format!("kernel '{kernel}' declares host constant '{name}', which has no value")
-                        })?,
-                };
-                let indent = &line[..line.len() - line.trim_start().len()];
-                let _ = writeln!(out, "{indent}const {name}: {} = {value}u;", ty.trim());
+            .and_then(|d| d.split_once(':'))
+            .filter(|(_, ty)| ty.trim() == "u32")
+            .map(|(name, _)| name.trim())
+            .filter(|_| code.trim() == line.trim())
+            .ok_or_else(|| {
+                format!(
+                    "kernel '{kernel}' line {}: a host constant is written `const NAME: u32 = host;`, alone on its line: `{}`",
+                    number + 1,
+                    line.trim()
+                )
+            })?;
+        let value = match own.iter().position(|(n, _)| *n == name) {
+            Some(i) => {
+                used[i] = true;
+                own[i].1
             }
-            None => {
-                out.push_str(line);
-                out.push('\n');
-            }
-        }
+            None => GLOBAL_HOST
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, v)| *v)
+                .ok_or_else(|| {
+                    format!("kernel '{kernel}' declares host constant '{name}', which has no value")
+                })?,
+        };
+        let indent = &line[..line.len() - line.trim_start().len()];
+        let _ = writeln!(out, "{indent}const {name}: u32 = {value}u;");
     }
     if let Some(i) = used.iter().position(|u| !u) {
         return Err(format!(
@@ -378,5 +402,9 @@ mod tests {
         assert!(missing.contains("'FLAG_A'"), "{missing}");
         let unused = fill_host_constants("t", "let x = 1u;\n", &[("FLAG_B", 1)]).unwrap_err();
         assert!(unused.contains("'FLAG_B'"), "{unused}");
+        for malformed in ["const A: i32 = host;\n", "const A: u32 = host; // why\n"] {
+            let err = fill_host_constants("t", malformed, &[("A", 1)]).unwrap_err();
+            assert!(err.contains("line 1"), "{err}");
+        }
     }
 }

@@ -227,9 +227,10 @@ impl GpuTensor {
         })
     }
 
-    /// Wraps a buffer the application owns (it needs STORAGE usage and room for `shape`).
+    /// Wraps a buffer the application owns (it needs STORAGE usage and room for `shape` in
+    /// whole vec4s, which is what a binding covers).
     pub fn from_buffer(buffer: wgpu::Buffer, shape: &[usize]) -> Result<Self> {
-        let needed = (shape.iter().product::<usize>() * 4) as u64;
+        let needed = extent_bytes(shape);
         if buffer.size() < needed || !buffer.usage().contains(wgpu::BufferUsages::STORAGE) {
             return Err(Error::shape(
                 "application buffer",

@@ -9,7 +9,7 @@ use super::refine::{self, Refinement};
 use super::select::{self, Selection};
 use super::stage1::{self, Stage1};
 use super::vocabulary::{self, Vocabulary};
-use super::{Ctx, PlannerOptions};
+use super::{Ctx, Intermediate, PlannerOptions};
 use crate::error::{Error, Result};
 use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, MemoryPlan, Schedule, Step};
 use crate::model::config::ModelConfig;
@@ -30,23 +30,46 @@ pub(super) struct Built {
     pub readback: ReadbackLayout,
     pub schedule: Schedule,
     pub memory: MemoryPlan,
+    refine_layers: usize,
 }
 
 impl Built {
-    /// Tensors a caller may read after a frame ([`super::Intermediate`]) or the readback copies.
+    /// The tensor behind an [`Intermediate`], `None` for refinement layers it does not keep.
+    /// The schedule's host reads come from here too, so what a caller can read is kept live.
+    pub fn intermediate(&self, what: Intermediate) -> Option<&GpuTensor> {
+        Some(match what {
+            Intermediate::Input => &self.inputs.input,
+            Intermediate::Features => &self.feats.features,
+            Intermediate::Memory => &self.feats.memory,
+            Intermediate::VocabQueries => &self.vocab.queries,
+            Intermediate::Decoded => &self.stage1.decoded,
+            Intermediate::Logits => &self.sel.logits,
+            Intermediate::Scores => &self.sel.scores,
+            Intermediate::RefinementLogits => &self.refine.logits,
+            Intermediate::RefinementScores => &self.refine.scores,
+            Intermediate::RefinementLayerLogits(i) if i + 1 == self.refine_layers => {
+                &self.refine.logits
+            }
+            Intermediate::RefinementLayerLogits(i) => self.refine.layer_logits.get(i)?,
+        })
+    }
+
+    /// Every intermediate a caller may read after a frame, and the readback's tensors.
     fn host_read(&self) -> Vec<&GpuTensor> {
-        let mut t = vec![
-            &self.inputs.input,
-            &self.feats.features,
-            &self.feats.memory,
-            &self.vocab.queries,
-            &self.stage1.decoded,
-            &self.sel.logits,
-            &self.sel.scores,
-            &self.refine.logits,
-            &self.refine.scores,
-        ];
-        t.extend(&self.refine.layer_logits);
+        let all = [
+            Intermediate::Input,
+            Intermediate::Features,
+            Intermediate::Memory,
+            Intermediate::VocabQueries,
+            Intermediate::Decoded,
+            Intermediate::Logits,
+            Intermediate::Scores,
+            Intermediate::RefinementLogits,
+            Intermediate::RefinementScores,
+        ]
+        .into_iter()
+        .chain((0..self.refine_layers).map(Intermediate::RefinementLayerLogits));
+        let mut t: Vec<&GpuTensor> = all.filter_map(|w| self.intermediate(w)).collect();
         t.extend(self.readback.tensors());
         t
     }
@@ -56,9 +79,9 @@ pub(super) fn build(
     engine: &Engine,
     cfg: &ModelConfig,
     graph: &Graph,
+    batch: usize,
     opts: &PlannerOptions,
 ) -> Result<Built> {
-    let batch = opts.batch.max(1);
     if !opts.cache_vocabulary && batch != 1 {
         return Err(Error::Input(
             "an uncached vocabulary branch needs batch 1".into(),
@@ -77,7 +100,7 @@ pub(super) fn build(
     let mut stage1 = stage1::build(&mut ctx, &vocab, &feats)?;
     let mut sel = select::build(&mut ctx, &stage1.decoded)?;
     let mut refine = refine::build(&mut ctx, &sel, &feats.refine_memory, opts.refine_all_layers)?;
-    let readback = ReadbackLayout::new(engine, &sel, &refine);
+    let readback = ReadbackLayout::new(engine, &sel, &refine, (cfg.top_k, cfg.pose_floats()));
     let vocab_work = std::mem::take(&mut vocab.work);
     let (load, frame_vocab) = if opts.cache_vocabulary {
         (vocab_work, Vec::new())
@@ -103,8 +126,10 @@ pub(super) fn build(
         frame_vocab,
         core,
         readback,
+        // Derived from the rest just below.
         schedule: Schedule::default(),
         memory: MemoryPlan::pack(Vec::new()),
+        refine_layers: cfg.refinement_layers,
     };
     built.schedule = schedule(&built, &load);
     built.memory = ctx.arena.place(engine, &built.schedule)?;

@@ -17,8 +17,9 @@ pub(super) struct Inputs {
     /// `[batch, 8]` status features, written by the host.
     pub status: GpuTensor,
     model: Size,
-    /// Per slot, one upload per kind (in [`InputKind::ALL`] order). Locked for a whole run: a
-    /// panorama's window moves per frame, and the upload buffers are shared by every run.
+    /// Per slot, one upload per kind (in [`InputKind::ALL`] order). The run lock: held for a
+    /// whole run (uploads, the frame, the readback) and while intermediates are read, it
+    /// serialises everything a run touches, not only these buffers.
     slots: Mutex<Vec<Vec<CameraUpload>>>,
 }
 
@@ -27,8 +28,13 @@ pub(super) struct Locked<'a> {
     slots: MutexGuard<'a, Vec<Vec<CameraUpload>>>,
 }
 
+/// The position of `kind` in [`InputKind::ALL`].
 fn kind_index(kind: InputKind) -> usize {
-    InputKind::ALL.iter().position(|&k| k == kind).unwrap_or(0)
+    match kind {
+        InputKind::Cameras => 0,
+        InputKind::Stitched => 1,
+        InputKind::Panorama => 2,
+    }
 }
 
 impl Inputs {

@@ -128,10 +128,11 @@ impl Planner {
             precision: opts.precision,
         };
         let graph = Graph::load(&loader, &config)?;
-        let plan = build::build(engine, &config, &graph, opts)?;
+        let batch = opts.batch.max(1);
+        let plan = build::build(engine, &config, &graph, batch, opts)?;
         Ok(Self {
             engine: engine.clone(),
-            batch: opts.batch.max(1),
+            batch,
             parameters: parameter_count(&file),
             // Everything the load created (weights, their mirrors, the shared activation
             // buffers and theirs, staging): the plan frees nothing while it lives, so this is
@@ -275,12 +276,19 @@ impl Planner {
         for s in statuses {
             s.validate()?;
         }
+        let buffer = input.buffer()?;
+        if !buffer.usage().contains(wgpu::BufferUsages::COPY_SRC) {
+            return Err(Error::Input(format!(
+                "the GPU input buffer has usage {:?}; copying it into the planner needs COPY_SRC",
+                buffer.usage()
+            )));
+        }
         let frame_bytes = (size.pixels() * 4 * 4) as u64;
         let mut out = Vec::with_capacity(n);
         for (c, chunk) in statuses.chunks(self.batch).enumerate() {
             let first = (c * self.batch) as u64;
             let copy = (first * frame_bytes, chunk.len() as u64 * frame_bytes);
-            out.extend(self.run(Source::Gpu(input.buffer()?, copy), chunk.to_vec(), None)?);
+            out.extend(self.run(Source::Gpu(buffer, copy), chunk.to_vec(), None)?);
         }
         Ok(out)
     }
@@ -326,35 +334,23 @@ impl Planner {
         plan.readback.read(&self.engine, statuses.len())
     }
 
-    /// Reads an intermediate tensor of the last planned batch.
+    /// Reads an intermediate tensor of the last planned batch. Batch slots past that batch's
+    /// frames hold unspecified data (their memory may have served other tensors since).
     pub fn read_intermediate(&self, what: Intermediate) -> Result<Vec<f32>> {
-        let p = &self.plan;
-        let t = match what {
-            Intermediate::Input => &p.inputs.input,
-            Intermediate::Features => {
-                // Unpooled features stay in a backbone buffer, which may be longer.
-                let len = self.batch * self.config.tokens() * self.graph.backbone.out_channels;
-                let buffer = p.feats.features.buffer()?;
-                let bytes = self.engine.read_bytes(buffer, 0, (len * 4) as u64)?;
-                return Ok(bytemuck::pod_collect_to_vec(&bytes));
-            }
-            Intermediate::Memory => &p.feats.memory,
-            Intermediate::VocabQueries => &p.vocab.queries,
-            Intermediate::Decoded => &p.stage1.decoded,
-            Intermediate::Logits => &p.sel.logits,
-            Intermediate::Scores => &p.sel.scores,
-            Intermediate::RefinementLogits => &p.refine.logits,
-            Intermediate::RefinementScores => &p.refine.scores,
-            Intermediate::RefinementLayerLogits(i) if i + 1 == self.config.refinement_layers => {
-                &p.refine.logits
-            }
-            Intermediate::RefinementLayerLogits(i) => p.refine.layer_logits.get(i).ok_or_else(|| {
-                Error::Input(format!(
-                    "refinement layer {i} logits need PlannerOptions::refine_all_layers (and i < {})",
-                    self.config.refinement_layers
-                ))
-            })?,
-        };
+        // Not while a run rewrites them.
+        let _run = self.plan.inputs.lock();
+        let t = self.plan.intermediate(what).ok_or_else(|| {
+            Error::Input(format!(
+                "{what:?} needs PlannerOptions::refine_all_layers (and a layer below {})",
+                self.config.refinement_layers
+            ))
+        })?;
+        if what == Intermediate::Features {
+            // Unpooled features stay in a backbone buffer, which may be longer.
+            let len = self.batch * self.config.tokens() * self.graph.backbone.out_channels;
+            let bytes = self.engine.read_bytes(t.buffer()?, 0, (len * 4) as u64)?;
+            return Ok(bytemuck::pod_collect_to_vec(&bytes));
+        }
         self.engine.read_f32(t)
     }
 }

@@ -29,7 +29,13 @@ struct Part {
 }
 
 impl ReadbackLayout {
-    pub fn new(engine: &Engine, sel: &Selection, refine: &Refinement) -> Self {
+    /// `k` candidates and `pose_floats` floats of trajectory per frame.
+    pub fn new(
+        engine: &Engine,
+        sel: &Selection,
+        refine: &Refinement,
+        (k, pose_floats): (usize, usize),
+    ) -> Self {
         let mut at = 0;
         let mut part = |t: &GpuTensor| {
             let p = Part {
@@ -47,11 +53,10 @@ impl ReadbackLayout {
             part(&refine.best_val),
             part(&refine.best_traj),
         );
-        let batch = best_idx.words;
         let words = at as u64;
         Self {
-            k: top_idx.words / batch.max(1),
-            pose_floats: best_traj.words / batch.max(1),
+            k,
+            pose_floats,
             top_idx,
             top_val,
             refine_scores,
