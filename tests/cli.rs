@@ -308,6 +308,39 @@ fn augment_writes_views_that_infer_plans_like_rotate() {
 }
 
 #[test]
+fn augment_at_zero_degrees_writes_the_official_model_input() {
+    // The JPEG cameras, decoded as NAVSIM's Pillow does, cropped, stitched and resized as the
+    // feature builder does: the SHA-256 of tools/make_jpeg_fixtures.py --model-inputs.
+    use sha2::Digest;
+    let out = scratch("official");
+    let o = dsup(&[
+        "augment",
+        "examples/frames",
+        "--angle",
+        "0",
+        "--image-size",
+        "2048x512",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("tests/fixtures/camera_input/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    for frame in ["0001", "0002", "0003"] {
+        let img = image::open(out.join(frame).join("stitched.png"))
+            .unwrap()
+            .to_rgb8();
+        let hash: String = sha2::Sha256::digest(img.as_raw())
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(hash, manifest[frame].as_str().unwrap(), "frame {frame}");
+    }
+}
+
+#[test]
 fn robustness_report_and_plot() {
     let out = scratch("robustness");
     let o = dsup(&[

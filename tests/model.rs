@@ -573,3 +573,76 @@ fn profiled_planning_covers_every_batch_and_mixed_inputs() {
         .iter()
         .any(|t| t.label.to_string() == "stage1.layer1/self_attention/attention"));
 }
+
+/// The official input's SHA-256 per demo frame and its diagnostic rows
+/// (tools/make_jpeg_fixtures.py --model-inputs).
+fn official_inputs() -> (serde_json::Value, PathBuf) {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/camera_input");
+    let manifest = std::fs::read_to_string(dir.join("manifest.json")).expect("fixture");
+    (serde_json::from_str(&manifest).unwrap(), dir)
+}
+
+fn check_official_input(what: &str, rgb: &[u8], frame: &str) {
+    use sha2::Digest;
+    let (manifest, dir) = official_inputs();
+    let hash: String = sha2::Sha256::digest(rgb)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    if hash == manifest[frame].as_str().unwrap() {
+        return;
+    }
+    let rows = std::fs::read(dir.join(format!("{frame}_rows.rgb"))).unwrap();
+    let row = 2048 * 3;
+    let mut report = Vec::new();
+    for (i, r) in manifest["diagnostic_rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+    {
+        let r = r.as_u64().unwrap() as usize;
+        let (got, want) = (&rgb[r * row..(r + 1) * row], &rows[i * row..(i + 1) * row]);
+        let differ = got.iter().zip(want).filter(|(a, b)| a != b).count();
+        report.push(format!("row {r}: {differ} bytes differ"));
+    }
+    panic!(
+        "{what} of frame {frame} is not the official input: {}",
+        report.join(", ")
+    );
+}
+
+#[test]
+fn jpeg_cameras_give_the_official_model_input_bit_for_bit() {
+    // The R34 input size; the golden model pools the larger feature map to its anchor grid.
+    let opts = PlannerOptions {
+        overrides: Overrides {
+            image_size: Some(dsup_wgpu::Size::new(2048, 512)),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let p = Planner::load(engine(), &fixture("weights.safetensors"), &opts).unwrap();
+    let frames = dsup_wgpu::io::frames::list_frames(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/frames"),
+    )
+    .unwrap();
+    assert_eq!(frames.len(), 3);
+    for entry in &frames {
+        let three = dsup_wgpu::io::frames::load_frame(entry, false).unwrap();
+        let panorama = dsup_wgpu::io::frames::load_panorama(entry, 0.0).unwrap();
+        for (what, frame) in [
+            ("three-camera input", three),
+            ("0-degree panorama", panorama),
+        ] {
+            p.plan(std::slice::from_ref(&frame)).unwrap();
+            let input = p.read_intermediate(Intermediate::Input).unwrap();
+            // The preprocess writes v / 255 for 8-bit v and a zero fourth channel.
+            let rgb: Vec<u8> = input
+                .chunks_exact(4)
+                .flat_map(|px| px[..3].iter().map(|v| (v * 255.0).round() as u8))
+                .collect();
+            check_official_input(what, &rgb, &entry.id);
+        }
+    }
+}

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 use crate::camera::{CAMERA_SIZE, FRONT_CAMERAS, PANORAMA_CAMERAS};
 use crate::error::{Error, Result};
+use crate::io::jpeg;
 use crate::model::{EgoStatus, Frame, FrameImages, RgbImage};
+use crate::Size;
 
 const EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
 
@@ -50,33 +52,55 @@ pub fn find_image(dir: &Path, stem: &str) -> Option<PathBuf> {
         .find(|p| p.is_file())
 }
 
-/// JPEG decoders fill a truncated scan with grey and carry on; the official loader (PIL) refuses
-/// such a file, and so do we. The end-of-image marker must close the file (trailing padding
-/// allowed); inside entropy-coded data 0xFF is always stuffed, so the marker cannot occur early
-/// in the last bytes by accident.
-fn check_jpeg_complete(path: &Path, bytes: &[u8]) -> Result<()> {
-    let is_jpeg = bytes.starts_with(&[0xFF, 0xD8]);
-    let tail = &bytes[bytes.len().saturating_sub(64)..];
-    if is_jpeg && !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
-        return Err(Error::File {
-            path: path.to_path_buf(),
-            detail: "truncated JPEG (no end-of-image marker)".into(),
-        });
-    }
-    Ok(())
+/// The most pixels any image may have: a file claiming more is refused from its header.
+pub const MAX_IMAGE_PIXELS: usize = 4096 * 4096;
+
+/// The RGB image at `path` (JPEG through [`jpeg::decode`], PNG through the `image` crate).
+pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+    read_image(path, |_| Ok(()))
 }
 
-pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+/// As [`read_rgb`], for an image that must be `size`; `why` ends the error when it is not.
+pub fn read_rgb_sized(path: &Path, size: Size, why: &str) -> Result<RgbImage> {
+    read_image(path, |got| {
+        if got == size {
+            Ok(())
+        } else {
+            Err(Error::File {
+                path: path.to_path_buf(),
+                detail: format!("{got} image; {why}"),
+            })
+        }
+    })
+}
+
+fn read_image(path: &Path, check: impl FnOnce(Size) -> Result<()>) -> Result<RgbImage> {
     let err = |detail: String| Error::File {
         path: path.to_path_buf(),
         detail,
     };
     let bytes = std::fs::read(path).map_err(|e| err(format!("cannot open: {e}")))?;
-    check_jpeg_complete(path, &bytes)?;
-    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| err(format!("cannot read: {e}")))?;
-    let img = reader
+    let check = |size: Size| {
+        if size.pixels() == 0 || size.pixels() > MAX_IMAGE_PIXELS {
+            return Err(err(format!(
+                "{size} image: outside 1 to {MAX_IMAGE_PIXELS} pixels"
+            )));
+        }
+        check(size)
+    };
+    if jpeg::is_jpeg(&bytes) {
+        return jpeg::decode(path, &bytes, check);
+    }
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(&bytes))
+            .with_guessed_format()
+            .map_err(|e| err(format!("cannot read: {e}")))
+    };
+    let (w, h) = reader()?
+        .into_dimensions()
+        .map_err(|e| err(format!("not a readable image: {e}")))?;
+    check(Size::new(w as usize, h as usize))?;
+    let img = reader()?
         .decode()
         .map_err(|e| err(format!("not a readable image: {e}")))?
         .to_rgb8();
@@ -137,16 +161,13 @@ pub fn load_frame(entry: &FrameEntry, stitched: bool) -> Result<Frame> {
         let mut cams = Vec::with_capacity(3);
         for stem in FRONT_CAMERAS {
             let path = find_image(&entry.dir, stem).ok_or_else(|| missing(stem))?;
-            let img = read_rgb(&path)?;
-            if (img.width, img.height) != (CAMERA_SIZE.width, CAMERA_SIZE.height) {
-                return Err(Error::File {
-                    path,
-                    detail: format!(
-                        "{}x{} image; the official crop is defined for {CAMERA_SIZE} (use --stitched for pre-stitched input)",
-                        img.width, img.height
-                    ),
-                });
-            }
+            let img = read_rgb_sized(
+                &path,
+                CAMERA_SIZE,
+                &format!(
+                    "the official crop is defined for {CAMERA_SIZE} (use --stitched for pre-stitched input)"
+                ),
+            )?;
             cams.push(img);
         }
         let right = cams.pop();
@@ -169,16 +190,11 @@ pub fn load_panorama(entry: &FrameEntry, angle_deg: f64) -> Result<Frame> {
             path: entry.dir.clone(),
             detail: format!("no {stem}.jpg, {stem}.jpeg or {stem}.png (the rotated view needs all five cameras)"),
         })?;
-        let img = read_rgb(&path)?;
-        if (img.width, img.height) != (CAMERA_SIZE.width, CAMERA_SIZE.height) {
-            return Err(Error::File {
-                path,
-                detail: format!(
-                    "{}x{} image; the panorama is defined for {CAMERA_SIZE}",
-                    img.width, img.height
-                ),
-            });
-        }
+        let img = read_rgb_sized(
+            &path,
+            CAMERA_SIZE,
+            &format!("the panorama is defined for {CAMERA_SIZE}"),
+        )?;
         cams.push(img);
     }
     let cameras: Box<[RgbImage; 5]> = cams

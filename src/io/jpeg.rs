@@ -1,0 +1,138 @@
+//! JPEG decoding as NAVSIM's loader sees it. The official feature builder reads cameras with
+//! `np.array(PIL.Image.open(path))`: Pillow on libjpeg-turbo with the accurate integer IDCT and
+//! fancy upsampling, the EXIF orientation not applied. Decoding with libjpeg-turbo itself, with
+//! the same settings, gives the same bytes (tests/jpeg.rs checks every layout against Pillow).
+//! Greyscale files decode to equal R, G and B (Pillow's `.convert("RGB")` and cv2's alike); CMYK
+//! and YCCK files to Pillow's `.convert("RGB")` of them (cv2.imread converts CMYK differently).
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::model::RgbImage;
+use crate::Size;
+
+fn error(path: &Path, detail: impl Into<String>) -> Error {
+    Error::File {
+        path: path.to_path_buf(),
+        detail: detail.into(),
+    }
+}
+
+/// Decoders fill a truncated scan with grey and carry on; Pillow refuses such a file, and so do
+/// we. The end-of-image marker must close the file (trailing padding allowed); inside
+/// entropy-coded data 0xFF is always stuffed, so the marker cannot occur early in the last bytes
+/// by accident.
+fn check_complete(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tail = &bytes[bytes.len().saturating_sub(64)..];
+    if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        return Err(error(path, "truncated JPEG (no end-of-image marker)"));
+    }
+    Ok(())
+}
+
+/// Whether `bytes` start like a JPEG file.
+pub fn is_jpeg(bytes: &[u8]) -> bool {
+    bytes.starts_with(&[0xFF, 0xD8])
+}
+
+/// Decodes `bytes` (the contents of `path`) to packed RGB. `check` sees the size from the
+/// header first, so an image it refuses costs no decoding and no allocation.
+pub fn decode(
+    path: &Path,
+    bytes: &[u8],
+    check: impl FnOnce(Size) -> Result<()>,
+) -> Result<RgbImage> {
+    check_complete(path, bytes)?;
+    decode_complete(path, bytes, check)
+}
+
+#[cfg(feature = "jpeg-turbo")]
+fn decode_complete(
+    path: &Path,
+    bytes: &[u8],
+    check: impl FnOnce(Size) -> Result<()>,
+) -> Result<RgbImage> {
+    use turbojpeg::{Colorspace, Decompressor, Image, PixelFormat};
+
+    let bad = |e: turbojpeg::Error| error(path, format!("not a decodable JPEG: {e}"));
+    let mut decoder = Decompressor::new().map_err(bad)?;
+    let header = decoder.read_header(bytes).map_err(bad)?;
+    let size = Size::new(header.width, header.height);
+    check(size)?;
+    let (format, channels) = match header.colorspace {
+        Colorspace::CMYK | Colorspace::YCCK => (PixelFormat::CMYK, 4),
+        _ => (PixelFormat::RGB, 3),
+    };
+    let mut image = Image {
+        pixels: vec![0u8; size.pixels() * channels],
+        width: size.width,
+        pitch: size.width * channels,
+        height: size.height,
+        format,
+    };
+    // libjpeg-turbo's defaults are Pillow's: the accurate integer IDCT, fancy upsampling. Any
+    // libjpeg warning (corrupt data, a premature end) is an error here.
+    decoder
+        .decompress(bytes, image.as_deref_mut())
+        .map_err(bad)?;
+    let data = if channels == 4 {
+        cmyk_to_rgb(&image.pixels)
+    } else {
+        image.pixels
+    };
+    RgbImage::new(size.width, size.height, data)
+}
+
+#[cfg(not(feature = "jpeg-turbo"))]
+fn decode_complete(
+    path: &Path,
+    _bytes: &[u8],
+    _check: impl FnOnce(Size) -> Result<()>,
+) -> Result<RgbImage> {
+    Err(error(
+        path,
+        "this build has no JPEG decoder (the 'jpeg-turbo' feature is off); decode the cameras \
+         elsewhere or rebuild with it",
+    ))
+}
+
+/// libjpeg returns Adobe CMYK as stored, inverted: 255 - C. Pillow inverts it back and converts
+/// with `R = (255 - C) * (255 - K) / 255` rounded to nearest, i.e. the product of the stored
+/// values.
+#[cfg_attr(not(feature = "jpeg-turbo"), allow(dead_code))]
+fn cmyk_to_rgb(stored: &[u8]) -> Vec<u8> {
+    let mul = |a: u8, b: u8| {
+        let t = u32::from(a) * u32::from(b) + 128;
+        ((t + (t >> 8)) >> 8) as u8
+    };
+    stored
+        .chunks_exact(4)
+        .flat_map(|p| [mul(p[0], p[3]), mul(p[1], p[3]), mul(p[2], p[3])])
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cmyk_products_round_to_nearest() {
+        // (255 - C)(255 - K) / 255 for stored values a = 255 - C, b = 255 - K.
+        for a in 0..=255u32 {
+            for b in [0u32, 1, 127, 128, 200, 254, 255] {
+                let want = (f64::from(a * b) / 255.0).round() as u8;
+                assert_eq!(cmyk_to_rgb(&[a as u8, 0, 0, b as u8])[0], want, "{a} {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn truncated_and_foreign_files_are_refused() {
+        let p = Path::new("x.jpg");
+        assert!(decode(p, &[0xFF, 0xD8, 0xFF, 0xE0, 0, 0], |_| Ok(()))
+            .unwrap_err()
+            .to_string()
+            .contains("truncated"));
+        assert!(is_jpeg(&[0xFF, 0xD8, 0xFF]) && !is_jpeg(b"\x89PNG"));
+    }
+}
