@@ -88,6 +88,28 @@ fn demo_end_to_end_with_overlays() {
 }
 
 #[test]
+fn the_output_does_not_depend_on_threads_or_batches() {
+    let run = |extra: &[&str]| {
+        let mut args = vec!["infer", "examples/frames", "--with-topk"];
+        args.extend_from_slice(extra);
+        let o = dsup(&args);
+        assert!(o.status.success(), "{extra:?}: {}", text(&o.stderr));
+        o.stdout
+    };
+    let one = run(&["--jobs", "1"]);
+    assert_eq!(text(&one).lines().count(), 3);
+    for extra in [
+        &["--jobs", "3"][..],
+        &["--jobs", "2", "--batch", "2"],
+        &["--batch", "3"],
+    ] {
+        assert_eq!(run(extra), one, "{extra:?}");
+    }
+    let o = dsup(&["infer", "examples/frames", "--jobs", "0"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
 fn csv_is_a_flat_table() {
     let o = dsup(&["infer", "examples/frames", "--format", "csv"]);
     assert!(o.status.success(), "stderr: {}", text(&o.stderr));

@@ -646,3 +646,31 @@ fn jpeg_cameras_give_the_official_model_input_bit_for_bit() {
         }
     }
 }
+
+#[test]
+fn two_batches_can_be_in_flight() {
+    let cases = Cases::load();
+    let frames = cases.frames();
+    let p = planner(2, true);
+    let want = p.plan(&frames).unwrap();
+    let first = p.submit(&frames[..2]).unwrap();
+    let second = p.submit(&frames[2..]).unwrap();
+    let err = p
+        .submit(&frames[..1])
+        .err()
+        .expect("a third batch must wait");
+    assert!(err.to_string().contains("already submitted"), "{err}");
+    assert_eq!((first.len(), second.len()), (2, 1));
+    // Read in either order; each is its own batch's plans.
+    let b = second.wait().unwrap();
+    let a = first.wait().unwrap();
+    assert_eq!([a, b].concat(), want);
+    // An abandoned batch gives its readback back.
+    drop(p.submit(&frames[..1]).unwrap());
+    let again = p.submit(&frames[1..3]).unwrap();
+    let also = p.submit(&frames[..1]).unwrap();
+    assert_eq!(also.wait().unwrap()[0], want[0]);
+    assert_eq!(again.wait().unwrap(), want[1..3]);
+    assert!(p.submit(&frames).is_err(), "more frames than a batch");
+    assert!(p.submit(&[]).is_err());
+}

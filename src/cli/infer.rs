@@ -1,8 +1,14 @@
 //! `dsup-wgpu infer`: plan every frame folder, write JSON Lines or CSV and optional overlays.
+//!
+//! Three things overlap: a pool decodes frames ahead (`--jobs` threads), the planner runs one
+//! batch while the next is submitted behind it, and a writer thread draws overlays and formats
+//! results. Results keep the input order.
 
 use std::io::IsTerminal;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::mpsc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -12,11 +18,12 @@ use dsup_wgpu::io::frames::{
     find_image, list_frames, load_frame, load_panorama, read_rgb, FrameEntry,
 };
 use dsup_wgpu::io::output::{render, write_atomically, Format, FrameResult};
-use dsup_wgpu::io::overlay;
+use dsup_wgpu::io::{overlay, prefetch};
 use dsup_wgpu::model::Planner;
-use dsup_wgpu::Frame;
+use dsup_wgpu::{Frame, Plan};
 
 use super::args::{DeviceArgs, FormatArg, ModelArgs};
+use super::batches::{Batcher, Done};
 use super::{exit_for, failed_suffix, save_png};
 
 #[derive(Args)]
@@ -48,6 +55,13 @@ pub struct InferArgs {
     /// the plan rotated back into the original ego frame.
     #[arg(long, value_name = "DEG", allow_hyphen_values = true)]
     rotate: Option<f64>,
+    /// Threads decoding frames ahead of the planner (default: one per CPU).
+    #[arg(long, value_name = "N")]
+    jobs: Option<usize>,
+}
+
+pub fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
 fn load_input(e: &FrameEntry, stitched: bool, rotate: Option<f64>) -> dsup_wgpu::Result<Frame> {
@@ -86,6 +100,10 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         }
         window_start(theta)?;
     }
+    let jobs = a.jobs.unwrap_or_else(default_jobs);
+    if jobs == 0 {
+        bail!("--jobs must be at least 1");
+    }
     let engine = a.device.engine()?;
     let planner = a.model.load(&engine)?;
     if let Some(dir) = &a.overlay {
@@ -96,62 +114,25 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         start: Instant::now(),
         enabled: std::io::stderr().is_terminal(),
     };
-    let mut results: Vec<FrameResult> = Vec::with_capacity(entries.len());
-    let mut failed = 0usize;
-    'batches: for chunk in entries.chunks(planner.batch()) {
-        let loaded: Vec<(usize, Frame)> = chunk
-            .iter()
-            .enumerate()
-            .filter_map(|(i, e)| match load_input(e, a.stitched, a.rotate) {
-                Ok(f) => Some((i, f)),
-                Err(err) => {
-                    results.push(FrameResult {
-                        rotation_deg: a.rotate,
-                        ..FrameResult::new(e.id.clone(), Err(err.to_string()))
-                    });
-                    None
-                }
-            })
-            .collect();
-        let frames: Vec<Frame> = loaded.iter().map(|(_, f)| f.clone()).collect();
-        let plans = planner.plan_each(&frames);
-        for ((i, frame), plan) in loaded.iter().zip(plans) {
-            let id = chunk[*i].id.clone();
-            match plan {
-                Ok(plan) => {
-                    if let Some(dir) = &a.overlay {
-                        write_overlay(dir, &id, &planner, &plan, frame, &chunk[*i].dir)?;
-                    }
-                    results.push(FrameResult {
-                        rotation_deg: a.rotate,
-                        ..FrameResult::new(id, Ok(plan))
-                    });
-                }
-                Err(e) => results.push(FrameResult {
-                    rotation_deg: a.rotate,
-                    ..FrameResult::new(id, Err(e.to_string()))
-                }),
-            }
-        }
-        // Keep input order within the batch.
-        let start = results.len() - chunk.len();
-        results[start..].sort_by_key(|r| chunk.iter().position(|e| e.id == r.frame));
-        for i in start..results.len() {
-            if let Err(e) = &results[i].outcome {
-                failed += 1;
-                eprintln!(
-                    "{}{}: {e}",
-                    if progress.enabled { "\n" } else { "" },
-                    results[i].frame
-                );
-                if a.fail_fast {
-                    results.truncate(i + 1);
-                    break 'batches;
-                }
-            }
-        }
-        progress.update(results.len());
-    }
+    let (tx, rx) = mpsc::sync_channel::<(usize, Done)>(2 * planner.batch());
+    let (results, failed) = std::thread::scope(|s| {
+        let writer = s.spawn(|| write_results(&a, &entries, &planner, &progress, rx));
+        let mut batcher = Batcher::new(&planner, tx);
+        // Decoded frames held at once: the batch being filled, the one in flight, and what the
+        // pool decodes ahead.
+        let window = 2 * planner.batch() + jobs;
+        prefetch::in_order(
+            &entries,
+            jobs,
+            window,
+            |e| load_input(e, a.stitched, a.rotate),
+            |i, frame| batcher.push(i, frame),
+        );
+        batcher.finish();
+        writer
+            .join()
+            .unwrap_or_else(|p| std::panic::resume_unwind(p))
+    });
     if progress.enabled {
         eprintln!();
     }
@@ -176,11 +157,51 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     Ok(exit_for(failed))
 }
 
+/// The writer thread: overlays and results, in input order; with `--fail-fast` it stops after
+/// the first failure (the batcher then stops too, when it next sends).
+fn write_results(
+    a: &InferArgs,
+    entries: &[FrameEntry],
+    planner: &Planner,
+    progress: &Progress,
+    rx: mpsc::Receiver<(usize, Done)>,
+) -> (Vec<FrameResult>, usize) {
+    let mut results = Vec::with_capacity(entries.len());
+    let mut failed = 0;
+    for (i, done) in rx {
+        let e = &entries[i];
+        let outcome = match done {
+            Done::Planned(plan, frame) => match &a.overlay {
+                Some(dir) => write_overlay(dir, &e.id, planner, &plan, &frame, &e.dir)
+                    .map(|()| plan)
+                    .map_err(|err| format!("{err:#}")),
+                None => Ok(plan),
+            },
+            Done::Failed(err) => Err(err),
+        };
+        if let Err(err) = &outcome {
+            failed += 1;
+            let newline = if progress.enabled { "\n" } else { "" };
+            eprintln!("{newline}{}: {err}", e.id);
+        }
+        let stop = outcome.is_err() && a.fail_fast;
+        results.push(FrameResult {
+            rotation_deg: a.rotate,
+            ..FrameResult::new(e.id.clone(), outcome)
+        });
+        progress.update(results.len());
+        if stop {
+            break;
+        }
+    }
+    (results, failed)
+}
+
 fn write_overlay(
     dir: &Path,
     id: &str,
     planner: &Planner,
-    plan: &dsup_wgpu::Plan,
+    plan: &Plan,
     frame: &Frame,
     frame_dir: &Path,
 ) -> anyhow::Result<()> {
@@ -193,4 +214,13 @@ fn write_overlay(
     };
     let img = overlay::render(plan, |i| planner.vocabulary_entry(i), front.as_ref());
     save_png(&img, &dir.join(format!("{id}.png")))
+}
+
+/// Stops the decode pool when the writer has hung up (`--fail-fast`).
+pub(super) fn keep_going(sent: bool) -> ControlFlow<()> {
+    if sent {
+        ControlFlow::Continue(())
+    } else {
+        ControlFlow::Break(())
+    }
 }

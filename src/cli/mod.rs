@@ -2,6 +2,7 @@
 
 mod args;
 mod augment;
+mod batches;
 mod bench;
 mod infer;
 mod info;

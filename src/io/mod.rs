@@ -4,3 +4,4 @@ pub mod frames;
 pub mod jpeg;
 pub mod output;
 pub mod overlay;
+pub mod prefetch;

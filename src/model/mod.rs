@@ -13,4 +13,4 @@ pub mod weights;
 pub use config::{ModelConfig, Overrides, ScoreWeights};
 pub use frame::{Candidate, EgoStatus, Frame, FrameImages, Plan, RgbImage};
 pub use heads::Head;
-pub use plan::{Intermediate, Planner, PlannerOptions};
+pub use plan::{Intermediate, PendingPlans, Planner, PlannerOptions};

@@ -11,6 +11,7 @@ mod features;
 mod inputs;
 mod readback;
 mod refine;
+mod run;
 mod select;
 mod stage1;
 mod vocabulary;
@@ -18,14 +19,17 @@ mod vocabulary;
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::gpu::{encode, Arena, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule};
-use crate::gpu::{Dispatch, Timing};
+use crate::gpu::Timing;
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule};
 use crate::kernels::scoring::{Score, ScoreIo};
 use crate::model::config::{resolve_config, ModelConfig, Overrides};
 use crate::model::frame::{EgoStatus, Frame, Plan};
 use crate::model::graph::{parameter_count, Graph};
 use crate::model::heads::Head;
 use crate::model::weights::{Loader, WeightFile};
+use run::Source;
+
+pub use run::PendingPlans;
 
 #[derive(Clone, Debug)]
 pub struct PlannerOptions {
@@ -206,7 +210,9 @@ impl Planner {
         self.validate_all(frames)?;
         let mut out = Vec::with_capacity(frames.len());
         for chunk in frames.chunks(self.batch) {
-            out.extend(self.run(Source::Frames(chunk), chunk_statuses(chunk), None)?);
+            let pending =
+                self.submit_source(Source::Frames(chunk), chunk_statuses(chunk), None, true)?;
+            out.extend(pending.wait()?);
         }
         Ok(out)
     }
@@ -249,11 +255,10 @@ impl Planner {
             .ok_or_else(|| Error::Input("the adapter has no timestamp queries".into()))?;
         let (mut plans, mut timings) = (Vec::new(), Vec::new());
         for chunk in frames.chunks(self.batch) {
-            plans.extend(self.run(
-                Source::Frames(chunk),
-                chunk_statuses(chunk),
-                Some(&mut prof),
-            )?);
+            let source = Source::Frames(chunk);
+            let pending =
+                self.submit_source(source, chunk_statuses(chunk), Some(&mut prof), true)?;
+            plans.extend(pending.wait()?);
             timings.extend(prof.finish(&self.engine)?);
         }
         Ok((plans, timings))
@@ -288,50 +293,11 @@ impl Planner {
         for (c, chunk) in statuses.chunks(self.batch).enumerate() {
             let first = (c * self.batch) as u64;
             let copy = (first * frame_bytes, chunk.len() as u64 * frame_bytes);
-            out.extend(self.run(Source::Gpu(buffer, copy), chunk.to_vec(), None)?);
+            let pending =
+                self.submit_source(Source::Gpu(buffer, copy), chunk.to_vec(), None, true)?;
+            out.extend(pending.wait()?);
         }
         Ok(out)
-    }
-
-    /// One batch: uploads, one encoder (preprocessing or the GPU input copy, the frame, the
-    /// readback copies), one submit, one readback. Mixed input kinds are fine: each slot runs
-    /// its own kind's preprocess.
-    fn run(
-        &self,
-        source: Source<'_>,
-        statuses: Vec<EgoStatus>,
-        profiler: Option<&mut Profiler>,
-    ) -> Result<Vec<Plan>> {
-        let mut status = vec![0.0f32; self.batch * EgoStatus::FEATURES];
-        for (slot, s) in status.chunks_mut(EgoStatus::FEATURES).zip(&statuses) {
-            slot.copy_from_slice(&s.to_features());
-        }
-        let plan = &self.plan;
-        let mut inputs = plan.inputs.lock();
-        let mut encoder = self
-            .engine
-            .device()
-            .create_command_encoder(&Default::default());
-        let pre: Vec<&Dispatch> = match source {
-            Source::Frames(frames) => {
-                for (slot, frame) in frames.iter().enumerate() {
-                    inputs.upload(&self.engine, slot, frame)?;
-                }
-                inputs.dispatches(frames)
-            }
-            Source::Gpu(buffer, (offset, size)) => {
-                let target = plan.inputs.input.buffer()?;
-                encoder.copy_buffer_to_buffer(buffer, offset, target, 0, size);
-                Vec::new()
-            }
-        };
-        self.engine
-            .write(&plan.inputs.status, 0, bytemuck::cast_slice(&status))?;
-        let work = pre.into_iter().chain(&plan.frame_vocab).chain(&plan.core);
-        encode(&self.engine, &mut encoder, work, profiler)?;
-        plan.readback.record(&mut encoder)?;
-        self.engine.queue().submit([encoder.finish()]);
-        plan.readback.read(&self.engine, statuses.len())
     }
 
     /// Reads an intermediate tensor of the last planned batch. Batch slots past that batch's
@@ -357,13 +323,4 @@ impl Planner {
 
 fn chunk_statuses(frames: &[Frame]) -> Vec<EgoStatus> {
     frames.iter().map(|f| f.status).collect()
-}
-
-/// Where a batch's images come from.
-#[derive(Copy, Clone)]
-enum Source<'a> {
-    /// Host frames, each uploaded to its slot.
-    Frames(&'a [Frame]),
-    /// A GPU buffer holding the backbone input: `(byte offset, byte count)` to copy.
-    Gpu(&'a wgpu::Buffer, (u64, u64)),
 }

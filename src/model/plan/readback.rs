@@ -1,9 +1,12 @@
-//! The one small readback per batch: where each selection lands in the staging buffer, the
-//! copies that put it there, and the plans parsed back out of it.
+//! The one small readback per batch: where each selection lands in a staging buffer, the
+//! copies that put it there, and the plans parsed back out of it. There are
+//! [`IN_FLIGHT`] staging buffers, so the next batch can be submitted before the last one is read.
+
+use std::sync::{Condvar, Mutex};
 
 use super::refine::Refinement;
 use super::select::Selection;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::{Engine, GpuTensor};
 use crate::model::frame::{Candidate, Plan};
 
@@ -15,11 +18,18 @@ pub(super) struct ReadbackLayout {
     best_idx: Part,
     best_val: Part,
     best_traj: Part,
-    staging: wgpu::Buffer,
+    staging: [wgpu::Buffer; IN_FLIGHT],
+    /// Which staging buffers a submitted batch still has to be read from, and a signal when
+    /// one is given back.
+    busy: Mutex<[bool; IN_FLIGHT]>,
+    freed: Condvar,
     words: u64,
     k: usize,
     pose_floats: usize,
 }
+
+/// Batches that may be submitted and not yet read back.
+pub const IN_FLIGHT: usize = 2;
 
 /// One tensor's words at `offset` words into the staging buffer.
 struct Part {
@@ -63,7 +73,9 @@ impl ReadbackLayout {
             best_idx,
             best_val,
             best_traj,
-            staging: engine.staging(words * 4),
+            staging: [(); IN_FLIGHT].map(|_| engine.staging(words * 4)),
+            busy: Mutex::new([false; IN_FLIGHT]),
+            freed: Condvar::new(),
             words,
         }
     }
@@ -84,13 +96,43 @@ impl ReadbackLayout {
         self.parts().into_iter().map(|p| &p.tensor)
     }
 
-    /// Copies every part into the staging buffer, after the frame's dispatches.
-    pub fn record(&self, encoder: &mut wgpu::CommandEncoder) -> Result<()> {
+    /// Claims a free staging buffer for a batch about to be submitted. With `block`, waits for
+    /// one to be given back (a caller must not hold a pending batch then: its own could be the
+    /// one it waits for); without, fails when all are taken.
+    pub fn claim(&self, block: bool) -> Result<usize> {
+        let mut busy = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            if let Some(slot) = busy.iter().position(|b| !b) {
+                busy[slot] = true;
+                return Ok(slot);
+            }
+            if !block {
+                return Err(Error::Input(format!(
+                    "{IN_FLIGHT} batches are already submitted and not read back; wait for one first"
+                )));
+            }
+            busy = self.freed.wait(busy).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+
+    /// Gives a staging buffer back (after it was read, or when its batch is abandoned: a later
+    /// copy into it is queued after the earlier one, so reuse is safe either way).
+    pub fn release(&self, slot: usize) {
+        let mut busy = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(b) = busy.get_mut(slot) {
+            *b = false;
+        }
+        self.freed.notify_one();
+    }
+
+    /// Copies every part into staging buffer `slot`, after the frame's dispatches.
+    pub fn record(&self, encoder: &mut wgpu::CommandEncoder, slot: usize) -> Result<()> {
+        let staging = &self.staging[slot];
         for p in self.parts() {
             encoder.copy_buffer_to_buffer(
                 p.tensor.buffer()?,
                 0,
-                &self.staging,
+                staging,
                 p.offset as u64 * 4,
                 p.words as u64 * 4,
             );
@@ -98,10 +140,10 @@ impl ReadbackLayout {
         Ok(())
     }
 
-    /// Maps the staging buffer (after the submit) and parses the plans of the first `frames`
-    /// batch slots.
-    pub fn read(&self, engine: &Engine, frames: usize) -> Result<Vec<Plan>> {
-        let bytes = engine.map_staging(&self.staging, self.words * 4)?;
+    /// Maps staging buffer `slot` (after its batch was submitted) and parses the plans of the
+    /// first `frames` batch slots.
+    pub fn read(&self, engine: &Engine, slot: usize, frames: usize) -> Result<Vec<Plan>> {
+        let bytes = engine.map_staging(&self.staging[slot], self.words * 4)?;
         let words: Vec<u32> = bytemuck::pod_collect_to_vec(&bytes);
         let slice = |p: &Part, slot: usize, per: usize| {
             let start = p.offset + slot * per;
