@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use crate::camera::{CAMERA_SIZE, FRONT_CAMERAS, PANORAMA_CAMERAS};
 use crate::error::{Error, Result};
-use crate::io::jpeg;
+use crate::io::{files, jpeg};
 use crate::model::{EgoStatus, Frame, FrameImages, RgbImage};
 use crate::Size;
 
@@ -54,6 +54,8 @@ pub fn find_image(dir: &Path, stem: &str) -> Option<PathBuf> {
 
 /// The most pixels any image may have: a file claiming more is refused from its header.
 pub const MAX_IMAGE_PIXELS: usize = 4096 * 4096;
+/// The largest image file read (a 1920x1080 camera JPEG is a few MB even at quality 100).
+pub const MAX_IMAGE_FILE_BYTES: u64 = 64 << 20;
 
 /// The RGB image at `path` (JPEG through [`jpeg::decode`], PNG through the `image` crate).
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
@@ -79,7 +81,7 @@ fn read_image(path: &Path, check: impl FnOnce(Size) -> Result<()>) -> Result<Rgb
         path: path.to_path_buf(),
         detail,
     };
-    let bytes = std::fs::read(path).map_err(|e| err(format!("cannot open: {e}")))?;
+    let bytes = files::read_regular(path, MAX_IMAGE_FILE_BYTES)?;
     let check = |size: Size| {
         if size.pixels() == 0 || size.pixels() > MAX_IMAGE_PIXELS {
             return Err(err(format!(
