@@ -8,6 +8,7 @@ use dsup_wgpu::model::{PendingPlans, Planner};
 use dsup_wgpu::{Frame, Plan};
 
 use super::infer::keep_going;
+use super::signal::Signal;
 
 /// What became of one frame.
 pub enum Done {
@@ -28,10 +29,12 @@ pub struct Batcher<'p> {
     /// The batch on the GPU.
     in_flight: Option<(PendingPlans<'p>, Vec<usize>, Vec<Frame>)>,
     hung_up: bool,
+    /// Set by SIGINT/SIGTERM: no new batch goes to the GPU.
+    signal: &'p Signal,
 }
 
 impl<'p> Batcher<'p> {
-    pub fn new(planner: &'p Planner, tx: SyncSender<(usize, Done)>) -> Self {
+    pub fn new(planner: &'p Planner, tx: SyncSender<(usize, Done)>, signal: &'p Signal) -> Self {
         Self {
             planner,
             tx,
@@ -40,11 +43,15 @@ impl<'p> Batcher<'p> {
             filling: (Vec::new(), Vec::new()),
             in_flight: None,
             hung_up: false,
+            signal,
         }
     }
 
     /// Takes frame `i` (they come in input order); submits a batch when one is full.
     pub fn push(&mut self, i: usize, loaded: dsup_wgpu::Result<Frame>) -> ControlFlow<()> {
+        if self.signal.is_set() {
+            return ControlFlow::Break(());
+        }
         match loaded.and_then(|f| self.planner.validate(&f).map(|()| f)) {
             Ok(frame) => {
                 self.waiting.push_back(None);
@@ -60,9 +67,9 @@ impl<'p> Batcher<'p> {
         keep_going(!self.hung_up)
     }
 
-    /// Plans what is left and sends every outcome.
+    /// Plans what is left (after a signal, only the batch in flight) and sends every outcome.
     pub fn finish(mut self) {
-        if !self.hung_up && !self.filling.1.is_empty() {
+        if !self.hung_up && !self.signal.is_set() && !self.filling.1.is_empty() {
             self.submit();
         }
         if let Some((pending, indices, frames)) = self.in_flight.take() {
@@ -97,8 +104,12 @@ impl<'p> Batcher<'p> {
         match plans {
             Ok(plans) => {
                 for ((i, plan), frame) in indices.into_iter().zip(plans).zip(frames) {
+                    let done = match finite(&plan) {
+                        Ok(()) => Done::Planned(plan, frame),
+                        Err(e) => Done::Failed(e),
+                    };
                     if let Some(slot) = self.waiting.get_mut(i - self.sent) {
-                        *slot = Some(Done::Planned(plan, frame));
+                        *slot = Some(done);
                     }
                 }
             }
@@ -127,4 +138,20 @@ impl<'p> Batcher<'p> {
             }
         }
     }
+}
+
+/// A plan whose score or trajectory is not finite (NaN weights, or every candidate vetoed by
+/// the official two-step logarithms) is not a plan to drive by.
+fn finite(plan: &Plan) -> Result<(), String> {
+    if !plan.score.is_finite() {
+        return Err(format!(
+            "the selected candidate's score is {}: the model cannot tell the candidates apart \
+             (non-finite weights, or every candidate vetoed)",
+            plan.score
+        ));
+    }
+    if plan.trajectory.iter().flatten().any(|v| !v.is_finite()) {
+        return Err("the selected trajectory has a non-finite pose".into());
+    }
+    Ok(())
 }

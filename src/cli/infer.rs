@@ -17,13 +17,15 @@ use dsup_wgpu::augment::rotation::window_start;
 use dsup_wgpu::io::frames::{
     find_image, list_frames, load_frame, load_panorama, read_rgb, FrameEntry,
 };
-use dsup_wgpu::io::output::{render, write_atomically, Format, FrameResult};
+use dsup_wgpu::io::output::{record, Format, FrameResult, CSV_HEADER};
+use dsup_wgpu::io::sink::Sink;
 use dsup_wgpu::io::{overlay, prefetch};
 use dsup_wgpu::model::Planner;
 use dsup_wgpu::{Frame, Plan};
 
 use super::args::{DeviceArgs, FormatArg, ModelArgs};
 use super::batches::{Batcher, Done};
+use super::signal::Signal;
 use super::{exit_for, failed_suffix, save_png};
 
 #[derive(Args)]
@@ -58,6 +60,10 @@ pub struct InferArgs {
     /// Threads decoding frames ahead of the planner (default: one per CPU).
     #[arg(long, value_name = "N")]
     jobs: Option<usize>,
+    /// Continue an interrupted run: keep the planned frames of the existing output (and of an
+    /// interrupted run's .partial file beside it), plan the rest.
+    #[arg(long)]
+    resume: bool,
 }
 
 pub fn default_jobs() -> usize {
@@ -104,25 +110,55 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     if jobs == 0 {
         bail!("--jobs must be at least 1");
     }
+    let format = match a.format {
+        FormatArg::Jsonl => Format::Jsonl,
+        FormatArg::Csv => Format::Csv,
+    };
+    if a.resume && format != Format::Jsonl {
+        bail!("--resume continues JSON Lines output; it cannot be combined with --format csv");
+    }
+    // Every output is checked (and a file's temporary created) before anything is loaded.
+    let (mut sink, resumed) = Sink::open(a.output.as_deref(), a.resume)?;
+    if let Some(dir) = &a.overlay {
+        prepare_folder(dir)?;
+    }
+    let todo: Vec<FrameEntry> = entries
+        .into_iter()
+        .filter(|e| !resumed.planned.contains(&e.id))
+        .collect();
+    if a.resume {
+        eprintln!(
+            "resuming: {} frames already planned ({} kept, {} recovered from an interrupted run); {} to go",
+            resumed.planned.len(),
+            resumed.kept,
+            resumed.recovered,
+            todo.len()
+        );
+    }
+    if format == Format::Csv {
+        sink.write(CSV_HEADER)?;
+    }
+    let signal = Signal::watch()?;
     let engine = a.device.engine()?;
     let planner = a.model.load(&engine)?;
-    if let Some(dir) = &a.overlay {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
     let progress = Progress {
-        total: entries.len(),
+        total: todo.len(),
         start: Instant::now(),
         enabled: std::io::stderr().is_terminal(),
     };
     let (tx, rx) = mpsc::sync_channel::<(usize, Done)>(2 * planner.batch());
-    let (results, failed) = std::thread::scope(|s| {
-        let writer = s.spawn(|| write_results(&a, &entries, &planner, &progress, rx));
-        let mut batcher = Batcher::new(&planner, tx);
+    let written = std::thread::scope(|s| {
+        let out = Output {
+            sink: &mut sink,
+            format,
+        };
+        let writer = s.spawn(|| write_results(&a, &todo, &planner, &progress, rx, out));
+        let mut batcher = Batcher::new(&planner, tx, &signal);
         // Decoded frames held at once: the batch being filled, the one in flight, and what the
         // pool decodes ahead.
         let window = 2 * planner.batch() + jobs;
         prefetch::in_order(
-            &entries,
+            &todo,
             jobs,
             window,
             |e| load_input(e, a.stitched, a.rotate),
@@ -136,38 +172,71 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     if progress.enabled {
         eprintln!();
     }
-    let format = match a.format {
-        FormatArg::Jsonl => Format::Jsonl,
-        FormatArg::Csv => Format::Csv,
+    let (planned, failed) = match written {
+        Ok(counts) => counts,
+        Err(e) => {
+            let kept = sink.abandon();
+            let note = match kept {
+                Some(p) => format!(
+                    "; what was written is in {} (--resume continues from it)",
+                    p.display()
+                ),
+                None => String::new(),
+            };
+            return Err(e.context(format!("the run stopped{note}")));
+        }
     };
-    let text = render(&results, format, a.with_topk);
-    match &a.output {
-        Some(path) => write_atomically(path, &text)?,
-        None => print!("{text}"),
-    }
+    sink.finish()?;
     let secs = progress.start.elapsed().as_secs_f64();
+    let target = a
+        .output
+        .as_ref()
+        .map_or("standard output".to_string(), |p| p.display().to_string());
+    if let Some(name) = signal.received() {
+        eprintln!(
+            "interrupted by {name}: {planned} frames planned and written to {target}{}; --resume continues",
+            failed_suffix(failed)
+        );
+        return Ok(ExitCode::from(signal.exit_code()));
+    }
     eprintln!(
-        "planned {} of {} frames in {secs:.1} s ({:.2} frames/s) on {}{}",
-        results.len() - failed,
-        entries.len(),
-        (results.len() - failed) as f64 / secs.max(1e-9),
+        "planned {planned} of {} frames in {secs:.1} s ({:.2} frames/s) on {}{}",
+        todo.len(),
+        planned as f64 / secs.max(1e-9),
         engine.adapter_description(),
         failed_suffix(failed)
     );
     Ok(exit_for(failed))
 }
 
-/// The writer thread: overlays and results, in input order; with `--fail-fast` it stops after
-/// the first failure (the batcher then stops too, when it next sends).
+/// Creates `dir` if needed and checks that files can be written in it.
+fn prepare_folder(dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    tempfile::Builder::new()
+        .prefix(".dsup-probe.")
+        .tempfile_in(dir)
+        .with_context(|| format!("cannot write in {}", dir.display()))?;
+    Ok(())
+}
+
+/// Where the writer thread puts records.
+struct Output<'s> {
+    sink: &'s mut Sink,
+    format: Format,
+}
+
+/// The writer thread: overlays and records, in input order, each written and flushed as it
+/// comes; with `--fail-fast` it stops after the first failure (the batcher then stops too, when
+/// it next sends). Returns the frames planned and failed, or the error that stopped the output.
 fn write_results(
     a: &InferArgs,
     entries: &[FrameEntry],
     planner: &Planner,
     progress: &Progress,
     rx: mpsc::Receiver<(usize, Done)>,
-) -> (Vec<FrameResult>, usize) {
-    let mut results = Vec::with_capacity(entries.len());
-    let mut failed = 0;
+    out: Output<'_>,
+) -> anyhow::Result<(usize, usize)> {
+    let (mut planned, mut failed) = (0, 0);
     for (i, done) in rx {
         let e = &entries[i];
         let outcome = match done {
@@ -179,22 +248,26 @@ fn write_results(
             },
             Done::Failed(err) => Err(err),
         };
-        if let Err(err) = &outcome {
-            failed += 1;
-            let newline = if progress.enabled { "\n" } else { "" };
-            eprintln!("{newline}{}: {err}", e.id);
+        match &outcome {
+            Ok(_) => planned += 1,
+            Err(err) => {
+                failed += 1;
+                let newline = if progress.enabled { "\n" } else { "" };
+                eprintln!("{newline}{}: {err}", e.id);
+            }
         }
         let stop = outcome.is_err() && a.fail_fast;
-        results.push(FrameResult {
+        let result = FrameResult {
             rotation_deg: a.rotate,
             ..FrameResult::new(e.id.clone(), outcome)
-        });
-        progress.update(results.len());
+        };
+        out.sink.write(&record(&result, out.format, a.with_topk))?;
+        progress.update(planned + failed);
         if stop {
             break;
         }
     }
-    (results, failed)
+    Ok((planned, failed))
 }
 
 fn write_overlay(

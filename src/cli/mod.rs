@@ -7,6 +7,7 @@ mod bench;
 mod infer;
 mod info;
 mod robustness;
+mod signal;
 
 use std::path::Path;
 use std::process::ExitCode;

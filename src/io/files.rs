@@ -1,10 +1,128 @@
-//! Reading input files the safe way: regular files only (opening never waits on a FIFO or a
-//! device), and never more than a stated size.
+//! Files read and written the safe way. Inputs: regular files only (opening never waits on a
+//! FIFO or a device), never more than a stated size. Outputs: written under a fresh name in the
+//! target's folder (created exclusively, unpredictable) and renamed over the target when whole,
+//! keeping an existing target's permissions.
 
-use std::io::Read;
-use std::path::Path;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
+
+fn file_error(path: &Path, detail: impl Into<String>) -> Error {
+    Error::File {
+        path: path.to_path_buf(),
+        detail: detail.into(),
+    }
+}
+
+/// The name temporaries of `target` start with: `.NAME.`, NAME cut so that the whole temporary
+/// name (with its random part and suffix) stays within the usual 255-byte limit.
+pub fn temp_prefix(target: &Path) -> String {
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let mut cut = name.len().min(200);
+    while !name.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    format!(".{}.", &name[..cut])
+}
+
+/// Suffix of the temporaries [`AtomicFile`] writes: an interrupted run leaves one behind.
+pub const PARTIAL_SUFFIX: &str = ".partial";
+
+/// A regular file being written under a temporary name next to `target`.
+pub struct AtomicFile {
+    tmp: tempfile::NamedTempFile,
+    target: PathBuf,
+}
+
+impl AtomicFile {
+    /// Creates the temporary (which proves the folder writable). `target` must not be a
+    /// directory; if it exists, its permissions carry over at [`AtomicFile::commit`].
+    pub fn create(target: &Path) -> Result<Self> {
+        let dir = target
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        if target.file_name().is_none() {
+            return Err(file_error(target, "not a file path"));
+        }
+        if target.is_dir() {
+            return Err(file_error(target, "is a directory"));
+        }
+        let tmp = tempfile::Builder::new()
+            .prefix(&temp_prefix(target))
+            .suffix(PARTIAL_SUFFIX)
+            .rand_bytes(8)
+            .tempfile_in(dir)
+            .map_err(|e| file_error(target, format!("cannot write in {}: {e}", dir.display())))?;
+        Ok(Self {
+            tmp,
+            target: target.to_path_buf(),
+        })
+    }
+
+    pub fn file(&mut self) -> &mut std::fs::File {
+        self.tmp.as_file_mut()
+    }
+
+    /// Where the contents are until the commit.
+    pub fn temp_path(&self) -> &Path {
+        self.tmp.path()
+    }
+
+    /// Leaves the temporary on disk under its name (an interrupted run's records, for a later
+    /// `--resume`); `None` if it could not be kept.
+    pub fn keep(self) -> Option<PathBuf> {
+        self.tmp.keep().ok().map(|(_, path)| path)
+    }
+
+    /// Flushes the contents to disk and renames them over the target.
+    pub fn commit(self) -> Result<()> {
+        let target = self.target;
+        let err = |e: std::io::Error| file_error(&target, format!("cannot write: {e}"));
+        self.tmp.as_file().sync_all().map_err(err)?;
+        let permissions = match std::fs::metadata(&target) {
+            Ok(m) => m.permissions(),
+            Err(_) => default_permissions(self.tmp.path()).map_err(err)?,
+        };
+        std::fs::set_permissions(self.tmp.path(), permissions).map_err(err)?;
+        self.tmp.persist(&target).map_err(|e| err(e.error))?;
+        Ok(())
+    }
+}
+
+/// What a newly created file gets: 0666 less the umask, as `File::create` would give (the
+/// temporary at `tmp` was created 0600).
+fn default_permissions(tmp: &Path) -> std::io::Result<std::fs::Permissions> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let _ = tmp;
+        // SAFETY: umask only swaps the process's mask; it is put back at once.
+        let mask = unsafe {
+            let old = libc::umask(0o022);
+            libc::umask(old);
+            old
+        };
+        Ok(std::fs::Permissions::from_mode(0o666 & !u32::from(mask)))
+    }
+    #[cfg(not(unix))]
+    {
+        std::fs::metadata(tmp).map(|m| m.permissions())
+    }
+}
+
+/// Writes `bytes` to `path` atomically (see [`AtomicFile`]).
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = AtomicFile::create(path)?;
+    f.file()
+        .write_all(bytes)
+        .map_err(|e| file_error(path, format!("cannot write: {e}")))?;
+    f.commit()
+}
 
 /// Reads `path` whole if it is a regular file (after following symlinks) of at most
 /// `max_bytes`.

@@ -6,3 +6,4 @@ pub mod jpeg;
 pub mod output;
 pub mod overlay;
 pub mod prefetch;
+pub mod sink;

@@ -1,11 +1,10 @@
 //! Plans as JSON Lines or CSV, written atomically (temporary file, then rename).
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde_json::{json, Value};
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::model::Plan;
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
@@ -79,25 +78,39 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-/// A flat table: one row per pose of each plan, one row per failed frame.
-pub fn to_csv(results: &[FrameResult]) -> String {
-    let mut out = String::from("frame,vocab_index,score,pose,time_s,x,y,heading,error\n");
-    for r in results {
-        let id = csv_field(&r.frame);
-        match &r.outcome {
-            Ok(p) => {
-                for (i, [x, y, h]) in p.trajectory.iter().enumerate() {
-                    let t = (i + 1) as f32 * POSE_INTERVAL_S;
-                    out += &format!(
-                        "{id},{},{},{i},{t:.1},{x},{y},{h},\n",
-                        p.vocab_index, p.score
-                    );
-                }
+/// The CSV header: a flat table, one row per pose of each plan, one row per failed frame.
+pub const CSV_HEADER: &str = "frame,vocab_index,score,pose,time_s,x,y,heading,error\n";
+
+/// One frame's CSV rows.
+pub fn csv_rows(r: &FrameResult) -> String {
+    let id = csv_field(&r.frame);
+    let mut out = String::new();
+    match &r.outcome {
+        Ok(p) => {
+            for (i, [x, y, h]) in p.trajectory.iter().enumerate() {
+                let t = (i + 1) as f32 * POSE_INTERVAL_S;
+                out += &format!(
+                    "{id},{},{},{i},{t:.1},{x},{y},{h},\n",
+                    p.vocab_index, p.score
+                );
             }
-            Err(e) => out += &format!("{id},,,,,,,,{}\n", csv_field(e)),
         }
+        Err(e) => out += &format!("{id},,,,,,,,{}\n", csv_field(e)),
     }
     out
+}
+
+/// The whole table.
+pub fn to_csv(results: &[FrameResult]) -> String {
+    CSV_HEADER.to_string() + &results.iter().map(csv_rows).collect::<String>()
+}
+
+/// One frame's record: a JSON line, or its CSV rows.
+pub fn record(r: &FrameResult, format: Format, with_top_k: bool) -> String {
+    match format {
+        Format::Csv => csv_rows(r),
+        Format::Jsonl => to_json(r, with_top_k).to_string() + "\n",
+    }
 }
 
 pub fn render(results: &[FrameResult], format: Format, with_top_k: bool) -> String {
@@ -105,36 +118,12 @@ pub fn render(results: &[FrameResult], format: Format, with_top_k: bool) -> Stri
         Format::Csv => to_csv(results),
         Format::Jsonl => results
             .iter()
-            .map(|r| to_json(r, with_top_k).to_string() + "\n")
+            .map(|r| record(r, format, with_top_k))
             .collect(),
     }
 }
 
-/// Writes `text` to `path` through a temporary file in the same folder, so a reader (or an
-/// interrupted run) never sees a half-written file.
+/// Writes `text` to `path` atomically (see [`crate::io::files::AtomicFile`]).
 pub fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    let err = |detail: String| Error::File {
-        path: path.to_path_buf(),
-        detail,
-    };
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .ok_or_else(|| err("not a file path".into()))?
-        .to_string_lossy();
-    let tmp: PathBuf = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let result = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(text.as_bytes())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(err(format!("cannot write: {e}")));
-    }
-    Ok(())
+    crate::io::files::write_atomically(path, text.as_bytes())
 }
