@@ -30,6 +30,14 @@ pub enum Error {
     #[error("invalid shape for {what}: {detail}")]
     Shape { what: String, detail: String },
 
+    #[error("{kernel}: tensor '{tensor}' of {bytes} bytes exceeds the adapter's max_storage_buffer_binding_size of {limit}")]
+    BindingTooLarge {
+        kernel: String,
+        tensor: String,
+        bytes: u64,
+        limit: u64,
+    },
+
     #[error("{path}: {detail}")]
     File { path: PathBuf, detail: String },
 

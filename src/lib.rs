@@ -9,6 +9,7 @@
 pub mod augment;
 pub mod camera;
 pub mod error;
+pub mod files;
 pub mod gpu;
 pub mod io;
 pub mod kernels;

@@ -60,13 +60,33 @@ pub struct CameraUpload {
 }
 
 impl CameraUpload {
+    /// The upload buffer's shape (32-bit words of packed RGB) for `kind`'s images.
+    pub fn pixels_shape(kind: InputKind, model: Size) -> [usize; 1] {
+        let bytes = kind.names().len() * kind.image_size(model).pixels() * 3;
+        [bytes.div_ceil(4)]
+    }
+
     /// Writes the model input (`model` pixels) of batch slot `slot` into `input`
-    /// (`[batch, h, w, 4]`). A panorama starts with the unrotated window.
+    /// (`[batch, h, w, 4]`), from a new upload buffer. A panorama starts with the unrotated
+    /// window.
     pub fn new(
         engine: &Engine,
         kind: InputKind,
         model: Size,
         input: &GpuTensor,
+        slot: usize,
+    ) -> Result<Self> {
+        let label = format!("{} pixels", kind.label());
+        let pixels = engine.tensor(&label, &Self::pixels_shape(kind, model))?;
+        Self::with_pixels(engine, kind, model, (pixels, input), slot)
+    }
+
+    /// As [`CameraUpload::new`], into `pixels` (of [`CameraUpload::pixels_shape`]).
+    pub fn with_pixels(
+        engine: &Engine,
+        kind: InputKind,
+        model: Size,
+        (pixels, input): (GpuTensor, &GpuTensor),
         slot: usize,
     ) -> Result<Self> {
         let image = kind.image_size(model);
@@ -75,8 +95,6 @@ impl CameraUpload {
             InputKind::Stitched => stitched_layout(model),
             InputKind::Panorama => panorama_layout(CENTRED_WINDOW),
         };
-        let bytes = kind.names().len() * image.pixels() * 3;
-        let pixels = engine.tensor(&format!("{} pixels", kind.label()), &[bytes.div_ceil(4)])?;
         let pre = Preprocess::new(engine, layout, model, slot * model.pixels())?;
         let dispatch = pre
             .build(

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 use dsup_wgpu::gpu::default_cache_dir;
-use dsup_wgpu::model::{Overrides, Planner, PlannerOptions};
+use dsup_wgpu::model::{Overrides, Planner, PlannerOptions, StatusCheck};
 use dsup_wgpu::{BackendChoice, Engine, EngineOptions, Precision, Size};
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -87,6 +87,12 @@ pub struct ModelArgs {
     /// Storage of the GEMM, conv and attention weights; arithmetic is f32 either way.
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: PrecisionArg,
+    /// Plan frames whose driving command is not one-hot (research use).
+    #[arg(long)]
+    pub allow_any_command: bool,
+    /// Plan frames whose speed or acceleration is beyond physical bounds (70 m/s, 30 m/s²).
+    #[arg(long)]
+    pub no_status_check: bool,
 }
 
 impl ModelArgs {
@@ -104,7 +110,7 @@ impl ModelArgs {
     pub fn load(&self, engine: &Engine) -> anyhow::Result<Planner> {
         let path = self.weights_path();
         let opts = PlannerOptions {
-            batch: self.batch.max(1),
+            batch: self.batch,
             overrides: Overrides {
                 image_size: self.image_size,
                 top_k: self.topk,
@@ -113,6 +119,10 @@ impl ModelArgs {
             precision: match self.precision {
                 PrecisionArg::F32 => Precision::F32,
                 PrecisionArg::F16 => Precision::F16,
+            },
+            status_check: StatusCheck {
+                one_hot: !self.allow_any_command,
+                physical: !self.no_status_check,
             },
             ..Default::default()
         };

@@ -1,6 +1,6 @@
 //! `dsup-wgpu augment`: rotated (crop-and-shift) views of every frame, for training pipelines.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -10,12 +10,13 @@ use dsup_wgpu::augment::rotation::{
     into_rotated_frame, max_angle_deg, window_offset, window_start,
 };
 use dsup_wgpu::augment::RotatedViews;
-use dsup_wgpu::io::frames::{list_frames, load_panorama, read_ego, read_trajectory};
+use dsup_wgpu::files::{temp_prefix, PARTIAL_SUFFIX};
+use dsup_wgpu::io::frames::{list_frames, load_panorama, read_trajectory, FrameEntry};
 use dsup_wgpu::io::output::write_atomically;
 use dsup_wgpu::Size;
 
 use super::args::{parse_size, DeviceArgs};
-use super::{exit_for, failed_suffix, save_png};
+use super::{exit_for, failed_suffix, prepare_folder, save_png};
 
 #[derive(Args)]
 pub struct AugmentArgs {
@@ -85,46 +86,36 @@ pub fn run(a: AugmentArgs) -> anyhow::Result<ExitCode> {
         _ => bail!("give --angle DEG or --random MAX_DEG"),
     };
     let entries = list_frames(&a.input)?;
+    prepare_folder(&a.output)?;
     let engine = a.device.engine()?;
     let mut views = RotatedViews::new(&engine, a.image_size)?;
-    std::fs::create_dir_all(&a.output)
-        .with_context(|| format!("cannot create {}", a.output.display()))?;
     let start = Instant::now();
     let (mut done, mut failed) = (0usize, 0usize);
     for (i, e) in entries.iter().enumerate() {
         let theta = pick(i as u64);
-        let result = (|| -> anyhow::Result<()> {
-            let frame = load_panorama(e, theta)?;
-            let dsup_wgpu::FrameImages::Panorama { cameras, .. } = &frame.images else {
-                bail!("internal: not a panorama");
-            };
-            let [l1, l0, f0, r0, r1] = &**cameras;
-            let view = views.render(&[l1, l0, f0, r0, r1], theta)?;
-            let dir = a.output.join(&e.id);
-            std::fs::create_dir_all(&dir)?;
-            let img = image::RgbImage::from_raw(view.width as u32, view.height as u32, view.data)
-                .context("view size")?;
-            save_png(&img, &dir.join("stitched.png"))?;
-            let ego = read_ego(&e.dir.join("ego.json"))?;
-            let ego_json = serde_json::json!({"driving_command": ego.driving_command,
-                "velocity": ego.velocity, "acceleration": ego.acceleration});
-            write_atomically(&dir.join("ego.json"), &(ego_json.to_string() + "\n"))?;
-            let info = serde_json::json!({"angle_deg": theta, "offset_px": window_offset(theta),
-                "window_start_px": window_start(theta)?});
-            write_atomically(&dir.join("rotation.json"), &(info.to_string() + "\n"))?;
-            let gt = e.dir.join("gt_trajectory.json");
-            if gt.is_file() {
-                let rotated = into_rotated_frame(&read_trajectory(&gt)?, theta);
-                let text = serde_json::json!({"trajectory": rotated}).to_string() + "\n";
-                write_atomically(&dir.join("gt_trajectory.json"), &text)?;
-            }
-            Ok(())
-        })();
+        let dir = a.output.join(&e.id);
+        // Every file goes into a temporary folder, renamed into place only when all are
+        // written: a failed frame leaves no folder that looks complete.
+        let result = tempfile::Builder::new()
+            .prefix(&temp_prefix(&dir))
+            .suffix(PARTIAL_SUFFIX)
+            .tempdir_in(&a.output)
+            .context("cannot create a temporary folder")
+            .and_then(|tmp| {
+                write_view(e, theta, &mut views, tmp.path())?;
+                replace_folder(tmp, &dir)
+            });
         match result {
             Ok(()) => done += 1,
             Err(err) => {
                 failed += 1;
-                eprintln!("{}: {err:#}", e.id);
+                let stale = dir.exists() && std::fs::remove_dir_all(&dir).is_ok();
+                let note = if stale {
+                    " (its view from an earlier run was removed)"
+                } else {
+                    ""
+                };
+                eprintln!("{}: {err:#}{note}", e.id);
             }
         }
     }
@@ -138,4 +129,53 @@ pub fn run(a: AugmentArgs) -> anyhow::Result<ExitCode> {
         failed_suffix(failed)
     );
     Ok(exit_for(failed))
+}
+
+/// Renders frame `e` rotated by `theta` and writes its files into `dir`.
+fn write_view(
+    e: &FrameEntry,
+    theta: f64,
+    views: &mut RotatedViews,
+    dir: &Path,
+) -> anyhow::Result<()> {
+    let frame = load_panorama(e, theta)?;
+    let dsup_wgpu::FrameImages::Panorama { cameras, .. } = &frame.images else {
+        bail!("internal: not a panorama");
+    };
+    let [l1, l0, f0, r0, r1] = &**cameras;
+    let view = views.render(&[l1, l0, f0, r0, r1], theta)?;
+    let img = image::RgbImage::from_raw(view.width as u32, view.height as u32, view.data)
+        .context("view size")?;
+    save_png(&img, &dir.join("stitched.png"))?;
+    let ego = frame.status;
+    let ego_json = serde_json::json!({"driving_command": ego.driving_command,
+        "velocity": ego.velocity, "acceleration": ego.acceleration});
+    write_atomically(&dir.join("ego.json"), &(ego_json.to_string() + "\n"))?;
+    let info = serde_json::json!({"angle_deg": theta, "offset_px": window_offset(theta),
+        "window_start_px": window_start(theta)?});
+    write_atomically(&dir.join("rotation.json"), &(info.to_string() + "\n"))?;
+    let gt = e.dir.join("gt_trajectory.json");
+    if gt.exists() {
+        let rotated = into_rotated_frame(&read_trajectory(&gt)?, theta);
+        let text = serde_json::json!({"trajectory": rotated}).to_string() + "\n";
+        write_atomically(&dir.join("gt_trajectory.json"), &text)?;
+    }
+    Ok(())
+}
+
+/// Moves the finished temporary folder to `dir`, replacing an earlier run's folder there.
+fn replace_folder(tmp: tempfile::TempDir, dir: &Path) -> anyhow::Result<()> {
+    if dir.exists() {
+        // Out of the way first: a folder cannot be renamed over one that has files.
+        let old = tempfile::Builder::new()
+            .prefix(&temp_prefix(dir))
+            .suffix(".old")
+            .tempdir_in(dir.parent().unwrap_or(Path::new(".")))
+            .context("cannot replace the earlier view")?;
+        std::fs::rename(dir, old.path().join("view"))
+            .with_context(|| format!("cannot replace {}", dir.display()))?;
+    }
+    let path = tmp.keep();
+    std::fs::rename(&path, dir).with_context(|| format!("cannot write {}", dir.display()))?;
+    Ok(())
 }

@@ -11,7 +11,7 @@ use std::process::ExitCode;
 use std::sync::mpsc;
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use clap::Args;
 use dsup_wgpu::augment::rotation::window_start;
 use dsup_wgpu::io::frames::{
@@ -26,7 +26,7 @@ use dsup_wgpu::{Frame, Plan};
 use super::args::{DeviceArgs, FormatArg, ModelArgs};
 use super::batches::{Batcher, Done};
 use super::signal::Signal;
-use super::{exit_for, failed_suffix, save_png};
+use super::{exit_for, failed_suffix, prepare_folder, save_png};
 
 #[derive(Args)]
 pub struct InferArgs {
@@ -207,16 +207,6 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         failed_suffix(failed)
     );
     Ok(exit_for(failed))
-}
-
-/// Creates `dir` if needed and checks that files can be written in it.
-fn prepare_folder(dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    tempfile::Builder::new()
-        .prefix(".dsup-probe.")
-        .tempfile_in(dir)
-        .with_context(|| format!("cannot write in {}", dir.display()))?;
-    Ok(())
 }
 
 /// Where the writer thread puts records.

@@ -18,7 +18,7 @@ pub struct InfoArgs {
 }
 
 pub fn run(a: InfoArgs) -> anyhow::Result<()> {
-    let backends = BackendChoice::from(a.device.backend).backends();
+    let backends = BackendChoice::from(a.device.backend).checked_backends()?;
     let instance =
         wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let adapters = pollster::block_on(instance.enumerate_adapters(backends));

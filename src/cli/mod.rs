@@ -40,7 +40,20 @@ enum Command {
     Robustness(robustness::RobustnessArgs),
 }
 
+/// Mesa's device-select Vulkan layer probes for a Wayland display and, without
+/// `XDG_RUNTIME_DIR` (CI, containers, ssh), prints two `error:` lines that are not this tool's.
+/// It only reorders adapters, which the engine ranks itself, so it is switched off there. Runs
+/// first in `main`, before any thread exists.
+fn quiet_window_system_probe() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none()
+        && std::env::var_os("NODEVICE_SELECT").is_none()
+    {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 pub fn main() -> ExitCode {
+    quiet_window_system_probe();
     let result = match Cli::parse().command {
         Command::Infer(a) => infer::run(a),
         Command::Info(a) => info::run(a).map(|_| ExitCode::SUCCESS),
@@ -76,14 +89,20 @@ fn exit_for(failed: usize) -> ExitCode {
 
 /// Writes a PNG through a temporary file in the same folder, so no half-written image is left.
 fn save_png(img: &image::RgbImage, path: &Path) -> anyhow::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp"));
-    img.save_with_format(&tmp, image::ImageFormat::Png)
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .context("cannot encode the PNG")?;
+    dsup_wgpu::files::write_atomically(path, &png)?;
+    Ok(())
+}
+
+/// Creates `dir` if needed and checks that files can be written in it: outputs are checked
+/// before anything is planned.
+fn prepare_folder(dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    tempfile::Builder::new()
+        .prefix(".dsup-probe.")
+        .tempfile_in(dir)
+        .with_context(|| format!("cannot write in {}", dir.display()))?;
     Ok(())
 }

@@ -12,7 +12,7 @@ use dsup_wgpu::io::output::write_atomically;
 use dsup_wgpu::Frame;
 
 use super::args::{DeviceArgs, ModelArgs};
-use super::{exit_for, save_png};
+use super::{exit_for, prepare_folder, save_png};
 
 #[derive(Args)]
 pub struct RobustnessArgs {
@@ -46,10 +46,9 @@ pub fn run(a: RobustnessArgs) -> anyhow::Result<ExitCode> {
     angles.sort_by(f64::total_cmp);
     angles.dedup();
     let entries = list_frames(&a.input)?;
+    prepare_folder(&a.output)?;
     let engine = a.device.engine()?;
     let planner = a.model.load(&engine)?;
-    std::fs::create_dir_all(&a.output)
-        .with_context(|| format!("cannot create {}", a.output.display()))?;
     let mut frames_json = Vec::new();
     let mut per_angle: Vec<Vec<(Turn, Deviation)>> = vec![Vec::new(); angles.len()];
     let mut failed = 0usize;

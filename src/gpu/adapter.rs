@@ -33,6 +33,20 @@ impl std::str::FromStr for BackendChoice {
 }
 
 impl BackendChoice {
+    /// The backends to look on: a `WGPU_BACKEND` that names none is an error, not an empty
+    /// search.
+    pub fn checked_backends(self) -> Result<wgpu::Backends> {
+        let backends = self.backends();
+        if backends.is_empty() {
+            let var = std::env::var("WGPU_BACKEND").unwrap_or_default();
+            return Err(Error::NoAdapter(format!(
+                "WGPU_BACKEND='{var}' names no backend; use vulkan, metal, dx12 or gl (comma-separated), or unset it"
+            )));
+        }
+        Ok(backends)
+    }
+
+    /// Empty when `WGPU_BACKEND` names none ([`BackendChoice::checked_backends`] says so).
     pub fn backends(self) -> wgpu::Backends {
         match self {
             Self::Auto => wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all()),
@@ -77,6 +91,7 @@ pub(crate) fn choose_adapter(
     instance: &wgpu::Instance,
     opts: &EngineOptions,
 ) -> Result<wgpu::Adapter> {
+    opts.backend.checked_backends()?;
     let mut adapters = pollster::block_on(instance.enumerate_adapters(opts.backend.backends()));
     if adapters.is_empty() {
         return Err(Error::NoAdapter(format!(

@@ -230,14 +230,12 @@ impl Engine {
                 continue;
             }
             if t.size_bytes() > max_binding {
-                return Err(Error::shape(
-                    name.clone(),
-                    format!(
-                        "tensor '{}' of {} bytes exceeds max_storage_buffer_binding_size {max_binding}",
-                        t.label(),
-                        t.size_bytes()
-                    ),
-                ));
+                return Err(Error::BindingTooLarge {
+                    kernel: name.clone(),
+                    tensor: t.label().to_string(),
+                    bytes: t.size_bytes(),
+                    limit: max_binding,
+                });
             }
             if t.is_texture_only() {
                 return Err(Error::shape(

@@ -56,7 +56,7 @@ impl Engine {
     /// Picks an adapter (see [`EngineOptions`]) and creates a device on it.
     pub fn new(opts: &EngineOptions) -> Result<Self> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
-        desc.backends = opts.backend.backends();
+        desc.backends = opts.backend.checked_backends()?;
         let instance = wgpu::Instance::new(desc);
         let adapter = adapter::choose_adapter(&instance, opts)?;
         let info = adapter.get_info();
@@ -87,10 +87,7 @@ impl Engine {
     /// and the backend supports one). Returns where it went and how many bytes.
     pub fn save_pipeline_cache(&self) -> Result<Option<(std::path::PathBuf, usize)>> {
         match &self.inner.disk_cache {
-            Some(c) => c.save().map_err(|e| Error::File {
-                path: c.path().to_path_buf(),
-                detail: format!("could not write the pipeline cache: {e}"),
-            }),
+            Some(c) => c.save(),
             None => Ok(None),
         }
     }

@@ -18,6 +18,9 @@ pub fn default_cache_dir() -> Option<PathBuf> {
         .or_else(|| var("HOME").map(|h| h.join(".cache").join("dsup-wgpu")))
 }
 
+/// A driver's pipeline cache larger than this is not loaded.
+const MAX_CACHE_BYTES: u64 = 1 << 30;
+
 #[derive(Debug)]
 pub(crate) struct DiskCache {
     pub cache: wgpu::PipelineCache,
@@ -32,7 +35,8 @@ impl DiskCache {
             return None;
         }
         let path = dir.join(wgpu::util::pipeline_cache_key(info)?);
-        let data = std::fs::read(&path).ok();
+        // Anything but a readable regular file of sane size is treated as no cache.
+        let data = crate::files::read_regular(&path, MAX_CACHE_BYTES).ok();
         // SAFETY: the bytes come from `PipelineCache::get_data` in an earlier run (or are
         // rejected by wgpu's header check, falling back to an empty cache).
         let cache = unsafe {
@@ -45,22 +49,20 @@ impl DiskCache {
         Some(Self { cache, path })
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    /// Writes the cache next to its final name, then renames it into place, so a crash never
-    /// leaves a torn file. Returns the path and the bytes written.
-    pub fn save(&self) -> std::io::Result<Option<(PathBuf, usize)>> {
+    /// Writes the cache under a fresh temporary name next to its final one, then renames it
+    /// into place: a crash never leaves a torn file, and processes saving at once each put a
+    /// whole cache there. Returns the path and the bytes written.
+    pub fn save(&self) -> crate::error::Result<Option<(PathBuf, usize)>> {
         let Some(data) = self.cache.get_data() else {
             return Ok(None);
         };
         if let Some(dir) = self.path.parent() {
-            std::fs::create_dir_all(dir)?;
+            std::fs::create_dir_all(dir).map_err(|e| crate::error::Error::File {
+                path: dir.to_path_buf(),
+                detail: format!("cannot create the pipeline cache folder: {e}"),
+            })?;
         }
-        let tmp = self.path.with_extension("tmp");
-        std::fs::write(&tmp, &data)?;
-        std::fs::rename(&tmp, &self.path)?;
+        crate::files::write_atomically(&self.path, &data)?;
         Ok(Some((self.path.clone(), data.len())))
     }
 }

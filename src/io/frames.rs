@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 
 use crate::camera::{CAMERA_SIZE, FRONT_CAMERAS, PANORAMA_CAMERAS};
 use crate::error::{Error, Result};
-use crate::io::{files, jpeg};
+use crate::files;
+use crate::io::jpeg;
 use crate::model::{EgoStatus, Frame, FrameImages, RgbImage};
 use crate::Size;
 
@@ -28,9 +29,10 @@ pub fn list_frames(input: &Path) -> Result<Vec<FrameEntry>> {
     let mut frames = Vec::new();
     for entry in entries {
         let entry = entry.map_err(|e| err(format!("cannot list frames: {e}")))?;
-        if entry.file_type().map(|t| t.is_dir()).unwrap_or(false) {
+        // A symlinked frame folder counts; a symlink to anything else does not.
+        if std::fs::metadata(entry.path()).is_ok_and(|m| m.is_dir()) {
             frames.push(FrameEntry {
-                id: entry.file_name().to_string_lossy().into_owned(),
+                id: frame_id(&entry.file_name()),
                 dir: entry.path(),
             });
         }
@@ -41,15 +43,63 @@ pub fn list_frames(input: &Path) -> Result<Vec<FrameEntry>> {
         ));
     }
     frames.sort_by(|a, b| a.id.cmp(&b.id));
+    if let Some(w) = frames.windows(2).find(|w| w[0].id == w[1].id) {
+        return Err(err(format!(
+            "two frame folders have the id '{}': {} and {}",
+            w[0].id,
+            w[0].dir.display(),
+            w[1].dir.display()
+        )));
+    }
     Ok(frames)
 }
 
+/// A folder name as a frame id: UTF-8 names as they are, other bytes written `\xNN`, so two
+/// different names never share an id by accident (a UTF-8 name spelling out such an escape can;
+/// [`list_frames`] refuses the pair).
+pub fn frame_id(name: &std::ffi::OsStr) -> String {
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let mut id = String::new();
+        for chunk in name.as_bytes().utf8_chunks() {
+            id.push_str(chunk.valid());
+            for b in chunk.invalid() {
+                id.push_str(&format!("\\x{b:02x}"));
+            }
+        }
+        id
+    }
+    #[cfg(not(unix))]
+    {
+        name.to_string_lossy().into_owned()
+    }
+}
+
 /// The image `<dir>/<stem>.{jpg,jpeg,png}`, if there is one.
+/// Anything of that name counts (a directory, a FIFO, a broken symlink): reading it then says
+/// what is wrong with it, rather than that it is missing.
 pub fn find_image(dir: &Path, stem: &str) -> Option<PathBuf> {
     EXTENSIONS
         .iter()
         .map(|ext| dir.join(format!("{stem}.{ext}")))
-        .find(|p| p.is_file())
+        .find(|p| std::fs::symlink_metadata(p).is_ok())
+}
+
+/// The largest JSON side file read (ego status, ground truth).
+pub const MAX_JSON_BYTES: u64 = 1 << 20;
+
+/// A small UTF-8 text file (a BOM is allowed).
+fn read_json_text(path: &Path) -> Result<String> {
+    let bytes = files::read_regular(path, MAX_JSON_BYTES)?;
+    let text = String::from_utf8(bytes).map_err(|e| Error::File {
+        path: path.to_path_buf(),
+        detail: format!("not UTF-8 text: {e}"),
+    })?;
+    Ok(match text.strip_prefix('\u{feff}') {
+        Some(rest) => rest.to_string(),
+        None => text,
+    })
 }
 
 /// The most pixels any image may have: a file claiming more is refused from its header.
@@ -93,10 +143,17 @@ fn read_image(path: &Path, check: impl FnOnce(Size) -> Result<()>) -> Result<Rgb
     if jpeg::is_jpeg(&bytes) {
         return jpeg::decode(path, &bytes, check);
     }
-    let reader = || {
-        image::ImageReader::new(std::io::Cursor::new(&bytes))
+    let reader = || -> Result<_> {
+        let mut r = image::ImageReader::new(std::io::Cursor::new(&bytes))
             .with_guessed_format()
-            .map_err(|e| err(format!("cannot read: {e}")))
+            .map_err(|e| err(format!("cannot read: {e}")))?;
+        let side = Some(MAX_IMAGE_PIXELS.isqrt() as u32);
+        let mut limits = image::Limits::default();
+        (limits.max_image_width, limits.max_image_height) = (side, side);
+        // 16-bit RGBA at the largest size, with room for one conversion.
+        limits.max_alloc = Some(2 * 8 * MAX_IMAGE_PIXELS as u64);
+        r.limits(limits);
+        Ok(r)
     };
     let (w, h) = reader()?
         .into_dimensions()
@@ -124,7 +181,7 @@ pub fn read_ego(path: &Path) -> Result<EgoStatus> {
         path: path.to_path_buf(),
         detail,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let text = read_json_text(path)?;
     let ego: EgoJson =
         serde_json::from_str(&text).map_err(|e| err(format!("malformed ego status: {e}")))?;
     let fixed = |name: &str, v: &[f32], n: usize| -> Result<Vec<f32>> {
@@ -216,7 +273,7 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<[f32; 3]>> {
         path: path.to_path_buf(),
         detail,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let text = read_json_text(path)?;
     let v: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| err(format!("malformed JSON: {e}")))?;
     let poses = v.get("trajectory").unwrap_or(&v);

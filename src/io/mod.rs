@@ -1,6 +1,5 @@
 //! Files in and out: frame folders, ego status, plan writers, overlays.
 
-pub mod files;
 pub mod frames;
 pub mod jpeg;
 pub mod output;

@@ -123,7 +123,7 @@ pub fn render(results: &[FrameResult], format: Format, with_top_k: bool) -> Stri
     }
 }
 
-/// Writes `text` to `path` atomically (see [`crate::io::files::AtomicFile`]).
+/// Writes `text` to `path` atomically (see [`crate::files::AtomicFile`]).
 pub fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    crate::io::files::write_atomically(path, text.as_bytes())
+    crate::files::write_atomically(path, text.as_bytes())
 }

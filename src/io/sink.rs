@@ -10,7 +10,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::io::files::{temp_prefix, AtomicFile, PARTIAL_SUFFIX};
+use crate::files::{temp_prefix, AtomicFile, PARTIAL_SUFFIX};
 
 fn error(path: &Path, detail: impl Into<String>) -> Error {
     Error::File {

@@ -45,38 +45,52 @@ struct ConvStep<'a> {
 }
 
 impl ConvBn {
-    /// `input` is the size of the image this conv sees; a 3x3 / stride-1 conv whose
-    /// transformed image fits one storage binding runs as Winograd.
+    /// A conv over `in_c` channels of an `input`-sized image (its output channels are its
+    /// BatchNorm's width); a 3x3 / stride-1 conv whose transformed image fits one storage
+    /// binding runs as Winograd.
     fn load(
         l: &Loader<'_>,
         (conv, bn): (&str, &str),
-        stride: usize,
-        pad: usize,
+        (in_c, stride, pad): (usize, usize, usize),
         input: Size,
     ) -> Result<Self> {
+        let bn_weight = format!("{bn}.weight");
+        let out_c = match l.file.shape(&bn_weight)?[..] {
+            [c] => c,
+            ref s => {
+                return Err(Error::Tensor {
+                    name: bn_weight,
+                    detail: format!("shape {s:?}, expected [channels]"),
+                })
+            }
+        };
         let name = format!("{conv}.weight");
         let shape = l.file.shape(&name)?;
-        let [out_c, in_c, k, k2] = shape[..] else {
+        let k = shape.get(2).copied().unwrap_or(0);
+        if shape.len() != 4 || shape[..2] != [out_c, in_c] || shape[3] != k || k == 0 {
             return Err(Error::Tensor {
                 name,
-                detail: format!("shape {shape:?}, expected [out, in, k, k]"),
-            });
-        };
-        if k != k2 {
-            return Err(Error::Tensor {
-                name,
-                detail: format!("shape {shape:?}: kernel must be square"),
+                detail: format!(
+                    "shape {shape:?}, expected [{out_c}, {in_c}, k, k] ({in_c} input channels, {out_c} as {bn_weight} has)"
+                ),
             });
         }
         let w = l.take(&name, &shape)?;
         let bn_param = |p: &str| l.take(&format!("{bn}.{p}"), &[out_c]);
+        let var = bn_param("running_var")?;
+        if let Some((i, v)) = var.iter().enumerate().find(|(_, v)| **v <= 0.0) {
+            return Err(Error::Tensor {
+                name: format!("{bn}.running_var"),
+                detail: format!("element {i} is {v}; a BatchNorm variance must be positive"),
+            });
+        }
         let (folded, bias) = fold_batch_norm(
             &w,
             out_c,
             &bn_param("weight")?,
             &bn_param("bias")?,
             &bn_param("running_mean")?,
-            &bn_param("running_var")?,
+            &var,
             BN_EPS,
         );
         let winograd = k == 3
@@ -273,8 +287,7 @@ impl ResNet34 {
         let stem = ConvBn::load(
             l,
             (&format!("{PREFIX}.conv1"), &format!("{PREFIX}.bn1")),
-            2,
-            3,
+            (3, 2, 3),
             input,
         )?;
         let mut size = PoolOp::STEM.out_size(stem.out_size(input));
@@ -286,14 +299,14 @@ impl ResNet34 {
                 let stride = if b == 0 && stage > 0 { 2 } else { 1 };
                 let names = |conv: &str, bn: &str| (format!("{p}.{conv}"), format!("{p}.{bn}"));
                 let (c1, b1) = names("conv1", "bn1");
-                let conv1 = ConvBn::load(l, (&c1, &b1), stride, 1, size)?;
+                let conv1 = ConvBn::load(l, (&c1, &b1), (in_c, stride, 1), size)?;
                 let out = conv1.out_size(size);
                 let (c2, b2) = names("conv2", "bn2");
-                let conv2 = ConvBn::load(l, (&c2, &b2), 1, 1, out)?;
+                let conv2 = ConvBn::load(l, (&c2, &b2), (conv1.out_c, 1, 1), out)?;
                 let needs_down = stride != 1 || in_c != conv2.out_c;
                 let downsample = if needs_down {
                     let (cd, bd) = names("downsample.0", "downsample.1");
-                    Some(ConvBn::load(l, (&cd, &bd), stride, 0, size)?)
+                    Some(ConvBn::load(l, (&cd, &bd), (in_c, stride, 0), size)?)
                 } else {
                     None
                 };

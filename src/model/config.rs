@@ -11,7 +11,7 @@ use crate::Size;
 /// Everything the graph needs that is not a tensor. Field names are the metadata schema
 /// (`"dsup_config"` key of the safetensors `__metadata__`, a JSON object; every field optional).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
     /// Backbone input, pixels.
     pub image_width: usize,
@@ -83,7 +83,7 @@ impl ModelConfig {
 /// Coefficients of the official score formula (DriveSuprim's weighted sum of log-probabilities
 /// of the imitation softmax and the eight metric sigmoids); `Default` is the official one.
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ScoreWeights {
     pub imi: f32,
     pub tl: f32,

@@ -94,13 +94,64 @@ impl EgoStatus {
         ]
     }
 
-    pub fn validate(&self) -> Result<()> {
+    /// Fastest plausible ego speed (m/s, 252 km/h) and strongest plausible acceleration (m/s²)
+    /// under [`StatusCheck::physical`].
+    pub const MAX_SPEED: f32 = 70.0;
+    pub const MAX_ACCELERATION: f32 = 30.0;
+
+    /// Checks the values are finite, and what `check` asks for.
+    pub fn validate(&self, check: StatusCheck) -> Result<()> {
         if self.to_features().iter().any(|v| !v.is_finite()) {
             return Err(Error::Input(format!(
                 "ego status has a non-finite value: {self:?}"
             )));
         }
+        let c = self.driving_command;
+        let one_hot =
+            c.iter().filter(|&&v| v == 1.0).count() == 1 && c.iter().all(|&v| v == 0.0 || v == 1.0);
+        if check.one_hot && !one_hot {
+            return Err(Error::Input(format!(
+                "driving command {c:?} is not one-hot (one of [left, straight, right, unknown] \
+                 is 1, the rest 0); --allow-any-command plans it anyway"
+            )));
+        }
+        let norm = |v: [f32; 2]| v[0].hypot(v[1]);
+        if check.physical && norm(self.velocity) > Self::MAX_SPEED {
+            return Err(Error::Input(format!(
+                "velocity {:?} is {:.1} m/s, beyond {} m/s; --no-status-check plans it anyway",
+                self.velocity,
+                norm(self.velocity),
+                Self::MAX_SPEED
+            )));
+        }
+        if check.physical && norm(self.acceleration) > Self::MAX_ACCELERATION {
+            return Err(Error::Input(format!(
+                "acceleration {:?} is {:.1} m/s², beyond {} m/s²; --no-status-check plans it anyway",
+                self.acceleration,
+                norm(self.acceleration),
+                Self::MAX_ACCELERATION
+            )));
+        }
         Ok(())
+    }
+}
+
+/// Which sanity checks an ego status must pass besides being finite.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct StatusCheck {
+    /// The driving command has exactly one 1 and three 0s.
+    pub one_hot: bool,
+    /// Speed and acceleration within [`EgoStatus::MAX_SPEED`] and
+    /// [`EgoStatus::MAX_ACCELERATION`].
+    pub physical: bool,
+}
+
+impl Default for StatusCheck {
+    fn default() -> Self {
+        Self {
+            one_hot: true,
+            physical: true,
+        }
     }
 }
 

@@ -11,6 +11,6 @@ pub mod plan;
 pub mod weights;
 
 pub use config::{ModelConfig, Overrides, ScoreWeights};
-pub use frame::{Candidate, EgoStatus, Frame, FrameImages, Plan, RgbImage};
+pub use frame::{Candidate, EgoStatus, Frame, FrameImages, Plan, RgbImage, StatusCheck};
 pub use heads::Head;
 pub use plan::{Intermediate, PendingPlans, Planner, PlannerOptions};

@@ -53,7 +53,7 @@ impl WeightFile {
             path: path.to_path_buf(),
             detail,
         };
-        let file = std::fs::File::open(path).map_err(|e| err(format!("cannot open: {e}")))?;
+        let file = crate::files::open_regular(path, err)?;
         // SAFETY: the map is read-only and lives as long as the views into it (it is dropped
         // after `tensors`); a file truncated underneath us is the usual mmap caveat.
         let map =
@@ -126,7 +126,17 @@ impl WeightFile {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(name.to_string());
-        Ok(bytemuck::pod_collect_to_vec(view.data()))
+        let data: Vec<f32> = bytemuck::pod_collect_to_vec(view.data());
+        if let Some((i, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(Error::Tensor {
+                name: name.to_string(),
+                detail: format!(
+                    "{}: element {i} is {v}; weights must be finite",
+                    self.path.display()
+                ),
+            });
+        }
+        Ok(data)
     }
 
     /// Names present in the file that were never taken.

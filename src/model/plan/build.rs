@@ -75,6 +75,68 @@ impl Built {
     }
 }
 
+/// Every stage's tensors and dispatches, recorded.
+type Stages = (Inputs, Vocabulary, Features, Stage1, Selection, Refinement);
+
+fn record(ctx: &mut Ctx<'_>, opts: &PlannerOptions) -> Result<Stages> {
+    if !opts.cache_vocabulary && ctx.batch != 1 {
+        return Err(Error::Input(
+            "an uncached vocabulary branch needs batch 1".into(),
+        ));
+    }
+    let inputs = Inputs::new(ctx)?;
+    let vocab = vocabulary::build(ctx)?;
+    let feats = features::build(ctx, &inputs.input, &inputs.status)?;
+    let stage1 = stage1::build(ctx, &vocab, &feats)?;
+    let sel = select::build(ctx, &stage1.decoded)?;
+    let refine = refine::build(ctx, &sel, &feats.refine_memory, opts.refine_all_layers)?;
+    Ok((inputs, vocab, feats, stage1, sel, refine))
+}
+
+fn context<'a>(
+    engine: &'a Engine,
+    cfg: &'a ModelConfig,
+    graph: &'a Graph,
+    batch: usize,
+) -> Ctx<'a> {
+    Ctx {
+        engine,
+        cfg,
+        graph,
+        batch,
+        arena: Arena::new(),
+        dry: false,
+    }
+}
+
+/// The largest batch below `batch` whose dispatches the adapter's binding limits allow (at
+/// least 1), found by recording the plan without allocating it.
+pub(super) fn largest_batch(
+    engine: &Engine,
+    cfg: &ModelConfig,
+    graph: &Graph,
+    batch: usize,
+    opts: &PlannerOptions,
+) -> usize {
+    let fits = |b: usize| {
+        let mut ctx = Ctx {
+            dry: true,
+            ..context(engine, cfg, graph, b)
+        };
+        record(&mut ctx, opts).is_ok()
+    };
+    let (mut good, mut bad) = (1, batch);
+    while bad - good > 1 {
+        let mid = good + (bad - good) / 2;
+        if fits(mid) {
+            good = mid;
+        } else {
+            bad = mid;
+        }
+    }
+    good
+}
+
 pub(super) fn build(
     engine: &Engine,
     cfg: &ModelConfig,
@@ -82,24 +144,8 @@ pub(super) fn build(
     batch: usize,
     opts: &PlannerOptions,
 ) -> Result<Built> {
-    if !opts.cache_vocabulary && batch != 1 {
-        return Err(Error::Input(
-            "an uncached vocabulary branch needs batch 1".into(),
-        ));
-    }
-    let mut ctx = Ctx {
-        engine,
-        cfg,
-        graph,
-        batch,
-        arena: Arena::new(),
-    };
-    let inputs = Inputs::new(&mut ctx)?;
-    let mut vocab = vocabulary::build(&mut ctx)?;
-    let mut feats = features::build(&mut ctx, &inputs.input, &inputs.status)?;
-    let mut stage1 = stage1::build(&mut ctx, &vocab, &feats)?;
-    let mut sel = select::build(&mut ctx, &stage1.decoded)?;
-    let mut refine = refine::build(&mut ctx, &sel, &feats.refine_memory, opts.refine_all_layers)?;
+    let mut ctx = context(engine, cfg, graph, batch);
+    let (inputs, mut vocab, mut feats, mut stage1, mut sel, mut refine) = record(&mut ctx, opts)?;
     let readback = ReadbackLayout::new(engine, &sel, &refine, (cfg.top_k, cfg.pose_floats()));
     let vocab_work = std::mem::take(&mut vocab.work);
     let (load, frame_vocab) = if opts.cache_vocabulary {

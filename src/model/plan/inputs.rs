@@ -8,7 +8,7 @@ use crate::augment::rotation::window_start;
 use crate::camera::{CameraUpload, InputKind};
 use crate::error::{Error, Result};
 use crate::gpu::{Dispatch, Engine, GpuTensor};
-use crate::model::frame::{EgoStatus, Frame, FrameImages};
+use crate::model::frame::{EgoStatus, Frame, FrameImages, StatusCheck};
 use crate::Size;
 
 pub(super) struct Inputs {
@@ -49,7 +49,16 @@ impl Inputs {
             .map(|slot| {
                 InputKind::ALL
                     .iter()
-                    .map(|&kind| CameraUpload::new(ctx.engine, kind, model, &input, slot))
+                    .map(|&kind| {
+                        let shape = CameraUpload::pixels_shape(kind, model);
+                        // A dry run (sizing a batch) allocates nothing.
+                        let pixels = if ctx.dry {
+                            ctx.arena.tensor("pixels", &shape)
+                        } else {
+                            ctx.engine.tensor("camera pixels", &shape)?
+                        };
+                        CameraUpload::with_pixels(ctx.engine, kind, model, (pixels, &input), slot)
+                    })
                     .collect::<Result<Vec<_>>>()
             })
             .collect::<Result<Vec<_>>>()?;
@@ -68,8 +77,7 @@ impl Inputs {
     }
 
     /// Checks one frame against what the planner can take.
-    pub fn validate(&self, frame: &Frame) -> Result<()> {
-        frame.status.validate()?;
+    pub fn validate(&self, frame: &Frame, check: StatusCheck) -> Result<()> {
         let kind = frame.images.kind();
         let want = kind.image_size(self.model);
         for (name, img) in kind.names().iter().zip(frame.images.images()) {
@@ -90,7 +98,7 @@ impl Inputs {
         if let FrameImages::Panorama { angle_deg, .. } = &frame.images {
             window_start(*angle_deg)?;
         }
-        Ok(())
+        frame.status.validate(check)
     }
 }
 

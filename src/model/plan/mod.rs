@@ -23,7 +23,7 @@ use crate::gpu::Timing;
 use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule};
 use crate::kernels::scoring::{Score, ScoreIo};
 use crate::model::config::{resolve_config, ModelConfig, Overrides};
-use crate::model::frame::{EgoStatus, Frame, Plan};
+use crate::model::frame::{EgoStatus, Frame, Plan, StatusCheck};
 use crate::model::graph::{parameter_count, Graph};
 use crate::model::heads::Head;
 use crate::model::weights::{Loader, WeightFile};
@@ -45,6 +45,8 @@ pub struct PlannerOptions {
     /// f32); all arithmetic is f32 either way.
     pub precision: Precision,
     pub overrides: Overrides,
+    /// The ego status checks a frame must pass.
+    pub status_check: StatusCheck,
 }
 
 impl Default for PlannerOptions {
@@ -55,6 +57,7 @@ impl Default for PlannerOptions {
             refine_all_layers: false,
             precision: Precision::F32,
             overrides: Overrides::default(),
+            status_check: StatusCheck::default(),
         }
     }
 }
@@ -93,6 +96,8 @@ struct Ctx<'a> {
     graph: &'a Graph,
     batch: usize,
     arena: Arena,
+    /// Only recording the dispatches, to see whether a batch fits: nothing is allocated.
+    dry: bool,
 }
 
 impl Ctx<'_> {
@@ -118,6 +123,7 @@ pub struct Planner {
     plan: build::Built,
     parameters: usize,
     peak_bytes: u64,
+    status_check: StatusCheck,
 }
 
 impl Planner {
@@ -132,8 +138,21 @@ impl Planner {
             precision: opts.precision,
         };
         let graph = Graph::load(&loader, &config)?;
-        let batch = opts.batch.max(1);
-        let plan = build::build(engine, &config, &graph, batch, opts)?;
+        let batch = opts.batch;
+        if batch == 0 {
+            return Err(Error::Input(
+                "a batch of 0 frames plans nothing; use 1 or more".into(),
+            ));
+        }
+        let plan = match build::build(engine, &config, &graph, batch, opts) {
+            Err(e @ Error::BindingTooLarge { .. }) if batch > 1 => {
+                let fits = build::largest_batch(engine, &config, &graph, batch, opts);
+                return Err(Error::Input(format!(
+                    "batch {batch} does not fit this adapter ({e}); the largest batch its binding limits allow is {fits} (its memory not counted)"
+                )));
+            }
+            plan => plan?,
+        };
         Ok(Self {
             engine: engine.clone(),
             batch,
@@ -142,6 +161,7 @@ impl Planner {
             // buffers and theirs, staging): the plan frees nothing while it lives, so this is
             // its peak.
             peak_bytes: engine.bytes_allocated() - allocated_before,
+            status_check: opts.status_check,
             config,
             graph,
             plan,
@@ -194,7 +214,7 @@ impl Planner {
 
     /// Checks one frame against what the planner can take.
     pub fn validate(&self, frame: &Frame) -> Result<()> {
-        self.plan.inputs.validate(frame)
+        self.plan.inputs.validate(frame, self.status_check)
     }
 
     fn validate_all(&self, frames: &[Frame]) -> Result<()> {
@@ -279,7 +299,7 @@ impl Planner {
             )));
         }
         for s in statuses {
-            s.validate()?;
+            s.validate(self.status_check)?;
         }
         let buffer = input.buffer()?;
         if !buffer.usage().contains(wgpu::BufferUsages::COPY_SRC) {

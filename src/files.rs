@@ -124,13 +124,9 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     f.commit()
 }
 
-/// Reads `path` whole if it is a regular file (after following symlinks) of at most
-/// `max_bytes`.
-pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
-    let err = |detail: String| Error::File {
-        path: path.to_path_buf(),
-        detail,
-    };
+/// Opens `path` for reading if it is a regular file (after following symlinks), without
+/// waiting on a FIFO; `wrap` turns a message into the caller's error for the path.
+pub fn open_regular(path: &Path, wrap: impl Fn(String) -> Error) -> Result<std::fs::File> {
     let mut options = std::fs::OpenOptions::new();
     options.read(true);
     #[cfg(unix)]
@@ -141,13 +137,30 @@ pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     }
     let file = options
         .open(path)
-        .map_err(|e| err(format!("cannot open: {e}")))?;
+        .map_err(|e| wrap(format!("cannot open: {e}")))?;
+    let meta = file
+        .metadata()
+        .map_err(|e| wrap(format!("cannot open: {e}")))?;
+    if meta.is_dir() {
+        return Err(wrap("is a directory, not a file".into()));
+    }
+    if !meta.is_file() {
+        return Err(wrap("not a regular file (a device, FIFO or socket)".into()));
+    }
+    Ok(file)
+}
+
+/// Reads `path` whole if it is a regular file (after following symlinks) of at most
+/// `max_bytes`.
+pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
+    let err = |detail: String| Error::File {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let file = open_regular(path, err)?;
     let meta = file
         .metadata()
         .map_err(|e| err(format!("cannot open: {e}")))?;
-    if !meta.is_file() {
-        return Err(err("not a regular file".into()));
-    }
     if meta.len() > max_bytes {
         return Err(err(format!(
             "{} bytes; files of more than {max_bytes} bytes are refused",
@@ -183,7 +196,7 @@ mod tests {
         assert!(read_regular(&dir, 100)
             .unwrap_err()
             .to_string()
-            .contains("not a regular file"));
+            .contains("is a directory"));
         #[cfg(unix)]
         {
             assert!(read_regular(Path::new("/dev/zero"), 100)
