@@ -52,7 +52,15 @@ impl AtomicFile {
         if target.is_dir() {
             return Err(file_error(target, "is a directory"));
         }
-        let tmp = tempfile::Builder::new()
+        let mut builder = tempfile::Builder::new();
+        // A new output gets what `File::create` would give it (0666 less the umask), not the
+        // temporary's usual 0600.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            builder.permissions(std::fs::Permissions::from_mode(0o666));
+        }
+        let tmp = builder
             .prefix(&temp_prefix(target))
             .suffix(PARTIAL_SUFFIX)
             .rand_bytes(8)
@@ -84,34 +92,11 @@ impl AtomicFile {
         let target = self.target;
         let err = |e: std::io::Error| file_error(&target, format!("cannot write: {e}"));
         self.tmp.as_file().sync_all().map_err(err)?;
-        let permissions = match std::fs::metadata(&target) {
-            Ok(m) => m.permissions(),
-            Err(_) => default_permissions(self.tmp.path()).map_err(err)?,
-        };
-        std::fs::set_permissions(self.tmp.path(), permissions).map_err(err)?;
+        if let Ok(existing) = std::fs::metadata(&target) {
+            std::fs::set_permissions(self.tmp.path(), existing.permissions()).map_err(err)?;
+        }
         self.tmp.persist(&target).map_err(|e| err(e.error))?;
         Ok(())
-    }
-}
-
-/// What a newly created file gets: 0666 less the umask, as `File::create` would give (the
-/// temporary at `tmp` was created 0600).
-fn default_permissions(tmp: &Path) -> std::io::Result<std::fs::Permissions> {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let _ = tmp;
-        // SAFETY: umask only swaps the process's mask; it is put back at once.
-        let mask = unsafe {
-            let old = libc::umask(0o022);
-            libc::umask(old);
-            old
-        };
-        Ok(std::fs::Permissions::from_mode(0o666 & !u32::from(mask)))
-    }
-    #[cfg(not(unix))]
-    {
-        std::fs::metadata(tmp).map(|m| m.permissions())
     }
 }
 
@@ -212,6 +197,22 @@ mod tests {
                 .to_string()
                 .contains("not a regular file"));
         }
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_new_output_gets_the_permissions_file_create_would_give() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("dsup-perm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let plain = dir.join("plain");
+        std::fs::File::create(&plain).unwrap();
+        let atomic = dir.join("atomic");
+        write_atomically(&atomic, b"x").unwrap();
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&atomic), mode(&plain));
+        assert_ne!(mode(&atomic), 0o600, "the temporary's mode leaked");
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -1,49 +1,15 @@
 //! The command-line product on the committed demo model and frames.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn dsup(args: &[&str]) -> Output {
-    dsup_with(args, &[])
-}
+use common::cli::{copy_frame, dsup, root, scratch, text};
 
 fn dsup_with(args: &[&str], env: &[(&str, &Path)]) -> Output {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dsup-wgpu"));
-    cmd.args(args).current_dir(root());
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    // Without XDG_RUNTIME_DIR the Vulkan loader's Wayland probe prints its own "error:" line,
-    // which the error-format tests would count as ours.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let runtime = std::env::temp_dir().join(format!("dsup-cli-runtime-{}", std::process::id()));
-        std::fs::create_dir_all(&runtime).unwrap();
-        cmd.env("XDG_RUNTIME_DIR", runtime);
-    }
-    cmd.output().expect("run dsup-wgpu")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dsup-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn copy_frame(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
-    }
+    let env: Vec<(&str, &std::ffi::OsStr)> = env.iter().map(|(k, v)| (*k, v.as_os_str())).collect();
+    common::cli::dsup_with(args, &env)
 }
 
 #[test]

@@ -143,23 +143,23 @@ fn read_image(path: &Path, check: impl FnOnce(Size) -> Result<()>) -> Result<Rgb
     if jpeg::is_jpeg(&bytes) {
         return jpeg::decode(path, &bytes, check);
     }
-    let reader = || -> Result<_> {
-        let mut r = image::ImageReader::new(std::io::Cursor::new(&bytes))
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(&bytes))
             .with_guessed_format()
-            .map_err(|e| err(format!("cannot read: {e}")))?;
-        let side = Some(MAX_IMAGE_PIXELS.isqrt() as u32);
-        let mut limits = image::Limits::default();
-        (limits.max_image_width, limits.max_image_height) = (side, side);
-        // 16-bit RGBA at the largest size, with room for one conversion.
-        limits.max_alloc = Some(2 * 8 * MAX_IMAGE_PIXELS as u64);
-        r.limits(limits);
-        Ok(r)
+            .map_err(|e| err(format!("cannot read: {e}")))
     };
     let (w, h) = reader()?
         .into_dimensions()
         .map_err(|e| err(format!("not a readable image: {e}")))?;
     check(Size::new(w as usize, h as usize))?;
-    let img = reader()?
+    let mut decoder = reader()?;
+    let side = Some(MAX_IMAGE_PIXELS.isqrt() as u32);
+    let mut limits = image::Limits::default();
+    (limits.max_image_width, limits.max_image_height) = (side, side);
+    // 16-bit RGBA at the largest size, with room for one conversion.
+    limits.max_alloc = Some(2 * 8 * MAX_IMAGE_PIXELS as u64);
+    decoder.limits(limits);
+    let img = decoder
         .decode()
         .map_err(|e| err(format!("not a readable image: {e}")))?
         .to_rgb8();

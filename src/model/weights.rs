@@ -40,14 +40,30 @@ impl Loader<'_> {
 /// [`WeightFile::unused`] lists what nobody asked for.
 pub struct WeightFile {
     path: PathBuf,
-    // Field order matters: `tensors` borrows from `map`.
+    // Field order matters: `tensors` borrows from `_bytes`.
     tensors: SafeTensors<'static>,
     metadata: Option<std::collections::HashMap<String, String>>,
     taken: Mutex<BTreeSet<String>>,
-    _map: memmap2::Mmap,
+    _bytes: Bytes,
+}
+
+/// Where the file's bytes live.
+enum Bytes {
+    Mapped(memmap2::Mmap),
+    Owned(Vec<u8>),
+}
+
+impl Bytes {
+    fn as_slice(&self) -> &[u8] {
+        match self {
+            Bytes::Mapped(m) => m,
+            Bytes::Owned(v) => v,
+        }
+    }
 }
 
 impl WeightFile {
+    /// Maps the safetensors file at `path` (a regular file).
     pub fn open(path: &Path) -> Result<Self> {
         let err = |detail: String| Error::Weights {
             path: path.to_path_buf(),
@@ -58,18 +74,35 @@ impl WeightFile {
         // after `tensors`); a file truncated underneath us is the usual mmap caveat.
         let map =
             unsafe { memmap2::Mmap::map(&file) }.map_err(|e| err(format!("cannot map: {e}")))?;
-        let bytes: &'static [u8] = unsafe { std::slice::from_raw_parts(map.as_ptr(), map.len()) };
-        let (_, header) = SafeTensors::read_metadata(bytes)
+        Self::parse(path, Bytes::Mapped(map))
+    }
+
+    /// A safetensors file already in memory; `name` stands for its path in errors.
+    pub fn from_bytes(name: &str, bytes: Vec<u8>) -> Result<Self> {
+        Self::parse(Path::new(name), Bytes::Owned(bytes))
+    }
+
+    fn parse(path: &Path, bytes: Bytes) -> Result<Self> {
+        let err = |detail: String| Error::Weights {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let slice = bytes.as_slice();
+        // SAFETY: the bytes (a map or a vector, neither moved nor resized afterwards) live in
+        // `_bytes` as long as the views into them, which are dropped first.
+        let view: &'static [u8] =
+            unsafe { std::slice::from_raw_parts(slice.as_ptr(), slice.len()) };
+        let (_, header) = SafeTensors::read_metadata(view)
             .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
         let metadata = header.metadata().clone();
-        let tensors = SafeTensors::deserialize(bytes)
+        let tensors = SafeTensors::deserialize(view)
             .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
         Ok(Self {
             path: path.to_path_buf(),
             tensors,
             metadata,
             taken: Mutex::new(BTreeSet::new()),
-            _map: map,
+            _bytes: bytes,
         })
     }
 

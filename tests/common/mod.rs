@@ -2,6 +2,8 @@
 //! tolerance check that names the worst element.
 #![allow(dead_code)]
 
+pub mod cli;
+
 use std::sync::OnceLock;
 
 use dsup_wgpu::kernels::preprocess::{Preprocess, PreprocessIo, StitchLayout};
@@ -116,4 +118,49 @@ pub fn preprocess(layout: StitchLayout, words: &[u32], out: Size) -> Vec<f32> {
     };
     e.run(&[&pre.build(e, io).unwrap()]).unwrap();
     e.read_f32(&dst).unwrap()
+}
+
+/// One tensor of a safetensors file: name, dtype, shape, bytes.
+pub type TensorEntry = (String, safetensors::Dtype, Vec<usize>, Vec<u8>);
+
+/// Writes `src` (a safetensors file) to `out` after `edit` changed its tensors and metadata.
+pub fn edit_safetensors(
+    src: &std::path::Path,
+    out: &std::path::Path,
+    edit: impl FnOnce(&mut Vec<TensorEntry>, &mut std::collections::HashMap<String, String>),
+) {
+    use safetensors::SafeTensors;
+    let bytes = std::fs::read(src).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let mut metadata = SafeTensors::read_metadata(&bytes)
+        .unwrap()
+        .1
+        .metadata()
+        .clone()
+        .unwrap_or_default();
+    let mut list: Vec<TensorEntry> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    edit(&mut list, &mut metadata);
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = list
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize_to_file(views, Some(metadata), out).unwrap();
+}
+
+/// Sets f32 element `index` of tensor `name` to `value`.
+pub fn set_f32(list: &mut [TensorEntry], name: &str, index: usize, value: f32) {
+    let t = list
+        .iter_mut()
+        .find(|t| t.0 == name)
+        .unwrap_or_else(|| panic!("no tensor {name}"));
+    t.3[index * 4..index * 4 + 4].copy_from_slice(&value.to_le_bytes());
 }

@@ -1,0 +1,69 @@
+//! Running the `dsup-wgpu` binary on small inputs made in the test.
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn command(args: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dsup-wgpu"));
+    cmd.args(args).current_dir(root());
+    cmd
+}
+
+pub fn dsup(args: &[&str]) -> Output {
+    dsup_with(args, &[])
+}
+
+pub fn dsup_with(args: &[&str], env: &[(&str, &OsStr)]) -> Output {
+    let mut cmd = command(args);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.output().expect("run dsup-wgpu")
+}
+
+pub fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// A fresh folder for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dsup-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+pub fn copy_frame(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+/// `copies` copies of the three demo frames under `dir`, ids `NNN_0001` ...
+pub fn demo_frames(dir: &Path, copies: usize) -> PathBuf {
+    for c in 0..copies {
+        for f in ["0001", "0002", "0003"] {
+            copy_frame(
+                &root().join("examples/frames").join(f),
+                &dir.join(format!("{c:03}_{f}")),
+            );
+        }
+    }
+    dir.to_path_buf()
+}
+
+/// The stderr lines that start with `error:`.
+pub fn error_lines(o: &Output) -> Vec<String> {
+    text(&o.stderr)
+        .lines()
+        .filter(|l| l.starts_with("error:"))
+        .map(str::to_string)
+        .collect()
+}

@@ -1,0 +1,661 @@
+//! The command line as a hostile or careless user drives it: interrupted runs, odd output
+//! targets, special files as inputs, poisoned weights and nonsense status. Each case reproduces
+//! a defect found before (see README "Reliability").
+
+mod common;
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use common::cli::{
+    command, copy_frame, demo_frames, dsup, dsup_with, error_lines, root, scratch, text,
+};
+use common::{edit_safetensors, set_f32};
+
+fn demo_weights() -> PathBuf {
+    root().join("weights/demo.safetensors")
+}
+
+fn lines(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn partials(dir: &Path) -> Vec<PathBuf> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".partial"))
+        .collect()
+}
+
+/// Starts `infer` over `input` into `output`, waits until `at_least` records were written
+/// (to the output's temporary), then sends `signal` and waits for the process.
+fn interrupted(input: &Path, output: &Path, signal: i32, at_least: usize) -> std::process::Output {
+    let child = command(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+    ])
+    .stdout(std::process::Stdio::piped())
+    .stderr(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    let dir = output.parent().unwrap();
+    let start = Instant::now();
+    loop {
+        let written: usize = partials(dir)
+            .iter()
+            .map(|p| {
+                std::fs::read_to_string(p)
+                    .unwrap_or_default()
+                    .lines()
+                    .count()
+            })
+            .sum();
+        if written >= at_least {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "no records");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // SAFETY: sends a signal to the child this test started.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
+    child.wait_with_output().unwrap()
+}
+
+#[test]
+fn an_interrupted_run_keeps_every_planned_frame_and_resumes() {
+    let dir = scratch("interrupt");
+    let input = demo_frames(&dir.join("frames"), 12);
+    let reference = dir.join("reference.jsonl");
+    let o = dsup(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--output",
+        reference.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let want = lines(&reference);
+    assert_eq!(want.len(), 36);
+    for (signal, code, name) in [
+        (libc::SIGINT, 130, "SIGINT"),
+        (libc::SIGTERM, 143, "SIGTERM"),
+    ] {
+        let out = dir.join(format!("{name}.jsonl"));
+        let o = interrupted(&input, &out, signal, 3);
+        assert_eq!(o.status.code(), Some(code), "{}", text(&o.stderr));
+        let stderr = text(&o.stderr);
+        assert!(
+            stderr.contains(&format!("interrupted by {name}")),
+            "{stderr}"
+        );
+        let got = lines(&out);
+        assert!(got.len() >= 3 && got.len() < 36, "{} records", got.len());
+        assert_eq!(got[..], want[..got.len()], "the records so far, in order");
+        assert!(partials(&dir).is_empty(), "the output was put in place");
+        let o = dsup(&[
+            "infer",
+            input.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+            "--resume",
+        ]);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        assert_eq!(lines(&out), want, "resumed");
+    }
+    // SIGKILL: nothing can rename, the temporary keeps the records, --resume recovers them.
+    let out = dir.join("killed.jsonl");
+    let o = interrupted(&input, &out, libc::SIGKILL, 3);
+    assert_eq!(o.status.code(), None);
+    assert!(!out.exists());
+    assert_eq!(partials(&dir).len(), 1);
+    let o = dsup(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--resume",
+    ]);
+    let stderr = text(&o.stderr);
+    assert!(
+        o.status.success() && stderr.contains("recovered"),
+        "{stderr}"
+    );
+    assert_eq!(lines(&out), want);
+    assert!(
+        partials(&dir).is_empty(),
+        "the recovered temporary is removed"
+    );
+}
+
+#[test]
+fn bad_outputs_fail_before_anything_is_planned() {
+    let dir = scratch("outputs");
+    let missing = dir.join("no/such/folder/out.jsonl");
+    let unwritable = PathBuf::from("/proc/dsup-out.jsonl");
+    let folder = dir.join("a-folder");
+    std::fs::create_dir_all(&folder).unwrap();
+    for (out, why) in [
+        (&missing, "cannot write in"),
+        (&unwritable, "cannot write in"),
+        (&folder, "is a directory"),
+    ] {
+        let start = Instant::now();
+        let o = dsup(&[
+            "infer",
+            "examples/frames",
+            "--output",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(2));
+        let errors = error_lines(&o);
+        assert_eq!(errors.len(), 1, "{}", text(&o.stderr));
+        assert!(errors[0].contains(why), "{}", errors[0]);
+        assert!(!text(&o.stderr).contains("planned"));
+        // Before the model loads (a second or two on lavapipe with a warm cache).
+        assert!(
+            start.elapsed() < Duration::from_secs(5),
+            "{:?}",
+            start.elapsed()
+        );
+    }
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--overlay",
+        "/proc/dsup-overlays",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+}
+
+#[test]
+fn long_names_work_and_a_frame_that_cannot_be_written_fails_alone() {
+    let dir = scratch("names");
+    // A legal 251-character output name: its temporary must still fit.
+    let out = dir.join("o".repeat(245) + ".jsonl");
+    let input = dir.join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("a"));
+    // 253 characters: the folder is legal, its overlay name (+ ".png") is not.
+    let long = "b".repeat(253);
+    copy_frame(&root().join("examples/frames/0002"), &input.join(&long));
+    copy_frame(&root().join("examples/frames/0003"), &input.join("c"));
+    let overlays = dir.join("overlays");
+    let o = dsup(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--overlay",
+        overlays.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    let got = lines(&out);
+    assert_eq!(got.len(), 3);
+    assert!(got[0]["vocab_index"].is_u64() && got[2]["vocab_index"].is_u64());
+    assert!(
+        got[1]["error"].as_str().unwrap().contains(&long[..20]),
+        "{}",
+        got[1]
+    );
+    assert!(overlays.join("a.png").is_file() && overlays.join("c.png").is_file());
+}
+
+#[test]
+fn special_and_linked_outputs_are_written_in_place() {
+    let dir = scratch("targets");
+    // A symlink to a regular file: the file is updated, the link stays a link.
+    let real = dir.join("real.jsonl");
+    std::fs::write(&real, "old\n").unwrap();
+    let link = dir.join("link.jsonl");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--output",
+        link.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    assert_eq!(lines(&real).len(), 3);
+    // A device is written to, never replaced.
+    let o = dsup(&["infer", "examples/frames", "--output", "/dev/null"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::metadata("/dev/null")
+        .unwrap()
+        .file_type()
+        .is_char_device());
+    // A FIFO: the records arrive at its reader.
+    let fifo = dir.join("fifo");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: a valid path; mkfifo only creates the node.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let reader = {
+        let fifo = fifo.clone();
+        std::thread::spawn(move || std::fs::read_to_string(fifo).unwrap())
+    };
+    std::thread::sleep(Duration::from_millis(100));
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--output",
+        fifo.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert_eq!(reader.join().unwrap().lines().count(), 3);
+    assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
+    // An existing output keeps its permission bits.
+    use std::os::unix::fs::PermissionsExt;
+    let private = dir.join("private.jsonl");
+    std::fs::write(&private, "").unwrap();
+    std::fs::set_permissions(&private, std::fs::Permissions::from_mode(0o600)).unwrap();
+    // A symlink planted where the old, predictable temporary name was.
+    let victim = dir.join("victim");
+    std::fs::write(&victim, "precious").unwrap();
+    let planted = dir.join(format!(".private.jsonl.{}.tmp", std::process::id()));
+    std::os::unix::fs::symlink(&victim, &planted).unwrap();
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--output",
+        private.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let meta = std::fs::symlink_metadata(&private).unwrap();
+    assert!(meta.is_file());
+    assert_eq!(meta.permissions().mode() & 0o777, 0o600);
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+}
+
+#[test]
+fn special_files_as_inputs_are_refused_without_waiting() {
+    let dir = scratch("inputs");
+    let input = dir.join("frames");
+    let good = root().join("examples/frames/0001");
+    for name in ["a_fifo_ego", "b_zero_ego", "c_dir_camera", "d_good"] {
+        copy_frame(&good, &input.join(name));
+    }
+    let fifo_ego = input.join("a_fifo_ego/ego.json");
+    std::fs::remove_file(&fifo_ego).unwrap();
+    let c = std::ffi::CString::new(fifo_ego.to_str().unwrap()).unwrap();
+    // SAFETY: a valid path; mkfifo only creates the node.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let zero_ego = input.join("b_zero_ego/ego.json");
+    std::fs::remove_file(&zero_ego).unwrap();
+    std::os::unix::fs::symlink("/dev/zero", &zero_ego).unwrap();
+    let camera = input.join("c_dir_camera/CAM_F0.jpg");
+    std::fs::remove_file(&camera).unwrap();
+    std::os::unix::fs::symlink(&dir, &camera).unwrap();
+    let start = Instant::now();
+    let o = dsup(&["infer", input.to_str().unwrap()]);
+    assert!(start.elapsed() < Duration::from_secs(60));
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    let out: Vec<serde_json::Value> = text(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let err = |i: usize| out[i]["error"].as_str().unwrap_or("").to_string();
+    assert!(err(0).contains("not a regular file"), "{}", err(0));
+    assert!(err(1).contains("not a regular file"), "{}", err(1));
+    assert!(err(2).contains("is a directory"), "{}", err(2));
+    assert!(out[3]["vocab_index"].is_u64());
+
+    // A FIFO as the weight file.
+    let fifo = dir.join("weights.safetensors");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--weights",
+        fifo.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        error_lines(&o)[0].contains("not a regular file"),
+        "{}",
+        text(&o.stderr)
+    );
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--weights",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        error_lines(&o)[0].contains("is a directory"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+/// A PNG whose header claims `w x h` pixels: a signature, IHDR, the start of a zlib stream in
+/// IDAT, IEND; a few dozen bytes.
+fn png_header_only(w: u32, h: u32) -> Vec<u8> {
+    fn crc(bytes: &[u8]) -> u32 {
+        let mut c = 0xFFFF_FFFFu32;
+        for &b in bytes {
+            c ^= u32::from(b);
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+    let chunk = |kind: &[u8], data: &[u8]| {
+        let mut body = kind.to_vec();
+        body.extend_from_slice(data);
+        let mut out = (data.len() as u32).to_be_bytes().to_vec();
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&crc(&body).to_be_bytes());
+        out
+    };
+    let mut ihdr = w.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(chunk(b"IHDR", &ihdr));
+    png.extend(chunk(b"IDAT", &[0x78, 0x9c]));
+    png.extend(chunk(b"IEND", &[]));
+    png
+}
+
+#[test]
+fn huge_images_are_refused_from_their_header() {
+    let dir = scratch("huge");
+    let frame = dir.join("frames/f");
+    copy_frame(&root().join("examples/frames/0001"), &frame);
+    std::fs::remove_file(frame.join("CAM_F0.jpg")).unwrap();
+    std::fs::write(frame.join("CAM_F0.png"), png_header_only(20000, 20000)).unwrap();
+    let o = dsup(&["infer", dir.join("frames").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let stdout = text(&o.stdout);
+    assert!(stdout.contains("20000x20000"), "{stdout}");
+}
+
+fn ego(dir: &Path, json: &str) {
+    std::fs::write(dir.join("ego.json"), json).unwrap();
+}
+
+#[test]
+fn nonsense_status_is_refused_unless_asked_for() {
+    let dir = scratch("status");
+    let input = dir.join("frames");
+    let good = root().join("examples/frames/0001");
+    let cases = [
+        (
+            "a_fast",
+            r#"{"driving_command":[0,1,0,0],"velocity":[1e30,0],"acceleration":[0,0]}"#,
+        ),
+        (
+            "b_two_commands",
+            r#"{"driving_command":[1,1,0,0],"velocity":[5,0],"acceleration":[0,0]}"#,
+        ),
+        (
+            "c_no_command",
+            r#"{"driving_command":[0,0,0,0],"velocity":[5,0],"acceleration":[0,0]}"#,
+        ),
+        (
+            "d_bom",
+            "\u{feff}{\"driving_command\":[0,1,0,0],\"velocity\":[5,0],\"acceleration\":[0,0]}",
+        ),
+    ];
+    for (name, json) in cases {
+        copy_frame(&good, &input.join(name));
+        ego(&input.join(name), json);
+    }
+    let o = dsup(&["infer", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let out: Vec<serde_json::Value> = text(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let err = |i: usize| out[i]["error"].as_str().unwrap_or("").to_string();
+    assert!(
+        err(0).contains("velocity") && err(0).contains("--no-status-check"),
+        "{}",
+        err(0)
+    );
+    assert!(err(1).contains("not one-hot"), "{}", err(1));
+    assert!(err(2).contains("not one-hot"), "{}", err(2));
+    assert!(out[3]["vocab_index"].is_u64(), "a BOM is fine: {}", out[3]);
+    let o = dsup(&["infer", input.to_str().unwrap(), "--allow-any-command"]);
+    let out: Vec<serde_json::Value> = text(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(out[0]["error"].is_string() && out[1]["vocab_index"].is_u64());
+    let o = dsup(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--allow-any-command",
+        "--no-status-check",
+    ]);
+    let stdout = text(&o.stdout);
+    // 1e30 m/s is finite: planned, or refused for a non-finite plan, never a silent plan
+    // with a null score.
+    assert!(!stdout.contains("null"), "{stdout}");
+}
+
+#[test]
+fn poisoned_weights_are_refused_at_load() {
+    let dir = scratch("weights");
+    type Edit<'a> =
+        &'a dyn Fn(&mut Vec<common::TensorEntry>, &mut std::collections::HashMap<String, String>);
+    let edited = |name: &str, edit: Edit| {
+        let out = dir.join(format!("{name}.safetensors"));
+        edit_safetensors(&demo_weights(), &out, |l, m| edit(l, m));
+        let o = dsup(&[
+            "infer",
+            "examples/frames",
+            "--weights",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{name}: {}", text(&o.stderr));
+        let errors = error_lines(&o);
+        assert_eq!(errors.len(), 1, "{}", text(&o.stderr));
+        errors[0].clone()
+    };
+    let conv1 = "_backbone.image_encoder.conv1.weight";
+    let err = edited("nan", &|l, _| set_f32(l, conv1, 17, f32::NAN));
+    assert!(
+        err.contains(conv1) && err.contains("element 17") && err.contains("NaN"),
+        "{err}"
+    );
+    let bias = "_trajectory_offset_head.multi_stage_heads.0.imi.4.bias";
+    let err = edited("inf", &|l, _| set_f32(l, bias, 0, f32::INFINITY));
+    assert!(err.contains(bias), "{err}");
+    let var = "_backbone.image_encoder.layer2.1.bn1.running_var";
+    let err = edited("variance", &|l, _| set_f32(l, var, 3, 0.0));
+    assert!(err.contains(var) && err.contains("element 3"), "{err}");
+    let err = edited("permuted", &|l, _| {
+        let t = l.iter_mut().find(|t| t.0 == conv1).unwrap();
+        t.2 = vec![t.2[1], t.2[0], t.2[2], t.2[3]];
+    });
+    assert!(
+        err.contains(conv1) && err.contains("input channels"),
+        "{err}"
+    );
+    let err = edited("config", &|_, m| {
+        let cfg = m["dsup_config"].replace("\"top_k\"", "\"topk\"");
+        m.insert("dsup_config".into(), cfg);
+    });
+    assert!(
+        err.contains("unknown field") && err.contains("topk"),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_unplannable_frame_is_an_error_not_a_null_score() {
+    // Every candidate's drivable-area probability underflows to 0: the official two-step log
+    // gives -inf for all of them.
+    let dir = scratch("vetoed");
+    let out = dir.join("vetoed.safetensors");
+    let bias = "_trajectory_offset_head.multi_stage_heads.0.drivable_area_compliance.2.bias";
+    edit_safetensors(&demo_weights(), &out, |l, _| set_f32(l, bias, 0, -1e30));
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--weights",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    let stdout = text(&o.stdout);
+    assert!(!stdout.contains("null"), "{stdout}");
+    assert_eq!(stdout.matches("score is -inf").count(), 3, "{stdout}");
+}
+
+#[test]
+fn frame_ids_are_lossless() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = scratch("ids");
+    let input = dir.join("frames");
+    let good = root().join("examples/frames/0001");
+    for name in [&b"frame\xff"[..], b"frame\xfe"] {
+        copy_frame(&good, &input.join(OsStr::from_bytes(name)));
+    }
+    let overlays = dir.join("overlays");
+    let o = dsup(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--overlay",
+        overlays.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let ids: Vec<String> = text(&o.stdout)
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"]
+                .as_str()
+                .unwrap()
+                .to_string()
+        })
+        .collect();
+    assert_eq!(ids, ["frame\\xfe", "frame\\xff"]);
+    assert_eq!(std::fs::read_dir(&overlays).unwrap().count(), 2);
+    // A UTF-8 name spelling the escape collides with the real byte: refused before planning.
+    copy_frame(&good, &input.join("frame\\xff"));
+    let o = dsup(&["infer", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        error_lines(&o)[0].contains("two frame folders"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+#[test]
+fn clear_errors_for_wrong_settings() {
+    let o = dsup(&["infer", "examples/frames", "--batch", "0"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        error_lines(&o)[0].contains("batch of 0"),
+        "{}",
+        text(&o.stderr)
+    );
+    let o = dsup(&["infer", "examples/frames", "--batch", "1000"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = &error_lines(&o)[0];
+    assert!(
+        err.contains("the largest batch its binding limits allow is"),
+        "{err}"
+    );
+    let fits: usize = err
+        .rsplit("allow is ")
+        .next()
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .expect("a batch size");
+    assert!((1..1000).contains(&fits), "{err}");
+    let o = dsup_with(&["info"], &[("WGPU_BACKEND", OsStr::new("nonsense"))]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        error_lines(&o)[0].contains("WGPU_BACKEND='nonsense'"),
+        "{}",
+        text(&o.stderr)
+    );
+    // No window system needed, and no driver's complaint about one.
+    let mut cmd = command(&["info"]);
+    cmd.env_remove("XDG_RUNTIME_DIR")
+        .env_remove("NODEVICE_SELECT");
+    let o = cmd.output().unwrap();
+    assert!(o.status.success());
+    assert!(
+        !text(&o.stderr).contains("XDG_RUNTIME_DIR"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+#[test]
+fn augment_leaves_no_half_written_frame() {
+    let dir = scratch("augment");
+    let input = dir.join("frames");
+    let good = root().join("examples/frames/0001");
+    copy_frame(&good, &input.join("a_good"));
+    copy_frame(&good, &input.join("b_bad_truth"));
+    std::fs::write(input.join("b_bad_truth/gt_trajectory.json"), "[[1, 2,").unwrap();
+    let views = dir.join("views");
+    let args = [
+        "augment",
+        input.to_str().unwrap(),
+        "--angle",
+        "5",
+        "--image-size",
+        "512x128",
+        "--output",
+        views.to_str().unwrap(),
+    ];
+    let o = dsup(&args);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    assert!(views.join("a_good/stitched.png").is_file());
+    assert!(!views.join("b_bad_truth").exists());
+    assert!(partials(&views).is_empty());
+    let o = dsup(&["infer", views.to_str().unwrap(), "--stitched"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert_eq!(text(&o.stdout).lines().count(), 1);
+    // A second run over an earlier view replaces it whole.
+    std::fs::write(input.join("b_bad_truth/gt_trajectory.json"), "[[1, 2, 0]]").unwrap();
+    let o = dsup(&args);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(views.join("b_bad_truth/gt_trajectory.json").is_file());
+}
+
+#[test]
+fn two_runs_at_once_both_succeed() {
+    let dir = scratch("concurrent");
+    let cache = dir.join("pipeline-cache");
+    let run = |name: &str| {
+        let mut cmd = command(&[
+            "infer",
+            "examples/frames",
+            "--output",
+            dir.join(name).to_str().unwrap(),
+        ]);
+        cmd.env("DSUP_WGPU_CACHE_DIR", &cache);
+        cmd.spawn().unwrap()
+    };
+    let (a, b) = (run("a.jsonl"), run("b.jsonl"));
+    for mut child in [a, b] {
+        assert!(child.wait().unwrap().success());
+    }
+    assert_eq!(
+        std::fs::read(dir.join("a.jsonl")).unwrap(),
+        std::fs::read(dir.join("b.jsonl")).unwrap()
+    );
+}
