@@ -112,6 +112,18 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Opens `path` for reading if it is a regular file (after following symlinks), without
 /// waiting on a FIFO; `wrap` turns a message into the caller's error for the path.
 pub fn open_regular(path: &Path, wrap: impl Fn(String) -> Error) -> Result<std::fs::File> {
+    let check = |meta: &std::fs::Metadata| {
+        if meta.is_dir() {
+            Err(wrap("is a directory, not a file".into()))
+        } else if !meta.is_file() {
+            Err(wrap("not a regular file (a device, FIFO or socket)".into()))
+        } else {
+            Ok(())
+        }
+    };
+    // Refused by type before opening (opening a device can have effects of its own), and checked
+    // again on the open file, which may have been swapped in between.
+    check(&std::fs::metadata(path).map_err(|e| wrap(format!("cannot open: {e}")))?)?;
     let mut options = std::fs::OpenOptions::new();
     options.read(true);
     #[cfg(unix)]
@@ -123,15 +135,11 @@ pub fn open_regular(path: &Path, wrap: impl Fn(String) -> Error) -> Result<std::
     let file = options
         .open(path)
         .map_err(|e| wrap(format!("cannot open: {e}")))?;
-    let meta = file
-        .metadata()
-        .map_err(|e| wrap(format!("cannot open: {e}")))?;
-    if meta.is_dir() {
-        return Err(wrap("is a directory, not a file".into()));
-    }
-    if !meta.is_file() {
-        return Err(wrap("not a regular file (a device, FIFO or socket)".into()));
-    }
+    check(
+        &file
+            .metadata()
+            .map_err(|e| wrap(format!("cannot open: {e}")))?,
+    )?;
     Ok(file)
 }
 

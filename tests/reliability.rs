@@ -258,11 +258,18 @@ fn special_and_linked_outputs_are_written_in_place() {
     let private = dir.join("private.jsonl");
     std::fs::write(&private, "").unwrap();
     std::fs::set_permissions(&private, std::fs::Permissions::from_mode(0o600)).unwrap();
-    // A symlink planted where the old, predictable temporary name was.
+    // Symlinks planted at the old, predictable temporary name (`.NAME.PID.tmp`) for every PID
+    // the child is likely to get: PIDs are handed out in order after the last one used.
     let victim = dir.join("victim");
     std::fs::write(&victim, "precious").unwrap();
-    let planted = dir.join(format!(".private.jsonl.{}.tmp", std::process::id()));
-    std::os::unix::fs::symlink(&victim, &planted).unwrap();
+    let last_pid: u32 = std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|l| l.split_whitespace().nth(4)?.parse().ok())
+        .unwrap_or(std::process::id());
+    for pid in last_pid..last_pid + 3000 {
+        let planted = dir.join(format!(".private.jsonl.{pid}.tmp"));
+        std::os::unix::fs::symlink(&victim, &planted).unwrap();
+    }
     let o = dsup(&[
         "infer",
         "examples/frames",
