@@ -246,34 +246,9 @@ fn cached_vocabulary_branch_equals_per_frame_computation() {
 }
 
 /// Writes the golden weights with `edit` applied to their tensor list, to a temporary file.
-fn edited_weights(
-    tag: &str,
-    edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>),
-) -> PathBuf {
-    let bytes = std::fs::read(fixture("weights.safetensors")).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let metadata = SafeTensors::read_metadata(&bytes)
-        .unwrap()
-        .1
-        .metadata()
-        .clone();
-    let mut list: Vec<_> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
-        .collect();
-    edit(&mut list);
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = list
-        .iter()
-        .map(|(n, d, s, b)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
-            )
-        })
-        .collect();
+fn edited_weights(tag: &str, edit: impl FnOnce(&mut Vec<common::TensorEntry>)) -> PathBuf {
     let out = std::env::temp_dir().join(format!("dsup-{tag}-{}.safetensors", std::process::id()));
-    safetensors::serialize_to_file(views, metadata, &out).unwrap();
+    common::edit_safetensors(&fixture("weights.safetensors"), &out, |list, _| edit(list));
     out
 }
 
