@@ -65,7 +65,20 @@ impl AtomicFile {
             .suffix(PARTIAL_SUFFIX)
             .rand_bytes(8)
             .tempfile_in(dir)
-            .map_err(|e| file_error(target, format!("cannot write in {}: {e}", dir.display())))?;
+            .map_err(|e| {
+                if !dir.is_dir() {
+                    return file_error(
+                        target,
+                        format!("the folder {} does not exist", dir.display()),
+                    );
+                }
+                // The temporary's random name in tempfile's message says nothing to the user.
+                let message = e.to_string();
+                let why = message
+                    .rsplit_once(" at path ")
+                    .map_or(message.as_str(), |(why, _)| why);
+                file_error(target, format!("cannot write in {}: {why}", dir.display()))
+            })?;
         Ok(Self {
             tmp,
             target: target.to_path_buf(),

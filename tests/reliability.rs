@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use common::cli::{
-    command, copy_frame, demo_frames, dsup, dsup_with, error_lines, root, scratch, text,
+    command, copy_frame, demo_frames, dsup, dsup_with, error_lines, root, scratch, text, HANG_LIMIT,
 };
 use common::{edit_safetensors, set_f32};
 
@@ -36,7 +36,7 @@ fn partials(dir: &Path) -> Vec<PathBuf> {
 /// Starts `infer` over `input` into `output`, waits until `at_least` records were written
 /// (to the output's temporary), then sends `signal` and waits for the process.
 fn interrupted(input: &Path, output: &Path, signal: i32, at_least: usize) -> std::process::Output {
-    let child = command(&[
+    let mut child = command(&[
         "infer",
         input.to_str().unwrap(),
         "--output",
@@ -61,7 +61,10 @@ fn interrupted(input: &Path, output: &Path, signal: i32, at_least: usize) -> std
         if written >= at_least {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(120), "no records");
+        if start.elapsed() > HANG_LIMIT {
+            let _ = child.kill();
+            panic!("no records after {HANG_LIMIT:?}");
+        }
         std::thread::sleep(Duration::from_millis(20));
     }
     // SAFETY: sends a signal to the child this test started.
@@ -142,36 +145,41 @@ fn bad_outputs_fail_before_anything_is_planned() {
     let folder = dir.join("a-folder");
     std::fs::create_dir_all(&folder).unwrap();
     for (out, why) in [
-        (&missing, "cannot write in"),
+        (&missing, "does not exist"),
         (&unwritable, "cannot write in"),
         (&folder, "is a directory"),
     ] {
-        let start = Instant::now();
+        // A weight file that does not exist: the output's error comes first, so the output was
+        // checked before the model (or the adapter) was touched.
         let o = dsup(&[
             "infer",
             "examples/frames",
             "--output",
             out.to_str().unwrap(),
+            "--weights",
+            "/no/such/weights.safetensors",
         ]);
         assert_eq!(o.status.code(), Some(2));
         let errors = error_lines(&o);
         assert_eq!(errors.len(), 1, "{}", text(&o.stderr));
         assert!(errors[0].contains(why), "{}", errors[0]);
+        assert!(!errors[0].contains(".partial"), "{}", errors[0]);
         assert!(!text(&o.stderr).contains("planned"));
-        // Before the model loads (a second or two on lavapipe with a warm cache).
-        assert!(
-            start.elapsed() < Duration::from_secs(5),
-            "{:?}",
-            start.elapsed()
-        );
     }
     let o = dsup(&[
         "infer",
         "examples/frames",
         "--overlay",
         "/proc/dsup-overlays",
+        "--weights",
+        "/no/such/weights.safetensors",
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+    assert!(
+        error_lines(&o)[0].contains("/proc/dsup-overlays"),
+        "{}",
+        text(&o.stderr)
+    );
 }
 
 #[test]
@@ -302,9 +310,8 @@ fn special_files_as_inputs_are_refused_without_waiting() {
     let camera = input.join("c_dir_camera/CAM_F0.jpg");
     std::fs::remove_file(&camera).unwrap();
     std::os::unix::fs::symlink(&dir, &camera).unwrap();
-    let start = Instant::now();
+    // `dsup` kills a run that hangs and fails the test.
     let o = dsup(&["infer", input.to_str().unwrap()]);
-    assert!(start.elapsed() < Duration::from_secs(60));
     assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
     let out: Vec<serde_json::Value> = text(&o.stdout)
         .lines()

@@ -18,12 +18,47 @@ pub fn dsup(args: &[&str]) -> Output {
     dsup_with(args, &[])
 }
 
+/// Longer than any run in the suite takes by far: past it, the run is taken to hang on
+/// something (a FIFO, a device) and killed, so a hang fails the test instead of stalling CI.
+pub const HANG_LIMIT: std::time::Duration = std::time::Duration::from_secs(300);
+
 pub fn dsup_with(args: &[&str], env: &[(&str, &OsStr)]) -> Output {
     let mut cmd = command(args);
     for (k, v) in env {
         cmd.env(k, v);
     }
-    cmd.output().expect("run dsup-wgpu")
+    let mut child = cmd
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run dsup-wgpu");
+    let drain = |pipe: Option<Box<dyn std::io::Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            if let Some(mut pipe) = pipe {
+                let _ = pipe.read_to_end(&mut bytes);
+            }
+            bytes
+        })
+    };
+    let stdout = drain(child.stdout.take().map(|p| Box::new(p) as _));
+    let stderr = drain(child.stderr.take().map(|p| Box::new(p) as _));
+    let start = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait for dsup-wgpu") {
+            break status;
+        }
+        if start.elapsed() > HANG_LIMIT {
+            let _ = child.kill();
+            panic!("dsup-wgpu {args:?} hung: killed after {HANG_LIMIT:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    };
+    Output {
+        status,
+        stdout: stdout.join().expect("stdout reader"),
+        stderr: stderr.join().expect("stderr reader"),
+    }
 }
 
 pub fn text(b: &[u8]) -> String {
