@@ -1,6 +1,6 @@
 //! Tile sweep for the texture kernels: JIT (first run minus steady) and steady GFLOP/s.
 //!
-//!     cargo run --release --example tile_sweep -- attention [TQxTK,...]
+//!     cargo run --release --example tile_sweep -- attention [TQxTKxWG,...] [NxHEADSxHEAD_DIM]
 //!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN,...]]
 //!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN,...]]
 //!
@@ -67,7 +67,13 @@ fn main() -> anyhow::Result<()> {
     let e = Engine::new(&EngineOptions::default())?;
     match what.as_str() {
         "attention" => {
-            let (n, heads, hd) = (2048, 8, 32);
+            let shape: Vec<usize> = std::env::args()
+                .nth(3)
+                .map(|s| s.split('x').filter_map(|x| x.parse().ok()).collect())
+                .unwrap_or_else(|| vec![2048, 8, 32]);
+            let [n, heads, hd] = shape[..] else {
+                anyhow::bail!("shape is NxHEADSxHEAD_DIM");
+            };
             let qkv = filled(&e, n * 3 * heads * hd)?;
             let o = e.tensor("o", &[n * heads * hd])?;
             let d = heads * hd;

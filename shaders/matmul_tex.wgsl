@@ -17,7 +17,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_ADDEND (R), FLAG_VEC4_ROWS (rows of whole vec4s)
+    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_GELU, FLAG_ADDEND (R), FLAG_VEC4_ROWS (rows of whole vec4s)
     a_stride: u32,    // A row stride, in vec4
     a_offset: u32,    // A start, in vec4
     c_stride: u32,    // C row stride, in floats
@@ -40,6 +40,7 @@ const ROW_PARTIALS: u32 = 0u; // spec
 
 const FLAG_BIAS: u32 = host;
 const FLAG_RELU: u32 = host;
+const FLAG_GELU: u32 = host;
 const FLAG_ADDEND: u32 = host;
 const FLAG_VEC4_ROWS: u32 = host;
 
@@ -73,12 +74,45 @@ fn head_weight4(col4: u32) -> vec4<f32> {
 }
 
 fn finished(v: vec4<f32>) -> vec4<f32> {
-    if ((p.flags & FLAG_RELU) != 0u) {
-        return max(v, vec4<f32>(0.0));
-    }
-    return v;
+    return activated4(v);
 }
 // end unroll
+
+// erfc(z) for z >= 0 by the Chebyshev fit of Numerical Recipes (`erfcc`): relative error below
+// 1.2e-7 everywhere, so the exact-erf GELU keeps its precision for large negative inputs, where
+// 1 + erf(x) cancels.
+fn erfc_pos(z: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418 + t * (-0.18628806
+        + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277))))))));
+    return t * exp(-z * z + poly);
+}
+
+// PyTorch's default (exact) GELU, x * (1 + erf(x / sqrt 2)) / 2, through erfc on each side.
+fn gelu(x: f32) -> f32 {
+    let e = 0.5 * erfc_pos(abs(x) * 0.70710678118654752);
+    return select(x * (1.0 - e), x * e, x < 0.0);
+}
+
+fn activated(r: f32) -> f32 {
+    if ((p.flags & FLAG_RELU) != 0u) {
+        return max(r, 0.0);
+    }
+    if ((p.flags & FLAG_GELU) != 0u) {
+        return gelu(r);
+    }
+    return r;
+}
+
+fn activated4(r: vec4<f32>) -> vec4<f32> {
+    if ((p.flags & FLAG_GELU) != 0u) {
+        return vec4<f32>(gelu(r.x), gelu(r.y), gelu(r.z), gelu(r.w));
+    }
+    if ((p.flags & FLAG_RELU) != 0u) {
+        return max(r, vec4<f32>(0.0));
+    }
+    return r;
+}
 
 fn texel_a(i: u32) -> vec4<f32> {
     return textureLoad(a_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
@@ -98,9 +132,7 @@ fn put(v: f32, b: f32, row: u32, col: u32, z: u32) {
         let ra = z * p.r_batch + at;
         r = r + addend[ra >> 2u][ra & 3u];
     }
-    if ((p.flags & FLAG_RELU) != 0u) {
-        r = max(r, 0.0);
-    }
+    r = activated(r);
     let ca = p.c_offset + z * p.c_batch + at;
     c[ca >> 2u][ca & 3u] = r;
 }
@@ -118,9 +150,7 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) {
         if ((p.flags & FLAG_ADDEND) != 0u) {
             r = r + addend[(z * p.r_batch + at) >> 2u];
         }
-        if ((p.flags & FLAG_RELU) != 0u) {
-            r = max(r, vec4<f32>(0.0));
-        }
+        r = activated4(r);
         c[(p.c_offset + z * p.c_batch + at) >> 2u] = r;
         return;
     }

@@ -1,7 +1,11 @@
 // Pooling over channels-last tensors, one invocation per (output pixel, group of 4 channels).
 //
-//   max_pool:     k x k window, stride s, padding p; padded taps are ignored (PyTorch's -inf pad).
+//   max_pool:     k x k window, stride s, padding p; padded taps, and in ceil mode the taps of a
+//                 last window hanging over the edge, are ignored (PyTorch's -inf pad).
 //   adaptive_avg: PyTorch AdaptiveAvgPool2d bins: rows [floor(i*H/oh), ceil((i+1)*H/oh)).
+//
+// Input image b starts at vec4 in_offset4 + b * in_image4 (a pixel set inside longer rows);
+// the output is packed.
 
 struct Params {
     in_h: u32,
@@ -13,9 +17,9 @@ struct Params {
     kernel: u32,
     stride: u32,
     pad: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
+    in_offset4: u32,
+    in_image4: u32,
+    _pad: u32,
 }
 
 const WG: u32 = 64u; // spec
@@ -52,6 +56,7 @@ fn max_pool(
     let ox = pix % p.out_w;
     let oy = (pix / p.out_w) % p.out_h;
     let b = pix / (p.out_w * p.out_h);
+    let image = p.in_offset4 + b * p.in_image4;
     let y0 = i32(oy * p.stride) - i32(p.pad);
     let x0 = i32(ox * p.stride) - i32(p.pad);
     var best = vec4<f32>(-3.402823e38);
@@ -65,7 +70,7 @@ fn max_pool(
             if (x < 0 || x >= i32(p.in_w)) {
                 continue;
             }
-            best = max(best, src(((b * p.in_h + u32(y)) * p.in_w + u32(x)) * p.c4 + c));
+            best = max(best, src(image + (u32(y) * p.in_w + u32(x)) * p.c4 + c));
         }
     }
     dst[id] = best;
@@ -87,6 +92,7 @@ fn adaptive_avg(
     let ox = pix % p.out_w;
     let oy = (pix / p.out_w) % p.out_h;
     let b = pix / (p.out_w * p.out_h);
+    let image = p.in_offset4 + b * p.in_image4;
     let y_lo = (oy * p.in_h) / p.out_h;
     let y_hi = ((oy + 1u) * p.in_h + p.out_h - 1u) / p.out_h;
     let x_lo = (ox * p.in_w) / p.out_w;
@@ -94,7 +100,7 @@ fn adaptive_avg(
     var sum = vec4<f32>(0.0);
     for (var y = y_lo; y < y_hi; y++) {
         for (var x = x_lo; x < x_hi; x++) {
-            sum += src(((b * p.in_h + y) * p.in_w + x) * p.c4 + c);
+            sum += src(image + (y * p.in_w + x) * p.c4 + c);
         }
     }
     dst[id] = sum / f32((y_hi - y_lo) * (x_hi - x_lo));

@@ -1,14 +1,16 @@
 #!/usr/bin/env python3
-"""Golden fixtures for the planner: an independent PyTorch implementation of the DriveSuprim R34
-inference path (state_dict names equal to the official ones), small random weights, and the
-intermediate and final outputs for a few frames.
+"""Golden fixtures for the planner: an independent PyTorch implementation of the DriveSuprim
+inference path (state_dict names equal to the official ones) for each backbone (ResNet34 here,
+V2-99 and ViT-L in golden_backbones.py), small random weights, and the intermediate and final
+outputs for a few frames.
 
-    /usr/bin/python3 tools/make_golden.py            # Debian's python3-torch is enough
+    /usr/bin/python3 tools/make_golden.py [--backbone resnet34|vov|vit]   # Debian's python3-torch
+    /usr/bin/python3 tools/make_golden.py --pos-embed                     # the pos-embed fixture
 
-Writes tests/fixtures/golden/{weights,cases}.safetensors. Every parameter is redrawn (BatchNorm
-statistics included) so no layer is an identity. The configuration is small (narrow ResNet34,
-d_model 32, 256-entry vocabulary subsampled from the official one, top-32) to keep the fixture a
-few MB; the layer structure is the official one. Runs on the CPU in fp32, no TF32.
+Writes tests/fixtures/golden{,_vov,_vit}/{weights,cases}.safetensors. Every parameter is redrawn
+(BatchNorm statistics included) so no layer is an identity. The configurations are small (narrow
+backbones, d_model 32, 256-entry vocabulary subsampled from the official one, top-32) to keep the
+fixtures a few MB; the layer structure is the official one. Runs on the CPU in fp32, no TF32.
 """
 import argparse
 import json
@@ -18,6 +20,8 @@ import struct
 import numpy as np
 import torch
 from torch import nn
+
+from golden_backbones import DinoViT, ViTEncoder, VoVNet, interpolate_pos_embed
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 HEADS = [  # the official ModuleDict order; the engine's logits use the same order
@@ -57,6 +61,7 @@ class ResNet34(nn.Module):
             blocks = [BasicBlock(cin if b == 0 else w, w, 2 if (b == 0 and i > 0) else 1) for b in range(n)]
             setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
             cin = w
+        self.out_channels = widths[-1]
 
     def forward(self, x):
         x = self.maxpool(torch.relu(self.bn1(self.conv1(x))))
@@ -120,6 +125,17 @@ def combined_score(logits):
                      + 2 * sig["lane_keeping"] + sig["history_comfort"]).log())
 
 
+def make_encoder(cfg):
+    kind = cfg.get("backbone", "resnet34")
+    if kind == "resnet34":
+        return ResNet34(cfg["widths"])
+    if kind == "vov":
+        return VoVNet(cfg["stem"], cfg["stage_ch"], cfg["concat_ch"], cfg["blocks"])
+    if kind == "vit":
+        return ViTEncoder(dim=cfg["dim"], depth=cfg["depth"], heads=cfg["dim"] // 64, grid=cfg["grid"])
+    raise ValueError(kind)
+
+
 class DriveSuprim(nn.Module):
     def __init__(self, cfg, vocab):
         super().__init__()
@@ -127,8 +143,8 @@ class DriveSuprim(nn.Module):
         tokens = cfg["anchor_rows"] * cfg["anchor_cols"]
         self.cfg = cfg
         self._backbone = nn.Module()
-        self._backbone.image_encoder = ResNet34(cfg["widths"])
-        c = cfg["widths"][-1]
+        self._backbone.image_encoder = make_encoder(cfg)
+        c = self._backbone.image_encoder.out_channels
         self._keyval_embedding = nn.Embedding(tokens, d)
         self.downscale_layer = nn.Conv2d(c, d, 1)
         self._status_encoding = nn.Linear(8, d)
@@ -196,7 +212,11 @@ def randomise(model, gen):
         if name.endswith("vocab"):
             continue
         with torch.no_grad():
-            if p.dim() >= 2:
+            if name.endswith(("pos_embed", "cls_token", "mask_token")):
+                p.copy_(0.5 * torch.randn(p.shape, generator=gen))
+            elif name.endswith("gamma"):  # LayerScale
+                p.copy_(0.3 + 0.7 * torch.rand(p.shape, generator=gen))
+            elif p.dim() >= 2:
                 fan_in = p[0].numel()
                 p.copy_(torch.randn(p.shape, generator=gen) * (1.5 / fan_in) ** 0.5)
             elif "norm" in name and name.endswith("weight"):
@@ -226,6 +246,23 @@ def randomise(model, gen):
                 heads[h][-1].weight.mul_(12.0)
 
 
+def calibrate_batch_norms(encoder, images, gen):
+    """Sets each BatchNorm's statistics near those of its input on `images` (within 20%), in
+    forward order, so a deep random network keeps its activations near unit scale instead of
+    shrinking block by block; a trained network's statistics match its data the same way."""
+    def hook(module, inputs):
+        x = inputs[0]
+        mean, var = x.mean((0, 2, 3)), x.var((0, 2, 3))
+        jitter = lambda: 0.8 + 0.4 * torch.rand(mean.shape, generator=gen)
+        module.running_mean.copy_(mean * jitter())
+        module.running_var.copy_(var * jitter() + 1e-3)
+    handles = [m.register_forward_pre_hook(hook) for m in encoder.modules() if isinstance(m, nn.BatchNorm2d)]
+    with torch.no_grad():
+        encoder(images)
+    for h in handles:
+        h.remove()
+
+
 def save_safetensors(path, tensors, metadata=None):
     """Minimal writer of the safetensors format (8-byte header size, JSON header, raw data)."""
     dtypes = {np.dtype("float32"): "F32", np.dtype("int32"): "I32", np.dtype("uint8"): "U8"}
@@ -243,48 +280,102 @@ def save_safetensors(path, tensors, metadata=None):
     path.write_bytes(struct.pack("<Q", len(text)) + text + b"".join(blobs))
 
 
+DECODER_SMALL = dict(d_model=32, heads=8, d_ffn=64, pos_hidden=64, decoder_layers=3, refinement_layers=3)
+DECODER_FULL = dict(d_model=256, heads=8, d_ffn=1024, pos_hidden=1024, decoder_layers=3, refinement_layers=3)
+# Test fixtures: narrow backbones. The V2-99 input is not a multiple of 32, so its ceil-mode
+# pools meet odd sizes (stage 2 at 90x26, then 45x13, 22x6, 11x3); the ViT's 9x9 positional
+# grid is resized to 4x16 (down in rows, up in columns) and its 65 tokens are not a multiple of
+# any key tile; its heads are 64 wide, as in ViT-L.
+GOLDEN = {
+    "resnet34": dict(widths=[8, 16, 32, 64], anchor_rows=4, anchor_cols=16, image_height=64, image_width=256,
+                     top_k=32),
+    "vov": dict(backbone="vov", stem=[8, 8, 16], stage_ch=[8, 12, 16, 20], concat_ch=[16, 24, 32, 40],
+                blocks=[1, 2, 2, 2], anchor_rows=3, anchor_cols=11, image_height=104, image_width=360, top_k=32),
+    "vit": dict(backbone="vit", dim=128, depth=2, grid=9, anchor_rows=2, anchor_cols=8, image_height=64,
+                image_width=256, top_k=32),
+}
+# The official sizes, for benchmarks.
+FULL = {
+    "resnet34": dict(widths=[64, 128, 256, 512], anchor_rows=16, anchor_cols=64, image_height=512,
+                     image_width=2048, top_k=256),
+    "vov": dict(backbone="vov", stem=[64, 64, 128], stage_ch=[128, 160, 192, 224], concat_ch=[256, 512, 768, 1024],
+                blocks=[1, 3, 9, 3], anchor_rows=16, anchor_cols=64, image_height=512, image_width=2048, top_k=256),
+    "vit": dict(backbone="vit", dim=1024, depth=24, grid=37, anchor_rows=8, anchor_cols=32, image_height=256,
+                image_width=1024, top_k=256),
+}
+META_KEYS = ["backbone", "image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]
+
+
+def metadata(cfg):
+    return json.dumps({k: cfg[k] for k in META_KEYS if k in cfg})
+
+
+def state_dict(model):
+    return {k: v.detach().numpy() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+
+
+def write_pos_embed_fixture(path):
+    """Tables resized as the ViT does it, for the engine's load-time interpolation test."""
+    gen = torch.Generator().manual_seed(99)
+    out = {}
+    for m, grids in [(37, [(16, 64), (8, 32), (5, 7), (40, 50), (37, 37)]), (9, [(4, 16), (1, 1)])]:
+        table = torch.randn((1, m * m + 1, 8), generator=gen)
+        out[f"table{m}"] = table.numpy()
+        for rows, cols in grids:
+            out[f"table{m}.{rows}x{cols}"] = interpolate_pos_embed(table, rows, cols).numpy()
+    save_safetensors(pathlib.Path(path), out)
+    print(f"wrote {path}: {sorted(out)}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
-    ap.add_argument("--out", default=str(ROOT / "tests" / "fixtures" / "golden"))
+    ap.add_argument("--backbone", choices=sorted(GOLDEN), default="resnet34")
+    ap.add_argument("--out", help="fixture folder (default tests/fixtures/golden, golden_vov, golden_vit)")
     ap.add_argument("--frames", type=int, default=3)
-    ap.add_argument("--full", metavar="OUT", help="instead: write a full-size (R34, 512x2048, 8192 "
-                    "vocabulary) random-weight model to OUT, for benchmarks; nothing is committed")
-    ap.add_argument("--demo", metavar="OUT", help="instead: write the small untrained demo model to OUT")
+    ap.add_argument("--full", metavar="OUT", help="instead: write a full-size (official sizes, 8192 "
+                    "vocabulary) random-weight model of --backbone to OUT, for benchmarks; nothing is committed")
+    ap.add_argument("--demo", metavar="OUT", help="instead: write the small untrained R34 demo model to OUT")
+    ap.add_argument("--pos-embed", metavar="OUT", help="instead: write the positional-table fixture to OUT")
     args = ap.parse_args()
+    if args.pos_embed:
+        write_pos_embed_fixture(args.pos_embed)
+        return
     if args.full or args.demo:
         if args.full:
-            cfg = dict(widths=[64, 128, 256, 512], d_model=256, heads=8, d_ffn=1024, pos_hidden=1024,
-                       decoder_layers=3, refinement_layers=3, anchor_rows=16, anchor_cols=64,
-                       image_height=512, image_width=2048, top_k=256)
+            cfg = dict(DECODER_FULL, **FULL[args.backbone])
             vocab, path = np.load(args.vocab).astype(np.float32), args.full
         else:
             # Small enough to commit and to run in seconds on a software adapter; a 128x512
             # input is an exact 8x resize of the stitched 1024x4096 cameras.
-            cfg = dict(widths=[8, 16, 32, 64], d_model=32, heads=8, d_ffn=64, pos_hidden=64,
-                       decoder_layers=3, refinement_layers=3, anchor_rows=4, anchor_cols=16,
-                       image_height=128, image_width=512, top_k=64)
+            cfg = dict(DECODER_SMALL, widths=[8, 16, 32, 64], anchor_rows=4, anchor_cols=16, image_height=128,
+                       image_width=512, top_k=64)
             full = np.load(args.vocab).astype(np.float32)
             vocab, path = np.ascontiguousarray(full[:: full.shape[0] // 1024][:1024]), args.demo
         torch.manual_seed(0)
         model = DriveSuprim(cfg, vocab).eval()
-        randomise(model, torch.Generator().manual_seed(1234))
-        sd = {k: v.detach().numpy() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
-        meta = {k: cfg[k] for k in ["image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]}
-        provenance = ("UNTRAINED: random weights from tools/make_golden.py (seed 1234) with the official "
-                      "R34 layer structure; vocabulary from the official test_8192_kmeans.npy")
-        save_safetensors(pathlib.Path(path), sd, {"dsup_config": json.dumps(meta), "provenance": provenance})
+        gen = torch.Generator().manual_seed(1234)
+        randomise(model, gen)
+        if cfg.get("backbone") == "vov":
+            calibrate_batch_norms(model._backbone.image_encoder,
+                                  torch.rand((1, 3, cfg["image_height"], cfg["image_width"]), generator=gen), gen)
+        sd = state_dict(model)
+        kind = {"resnet34": "R34", "vov": "V2-99", "vit": "ViT-L"}[cfg.get("backbone", "resnet34")]
+        provenance = (f"UNTRAINED: random weights from tools/make_golden.py (seed 1234) with the official "
+                      f"{kind} layer structure; vocabulary from the official test_8192_kmeans.npy")
+        save_safetensors(pathlib.Path(path), sd, {"dsup_config": metadata(cfg), "provenance": provenance})
         print(f"wrote {path}: {sum(v.size for v in sd.values()) / 1e6:.2f}M parameters")
         return
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(1234)
-    cfg = dict(widths=[8, 16, 32, 64], d_model=32, heads=8, d_ffn=64, pos_hidden=64, decoder_layers=3,
-               refinement_layers=3, anchor_rows=4, anchor_cols=16, image_height=64, image_width=256,
-               top_k=32)
+    cfg = dict(DECODER_SMALL, **GOLDEN[args.backbone])
     full = np.load(args.vocab).astype(np.float32)
     vocab = np.ascontiguousarray(full[:: full.shape[0] // 256][:256])
     model = DriveSuprim(cfg, vocab).eval()
     randomise(model, gen)
+    if cfg.get("backbone") == "vov":
+        calibrate_batch_norms(model._backbone.image_encoder, torch.rand((2, 3, cfg["image_height"], cfg["image_width"]),
+                                                                       generator=gen), gen)
 
     # The fixture is only a test if its decisions are not near-ties: draw inputs until the
     # margins at the top-k boundary and at the final argmax are clear (deterministic).
@@ -306,19 +397,20 @@ def main():
             break
     else:
         raise SystemExit("no input seed gave clear decisions")
-    print(f"input seed {seed}: top-k boundary margin {margin1:.3g}, argmax margin {margin2:.3g}")
+    f = out["features"]
+    print(f"input seed {seed}: top-k boundary margin {margin1:.3g}, argmax margin {margin2:.3g}; "
+          f"features {tuple(f.shape)} mean {f.mean():.3g} std {f.std():.3g}")
 
-    outdir = pathlib.Path(args.out)
+    default_out = {"resnet34": "golden", "vov": "golden_vov", "vit": "golden_vit"}[args.backbone]
+    outdir = pathlib.Path(args.out or ROOT / "tests" / "fixtures" / default_out)
     outdir.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().numpy() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
-    meta = {k: cfg[k] for k in ["image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]}
-    save_safetensors(outdir / "weights.safetensors", sd, {"dsup_config": json.dumps(meta),
-                                                          "provenance": "random weights from tools/make_golden.py; untrained"})
+    save_safetensors(outdir / "weights.safetensors", state_dict(model), {
+        "dsup_config": metadata(cfg), "provenance": "random weights from tools/make_golden.py; untrained"})
     cases = {k: v.detach().numpy() for k, v in out.items()}
     cases["input.images"] = images
     cases["input.status"] = status
     save_safetensors(outdir / "cases.safetensors", cases)
-    print("best indices", out["best_index"].tolist(), "tensors", len(sd))
+    print("best indices", out["best_index"].tolist(), "tensors", len(cases))
 
 
 if __name__ == "__main__":

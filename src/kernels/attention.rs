@@ -64,24 +64,19 @@ impl AttentionTiles {
     /// texture reads): TQ 4 / TK 8 ran 10.2 GFLOP/s after 0.6 s of JIT, 8/8 13-15 after 1.4 s,
     /// 16/8 17-20 after 4 s, 32/4 21.8 after 8.6 s. The 8192-query sets of a full-size model take
     /// 32/4 (the JIT is paid once; Mesa's shader cache keeps it); short ones (refinement, tests)
-    /// compile fast and get smaller workgroups so both cores still have work.
-    pub fn for_engine(engine: &Engine, nq: usize) -> Self {
-        match (engine.is_software(), nq >= 4096) {
-            (true, true) => Self {
-                tq: 32,
-                tk: 4,
-                wg: 64,
-            },
-            (true, false) => Self {
-                tq: 8,
-                tk: 8,
-                wg: 16,
-            },
-            (false, _) => Self {
-                tq: 2,
-                tk: 8,
-                wg: 64,
-            },
+    /// compile fast and get smaller workgroups so both cores still have work. Heads of 64 (the
+    /// ViT's; 1025 x 1025 x 16 heads): 1/4 6.4 GFLOP/s, 2/4 11.7, 4/4 20.0, 8/4 26.4 after 2.3 s
+    /// of JIT, 16/4 24.6 after 8.5 s, 8/8 (workgroup 16) 22.0. On GPUs every query's head lives
+    /// in registers, with its accumulators and a key tile: wide heads get one query and two keys
+    /// (not measured on a GPU).
+    pub fn for_engine(engine: &Engine, nq: usize, head_dim: usize) -> Self {
+        let tiles = |tq, tk, wg| Self { tq, tk, wg };
+        match (engine.is_software(), head_dim > 32, nq >= 4096) {
+            (true, true, _) => tiles(8, 4, 64),
+            (true, false, true) => tiles(32, 4, 64),
+            (true, false, false) => tiles(8, 8, 16),
+            (false, true, _) => tiles(1, 2, 64),
+            (false, false, _) => tiles(2, 8, 64),
         }
     }
 }
@@ -195,7 +190,7 @@ impl Attention {
         }
         let tiles = self
             .tiles
-            .unwrap_or_else(|| AttentionTiles::for_engine(engine, self.nq));
+            .unwrap_or_else(|| AttentionTiles::for_engine(engine, self.nq, self.head_dim));
         let v4 = |x: usize| to_u32(what, x / 4);
         let params = Params {
             nq: to_u32(what, self.nq)?,

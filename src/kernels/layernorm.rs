@@ -1,4 +1,4 @@
-//! `LN(x + y)` over rows, the post-norm residual step of every transformer layer.
+//! `LN(x + y)` over rows: the post-norm residual step of the decoders, and a ViT's pre-norms.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -7,23 +7,35 @@ use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
+const BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Texture,
+    Access::Texture,
+    Access::Texture,
+    Access::Texture,
+    Access::ReadWrite,
+];
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "layernorm",
     source: include_str!("../../shaders/layernorm.wgsl"),
     entry: "main",
-    bindings: &[
-        Access::Uniform,
-        Access::Texture,
-        Access::Texture,
-        Access::Texture,
-        Access::Texture,
-        Access::ReadWrite,
-    ],
+    bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
+};
+/// A workgroup per row, for rows too wide for one invocation's registers.
+pub(crate) const WIDE: Kernel = Kernel {
+    name: "layernorm_wide",
+    source: include_str!("../../shaders/layernorm_wide.wgsl"),
+    entry: "main",
+    bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
 };
 const FLAG_ADD_Y: u32 = 1;
 const WG: usize = 64;
+/// Widest row (in vec4s) one invocation holds: the decoders' 256 channels.
+const MAX_ROW4_PER_INVOCATION: usize = 64;
 
 /// `rows` rows of `width` channels (`width % 4 == 0`). Rows of `x` may repeat every `x_period`
 /// rows (an input-independent query set shared by a batch) and a row of `beta` may serve
@@ -89,14 +101,26 @@ impl LayerNorm {
             beta_period: to_u32(what, beta_period)?,
             _pad: [0; 2],
         };
-        engine.dispatch(DispatchDesc {
-            kernel: &KERNEL,
+        let c4 = width / 4;
+        let (kernel, spec, groups) = if c4 <= MAX_ROW4_PER_INVOCATION {
             // The row is unrolled: one pipeline per width.
-            spec: Spec::new().with("C4", to_u32(what, width / 4)?),
+            let spec = Spec::new().with("C4", to_u32(what, c4)?);
+            (&KERNEL, spec, grid_2d(groups(what, rows, WG)?))
+        } else {
+            let per = to_u32(what, c4.div_ceil(WG))?;
+            (
+                &WIDE,
+                Spec::new().with("PER", per),
+                grid_2d(to_u32(what, rows)?),
+            )
+        };
+        engine.dispatch(DispatchDesc {
+            kernel,
+            spec,
             params: bytemuck::bytes_of(&params),
             // Without y the binding still needs a texture: x's, already read.
             tensors: &[io.x, io.y.unwrap_or(io.x), io.gamma, io.beta, io.out],
-            groups: grid_2d(groups(what, rows, WG)?),
+            groups,
             flops: (rows * width * 8) as f64,
         })
     }

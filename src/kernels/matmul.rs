@@ -1,4 +1,4 @@
-//! `C = A·Wᵀ (+bias)(ReLU)` and `C = A·B`: every Linear layer, the fused head GEMMs and 1×1 convs.
+//! `C = A·Wᵀ (+bias)(ReLU or GELU)` and `C = A·B`: every Linear layer, the fused head GEMMs and 1×1 convs.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -18,6 +18,8 @@ mod flag {
     pub const ADDEND: u32 = 1 << 2;
     /// Rows of C (and the addend) are whole vec4s: the texture kernel stores four columns.
     pub const VEC4_ROWS: u32 = 1 << 3;
+    /// The exact (erf) GELU instead of ReLU; texture kernel only.
+    pub const GELU: u32 = 1 << 4;
 }
 const HOST: &[(&str, u32)] = &[
     ("FLAG_BIAS", flag::BIAS),
@@ -27,6 +29,7 @@ const HOST: &[(&str, u32)] = &[
 const TEX_HOST: &[(&str, u32)] = &[
     ("FLAG_BIAS", flag::BIAS),
     ("FLAG_RELU", flag::RELU),
+    ("FLAG_GELU", flag::GELU),
     ("FLAG_ADDEND", flag::ADDEND),
     ("FLAG_VEC4_ROWS", flag::VEC4_ROWS),
 ];
@@ -169,6 +172,8 @@ pub struct Matmul {
     /// for any N, with B's rows zero-padded).
     pub b_stride: usize,
     pub relu: bool,
+    /// PyTorch's exact GELU on the outputs (after bias and addend); the texture kernel only.
+    pub gelu: bool,
     /// Row stride of A (defaults to K) and where A starts.
     pub a_stride: usize,
     pub a_offset: usize,
@@ -242,6 +247,7 @@ impl Matmul {
             b_layout: BLayout::Transposed,
             b_stride: n,
             relu: false,
+            gelu: false,
             a_stride: k,
             a_offset: 0,
             c_stride: n,
@@ -262,6 +268,11 @@ impl Matmul {
 
     pub fn relu(mut self, on: bool) -> Self {
         self.relu = on;
+        self
+    }
+
+    pub fn gelu(mut self, on: bool) -> Self {
+        self.gelu = on;
         self
     }
 
@@ -394,6 +405,14 @@ impl Matmul {
         }
         let tiles = self.effective_tiles(engine);
         let vec = self.vectorised();
+        require(!(self.relu && self.gelu), what, || {
+            "ReLU and GELU are exclusive".into()
+        })?;
+        require(
+            !self.gelu || (vec && self.b_layout == BLayout::RowMajor),
+            what,
+            || "GELU needs the texture kernel (vec4-aligned A and K, row-major B)".into(),
+        )?;
         let partial_stride = match (io.row_partials, self.row_partials(engine)) {
             (None, _) => 0,
             (Some(rp), Some(layout)) => {
@@ -442,6 +461,7 @@ impl Matmul {
             k: to_u32(what, self.k)?,
             flags: bit(io.bias.is_some(), flag::BIAS)
                 | bit(self.relu, flag::RELU)
+                | bit(self.gelu, flag::GELU)
                 | bit(io.addend.is_some(), flag::ADDEND)
                 | bit(vec4_rows, flag::VEC4_ROWS),
             a_stride: to_u32(what, self.a_stride / div)?,

@@ -16,6 +16,8 @@ pub mod pool;
 pub mod preprocess;
 pub mod scoring;
 pub mod space_to_depth;
+pub mod squeeze_excite;
+pub mod tokens;
 pub mod topk;
 pub mod winograd;
 
@@ -29,6 +31,7 @@ pub const ALL: &[&Kernel] = &[
     &conv2d::KERNEL,
     &gather::KERNEL,
     &layernorm::KERNEL,
+    &layernorm::WIDE,
     &matmul::LINEAR,
     &matmul::MATMUL_TEX,
     &matmul::MATMUL_TEX_PARTIALS,
@@ -39,6 +42,9 @@ pub const ALL: &[&Kernel] = &[
     &preprocess::KERNEL,
     &scoring::KERNEL,
     &space_to_depth::KERNEL,
+    &squeeze_excite::MEAN,
+    &squeeze_excite::EXCITE,
+    &tokens::KERNEL,
     &topk::KERNEL,
     &winograd::INPUT,
     &winograd::OUTPUT,

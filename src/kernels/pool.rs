@@ -1,4 +1,5 @@
-//! Max pooling (the ResNet stem) and adaptive average pooling (to the anchor grid).
+//! Max pooling (the ResNet stem, VoVNet's ceil-mode stage pools) and adaptive average pooling
+//! (to the anchor grid).
 
 use bytemuck::{Pod, Zeroable};
 
@@ -34,6 +35,9 @@ pub enum PoolOp {
         kernel: usize,
         stride: usize,
         pad: usize,
+        /// PyTorch's `ceil_mode`: the last window may hang over the edge (its outside taps are
+        /// ignored), as long as it starts inside the image or its left padding.
+        ceil: bool,
     },
     AdaptiveAvg {
         out: Size,
@@ -46,6 +50,15 @@ impl PoolOp {
         kernel: 3,
         stride: 2,
         pad: 1,
+        ceil: false,
+    };
+
+    /// VoVNet's 3x3 / stride-2 / ceil-mode max pool before stages 3 to 5.
+    pub const VOV_STAGE: PoolOp = PoolOp::Max {
+        kernel: 3,
+        stride: 2,
+        pad: 0,
+        ceil: true,
     };
 
     pub fn out_size(&self, input: Size) -> Size {
@@ -54,8 +67,21 @@ impl PoolOp {
                 kernel,
                 stride,
                 pad,
+                ceil,
             } => {
-                let o = |x: usize| (x + 2 * pad - kernel) / stride + 1;
+                let o = |x: usize| {
+                    let span = (x + 2 * pad).saturating_sub(kernel);
+                    if !ceil {
+                        return span / stride + 1;
+                    }
+                    let n = span.div_ceil(stride) + 1;
+                    // A last window starting in the right padding is dropped (PyTorch's rule).
+                    if (n - 1) * stride >= x + pad {
+                        n - 1
+                    } else {
+                        n
+                    }
+                };
                 Size::new(o(input.width), o(input.height))
             }
             PoolOp::AdaptiveAvg { out } => out,
@@ -63,13 +89,18 @@ impl PoolOp {
     }
 }
 
-/// `op` over `batch` channels-last images of `input` size with `channels % 4 == 0`.
+/// `op` over `batch` channels-last images of `input` size with `channels % 4 == 0`. Image `b`
+/// of the input starts at `input_offset + b * input_image_stride` (floats; by default the images
+/// are packed), so pixels can be read out of a longer row set (a ViT's tokens after the class
+/// token).
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Pool {
     pub op: PoolOp,
     pub batch: usize,
     pub input: Size,
     pub channels: usize,
+    pub input_offset: usize,
+    pub input_image_stride: Option<usize>,
 }
 
 #[derive(Copy, Clone)]
@@ -79,6 +110,24 @@ pub struct PoolIo<'a> {
 }
 
 impl Pool {
+    pub fn new(op: PoolOp, batch: usize, input: Size, channels: usize) -> Self {
+        Self {
+            op,
+            batch,
+            input,
+            channels,
+            input_offset: 0,
+            input_image_stride: None,
+        }
+    }
+
+    /// Reads image `b` from `offset + b * image_stride` floats into the input.
+    pub fn reading(mut self, offset: usize, image_stride: usize) -> Self {
+        self.input_offset = offset;
+        self.input_image_stride = Some(image_stride);
+        self
+    }
+
     pub fn out_size(&self) -> Size {
         self.op.out_size(self.input)
     }
@@ -94,13 +143,15 @@ impl Pool {
                 kernel,
                 stride,
                 pad,
+                ..
             } => {
                 require(
                     pad < kernel
+                        && stride > 0
                         && input.height + 2 * pad >= kernel
                         && input.width + 2 * pad >= kernel,
                     what,
-                    || format!("window {kernel} pad {pad} does not fit {input}"),
+                    || format!("window {kernel} stride {stride} pad {pad} does not fit {input}"),
                 )?;
                 (kernel, stride, pad, &MAX)
             }
@@ -110,7 +161,23 @@ impl Pool {
             }
         };
         let out = self.out_size();
-        require_len("pool input", io.input, self.batch * input.pixels() * c)?;
+        let image = input.pixels() * c;
+        let image_stride = self.input_image_stride.unwrap_or(image);
+        require(
+            image_stride >= image && image_stride % 4 == 0 && self.input_offset % 4 == 0,
+            what,
+            || {
+                format!(
+                    "input images {image_stride} floats apart from {}: must be vec4-aligned and hold {image}",
+                    self.input_offset
+                )
+            },
+        )?;
+        require_len(
+            "pool input",
+            io.input,
+            self.input_offset + (self.batch - 1) * image_stride + image,
+        )?;
         let total = self.batch * out.pixels() * c / 4;
         require_len("pool output", io.output, total * 4)?;
         let params = Params {
@@ -123,7 +190,9 @@ impl Pool {
             kernel: to_u32(what, kernel)?,
             stride: to_u32(what, stride)?,
             pad: to_u32(what, pad)?,
-            _pad: [0; 3],
+            in_offset4: to_u32(what, self.input_offset / 4)?,
+            in_image4: to_u32(what, image_stride / 4)?,
+            _pad: 0,
         };
         let flops = match self.op {
             PoolOp::Max { kernel, .. } => (total * 4 * kernel * kernel) as f64,
@@ -152,5 +221,7 @@ struct Params {
     kernel: u32,
     stride: u32,
     pad: u32,
-    _pad: [u32; 3],
+    in_offset4: u32,
+    in_image4: u32,
+    _pad: u32,
 }

@@ -410,12 +410,12 @@ impl ResNet34 {
             true,
             self.stem.io(input, None, &bufs.stem),
         )?);
-        let pool = Pool {
-            op: PoolOp::STEM,
+        let pool = Pool::new(
+            PoolOp::STEM,
             batch,
-            input: self.stem.out_size(size),
-            channels: self.stem.out_c,
-        };
+            self.stem.out_size(size),
+            self.stem.out_c,
+        );
         work.push(pool.build(
             engine,
             PoolIo {

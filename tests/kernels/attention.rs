@@ -110,6 +110,15 @@ fn self_attention_from_packed_qkv() {
     for (i, &n) in [1usize, 2, 37, 256].iter().enumerate() {
         check(Attention::new(n, n, 8, 32), true, 1.0, 10 + i as u64);
     }
+    // A ViT's: heads of 64 over its 1024 patch tokens and the class token, and the fixtures' 65.
+    for (i, &(n, heads, batch)) in [(1025usize, 4, 1), (65, 2, 3)].iter().enumerate() {
+        check(
+            Attention::new(n, n, heads, 64).batched(batch),
+            true,
+            1.0,
+            15 + i as u64,
+        );
+    }
 }
 
 #[test]
@@ -124,5 +133,10 @@ fn tile_variants() {
     for (i, (tq, tk)) in [(1, 4), (2, 8), (8, 16), (3, 5)].into_iter().enumerate() {
         let a = Attention::new(41, 77, 8, 32).with_tiles(AttentionTiles { tq, tk, wg: 64 });
         check(a, false, 1.0, 30 + i as u64);
+    }
+    // Every tile the policy gives heads of 64 (GPU and software).
+    for (i, (tq, tk)) in [(1, 2), (8, 4)].into_iter().enumerate() {
+        let a = Attention::new(67, 131, 2, 64).with_tiles(AttentionTiles { tq, tk, wg: 64 });
+        check(a, false, 1.0, 40 + i as u64);
     }
 }

@@ -10,7 +10,10 @@ fn residual_layer_norm_any_rows() {
         (7, 256, true),
         (1000, 256, true),
         (13, 36, false),
+        // Wide rows: a workgroup per row (260 leaves most lanes' second vec4 empty).
         (3, 1024, true),
+        (5, 260, false),
+        (1025, 1024, false),
     ]
     .iter()
     .enumerate()
@@ -35,7 +38,9 @@ fn residual_layer_norm_any_rows() {
             beta: &tb,
             out: &to,
         };
-        let d = LayerNorm::new(rows, width, 1e-5).build(e, io).unwrap();
+        // The ViT's eps on its wide rows.
+        let eps = if width > 256 { 1e-6 } else { 1e-5 };
+        let d = LayerNorm::new(rows, width, eps).build(e, io).unwrap();
         e.run(&[&d]).unwrap();
         let got = e.read_f32(&to).unwrap();
         let mut want = vec![0.0f32; rows * width];
@@ -53,7 +58,8 @@ fn residual_layer_norm_any_rows() {
             let mean = z.iter().sum::<f64>() / width as f64;
             let var = z.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / width as f64;
             for i in 0..width {
-                want[r * width + i] = ((z[i] - mean) / (var + 1e-5).sqrt() * f64::from(g[i])
+                want[r * width + i] = ((z[i] - mean) / (var + f64::from(eps)).sqrt()
+                    * f64::from(g[i])
                     + f64::from(b[i])) as f32;
             }
         }

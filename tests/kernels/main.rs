@@ -13,5 +13,7 @@ mod pool;
 mod preprocess;
 mod scoring;
 mod space_to_depth;
+mod squeeze_excite;
+mod tokens;
 mod topk;
 mod winograd;

@@ -20,10 +20,86 @@ fn reference(p: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f3
                 if p.relu {
                     v = v.max(0.0);
                 }
+                if p.gelu {
+                    v = gelu(f64::from(v)) as f32;
+                }
                 c[p.c_offset + z * p.c_batch + m * p.c_stride + n] = v;
             }
         }
     }
+}
+
+/// erfc in f64: the Maclaurin series of erf below 3, a continued fraction above.
+fn erfc(z: f64) -> f64 {
+    if z < 0.0 {
+        return 2.0 - erfc(-z);
+    }
+    if z < 3.0 {
+        let (mut term, mut sum) = (z, z);
+        for n in 1..200 {
+            term *= -z * z / n as f64;
+            sum += term / (2 * n + 1) as f64;
+        }
+        return 1.0 - 2.0 / std::f64::consts::PI.sqrt() * sum;
+    }
+    let mut frac = z;
+    for n in (1..80).rev() {
+        frac = z + (n as f64 / 2.0) / frac;
+    }
+    (-z * z).exp() / std::f64::consts::PI.sqrt() / frac
+}
+
+/// PyTorch's exact GELU.
+fn gelu(x: f64) -> f64 {
+    0.5 * x * erfc(-x / std::f64::consts::SQRT_2)
+}
+
+#[test]
+fn the_reference_erfc_is_right() {
+    // Known values: erfc(0.5), erfc(1), erfc(2), erfc(3), erfc(5).
+    for (z, want) in [
+        (0.5, 0.479_500_122_186_953_5),
+        (1.0, 0.157_299_207_050_285_13),
+        (2.0, 0.004_677_734_981_047_266),
+        (3.0, 2.209_049_699_858_544e-5),
+        (5.0, 1.537_459_794_428_034_8e-12),
+    ] {
+        assert!(
+            ((erfc(z) - want) / want).abs() < 1e-12,
+            "erfc({z}) = {}",
+            erfc(z)
+        );
+    }
+}
+
+#[test]
+fn exact_gelu_epilogue() {
+    // Outputs reach about +-9: GELU's tail (x < -5, where 1 + erf(x) cancels) is covered.
+    for (i, &(m, n, k)) in [(37, 64, 48), (5, 12, 300), (129, 36, 64)]
+        .iter()
+        .enumerate()
+    {
+        check(
+            Matmul::new(m, n, k).b_layout(BLayout::RowMajor).gelu(true),
+            true,
+            300 + i as u64,
+        );
+    }
+    let e = engine();
+    let t = e.tensor("t", &[64]).unwrap();
+    let product = Matmul::new(4, 4, 4).gelu(true);
+    assert!(
+        product.build(e, MatmulIo::new(&t, &t, &t)).is_err(),
+        "transposed B"
+    );
+    let both = Matmul::new(4, 4, 4)
+        .b_layout(BLayout::RowMajor)
+        .gelu(true)
+        .relu(true);
+    assert!(
+        both.build(e, MatmulIo::new(&t, &t, &t)).is_err(),
+        "ReLU and GELU"
+    );
 }
 
 fn check(p: Matmul, with_bias: bool, seed: u64) {

@@ -32,12 +32,7 @@ pub(super) fn build(ctx: &mut Ctx<'_>, input: &GpuTensor, status: &GpuTensor) ->
         let pooled = ctx
             .arena
             .tensor("pooled features", &[b, grid.height, grid.width, c]);
-        let pool = Pool {
-            op: PoolOp::AdaptiveAvg { out: grid },
-            batch: b,
-            input: map,
-            channels: c,
-        };
+        let pool = Pool::new(PoolOp::AdaptiveAvg { out: grid }, b, map, c);
         backbone.push(pool.build(
             engine,
             PoolIo {

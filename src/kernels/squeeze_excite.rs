@@ -1,0 +1,144 @@
+//! VoVNet's effective squeeze-excitation: the global average pool before its 1x1 conv, and the
+//! hard-sigmoid gating (with the OSA block's residual) after it.
+
+use bytemuck::{Pod, Zeroable};
+
+use super::{bit, groups, require, require_len, to_u32};
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+
+const FLAG_RESIDUAL: u32 = 1;
+const SOURCE: &str = include_str!("../../shaders/squeeze_excite.wgsl");
+const BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
+const HOST: &[(&str, u32)] = &[("FLAG_RESIDUAL", FLAG_RESIDUAL)];
+pub(crate) const MEAN: Kernel = Kernel {
+    name: "squeeze_excite",
+    source: SOURCE,
+    entry: "channel_mean",
+    bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: HOST,
+};
+pub(crate) const EXCITE: Kernel = Kernel {
+    name: "squeeze_excite",
+    source: SOURCE,
+    entry: "excite",
+    bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: HOST,
+};
+const WG: usize = 64;
+
+/// `batch` channels-last images of `pixels` pixels and `channels` (a multiple of 4) channels.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct SqueezeExcite {
+    pub batch: usize,
+    pub pixels: usize,
+    pub channels: usize,
+}
+
+/// The global average pool: `mean` is `[batch, channels]`.
+#[derive(Copy, Clone)]
+pub struct ChannelMeanIo<'a> {
+    pub input: &'a GpuTensor,
+    pub mean: &'a GpuTensor,
+}
+
+/// The gating: `out = input * relu6(scale + 3) / 6 (+ residual)`, `scale` `[batch, channels]`
+/// (the 1x1 conv's output), `residual` shaped as `input`.
+#[derive(Copy, Clone)]
+pub struct ExciteIo<'a> {
+    pub input: &'a GpuTensor,
+    pub scale: &'a GpuTensor,
+    pub residual: Option<&'a GpuTensor>,
+    pub output: &'a GpuTensor,
+}
+
+impl SqueezeExcite {
+    fn check(&self, what: &str, input: &GpuTensor) -> Result<Params> {
+        require(
+            self.channels.is_multiple_of(4) && self.channels > 0,
+            what,
+            || {
+                format!(
+                    "channels {} must be a positive multiple of 4",
+                    self.channels
+                )
+            },
+        )?;
+        require(self.batch > 0 && self.pixels > 0, what, || {
+            "empty image".into()
+        })?;
+        require_len(what, input, self.len())?;
+        Ok(Params {
+            pixels: to_u32(what, self.pixels)?,
+            c4: to_u32(what, self.channels / 4)?,
+            batch: to_u32(what, self.batch)?,
+            flags: 0,
+        })
+    }
+
+    fn len(&self) -> usize {
+        self.batch * self.pixels * self.channels
+    }
+
+    pub fn mean(&self, engine: &Engine, io: ChannelMeanIo<'_>) -> Result<Dispatch> {
+        let what = "channel mean";
+        let params = self.check(what, io.input)?;
+        require_len("channel mean output", io.mean, self.batch * self.channels)?;
+        let unused = engine.unused_storage()?;
+        engine.dispatch(DispatchDesc {
+            kernel: &MEAN,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[io.input, &unused, &unused, io.mean],
+            groups: [
+                to_u32(what, self.channels / 4)?,
+                to_u32(what, self.batch)?,
+                1,
+            ],
+            flops: self.len() as f64,
+        })
+    }
+
+    pub fn excite(&self, engine: &Engine, io: ExciteIo<'_>) -> Result<Dispatch> {
+        let what = "excite";
+        let mut params = self.check(what, io.input)?;
+        params.flags = bit(io.residual.is_some(), FLAG_RESIDUAL);
+        require_len("excite scale", io.scale, self.batch * self.channels)?;
+        if let Some(r) = io.residual {
+            require_len("excite residual", r, self.len())?;
+        }
+        require_len("excite output", io.output, self.len())?;
+        let unused = engine.unused_storage()?;
+        engine.dispatch(DispatchDesc {
+            kernel: &EXCITE,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[
+                io.input,
+                io.scale,
+                io.residual.unwrap_or(&unused),
+                io.output,
+            ],
+            groups: grid_2d(groups(what, self.len() / 4, WG)?),
+            flops: 2.0 * self.len() as f64,
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+struct Params {
+    pixels: u32,
+    c4: u32,
+    batch: u32,
+    flags: u32,
+}
