@@ -6,7 +6,7 @@ mod common;
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 
-use common::{assert_close, engine};
+use common::{assert_close, engine, golden};
 use dsup_wgpu::gpu::Liveness;
 use dsup_wgpu::model::{
     EgoStatus, Frame, FrameImages, Intermediate, Overrides, Planner, PlannerOptions, RgbImage,
@@ -15,59 +15,11 @@ use dsup_wgpu::Precision;
 use safetensors::SafeTensors;
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/golden")
-        .join(name)
+    golden::fixture("golden", name)
 }
 
-struct Cases {
-    bytes: Vec<u8>,
-}
-
-impl Cases {
-    fn load() -> Self {
-        Self {
-            bytes: std::fs::read(fixture("cases.safetensors")).expect("golden cases"),
-        }
-    }
-
-    fn tensor(&self, name: &str) -> (Vec<usize>, Vec<u8>) {
-        let st = SafeTensors::deserialize(&self.bytes).expect("valid safetensors");
-        let t = st
-            .tensor(name)
-            .unwrap_or_else(|_| panic!("golden tensor {name}"));
-        (t.shape().to_vec(), t.data().to_vec())
-    }
-
-    fn f32(&self, name: &str) -> Vec<f32> {
-        bytemuck::pod_collect_to_vec(&self.tensor(name).1)
-    }
-
-    fn i32(&self, name: &str) -> Vec<i32> {
-        bytemuck::pod_collect_to_vec(&self.tensor(name).1)
-    }
-
-    fn frames(&self) -> Vec<Frame> {
-        let (shape, images) = self.tensor("input.images");
-        let (n, h, w) = (shape[0], shape[1], shape[2]);
-        let status = self.f32("input.status");
-        (0..n)
-            .map(|i| {
-                let s = &status[i * 8..i * 8 + 8];
-                Frame {
-                    images: FrameImages::Stitched(
-                        RgbImage::new(w, h, images[i * h * w * 3..(i + 1) * h * w * 3].to_vec())
-                            .unwrap(),
-                    ),
-                    status: EgoStatus {
-                        driving_command: [s[0], s[1], s[2], s[3]],
-                        velocity: [s[4], s[5]],
-                        acceleration: [s[6], s[7]],
-                    },
-                }
-            })
-            .collect()
-    }
+fn cases() -> golden::Cases {
+    golden::Cases::load("golden")
 }
 
 fn planner(batch: usize, cache: bool) -> Planner {
@@ -81,7 +33,7 @@ fn planner(batch: usize, cache: bool) -> Planner {
 
 #[test]
 fn selected_trajectory_and_top_k_match_pytorch() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     // Batch 2 over 3 frames exercises a full and a partial batch.
     let p = planner(2, true);
@@ -122,7 +74,7 @@ fn selected_trajectory_and_top_k_match_pytorch() {
 
 #[test]
 fn f16_weights_select_the_same_trajectories_in_less_memory() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     let load = |precision| {
         let opts = PlannerOptions {
@@ -150,7 +102,7 @@ fn f16_weights_select_the_same_trajectories_in_less_memory() {
 
 #[test]
 fn intermediates_match_pytorch() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     let p = planner(1, true);
     let per = |name: &str, i: usize| {
@@ -230,7 +182,7 @@ fn intermediates_match_pytorch() {
 
 #[test]
 fn cached_vocabulary_branch_equals_per_frame_computation() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     let cached = planner(1, true);
     let fresh = planner(1, false);
@@ -309,7 +261,7 @@ fn loading_is_strict_and_names_the_tensor() {
 
 #[test]
 fn bad_frames_are_reported_alone() {
-    let cases = Cases::load();
+    let cases = cases();
     let mut frames = cases.frames();
     let p = planner(2, true);
     frames[1].status.velocity[0] = f32::NAN;
@@ -333,7 +285,7 @@ fn bad_frames_are_reported_alone() {
 
 #[test]
 fn input_already_on_the_gpu_gives_the_same_plans() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     let p = planner(2, true);
     let (shape, images) = cases.tensor("input.images");
@@ -360,7 +312,7 @@ fn input_already_on_the_gpu_gives_the_same_plans() {
 
 #[test]
 fn refinement_heads_on_every_layer_when_asked() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     let opts = PlannerOptions {
         refine_all_layers: true,
@@ -509,7 +461,7 @@ fn intermediates_share_memory_by_lifetimes_the_dispatches_imply() {
 
 #[test]
 fn profiled_planning_covers_every_batch_and_mixed_inputs() {
-    let cases = Cases::load();
+    let cases = cases();
     let mut frames = cases.frames();
     // A camera frame between the stitched ones: the batch of two mixes input kinds.
     let mut rng = common::Rng::new(5);
@@ -624,7 +576,7 @@ fn jpeg_cameras_give_the_official_model_input_bit_for_bit() {
 
 #[test]
 fn two_batches_can_be_in_flight() {
-    let cases = Cases::load();
+    let cases = cases();
     let frames = cases.frames();
     let p = planner(2, true);
     let want = p.plan(&frames).unwrap();

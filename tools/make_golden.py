@@ -13,6 +13,7 @@ backbones, d_model 32, 256-entry vocabulary subsampled from the official one, to
 fixtures a few MB; the layer structure is the official one. Runs on the CPU in fp32, no TF32.
 """
 import argparse
+import copy
 import json
 import pathlib
 import struct
@@ -265,7 +266,8 @@ def calibrate_batch_norms(encoder, images, gen):
 
 def save_safetensors(path, tensors, metadata=None):
     """Minimal writer of the safetensors format (8-byte header size, JSON header, raw data)."""
-    dtypes = {np.dtype("float32"): "F32", np.dtype("int32"): "I32", np.dtype("uint8"): "U8"}
+    dtypes = {np.dtype("float32"): "F32", np.dtype("float64"): "F64", np.dtype("int32"): "I32",
+              np.dtype("uint8"): "U8"}
     header, blobs, offset = {}, [], 0
     for name in sorted(tensors):
         a = np.ascontiguousarray(tensors[name])
@@ -315,7 +317,8 @@ def state_dict(model):
 
 
 def write_pos_embed_fixture(path):
-    """Tables resized as the ViT does it, for the engine's load-time interpolation test."""
+    """Tables resized as the ViT does it, for the engine's load-time interpolation test: in
+    float32 as the official model computes it, and in float64."""
     gen = torch.Generator().manual_seed(99)
     out = {}
     for m, grids in [(37, [(16, 64), (8, 32), (5, 7), (40, 50), (37, 37)]), (9, [(4, 16), (1, 1)])]:
@@ -323,6 +326,7 @@ def write_pos_embed_fixture(path):
         out[f"table{m}"] = table.numpy()
         for rows, cols in grids:
             out[f"table{m}.{rows}x{cols}"] = interpolate_pos_embed(table, rows, cols).numpy()
+            out[f"table{m}.{rows}x{cols}.f64"] = interpolate_pos_embed(table.double(), rows, cols).numpy()
     save_safetensors(pathlib.Path(path), out)
     print(f"wrote {path}: {sorted(out)}")
 
@@ -407,6 +411,28 @@ def main():
     save_safetensors(outdir / "weights.safetensors", state_dict(model), {
         "dsup_config": metadata(cfg), "provenance": "random weights from tools/make_golden.py; untrained"})
     cases = {k: v.detach().numpy() for k, v in out.items()}
+    if args.backbone != "resnet34":
+        # The features in float64 as well: a deep random backbone's own float32 rounding is a
+        # visible share of any difference, so the engine's error is measured against this.
+        encoder = copy.deepcopy(model._backbone.image_encoder).double()
+        with torch.no_grad():
+            feat = encoder(img.double())
+        patch = nn.functional.adaptive_avg_pool2d(feat, (cfg["anchor_rows"], cfg["anchor_cols"]))
+        cases["features.f64"] = patch.permute(0, 2, 3, 1).contiguous().numpy()
+        d = (out["features"].double() - patch.permute(0, 2, 3, 1)).abs().max().item()
+        print(f"features: float32 reference within {d:.3g} of float64")
+        # And with every backbone weight matrix rounded to float16 (the arithmetic in float32):
+        # how far f16 weight storage alone moves this network's features.
+        encoder = copy.deepcopy(model._backbone.image_encoder).float()
+        with torch.no_grad():
+            for p in encoder.parameters():
+                if p.dim() >= 2:
+                    p.copy_(p.half().float())
+            feat = encoder(img)
+        patch = nn.functional.adaptive_avg_pool2d(feat, (cfg["anchor_rows"], cfg["anchor_cols"]))
+        cases["features.f16_weights"] = patch.permute(0, 2, 3, 1).contiguous().numpy()
+        d = (out["features"] - patch.permute(0, 2, 3, 1)).abs().max().item()
+        print(f"features: float16 weights move them by {d:.3g}")
     cases["input.images"] = images
     cases["input.status"] = status
     save_safetensors(outdir / "cases.safetensors", cases)

@@ -164,7 +164,9 @@ impl Pool {
         let image = input.pixels() * c;
         let image_stride = self.input_image_stride.unwrap_or(image);
         require(
-            image_stride >= image && image_stride % 4 == 0 && self.input_offset % 4 == 0,
+            image_stride >= image
+                && image_stride.is_multiple_of(4)
+                && self.input_offset.is_multiple_of(4),
             what,
             || {
                 format!(

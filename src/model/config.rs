@@ -1,5 +1,6 @@
-//! Model configuration: from the weight file's `__metadata__` JSON when present, otherwise from
-//! tensor shapes plus the paper's ResNet34 defaults, always overridable by the caller.
+//! Model configuration: the backbone's defaults (from the paper's configurations), then the
+//! weight file's `__metadata__` JSON when present, then tensor shapes, always overridable by
+//! the caller.
 
 use serde::{Deserialize, Serialize};
 
@@ -8,11 +9,62 @@ use crate::kernels::topk::MAX_K;
 use crate::model::weights::WeightFile;
 use crate::Size;
 
+/// The image encoder: the three DriveSuprim released.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackboneKind {
+    /// ResNet34 (timm naming), 2048x512 input.
+    #[serde(rename = "resnet34")]
+    ResNet34,
+    /// V2-99: VoVNet-99 with effective squeeze-excitation, 2048x512 input, BGR.
+    Vov,
+    /// ViT-L/16 (DINOv2-style, LayerScale), 1024x256 input.
+    Vit,
+}
+
+impl BackboneKind {
+    pub const ALL: [BackboneKind; 3] =
+        [BackboneKind::ResNet34, BackboneKind::Vov, BackboneKind::Vit];
+
+    /// The name in `dsup_config`.
+    pub fn name(self) -> &'static str {
+        match self {
+            BackboneKind::ResNet34 => "resnet34",
+            BackboneKind::Vov => "vov",
+            BackboneKind::Vit => "vit",
+        }
+    }
+
+    /// How people call it.
+    pub fn title(self) -> &'static str {
+        match self {
+            BackboneKind::ResNet34 => "ResNet34",
+            BackboneKind::Vov => "V2-99 (VoVNet-99-eSE)",
+            BackboneKind::Vit => "ViT-L/16",
+        }
+    }
+
+    /// A tensor only this backbone's weight files have.
+    fn marker(self) -> &'static str {
+        match self {
+            BackboneKind::ResNet34 => "_backbone.image_encoder.conv1.weight",
+            BackboneKind::Vov => "_backbone.image_encoder.stem.stem_1/conv.weight",
+            BackboneKind::Vit => "_backbone.image_encoder.pretrained.patch_embed.proj.weight",
+        }
+    }
+
+    /// The backbone whose tensors `wf` holds, if any.
+    pub fn detect(wf: &WeightFile) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| wf.contains(k.marker()))
+    }
+}
+
 /// Everything the graph needs that is not a tensor. Field names are the metadata schema
 /// (`"dsup_config"` key of the safetensors `__metadata__`, a JSON object; every field optional).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
+    pub backbone: BackboneKind,
     /// Backbone input, pixels.
     pub image_width: usize,
     pub image_height: usize,
@@ -37,6 +89,7 @@ pub struct ModelConfig {
 impl Default for ModelConfig {
     fn default() -> Self {
         Self {
+            backbone: BackboneKind::ResNet34,
             image_width: 2048,
             image_height: 512,
             anchor_rows: 16,
@@ -57,6 +110,25 @@ impl Default for ModelConfig {
 }
 
 impl ModelConfig {
+    /// The paper's configuration for `backbone`: ResNet34 and V2-99 see 2048x512 and make a
+    /// 16x64 token grid, ViT-L sees 1024x256 and pools to 8x32.
+    pub fn for_backbone(backbone: BackboneKind) -> Self {
+        let base = Self {
+            backbone,
+            ..Self::default()
+        };
+        match backbone {
+            BackboneKind::ResNet34 | BackboneKind::Vov => base,
+            BackboneKind::Vit => Self {
+                image_width: 1024,
+                image_height: 256,
+                anchor_rows: 8,
+                anchor_cols: 32,
+                ..base
+            },
+        }
+    }
+
     pub fn image_size(&self) -> Size {
         Size::new(self.image_width, self.image_height)
     }
@@ -146,13 +218,47 @@ fn count_layers(wf: &WeightFile, prefix: &str) -> usize {
 /// The configuration: defaults, then the file's `dsup_config` metadata, then tensor shapes for
 /// what shapes determine, then the caller's overrides.
 pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelConfig> {
-    let mut cfg = match wf.metadata("dsup_config") {
-        Some(json) => serde_json::from_str::<ModelConfig>(json).map_err(|e| Error::Weights {
-            path: wf.path().to_path_buf(),
-            detail: format!("metadata 'dsup_config' is not a valid config: {e}"),
-        })?,
-        None => ModelConfig::default(),
+    let bad = |detail: String| Error::Weights {
+        path: wf.path().to_path_buf(),
+        detail,
     };
+    let metadata: serde_json::Map<String, serde_json::Value> = match wf.metadata("dsup_config") {
+        Some(json) => serde_json::from_str(json)
+            .map_err(|e| bad(format!("metadata 'dsup_config' is not a JSON object: {e}")))?,
+        None => serde_json::Map::new(),
+    };
+    let detected = BackboneKind::detect(wf);
+    let named = match metadata.get("backbone") {
+        Some(v) => Some(
+            serde_json::from_value::<BackboneKind>(v.clone())
+                .map_err(|e| bad(format!("metadata 'dsup_config' has backbone {v}: {e}")))?,
+        ),
+        None => None,
+    };
+    let backbone = match (named, detected) {
+        (Some(n), Some(d)) if n != d => {
+            return Err(bad(format!(
+                "dsup_config names the {} backbone, but the tensors are a {}'s",
+                n.title(),
+                d.title()
+            )))
+        }
+        (Some(k), _) | (None, Some(k)) => k,
+        (None, None) => {
+            return Err(bad(format!(
+                "no backbone tensors: expected one of {}",
+                BackboneKind::ALL.map(BackboneKind::marker).join(", ")
+            )))
+        }
+    };
+    // The file's keys over the backbone's defaults; a key the schema does not know is an error.
+    let mut merged = match serde_json::to_value(ModelConfig::for_backbone(backbone)) {
+        Ok(serde_json::Value::Object(m)) => m,
+        _ => unreachable!("a config serialises to an object"),
+    };
+    merged.extend(metadata);
+    let mut cfg: ModelConfig = serde_json::from_value(serde_json::Value::Object(merged))
+        .map_err(|e| bad(format!("metadata 'dsup_config' is not a valid config: {e}")))?;
     let shape = |name: &str, rank: usize| -> Result<Vec<usize>> {
         let s = wf.shape(name)?;
         if s.len() != rank {
@@ -191,10 +297,6 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
     if let Some(s) = overrides.stable_scores {
         cfg.stable_scores = s;
     }
-    let bad = |detail: String| Error::Weights {
-        path: wf.path().to_path_buf(),
-        detail,
-    };
     if cfg.tokens() != kv[0] {
         return Err(bad(format!(
             "anchor grid {}x{} = {} tokens, but _keyval_embedding.weight has {} rows",
@@ -204,7 +306,8 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
             kv[0]
         )));
     }
-    if cfg.heads == 0 || cfg.d_model % cfg.heads != 0 || cfg.head_dim() % 4 != 0 {
+    if cfg.heads == 0 || !cfg.d_model.is_multiple_of(cfg.heads) || !cfg.head_dim().is_multiple_of(4)
+    {
         return Err(bad(format!(
             "d_model {} with {} heads: head_dim must be a multiple of 4",
             cfg.d_model, cfg.heads
@@ -219,14 +322,22 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
     if cfg.decoder_layers == 0 || cfg.refinement_layers == 0 {
         return Err(bad("no decoder layers found".into()));
     }
-    if cfg.image_width % 32 != 0
-        || cfg.image_height % 32 != 0
-        || cfg.image_width == 0
-        || cfg.image_height == 0
-    {
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    let (ok, rule) = match cfg.backbone {
+        BackboneKind::ResNet34 => (
+            w % 32 == 0 && h % 32 == 0 && w > 0 && h > 0,
+            "a positive multiple of 32",
+        ),
+        // Ceil-mode pools take any size; below 32 the last stages would have nothing to see.
+        BackboneKind::Vov => (w >= 32 && h >= 32, "at least 32x32"),
+        // The patch size is checked against the weights at load.
+        BackboneKind::Vit => (w >= 16 && h >= 16, "at least 16x16"),
+    };
+    if !ok {
         return Err(bad(format!(
-            "image size {} must be a positive multiple of 32",
-            cfg.image_size()
+            "image size {} must be {rule} for the {} backbone",
+            cfg.image_size(),
+            cfg.backbone.title()
         )));
     }
     if !cfg.pose_floats().is_multiple_of(4) {

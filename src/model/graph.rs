@@ -2,7 +2,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::GpuTensor;
-use crate::model::backbone::ResNet34;
+use crate::model::backbone::Backbone;
 use crate::model::config::ModelConfig;
 use crate::model::frame::EgoStatus;
 use crate::model::heads::Heads;
@@ -43,7 +43,7 @@ impl VocabEncoder {
 }
 
 pub struct Graph {
-    pub backbone: ResNet34,
+    pub backbone: Backbone,
     pub downscale: Linear,
     pub keyval: GpuTensor,
     /// `_status_encoding` with the last stage-1 LayerNorm's beta added to its bias.
@@ -64,8 +64,8 @@ pub struct Graph {
 impl Graph {
     pub fn load(l: &Loader<'_>, cfg: &ModelConfig) -> Result<Self> {
         let (d, f) = (cfg.d_model, cfg.d_ffn);
-        let backbone = ResNet34::load(l, cfg.image_size())?;
-        let c = backbone.out_channels;
+        let backbone = Backbone::load(l, cfg)?;
+        let c = backbone.out_channels();
         let conv1x1 = |name: &str| -> Result<Linear> {
             let w = l.take(&format!("{name}.weight"), &[d, c, 1, 1])?;
             let b = l.take(&format!("{name}.bias"), &[d])?;

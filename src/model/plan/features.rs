@@ -20,23 +20,22 @@ pub(super) struct Features {
 
 pub(super) fn build(ctx: &mut Ctx<'_>, input: &GpuTensor, status: &GpuTensor) -> Result<Features> {
     let (g, cfg, engine, b) = (ctx.graph, ctx.cfg, ctx.engine, ctx.batch);
-    let (d, t, c) = (cfg.d_model, cfg.tokens(), g.backbone.out_channels);
+    let (d, t, c) = (cfg.d_model, cfg.tokens(), g.backbone.out_channels());
     let size = cfg.image_size();
-    let bufs = g.backbone.buffers(engine, &mut ctx.arena, b, size);
-    let (mut backbone, last) = g.backbone.build(engine, &bufs, b, size, input)?;
+    let (mut backbone, map) = g.backbone.build(engine, &mut ctx.arena, (b, size), input)?;
     let grid = cfg.anchor_grid();
-    let map = g.backbone.output_size(size);
-    let features = if map == grid {
-        last.clone()
+    let features = if map.size == grid && map.is_packed() {
+        map.tensor
     } else {
         let pooled = ctx
             .arena
             .tensor("pooled features", &[b, grid.height, grid.width, c]);
-        let pool = Pool::new(PoolOp::AdaptiveAvg { out: grid }, b, map, c);
+        let pool = Pool::new(PoolOp::AdaptiveAvg { out: grid }, b, map.size, c)
+            .reading(map.offset, map.image_stride);
         backbone.push(pool.build(
             engine,
             PoolIo {
-                input: last,
+                input: &map.tensor,
                 output: &pooled,
             },
         )?);

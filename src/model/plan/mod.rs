@@ -333,7 +333,7 @@ impl Planner {
         })?;
         if what == Intermediate::Features {
             // Unpooled features stay in a backbone buffer, which may be longer.
-            let len = self.batch * self.config.tokens() * self.graph.backbone.out_channels;
+            let len = self.batch * self.config.tokens() * self.graph.backbone.out_channels();
             let bytes = self.engine.read_bytes(t.buffer()?, 0, (len * 4) as u64)?;
             return Ok(bytemuck::pod_collect_to_vec(&bytes));
         }

@@ -1,0 +1,113 @@
+//! The image encoders DriveSuprim was released with, under their official state_dict names:
+//! ResNet34 ([`resnet`]), V2-99 ([`vovnet`]) and ViT-L/16 ([`vit`]). Each loads strictly
+//! through a [`Loader`], folding what can be folded, and builds its dispatches from the
+//! backbone input `[batch, h, w, 4]` to its last feature map; everything after the map (the
+//! pool to the anchor grid, the memory tokens) is shared.
+
+mod conv_bn;
+pub mod pos_embed;
+mod resnet;
+mod vit;
+mod vovnet;
+
+pub use resnet::ResNet34;
+pub use vit::Vit;
+pub use vovnet::VoVNet;
+
+use crate::error::Result;
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
+use crate::model::config::{BackboneKind, ModelConfig};
+use crate::model::weights::Loader;
+use crate::Size;
+
+/// A backbone's last feature map: `batch` channels-last images of `size` pixels. Image `b`
+/// starts at float `offset + b * image_stride` of `tensor` (packed: offset 0, stride
+/// `size.pixels() * channels`; a ViT's patch tokens follow its class token).
+pub struct FeatureMap {
+    pub tensor: GpuTensor,
+    pub size: Size,
+    pub channels: usize,
+    pub offset: usize,
+    pub image_stride: usize,
+}
+
+impl FeatureMap {
+    pub fn packed(tensor: GpuTensor, size: Size, channels: usize) -> Self {
+        Self {
+            tensor,
+            size,
+            channels,
+            offset: 0,
+            image_stride: size.pixels() * channels,
+        }
+    }
+
+    pub fn is_packed(&self) -> bool {
+        self.offset == 0 && self.image_stride == self.size.pixels() * self.channels
+    }
+}
+
+pub enum Backbone {
+    ResNet34(ResNet34),
+    VoVNet(VoVNet),
+    Vit(Vit),
+}
+
+impl Backbone {
+    /// The configured backbone for `cfg.image_size()` inputs (the size decides which convs run
+    /// as Winograd, and a ViT's positional table is resized for it here).
+    pub fn load(l: &Loader<'_>, cfg: &ModelConfig) -> Result<Self> {
+        let input = cfg.image_size();
+        Ok(match cfg.backbone {
+            BackboneKind::ResNet34 => Backbone::ResNet34(ResNet34::load(l, input)?),
+            BackboneKind::Vov => Backbone::VoVNet(VoVNet::load(l, input)?),
+            BackboneKind::Vit => Backbone::Vit(Vit::load(l, input)?),
+        })
+    }
+
+    pub fn kind(&self) -> BackboneKind {
+        match self {
+            Backbone::ResNet34(_) => BackboneKind::ResNet34,
+            Backbone::VoVNet(_) => BackboneKind::Vov,
+            Backbone::Vit(_) => BackboneKind::Vit,
+        }
+    }
+
+    pub fn out_channels(&self) -> usize {
+        match self {
+            Backbone::ResNet34(b) => b.out_channels,
+            Backbone::VoVNet(b) => b.out_channels,
+            Backbone::Vit(b) => b.dim,
+        }
+    }
+
+    /// Size of the last feature map for an `input`-sized image.
+    pub fn output_size(&self, input: Size) -> Size {
+        match self {
+            Backbone::ResNet34(b) => b.output_size(input),
+            Backbone::VoVNet(b) => b.output_size(input),
+            Backbone::Vit(b) => b.output_size(input),
+        }
+    }
+
+    /// The dispatches from `input` (`[batch, h, w, 4]`, `size` pixels) to the last feature map;
+    /// intermediates come from `arena`.
+    pub fn build(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        (batch, size): (usize, Size),
+        input: &GpuTensor,
+    ) -> Result<(Vec<Dispatch>, FeatureMap)> {
+        match self {
+            Backbone::ResNet34(b) => {
+                let bufs = b.buffers(engine, arena, batch, size);
+                let (work, last) = b.build(engine, &bufs, batch, size, input)?;
+                let map = FeatureMap::packed(last.clone(), b.output_size(size), b.out_channels);
+                Ok((work, map))
+            }
+            Backbone::VoVNet(b) => b.build(engine, arena, (batch, size), input),
+            Backbone::Vit(b) => b.build(engine, arena, (batch, size), input),
+        }
+    }
+}
