@@ -221,3 +221,77 @@ fn report_intermediate_errors() {
         }
     }
 }
+
+/// The command line on V2-99 and ViT weights: camera frames in batches of 1 and 2 (the same
+/// plans), f16, `--rotate`, `augment` views planned with `--stitched` (the 0-degree view is the
+/// official input, so the same plans), and `robustness`.
+#[test]
+fn every_command_runs_on_every_backbone() {
+    use common::cli::{dsup, scratch, text};
+    let parse = |o: &std::process::Output| -> Vec<serde_json::Value> {
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        text(&o.stdout)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    for set in ["golden_vov", "golden_vit"] {
+        let weights = fixture(set, "weights.safetensors");
+        let w = weights.to_str().unwrap();
+        let cfg = planner(set, 1, Precision::F32).config().clone();
+        let size = format!("{}x{}", cfg.image_width, cfg.image_height);
+        let infer = |extra: &[&str]| {
+            let mut args = vec!["infer", "examples/frames", "--weights", w];
+            args.extend_from_slice(extra);
+            parse(&dsup(&args))
+        };
+        let one = infer(&[]);
+        assert_eq!(one.len(), 3, "{set}");
+        let two = infer(&["--batch", "2"]);
+        for (a, b) in one.iter().zip(&two) {
+            assert_eq!(a["vocab_index"], b["vocab_index"], "{set}: batch 2");
+            assert_eq!(a["score"], b["score"], "{set}: batch 2");
+        }
+        assert_eq!(infer(&["--precision", "f16"]).len(), 3, "{set}: f16");
+        let rotated = infer(&["--rotate", "10"]);
+        assert!(rotated.iter().all(|r| r["trajectory_original"].is_array()));
+
+        let out = scratch(&format!("backbone-{set}"));
+        let views = out.join("views");
+        let o = dsup(&[
+            "augment",
+            "examples/frames",
+            "--angle",
+            "0",
+            "--image-size",
+            &size,
+            "--output",
+            views.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{set} augment: {}", text(&o.stderr));
+        let stitched = parse(&dsup(&[
+            "infer",
+            views.to_str().unwrap(),
+            "--stitched",
+            "--weights",
+            w,
+        ]));
+        for (a, b) in one.iter().zip(&stitched) {
+            assert_eq!(a["vocab_index"], b["vocab_index"], "{set}: 0-degree view");
+            assert_eq!(a["score"], b["score"], "{set}: 0-degree view");
+        }
+        let report = out.join("robustness");
+        let o = dsup(&[
+            "robustness",
+            "examples/frames",
+            "--angles",
+            "-10,0,10",
+            "--weights",
+            w,
+            "--output",
+            report.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{set} robustness: {}", text(&o.stderr));
+        assert!(report.join("robustness.json").is_file());
+    }
+}

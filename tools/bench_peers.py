@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
 """Side-by-side frame times: dsup-wgpu against PyTorch eager (and ONNX Runtime when installed) on
-the same machine, the same full-size R34 configuration and the same random weights.
+the same machine, the same full-size configuration of one backbone and the same random weights.
 
     cargo build --release
-    /usr/bin/python3 tools/bench_peers.py --image-size 512x128 --frames 3
+    python3 tools/bench_peers.py --backbone resnet34 --frames 3     # 2048x512
+    python3 tools/bench_peers.py --backbone vov --frames 3          # V2-99, 2048x512
+    python3 tools/bench_peers.py --backbone vit --frames 3          # ViT-L, 1024x256
 
 The PyTorch model is the independent reference of tools/make_golden.py (official module order and
 state_dict names). Its weights are written to a safetensors file that `dsup-wgpu bench` then
@@ -15,7 +17,7 @@ branch). Nothing here is needed by the tests.
 """
 import argparse
 import contextlib
-import json
+import inspect
 import pathlib
 import re
 import statistics
@@ -33,10 +35,12 @@ import make_golden as mg  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
-def full_config(width, height):
-    return dict(widths=[64, 128, 256, 512], d_model=256, heads=8, d_ffn=1024, pos_hidden=1024,
-                decoder_layers=3, refinement_layers=3, anchor_rows=16, anchor_cols=64,
-                image_height=height, image_width=width, top_k=256)
+def full_config(backbone, size):
+    """The official configuration of `backbone` (make_golden.FULL), at `size` if given."""
+    cfg = dict(mg.DECODER_FULL, **mg.FULL[backbone])
+    if size:
+        cfg["image_width"], cfg["image_height"] = size
+    return cfg
 
 
 def median_time(fn, frames):
@@ -182,9 +186,12 @@ def bench_onnx(model, img, status, frames, threads, workdir):
     with exportable_ops(), torch.no_grad():
         # torch 1.13's own constant folding mis-shapes an index into the vocabulary
         # ("shape '[256, 3]' is invalid"); ONNX Runtime folds constants itself.
+        # The TorchScript exporter (torch >= 2.9 defaults to the dynamo one, which needs
+        # onnxscript and traces this model differently).
+        legacy = {"dynamo": False} if "dynamo" in inspect.signature(torch.onnx.export).parameters else {}
         torch.onnx.export(Traced(model), (img, status), str(path), opset_version=17,
                           input_names=["img", "status"], output_names=["trajectory"],
-                          do_constant_folding=False)
+                          do_constant_folding=False, **legacy)
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.intra_op_num_threads = threads
@@ -211,7 +218,8 @@ def bench_wgpu(binary, weights, frames, extra):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--image-size", default="512x128", help="network input WIDTHxHEIGHT (512x128, 2048x512)")
+    ap.add_argument("--backbone", choices=sorted(mg.FULL), default="resnet34")
+    ap.add_argument("--image-size", help="network input WIDTHxHEIGHT (default: the backbone's: 2048x512, ViT 1024x256)")
     ap.add_argument("--frames", type=int, default=3, help="timed frames per engine, after one warm-up")
     ap.add_argument("--threads", type=int, default=2, help="CPU threads for PyTorch and ONNX Runtime")
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
@@ -219,19 +227,24 @@ def main():
     ap.add_argument("--skip-wgpu", action="store_true", help="time the peers only")
     ap.add_argument("--wgpu-args", default="", help="extra arguments for dsup-wgpu bench, as one string: --wgpu-args='--batch 2 --profile'")
     args = ap.parse_args()
-    width, height = (int(v) for v in args.image_size.lower().split("x"))
+    size = tuple(int(v) for v in args.image_size.lower().split("x")) if args.image_size else None
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = full_config(width, height)
+    cfg = full_config(args.backbone, size)
+    width, height = cfg["image_width"], cfg["image_height"]
     model = mg.DriveSuprim(cfg, np.load(args.vocab).astype(np.float32)).eval()
-    mg.randomise(model, torch.Generator().manual_seed(1234))
+    gen = torch.Generator().manual_seed(1234)
+    mg.randomise(model, gen)
+    if args.backbone == "vov":
+        # Activations near unit scale, as in a trained network (no denormal slow paths).
+        mg.calibrate_batch_norms(model._backbone.image_encoder, torch.rand((1, 3, height, width), generator=gen), gen)
     rng = np.random.default_rng(7)
     img = torch.from_numpy(rng.integers(0, 256, (1, 3, height, width)).astype(np.float32) / 255)
     status = torch.zeros(1, 8)
     status[0, 1] = 1.0
     status[0, 4:] = torch.tensor([5.0, 0.1, 0.3, -0.2])
 
-    print(f"config: R34, {width}x{height}, vocabulary {model._trajectory_head.vocab.shape[0]}, top-256, "
+    print(f"config: {args.backbone}, {width}x{height}, vocabulary {model._trajectory_head.vocab.shape[0]}, top-256, "
           f"batch 1, {args.threads} threads; torch {torch.__version__}", flush=True)
     results = {}
     total, vocab = bench_torch(model, img, status, args.frames)
@@ -251,11 +264,8 @@ def main():
             results["onnxruntime"] = ort_time
             print(f"onnxruntime: {ort_time * 1e3:.0f} ms per frame", flush=True)
         if not args.skip_wgpu:
-            weights = tmp / "r34.safetensors"
-            sd = {k: v.detach().numpy() for k, v in model.state_dict().items()
-                  if not k.endswith("num_batches_tracked")}
-            meta = {k: cfg[k] for k in ["image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]}
-            mg.save_safetensors(weights, sd, {"dsup_config": json.dumps(meta),
+            weights = tmp / f"{args.backbone}.safetensors"
+            mg.save_safetensors(weights, mg.state_dict(model), {"dsup_config": mg.metadata(cfg),
                                               "provenance": "random weights from tools/bench_peers.py"})
             results["dsup-wgpu"] = bench_wgpu(args.binary, weights, args.frames, args.wgpu_args.split())
     print("\nms per frame, and each engine's time over dsup-wgpu's (above 1: dsup-wgpu is faster)")

@@ -7,7 +7,11 @@ stripped, `num_batches_tracked` dropped), f32, as safetensors, with the model co
     python3 tools/export_checkpoint.py drivesuprim_r34.ckpt drivesuprim_r34.safetensors \
         [--image-size 512x2048] [--anchors 16x64] [--top-k 256] [--heads 8]
 
+The backbone (ResNet34, V2-99 or ViT-L) is recognised from the tensor names and written into the
+metadata with its defaults (R34 and V2-99: 512x2048 input, 16x64 anchors; ViT-L: 256x1024, 8x32).
+
 Metadata schema (`dsup_config`, every field optional; shapes decide the rest):
+    backbone                    "resnet34", "vov" or "vit" (else recognised from the tensors)
     image_width, image_height   backbone input in pixels (R34/V2-99: 2048x512, ViT-L: 1024x256)
     anchor_rows, anchor_cols    adaptive pool grid = image tokens (16x64; ViT-L 8x32)
     heads                       attention heads (8)
@@ -29,6 +33,12 @@ import numpy as np
 import torch
 
 PREFIX = "agent.model.teacher.model."
+# A tensor only each backbone has, and its official input size and token grid (HxW, rowsxcols).
+BACKBONES = {
+    "resnet34": ("_backbone.image_encoder.conv1.weight", (512, 2048), (16, 64)),
+    "vov": ("_backbone.image_encoder.stem.stem_1/conv.weight", (512, 2048), (16, 64)),
+    "vit": ("_backbone.image_encoder.pretrained.patch_embed.proj.weight", (256, 1024), (8, 32)),
+}
 
 
 def save_safetensors(path, tensors, metadata):
@@ -59,8 +69,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint")
     ap.add_argument("output")
-    ap.add_argument("--image-size", type=pair, default=(512, 2048), help="HxW, default 512x2048")
-    ap.add_argument("--anchors", type=pair, default=(16, 64), help="rowsxcols, default 16x64")
+    ap.add_argument("--image-size", type=pair, help="HxW (default: the backbone's, 512x2048 or 256x1024)")
+    ap.add_argument("--anchors", type=pair, help="rowsxcols (default: the backbone's, 16x64 or 8x32)")
     ap.add_argument("--top-k", type=int, default=256)
     ap.add_argument("--heads", type=int, default=8)
     args = ap.parse_args()
@@ -76,10 +86,16 @@ def main():
     bad = [k for k, v in out.items() if not torch.is_floating_point(v)]
     if bad:
         sys.exit(f"non-float tensors: {bad[:5]}")
+    kinds = [k for k, (marker, _, _) in BACKBONES.items() if marker in out]
+    if len(kinds) != 1:
+        sys.exit(f"cannot tell the backbone: found the marker tensors of {kinds or 'none'} "
+                 f"(expected one of {[m for m, _, _ in BACKBONES.values()]})")
+    backbone = kinds[0]
     tensors = {k: v.detach().float().contiguous().numpy() for k, v in out.items()}
-    (h, w), (ar, ac) = args.image_size, args.anchors
-    config = {"image_height": h, "image_width": w, "anchor_rows": ar, "anchor_cols": ac,
-              "heads": args.heads, "top_k": args.top_k}
+    _, size, anchors = BACKBONES[backbone]
+    (h, w), (ar, ac) = args.image_size or size, args.anchors or anchors
+    config = {"backbone": backbone, "image_height": h, "image_width": w, "anchor_rows": ar,
+              "anchor_cols": ac, "heads": args.heads, "top_k": args.top_k}
     meta = {"dsup_config": json.dumps(config), "source": pathlib.Path(args.checkpoint).name}
     save_safetensors(pathlib.Path(args.output), tensors, meta)
     n = sum(t.size for t in tensors.values())

@@ -183,7 +183,8 @@ class DinoViT(nn.Module):
 
     def forward(self, img):
         b, _, h, w = img.shape
-        rows, cols = h // self.patch, w // self.patch
+        # Plain ints, so a traced export sees constant scale factors.
+        rows, cols = int(h) // self.patch, int(w) // self.patch
         x = self.patch_embed(img)
         x = torch.cat([self.cls_token.expand(b, -1, -1), x], 1)
         x = x + interpolate_pos_embed(self.pos_embed, rows, cols)

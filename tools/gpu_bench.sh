@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Full-size benchmark and per-stage profile on a real GPU through Vulkan.
 #
-#   tools/gpu_bench.sh [WEIGHTS.safetensors]
+#   tools/gpu_bench.sh [resnet34 | vov | vit | WEIGHTS.safetensors]
 #
-# Without an argument the random-weight R34 model (512x2048 input, 8192 vocabulary, top-256) is
-# written by tools/make_golden.py --full, which needs python3 with torch and numpy. Prints the
+# With a backbone name (default resnet34) the random-weight full-size model of that backbone
+# (R34 and V2-99: 512x2048 input; ViT-L: 256x1024; 8192 vocabulary, top-256) is written by
+# tools/make_golden.py --full, which needs python3 with torch and numpy. Prints the
 # adapter, frame time and FPS at batch 1, the stage table, and frames/s at batch 4 and 8, for
 # f32 and f16 weights. Fails if only a software adapter is found. On a machine without network
 # or Rust, set DSUP_WGPU_BIN to a prebuilt binary (target/release/dsup-wgpu from a machine like
@@ -12,10 +13,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-weights="${1:-target/r34_full.safetensors}"
-if [[ ! -f "$weights" ]]; then
-    python3 tools/make_golden.py --full "$weights"
-fi
+choice="${1:-resnet34}"
+case "$choice" in
+    resnet34 | vov | vit)
+        weights="target/${choice}_full.safetensors"
+        if [[ ! -f "$weights" ]]; then
+            python3 tools/make_golden.py --backbone "$choice" --full "$weights"
+        fi
+        ;;
+    *) weights="$choice" ;;
+esac
 if [[ -n "${DSUP_WGPU_BIN:-}" ]]; then
     bin="$DSUP_WGPU_BIN"
 else

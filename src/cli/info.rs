@@ -66,6 +66,7 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
         weights.display(),
         t0.elapsed().as_secs_f64()
     );
+    println!("  backbone {}", planner.backbone_summary());
     println!(
         "  input {}x{}, anchors {}x{} ({} tokens), d_model {}, ffn {}, heads {}, decoder {} + refinement {} layers",
         c.image_width, c.image_height, c.anchor_rows, c.anchor_cols, c.tokens(), c.d_model, c.d_ffn, c.heads,

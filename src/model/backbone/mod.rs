@@ -73,6 +73,16 @@ impl Backbone {
         }
     }
 
+    /// One line on what was loaded.
+    pub fn summary(&self) -> String {
+        let detail = match self {
+            Backbone::ResNet34(b) => format!("{} output channels", b.out_channels),
+            Backbone::VoVNet(b) => b.summary(),
+            Backbone::Vit(b) => b.summary(),
+        };
+        format!("{} ({}): {detail}", self.kind().title(), self.kind().name())
+    }
+
     pub fn out_channels(&self) -> usize {
         match self {
             Backbone::ResNet34(b) => b.out_channels,

@@ -161,6 +161,18 @@ impl Vit {
         })
     }
 
+    pub fn summary(&self) -> String {
+        format!(
+            "width {}, {} blocks, {} heads of {HEAD_DIM}, {}x{} patches, a {} patch grid",
+            self.dim,
+            self.blocks.len(),
+            self.heads,
+            self.patch,
+            self.patch,
+            self.grid
+        )
+    }
+
     /// The patch grid of an `input`-sized image.
     pub fn output_size(&self, input: Size) -> Size {
         Size::new(input.width / self.patch, input.height / self.patch)
@@ -242,8 +254,7 @@ impl Vit {
                 qkv_rows.at(2 * d),
                 View::rows(d).batched(n * d),
             );
-        for (i, b) in self.blocks.iter().enumerate() {
-            let part = format!("block {i}");
+        for b in &self.blocks {
             let h = arena.tensor("vit normed", &[rows, d]);
             let qkv = arena.tensor("vit qkv", &[rows, 3 * d]);
             let o = arena.tensor("vit attention", &[rows, d]);
@@ -251,7 +262,7 @@ impl Vit {
             let h2 = arena.tensor("vit normed", &[rows, d]);
             let f = arena.tensor("vit mlp hidden", &[rows, b.fc1.out_features]);
             let x2 = arena.tensor("vit tokens", &[rows, d]);
-            let steps = [
+            let attention_steps = [
                 self.norm(rows, &x, &b.norm1, &h, engine)?,
                 b.qkv.apply(engine, rows, &h, &qkv, false)?,
                 attention.build(
@@ -266,6 +277,8 @@ impl Vit {
                 b.proj
                     .product(rows)
                     .build(engine, b.proj.io(&o, &x1).addend(&x))?,
+            ];
+            let mlp_steps = [
                 self.norm(rows, &x1, &b.norm2, &h2, engine)?,
                 b.fc1
                     .product(rows)
@@ -275,7 +288,8 @@ impl Vit {
                     .product(rows)
                     .build(engine, b.fc2.io(&f, &x2).addend(&x1))?,
             ];
-            work.extend(steps.into_iter().map(|s| s.in_part(part.clone())));
+            work.extend(attention_steps.into_iter().map(|s| s.in_part("attention")));
+            work.extend(mlp_steps.into_iter().map(|s| s.in_part("mlp")));
             x = x2;
         }
         let normed = arena.tensor("vit output", &[rows, d]);

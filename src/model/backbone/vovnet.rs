@@ -254,6 +254,25 @@ impl VoVNet {
         })
     }
 
+    /// Channels and block counts, stage by stage.
+    pub fn summary(&self) -> String {
+        let stem: Vec<String> = self.stem.iter().map(|c| c.out_c.to_string()).collect();
+        let stages: Vec<String> = self
+            .stages
+            .iter()
+            .map(|s| {
+                let out = s.blocks.last().map_or(0, |b| b.out_c);
+                let n = s.blocks.len();
+                format!("{out} ({n} block{})", if n == 1 { "" } else { "s" })
+            })
+            .collect();
+        format!(
+            "stem {}, stages 2-5 {}, direct convolutions",
+            stem.join("/"),
+            stages.join(", ")
+        )
+    }
+
     /// Size of stage 5's map for an `input`-sized image.
     pub fn output_size(&self, input: Size) -> Size {
         let mut size = input;

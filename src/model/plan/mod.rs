@@ -168,6 +168,11 @@ impl Planner {
         })
     }
 
+    /// What the backbone is, in one line.
+    pub fn backbone_summary(&self) -> String {
+        self.graph.backbone.summary()
+    }
+
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
