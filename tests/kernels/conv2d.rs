@@ -114,6 +114,37 @@ fn resnet_shapes() {
     check(conv(3, 5, 4, 7, 3, 1, 0), true, 6);
 }
 
+/// The V2-99's and the ViT's convs, with the tiles their full-size graphs pick on a software
+/// adapter (`Conv2d::default_tiles`): 32x8 for the stride-1 3x3s and the 16x16 / stride-16
+/// patch embedding, 16x16 for the wide stride-2 stem conv.
+#[test]
+fn v299_and_vit_shapes() {
+    let tiles = |tm, tn| Tiles {
+        tm,
+        tn,
+        wg_x: 8,
+        wg_y: 4,
+    };
+    // The ViT's patch embedding over RGB padded to 4 channels: 2x3 patches, no ReLU.
+    check(
+        conv(32, 48, 4, 20, 16, 16, 0).with_tiles(tiles(32, 8)),
+        false,
+        20,
+    );
+    check(conv(16, 16, 4, 8, 16, 16, 0), false, 21);
+    // An OSA layer (3x3 / stride 1, direct) on an odd map, and the stem's stride-2 conv.
+    check(
+        relu(conv(13, 45, 16, 20, 3, 1, 1)).with_tiles(tiles(32, 8)),
+        false,
+        22,
+    );
+    check(
+        relu(conv(26, 90, 16, 128, 3, 2, 1)).with_tiles(tiles(16, 16)),
+        false,
+        23,
+    );
+}
+
 #[test]
 fn tile_variants() {
     for (i, t) in [

@@ -85,6 +85,30 @@ fn exact_gelu_epilogue() {
             300 + i as u64,
         );
     }
+    // The tiles the full-size ViT's MLP gets: 16x16 on a software adapter (3 x 1025 rows,
+    // 4096 columns), 4x4 in 16x8 workgroups on a GPU; ragged edges on both axes.
+    let software = Tiles {
+        tm: 16,
+        tn: 16,
+        wg_x: 8,
+        wg_y: 4,
+    };
+    let gpu = Tiles {
+        tm: 4,
+        tn: 4,
+        wg_x: 16,
+        wg_y: 8,
+    };
+    for (i, (tiles, (m, n, k))) in [(software, (131, 200, 68)), (gpu, (77, 140, 36))]
+        .into_iter()
+        .enumerate()
+    {
+        let p = Matmul::new(m, n, k)
+            .b_layout(BLayout::RowMajor)
+            .gelu(true)
+            .with_tiles(tiles);
+        check(p, true, 310 + i as u64);
+    }
     let e = engine();
     let t = e.tensor("t", &[64]).unwrap();
     let product = Matmul::new(4, 4, 4).gelu(true);
