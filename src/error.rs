@@ -21,8 +21,10 @@ pub enum Error {
     #[error("shader '{kernel}' failed to compile: {message}")]
     Shader { kernel: String, message: String },
 
-    #[error("GPU validation error in {context}: {message}")]
-    Validation { context: String, message: String },
+    /// wgpu reported a validation or out-of-memory error while the planner created or
+    /// submitted work: `context` names what it was doing.
+    #[error("GPU error in {context}: {message}")]
+    Gpu { context: String, message: String },
 
     #[error("GPU readback failed: {0}")]
     Readback(String),
@@ -46,6 +48,10 @@ pub enum Error {
 
     #[error("tensor '{name}': {detail}")]
     Tensor { name: String, detail: String },
+
+    /// An application texture the planner cannot read as the camera it stands for.
+    #[error("texture '{name}': {detail}")]
+    Texture { name: String, detail: String },
 
     #[error("invalid input: {0}")]
     Input(String),

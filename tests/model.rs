@@ -586,7 +586,7 @@ fn two_batches_can_be_in_flight() {
         .submit(&frames[..1])
         .err()
         .expect("a third batch must wait");
-    assert!(err.to_string().contains("already submitted"), "{err}");
+    assert!(err.to_string().contains("already recorded"), "{err}");
     assert_eq!((first.len(), second.len()), (2, 1));
     // Read in either order; each is its own batch's plans.
     let b = second.wait().unwrap();

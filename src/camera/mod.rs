@@ -2,8 +2,10 @@
 //! order of the stitched strip and of the five-camera panorama, and the GPU upload that turns
 //! camera bytes into the model input.
 
+mod textures;
 mod upload;
 
+pub use textures::{CameraTextures, TextureInputs, CAMERA_TEXTURE_FORMATS};
 pub use upload::{CameraUpload, InputKind};
 
 use crate::kernels::preprocess::{Segment, StitchLayout};

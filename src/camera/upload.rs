@@ -24,6 +24,15 @@ pub enum InputKind {
 impl InputKind {
     pub const ALL: [InputKind; 3] = [InputKind::Cameras, InputKind::Stitched, InputKind::Panorama];
 
+    /// The position of the kind in [`InputKind::ALL`].
+    pub fn index(self) -> usize {
+        match self {
+            InputKind::Cameras => 0,
+            InputKind::Stitched => 1,
+            InputKind::Panorama => 2,
+        }
+    }
+
     /// The images' names, in upload order.
     pub fn names(self) -> &'static [&'static str] {
         match self {

@@ -303,16 +303,7 @@ impl Engine {
     pub fn run(&self, work: &[&Dispatch]) -> Result<()> {
         let mut encoder = self.device().create_command_encoder(&Default::default());
         encode(self, &mut encoder, work.iter().copied(), None)?;
-        let scope = self
-            .device()
-            .push_error_scope(wgpu::ErrorFilter::Validation);
-        self.queue().submit([encoder.finish()]);
-        if let Some(err) = pollster::block_on(scope.pop()) {
-            return Err(Error::Validation {
-                context: "submit".into(),
-                message: err.to_string(),
-            });
-        }
+        self.checked("submit", || self.queue().submit([encoder.finish()]))?;
         self.device()
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::Readback(e.to_string()))?;

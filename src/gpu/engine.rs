@@ -32,7 +32,7 @@ pub struct Engine {
 struct Inner {
     device: wgpu::Device,
     queue: wgpu::Queue,
-    info: Option<wgpu::AdapterInfo>,
+    info: wgpu::AdapterInfo,
     pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
     pool: crate::gpu::BufferPool,
     /// Bytes of every tensor buffer, texture mirror and staging buffer created so far.
@@ -76,7 +76,7 @@ impl Engine {
             .pipeline_cache_dir
             .as_deref()
             .and_then(|dir| DiskCache::open(&device, &info, dir));
-        let mut engine = Self::wrap(device, queue, Some(info));
+        let mut engine = Self::wrap(device, queue, info);
         if let Some(inner) = Arc::get_mut(&mut engine.inner) {
             inner.disk_cache = cache;
         }
@@ -92,9 +92,16 @@ impl Engine {
         }
     }
 
-    /// Runs on a device the application already owns. No instance or adapter is created; the
-    /// device's own limits are checked against what the kernels need.
-    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue) -> Result<Self> {
+    /// Runs on a device the application already owns, created from the adapter `info`
+    /// describes (`adapter.get_info()`): the kernels' tile choices depend on the kind of
+    /// adapter (a software rasteriser wants other tiles than a GPU). No instance or adapter is
+    /// created; the device's own limits are checked against what the kernels need. The
+    /// application keeps using its device and queue; the engine holds clones of them.
+    pub fn from_device(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        info: wgpu::AdapterInfo,
+    ) -> Result<Self> {
         let limits = device.limits();
         let needed = wgpu::Limits {
             max_storage_buffers_per_shader_stage: 8,
@@ -102,11 +109,12 @@ impl Engine {
             max_compute_invocations_per_workgroup: 256,
             ..wgpu::Limits::downlevel_defaults()
         };
-        adapter::check_limits("application device", &needed, &limits)?;
-        Ok(Self::wrap(device, queue, None))
+        let name = format!("application device on {}", adapter::describe(&info));
+        adapter::check_limits(&name, &needed, &limits)?;
+        Ok(Self::wrap(device, queue, info))
     }
 
-    fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: Option<wgpu::AdapterInfo>) -> Self {
+    fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
         Self {
             inner: Arc::new(Inner {
                 device,
@@ -132,20 +140,18 @@ impl Engine {
         &self.inner.queue
     }
 
-    /// `None` when the engine was built from an application's device.
-    pub fn adapter_info(&self) -> Option<&wgpu::AdapterInfo> {
-        self.inner.info.as_ref()
+    /// The adapter the device was created on.
+    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.inner.info
     }
 
     pub fn adapter_description(&self) -> String {
-        match &self.inner.info {
-            Some(info) => adapter::describe(info),
-            None => "application-provided device".to_string(),
-        }
+        adapter::describe(&self.inner.info)
     }
 
+    /// Whether the adapter is a software rasteriser (lavapipe, WARP, SwiftShader).
     pub fn is_software(&self) -> bool {
-        matches!(&self.inner.info, Some(i) if i.device_type == wgpu::DeviceType::Cpu)
+        self.inner.info.device_type == wgpu::DeviceType::Cpu
     }
 
     pub fn features(&self) -> wgpu::Features {
@@ -197,6 +203,29 @@ impl Engine {
 
     pub fn pipeline_count(&self) -> usize {
         self.lock_pipelines().len()
+    }
+
+    /// Runs `f` inside validation and out-of-memory error scopes: an error wgpu reports for
+    /// what `f` created or submitted becomes [`Error::Gpu`] naming `context`, instead of
+    /// reaching the device's uncaptured-error handler (which panics by default). The scopes
+    /// are the calling thread's, so concurrent callers do not see each other's errors. The
+    /// scopes resolve without waiting for the GPU on native backends.
+    pub fn checked<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let device = self.device();
+        let memory = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let value = f();
+        let errors = [
+            pollster::block_on(validation.pop()),
+            pollster::block_on(memory.pop()),
+        ];
+        match errors.into_iter().flatten().next() {
+            None => Ok(value),
+            Some(e) => Err(Error::Gpu {
+                context: context.to_string(),
+                message: e.to_string(),
+            }),
+        }
     }
 
     fn lock_pipelines(&self) -> std::sync::MutexGuard<'_, HashMap<PipelineKey, Arc<Pipeline>>> {

@@ -12,6 +12,7 @@ pub mod gather;
 pub mod layernorm;
 pub mod matmul;
 pub mod partial_sums;
+pub mod plan_output;
 pub mod pool;
 pub mod preprocess;
 pub mod scoring;
@@ -37,9 +38,11 @@ pub const ALL: &[&Kernel] = &[
     &matmul::MATMUL_TEX_PARTIALS,
     &matmul::SCALAR,
     &partial_sums::KERNEL,
+    &plan_output::KERNEL,
     &pool::MAX,
     &pool::ADAPTIVE,
     &preprocess::KERNEL,
+    &preprocess::TEXTURES,
     &scoring::KERNEL,
     &space_to_depth::KERNEL,
     &squeeze_excite::MEAN,

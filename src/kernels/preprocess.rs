@@ -10,14 +10,42 @@ use crate::Size;
 
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "preprocess",
-    source: include_str!("../../shaders/preprocess.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/stitch_resize.wgsl"),
+        include_str!("../../shaders/preprocess.wgsl")
+    ),
     entry: "main",
     bindings: &[
         Access::Uniform,
         Access::Read,
         Access::Read,
+        Access::ReadWrite,
+        Access::Read,
+    ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
+};
+
+/// The same crop, stitch and resize reading an application's textures (one per segment). Its
+/// dispatches are bound per call (see `camera::textures`), so the bindings here only shape the
+/// layout.
+pub(crate) const TEXTURES: Kernel = Kernel {
+    name: "preprocess_textures",
+    source: concat!(
+        include_str!("../../shaders/stitch_resize.wgsl"),
+        include_str!("../../shaders/preprocess_textures.wgsl")
+    ),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
         Access::Read,
         Access::ReadWrite,
+        Access::Texture,
+        Access::Texture,
+        Access::Texture,
+        Access::Texture,
+        Access::Texture,
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
@@ -211,10 +239,45 @@ impl Preprocess {
             kernel: &KERNEL,
             spec: Spec::new(),
             params: bytemuck::bytes_of(&params),
-            tensors: &[io.pixels, &self.coeffs, &self.to_unit, io.out],
+            tensors: &[&self.coeffs, &self.to_unit, io.out, io.pixels],
             groups: grid_2d(groups(what, pixels_out, WG)?),
             flops: (pixels_out * 30) as f64,
         })
+    }
+
+    /// The texture variant's uniform for this layout with its window at `x_origin`, written
+    /// from pixel `out_offset`; `srgb[i]` says whether segment `i`'s texture view decodes sRGB.
+    pub(crate) fn texture_params(
+        &self,
+        x_origin: usize,
+        out_offset: usize,
+        srgb: &[bool],
+    ) -> Result<Vec<u8>> {
+        let mut moved = self.layout.clone();
+        moved.x_origin = x_origin;
+        check_window(&moved)?;
+        let mut params = Self {
+            layout: moved,
+            out_offset,
+            coeffs: self.coeffs.clone(),
+            to_unit: self.to_unit.clone(),
+            out: self.out,
+        }
+        .params()?;
+        for (seg, &s) in params.seg.iter_mut().zip(srgb) {
+            seg.source = u32::from(s);
+        }
+        Ok(bytemuck::bytes_of(&params).to_vec())
+    }
+
+    /// The resize coefficients and the byte-to-unit table the kernel reads.
+    pub(crate) fn tables(&self) -> (&GpuTensor, &GpuTensor) {
+        (&self.coeffs, &self.to_unit)
+    }
+
+    /// The grid of one dispatch.
+    pub(crate) fn grid(&self) -> Result<[u32; 3]> {
+        Ok(grid_2d(groups("preprocess", self.out.pixels(), WG)?))
     }
 
     fn params(&self) -> Result<Params> {
@@ -223,7 +286,7 @@ impl Preprocess {
         let mut seg = [SegmentParams::zeroed(); MAX_SEGMENTS];
         for (dst, s) in seg.iter_mut().zip(&l.segments) {
             *dst = SegmentParams {
-                byte_offset: to_u32(what, s.byte_offset)?,
+                source: to_u32(what, s.byte_offset)?,
                 image_width: to_u32(what, s.image_width)?,
                 crop_x0: to_u32(what, s.crop_x0)?,
                 width: to_u32(what, s.width)?,
@@ -246,7 +309,7 @@ impl Preprocess {
 #[repr(C)]
 #[derive(Copy, Clone, Pod, Zeroable)]
 struct SegmentParams {
-    byte_offset: u32,
+    source: u32,
     image_width: u32,
     crop_x0: u32,
     width: u32,

@@ -13,4 +13,7 @@ pub mod weights;
 pub use config::{ModelConfig, Overrides, ScoreWeights};
 pub use frame::{Candidate, EgoStatus, Frame, FrameImages, Plan, RgbImage, StatusCheck};
 pub use heads::Head;
-pub use plan::{Intermediate, PendingPlans, Planner, PlannerOptions};
+pub use plan::{
+    Intermediate, PendingPlans, PlanLayout, Planner, PlannerOptions, RecordedPlans, TextureFrame,
+    IN_FLIGHT,
+};

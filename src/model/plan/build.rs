@@ -4,7 +4,8 @@
 
 use super::features::{self, Features};
 use super::inputs::Inputs;
-use super::readback::ReadbackLayout;
+use super::output::PlanLayout;
+use super::readback::Readback;
 use super::refine::{self, Refinement};
 use super::select::{self, Selection};
 use super::stage1::{self, Stage1};
@@ -12,6 +13,7 @@ use super::vocabulary::{self, Vocabulary};
 use super::{Ctx, Intermediate, PlannerOptions};
 use crate::error::{Error, Result};
 use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, MemoryPlan, Schedule, Step};
+use crate::kernels::plan_output::{PlanOutput, PlanOutputIo};
 use crate::model::config::ModelConfig;
 use crate::model::graph::Graph;
 
@@ -27,7 +29,7 @@ pub(super) struct Built {
     pub frame_vocab: Vec<Dispatch>,
     /// The frame after preprocessing: backbone through refinement.
     pub core: Vec<Dispatch>,
-    pub readback: ReadbackLayout,
+    pub readback: Readback,
     pub schedule: Schedule,
     pub memory: MemoryPlan,
     refine_layers: usize,
@@ -70,13 +72,21 @@ impl Built {
         .into_iter()
         .chain((0..self.refine_layers).map(Intermediate::RefinementLayerLogits));
         let mut t: Vec<&GpuTensor> = all.filter_map(|w| self.intermediate(w)).collect();
-        t.extend(self.readback.tensors());
+        t.push(&self.readback.plans);
         t
     }
 }
 
 /// Every stage's tensors and dispatches, recorded.
-type Stages = (Inputs, Vocabulary, Features, Stage1, Selection, Refinement);
+type Stages = (
+    Inputs,
+    Vocabulary,
+    Features,
+    Stage1,
+    Selection,
+    Refinement,
+    (Dispatch, GpuTensor, PlanLayout),
+);
 
 fn record(ctx: &mut Ctx<'_>, opts: &PlannerOptions) -> Result<Stages> {
     if !opts.cache_vocabulary && ctx.batch != 1 {
@@ -90,7 +100,45 @@ fn record(ctx: &mut Ctx<'_>, opts: &PlannerOptions) -> Result<Stages> {
     let stage1 = stage1::build(ctx, &vocab, &feats)?;
     let sel = select::build(ctx, &stage1.decoded)?;
     let refine = refine::build(ctx, &sel, &feats.refine_memory, opts.refine_all_layers)?;
-    Ok((inputs, vocab, feats, stage1, sel, refine))
+    let output = plan_output(ctx, &sel, &refine)?;
+    Ok((inputs, vocab, feats, stage1, sel, refine, output))
+}
+
+/// The plan records: a buffer of its own (not shared with any intermediate, so an application
+/// can read it after a run), written by the frame's last dispatch.
+fn plan_output(
+    ctx: &mut Ctx<'_>,
+    sel: &Selection,
+    refine: &Refinement,
+) -> Result<(Dispatch, GpuTensor, PlanLayout)> {
+    let (b, k, pc) = (ctx.batch, ctx.cfg.top_k, ctx.cfg.pose_floats());
+    let layout = PlanLayout::new(b, k, pc);
+    let shape = [b, layout.stride];
+    let plans = if ctx.dry {
+        ctx.arena.tensor("plans", &shape)
+    } else {
+        ctx.engine.tensor("plans", &shape)?
+    };
+    let dispatch = PlanOutput {
+        batch: b,
+        k,
+        pose_floats: pc,
+        stride: layout.stride,
+    }
+    .build(
+        ctx.engine,
+        PlanOutputIo {
+            top_idx: &sel.top_idx,
+            top_val: &sel.top_val,
+            refine_scores: &refine.scores,
+            best_idx: &refine.best_idx,
+            best_val: &refine.best_val,
+            best_traj: &refine.best_traj,
+            plans: &plans,
+        },
+    )?
+    .in_stage("output");
+    Ok((dispatch, plans, layout))
 }
 
 fn context<'a>(
@@ -145,8 +193,10 @@ pub(super) fn build(
     opts: &PlannerOptions,
 ) -> Result<Built> {
     let mut ctx = context(engine, cfg, graph, batch);
-    let (inputs, mut vocab, mut feats, mut stage1, mut sel, mut refine) = record(&mut ctx, opts)?;
-    let readback = ReadbackLayout::new(engine, &sel, &refine, (cfg.top_k, cfg.pose_floats()));
+    let (inputs, mut vocab, mut feats, mut stage1, mut sel, mut refine, output) =
+        record(&mut ctx, opts)?;
+    let (output_dispatch, plans, layout) = output;
+    let readback = Readback::new(engine, plans, layout);
     let vocab_work = std::mem::take(&mut vocab.work);
     let (load, frame_vocab) = if opts.cache_vocabulary {
         (vocab_work, Vec::new())
@@ -161,6 +211,7 @@ pub(super) fn build(
     ]
     .into_iter()
     .flat_map(std::mem::take)
+    .chain([output_dispatch])
     .collect();
     let mut built = Built {
         inputs,

@@ -5,7 +5,7 @@ use std::sync::{Mutex, MutexGuard};
 
 use super::Ctx;
 use crate::augment::rotation::window_start;
-use crate::camera::{CameraUpload, InputKind};
+use crate::camera::{CameraTextures, CameraUpload, InputKind, TextureInputs};
 use crate::error::{Error, Result};
 use crate::gpu::{Dispatch, Engine, GpuTensor};
 use crate::model::frame::{EgoStatus, Frame, FrameImages, StatusCheck};
@@ -21,20 +21,13 @@ pub(super) struct Inputs {
     /// whole run (uploads, the frame, the readback) and while intermediates are read, it
     /// serialises everything a run touches, not only these buffers.
     slots: Mutex<Vec<Vec<CameraUpload>>>,
+    /// Application textures into the same input (absent while only sizing a batch).
+    textures: Option<TextureInputs>,
 }
 
 /// The input slots, locked for one run.
 pub(super) struct Locked<'a> {
     slots: MutexGuard<'a, Vec<Vec<CameraUpload>>>,
-}
-
-/// The position of `kind` in [`InputKind::ALL`].
-fn kind_index(kind: InputKind) -> usize {
-    match kind {
-        InputKind::Cameras => 0,
-        InputKind::Stitched => 1,
-        InputKind::Panorama => 2,
-    }
 }
 
 impl Inputs {
@@ -62,11 +55,17 @@ impl Inputs {
                     .collect::<Result<Vec<_>>>()
             })
             .collect::<Result<Vec<_>>>()?;
+        let textures = if ctx.dry {
+            None
+        } else {
+            Some(TextureInputs::new(ctx.engine, model)?)
+        };
         Ok(Self {
             input,
             status,
             model,
             slots: Mutex::new(slots),
+            textures,
         })
     }
 
@@ -74,6 +73,24 @@ impl Inputs {
         Locked {
             slots: self.slots.lock().unwrap_or_else(|p| p.into_inner()),
         }
+    }
+
+    /// The texture path (always there outside a dry run).
+    pub fn textures(&self) -> Result<&TextureInputs> {
+        self.textures
+            .as_ref()
+            .ok_or_else(|| Error::Input("a plan sized without memory reads no textures".into()))
+    }
+
+    /// Checks one frame of textures against what the planner can take.
+    pub fn validate_textures(
+        &self,
+        frame: &CameraTextures<'_>,
+        check: StatusCheck,
+        status: &EgoStatus,
+    ) -> Result<()> {
+        self.textures()?.validate(frame)?;
+        status.validate(check)
     }
 
     /// Checks one frame against what the planner can take.
@@ -114,7 +131,7 @@ impl Locked<'_> {
         let upload = self
             .slots
             .get_mut(slot)
-            .and_then(|s| s.get_mut(kind_index(kind)))
+            .and_then(|s| s.get_mut(kind.index()))
             .ok_or_else(|| Error::Input(format!("no input slot {slot}")))?;
         let bytes: Vec<&[u8]> = frame
             .images
@@ -134,7 +151,7 @@ impl Locked<'_> {
         frames
             .iter()
             .zip(self.slots.iter())
-            .map(|(f, slot)| slot[kind_index(f.images.kind())].dispatch())
+            .map(|(f, slot)| slot[f.images.kind().index()].dispatch())
             .collect()
     }
 }

@@ -9,6 +9,7 @@
 mod build;
 mod features;
 mod inputs;
+mod output;
 mod readback;
 mod refine;
 mod run;
@@ -29,7 +30,9 @@ use crate::model::heads::Head;
 use crate::model::weights::{Loader, WeightFile};
 use run::Source;
 
-pub use run::PendingPlans;
+pub use output::PlanLayout;
+pub use readback::IN_FLIGHT;
+pub use run::{PendingPlans, RecordedPlans, TextureFrame};
 
 #[derive(Clone, Debug)]
 pub struct PlannerOptions {
@@ -236,7 +239,7 @@ impl Planner {
         let mut out = Vec::with_capacity(frames.len());
         for chunk in frames.chunks(self.batch) {
             let pending =
-                self.submit_source(Source::Frames(chunk), chunk_statuses(chunk), None, true)?;
+                self.submit_source(Source::Frames(chunk), &chunk_statuses(chunk), None, true)?;
             out.extend(pending.wait()?);
         }
         Ok(out)
@@ -282,11 +285,24 @@ impl Planner {
         for chunk in frames.chunks(self.batch) {
             let source = Source::Frames(chunk);
             let pending =
-                self.submit_source(source, chunk_statuses(chunk), Some(&mut prof), true)?;
+                self.submit_source(source, &chunk_statuses(chunk), Some(&mut prof), true)?;
             plans.extend(pending.wait()?);
             timings.extend(prof.finish(&self.engine)?);
         }
         Ok((plans, timings))
+    }
+
+    /// Plans frames whose images are the application's textures (see [`Planner::record`] for
+    /// what they must be), one batch per submit, blocking until each is read back.
+    pub fn plan_textures(&self, frames: &[TextureFrame<'_>]) -> Result<Vec<Plan>> {
+        self.validate_textures(frames)?;
+        let mut out = Vec::with_capacity(frames.len());
+        for chunk in frames.chunks(self.batch) {
+            let statuses: Vec<EgoStatus> = chunk.iter().map(|f| f.status).collect();
+            let pending = self.submit_source(Source::Textures(chunk), &statuses, None, true)?;
+            out.extend(pending.wait()?);
+        }
+        Ok(out)
     }
 
     /// Plans frames whose backbone input already lives on the GPU: `input` is
@@ -294,6 +310,23 @@ impl Planner {
     /// channel (what the preprocess kernel writes), for example produced by the application's
     /// own shaders on the same device. It is copied into the planner's input on the GPU.
     pub fn plan_gpu_input(&self, input: &GpuTensor, statuses: &[EgoStatus]) -> Result<Vec<Plan>> {
+        let (buffer, frame_bytes) = self.gpu_input(input, statuses)?;
+        let mut out = Vec::with_capacity(statuses.len());
+        for (c, chunk) in statuses.chunks(self.batch).enumerate() {
+            let first = (c * self.batch) as u64;
+            let copy = (first * frame_bytes, chunk.len() as u64 * frame_bytes);
+            let pending = self.submit_source(Source::Gpu(buffer, copy), chunk, None, true)?;
+            out.extend(pending.wait()?);
+        }
+        Ok(out)
+    }
+
+    /// Checks a GPU input tensor and its statuses; its buffer and the bytes of one frame.
+    fn gpu_input<'t>(
+        &self,
+        input: &'t GpuTensor,
+        statuses: &[EgoStatus],
+    ) -> Result<(&'t wgpu::Buffer, u64)> {
         let size = self.config.image_size();
         let n = statuses.len();
         let shape = [n, size.height, size.width, 4];
@@ -313,22 +346,27 @@ impl Planner {
                 buffer.usage()
             )));
         }
-        let frame_bytes = (size.pixels() * 4 * 4) as u64;
-        let mut out = Vec::with_capacity(n);
-        for (c, chunk) in statuses.chunks(self.batch).enumerate() {
-            let first = (c * self.batch) as u64;
-            let copy = (first * frame_bytes, chunk.len() as u64 * frame_bytes);
-            let pending =
-                self.submit_source(Source::Gpu(buffer, copy), chunk.to_vec(), None, true)?;
-            out.extend(pending.wait()?);
-        }
-        Ok(out)
+        Ok((buffer, (size.pixels() * 4 * 4) as u64))
     }
 
-    /// Reads an intermediate tensor of the last planned batch. Batch slots past that batch's
-    /// frames hold unspecified data (their memory may have served other tensors since).
+    /// The plans of the last batch the GPU ran, one record per batch slot as [`PlanLayout`]
+    /// describes, for an application to bind (`STORAGE`, `COPY_SRC`) after that batch's
+    /// submission and before the next one's. Slots past that batch's frames hold older
+    /// records.
+    pub fn plans_buffer(&self) -> Result<&wgpu::Buffer> {
+        self.plan.readback.plans.buffer()
+    }
+
+    /// The layout of [`Planner::plans_buffer`].
+    pub fn plan_layout(&self) -> PlanLayout {
+        self.plan.readback.layout
+    }
+
+    /// Reads an intermediate tensor of the last batch the GPU ran. Batch slots past that
+    /// batch's frames hold unspecified data (their memory may have served other tensors
+    /// since); while other threads plan, "last" is whichever batch the queue ran last.
     pub fn read_intermediate(&self, what: Intermediate) -> Result<Vec<f32>> {
-        // Not while a run rewrites them.
+        // Not between another host batch's uploads and its submit.
         let _run = self.plan.inputs.lock();
         let t = self.plan.intermediate(what).ok_or_else(|| {
             Error::Input(format!(

@@ -1,102 +1,75 @@
-//! The one small readback per batch: where each selection lands in a staging buffer, the
-//! copies that put it there, and the plans parsed back out of it. There are
-//! [`IN_FLIGHT`] staging buffers, so the next batch can be submitted before the last one is read.
+//! The one small readback per batch: the plan records (see [`PlanLayout`]) copied into one of
+//! [`IN_FLIGHT`] staging buffers, mapped asynchronously once the batch is on the queue, parsed
+//! when the map lands. The next batch can be submitted before the last one is read.
 
-use std::sync::{Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
+use std::task::Waker;
 
-use super::refine::Refinement;
-use super::select::Selection;
+use super::output::PlanLayout;
 use crate::error::{Error, Result};
 use crate::gpu::{Engine, GpuTensor};
-use crate::model::frame::{Candidate, Plan};
-
-/// What is read back, in staging order.
-pub(super) struct ReadbackLayout {
-    top_idx: Part,
-    top_val: Part,
-    refine_scores: Part,
-    best_idx: Part,
-    best_val: Part,
-    best_traj: Part,
-    staging: [wgpu::Buffer; IN_FLIGHT],
-    /// Which staging buffers a submitted batch still has to be read from, and a signal when
-    /// one is given back.
-    busy: Mutex<[bool; IN_FLIGHT]>,
-    freed: Condvar,
-    words: u64,
-    k: usize,
-    pose_floats: usize,
-}
+use crate::model::frame::Plan;
 
 /// Batches that may be submitted and not yet read back.
 pub const IN_FLIGHT: usize = 2;
 
-/// One tensor's words at `offset` words into the staging buffer.
-struct Part {
-    tensor: GpuTensor,
-    offset: usize,
-    words: usize,
+pub(super) struct Readback {
+    /// The plan records the last dispatch of a frame writes.
+    pub plans: GpuTensor,
+    pub layout: PlanLayout,
+    staging: [wgpu::Buffer; IN_FLIGHT],
+    /// Which staging buffers a recorded batch still has to be read from, and a signal when one
+    /// is given back.
+    busy: Mutex<[bool; IN_FLIGHT]>,
+    freed: Condvar,
 }
 
-impl ReadbackLayout {
-    /// `k` candidates and `pose_floats` floats of trajectory per frame.
-    pub fn new(
-        engine: &Engine,
-        sel: &Selection,
-        refine: &Refinement,
-        (k, pose_floats): (usize, usize),
-    ) -> Self {
-        let mut at = 0;
-        let mut part = |t: &GpuTensor| {
-            let p = Part {
-                tensor: t.clone(),
-                offset: at,
-                words: t.len(),
-            };
-            at += t.len();
-            p
-        };
-        let (top_idx, top_val, refine_scores) =
-            (part(&sel.top_idx), part(&sel.top_val), part(&refine.scores));
-        let (best_idx, best_val, best_traj) = (
-            part(&refine.best_idx),
-            part(&refine.best_val),
-            part(&refine.best_traj),
-        );
-        let words = at as u64;
+/// How the map of one staging buffer stands; the map callback fills it in (on whichever thread
+/// polls the device) and wakes the future waiting on it.
+#[derive(Default)]
+pub(super) struct MapState {
+    inner: Mutex<MapInner>,
+}
+
+#[derive(Default)]
+struct MapInner {
+    result: Option<std::result::Result<(), String>>,
+    waker: Option<Waker>,
+}
+
+impl MapState {
+    /// The map's outcome once it landed; otherwise `waker` (if any) is woken when it does.
+    pub fn outcome(&self, waker: Option<&Waker>) -> Option<std::result::Result<(), String>> {
+        let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        if inner.result.is_none() {
+            if let Some(w) = waker {
+                inner.waker = Some(w.clone());
+            }
+        }
+        inner.result.clone()
+    }
+
+    fn land(&self, result: std::result::Result<(), String>) {
+        let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        inner.result = Some(result);
+        if let Some(w) = inner.waker.take() {
+            w.wake();
+        }
+    }
+}
+
+impl Readback {
+    pub fn new(engine: &Engine, plans: GpuTensor, layout: PlanLayout) -> Self {
         Self {
-            k,
-            pose_floats,
-            top_idx,
-            top_val,
-            refine_scores,
-            best_idx,
-            best_val,
-            best_traj,
-            staging: [(); IN_FLIGHT].map(|_| engine.staging(words * 4)),
+            staging: [(); IN_FLIGHT].map(|_| engine.staging(layout.bytes())),
+            plans,
+            layout,
             busy: Mutex::new([false; IN_FLIGHT]),
             freed: Condvar::new(),
-            words,
         }
     }
 
-    fn parts(&self) -> [&Part; 6] {
-        [
-            &self.top_idx,
-            &self.top_val,
-            &self.refine_scores,
-            &self.best_idx,
-            &self.best_val,
-            &self.best_traj,
-        ]
-    }
-
-    /// The tensors the host reads after a frame.
-    pub fn tensors(&self) -> impl Iterator<Item = &GpuTensor> {
-        self.parts().into_iter().map(|p| &p.tensor)
-    }
-
-    /// Claims a free staging buffer for a batch about to be submitted. With `block`, waits for
+    /// Claims a free staging buffer for a batch about to be recorded. With `block`, waits for
     /// one to be given back (a caller must not hold a pending batch then: its own could be the
     /// one it waits for); without, fails when all are taken.
     pub fn claim(&self, block: bool) -> Result<usize> {
@@ -108,15 +81,15 @@ impl ReadbackLayout {
             }
             if !block {
                 return Err(Error::Input(format!(
-                    "{IN_FLIGHT} batches are already submitted and not read back; wait for one first"
+                    "{IN_FLIGHT} batches are already recorded and not read back; read one first"
                 )));
             }
             busy = self.freed.wait(busy).unwrap_or_else(|p| p.into_inner());
         }
     }
 
-    /// Gives a staging buffer back (after it was read, or when its batch is abandoned: a later
-    /// copy into it is queued after the earlier one, so reuse is safe either way).
+    /// Gives a staging buffer back (after it was read, or when its batch is abandoned before
+    /// its map started: a later copy into it is queued after the earlier one).
     pub fn release(&self, slot: usize) {
         let mut busy = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(b) = busy.get_mut(slot) {
@@ -125,54 +98,47 @@ impl ReadbackLayout {
         self.freed.notify_one();
     }
 
-    /// Copies every part into staging buffer `slot`, after the frame's dispatches.
+    /// Copies the plan records into staging buffer `slot`, after the frame's dispatches.
     pub fn record(&self, encoder: &mut wgpu::CommandEncoder, slot: usize) -> Result<()> {
-        let staging = &self.staging[slot];
-        for p in self.parts() {
-            encoder.copy_buffer_to_buffer(
-                p.tensor.buffer()?,
-                0,
-                staging,
-                p.offset as u64 * 4,
-                p.words as u64 * 4,
-            );
-        }
+        encoder.copy_buffer_to_buffer(
+            self.plans.buffer()?,
+            0,
+            &self.staging[slot],
+            0,
+            self.layout.bytes(),
+        );
         Ok(())
     }
 
-    /// Maps staging buffer `slot` (after its batch was submitted) and parses the plans of the
-    /// first `frames` batch slots.
-    pub fn read(&self, engine: &Engine, slot: usize, frames: usize) -> Result<Vec<Plan>> {
-        let bytes = engine.map_staging(&self.staging[slot], self.words * 4)?;
-        let words: Vec<u32> = bytemuck::pod_collect_to_vec(&bytes);
-        let slice = |p: &Part, slot: usize, per: usize| {
-            let start = p.offset + slot * per;
-            &words[start..start + per]
+    /// Starts mapping staging buffer `slot`; its copy must be on the queue already.
+    pub fn start_map(&self, slot: usize) -> Arc<MapState> {
+        let state = Arc::new(MapState::default());
+        let landed = Arc::clone(&state);
+        self.staging[slot]
+            .slice(..)
+            .map_async(wgpu::MapMode::Read, move |r| {
+                landed.land(r.map_err(|e| e.to_string()));
+            });
+        state
+    }
+
+    /// Unmaps staging buffer `slot` without reading it (an abandoned batch).
+    pub fn unmap(&self, slot: usize) {
+        self.staging[slot].unmap();
+    }
+
+    /// The plans of the first `frames` slots from mapped staging buffer `slot`, which is then
+    /// unmapped.
+    pub fn read_mapped(&self, slot: usize, frames: usize) -> Result<Vec<Plan>> {
+        let staging = &self.staging[slot];
+        let words: Vec<u32> = {
+            let view = staging
+                .slice(..)
+                .get_mapped_range()
+                .map_err(|e| Error::Readback(e.to_string()))?;
+            bytemuck::pod_collect_to_vec(&view)
         };
-        let f32s = |w: &[u32]| -> Vec<f32> { w.iter().map(|&v| f32::from_bits(v)).collect() };
-        let (k, pc) = (self.k, self.pose_floats);
-        Ok((0..frames)
-            .map(|s| {
-                let top_idx = slice(&self.top_idx, s, k);
-                let top_val = f32s(slice(&self.top_val, s, k));
-                let refine = f32s(slice(&self.refine_scores, s, k));
-                let best = (slice(&self.best_idx, s, 1)[0] as usize).min(k - 1);
-                Plan {
-                    vocab_index: top_idx[best] as usize,
-                    score: f32s(slice(&self.best_val, s, 1))[0],
-                    trajectory: f32s(slice(&self.best_traj, s, pc))
-                        .chunks(3)
-                        .map(|c| [c[0], c[1], c[2]])
-                        .collect(),
-                    top_k: (0..k)
-                        .map(|i| Candidate {
-                            vocab_index: top_idx[i] as usize,
-                            stage1_score: top_val[i],
-                            refinement_score: refine[i],
-                        })
-                        .collect(),
-                }
-            })
-            .collect())
+        staging.unmap();
+        self.layout.parse(&words, frames)
     }
 }
