@@ -1,21 +1,27 @@
 //! Image and feature-map sizes, always named, never a `(h, w)` or `(w, h)` tuple.
+#![deny(missing_docs)]
 
 use std::fmt;
 use std::str::FromStr;
 
 use crate::error::Error;
 
+/// A width and a height in pixels (or feature-map cells).
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, Hash)]
 pub struct Size {
+    /// Columns.
     pub width: usize,
+    /// Rows.
     pub height: usize,
 }
 
 impl Size {
+    /// `width x height`.
     pub const fn new(width: usize, height: usize) -> Self {
         Self { width, height }
     }
 
+    /// `width * height`.
     pub const fn pixels(self) -> usize {
         self.width * self.height
     }

@@ -465,3 +465,13 @@ fn the_embedding_example_prints_what_infer_prints() {
         .unwrap();
     assert_eq!(text(&o.stdout).trim_end(), line);
 }
+
+#[test]
+fn the_planner_and_its_pending_plans_cross_threads() {
+    fn send_sync<T: Send + Sync>() {}
+    fn send<T: Send>() {}
+    send_sync::<Planner>();
+    send_sync::<Engine>();
+    send::<dsup_wgpu::PendingPlans<'static>>();
+    send::<dsup_wgpu::RecordedPlans<'static>>();
+}

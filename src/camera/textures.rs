@@ -2,6 +2,7 @@
 //! stitch and OpenCV resize of the upload path (`stitch_resize.wgsl`), reading the textures in
 //! place, with the same integer arithmetic, so the result is bit-identical to uploading the
 //! same bytes.
+#![deny(missing_docs)]
 
 use std::sync::Arc;
 
@@ -36,12 +37,15 @@ pub enum CameraTextures<'a> {
     /// CAM_L1, CAM_L0, CAM_F0, CAM_R0, CAM_R1 at 1920x1080, seen through the window of the view
     /// rotated by `angle_deg` (the panoramic crop-and-shift).
     Panorama {
+        /// In [`InputKind::names`] order.
         cameras: [&'a wgpu::Texture; 5],
+        /// The rotation, within the range the panorama covers.
         angle_deg: f64,
     },
 }
 
 impl CameraTextures<'_> {
+    /// Which input kind these textures are.
     pub fn kind(&self) -> InputKind {
         match self {
             CameraTextures::Cameras(_) => InputKind::Cameras,
@@ -81,6 +85,7 @@ pub struct TextureInputs {
 }
 
 impl TextureInputs {
+    /// The kernel and the coefficient tables for a model taking `model` input.
     pub fn new(engine: &Engine, model: Size) -> Result<Self> {
         let pipeline = engine.pipeline(&TEXTURES, &Spec::new())?;
         let kinds = InputKind::ALL

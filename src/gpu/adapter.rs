@@ -8,9 +8,13 @@ pub enum BackendChoice {
     /// `WGPU_BACKEND` if set, otherwise every backend wgpu was built with.
     #[default]
     Auto,
+    /// Vulkan (Linux, Windows, Android; lavapipe).
     Vulkan,
+    /// Metal (macOS, iOS).
     Metal,
+    /// Direct3D 12 (Windows).
     Dx12,
+    /// OpenGL / GLES.
     Gl,
 }
 
@@ -61,6 +65,7 @@ impl BackendChoice {
 /// How to pick the adapter in [`crate::Engine::new`].
 #[derive(Clone, Debug, Default)]
 pub struct EngineOptions {
+    /// The graphics API.
     pub backend: BackendChoice,
     /// Case-insensitive substring of the adapter name; `WGPU_ADAPTER_NAME` when `None`.
     pub adapter_name: Option<String>,

@@ -132,10 +132,12 @@ impl Engine {
         }
     }
 
+    /// The device every tensor and pipeline of this engine lives on.
     pub fn device(&self) -> &wgpu::Device {
         &self.inner.device
     }
 
+    /// The queue the engine submits to.
     pub fn queue(&self) -> &wgpu::Queue {
         &self.inner.queue
     }
@@ -145,6 +147,7 @@ impl Engine {
         &self.inner.info
     }
 
+    /// The adapter's name, backend and kind, for reports.
     pub fn adapter_description(&self) -> String {
         adapter::describe(&self.inner.info)
     }
@@ -154,14 +157,17 @@ impl Engine {
         self.inner.info.device_type == wgpu::DeviceType::Cpu
     }
 
+    /// The device's features.
     pub fn features(&self) -> wgpu::Features {
         self.inner.device.features()
     }
 
+    /// The device's limits.
     pub fn limits(&self) -> wgpu::Limits {
         self.inner.device.limits()
     }
 
+    /// Whether the device can time dispatches (profiling).
     pub fn has_timestamps(&self) -> bool {
         self.features().contains(wgpu::Features::TIMESTAMP_QUERY)
     }
@@ -201,6 +207,7 @@ impl Engine {
         self.inner.allocated.fetch_add(bytes, Ordering::Relaxed);
     }
 
+    /// Pipelines built so far.
     pub fn pipeline_count(&self) -> usize {
         self.lock_pipelines().len()
     }

@@ -153,7 +153,7 @@ impl Tiles {
     }
 }
 
-/// The partial sums [`Matmul::build_with_row_partials`] writes: `stride` per row of C, each
+/// The partial sums a GEMM with [`MatmulIo::row_partials`] writes: `stride` per row of C, each
 /// summing `columns` consecutive columns (partial `t` covers columns `t * columns ..`).
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct RowPartials {

@@ -23,6 +23,7 @@ pub enum BackboneKind {
 }
 
 impl BackboneKind {
+    /// Every backbone, in `dsup_config` order.
     pub const ALL: [BackboneKind; 3] =
         [BackboneKind::ResNet34, BackboneKind::Vov, BackboneKind::Vit];
 
@@ -64,23 +65,35 @@ impl BackboneKind {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
+    /// The image encoder.
     pub backbone: BackboneKind,
-    /// Backbone input, pixels.
+    /// Backbone input width, pixels.
     pub image_width: usize,
+    /// Backbone input height, pixels.
     pub image_height: usize,
     /// The adaptive pool's output grid; `anchor_rows * anchor_cols` image tokens.
     pub anchor_rows: usize,
+    /// See `anchor_rows`.
     pub anchor_cols: usize,
+    /// Width of the decoders' tokens.
     pub d_model: usize,
+    /// Width of the decoders' feed-forward layers.
     pub d_ffn: usize,
+    /// Attention heads of the decoders.
     pub heads: usize,
+    /// Layers of the decoder over the whole vocabulary.
     pub decoder_layers: usize,
+    /// Layers of the refinement decoder over the top-k candidates.
     pub refinement_layers: usize,
     /// Candidates kept for refinement.
     pub top_k: usize,
+    /// Trajectories in the vocabulary.
     pub vocab_size: usize,
+    /// Poses per trajectory (40: 4 s at 10 Hz).
     pub poses: usize,
+    /// The decoders' LayerNorm epsilon.
     pub layer_norm_eps: f32,
+    /// The score formula's weights.
     pub score: ScoreWeights,
     /// `true`: log-sum-exp forms instead of the official two-step fp32 logarithms.
     pub stable_scores: bool,
@@ -129,6 +142,7 @@ impl ModelConfig {
         }
     }
 
+    /// The backbone input size.
     pub fn image_size(&self) -> Size {
         Size::new(self.image_width, self.image_height)
     }
@@ -138,10 +152,12 @@ impl ModelConfig {
         Size::new(self.anchor_cols, self.anchor_rows)
     }
 
+    /// Image tokens per frame.
     pub fn tokens(&self) -> usize {
         self.anchor_rows * self.anchor_cols
     }
 
+    /// Width of one decoder attention head.
     pub fn head_dim(&self) -> usize {
         self.d_model / self.heads
     }
@@ -157,15 +173,25 @@ impl ModelConfig {
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScoreWeights {
+    /// Weight of the imitation log-softmax.
     pub imi: f32,
+    /// Weight of log(traffic-light compliance).
     pub tl: f32,
+    /// Weight of log(no at-fault collision).
     pub nc: f32,
+    /// Weight of log(drivable-area compliance).
     pub dac: f32,
+    /// Weight of log(driving-direction compliance).
     pub ddc: f32,
+    /// Weight of the log of the weighted sum of the four metrics below.
     pub group: f32,
+    /// Time to collision, inside the group.
     pub ttc: f32,
+    /// Ego progress, inside the group.
     pub ep: f32,
+    /// Lane keeping, inside the group.
     pub lk: f32,
+    /// History comfort, inside the group.
     pub hc: f32,
 }
 
@@ -199,10 +225,13 @@ impl ScoreWeights {
 /// Caller overrides applied after the file's metadata.
 #[derive(Clone, Debug, Default)]
 pub struct Overrides {
+    /// The backbone input size.
     pub image_size: Option<Size>,
     /// The image-token grid (columns x rows).
     pub anchors: Option<Size>,
+    /// Candidates kept for refinement.
     pub top_k: Option<usize>,
+    /// See [`ModelConfig::stable_scores`].
     pub stable_scores: Option<bool>,
 }
 

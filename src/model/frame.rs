@@ -1,4 +1,5 @@
 //! What the planner takes and returns.
+#![deny(missing_docs)]
 
 use crate::camera::InputKind;
 use crate::error::{Error, Result};
@@ -6,12 +7,16 @@ use crate::error::{Error, Result};
 /// An 8-bit RGB image, rows packed.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RgbImage {
+    /// Columns.
     pub width: usize,
+    /// Rows.
     pub height: usize,
+    /// `width * height * 3` bytes, R, G, B per pixel, rows top to bottom.
     pub data: Vec<u8>,
 }
 
 impl RgbImage {
+    /// An image of `width x height` over `data`, which must hold exactly its bytes.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
         if data.len() != width * height * 3 {
             return Err(Error::Input(format!(
@@ -34,8 +39,11 @@ pub enum FrameImages {
     /// CAM_L0, CAM_F0, CAM_R0 as recorded (1920x1080), cropped and stitched as the official
     /// feature builder does.
     Cameras {
+        /// CAM_L0.
         left: RgbImage,
+        /// CAM_F0.
         front: RgbImage,
+        /// CAM_R0.
         right: RgbImage,
     },
     /// An image already at the model's input size.
@@ -43,12 +51,15 @@ pub enum FrameImages {
     /// CAM_L1, CAM_L0, CAM_F0, CAM_R0, CAM_R1 as recorded (1920x1080), seen through the
     /// panoramic crop-and-shift for a view rotated by `angle_deg` (positive: turning left).
     Panorama {
+        /// In [`InputKind::names`] order.
         cameras: Box<[RgbImage; 5]>,
+        /// The rotation, within the range the panorama covers.
         angle_deg: f64,
     },
 }
 
 impl FrameImages {
+    /// Which input kind these images are.
     pub fn kind(&self) -> InputKind {
         match self {
             FrameImages::Cameras { .. } => InputKind::Cameras,
@@ -71,8 +82,11 @@ impl FrameImages {
 /// acceleration `(x, y)` in the ego frame.
 #[derive(Copy, Clone, Debug, Default, PartialEq)]
 pub struct EgoStatus {
+    /// `[left, straight, right, unknown]`, one of them 1.
     pub driving_command: [f32; 4],
+    /// m/s, `(x, y)` in the ego frame (x forward, y left).
     pub velocity: [f32; 2],
+    /// m/s², `(x, y)` in the ego frame.
     pub acceleration: [f32; 2],
 }
 
@@ -80,6 +94,7 @@ impl EgoStatus {
     /// Values the status encoding takes: the command's four, then velocity and acceleration.
     pub const FEATURES: usize = 8;
 
+    /// The status as the model's status encoding reads it.
     pub fn to_features(&self) -> [f32; Self::FEATURES] {
         let c = self.driving_command;
         [
@@ -97,6 +112,7 @@ impl EgoStatus {
     /// Fastest plausible ego speed (m/s, 252 km/h) and strongest plausible acceleration (m/s²)
     /// under [`StatusCheck::physical`].
     pub const MAX_SPEED: f32 = 70.0;
+    /// See [`EgoStatus::MAX_SPEED`].
     pub const MAX_ACCELERATION: f32 = 30.0;
 
     /// Checks the values are finite, and what `check` asks for.
@@ -155,23 +171,30 @@ impl Default for StatusCheck {
     }
 }
 
+/// One frame to plan: its camera images and the ego status.
 #[derive(Clone, Debug)]
 pub struct Frame {
+    /// The camera input.
     pub images: FrameImages,
+    /// The ego status at the frame.
     pub status: EgoStatus,
 }
 
 /// One of the top-k candidates.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct Candidate {
+    /// Its index in the trajectory vocabulary.
     pub vocab_index: usize,
+    /// Its combined score after the first decoder, which chose it.
     pub stage1_score: f32,
+    /// Its combined score after the refinement decoder, which decides.
     pub refinement_score: f32,
 }
 
 /// The planner's answer for one frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plan {
+    /// The selected trajectory's index in the vocabulary.
     pub vocab_index: usize,
     /// The refinement score of the chosen candidate.
     pub score: f32,

@@ -2,7 +2,7 @@
 //!
 //! Each head ends in an `ffn -> 1` layer. Where the texture GEMM runs, those layers are fused
 //! into the GEMMs before them: each GEMM tile also dots its finished outputs with the last
-//! layer's weights (`Matmul::build_with_row_partials`), and a small kernel adds a head's partials
+//! layer's weights (`MatmulIo::row_partials`), and a small kernel adds a head's partials
 //! ([`PartialSums`]). On lavapipe the separate `ffn -> 1` GEMVs took 0.5 s of a full-size frame:
 //! one output column leaves seven of eight lanes of every texel fetch without work.
 

@@ -1,5 +1,5 @@
 //! The image encoders DriveSuprim was released with, under their official state_dict names:
-//! ResNet34 ([`resnet`]), V2-99 ([`vovnet`]) and ViT-L/16 ([`vit`]). Each loads strictly
+//! ResNet34 (`resnet.rs`), V2-99 (`vovnet.rs`) and ViT-L/16 (`vit.rs`). Each loads strictly
 //! through a [`Loader`], folding what can be folded, and builds its dispatches from the
 //! backbone input `[batch, h, w, 4]` to its last feature map; everything after the map (the
 //! pool to the anchor grid, the memory tokens) is shared.

@@ -1,10 +1,11 @@
 //! The planner: everything built once at load, one submit and one small readback per batch.
 //!
-//! A frame's data path, one module per stage: [`inputs`] (uploads, preprocessing, status) →
-//! [`features`] (backbone, pooling, memory tokens) → [`stage1`] (the decoder over the cached
-//! [`vocabulary`] queries) → [`select`] (heads, score, top-k, gathers) → [`refine`]
-//! (refinement decoder, heads, argmax) → [`readback`]. [`build`] assembles them and lets the
+//! A frame's data path, one module per stage: `inputs` (uploads, preprocessing, status) →
+//! `features` (backbone, pooling, memory tokens) → `stage1` (the decoder over the cached
+//! `vocabulary` queries) → `select` (heads, score, top-k, gathers) → `refine`
+//! (refinement decoder, heads, argmax) → `output`, `readback`. `build` assembles them and lets the
 //! memory planner derive which intermediates share buffers.
+#![deny(missing_docs)]
 
 mod build;
 mod features;
@@ -34,6 +35,7 @@ pub use output::PlanLayout;
 pub use readback::IN_FLIGHT;
 pub use run::{PendingPlans, RecordedPlans, TextureFrame};
 
+/// How to load a [`Planner`].
 #[derive(Clone, Debug)]
 pub struct PlannerOptions {
     /// Frames per submit.
@@ -47,6 +49,7 @@ pub struct PlannerOptions {
     /// Storage of the GEMM, conv and attention weights (norms, biases and the vocabulary stay
     /// f32); all arithmetic is f32 either way.
     pub precision: Precision,
+    /// Configuration values that replace the weight file's.
     pub overrides: Overrides,
     /// The ego status checks a frame must pass.
     pub status_check: StatusCheck,
@@ -118,6 +121,9 @@ impl Ctx<'_> {
     }
 }
 
+/// A DriveSuprim model loaded onto an [`Engine`], with every pipeline, buffer and dispatch of a
+/// batch built: planning records those dispatches and reads the plans back. `Send + Sync`; see
+/// [`Planner::record`] for what concurrent use guarantees.
 pub struct Planner {
     engine: Engine,
     config: ModelConfig,
@@ -176,14 +182,17 @@ impl Planner {
         self.graph.backbone.summary()
     }
 
+    /// The model's configuration, after the file's metadata and the overrides.
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
 
+    /// The engine the planner runs on.
     pub fn engine(&self) -> &Engine {
         &self.engine
     }
 
+    /// Frames per submit.
     pub fn batch(&self) -> usize {
         self.batch
     }
@@ -209,6 +218,7 @@ impl Planner {
         (&self.plan.schedule, &self.plan.memory)
     }
 
+    /// Dispatches a batch records.
     pub fn dispatch_count(&self) -> usize {
         self.plan.core.len() + self.plan.frame_vocab.len() + self.batch
     }

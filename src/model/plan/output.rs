@@ -1,6 +1,7 @@
 //! The plans as they lie on the GPU after a run: one fixed-layout record per batch slot, which
 //! an application can bind (to draw the path without a readback) and which the host reads back
 //! and parses with the same [`PlanLayout`].
+#![deny(missing_docs)]
 
 use crate::error::{Error, Result};
 use crate::model::frame::{Candidate, Plan};
@@ -32,10 +33,15 @@ pub struct PlanLayout {
 }
 
 impl PlanLayout {
+    /// Word of the selected trajectory's vocabulary index.
     pub const VOCAB_INDEX: usize = 0;
+    /// Word of its refinement score.
     pub const SCORE: usize = 1;
+    /// Word of its slot among the candidates.
     pub const CANDIDATE_SLOT: usize = 2;
+    /// Word of the number of candidates.
     pub const CANDIDATE_COUNT: usize = 3;
+    /// First word of the trajectory.
     pub const TRAJECTORY: usize = 4;
 
     pub(crate) fn new(slots: usize, candidates: usize, pose_floats: usize) -> Self {
@@ -48,7 +54,7 @@ impl PlanLayout {
         }
     }
 
-    /// Where slot `b`'s candidates start.
+    /// Where a record's candidates start.
     pub fn candidates_word(&self) -> usize {
         Self::TRAJECTORY + self.pose_floats
     }

@@ -4,6 +4,7 @@
 //! without blocking. Every batch's commands write everything they read (the status rows come
 //! through a copy in the same encoder, not a queue write), so batches recorded from several
 //! threads into several encoders plan correctly in whatever order they are submitted.
+#![deny(missing_docs)]
 
 use std::future::Future;
 use std::pin::Pin;
@@ -33,7 +34,9 @@ pub(super) enum Source<'a> {
 /// One frame whose images are textures on the planner's device.
 #[derive(Copy, Clone, Debug)]
 pub struct TextureFrame<'a> {
+    /// The camera textures.
     pub images: CameraTextures<'a>,
+    /// The ego status at the frame.
     pub status: EgoStatus,
 }
 
@@ -55,6 +58,7 @@ impl<'p> RecordedPlans<'p> {
         self.frames
     }
 
+    /// Whether the batch has no frames (never: a batch has at least one).
     pub fn is_empty(&self) -> bool {
         self.frames == 0
     }
@@ -102,6 +106,7 @@ impl PendingPlans<'_> {
         self.frames
     }
 
+    /// Whether the batch has no frames (never: a batch has at least one).
     pub fn is_empty(&self) -> bool {
         self.frames == 0
     }
