@@ -360,3 +360,38 @@ fn robustness_report_and_plot() {
     let png = image::open(out.join("robustness.png")).unwrap();
     assert_eq!((png.width(), png.height()), (640, 400));
 }
+
+#[test]
+fn shards_together_are_the_whole_run() {
+    let whole = dsup(&["infer", "examples/frames"]);
+    assert!(whole.status.success(), "stderr: {}", text(&whole.stderr));
+    let mut lines: Vec<String> = Vec::new();
+    let mut sizes = Vec::new();
+    for k in 0..2 {
+        let shard = format!("{k}/2");
+        let o = dsup(&["infer", "examples/frames", "--shard", &shard]);
+        assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+        let part: Vec<String> = text(&o.stdout).lines().map(str::to_owned).collect();
+        sizes.push(part.len());
+        lines.extend(part);
+    }
+    // Every second frame of the sorted list, from 0 and from 1.
+    assert_eq!(sizes, [2, 1]);
+    lines.sort();
+    let mut want: Vec<String> = text(&whole.stdout).lines().map(str::to_owned).collect();
+    want.sort();
+    assert_eq!(lines, want);
+    // More shards than frames: an empty shard is not a failure.
+    let empty = dsup(&["infer", "examples/frames", "--shard", "5/6"]);
+    assert!(empty.status.success(), "stderr: {}", text(&empty.stderr));
+    assert!(text(&empty.stdout).is_empty());
+    for bad in ["2/2", "1/0", "x/3", "3"] {
+        let o = dsup(&["infer", "examples/frames", "--shard", bad]);
+        assert!(!o.status.success(), "--shard {bad} accepted");
+        assert!(
+            text(&o.stderr).contains("shard") || text(&o.stderr).contains("K/N"),
+            "{}",
+            text(&o.stderr)
+        );
+    }
+}

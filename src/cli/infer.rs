@@ -64,6 +64,29 @@ pub struct InferArgs {
     /// interrupted run's .partial file beside it), plan the rest.
     #[arg(long)]
     resume: bool,
+    /// Plan only shard K of N (0 <= K < N): every N-th frame of the sorted frame list, starting
+    /// at the K-th, for N processes launched by a scheduler (a Slurm array, a Kubernetes job).
+    #[arg(long, value_name = "K/N", value_parser = parse_shard)]
+    shard: Option<(usize, usize)>,
+}
+
+/// `K/N` with `0 <= K < N`.
+fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (k, n) = s
+        .split_once('/')
+        .ok_or_else(|| format!("'{s}' is not K/N (for example 0/4)"))?;
+    let parse = |v: &str, what: &str| {
+        v.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("'{v}' in '{s}' is not a {what}"))
+    };
+    let (k, n) = (parse(k, "shard index")?, parse(n, "shard count")?);
+    if n == 0 || k >= n {
+        return Err(format!(
+            "shard {k}/{n}: needs 0 <= K < N (shards are numbered from 0)"
+        ));
+    }
+    Ok((k, n))
 }
 
 pub fn default_jobs() -> usize {
@@ -99,7 +122,14 @@ impl Progress {
 }
 
 pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
-    let entries = list_frames(&a.input)?;
+    let mut entries = list_frames(&a.input)?;
+    if let Some((k, n)) = a.shard {
+        entries = entries.into_iter().skip(k).step_by(n).collect();
+        if entries.is_empty() {
+            // More shards than frames: this one has nothing to do, which is not a failure.
+            eprintln!("shard {k}/{n} of {} holds no frames", a.input.display());
+        }
+    }
     if let Some(theta) = a.rotate {
         if a.stitched {
             bail!("--rotate needs the five camera images; it cannot be combined with --stitched");

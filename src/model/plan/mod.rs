@@ -138,12 +138,26 @@ pub struct Planner {
 impl Planner {
     /// Loads `path` strictly and builds every pipeline, buffer and dispatch.
     pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
-        let file = WeightFile::open(path)?;
-        let config = resolve_config(&file, &opts.overrides)?;
+        Self::from_weights(engine, &WeightFile::open(path)?, opts)
+    }
+
+    /// As [`Planner::load`], from a safetensors file already in memory (`name` stands for its
+    /// path in errors).
+    pub fn load_bytes(
+        engine: &Engine,
+        name: &str,
+        bytes: Vec<u8>,
+        opts: &PlannerOptions,
+    ) -> Result<Self> {
+        Self::from_weights(engine, &WeightFile::from_bytes(name, bytes)?, opts)
+    }
+
+    fn from_weights(engine: &Engine, file: &WeightFile, opts: &PlannerOptions) -> Result<Self> {
+        let config = resolve_config(file, &opts.overrides)?;
         let allocated_before = engine.bytes_allocated();
         let loader = Loader {
             engine,
-            file: &file,
+            file,
             precision: opts.precision,
         };
         let graph = Graph::load(&loader, &config)?;
@@ -165,7 +179,7 @@ impl Planner {
         Ok(Self {
             engine: engine.clone(),
             batch,
-            parameters: parameter_count(&file),
+            parameters: parameter_count(file),
             // Everything the load created (weights, their mirrors, the shared activation
             // buffers and theirs, staging): the plan frees nothing while it lives, so this is
             // its peak.

@@ -1,0 +1,248 @@
+//! The native half of the `dsup_wgpu` Python package: a thin layer over the library's
+//! `Planner`. The Python half (`dsup_wgpu/__init__.py`) checks arrays, builds dicts and NumPy
+//! arrays, and turns `NativeError(kind, message)` into its typed exceptions.
+
+use std::path::{Path, PathBuf};
+
+use dsup_wgpu::io::frames::{frame_id, list_frames, load_frame, FrameEntry};
+use dsup_wgpu::io::output::{record, Format, FrameResult};
+use dsup_wgpu::model::Overrides;
+use dsup_wgpu::{
+    BackendChoice, EgoStatus, Engine, EngineOptions, Error, Frame, FrameImages, Plan, Planner,
+    PlannerOptions, Precision, RgbImage, Size,
+};
+use pyo3::exceptions::PyException;
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+
+pyo3::create_exception!(_native, NativeError, PyException);
+
+/// The untrained demo model, built in so `Planner()` works from an installed wheel.
+const DEMO: &[u8] = include_bytes!("../../weights/demo.safetensors");
+
+/// The error's kind (which Python exception it becomes) and its message, as the CLI prints it.
+fn to_py(e: Error) -> PyErr {
+    let kind = match &e {
+        Error::Input(_) | Error::Shape { .. } | Error::Texture { .. } => "input",
+        Error::File { .. } => "file",
+        Error::Weights { .. } | Error::Tensor { .. } => "weights",
+        _ => "gpu",
+    };
+    NativeError::new_err((kind, e.to_string()))
+}
+
+fn input_error(message: String) -> PyErr {
+    NativeError::new_err(("input", message))
+}
+
+/// One frame as Python hands it over: its images (packed RGB rows with their sizes, in the
+/// kind's order) and its eight status values.
+type PyFrame<'py> = (Vec<(Bound<'py, PyBytes>, usize, usize)>, [f32; 8]);
+
+/// A plan as plain values: vocabulary index, score, trajectory floats, and the candidates'
+/// indices, stage-1 and refinement scores.
+type PyPlan = (usize, f32, Vec<f32>, Vec<usize>, Vec<f32>, Vec<f32>);
+
+#[pyclass(frozen)]
+struct NativePlanner {
+    planner: Planner,
+}
+
+fn frame_of(images: &[(Bound<'_, PyBytes>, usize, usize)], status: [f32; 8]) -> PyResult<Frame> {
+    let rgb = |(bytes, width, height): &(Bound<'_, PyBytes>, usize, usize)| {
+        RgbImage::new(*width, *height, bytes.as_bytes().to_vec()).map_err(to_py)
+    };
+    let mut imgs = images.iter().map(rgb).collect::<PyResult<Vec<_>>>()?;
+    let images = match imgs.len() {
+        1 => FrameImages::Stitched(imgs.remove(0)),
+        3 => {
+            let right = imgs.remove(2);
+            let front = imgs.remove(1);
+            let left = imgs.remove(0);
+            FrameImages::Cameras { left, front, right }
+        }
+        n => {
+            return Err(input_error(format!(
+                "{n} images given; a frame has three cameras or one stitched view"
+            )))
+        }
+    };
+    let c = status;
+    Ok(Frame {
+        images,
+        status: EgoStatus {
+            driving_command: [c[0], c[1], c[2], c[3]],
+            velocity: [c[4], c[5]],
+            acceleration: [c[6], c[7]],
+        },
+    })
+}
+
+fn values(p: Plan) -> PyPlan {
+    let trajectory = p.trajectory.iter().flatten().copied().collect();
+    let indices = p.top_k.iter().map(|c| c.vocab_index).collect();
+    let stage1 = p.top_k.iter().map(|c| c.stage1_score).collect();
+    let refined = p.top_k.iter().map(|c| c.refinement_score).collect();
+    (p.vocab_index, p.score, trajectory, indices, stage1, refined)
+}
+
+#[pymethods]
+impl NativePlanner {
+    // One argument per keyword of the Python constructor.
+    #[allow(clippy::too_many_arguments)]
+    #[new]
+    #[pyo3(signature = (weights, image_size, top_k, batch, precision, backend, adapter))]
+    fn new(
+        py: Python<'_>,
+        weights: Option<PathBuf>,
+        image_size: Option<(usize, usize)>,
+        top_k: Option<usize>,
+        batch: usize,
+        precision: &str,
+        backend: &str,
+        adapter: Option<String>,
+    ) -> PyResult<Self> {
+        let precision = match precision {
+            "f32" => Precision::F32,
+            "f16" => Precision::F16,
+            other => {
+                return Err(input_error(format!(
+                    "precision '{other}': expected 'f32' or 'f16'"
+                )))
+            }
+        };
+        let backend: BackendChoice = backend.parse().map_err(to_py)?;
+        let opts = PlannerOptions {
+            batch,
+            precision,
+            overrides: Overrides {
+                image_size: image_size.map(|(w, h)| Size::new(w, h)),
+                top_k,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let planner = py.allow_threads(|| {
+            let engine = Engine::new(&EngineOptions {
+                backend,
+                adapter_name: adapter,
+                ..Default::default()
+            })?;
+            match &weights {
+                Some(path) => Planner::load(&engine, path, &opts),
+                None => Planner::load_bytes(&engine, "demo model (built in)", DEMO.to_vec(), &opts),
+            }
+        });
+        Ok(Self {
+            planner: planner.map_err(to_py)?,
+        })
+    }
+
+    /// The model configuration as JSON (the `dsup_config` schema).
+    fn config_json(&self) -> PyResult<String> {
+        serde_json::to_string(self.planner.config()).map_err(|e| input_error(e.to_string()))
+    }
+
+    /// `(name, backend, device type, is_software, description)` of the adapter.
+    fn adapter(&self) -> (String, String, String, bool, String) {
+        let engine = self.planner.engine();
+        let info = engine.adapter_info();
+        (
+            info.name.clone(),
+            format!("{:?}", info.backend),
+            format!("{:?}", info.device_type),
+            engine.is_software(),
+            engine.adapter_description(),
+        )
+    }
+
+    /// Frames per submit.
+    fn batch(&self) -> usize {
+        self.planner.batch()
+    }
+
+    /// Model input `(width, height)`.
+    fn image_size(&self) -> (usize, usize) {
+        let s = self.planner.config().image_size();
+        (s.width, s.height)
+    }
+
+    /// Plans frames (batches of the planner's size per submit) with the GIL released.
+    fn plan(&self, py: Python<'_>, frames: Vec<PyFrame<'_>>) -> PyResult<Vec<PyPlan>> {
+        let frames = frames
+            .iter()
+            .map(|(images, status)| frame_of(images, *status))
+            .collect::<PyResult<Vec<_>>>()?;
+        let plans = py
+            .allow_threads(|| self.planner.plan(&frames))
+            .map_err(to_py)?;
+        Ok(plans.into_iter().map(values).collect())
+    }
+
+    /// The frame folders under `path`, sorted: `(id, folder)` pairs.
+    #[staticmethod]
+    fn frame_entries(path: PathBuf) -> PyResult<Vec<(String, PathBuf)>> {
+        let entries = list_frames(&path).map_err(to_py)?;
+        Ok(entries.into_iter().map(|e| (e.id, e.dir)).collect())
+    }
+
+    /// The JSON lines `dsup-wgpu infer` writes for these frame folders, in order: each frame
+    /// decoded and planned on its own terms (a bad frame gets its error line, the others are
+    /// planned).
+    #[pyo3(signature = (entries, with_topk=false))]
+    fn plan_entries(
+        &self,
+        py: Python<'_>,
+        entries: Vec<(String, PathBuf)>,
+        with_topk: bool,
+    ) -> Vec<String> {
+        py.allow_threads(|| {
+            let entries: Vec<FrameEntry> = entries
+                .into_iter()
+                .map(|(id, dir)| FrameEntry { id, dir })
+                .collect();
+            let loaded: Vec<Result<Frame, String>> = entries
+                .iter()
+                .map(|e| load_frame(e, false).map_err(|err| err.to_string()))
+                .collect();
+            let good: Vec<Frame> = loaded.iter().filter_map(|f| f.clone().ok()).collect();
+            let mut plans = self.planner.plan_each(&good).into_iter();
+            entries
+                .iter()
+                .zip(loaded)
+                .map(|(e, frame)| {
+                    let outcome = match frame {
+                        Err(message) => Err(message),
+                        Ok(_) => match plans.next() {
+                            Some(Ok(plan)) => Ok(plan),
+                            Some(Err(err)) => Err(err.to_string()),
+                            None => Err("no plan came back".to_string()),
+                        },
+                    };
+                    record(
+                        &FrameResult::new(e.id.clone(), outcome),
+                        Format::Jsonl,
+                        with_topk,
+                    )
+                    .trim_end()
+                    .to_string()
+                })
+                .collect()
+        })
+    }
+
+    /// A folder name as `infer` spells it in its output.
+    #[staticmethod]
+    fn frame_id(path: PathBuf) -> String {
+        Path::new(&path)
+            .file_name()
+            .map_or_else(String::new, frame_id)
+    }
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<NativePlanner>()?;
+    m.add("NativeError", m.py().get_type::<NativeError>())?;
+    Ok(())
+}

@@ -1,0 +1,29 @@
+import json
+import subprocess
+
+import pytest
+
+ray = pytest.importorskip("ray", reason="the Ray path needs `pip install ray[data]`")
+
+import dsup_wgpu.ray as dray
+from conftest import ROOT, dsup_binary
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_the_cluster_writes_what_infer_writes(cluster, frames_copy, tmp_path, infer_lines):
+    out = tmp_path / "plans.jsonl"
+    assert dray.plan_dataset(frames_copy, out, num_actors=2) == 3
+    assert sorted(out.read_text().splitlines()) == sorted(infer_lines)
+    # Resumable by frame id: a cut-off last line and a missing frame are planned again, the
+    # rest kept.
+    lines = out.read_text().splitlines(keepends=True)
+    out.write_text("".join(lines[:1]) + lines[1][:10])
+    assert dray.plan_dataset(frames_copy, out, num_actors=1) == 2
+    assert sorted(out.read_text().splitlines()) == sorted(infer_lines)
+    assert dray.plan_dataset(frames_copy, out) == 0

@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The whole test suite: the Rust tests, then the Python package built from this checkout into a
+# virtual environment and its tests (the CLI comparison, NAVSIM adapter, Ray path). Needs cargo,
+# python3 with venv, and network access to PyPI for the Python test dependencies the first time.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+cargo test --release
+
+venv="${DSUP_PYTHON_VENV:-target/python-venv}"
+[ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+"$venv/bin/pip" install -q --upgrade pip
+"$venv/bin/pip" install -q maturin pytest numpy pillow "ray[data]"
+# The bindings' own target folder: the same crate graph, built once more as a Python module.
+CARGO_TARGET_DIR="$PWD/target/python" "$venv/bin/pip" install -q ./python
+"$venv/bin/python" -m pytest -q python/tests
