@@ -3,7 +3,7 @@ adapter, no CUDA and no PyTorch, NumPy in and out.
 
     import dsup_wgpu
     planner = dsup_wgpu.Planner()                      # the built-in demo model
-    for record in planner.plan_folder("examples/frames"):
+    for record in planner.iter_folder("examples/frames"):
         print(record["frame"], record["vocab_index"])
 
 `Planner.plan` takes NAVSIM-style camera arrays; `dsup_wgpu.navsim` adapts it to a NAVSIM
@@ -228,17 +228,24 @@ class Planner:
 
     def plan_folder(
         self, path: Union[str, os.PathLike], *, with_topk: bool = False
+    ) -> List[Dict[str, Any]]:
+        """The records ``dsup-wgpu infer`` writes for a folder of frame folders
+        (``<path>/<id>/{CAM_L0,CAM_F0,CAM_R0}.jpg`` and ``ego.json``), in sorted order; a frame
+        that cannot be planned gets its ``error`` record. :meth:`iter_folder` yields them one
+        batch at a time instead, for folders too large to hold."""
+        return list(self.iter_folder(path, with_topk=with_topk))
+
+    def iter_folder(
+        self, path: Union[str, os.PathLike], *, with_topk: bool = False
     ) -> Iterator[Dict[str, Any]]:
-        """Yields, frame by frame in sorted order, the records ``dsup-wgpu infer`` writes for
-        a folder of frame folders (``<path>/<id>/{CAM_L0,CAM_F0,CAM_R0}.jpg`` and
-        ``ego.json``); a frame that cannot be planned yields its ``error`` record."""
+        """As :meth:`plan_folder`, yielding each record as its batch is planned."""
         for line in self.plan_folder_lines(path, with_topk=with_topk):
             yield json.loads(line)
 
     def plan_folder_lines(
         self, path: Union[str, os.PathLike], *, with_topk: bool = False
     ) -> Iterator[str]:
-        """As :meth:`plan_folder`, the JSON lines themselves (no newline)."""
+        """As :meth:`iter_folder`, the JSON lines themselves (no newline)."""
         entries = _call(_native.NativePlanner.frame_entries, os.fspath(path))
         step = self.batch
         for start in range(0, len(entries), step):

@@ -18,7 +18,8 @@ def load_cameras(frame_dir):
 def test_plan_folder_gives_the_cli_records(planner, infer_lines):
     lines = list(planner.plan_folder_lines(FRAMES))
     assert lines == infer_lines
-    records = list(planner.plan_folder(FRAMES))
+    records = planner.plan_folder(FRAMES)
+    assert list(planner.iter_folder(FRAMES)) == records
     assert [r["frame"] for r in records] == ["0001", "0002", "0003"]
     assert records == [json.loads(l) for l in infer_lines]
 
@@ -109,3 +110,16 @@ def test_two_python_threads_get_the_sequential_plans(planner):
         t.join()
     for t in range(2):
         assert got[t] == [want[(t + i) % 3] for i in range(3)]
+
+
+def test_the_one_line_from_the_readme_runs():
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    code = "import dsup_wgpu; print(dsup_wgpu.Planner().plan_folder('examples/frames'))"
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True
+    ).stdout
+    assert out.count("'vocab_index'") == 3 and "'0003'" in out
