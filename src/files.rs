@@ -85,6 +85,8 @@ impl AtomicFile {
         })
     }
 
+    /// The open temporary, to write the contents into; nothing reaches the target before
+    /// [`AtomicFile::commit`].
     pub fn file(&mut self) -> &mut std::fs::File {
         self.tmp.as_file_mut()
     }

@@ -71,6 +71,8 @@
 //! # }
 //! ```
 
+#![deny(missing_docs)]
+
 pub mod augment;
 pub mod camera;
 pub mod error;

@@ -16,6 +16,8 @@ pub struct Deviation {
     pub heading_deg: f32,
 }
 
+/// Compares `plan` with `reference` pose by pose, `(x, y, heading)` each, over the shorter of
+/// the two; all zero when either is empty.
 pub fn deviation(plan: &[[f32; 3]], reference: &[[f32; 3]]) -> Deviation {
     let n = plan.len().min(reference.len());
     if n == 0 {
@@ -41,11 +43,15 @@ pub fn deviation(plan: &[[f32; 3]], reference: &[[f32; 3]]) -> Deviation {
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, PartialOrd, Ord)]
 #[serde(rename_all = "snake_case")]
 pub enum Turn {
+    /// Final heading above +30 degrees.
     Left,
+    /// Final heading within +-30 degrees (also an empty plan).
     Forward,
+    /// Final heading below -30 degrees.
     Right,
 }
 
+/// The [`Turn`] of an unrotated plan, from the heading of its last pose.
 pub fn classify(reference: &[[f32; 3]]) -> Turn {
     let h = reference
         .last()

@@ -8,6 +8,8 @@ use crate::gpu::{Engine, GpuTensor};
 use crate::model::RgbImage;
 use crate::Size;
 
+/// Renders rotated panorama views of five recorded cameras on the GPU, reusing one upload and
+/// one output tensor for every view.
 pub struct RotatedViews {
     engine: Engine,
     upload: CameraUpload,

@@ -22,6 +22,7 @@ pub enum InputKind {
 }
 
 impl InputKind {
+    /// Every input kind, in the order of [`InputKind::index`].
     pub const ALL: [InputKind; 3] = [InputKind::Cameras, InputKind::Stitched, InputKind::Panorama];
 
     /// The position of the kind in [`InputKind::ALL`].
@@ -124,6 +125,7 @@ impl CameraUpload {
         })
     }
 
+    /// The input kind this upload was built for.
     pub fn kind(&self) -> InputKind {
         self.kind
     }

@@ -33,6 +33,7 @@ pub struct Arena {
 }
 
 impl Arena {
+    /// An arena with no tensors requested yet.
     pub fn new() -> Self {
         Self::default()
     }
@@ -95,12 +96,17 @@ impl Arena {
 /// One step of a schedule: what it reads and writes.
 #[derive(Clone, Debug)]
 pub struct Step {
+    /// What the step is (a dispatch's label, or the host transfer), named in verification errors.
     pub label: String,
+    /// Tensors whose contents the step reads.
     pub reads: Vec<TensorId>,
+    /// Tensors the step writes.
     pub writes: Vec<TensorId>,
 }
 
 impl Step {
+    /// The step a recorded dispatch makes: its label and the tensors its bindings read and
+    /// write.
     pub fn of(d: &Dispatch) -> Self {
         Self {
             label: d.label().to_string(),
@@ -132,7 +138,9 @@ impl Step {
 /// The steps run once when the plan is built, then those of every frame.
 #[derive(Clone, Debug, Default)]
 pub struct Schedule {
+    /// Steps run once, when the plan is built (the cached vocabulary branch).
     pub load: Vec<Step>,
+    /// Steps of one frame, repeated for every frame after the load steps.
     pub frame: Vec<Step>,
 }
 
@@ -140,13 +148,19 @@ pub struct Schedule {
 /// (load steps first, then one frame's), or always.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub enum Liveness {
+    /// No step touches the tensor: it gets no memory.
     #[default]
     Never,
+    /// Live over these closed `(first, last)` schedule positions, at most one per phase.
     Spans(Vec<(usize, usize)>),
+    /// Carried across frames: live throughout, so it never shares its buffer with a tensor
+    /// that is live at all.
     Always,
 }
 
 impl Liveness {
+    /// Whether the two lifetimes share a schedule position, so the tensors cannot share a
+    /// buffer; `Never` overlaps nothing and `Always` everything else.
     pub fn overlaps(&self, other: &Liveness) -> bool {
         match (self, other) {
             (Liveness::Never, _) | (_, Liveness::Never) => false,
@@ -210,17 +224,25 @@ impl Schedule {
 /// A tensor as the planner sees it.
 #[derive(Clone, Debug)]
 pub struct PlannedTensor {
+    /// The tensor the entry stands for.
     pub id: TensorId,
+    /// The tensor's label, used in buffer labels and errors.
     pub label: String,
+    /// Bytes the tensor needs in its buffer (its extent, rounded up to whole vec4s).
     pub bytes: u64,
+    /// When the tensor holds a value, as derived from the schedule.
     pub live: Liveness,
 }
 
 /// The packing: each tensor's buffer and each buffer's size.
 #[derive(Clone, Debug)]
 pub struct MemoryPlan {
+    /// The tensors, in the order the arena handed them out.
     pub tensors: Vec<PlannedTensor>,
+    /// For each entry of `tensors`, the index of its buffer in `buffer_bytes` (meaningless for a
+    /// tensor that is `Never` live).
     pub buffer_of: Vec<usize>,
+    /// Size of each shared buffer in bytes: the largest of its tenants.
     pub buffer_bytes: Vec<u64>,
 }
 

@@ -19,6 +19,8 @@ use crate::gpu::{Engine, GpuTensor};
 /// Most workgroups allowed along one grid dimension (WebGPU's limit).
 pub const MAX_GROUPS_PER_DIM: u32 = 65535;
 
+/// One recorded compute dispatch: the pipeline, its tensor bindings and grid, bound to memory
+/// once every tensor has it and then replayed by [`encode`] every frame.
 #[derive(Debug)]
 pub struct Dispatch {
     pub(crate) label: Label,
@@ -44,6 +46,7 @@ struct Bound {
 }
 
 impl Dispatch {
+    /// Where the dispatch belongs (stage, part, kernel), for profiles and schedule errors.
     pub fn label(&self) -> &Label {
         &self.label
     }
@@ -53,10 +56,12 @@ impl Dispatch {
         &self.pipeline.name
     }
 
+    /// Floating-point operations one run performs (an estimate from the wrapper), for GFLOP/s.
     pub fn flops(&self) -> f64 {
         self.flops
     }
 
+    /// The workgroup grid; a zero anywhere means the dispatch records nothing.
     pub fn groups(&self) -> [u32; 3] {
         self.groups
     }
@@ -177,13 +182,17 @@ impl Dispatch {
 
 /// Ingredients for one dispatch, checked against the kernel's declared bindings.
 pub struct DispatchDesc<'a> {
+    /// The entry point to run.
     pub kernel: &'a Kernel,
+    /// The `// spec` constants of the variant to compile (empty: the shader's defaults).
     pub spec: Spec,
     /// Bytes of the kernel's uniform parameters, bound at binding 0 when the kernel has one.
     pub params: &'a [u8],
     /// Storage and texture bindings in `@binding` order after the uniform.
     pub tensors: &'a [&'a GpuTensor],
+    /// Workgroups along x, y and z; each must be within the device's per-dimension limit.
     pub groups: [u32; 3],
+    /// Floating-point operations the dispatch performs, for GFLOP/s reports.
     pub flops: f64,
 }
 

@@ -7,12 +7,16 @@ use std::fmt;
 /// kernel; the code that places a dispatch in a layer or a stage sets the rest.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Hash)]
 pub struct Label {
+    /// The plan stage (e.g. `backbone`), if the dispatch was placed in one.
     pub stage: Option<Cow<'static, str>>,
+    /// The part of a layer (e.g. `self_attention`), if the dispatch was placed in one.
     pub part: Option<Cow<'static, str>>,
+    /// The kernel's name, always set.
     pub kernel: Cow<'static, str>,
 }
 
 impl Label {
+    /// A label naming only the kernel, with no stage or part yet.
     pub fn kernel(kernel: impl Into<Cow<'static, str>>) -> Self {
         Self {
             kernel: kernel.into(),

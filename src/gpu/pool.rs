@@ -15,6 +15,8 @@ pub struct BufferPool {
 const MAX_FREE: usize = 16;
 
 impl BufferPool {
+    /// A buffer with exactly `usage` and at least `size` bytes (the next power of two, 256 at
+    /// least): a free one of that class if the pool has it, else a new one.
     pub fn take(
         &self,
         device: &wgpu::Device,
@@ -38,6 +40,8 @@ impl BufferPool {
         })
     }
 
+    /// Returns a buffer from [`BufferPool::take`] for reuse; dropped instead when the pool
+    /// already keeps its maximum of free buffers.
     pub fn give_back(&self, buffer: wgpu::Buffer) {
         let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
         if free.len() < MAX_FREE {
@@ -45,10 +49,12 @@ impl BufferPool {
         }
     }
 
+    /// Free buffers the pool holds now.
     pub fn len(&self) -> usize {
         self.free.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
+    /// Whether the pool holds no free buffer.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

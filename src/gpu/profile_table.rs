@@ -5,13 +5,18 @@ use crate::gpu::Timing;
 /// Total GPU time and work of the dispatches sharing a label prefix.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StageTime {
+    /// The shared label prefix (see [`Label::prefix`](crate::gpu::Label::prefix)).
     pub name: String,
+    /// Summed GPU time, nanoseconds.
     pub nanos: f64,
+    /// Summed floating-point operations.
     pub flops: f64,
+    /// How many timed dispatches were summed.
     pub dispatches: usize,
 }
 
 impl StageTime {
+    /// Throughput in GFLOP/s (FLOPs per nanosecond); 0 when no time was measured.
     pub fn gflops(&self) -> f64 {
         if self.nanos > 0.0 {
             self.flops / self.nanos

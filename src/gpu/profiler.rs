@@ -6,12 +6,16 @@ use crate::gpu::{Engine, Label};
 /// One timed entry: the dispatch label, its GPU time and its floating-point work.
 #[derive(Clone, Debug)]
 pub struct Timing {
+    /// The timed dispatch's label.
     pub label: Label,
+    /// GPU time between the pass's begin and end timestamps, nanoseconds.
     pub nanos: f64,
+    /// The dispatch's floating-point operations.
     pub flops: f64,
 }
 
 impl Timing {
+    /// Throughput in GFLOP/s (FLOPs per nanosecond); 0 when no time was measured.
     pub fn gflops(&self) -> f64 {
         if self.nanos > 0.0 {
             self.flops / self.nanos
@@ -21,6 +25,11 @@ impl Timing {
     }
 }
 
+/// Timestamp queries for up to a fixed number of dispatches per encoding: [`encode`] with a
+/// profiler gives each dispatch its own timed pass (those past the capacity run untimed), and
+/// [`Profiler::finish`] reads the times back.
+///
+/// [`encode`]: crate::gpu::encode
 pub struct Profiler {
     queries: wgpu::QuerySet,
     resolve: wgpu::Buffer,

@@ -39,7 +39,10 @@ use std::fmt::Write as _;
 /// `@binding` number.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub enum Access {
+    /// The kernel's uniform parameters; only ever binding 0, filled from
+    /// [`DispatchDesc::params`](crate::gpu::DispatchDesc::params).
     Uniform,
+    /// A `read` storage binding.
     Read,
     /// A `read_write` storage binding the kernel only writes: what was there before is never
     /// read (every output in `shaders/`). The memory planner relies on that.
@@ -66,9 +69,13 @@ impl Access {
 /// A compute entry point in one of the `.wgsl` files under `shaders/`.
 #[derive(Copy, Clone, Debug)]
 pub struct Kernel {
+    /// The shader's name (its file's stem), used in pipeline names, profiles and errors.
     pub name: &'static str,
+    /// The WGSL source before host constants and specialisation are applied.
     pub source: &'static str,
+    /// The `@compute` function to run.
     pub entry: &'static str,
+    /// How the entry point uses each binding of bind group 0, in `@binding` order.
     pub bindings: &'static [Access],
     /// Size of the Rust twin of the shader's uniform struct (0 without a uniform).
     pub params_bytes: usize,
@@ -87,10 +94,12 @@ pub const GLOBAL_HOST: &[(&str, u32)] = &[
 pub struct Spec(Vec<(&'static str, String)>);
 
 impl Spec {
+    /// No substitutions: the shader's own defaults.
     pub fn new() -> Self {
         Self::default()
     }
 
+    /// Sets the `// spec` constant `name` to `value`, replacing an earlier value for it.
     pub fn with(mut self, name: &'static str, value: impl SpecValue) -> Self {
         let text = value.wgsl();
         match self.0.binary_search_by(|(n, _)| n.cmp(&name)) {
@@ -100,16 +109,20 @@ impl Spec {
         self
     }
 
+    /// The substitutions as `(name, WGSL literal)`, sorted by name.
     pub fn entries(&self) -> impl Iterator<Item = (&'static str, &str)> {
         self.0.iter().map(|(n, v)| (*n, v.as_str()))
     }
 
+    /// Whether no constant is substituted.
     pub fn is_empty(&self) -> bool {
         self.0.is_empty()
     }
 }
 
+/// A Rust value that can stand in for a `// spec` constant.
 pub trait SpecValue {
+    /// The value as a WGSL literal (`8u`, `true`).
     fn wgsl(&self) -> String;
 }
 

@@ -19,6 +19,7 @@ use crate::gpu::Engine;
 /// shift (the shaders get both from here, see `gpu::shader`), and 16 KiB rows satisfy the
 /// 256-byte row alignment of buffer-to-texture copies.
 pub const MIRROR_WIDTH: u32 = 1 << MIRROR_SHIFT;
+/// `log2` of [`MIRROR_WIDTH`]: shifting a vec4 index right by it gives the mirror row.
 pub const MIRROR_SHIFT: u32 = 10;
 
 /// Identifies one requested tensor (clones share it); the memory planner reasons about these.
@@ -72,8 +73,10 @@ impl Storage {
 /// variant and no SHADER_F16 feature.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
 pub enum Precision {
+    /// Weights kept as 32-bit floats (`rgba32float` mirrors).
     #[default]
     F32,
+    /// Weights rounded to 16-bit floats (`rgba16float` mirrors), half the memory.
     F16,
 }
 
@@ -174,22 +177,27 @@ impl GpuTensor {
         })
     }
 
+    /// The identity of the tensor request, shared by its clones.
     pub fn id(&self) -> TensorId {
         self.memory.id
     }
 
+    /// The name given at creation, used in buffer labels and errors.
     pub fn label(&self) -> &str {
         &self.memory.label
     }
 
+    /// Dimensions, outermost first (row-major).
     pub fn shape(&self) -> &[usize] {
         &self.shape
     }
 
+    /// Number of 32-bit elements: the product of the shape.
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
 
+    /// Whether some dimension is zero, so the tensor has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

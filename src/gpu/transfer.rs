@@ -81,10 +81,13 @@ impl Engine {
         Ok(t)
     }
 
+    /// A new tensor of `shape` holding `data` (which must have exactly its element count); the
+    /// write lands before the next submit.
     pub fn upload_f32(&self, label: &str, data: &[f32], shape: &[usize]) -> Result<GpuTensor> {
         self.upload_words(label, bytemuck::cast_slice(data), shape)
     }
 
+    /// As [`Engine::upload_f32`], for `u32` data (indices, packed words).
     pub fn upload_u32(&self, label: &str, data: &[u32], shape: &[usize]) -> Result<GpuTensor> {
         self.upload_words(label, bytemuck::cast_slice(data), shape)
     }
@@ -112,11 +115,14 @@ impl Engine {
         Ok(())
     }
 
+    /// Copies the tensor's elements back to the host, waiting for the GPU; fails for weights
+    /// that exist only as a texture.
     pub fn read_f32(&self, t: &GpuTensor) -> Result<Vec<f32>> {
         let bytes = self.read_bytes(t.buffer()?, 0, (t.len() * 4) as u64)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
 
+    /// As [`Engine::read_f32`], for tensors of `u32` elements.
     pub fn read_u32(&self, t: &GpuTensor) -> Result<Vec<u32>> {
         let bytes = self.read_bytes(t.buffer()?, 0, (t.len() * 4) as u64)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))

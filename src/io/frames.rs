@@ -15,7 +15,9 @@ const EXTENSIONS: [&str; 3] = ["jpg", "jpeg", "png"];
 /// One frame folder.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct FrameEntry {
+    /// The folder's name as a frame id (see [`frame_id`]).
     pub id: String,
+    /// The folder itself, under the input folder.
     pub dir: PathBuf,
 }
 

@@ -7,16 +7,22 @@ use serde_json::{json, Value};
 use crate::error::Result;
 use crate::model::Plan;
 
+/// How plans are written.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub enum Format {
+    /// One JSON object per frame and line (see [`to_json`]).
     Jsonl,
+    /// A flat table with one row per pose (see [`CSV_HEADER`]); top-k candidates are not
+    /// written.
     Csv,
 }
 
 /// The outcome for one frame.
 #[derive(Clone, Debug)]
 pub struct FrameResult {
+    /// The frame's id.
     pub frame: String,
+    /// The plan, or the message saying why the frame has none.
     pub outcome: std::result::Result<Plan, String>,
     /// The view rotation the plan was made on, if any: the trajectory is then in the rotated
     /// frame, and JSON adds it rotated back as `trajectory_original`.
@@ -24,6 +30,7 @@ pub struct FrameResult {
 }
 
 impl FrameResult {
+    /// A result for a plan made on the unrotated view.
     pub fn new(frame: String, outcome: std::result::Result<Plan, String>) -> Self {
         Self {
             frame,
@@ -113,6 +120,8 @@ pub fn record(r: &FrameResult, format: Format, with_top_k: bool) -> String {
     }
 }
 
+/// All frames' records as one text: a header and rows for CSV, one line per frame for JSON
+/// Lines.
 pub fn render(results: &[FrameResult], format: Format, with_top_k: bool) -> String {
     match format {
         Format::Csv => to_csv(results),

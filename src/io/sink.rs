@@ -27,6 +27,8 @@ enum Kind {
     Atomic(AtomicFile, Vec<PathBuf>),
 }
 
+/// The output of a run: standard output, a special file written in place, or a regular file
+/// replaced atomically by [`Sink::finish`].
 pub struct Sink {
     kind: Kind,
 }
@@ -34,9 +36,11 @@ pub struct Sink {
 /// What `--resume` found: the frames already planned, and where they came from.
 #[derive(Debug, Default)]
 pub struct Resumed {
+    /// Ids of the frames whose planned records were carried over; a resumed run skips them.
     pub planned: HashSet<String>,
     /// Records kept from the existing output, and recovered from interrupted runs' temporaries.
     pub kept: usize,
+    /// Records recovered from interrupted runs' temporaries (not counted in `kept`).
     pub recovered: usize,
 }
 

@@ -26,12 +26,16 @@ pub(crate) const KERNEL: Kernel = Kernel {
 /// multiples of 4); head `h` occupies channels `h * head_dim ..`.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct View {
+    /// Floats between consecutive rows.
     pub stride: usize,
+    /// Float where the first row of the first problem starts.
     pub offset: usize,
+    /// Floats between consecutive problems (0 shares the operand across the batch).
     pub batch_stride: usize,
 }
 
 impl View {
+    /// Rows `stride` floats apart from the start of the tensor, one operand for every problem.
     pub fn rows(stride: usize) -> Self {
         Self {
             stride,
@@ -40,11 +44,13 @@ impl View {
         }
     }
 
+    /// Starts the first row at float `offset`.
     pub fn at(mut self, offset: usize) -> Self {
         self.offset = offset;
         self
     }
 
+    /// Moves `batch_stride` floats on per problem.
     pub fn batched(mut self, batch_stride: usize) -> Self {
         self.batch_stride = batch_stride;
         self
@@ -54,8 +60,11 @@ impl View {
 /// Queries per invocation and keys per tile.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct AttentionTiles {
+    /// Queries each invocation owns.
     pub tq: u32,
+    /// Keys (and values) loaded per step of the stream over K and V.
     pub tk: u32,
+    /// Invocations per workgroup; a workgroup covers `tq * wg` queries of one head.
     pub wg: u32,
 }
 
@@ -85,24 +94,38 @@ impl AttentionTiles {
 /// [`View`] into its tensor.
 #[derive(Copy, Clone, Debug)]
 pub struct Attention {
+    /// Query (and output) rows per problem.
     pub nq: usize,
+    /// Key and value rows per problem.
     pub nk: usize,
+    /// Attention heads, along the grid's y axis.
     pub heads: usize,
+    /// Channels per head, a positive multiple of 4; scores are scaled by `1 / sqrt(head_dim)`.
     pub head_dim: usize,
+    /// Independent problems, along the grid's z axis.
     pub batch: usize,
+    /// Where query rows live in `AttentionIo::q`.
     pub q: View,
+    /// Where key rows live in `AttentionIo::k`; its batch stride must equal `v`'s.
     pub k: View,
+    /// Where value rows live in `AttentionIo::v`.
     pub v: View,
+    /// Where output rows go in `AttentionIo::o`.
     pub o: View,
+    /// Tiling to run with; `None` takes the choice of [`AttentionTiles::for_engine`].
     pub tiles: Option<AttentionTiles>,
 }
 
 /// The tensors one attention reads (`q`, `k`, `v`: through texture mirrors) and writes.
 #[derive(Copy, Clone)]
 pub struct AttentionIo<'a> {
+    /// Queries: `nq` rows per problem.
     pub q: &'a GpuTensor,
+    /// Keys: `nk` rows per problem.
     pub k: &'a GpuTensor,
+    /// Values: `nk` rows per problem.
     pub v: &'a GpuTensor,
+    /// Output: `nq` rows of `heads * head_dim` channels per problem.
     pub o: &'a GpuTensor,
 }
 
@@ -124,25 +147,30 @@ impl Attention {
         }
     }
 
+    /// Sets where the rows of Q, K, V and O live in their tensors.
     pub fn views(mut self, q: View, k: View, v: View, o: View) -> Self {
         (self.q, self.k, self.v, self.o) = (q, k, v, o);
         self
     }
 
+    /// Runs `batch` problems, separated by the views' batch strides.
     pub fn batched(mut self, batch: usize) -> Self {
         self.batch = batch;
         self
     }
 
+    /// Overrides the tile policy of [`AttentionTiles::for_engine`].
     pub fn with_tiles(mut self, tiles: AttentionTiles) -> Self {
         self.tiles = Some(tiles);
         self
     }
 
+    /// Floating-point operations: `4·nq·nk·heads·head_dim` per problem (scores, weighted sum).
     pub fn flops(&self) -> f64 {
         4.0 * (self.batch * self.nq * self.nk * self.heads * self.head_dim) as f64
     }
 
+    /// Checks the shape, views and tensor lengths and returns the dispatch writing `io.o`.
     pub fn build(&self, engine: &Engine, io: AttentionIo<'_>) -> Result<Dispatch> {
         let what = "attention";
         require(self.nq > 0 && self.nk > 0 && self.heads > 0, what, || {

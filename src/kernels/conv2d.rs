@@ -40,14 +40,24 @@ pub(crate) const KERNEL: Kernel = Kernel {
 /// mirrors.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Conv2d {
+    /// Images in the batch.
     pub batch: usize,
+    /// Height and width of the input, in pixels.
     pub input: Size,
+    /// Input channels, a positive multiple of 4.
     pub in_c: usize,
+    /// Output channels.
     pub out_c: usize,
+    /// Side of the square kernel, in pixels.
     pub kernel: usize,
+    /// Input pixels between neighbouring output pixels, on both axes.
     pub stride: usize,
+    /// Zero padding on each side of the input, in pixels.
     pub pad: usize,
+    /// ReLU on the outputs, after bias and residual.
     pub relu: bool,
+    /// Tiling to run with; `None` takes the GEMM policy, retuned for large convs on software
+    /// adapters.
     pub tiles: Option<Tiles>,
 }
 
@@ -55,33 +65,43 @@ pub struct Conv2d {
 /// before the ReLU.
 #[derive(Copy, Clone)]
 pub struct ConvIo<'a> {
+    /// `[batch, input.height, input.width, in_c]` input.
     pub input: &'a GpuTensor,
+    /// [`Conv2d::weight_len`] floats as [`to_channels_last`] lays them out, BatchNorm folded in.
     pub weight: &'a GpuTensor,
+    /// `[out_c]` bias, BatchNorm's shift folded in.
     pub bias: &'a GpuTensor,
+    /// Optional tensor of the output's shape, added after the bias.
     pub residual: Option<&'a GpuTensor>,
+    /// `[batch, out_h, out_w, out_c]` output.
     pub output: &'a GpuTensor,
 }
 
 impl Conv2d {
+    /// Output width and height: `(x + 2·pad - kernel) / stride + 1` on each axis.
     pub fn out_size(&self) -> Size {
         let o = |x: usize| (x + 2 * self.pad - self.kernel) / self.stride + 1;
         Size::new(o(self.input.width), o(self.input.height))
     }
 
+    /// Shape of the output: `[batch, out_h, out_w, out_c]`.
     pub fn output_shape(&self) -> [usize; 4] {
         let o = self.out_size();
         [self.batch, o.height, o.width, self.out_c]
     }
 
+    /// Floats the weight holds: `kernel² · in_c · out_c`, with `out_c` rounded up to 4.
     pub fn weight_len(&self) -> usize {
         self.out_c.next_multiple_of(4) * self.kernel * self.kernel * self.in_c
     }
 
+    /// Floating-point operations of the whole batch (two per multiply-add).
     pub fn flops(&self) -> f64 {
         2.0 * (self.batch * self.out_size().pixels() * self.out_c) as f64
             * (self.kernel * self.kernel * self.in_c) as f64
     }
 
+    /// Overrides the tile policy.
     pub fn with_tiles(mut self, tiles: Tiles) -> Self {
         self.tiles = Some(tiles);
         self
@@ -112,6 +132,7 @@ impl Conv2d {
         }
     }
 
+    /// Checks the geometry and tensor lengths and returns the dispatch writing `io.output`.
     pub fn build(&self, engine: &Engine, io: ConvIo<'_>) -> Result<Dispatch> {
         let what = "conv2d";
         let (in_h, in_w) = (self.input.height, self.input.width);

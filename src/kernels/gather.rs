@@ -25,9 +25,13 @@ const WG: usize = 64;
 /// Source rows and destination layout of a gather. Row lengths are in floats (multiple of 4).
 #[derive(Copy, Clone, Debug)]
 pub struct Gather {
+    /// Rows gathered per batch row, one index each.
     pub rows: usize,
+    /// Floats per row, source and destination alike.
     pub row_len: usize,
+    /// Rows in each batch row's source; larger indices read its last row.
     pub src_rows: usize,
+    /// Batch rows, each with its own indices.
     pub batch: usize,
     /// Floats between batch rows of the source; 0 when all batch rows share one source.
     pub src_batch: usize,
@@ -36,12 +40,16 @@ pub struct Gather {
 /// `dst[b, i] = src[b, indices[b * rows + i]]`, with `dst` rows packed.
 #[derive(Copy, Clone)]
 pub struct GatherIo<'a> {
+    /// The rows to gather from.
     pub src: &'a GpuTensor,
+    /// `[batch, rows]` source row indices (u32).
     pub indices: &'a GpuTensor,
+    /// Receives `[batch, rows, row_len]` floats.
     pub dst: &'a GpuTensor,
 }
 
 impl Gather {
+    /// Checks the row layout and the tensors' lengths, and records the dispatch.
     pub fn build(&self, engine: &Engine, io: GatherIo<'_>) -> Result<Dispatch> {
         let GatherIo {
             src,

@@ -42,24 +42,35 @@ const MAX_ROW4_PER_INVOCATION: usize = 64;
 /// `beta_period` rows (a per-frame beta); 0 means "all rows" for both.
 #[derive(Copy, Clone, Debug)]
 pub struct LayerNorm {
+    /// Rows normalised, one output row each.
     pub rows: usize,
+    /// Channels per row, normalised together; a positive multiple of 4.
     pub width: usize,
+    /// Added to the variance before the square root.
     pub eps: f32,
+    /// Output row `r` reads x row `r % x_period`; 0 means `rows`.
     pub x_period: usize,
+    /// Output row `r` takes beta row `r / beta_period`; 0 means `rows` (a single beta row).
     pub beta_period: usize,
 }
 
 /// `out = LN(x (+ y)) * gamma + beta`.
 #[derive(Copy, Clone)]
 pub struct LayerNormIo<'a> {
+    /// Input: `x_period` rows (or `rows`, whichever is fewer) of `width` channels.
     pub x: &'a GpuTensor,
+    /// Optional `[rows, width]` residual added to x before normalising.
     pub y: Option<&'a GpuTensor>,
+    /// `[width]` scale, shared by every row.
     pub gamma: &'a GpuTensor,
+    /// Shift: `ceil(rows / beta_period)` rows of `width` channels.
     pub beta: &'a GpuTensor,
+    /// `[rows, width]` output.
     pub out: &'a GpuTensor,
 }
 
 impl LayerNorm {
+    /// `rows` rows of `width` channels: x holds a row per output row, beta a single row.
     pub fn new(rows: usize, width: usize, eps: f32) -> Self {
         Self {
             rows,
@@ -70,6 +81,8 @@ impl LayerNorm {
         }
     }
 
+    /// Checks the tensor lengths and returns the dispatch; rows over 256 channels take the
+    /// workgroup-per-row kernel.
     pub fn build(&self, engine: &Engine, io: LayerNormIo<'_>) -> Result<Dispatch> {
         let (rows, width) = (self.rows, self.width);
         let period = |p: usize| if p == 0 { rows } else { p };

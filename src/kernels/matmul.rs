@@ -105,9 +105,13 @@ pub enum BLayout {
 /// Register tile per invocation and workgroup shape.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Tiles {
+    /// Output rows each invocation computes.
     pub tm: u32,
+    /// Output columns each invocation computes (a multiple of 4 for the vec4 kernels).
     pub tn: u32,
+    /// Invocations per workgroup along the columns of C.
     pub wg_x: u32,
+    /// Invocations per workgroup along the rows of C.
     pub wg_y: u32,
 }
 
@@ -157,36 +161,50 @@ impl Tiles {
 /// summing `columns` consecutive columns (partial `t` covers columns `t * columns ..`).
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct RowPartials {
+    /// Partials per row of C: one per `columns`-wide column tile, N rounded up to whole workgroups.
     pub stride: usize,
+    /// Columns of C that each partial sums (the tile width `tn`).
     pub columns: usize,
 }
 
 /// Shape and epilogue of one product. Strides and offsets are in elements.
 #[derive(Copy, Clone, Debug)]
 pub struct Matmul {
+    /// Rows of A and C in each problem.
     pub m: usize,
+    /// Columns of C: rows of a `Transposed` B, columns of a `RowMajor` one.
     pub n: usize,
+    /// Length of the reduction: columns of A.
     pub k: usize,
+    /// Whether B is stored `[N, K]` or `[K, N]`.
     pub b_layout: BLayout,
     /// Row stride of a `RowMajor` B (defaults to N; a multiple of 4 enables the texture kernel
     /// for any N, with B's rows zero-padded).
     pub b_stride: usize,
+    /// ReLU on the outputs, after bias and addend.
     pub relu: bool,
     /// PyTorch's exact GELU on the outputs (after bias and addend); the texture kernel only.
     pub gelu: bool,
     /// Row stride of A (defaults to K) and where A starts.
     pub a_stride: usize,
+    /// Element where A's first row starts.
     pub a_offset: usize,
     /// Row stride of C (defaults to N) and where C starts.
     pub c_stride: usize,
+    /// Element where C's first row starts.
     pub c_offset: usize,
     /// Independent products along the grid's z axis, with per-problem strides (the addend's:
     /// 0 shares one addend across problems).
     pub batch: usize,
+    /// Elements between the A operands of consecutive problems (0 shares one A).
     pub a_batch: usize,
+    /// Elements between the B operands of consecutive problems (0 shares one B, e.g. a weight).
     pub b_batch: usize,
+    /// Elements between the outputs of consecutive problems.
     pub c_batch: usize,
+    /// Elements between the addends of consecutive problems (0 shares one addend).
     pub addend_batch: usize,
+    /// Tiling to run with; `None` takes the choice of [`Tiles::for_problem`].
     pub tiles: Option<Tiles>,
 }
 
@@ -195,22 +213,31 @@ pub struct Matmul {
 /// [`Matmul::row_partials`]).
 #[derive(Copy, Clone)]
 pub struct MatmulIo<'a> {
+    /// Left operand: M rows of K elements per problem, placed as [`Matmul::a_view`] says.
     pub a: &'a GpuTensor,
+    /// Right operand (usually a weight), stored as `Matmul::b_layout` says.
     pub b: &'a GpuTensor,
+    /// Output, element `(row, col)` of a problem at `c_offset + row * c_stride + col`.
     pub c: &'a GpuTensor,
+    /// Optional `[N]` bias added to every row of C.
     pub bias: Option<&'a GpuTensor>,
+    /// Optional tensor in C's row layout (a residual) added after the bias.
     pub addend: Option<&'a GpuTensor>,
+    /// Optional per-row partial dot products for a following N -> 1 layer.
     pub row_partials: Option<RowPartialsIo<'a>>,
 }
 
 /// `weight` (`[N]`): the following N -> 1 layer's weight; `out`: `[batch * M, stride]` partials.
 #[derive(Copy, Clone)]
 pub struct RowPartialsIo<'a> {
+    /// `[N]` weight of the following N -> 1 layer, dotted with each finished row of C.
     pub weight: &'a GpuTensor,
+    /// `[batch * M, stride]` partials, laid out as `Matmul::row_partials` reports.
     pub out: &'a GpuTensor,
 }
 
 impl<'a> MatmulIo<'a> {
+    /// A plain product writing `c`: no bias, addend or row partials.
     pub fn new(a: &'a GpuTensor, b: &'a GpuTensor, c: &'a GpuTensor) -> Self {
         Self {
             a,
@@ -222,16 +249,19 @@ impl<'a> MatmulIo<'a> {
         }
     }
 
+    /// Sets (or, with `None`, clears) the `[N]` bias.
     pub fn bias(mut self, bias: Option<&'a GpuTensor>) -> Self {
         self.bias = bias;
         self
     }
 
+    /// Adds `addend`, in C's row layout, to the outputs before the activation.
     pub fn addend(mut self, addend: &'a GpuTensor) -> Self {
         self.addend = Some(addend);
         self
     }
 
+    /// Also writes each row's partial dot products with `weight` into `out` (texture kernel only).
     pub fn row_partials(mut self, weight: &'a GpuTensor, out: &'a GpuTensor) -> Self {
         self.row_partials = Some(RowPartialsIo { weight, out });
         self
@@ -239,6 +269,7 @@ impl<'a> MatmulIo<'a> {
 }
 
 impl Matmul {
+    /// An `m x n x k` product with a `Transposed` B, packed rows, one problem and no activation.
     pub fn new(m: usize, n: usize, k: usize) -> Self {
         Self {
             m,
@@ -261,38 +292,45 @@ impl Matmul {
         }
     }
 
+    /// Sets the row stride, in elements, of a `RowMajor` B.
     pub fn b_stride(mut self, stride: usize) -> Self {
         self.b_stride = stride;
         self
     }
 
+    /// Turns the ReLU epilogue on or off.
     pub fn relu(mut self, on: bool) -> Self {
         self.relu = on;
         self
     }
 
+    /// Turns the exact GELU epilogue on or off (texture kernel only, exclusive with ReLU).
     pub fn gelu(mut self, on: bool) -> Self {
         self.gelu = on;
         self
     }
 
+    /// Sets how B is stored.
     pub fn b_layout(mut self, layout: BLayout) -> Self {
         self.b_layout = layout;
         self
     }
 
+    /// Reads A as rows `stride` elements apart, starting at element `offset`.
     pub fn a_view(mut self, stride: usize, offset: usize) -> Self {
         self.a_stride = stride;
         self.a_offset = offset;
         self
     }
 
+    /// Writes C as rows `stride` elements apart, starting at element `offset`.
     pub fn c_view(mut self, stride: usize, offset: usize) -> Self {
         self.c_stride = stride;
         self.c_offset = offset;
         self
     }
 
+    /// Runs `batch` problems; A, B and C advance by the given element strides per problem.
     pub fn batched(mut self, batch: usize, a_batch: usize, b_batch: usize, c_batch: usize) -> Self {
         self.batch = batch;
         self.a_batch = a_batch;
@@ -301,16 +339,19 @@ impl Matmul {
         self
     }
 
+    /// Sets the elements between consecutive problems' addends (0 shares one).
     pub fn addend_batch(mut self, stride: usize) -> Self {
         self.addend_batch = stride;
         self
     }
 
+    /// Overrides the tile policy of [`Tiles::for_problem`].
     pub fn with_tiles(mut self, tiles: Tiles) -> Self {
         self.tiles = Some(tiles);
         self
     }
 
+    /// Floating-point operations of the whole batch: `2·M·N·K` per problem.
     pub fn flops(&self) -> f64 {
         2.0 * self.m as f64 * self.n as f64 * self.k as f64 * self.batch as f64
     }

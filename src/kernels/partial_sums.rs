@@ -27,22 +27,33 @@ const WG: usize = 64;
 /// for `rows` rows of `stride` partials and `bias.len()` groups.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct PartialSums {
+    /// Rows of partials; each row gives one output per group.
     pub rows: usize,
+    /// Partials per row, at least `groups * group`.
     pub stride: usize,
+    /// Consecutive partials summed into one output.
     pub group: usize,
+    /// Groups per row, along the grid's y axis; group `g` adds `bias[g]`.
     pub groups: usize,
+    /// Floats between the outputs of consecutive groups.
     pub out_stride: usize,
+    /// Float where the outputs of group 0 start.
     pub out_offset: usize,
 }
 
 #[derive(Copy, Clone)]
+/// The tensors of one [`PartialSums`].
 pub struct PartialSumsIo<'a> {
+    /// `[rows, stride]` partials, as a GEMM with row partials writes them.
     pub partials: &'a GpuTensor,
+    /// `[groups]` bias, one per group.
     pub bias: &'a GpuTensor,
+    /// Output, row `row` of group `g` at `out_offset + g * out_stride + row`.
     pub out: &'a GpuTensor,
 }
 
 impl PartialSums {
+    /// Checks the shape and tensor lengths and returns the dispatch writing `io.out`.
     pub fn build(&self, engine: &Engine, io: PartialSumsIo<'_>) -> Result<Dispatch> {
         let PartialSumsIo {
             partials,

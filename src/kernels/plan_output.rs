@@ -29,9 +29,13 @@ pub(crate) const KERNEL: Kernel = Kernel {
 /// `batch` frames of `k` candidates and `pose_floats` trajectory floats, `stride` words each.
 #[derive(Copy, Clone, Debug)]
 pub struct PlanOutput {
+    /// Frames, one record each.
     pub batch: usize,
+    /// Candidates listed in each record (the top-k size).
     pub k: usize,
+    /// Floats of the selected trajectory.
     pub pose_floats: usize,
+    /// Words between records, at least [`PlanOutput::words`]; the words past the record are zeroed.
     pub stride: usize,
 }
 
@@ -60,6 +64,8 @@ impl PlanOutput {
         4 + pose_floats + 3 * k
     }
 
+    /// Checks the stride and the tensors' lengths, and records one workgroup per frame writing
+    /// its whole `stride`-word record.
     pub fn build(&self, engine: &Engine, io: PlanOutputIo<'_>) -> Result<Dispatch> {
         let what = "plan output";
         let (b, k, pc) = (self.batch, self.k, self.pose_floats);

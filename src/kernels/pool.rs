@@ -29,17 +29,25 @@ pub(crate) const ADAPTIVE: Kernel = Kernel {
 };
 const WG: usize = 64;
 
+/// The pooling window: a max over a square window, or an average onto a fixed output grid.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub enum PoolOp {
+    /// Max over a `kernel` x `kernel` window; padded taps never win (PyTorch's -inf padding).
     Max {
+        /// Side of the square window, in pixels.
         kernel: usize,
+        /// Pixels between neighbouring windows, along both axes.
         stride: usize,
+        /// Implicit padding on every side, in pixels (less than `kernel`).
         pad: usize,
         /// PyTorch's `ceil_mode`: the last window may hang over the edge (its outside taps are
         /// ignored), as long as it starts inside the image or its left padding.
         ceil: bool,
     },
+    /// PyTorch's `AdaptiveAvgPool2d`: output cell `i` averages input rows
+    /// `floor(i * H / out_h) .. ceil((i + 1) * H / out_h)`, and likewise columns.
     AdaptiveAvg {
+        /// The output grid.
         out: Size,
     },
 }
@@ -61,6 +69,7 @@ impl PoolOp {
         ceil: true,
     };
 
+    /// The output size for an `input`-sized image, by PyTorch's formula (`ceil_mode` included).
     pub fn out_size(&self, input: Size) -> Size {
         match *self {
             PoolOp::Max {
@@ -95,21 +104,33 @@ impl PoolOp {
 /// token).
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Pool {
+    /// The window (or adaptive grid).
     pub op: PoolOp,
+    /// Images pooled.
     pub batch: usize,
+    /// Size of each input image.
     pub input: Size,
+    /// Channels per pixel, a positive multiple of 4.
     pub channels: usize,
+    /// Float at which image 0 starts in the input tensor (a multiple of 4).
     pub input_offset: usize,
+    /// Floats from one input image to the next (a multiple of 4, at least one image);
+    /// `None`: the images are packed.
     pub input_image_stride: Option<usize>,
 }
 
+/// `input`: the images as [`Pool`] places them; `output`: `[batch, out.height, out.width,
+/// channels]` floats, packed.
 #[derive(Copy, Clone)]
 pub struct PoolIo<'a> {
+    /// The images to pool (bound as a texture).
     pub input: &'a GpuTensor,
+    /// Receives the pooled images.
     pub output: &'a GpuTensor,
 }
 
 impl Pool {
+    /// Packed images starting at the input's first float; see [`Pool::reading`] to change that.
     pub fn new(op: PoolOp, batch: usize, input: Size, channels: usize) -> Self {
         Self {
             op,
@@ -128,10 +149,13 @@ impl Pool {
         self
     }
 
+    /// The pooled image size: [`PoolOp::out_size`] of the input size.
     pub fn out_size(&self) -> Size {
         self.op.out_size(self.input)
     }
 
+    /// Checks the geometry (channels, the window against the padded image, vec4-aligned image
+    /// placement) and the tensors' lengths, and records the dispatch.
     pub fn build(&self, engine: &Engine, io: PoolIo<'_>) -> Result<Dispatch> {
         let what = "pool";
         let (c, input) = (self.channels, self.input);

@@ -51,14 +51,19 @@ pub(crate) const TEXTURES: Kernel = Kernel {
     host: &[],
 };
 const WG: usize = 64;
+/// Most cameras one layout can stitch (the uniform holds a fixed array of segments).
 pub const MAX_SEGMENTS: usize = 5;
 
 /// One camera's crop inside the packed pixel buffer (RGB, 3 bytes a pixel, rows packed).
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Segment {
+    /// Byte at which the camera's image starts in the pixel buffer.
     pub byte_offset: usize,
+    /// Width of the whole camera image in pixels (its rows are `3 * image_width` bytes).
     pub image_width: usize,
+    /// First image column of the crop.
     pub crop_x0: usize,
+    /// Columns cropped: the segment's width in the strip.
     pub width: usize,
 }
 
@@ -66,10 +71,15 @@ pub struct Segment {
 /// that strip which is resized: columns `x_origin .. x_origin + window_width`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct StitchLayout {
+    /// The crops, left to right along the strip (1 to [`MAX_SEGMENTS`]).
     pub segments: Vec<Segment>,
+    /// First image row of every crop.
     pub crop_y0: usize,
+    /// Rows cropped from every image: the strip's height.
     pub height: usize,
+    /// First strip column of the resized window.
     pub x_origin: usize,
+    /// Columns of the window; `x_origin + window_width` must not pass the strip's width.
     pub window_width: usize,
 }
 
@@ -86,6 +96,7 @@ impl StitchLayout {
         }
     }
 
+    /// Width of the stitched strip in pixels: the segments' widths summed.
     pub fn strip_width(&self) -> usize {
         self.segments.iter().map(|s| s.width).sum()
     }
@@ -150,11 +161,15 @@ pub struct Preprocess {
 /// floats.
 #[derive(Copy, Clone)]
 pub struct PreprocessIo<'a> {
+    /// The packed camera bytes, four to a little-endian word (see [`pack_bytes`]).
     pub pixels: &'a GpuTensor,
+    /// Receives the resized RGB in `[0, 1]`, the fourth lane 0.
     pub out: &'a GpuTensor,
 }
 
 impl Preprocess {
+    /// Checks the layout (1 to [`MAX_SEGMENTS`] segments, each crop inside its image, the window
+    /// inside the strip, a non-empty output) and uploads the resize and byte-to-unit tables.
     pub fn new(
         engine: &Engine,
         layout: StitchLayout,
@@ -199,10 +214,12 @@ impl Preprocess {
         })
     }
 
+    /// Size of the resized image.
     pub fn out_size(&self) -> Size {
         self.out
     }
 
+    /// The layout, with the window where [`Preprocess::shift`] last put it.
     pub fn layout(&self) -> &StitchLayout {
         &self.layout
     }

@@ -26,22 +26,32 @@ pub const LOGIT_ROWS: usize = 9;
 /// log-sum-exp forms instead of the official two-step fp32 logarithms.
 #[derive(Copy, Clone, Debug)]
 pub struct Score {
+    /// Candidates per batch row.
     pub n: usize,
+    /// Batch rows (frames) scored.
     pub batch: usize,
     /// Floats between batch rows of the logits (at least `LOGIT_ROWS * n`) and of the scores.
     pub in_batch: usize,
+    /// Floats between batch rows of the scores (at least `n`); see `in_batch`.
     pub out_batch: usize,
+    /// The formula's ten weights: imi, tl, nc, dac, ddc, group, then the group's ttc, ep, lk, hc.
     pub coefficients: [f32; 10],
+    /// Use log-sum-exp forms; the default two-step fp32 logs let an underflowed probability veto
+    /// a candidate with -inf, as the official code does.
     pub stable: bool,
 }
 
+/// The head logits read and the combined scores written.
 #[derive(Copy, Clone)]
 pub struct ScoreIo<'a> {
+    /// `[batch, LOGIT_ROWS, n]` logits, batch rows `in_batch` floats apart.
     pub logits: &'a GpuTensor,
+    /// Receives `n` scores per batch row, batch rows `out_batch` floats apart.
     pub scores: &'a GpuTensor,
 }
 
 impl Score {
+    /// Checks the strides and the tensors' lengths, and records one workgroup per batch row.
     pub fn build(&self, engine: &Engine, io: ScoreIo<'_>) -> Result<Dispatch> {
         let what = "scoring";
         let (n, batch, in_batch, out_batch) = (self.n, self.batch, self.in_batch, self.out_batch);

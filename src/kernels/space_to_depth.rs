@@ -30,8 +30,11 @@ const WG: usize = 64;
 /// stored in the first lanes of 4-channel pixels.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct BlockConv {
+    /// Real input channels, 1 to 4.
     pub channels: usize,
+    /// Side of the original square kernel (odd, at least 3).
     pub kernel: usize,
+    /// Padding of the original convolution on every side (less than `kernel`).
     pub pad: usize,
 }
 
@@ -41,10 +44,12 @@ impl BlockConv {
         stride == 2 && kernel % 2 == 1 && kernel >= 3 && (1..=4).contains(&channels) && pad < kernel
     }
 
+    /// Side of the block conv's kernel: `ceil(kernel / 2)`.
     pub fn block_kernel(&self) -> usize {
         self.kernel.div_ceil(2)
     }
 
+    /// Padding of the block conv: `pad / 2` (an odd `pad`'s extra pixel shifts the blocks instead).
     pub fn block_pad(&self) -> usize {
         self.pad / 2
     }
@@ -97,18 +102,27 @@ impl BlockConv {
 /// `[batch, blocks, 4 * channels]`.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct SpaceToDepth {
+    /// The convolution being rewritten.
     pub block: BlockConv,
+    /// Images in the input.
     pub batch: usize,
+    /// Size of each input image in pixels (before blocking).
     pub input: Size,
 }
 
+/// The images to block and the tensor receiving the block images.
 #[derive(Copy, Clone)]
 pub struct SpaceToDepthIo<'a> {
+    /// `[batch, h, w, 4]` floats, the real channels in the first lanes (bound as a texture).
     pub input: &'a GpuTensor,
+    /// Receives `[batch, blocks.height, blocks.width, 4 * channels]` floats (the grid from
+    /// [`BlockConv::blocks`]).
     pub output: &'a GpuTensor,
 }
 
 impl SpaceToDepth {
+    /// Checks that the rewrite applies and the tensors' lengths, and records the dispatch (padded
+    /// pixels become zeros).
     pub fn build(&self, engine: &Engine, io: SpaceToDepthIo<'_>) -> Result<Dispatch> {
         let what = "space_to_depth";
         let b = self.block;

@@ -39,15 +39,20 @@ const WG: usize = 64;
 /// `batch` channels-last images of `pixels` pixels and `channels` (a multiple of 4) channels.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct SqueezeExcite {
+    /// Images.
     pub batch: usize,
+    /// Pixels per image (height times width).
     pub pixels: usize,
+    /// Channels per pixel, a positive multiple of 4.
     pub channels: usize,
 }
 
 /// The global average pool: `mean` is `[batch, channels]`.
 #[derive(Copy, Clone)]
 pub struct ChannelMeanIo<'a> {
+    /// `[batch, pixels, channels]` floats.
     pub input: &'a GpuTensor,
+    /// Receives each image's per-channel mean.
     pub mean: &'a GpuTensor,
 }
 
@@ -55,9 +60,13 @@ pub struct ChannelMeanIo<'a> {
 /// (the 1x1 conv's output), `residual` shaped as `input`.
 #[derive(Copy, Clone)]
 pub struct ExciteIo<'a> {
+    /// `[batch, pixels, channels]` floats to gate.
     pub input: &'a GpuTensor,
+    /// The gate's pre-activation, one value per image and channel.
     pub scale: &'a GpuTensor,
+    /// Added after the gating when given (the OSA block's identity path).
     pub residual: Option<&'a GpuTensor>,
+    /// Receives the gated images, shaped as `input`.
     pub output: &'a GpuTensor,
 }
 
@@ -89,6 +98,7 @@ impl SqueezeExcite {
         self.batch * self.pixels * self.channels
     }
 
+    /// Checks the sizes and records the global average pool of every image.
     pub fn mean(&self, engine: &Engine, io: ChannelMeanIo<'_>) -> Result<Dispatch> {
         let what = "channel mean";
         let params = self.check(what, io.input)?;
@@ -108,6 +118,7 @@ impl SqueezeExcite {
         })
     }
 
+    /// Checks the sizes and records the hard-sigmoid gating (and the residual, when given).
     pub fn excite(&self, engine: &Engine, io: ExciteIo<'_>) -> Result<Dispatch> {
         let what = "excite";
         let mut params = self.check(what, io.input)?;

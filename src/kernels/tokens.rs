@@ -26,8 +26,11 @@ const WG: usize = 64;
 /// `batch` images of `patches` patch rows of `width` channels (a multiple of 4).
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Tokens {
+    /// Images.
     pub batch: usize,
+    /// Patch rows per image (the token rows less the class token).
     pub patches: usize,
+    /// Floats per row, a positive multiple of 4.
     pub width: usize,
 }
 
@@ -35,17 +38,23 @@ pub struct Tokens {
 /// gets `[batch, patches + 1, width]`: the class token first.
 #[derive(Copy, Clone)]
 pub struct TokensIo<'a> {
+    /// The patch embeddings.
     pub patches: &'a GpuTensor,
+    /// The learned class token.
     pub cls: &'a GpuTensor,
+    /// The positional table, row 0 for the class token.
     pub pos: &'a GpuTensor,
+    /// Receives the token rows, each plus its positional row.
     pub tokens: &'a GpuTensor,
 }
 
 impl Tokens {
+    /// Token rows per image: the patches plus the class token.
     pub fn rows(&self) -> usize {
         self.patches + 1
     }
 
+    /// Checks the sizes and records the dispatch writing every image's token rows.
     pub fn build(&self, engine: &Engine, io: TokensIo<'_>) -> Result<Dispatch> {
         let what = "tokens";
         require(self.width.is_multiple_of(4) && self.width > 0, what, || {

@@ -27,21 +27,30 @@ pub const MAX_K: usize = 1024;
 /// The `k` largest of `n` values in each of `batch` rows (row `b` at `b * in_batch`).
 #[derive(Copy, Clone, Debug)]
 pub struct TopK {
+    /// Values per row.
     pub n: usize,
+    /// Values kept per row, 1 to `min(n, MAX_K)`.
     pub k: usize,
+    /// Rows, each selected from independently.
     pub batch: usize,
+    /// Floats between rows of the input (at least `n`).
     pub in_batch: usize,
 }
 
 /// `indices` (u32) and `top_values` get `k` entries per row, at `b * k`.
 #[derive(Copy, Clone)]
 pub struct TopKIo<'a> {
+    /// The rows to select from.
     pub values: &'a GpuTensor,
+    /// Receives the positions (within the row) of each row's `k` largest values, largest first.
     pub indices: &'a GpuTensor,
+    /// Receives those values, in the same order.
     pub top_values: &'a GpuTensor,
 }
 
 impl TopK {
+    /// Checks `k` against `n` and [`MAX_K`] and the tensors' lengths, and records one workgroup
+    /// per row.
     pub fn build(&self, engine: &Engine, io: TopKIo<'_>) -> Result<Dispatch> {
         let what = "topk";
         let TopK {

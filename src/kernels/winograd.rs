@@ -49,10 +49,15 @@ const XI: usize = 36;
 /// channels, both channel counts multiples of 4; weights from [`transform_weights`].
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Winograd3x3 {
+    /// Images in the input.
     pub batch: usize,
+    /// Size of each image, input and output alike (stride 1, padding 1).
     pub size: Size,
+    /// Input channels, a positive multiple of 4.
     pub in_c: usize,
+    /// Output channels, a multiple of 4.
     pub out_c: usize,
+    /// Applies a ReLU after the bias and the residual.
     pub relu: bool,
     /// At most this many images per pass (`None`: as many as fit one storage binding).
     pub max_images_per_pass: Option<usize>,
@@ -60,14 +65,18 @@ pub struct Winograd3x3 {
 
 /// Scratch for the transformed input (`v`) and the GEMM results (`m`).
 pub struct WinogradScratch {
+    /// The transformed input of one pass: `[36, tiles, in_c]` floats.
     pub v: GpuTensor,
+    /// The 36 GEMMs' results for one pass: `[36, tiles, out_c]` floats.
     pub m: GpuTensor,
 }
 
 /// The convolution's tensors (`weight` from [`transform_weights`]) and the scratch.
 #[derive(Copy, Clone)]
 pub struct WinogradIo<'a> {
+    /// Input, transformed weight, bias, optional residual and output of the convolution.
     pub conv: ConvIo<'a>,
+    /// Scratch of at least [`Winograd3x3::scratch_len`] elements, reused by every pass.
     pub scratch: &'a WinogradScratch,
 }
 

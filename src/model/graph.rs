@@ -16,15 +16,22 @@ const UNUSED_PREFIX: &str = "_trajectory_offset_head.encoder.";
 
 /// The vocabulary encoder (`MemoryEffTransformer`): bias-free attention projections.
 pub struct VocabEncoder {
+    /// `self_attn.to_q`, `to_k` and `to_v` stacked: one bias-free projection, `d -> 3d`.
     pub qkv: Linear,
+    /// `self_attn.to_out`, bias-free, `d -> d`.
     pub out: Linear,
+    /// `linear1`: the feed-forward expansion, `d -> ffn`.
     pub linear1: Linear,
+    /// `linear2`: the feed-forward projection back, `ffn -> d`.
     pub linear2: Linear,
+    /// `norm1`, over the attention residual.
     pub norm1: Norm,
+    /// `norm3`, over the feed-forward residual (the encoder has no `norm2`).
     pub norm3: Norm,
 }
 
 impl VocabEncoder {
+    /// The attention sub-block: `qkv`, `out`, `norm1`.
     pub fn self_attention(&self) -> SelfAttentionBlock<'_> {
         SelfAttentionBlock {
             qkv: &self.qkv,
@@ -33,6 +40,7 @@ impl VocabEncoder {
         }
     }
 
+    /// The feed-forward sub-block: `linear1`, `linear2`, `norm3`.
     pub fn feed_forward(&self) -> FeedForwardBlock<'_> {
         FeedForwardBlock {
             linear1: &self.linear1,
@@ -42,26 +50,47 @@ impl VocabEncoder {
     }
 }
 
+/// Every weight the model's forward pass uses, on the GPU.
 pub struct Graph {
+    /// The image encoder, `_backbone.image_encoder`.
     pub backbone: Backbone,
+    /// `downscale_layer`: the 1x1 conv from backbone channels to `d`, as a Linear; it gives the
+    /// stage-1 memory.
     pub downscale: Linear,
+    /// `_keyval_embedding.weight`, `[tokens, d]`: the learned positional embedding added to the
+    /// stage-1 memory.
     pub keyval: GpuTensor,
     /// `_status_encoding` with the last stage-1 LayerNorm's beta added to its bias.
     pub status: Linear,
+    /// `_trajectory_head.vocab`, the trajectory vocabulary, `[n, poses * 3]`.
     pub vocab: GpuTensor,
+    /// `_trajectory_head.pos_embed.0`: the vocabulary embedding's first layer,
+    /// `poses * 3 -> hidden` (a ReLU follows).
     pub pos_embed0: Linear,
+    /// `_trajectory_head.pos_embed.2`: the vocabulary embedding's second layer, `hidden -> d`.
     pub pos_embed2: Linear,
+    /// `_trajectory_head.encoder`, run over the embedded vocabulary.
     pub encoder: VocabEncoder,
+    /// `_trajectory_head.transformer.layers.{i}`: the stage-1 decoder over every vocabulary
+    /// entry.
     pub decoder: Vec<DecoderLayer>,
+    /// `_trajectory_head.heads`: the stage-1 scores that pick the top-k candidates.
     pub heads: Heads,
+    /// `_trajectory_offset_head.downscale_layers.0`: the refinement memory's own 1x1 conv (no
+    /// positional embedding is added to it).
     pub refine_downscale: Linear,
+    /// `_trajectory_offset_head.transformer_blocks.0.layers.{i}`: the refinement decoder over the
+    /// top-k candidates.
     pub refine_decoder: Vec<DecoderLayer>,
+    /// `_trajectory_offset_head.multi_stage_heads.0`: the refinement scores that pick the plan.
     pub refine_heads: Heads,
     /// CPU copy of the vocabulary, `[n, poses * 3]`.
     pub vocab_host: Vec<f32>,
 }
 
 impl Graph {
+    /// Loads every tensor the model uses for `cfg`; a tensor left over is an error, except the
+    /// unused refinement encoder and BatchNorm's `num_batches_tracked`.
     pub fn load(l: &Loader<'_>, cfg: &ModelConfig) -> Result<Self> {
         let (d, f) = (cfg.d_model, cfg.d_ffn);
         let backbone = Backbone::load(l, cfg)?;

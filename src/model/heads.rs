@@ -18,20 +18,32 @@ use crate::model::weights::Loader;
 /// logit rows the scoring kernel reads.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub enum Head {
+    /// NC: no at-fault collisions.
     NoAtFaultCollisions,
+    /// DAC: drivable area compliance.
     DrivableAreaCompliance,
+    /// TTC: time to collision within bound.
     TimeToCollision,
+    /// EP: ego progress.
     EgoProgress,
+    /// DDC: driving direction compliance.
     DrivingDirectionCompliance,
+    /// LK: lane keeping.
     LaneKeeping,
+    /// TL: traffic light compliance.
     TrafficLightCompliance,
+    /// HC: history comfort.
     HistoryComfort,
+    /// `imi`: imitation of the expert, a logit softmaxed over the candidates; the only head with
+    /// a middle layer.
     Imitation,
 }
 
 impl Head {
+    /// Number of heads, one logit row each.
     pub const COUNT: usize = LOGIT_ROWS;
 
+    /// Every head, in state_dict and logit-row order.
     pub const ALL: [Head; Head::COUNT] = [
         Head::NoAtFaultCollisions,
         Head::DrivableAreaCompliance,
@@ -60,6 +72,8 @@ impl Head {
     }
 }
 
+/// One set of the nine scoring heads (stage 1's or the refinement's), each an MLP from a
+/// `d`-wide query row to one logit.
 pub struct Heads {
     /// `[9 * ffn, d]`: every head's first layer, in [`Head::ALL`] order.
     first: Linear,
@@ -73,9 +87,11 @@ pub struct Heads {
     logit_bias: GpuTensor,
     imi_logit_weight: GpuTensor,
     imi_logit_bias: GpuTensor,
+    /// Hidden width of every head, read from `imi.0.weight`.
     pub ffn: usize,
 }
 
+/// Intermediates of [`Heads::build`], sized for one chunk of rows.
 pub struct HeadScratch {
     hidden: GpuTensor,
     imi_hidden: GpuTensor,
@@ -96,12 +112,17 @@ const IMI: usize = Head::COUNT - 1;
 /// Which rows the heads run over: `n` rows per batch item, `chunk` rows per GEMM.
 #[derive(Copy, Clone, Debug)]
 pub struct HeadRows {
+    /// Batch items.
     pub batch: usize,
+    /// Rows (candidates) per batch item.
     pub n: usize,
+    /// Most rows per GEMM, from [`Heads::chunk_rows`].
     pub chunk: usize,
 }
 
 impl Heads {
+    /// Loads the nine heads under `prefix` (a `heads` ModuleDict) for `d`-wide inputs; the hidden
+    /// width comes from the file.
     pub fn load(l: &Loader<'_>, prefix: &str, d: usize) -> Result<Self> {
         let ffn = l
             .file
@@ -181,6 +202,8 @@ impl Heads {
         })
     }
 
+    /// Scratch for GEMMs of up to `chunk` rows; the partials are sized for the fused path when
+    /// it runs at that chunk.
     pub fn scratch(&self, engine: &Engine, arena: &mut Arena, chunk: usize) -> HeadScratch {
         let (p, pi) = self.fused(engine, chunk).map_or((1, 1), |f| {
             (chunk * f.first.1.stride, chunk * f.imi.1.stride)

@@ -11,13 +11,19 @@ use crate::model::weights::Loader;
 /// multiple of 4 columns, as a frozen texture: the fast GEMM reads `B` as `[K, N]` through a
 /// texture.
 pub struct Linear {
+    /// `W` transposed to `[in, out]`, rows padded to a multiple of 4 columns; a frozen texture
+    /// in the loader's precision.
     pub weight: GpuTensor,
+    /// The `[out]` bias in f32, for layers that have one.
     pub bias: Option<GpuTensor>,
+    /// Output width (before the padding of the weight's rows).
     pub out_features: usize,
+    /// Input width.
     pub in_features: usize,
 }
 
 impl Linear {
+    /// Takes `{prefix}.weight` (`[out, in]`) and, when `bias`, `{prefix}.bias` (`[out]`).
     pub fn load(
         l: &Loader<'_>,
         prefix: &str,
@@ -58,6 +64,8 @@ impl Linear {
         })
     }
 
+    /// The GEMM for `rows` input rows against the padded weight, for callers to add views, tiles
+    /// or a ReLU before building it.
     pub fn product(&self, rows: usize) -> Matmul {
         Matmul::new(rows, self.out_features, self.in_features)
             .b_layout(BLayout::RowMajor)
@@ -82,12 +90,16 @@ impl Linear {
     }
 }
 
+/// A LayerNorm's affine parameters, in f32.
 pub struct Norm {
+    /// `{prefix}.weight`, `[width]`: the per-channel scale.
     pub gamma: GpuTensor,
+    /// `{prefix}.bias`, `[width]`: the per-channel shift.
     pub beta: GpuTensor,
 }
 
 impl Norm {
+    /// Takes `{prefix}.weight` and `{prefix}.bias`, both `[width]`.
     pub fn load(l: &Loader<'_>, prefix: &str, width: usize) -> Result<Self> {
         let g = l.take(&format!("{prefix}.weight"), &[width])?;
         let b = l.take(&format!("{prefix}.bias"), &[width])?;
@@ -102,19 +114,31 @@ impl Norm {
 /// Q/K/V projection for self-attention, and Q apart from K/V for cross-attention (their inputs
 /// differ).
 pub struct DecoderLayer {
+    /// `self_attn.in_proj_weight` / `in_proj_bias` whole: the packed Q, K, V projection, `d -> 3d`.
     pub self_qkv: Linear,
+    /// `self_attn.out_proj`, `d -> d`.
     pub self_out: Linear,
+    /// The first third of `multihead_attn.in_proj_*`: the queries' projection, `d -> d`.
     pub cross_q: Linear,
+    /// The last two thirds of `multihead_attn.in_proj_*`: the memory tokens' keys and values,
+    /// `d -> 2d`.
     pub cross_kv: Linear,
+    /// `multihead_attn.out_proj`, `d -> d`.
     pub cross_out: Linear,
+    /// `linear1`: the feed-forward expansion, `d -> ffn` (a ReLU follows).
     pub linear1: Linear,
+    /// `linear2`: the feed-forward projection back, `ffn -> d`.
     pub linear2: Linear,
+    /// `norm1`, over the self-attention residual.
     pub norm1: Norm,
+    /// `norm2`, over the cross-attention residual.
     pub norm2: Norm,
+    /// `norm3`, over the feed-forward residual.
     pub norm3: Norm,
 }
 
 impl DecoderLayer {
+    /// The layer under `prefix` (`...layers.{i}`), of width `d` with an `ffn`-wide feed-forward.
     pub fn load(l: &Loader<'_>, prefix: &str, d: usize, ffn: usize) -> Result<Self> {
         let sa = format!("{prefix}.self_attn");
         let ca = format!("{prefix}.multihead_attn");
@@ -136,6 +160,7 @@ impl DecoderLayer {
         })
     }
 
+    /// The self-attention sub-block: `self_qkv`, `self_out`, `norm1`.
     pub fn self_attention(&self) -> SelfAttentionBlock<'_> {
         SelfAttentionBlock {
             qkv: &self.self_qkv,
@@ -144,6 +169,7 @@ impl DecoderLayer {
         }
     }
 
+    /// The feed-forward sub-block: `linear1`, `linear2`, `norm3`.
     pub fn feed_forward(&self) -> FeedForwardBlock<'_> {
         FeedForwardBlock {
             linear1: &self.linear1,
@@ -155,12 +181,22 @@ impl DecoderLayer {
 
 /// Scratch shared by every decoder layer of one stage.
 pub struct DecoderScratch {
+    /// `[rows, 3d]`: the packed self-attention Q/K/V; later the cross-attention's output
+    /// projection.
     pub qkv: GpuTensor,
+    /// `[rows, d]`: the self-attention output before its projection; later the cross-attention
+    /// queries.
     pub attn: GpuTensor,
+    /// `[rows, d]`: a sub-block's output before its residual LayerNorm (and the cross-attention
+    /// output).
     pub proj: GpuTensor,
+    /// `[rows, d]`: the queries after the self-attention block.
     pub x1: GpuTensor,
+    /// `[rows, d]`: the queries after the cross-attention block.
     pub x2: GpuTensor,
+    /// `[rows, ffn]`: the feed-forward hidden layer.
     pub hidden: GpuTensor,
+    /// `[mem_rows, 2d]`: the memory tokens' packed keys and values.
     pub kv: GpuTensor,
 }
 
@@ -182,13 +218,18 @@ impl DecoderScratch {
 /// The query rows a block runs over: `batch` items of `queries` rows.
 #[derive(Copy, Clone, Debug)]
 pub struct Rows {
+    /// Batch items.
     pub batch: usize,
+    /// Query rows per batch item.
     pub queries: usize,
+    /// Attention heads, each `d / heads` wide.
     pub heads: usize,
+    /// The LayerNorms' epsilon.
     pub eps: f32,
 }
 
 impl Rows {
+    /// All query rows, `batch * queries`.
     pub fn total(&self) -> usize {
         self.batch * self.queries
     }
@@ -196,12 +237,17 @@ impl Rows {
 
 /// `norm(x + out(SA(qkv(x))))`.
 pub struct SelfAttentionBlock<'w> {
+    /// The packed Q/K/V projection, `d -> 3d`.
     pub qkv: &'w Linear,
+    /// The attention output projection, `d -> d`.
     pub out: &'w Linear,
+    /// The LayerNorm over the residual sum.
     pub norm: &'w Norm,
 }
 
 impl SelfAttentionBlock<'_> {
+    /// The dispatches writing the block's output for `x` (`[rows.total(), d]`) to `dst`; uses
+    /// `s.qkv`, `s.attn` and `s.proj`.
     pub fn build(
         &self,
         engine: &Engine,
@@ -243,8 +289,11 @@ impl SelfAttentionBlock<'_> {
 
 /// `norm(x + lin2(relu(lin1(x))))`.
 pub struct FeedForwardBlock<'w> {
+    /// The expansion, `d -> ffn`, with its ReLU fused.
     pub linear1: &'w Linear,
+    /// The projection back, `ffn -> d`.
     pub linear2: &'w Linear,
+    /// The LayerNorm over the residual sum.
     pub norm: &'w Norm,
 }
 
@@ -284,11 +333,15 @@ impl FeedForwardBlock<'_> {
 
 /// What one decoder layer reads and writes.
 pub struct LayerIo<'a> {
+    /// The query rows of `input` and `output`.
     pub rows: Rows,
     /// Memory tokens per batch item.
     pub tokens: usize,
+    /// The queries, `[rows.total(), d]`; not read when `cached_self` is given.
     pub input: &'a GpuTensor,
+    /// The memory tokens, `[rows.batch * tokens, d]`.
     pub memory: &'a GpuTensor,
+    /// The layer's output, `[rows.total(), d]`.
     pub output: &'a GpuTensor,
     /// Input-independent results of the self-attention block and of the cross-attention query
     /// projection (`[queries, d]` each, shared by the batch): when given, the layer starts at

@@ -13,8 +13,11 @@ use crate::gpu::{Engine, GpuTensor, Precision};
 /// operands as frozen textures in `precision`, everything else (norms, biases, tables) as f32.
 #[derive(Copy, Clone)]
 pub struct Loader<'a> {
+    /// The device the tensors are uploaded to.
     pub engine: &'a Engine,
+    /// The file the tensors are taken from.
     pub file: &'a WeightFile,
+    /// Storage precision of the texture operands; f32 tensors ignore it.
     pub precision: Precision,
 }
 
@@ -106,14 +109,17 @@ impl WeightFile {
         })
     }
 
+    /// The path the file was opened from (for [`WeightFile::from_bytes`], the name given).
     pub fn path(&self) -> &Path {
         &self.path
     }
 
+    /// The value of `key` in the header's `__metadata__`, if the file has one.
     pub fn metadata(&self, key: &str) -> Option<&str> {
         self.metadata.as_ref()?.get(key).map(String::as_str)
     }
 
+    /// Every tensor name in the file, in no particular order.
     pub fn names(&self) -> Vec<String> {
         self.tensors
             .names()
@@ -122,6 +128,7 @@ impl WeightFile {
             .collect()
     }
 
+    /// Whether the file holds a tensor called `name`; it is not marked as taken.
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.tensor(name).is_ok()
     }

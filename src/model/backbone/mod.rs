@@ -24,14 +24,20 @@ use crate::Size;
 /// starts at float `offset + b * image_stride` of `tensor` (packed: offset 0, stride
 /// `size.pixels() * channels`; a ViT's patch tokens follow its class token).
 pub struct FeatureMap {
+    /// The buffer holding the map.
     pub tensor: GpuTensor,
+    /// The map's size in pixels, per image.
     pub size: Size,
+    /// Floats per pixel.
     pub channels: usize,
+    /// Float index of image 0's first pixel.
     pub offset: usize,
+    /// Floats from one image's start to the next's.
     pub image_stride: usize,
 }
 
 impl FeatureMap {
+    /// A map whose images lie back to back from the start of `tensor`.
     pub fn packed(tensor: GpuTensor, size: Size, channels: usize) -> Self {
         Self {
             tensor,
@@ -42,14 +48,20 @@ impl FeatureMap {
         }
     }
 
+    /// Whether the images lie back to back from the start, so the map can be read as
+    /// `[batch, h, w, channels]`.
     pub fn is_packed(&self) -> bool {
         self.offset == 0 && self.image_stride == self.size.pixels() * self.channels
     }
 }
 
+/// The loaded image encoder, one of the three DriveSuprim was released with.
 pub enum Backbone {
+    /// ResNet34.
     ResNet34(ResNet34),
+    /// V2-99 (VoVNet-99 with eSE).
     VoVNet(VoVNet),
+    /// ViT-L/16 in DINOv2's layout.
     Vit(Vit),
 }
 
@@ -65,6 +77,7 @@ impl Backbone {
         })
     }
 
+    /// Which of the three this is.
     pub fn kind(&self) -> BackboneKind {
         match self {
             Backbone::ResNet34(_) => BackboneKind::ResNet34,
@@ -83,6 +96,7 @@ impl Backbone {
         format!("{} ({}): {detail}", self.kind().title(), self.kind().name())
     }
 
+    /// Channels of the last feature map (a ViT's embedding width).
     pub fn out_channels(&self) -> usize {
         match self {
             Backbone::ResNet34(b) => b.out_channels,

@@ -17,9 +17,12 @@ struct BasicBlock {
     downsample: Option<ConvBn>,
 }
 
+/// ResNet34 to the end of `layer4`: the stem conv and max pool, then 3, 4, 6 and 3 basic
+/// blocks, each conv with its BatchNorm folded in.
 pub struct ResNet34 {
     stem: ConvBn,
     blocks: Vec<BasicBlock>,
+    /// Channels of `layer4`'s output.
     pub out_channels: usize,
 }
 

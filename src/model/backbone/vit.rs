@@ -33,6 +33,8 @@ struct Block {
     fc2: Linear,
 }
 
+/// The ViT under `_backbone.image_encoder.pretrained`, with its positional table fixed at load
+/// to the configured input's patch grid.
 pub struct Vit {
     patch_embed: ConvBn,
     patch: usize,
@@ -42,6 +44,7 @@ pub struct Vit {
     grid: Size,
     blocks: Vec<Block>,
     norm: Norm,
+    /// Embedding width, which is also the feature map's channel count.
     pub dim: usize,
     heads: usize,
 }
@@ -161,6 +164,7 @@ impl Vit {
         })
     }
 
+    /// Width, depth, heads, patch size and patch grid, on one line.
     pub fn summary(&self) -> String {
         format!(
             "width {}, {} blocks, {} heads of {HEAD_DIM}, {}x{} patches, a {} patch grid",

@@ -46,9 +46,12 @@ struct Stage {
     blocks: Vec<OsaBlock>,
 }
 
+/// V2-99 to the end of stage 5: the stem, then stages 2-5 of OSA blocks, each conv with its
+/// BatchNorm folded in.
 pub struct VoVNet {
     stem: Vec<ConvBn>,
     stages: Vec<Stage>,
+    /// Channels of stage 5's output.
     pub out_channels: usize,
 }
 
