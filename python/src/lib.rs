@@ -214,7 +214,11 @@ impl NativePlanner {
                     let outcome = match frame {
                         Err(message) => Err(message),
                         Ok(_) => match plans.next() {
-                            Some(Ok(plan)) => Ok(plan),
+                            // The same refusal as infer's.
+                            Some(Ok(plan)) => match plan.unusable() {
+                                None => Ok(plan),
+                                Some(why) => Err(why),
+                            },
                             Some(Err(err)) => Err(err.to_string()),
                             None => Err("no plan came back".to_string()),
                         },

@@ -123,3 +123,29 @@ def test_the_one_line_from_the_readme_runs():
         [sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True
     ).stdout
     assert out.count("'vocab_index'") == 3 and "'0003'" in out
+
+
+def test_an_unusable_plan_gets_infers_error_record(tmp_path):
+    """Every candidate vetoed (a drivable-area bias of -1e30): infer refuses the plans, and so
+    does plan_folder, with the same records."""
+    import struct
+    import subprocess
+
+    from conftest import ROOT, dsup_binary
+
+    raw = bytearray((ROOT / "weights" / "demo.safetensors").read_bytes())
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    bias = header["_trajectory_offset_head.multi_stage_heads.0.drivable_area_compliance.2.bias"]
+    at = 8 + n + bias["data_offsets"][0]
+    raw[at : at + 4] = struct.pack("<f", -1e30)
+    weights = tmp_path / "vetoed.safetensors"
+    weights.write_bytes(bytes(raw))
+    cli = subprocess.run(
+        [dsup_binary(), "infer", str(FRAMES), "--weights", str(weights)],
+        capture_output=True, text=True, cwd=ROOT,
+    )
+    assert cli.returncode == 1
+    lines = list(dsup_wgpu.Planner(weights).plan_folder_lines(FRAMES))
+    assert lines == cli.stdout.splitlines()
+    assert all("score is -inf" in l for l in lines)

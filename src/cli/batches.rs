@@ -104,9 +104,9 @@ impl<'p> Batcher<'p> {
         match plans {
             Ok(plans) => {
                 for ((i, plan), frame) in indices.into_iter().zip(plans).zip(frames) {
-                    let done = match finite(&plan) {
-                        Ok(()) => Done::Planned(plan, frame),
-                        Err(e) => Done::Failed(e),
+                    let done = match plan.unusable() {
+                        None => Done::Planned(plan, frame),
+                        Some(why) => Done::Failed(why),
                     };
                     if let Some(slot) = self.waiting.get_mut(i - self.sent) {
                         *slot = Some(done);
@@ -138,20 +138,4 @@ impl<'p> Batcher<'p> {
             }
         }
     }
-}
-
-/// A plan whose score or trajectory is not finite (NaN weights, or every candidate vetoed by
-/// the official two-step logarithms) is not a plan to drive by.
-fn finite(plan: &Plan) -> Result<(), String> {
-    if !plan.score.is_finite() {
-        return Err(format!(
-            "the selected candidate's score is {}: the model cannot tell the candidates apart \
-             (non-finite weights, or every candidate vetoed)",
-            plan.score
-        ));
-    }
-    if plan.trajectory.iter().flatten().any(|v| !v.is_finite()) {
-        return Err("the selected trajectory has a non-finite pose".into());
-    }
-    Ok(())
 }

@@ -203,3 +203,22 @@ pub struct Plan {
     /// The top-k candidates in stage-1 order (descending stage-1 score).
     pub top_k: Vec<Candidate>,
 }
+
+impl Plan {
+    /// Why this plan is not one to drive by, if its score or trajectory is not finite (NaN
+    /// weights, or every candidate vetoed by the official two-step logarithms); `None` for a
+    /// usable plan. `dsup-wgpu infer` reports such a frame as failed with this message.
+    pub fn unusable(&self) -> Option<String> {
+        if !self.score.is_finite() {
+            return Some(format!(
+                "the selected candidate's score is {}: the model cannot tell the candidates apart \
+                 (non-finite weights, or every candidate vetoed)",
+                self.score
+            ));
+        }
+        if self.trajectory.iter().flatten().any(|v| !v.is_finite()) {
+            return Some("the selected trajectory has a non-finite pose".into());
+        }
+        None
+    }
+}
