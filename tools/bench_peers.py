@@ -9,11 +9,12 @@ the same machine, the same full-size configuration of one backbone and the same 
 
 The PyTorch model is the independent reference of tools/make_golden.py (official module order and
 state_dict names). Its weights are written to a safetensors file that `dsup-wgpu bench` then
-loads, so both engines run the same parameters. PyTorch recomputes the input-independent
-vocabulary branch every frame (that is what the official forward does); its time is reported on
-its own line so the figure without it can be read too. ONNX Runtime, when `onnxruntime` imports,
-runs an export of the same model with every graph optimisation enabled (it constant-folds that
-branch). Nothing here is needed by the tests.
+loads, so both engines run the same parameters. PyTorch runs twice: as the official forward
+does (the input-independent vocabulary branch every frame; that branch's own time is printed
+too), and with the branch computed once and reused, which is what dsup-wgpu does at load. ONNX
+Runtime, when `onnxruntime` imports, runs an export of the same model with every graph
+optimisation enabled. Peers as measured: `pip install -r tools/requirements-peers.txt`. Nothing
+here is needed by the tests.
 """
 import argparse
 import contextlib
@@ -54,12 +55,19 @@ def median_time(fn, frames):
 
 
 def bench_torch(model, img, status, frames):
+    """Frame times of PyTorch eager as the official forward runs (the vocabulary branch every
+    frame), of its vocabulary branch alone, and with that branch computed once and reused."""
     th = model._trajectory_head
     n = th.vocab.shape[0]
     with torch.no_grad():
         total = median_time(lambda: model(img, status), frames)
         vocab = median_time(lambda: th.encoder(th.pos_embed(th.vocab.view(n, -1))[None]), frames)
-    return total, vocab
+        model.cache_vocabulary = True
+        try:
+            cached = median_time(lambda: model(img, status), frames)
+        finally:
+            model.cache_vocabulary, model._cached_queries = False, None
+    return total, vocab, cached
 
 
 class Traced(torch.nn.Module):
@@ -247,10 +255,14 @@ def main():
     print(f"config: {args.backbone}, {width}x{height}, vocabulary {model._trajectory_head.vocab.shape[0]}, top-256, "
           f"batch 1, {args.threads} threads; torch {torch.__version__}", flush=True)
     results = {}
-    total, vocab = bench_torch(model, img, status, args.frames)
+    # The official forward's work only: no fixture intermediates.
+    model.with_intermediates = False
+    total, vocab, cached = bench_torch(model, img, status, args.frames)
     results["pytorch eager"] = total
+    results["pytorch, vocab once"] = cached
     print(f"pytorch eager: {total * 1e3:.0f} ms per frame (of which the vocabulary branch {vocab * 1e3:.0f} ms)",
           flush=True)
+    print(f"pytorch eager, vocabulary branch computed once: {cached * 1e3:.0f} ms per frame", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         try:
@@ -272,7 +284,7 @@ def main():
     ours = results.get("dsup-wgpu")
     for name, t in results.items():
         ratio = f"{t / ours:6.2f}x" if ours else ""
-        print(f"  {name:14s} {t * 1e3:10.0f} {ratio}")
+        print(f"  {name:20s} {t * 1e3:10.0f} {ratio}")
 
 
 if __name__ == "__main__":

@@ -163,6 +163,12 @@ class DriveSuprim(nn.Module):
         rh.multi_stage_heads = nn.ModuleList([nn.ModuleDict({h: mlp(d, ffn, h == "imi") for h in HEADS})])
         rh.encoder = MemoryEffTransformer(d, heads, ffn)  # built but unused, as in the official model
         self._trajectory_offset_head = rh
+        # Fixture-only output: layer 0's self-attention over the vocabulary queries, a whole extra
+        # 8192 x 8192 attention per frame that the official forward does not run. Benchmarks turn it off.
+        self.with_intermediates = True
+        # Benchmarks only: reuse the input-independent vocabulary encoding after the first frame.
+        self.cache_vocabulary = False
+        self._cached_queries = None
 
     def forward(self, img, status):
         cfg, th, rh = self.cfg, self._trajectory_head, self._trajectory_offset_head
@@ -173,9 +179,17 @@ class DriveSuprim(nn.Module):
         s = self._status_encoding(status)
         vocab = th.vocab
         n = vocab.shape[0]
-        queries = th.encoder(th.pos_embed(vocab.view(n, -1))[None]).repeat(b, 1, 1)
-        layer0 = th.transformer.layers[0]
-        vocab_queries = layer0.norm1(queries[:1] + layer0._sa_block(queries[:1], None, None))[0]
+        if self.cache_vocabulary and self._cached_queries is not None:
+            encoded = self._cached_queries
+        else:
+            encoded = th.encoder(th.pos_embed(vocab.view(n, -1))[None])
+            if self.cache_vocabulary:
+                self._cached_queries = encoded
+        queries = encoded.repeat(b, 1, 1)
+        vocab_queries = None
+        if self.with_intermediates:
+            layer0 = th.transformer.layers[0]
+            vocab_queries = layer0.norm1(queries[:1] + layer0._sa_block(queries[:1], None, None))[0]
         decoded = th.transformer(queries, memory) + s[:, None]
         logits = {h: th.heads[h](decoded).squeeze(-1) for h in HEADS}
         scores = combined_score(logits)
