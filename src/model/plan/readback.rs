@@ -4,6 +4,7 @@
 
 use std::sync::{Arc, Condvar, Mutex};
 use std::task::Waker;
+use std::time::Duration;
 
 use super::output::PlanLayout;
 use crate::error::{Error, Result};
@@ -29,6 +30,7 @@ pub(super) struct Readback {
 #[derive(Default)]
 pub(super) struct MapState {
     inner: Mutex<MapInner>,
+    landed: Condvar,
 }
 
 #[derive(Default)]
@@ -49,12 +51,23 @@ impl MapState {
         inner.result.clone()
     }
 
+    /// Waits up to `timeout` for the map's outcome.
+    pub fn wait_for(&self, timeout: Duration) -> Option<std::result::Result<(), String>> {
+        let inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let (inner, _) = self
+            .landed
+            .wait_timeout_while(inner, timeout, |i| i.result.is_none())
+            .unwrap_or_else(|p| p.into_inner());
+        inner.result.clone()
+    }
+
     fn land(&self, result: std::result::Result<(), String>) {
         let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
         inner.result = Some(result);
         if let Some(w) = inner.waker.take() {
             w.wake();
         }
+        self.landed.notify_all();
     }
 }
 

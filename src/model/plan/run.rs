@@ -138,15 +138,27 @@ impl PendingPlans<'_> {
         if let Some(plans) = self.try_plans() {
             return plans;
         }
-        self.planner
-            .engine
-            .device()
+        let outcome = self.wait_for_map()?;
+        self.finish(outcome)
+    }
+
+    /// Polls the device until the batch's map has landed. After a waiting poll the map is
+    /// ready, but when another thread's poll collected its callback, that thread runs it a
+    /// moment later: so wait for the callback itself, re-polling now and then.
+    fn wait_for_map(&self) -> Result<std::result::Result<(), String>> {
+        let device = self.planner.engine.device();
+        device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::Readback(e.to_string()))?;
-        let outcome = self.state.outcome(None).ok_or_else(|| {
-            Error::Readback("the device went idle with the plans' map still pending".into())
-        })?;
-        self.finish(outcome)
+        for _ in 0..1000 {
+            if let Some(outcome) = self.state.wait_for(std::time::Duration::from_millis(10)) {
+                return Ok(outcome);
+            }
+            let _ = device.poll(wgpu::PollType::Poll);
+        }
+        Err(Error::Readback(
+            "the plans' map did not land within 10 s of the GPU finishing".into(),
+        ))
     }
 
     fn finish(&mut self, outcome: std::result::Result<(), String>) -> Result<Vec<Plan>> {
@@ -184,11 +196,7 @@ impl Drop for PendingPlans<'_> {
         }
         let readback = &self.planner.plan.readback;
         if self.state.outcome(None).is_none() {
-            let _ = self
-                .planner
-                .engine
-                .device()
-                .poll(wgpu::PollType::wait_indefinitely());
+            let _ = self.wait_for_map();
         }
         if let Some(Ok(())) = self.state.outcome(None) {
             readback.unmap(self.slot);
