@@ -145,7 +145,7 @@ impl TextureInputs {
                     "is {}x{}; the {} input needs {want}",
                     size.width,
                     size.height,
-                    kind_name(kind)
+                    kind.label()
                 ))
             } else if !CAMERA_TEXTURE_FORMATS.contains(&t.format()) {
                 Some(format!(
@@ -291,13 +291,5 @@ impl TextureInputs {
             layout: &self.pipeline.layout,
             entries: &entries,
         }))
-    }
-}
-
-fn kind_name(kind: InputKind) -> &'static str {
-    match kind {
-        InputKind::Cameras => "three-camera",
-        InputKind::Stitched => "stitched",
-        InputKind::Panorama => "panorama",
     }
 }

@@ -51,7 +51,8 @@ impl InputKind {
         }
     }
 
-    fn label(self) -> &'static str {
+    /// A short name for messages and profiles.
+    pub(crate) fn label(self) -> &'static str {
         match self {
             InputKind::Cameras => "cameras",
             InputKind::Stitched => "stitched",

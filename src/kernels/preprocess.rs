@@ -273,14 +273,7 @@ impl Preprocess {
         let mut moved = self.layout.clone();
         moved.x_origin = x_origin;
         check_window(&moved)?;
-        let mut params = Self {
-            layout: moved,
-            out_offset,
-            coeffs: self.coeffs.clone(),
-            to_unit: self.to_unit.clone(),
-            out: self.out,
-        }
-        .params()?;
+        let mut params = self.params_for(&moved, out_offset)?;
         for (seg, &s) in params.seg.iter_mut().zip(srgb) {
             seg.source = u32::from(s);
         }
@@ -298,8 +291,13 @@ impl Preprocess {
     }
 
     fn params(&self) -> Result<Params> {
+        self.params_for(&self.layout, self.out_offset)
+    }
+
+    /// The uniform for `l` (this kernel's layout, its window possibly moved), written from
+    /// pixel `out_offset`.
+    fn params_for(&self, l: &StitchLayout, out_offset: usize) -> Result<Params> {
         let what = "preprocess";
-        let l = &self.layout;
         let mut seg = [SegmentParams::zeroed(); MAX_SEGMENTS];
         for (dst, s) in seg.iter_mut().zip(&l.segments) {
             *dst = SegmentParams {
@@ -317,7 +315,7 @@ impl Preprocess {
             segments: to_u32(what, l.segments.len())?,
             crop_y0: to_u32(what, l.crop_y0)?,
             x_origin: to_u32(what, l.x_origin)?,
-            out_offset: to_u32(what, self.out_offset)?,
+            out_offset: to_u32(what, out_offset)?,
             seg,
         })
     }

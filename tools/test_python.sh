@@ -1,11 +1,10 @@
 #!/usr/bin/env bash
-# The whole test suite: the Rust tests, then the Python package built from this checkout into a
-# virtual environment and its tests (the CLI comparison, NAVSIM adapter, Ray path). Needs cargo,
-# python3 with venv, and network access to PyPI for the Python test dependencies the first time.
+# The Python half of the test suite (after `cargo test --release`, whose build of the CLI the
+# tests compare against): the package built from this checkout into a virtual environment, and
+# its tests (the CLI comparison, NAVSIM adapter, Ray path). Needs cargo, python3 with venv, and
+# network access to PyPI for the Python test dependencies the first time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-
-cargo test --release
 
 venv="${DSUP_PYTHON_VENV:-target/python-venv}"
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
