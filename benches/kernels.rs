@@ -13,7 +13,7 @@ use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::layernorm::{LayerNorm, LayerNormIo};
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
 use dsup_wgpu::kernels::scoring::{Score, ScoreIo};
-use dsup_wgpu::kernels::topk::{TopK, TopKIo};
+use dsup_wgpu::kernels::topk::{SplitScratch, TopK, TopKIo};
 use dsup_wgpu::model::ScoreWeights;
 use dsup_wgpu::{Engine, EngineOptions, GpuTensor, Size};
 
@@ -38,24 +38,20 @@ fn filled(e: &Engine, n: usize, seed: u32) -> GpuTensor {
     e.upload_f32("bench", &v, &[n]).expect("upload")
 }
 
-/// GPU time of `iters` back-to-back runs of `d`.
-fn time(e: &Engine, d: &Dispatch, iters: u64) -> Duration {
-    let n = iters as u32;
+/// GPU time of `iters` back-to-back runs of the dispatches `ds`, in order.
+fn time(e: &Engine, ds: &[&Dispatch], iters: u64) -> Duration {
+    let n = iters as u32 * ds.len() as u32;
     if let Some(mut prof) = Profiler::new(e, n) {
         let mut enc = e.device().create_command_encoder(&Default::default());
-        encode(
-            e,
-            &mut enc,
-            std::iter::repeat_n(d, iters as usize),
-            Some(&mut prof),
-        )
-        .expect("encode");
+        let all = (0..iters).flat_map(|_| ds.iter().copied());
+        encode(e, &mut enc, all, Some(&mut prof)).expect("encode");
         e.queue().submit([enc.finish()]);
         let t = prof.finish(e).expect("timestamps");
         Duration::from_nanos(t.iter().map(|t| t.nanos).sum::<f64>() as u64)
     } else {
         let start = Instant::now();
-        e.run(&vec![d; iters as usize]).expect("run");
+        let all: Vec<&Dispatch> = (0..iters).flat_map(|_| ds.iter().copied()).collect();
+        e.run(&all).expect("run");
         start.elapsed()
     }
 }
@@ -67,12 +63,25 @@ fn cpu_peak() -> Option<f64> {
 }
 
 fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch, work: u64) {
+    bench_sequence(c, group, id, e, &[d], work)
+}
+
+/// [`bench_one`] for work that takes several dispatches (a split top-k).
+fn bench_sequence(
+    c: &mut Criterion,
+    group: &str,
+    id: &str,
+    e: &Engine,
+    ds: &[&Dispatch],
+    work: u64,
+) {
     // Warm-up outside the measurement: the first dispatch JIT-compiles on lavapipe.
-    let once = time(e, d, 1);
-    let second = time(e, d, 1);
+    let once = time(e, ds, 1);
+    let second = time(e, ds, 1);
     let rate = work as f64 / second.as_secs_f64() / 1e9;
+    let flops: f64 = ds.iter().map(|d| d.flops()).sum();
     // Only arithmetic kernels: top-k, scoring and LayerNorm are bound by memory, not FLOPs.
-    let share = match (cpu_peak(), d.flops() > 1e8) {
+    let share = match (cpu_peak(), flops > 1e8) {
         (Some(peak), true) => format!(
             ", {:.1}% of the CPU's {peak} GFLOP/s sgemm",
             100.0 * rate / peak
@@ -93,7 +102,7 @@ fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch,
         .measurement_time(Duration::from_secs(3))
         .throughput(Throughput::Elements(work));
     g.bench_function(BenchmarkId::from_parameter(id), |b| {
-        b.iter_custom(|iters| time(e, d, iters))
+        b.iter_custom(|iters| time(e, ds, iters))
     });
     g.finish();
 }
@@ -238,7 +247,17 @@ fn small_kernels(c: &mut Criterion) {
         top_values: &vals,
     };
     let d = top.build(&e, io).expect("build");
-    bench_one(c, "topk_256_of_8192", "elements", &e, &d, n as u64);
+    bench_one(c, "topk_256_of_8192", "one_workgroup", &e, &d, n as u64);
+    let parts = top.parts();
+    let part_idx = e.tensor("part i", &[parts * 256]).expect("alloc");
+    let part_val = e.tensor("part v", &[parts * 256]).expect("alloc");
+    let scratch = SplitScratch {
+        indices: &part_idx,
+        values: &part_val,
+    };
+    let [first, merge] = top.build_split(&e, io, scratch).expect("build");
+    let id = format!("split_{parts}_parts");
+    bench_sequence(c, "topk_256_of_8192", &id, &e, &[&first, &merge], n as u64);
 
     let logits = filled(&e, 9 * n, 2);
     let out = e.tensor("s", &[n]).expect("alloc");
@@ -255,7 +274,8 @@ fn small_kernels(c: &mut Criterion) {
         scores: &out,
     };
     let d = scoring.build(&e, io).expect("build");
-    bench_one(c, "scoring_8192", "elements", &e, &d, n as u64);
+    let id = format!("{}_workgroups", scoring.parts());
+    bench_one(c, "scoring_8192", &id, &e, &d, n as u64);
 
     let x = filled(&e, n * 256, 3);
     let y = filled(&e, n * 256, 4);

@@ -10,8 +10,10 @@
 // candidate exactly as there. FLAG_STABLE selects the numerically stable forms instead
 // (log-softmax via the log-sum-exp, log-sigmoid as -softplus(-x)).
 //
-// One workgroup per batch row: two reductions (max, sum of exp) over the imitation logits, then
-// one pass over the candidates.
+// A grid of (parts, batch rows) workgroups. Each workgroup reduces the whole row's imitation
+// logits (max, then the sum of exp: 2n cheap reads, in the same order in every workgroup, so
+// the result is identical across parts) and then scores only its part of the candidates, the
+// expensive pass, so a single frame spreads over `parts` workgroups.
 
 struct Params {
     n: u32,
@@ -19,9 +21,9 @@ struct Params {
     out_batch: u32,   // floats between batch rows of `score`
     flags: u32,   // FLAG_STABLE: log-sum-exp forms
     neg_inf_bits: u32, // 0xff800000: WGSL has no infinite literal
+    part_len: u32,     // candidates scored per workgroup
     _pad0: u32,
     _pad1: u32,
-    _pad2: u32,
     w_imi: f32,
     w_tl: f32,
     w_nc: f32,
@@ -90,7 +92,7 @@ fn log_group(b: u32, i: u32) -> f32 {
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let b = wid.x;
+    let b = wid.y;
     var mx = -3.402823e38;
     for (var i = lid; i < p.n; i += WG) {
         mx = max(mx, logit(b, IMI, i));
@@ -121,7 +123,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let inv_total = 1.0 / total;
     let log_total = log(total);
     let stable = (p.flags & FLAG_STABLE) != 0u;
-    for (var i = lid; i < p.n; i += WG) {
+    let part_end = min((wid.x + 1u) * p.part_len, p.n);
+    for (var i = wid.x * p.part_len + lid; i < part_end; i += WG) {
         let z = logit(b, IMI, i) - gmax;
         var imi: f32;
         if (stable) {

@@ -1,16 +1,27 @@
 // Top-k of each batch row, descending, ties broken by the lower index, NaN after everything
-// (even -inf). One workgroup per row:
+// (even -inf). One workgroup per row, or per part of a row:
 //   1. radix select: four 8-bit histogram passes find the exact key of the k-th element, T;
 //   2. deterministic compaction: each invocation scans a contiguous chunk, and prefix sums give
 //      every key > T and the lowest-indexed keys == T their slot among the k;
 //   3. bitonic sort of the k (padded to a power of two) in workgroup memory.
 // Keys are the f32 bit patterns mapped to an order-preserving u32; -0 equals +0 and NaN maps to 0.
+//
+// Split selection (a single frame would otherwise keep one workgroup busy): a first dispatch
+// takes the top-k of each of `chunks` parts of a row (the last part takes the remainder); a
+// second selects from those parts' winners, laid out part after part, and maps each winner's
+// position back through `index_map` (the first dispatch's indices, local to their part) to its
+// index in the row. Within a part the winners are in order and parts are in index order, so
+// ties between equal keys still go to the lower row index.
 
 struct Params {
     n: u32,
     k: u32,
     in_batch: u32,
     out_batch: u32,
+    chunks: u32,        // parts per row (1: the whole row)
+    chunk_len: u32,     // elements per part except the last
+    map_k: u32,         // 0, or the first dispatch's k: positions are mapped through index_map
+    map_chunk_len: u32, // the first dispatch's chunk_len
 }
 
 const WG: u32 = 256u;
@@ -20,6 +31,7 @@ const KMAX: u32 = host;
 @group(0) @binding(1) var<storage, read> values: array<f32>;
 @group(0) @binding(2) var<storage, read_write> out_idx: array<u32>;
 @group(0) @binding(3) var<storage, read_write> out_val: array<f32>;
+@group(0) @binding(4) var<storage, read> index_map: array<u32>;
 
 var<workgroup> hist: array<atomic<u32>, 256>;
 var<workgroup> scan_gt: array<u32, WG>;
@@ -50,8 +62,9 @@ fn comes_first(ka: u32, ia: u32, kb: u32, ib: u32) -> bool {
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let base = wid.x * p.in_batch;
-    let n = p.n;
+    let part = wid.x % p.chunks;
+    let base = (wid.x / p.chunks) * p.in_batch + part * p.chunk_len;
+    let n = select(p.chunk_len, p.n - part * p.chunk_len, part + 1u == p.chunks);
     let k = p.k;
 
     // 1. Radix select, most significant byte first.
@@ -169,7 +182,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let out = wid.x * p.out_batch;
     for (var t = lid; t < k; t += WG) {
         let i = sel_idx[t];
-        out_idx[out + t] = i;
+        var index = i;
+        if (p.map_k != 0u) {
+            index = index_map[base + i] + (i / p.map_k) * p.map_chunk_len;
+        }
+        out_idx[out + t] = index;
         out_val[out + t] = values[base + i];
     }
 }

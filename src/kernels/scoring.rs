@@ -51,7 +51,19 @@ pub struct ScoreIo<'a> {
 }
 
 impl Score {
-    /// Checks the strides and the tensors' lengths, and records one workgroup per batch row.
+    /// Most workgroups one batch row's candidates are spread over.
+    pub const MAX_PARTS: usize = 16;
+    /// Fewest candidates a workgroup scores.
+    const MIN_PART: usize = 1024;
+
+    /// How many workgroups score each batch row: one per [`Score::MIN_PART`] candidates, at
+    /// most [`Score::MAX_PARTS`].
+    pub fn parts(&self) -> usize {
+        (self.n / Self::MIN_PART).clamp(1, Self::MAX_PARTS)
+    }
+
+    /// Checks the strides and the tensors' lengths, and records [`Score::parts`] workgroups per
+    /// batch row.
     pub fn build(&self, engine: &Engine, io: ScoreIo<'_>) -> Result<Dispatch> {
         let what = "scoring";
         let (n, batch, in_batch, out_batch) = (self.n, self.batch, self.in_batch, self.out_batch);
@@ -65,6 +77,8 @@ impl Score {
             (batch - 1) * in_batch + LOGIT_ROWS * n,
         )?;
         require_len("scoring output", io.scores, (batch - 1) * out_batch + n)?;
+        let parts = self.parts();
+        let part_len = n.div_ceil(parts);
         let mut w = [0.0; 12];
         w[..10].copy_from_slice(&self.coefficients);
         let params = Params {
@@ -73,7 +87,8 @@ impl Score {
             out_batch: to_u32(what, out_batch)?,
             flags: bit(self.stable, FLAG_STABLE),
             neg_inf_bits: f32::NEG_INFINITY.to_bits(),
-            _pad: [0; 3],
+            part_len: to_u32(what, part_len)?,
+            _pad: [0; 2],
             w,
         };
         engine.dispatch(DispatchDesc {
@@ -81,7 +96,7 @@ impl Score {
             spec: Spec::new(),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.logits, io.scores],
-            groups: [to_u32(what, batch)?, 1, 1],
+            groups: [to_u32(what, parts)?, to_u32(what, batch)?, 1],
             flops: (batch * n * 60) as f64,
         })
     }
@@ -95,6 +110,7 @@ struct Params {
     out_batch: u32,
     flags: u32,
     neg_inf_bits: u32,
-    _pad: [u32; 3],
+    part_len: u32,
+    _pad: [u32; 2],
     w: [f32; 12],
 }

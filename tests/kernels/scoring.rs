@@ -118,6 +118,7 @@ fn run(n: usize, batch: usize, l: &[f32], w: &ScoreWeights, mode: LogMode) -> Ve
         logits: &tl,
         scores: &ts,
     };
+    assert_eq!(score.parts(), (n / 1024).clamp(1, Score::MAX_PARTS));
     let d = score.build(e, io).unwrap();
     e.run(&[&d]).unwrap();
     let all = e.read_f32(&ts).unwrap();
@@ -129,7 +130,8 @@ fn run(n: usize, batch: usize, l: &[f32], w: &ScoreWeights, mode: LogMode) -> Ve
 #[test]
 fn official_arithmetic_including_underflow() {
     let w = ScoreWeights::default();
-    for (seed, &n) in [1usize, 7, 300, 8192].iter().enumerate() {
+    // 8192 and 5000 spread over 8 and 4 workgroups per row (5000 unevenly), 300 over one.
+    for (seed, &n) in [1usize, 7, 300, 5000, 8192].iter().enumerate() {
         let mut rng = Rng::new(seed as u64);
         for extreme in [false, true] {
             let batch = 2;

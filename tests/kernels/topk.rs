@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::topk::{TopK, TopKIo};
+use dsup_wgpu::kernels::topk::{SplitScratch, TopK, TopKIo};
 
 use crate::common::{engine, Rng};
 
@@ -38,7 +38,7 @@ fn values(rng: &mut Rng, n: usize, kind: usize) -> Vec<f32> {
         .collect()
 }
 
-fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64) {
+fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64, split: bool) {
     let e = engine();
     let mut rng = Rng::new(seed);
     let stride = n + 5;
@@ -66,7 +66,19 @@ fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64) {
         indices: &ti,
         top_values: &to,
     };
-    e.run(&[&top.build(e, io).unwrap()]).unwrap();
+    if split {
+        let parts = top.parts();
+        let si = e.tensor("split i", &[batch * parts * k]).unwrap();
+        let sv = e.tensor("split v", &[batch * parts * k]).unwrap();
+        let scratch = SplitScratch {
+            indices: &si,
+            values: &sv,
+        };
+        let [a, b] = top.build_split(e, io, scratch).unwrap();
+        e.run(&[&a, &b]).unwrap();
+    } else {
+        e.run(&[&top.build(e, io).unwrap()]).unwrap();
+    }
     let got_i = e.read_u32(&ti).unwrap();
     let got_v = e.read_f32(&to).unwrap();
     for b in 0..batch {
@@ -75,7 +87,7 @@ fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64) {
         let got = &got_i[b * k..(b + 1) * k];
         if let Some(pos) = (0..k).find(|&i| got[i] != want[i]) {
             panic!(
-                "n={n} k={k} kind={kind} row {b}: first difference at rank {pos}: got index {} ({}), want {} ({})",
+                "n={n} k={k} kind={kind} split={split} row {b}: first difference at rank {pos}: got index {} ({}), want {} ({})",
                 got[pos], row[got[pos] as usize], want[pos], row[want[pos] as usize]
             );
         }
@@ -100,7 +112,36 @@ fn exact_order_against_stable_sort() {
     ] {
         for kind in 0..3 {
             seed += 1;
-            check(n, k, 2, kind, seed);
+            check(n, k, 2, kind, seed, false);
+        }
+    }
+}
+
+/// The split selection (parts of each row, then their winners) against the same stable sort:
+/// the full-size and demo shapes, remainders in the last part, the most parts, batch 1 and 3.
+#[test]
+fn split_selection_equals_the_stable_sort() {
+    let mut seed = 100;
+    for &(n, k, parts) in &[
+        (8192, 256, 8),
+        (1024, 64, 4),
+        (8191, 256, 7),
+        (4100, 3, 16),
+        (3000, 700, 1),
+        (2048, 1, 16),
+    ] {
+        let top = TopK {
+            n,
+            k,
+            batch: 1,
+            in_batch: n,
+        };
+        assert_eq!(top.parts(), parts, "n={n} k={k}");
+        for kind in 0..3 {
+            for batch in [1, 3] {
+                seed += 1;
+                check(n, k, batch, kind, seed, true);
+            }
         }
     }
 }

@@ -5,7 +5,7 @@ use super::Ctx;
 use crate::error::Result;
 use crate::gpu::{Dispatch, GpuTensor};
 use crate::kernels::gather::{Gather, GatherIo};
-use crate::kernels::topk::{TopK, TopKIo};
+use crate::kernels::topk::{SplitScratch, TopK, TopKIo};
 use crate::model::heads::{Head, HeadRows};
 
 pub(super) struct Selection {
@@ -41,20 +41,30 @@ pub(super) fn build(ctx: &mut Ctx<'_>, decoded: &GpuTensor) -> Result<Selection>
         &logits,
     )?;
     let score = ctx.score(n, &logits, &scores)?;
-    let top = TopK {
+    let selection = TopK {
         n,
         k,
         batch: b,
         in_batch: n,
-    }
-    .build(
-        engine,
-        TopKIo {
-            values: &scores,
-            indices: &top_idx,
-            top_values: &top_val,
-        },
-    )?;
+    };
+    let io = TopKIo {
+        values: &scores,
+        indices: &top_idx,
+        top_values: &top_val,
+    };
+    // One workgroup per frame would leave a GPU nearly idle at batch 1: split each row.
+    let parts = selection.parts();
+    let top: Vec<Dispatch> = if parts > 1 {
+        let scratch_idx = ctx.arena.tensor("top-k part winners", &[b * parts * k]);
+        let scratch_val = ctx.arena.tensor("top-k part scores", &[b * parts * k]);
+        let scratch = SplitScratch {
+            indices: &scratch_idx,
+            values: &scratch_val,
+        };
+        selection.build_split(engine, io, scratch)?.into()
+    } else {
+        vec![selection.build(engine, io)?]
+    };
     let gather = |row_len, src_batch, src, dst| {
         Gather {
             rows: k,
@@ -80,11 +90,7 @@ pub(super) fn build(ctx: &mut Ctx<'_>, decoded: &GpuTensor) -> Result<Selection>
         .into_iter()
         .map(|d| d.in_stage("stage1.heads"))
         .chain(std::iter::once(score.in_stage("stage1.score")))
-        .chain(
-            std::iter::once(top)
-                .chain(gathers)
-                .map(|d| d.in_stage("topk")),
-        )
+        .chain(top.into_iter().chain(gathers).map(|d| d.in_stage("topk")))
         .collect();
     Ok(Selection {
         logits,
