@@ -114,10 +114,11 @@ def decoder(d, heads, ffn, layers):
     return nn.TransformerDecoder(layer, layers)
 
 
-def combined_score(logits):
-    """The official formula, with its two-step fp32 logarithms."""
+def combined_score(logits, imi_weight=0.02):
+    """The official formula, with its two-step fp32 logarithms (`imi_weight` is the official
+    0.02 unless a model's `dsup_config.score.imi` says otherwise)."""
     sig = {k: v.sigmoid() for k, v in logits.items()}
-    return (0.02 * logits["imi"].softmax(-1).log()
+    return (imi_weight * logits["imi"].softmax(-1).log()
             + 0.1 * sig["traffic_light_compliance"].log()
             + 0.5 * sig["no_at_fault_collisions"].log()
             + 0.5 * sig["drivable_area_compliance"].log()
@@ -143,6 +144,7 @@ class DriveSuprim(nn.Module):
         d, heads, ffn = cfg["d_model"], cfg["heads"], cfg["d_ffn"]
         tokens = cfg["anchor_rows"] * cfg["anchor_cols"]
         self.cfg = cfg
+        self.imi_weight = cfg.get("score", {}).get("imi", 0.02)
         self._backbone = nn.Module()
         self._backbone.image_encoder = make_encoder(cfg)
         c = self._backbone.image_encoder.out_channels
@@ -192,7 +194,7 @@ class DriveSuprim(nn.Module):
             vocab_queries = layer0.norm1(queries[:1] + layer0._sa_block(queries[:1], None, None))[0]
         decoded = th.transformer(queries, memory) + s[:, None]
         logits = {h: th.heads[h](decoded).squeeze(-1) for h in HEADS}
-        scores = combined_score(logits)
+        scores = combined_score(logits, self.imi_weight)
         _, idx = torch.topk(scores, cfg["top_k"], dim=1)
         rows = torch.arange(b)[:, None]
         cand, trajs = decoded[rows, idx], vocab[idx]
@@ -203,7 +205,7 @@ class DriveSuprim(nn.Module):
             x = layer(x, mem2)
             per_layer.append(torch.stack([rh.multi_stage_heads[0][h](x).squeeze(-1) for h in HEADS], 1))
         rlogits = {h: rh.multi_stage_heads[0][h](x).squeeze(-1) for h in HEADS}
-        rscores = combined_score(rlogits)
+        rscores = combined_score(rlogits, self.imi_weight)
         j = rscores.argmax(-1)
         return {
             "features": patch.permute(0, 2, 3, 1).contiguous(),
@@ -319,7 +321,7 @@ FULL = {
     "vit": dict(backbone="vit", dim=1024, depth=24, grid=37, anchor_rows=8, anchor_cols=32, image_height=256,
                 image_width=1024, top_k=256),
 }
-META_KEYS = ["backbone", "image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k"]
+META_KEYS = ["backbone", "image_width", "image_height", "anchor_rows", "anchor_cols", "heads", "top_k", "score"]
 
 
 def metadata(cfg):
@@ -353,7 +355,8 @@ def main():
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--full", metavar="OUT", help="instead: write a full-size (official sizes, 8192 "
                     "vocabulary) random-weight model of --backbone to OUT, for benchmarks; nothing is committed")
-    ap.add_argument("--demo", metavar="OUT", help="instead: write the small untrained R34 demo model to OUT")
+    ap.add_argument("--demo", metavar="OUT", help="instead: write an untrained R34 model in the demo "
+                    "configuration to OUT (tools/train_demo.py trains the committed demo model)")
     ap.add_argument("--pos-embed", metavar="OUT", help="instead: write the positional-table fixture to OUT")
     args = ap.parse_args()
     if args.pos_embed:

@@ -143,8 +143,8 @@ class Planner:
     """A DriveSuprim model on a wgpu adapter.
 
     ``weights``: a safetensors file exported by ``tools/export_checkpoint.py`` (``None``: the
-    built-in untrained demo model). ``image_size`` ``(width, height)`` and ``top_k`` override the
-    file's configuration; ``batch`` frames go to the GPU per submit; ``precision`` is ``"f32"``
+    built-in demo model, trained on synthetic road scenes). ``image_size`` ``(width, height)``
+    and ``top_k`` override the file's configuration; ``batch`` frames go to the GPU per submit; ``precision`` is ``"f32"``
     or ``"f16"`` (weight storage); ``backend`` is ``"auto"``, ``"vulkan"``, ``"metal"``,
     ``"dx12"`` or ``"gl"``; ``adapter`` picks an adapter by a substring of its name. The GIL is
     released while the planner loads and while the GPU works, so threads may plan at once.

@@ -17,7 +17,8 @@ use pyo3::types::PyBytes;
 
 pyo3::create_exception!(_native, NativeError, PyException);
 
-/// The untrained demo model, built in so `Planner()` works from an installed wheel.
+/// The demo model (trained on synthetic road scenes), built in so `Planner()` works from an
+/// installed wheel.
 const DEMO: &[u8] = include_bytes!("../../weights/demo.safetensors");
 
 /// The error's kind (which Python exception it becomes) and its message, as the CLI prints it.

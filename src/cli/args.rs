@@ -72,7 +72,7 @@ pub enum PrecisionArg {
 
 #[derive(Args)]
 pub struct ModelArgs {
-    /// Weight file (.safetensors); default: the untrained demo model in weights/.
+    /// Weight file (.safetensors); default: the demo model in weights/ (trained on synthetic roads).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Backbone input size, WxH (default: from the weight file).

@@ -305,7 +305,7 @@ fn write_overlay(
             .or_else(|| Some(s.clone())),
         dsup_wgpu::FrameImages::Panorama { cameras, .. } => Some(cameras[2].clone()),
     };
-    let img = overlay::render(plan, |i| planner.vocabulary_entry(i), front.as_ref());
+    let img = overlay::render(plan, |i| planner.vocabulary_entry(i), front.as_ref(), id);
     save_png(&img, &dir.join(format!("{id}.png")))
 }
 

@@ -1,9 +1,18 @@
 //! A picture of a plan: the front camera beside a top-down grid with the top-k candidates in a
-//! faint colour and the chosen trajectory on top.
+//! faint colour and the chosen trajectory on top, labelled with the frame id, the score, a
+//! legend and a metre scale.
 
 use image::{imageops, Rgb, RgbImage as Canvas};
 
+use crate::io::glyphs::{draw_text, text_width};
 use crate::model::{Plan, RgbImage};
+
+const CANDIDATE: [u8; 3] = [90, 160, 255];
+const PLANNED: [u8; 3] = [255, 70, 50];
+const LABEL: [u8; 3] = [225, 228, 232];
+const FONT_SCALE: u32 = 2;
+/// Length of the scale bar, metres.
+const SCALE_BAR_M: f32 = 10.0;
 
 const PANEL: u32 = 480;
 /// Metres shown: x (forward) from -10 to 60, y (left) from -35 to 35.
@@ -48,11 +57,57 @@ fn polyline(c: &mut Canvas, traj: &[[f32; 3]], color: [u8; 3], alpha: f32, width
     }
 }
 
-/// Draws `plan` (with `top_k` trajectories looked up by `vocabulary`) beside `front`.
+/// The frame id, the score and the chosen index at the top; the legend and the scale bar at
+/// the bottom.
+fn labels(grid: &mut Canvas, plan: &Plan, frame_id: &str) {
+    let line_h = i64::from((crate::io::glyphs::HEIGHT + 4) * FONT_SCALE);
+    draw_text(grid, 8, 8, &format!("FRAME {frame_id}"), LABEL, FONT_SCALE);
+    let score = format!("SCORE {:.3}  INDEX {}", plan.score, plan.vocab_index);
+    draw_text(grid, 8, 8 + line_h, &score, LABEL, FONT_SCALE);
+    let bottom = i64::from(PANEL) - 8 - line_h;
+    let swatch = |g: &mut Canvas, y: i64, color: [u8; 3], width: i64| {
+        line(
+            g,
+            (8.0, y as f32 + 6.0),
+            (32.0, y as f32 + 6.0),
+            color,
+            1.0,
+            width,
+        );
+    };
+    swatch(grid, bottom - line_h, CANDIDATE, 1);
+    let candidates = format!("TOP-{} CANDIDATES", plan.top_k.len());
+    draw_text(grid, 40, bottom - line_h, &candidates, LABEL, FONT_SCALE);
+    swatch(grid, bottom, PLANNED, 3);
+    draw_text(grid, 40, bottom, "PLAN", LABEL, FONT_SCALE);
+    // The scale bar: SCALE_BAR_M metres at the grid's scale, with end ticks.
+    let bar = SCALE_BAR_M * PANEL as f32 / SPAN;
+    let right = PANEL as f32 - 12.0;
+    let y = bottom as f32 + 6.0;
+    line(grid, (right - bar, y), (right, y), LABEL, 1.0, 3);
+    for x in [right - bar, right] {
+        line(grid, (x, y - 5.0), (x, y + 5.0), LABEL, 1.0, 1);
+    }
+    let text = format!("{SCALE_BAR_M:.0} M");
+    let w = i64::from(text_width(&text, FONT_SCALE));
+    let centre = (right - bar / 2.0) as i64;
+    draw_text(
+        grid,
+        centre - w / 2,
+        bottom - line_h,
+        &text,
+        LABEL,
+        FONT_SCALE,
+    );
+}
+
+/// Draws `plan` (with `top_k` trajectories looked up by `vocabulary`) beside `front`, labelled
+/// with `frame_id`.
 pub fn render(
     plan: &Plan,
     vocabulary: impl Fn(usize) -> Option<Vec<[f32; 3]>>,
     front: Option<&RgbImage>,
+    frame_id: &str,
 ) -> Canvas {
     let mut grid = Canvas::from_pixel(PANEL, PANEL, Rgb([24, 26, 30]));
     for m in (-30..=60).step_by(10) {
@@ -76,10 +131,10 @@ pub fn render(
     }
     for c in &plan.top_k {
         if let Some(t) = vocabulary(c.vocab_index) {
-            polyline(&mut grid, &t, [90, 160, 255], 0.35, 1);
+            polyline(&mut grid, &t, CANDIDATE, 0.35, 1);
         }
     }
-    polyline(&mut grid, &plan.trajectory, [255, 70, 50], 1.0, 3);
+    polyline(&mut grid, &plan.trajectory, PLANNED, 1.0, 3);
     // The ego vehicle: a small box at the origin, pointing up.
     let (ox, oy) = to_px(0.0, 0.0);
     for dx in -4..=4 {
@@ -93,6 +148,7 @@ pub fn render(
             );
         }
     }
+    labels(&mut grid, plan, frame_id);
     let Some(front) =
         front.and_then(|f| Canvas::from_raw(f.width as u32, f.height as u32, f.data.clone()))
     else {
