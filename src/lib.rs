@@ -72,6 +72,9 @@
 //! ```
 
 #![deny(missing_docs)]
+// On WebGPU, wgpu's handles are neither Send nor Sync, so the engine's shared state is not
+// either; the browser runs it on one thread.
+#![cfg_attr(target_arch = "wasm32", allow(clippy::arc_with_non_send_sync))]
 
 pub mod augment;
 pub mod camera;

@@ -74,6 +74,7 @@ pub struct EngineOptions {
     pub pipeline_cache_dir: Option<std::path::PathBuf>,
 }
 
+#[cfg(not(target_arch = "wasm32"))]
 /// Ranks device types: discrete > integrated > virtual > other > software. Among equals the
 /// native APIs come before GL, whose compute path is the most restricted.
 fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
@@ -92,6 +93,7 @@ pub(crate) fn describe(info: &wgpu::AdapterInfo) -> String {
     format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type)
 }
 
+#[cfg(not(target_arch = "wasm32"))]
 pub(crate) fn choose_adapter(
     instance: &wgpu::Instance,
     opts: &EngineOptions,

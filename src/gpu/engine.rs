@@ -7,7 +7,9 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
-use crate::gpu::adapter::{self, EngineOptions};
+use crate::gpu::adapter;
+#[cfg(not(target_arch = "wasm32"))]
+use crate::gpu::adapter::EngineOptions;
 use crate::gpu::pipeline_cache::DiskCache;
 use crate::gpu::shader::{specialise, Access, Kernel, Spec};
 use crate::gpu::GpuTensor;
@@ -53,34 +55,43 @@ impl std::fmt::Debug for Engine {
 }
 
 impl Engine {
-    /// Picks an adapter (see [`EngineOptions`]) and creates a device on it.
+    /// Picks an adapter (see [`EngineOptions`]) and creates a device on it. Blocks while the
+    /// device is created: in a browser, use [`Engine::from_adapter`].
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn new(opts: &EngineOptions) -> Result<Self> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
         desc.backends = opts.backend.checked_backends()?;
         let instance = wgpu::Instance::new(desc);
         let adapter = adapter::choose_adapter(&instance, opts)?;
+        let mut engine = pollster::block_on(Self::from_adapter(&adapter))?;
+        let cache = opts
+            .pipeline_cache_dir
+            .as_deref()
+            .and_then(|dir| DiskCache::open(engine.device(), &engine.inner.info, dir));
+        if let Some(inner) = Arc::get_mut(&mut engine.inner) {
+            inner.disk_cache = cache;
+        }
+        Ok(engine)
+    }
+
+    /// Creates a device on `adapter` with the limits the kernels need and the optional
+    /// features it has. Never blocks: the one constructor a browser (WebGPU) can use.
+    pub async fn from_adapter(adapter: &wgpu::Adapter) -> Result<Self> {
         let info = adapter.get_info();
         let name = adapter::describe(&info);
         let required_limits = adapter::required_limits(&name, &adapter.limits())?;
         let required_features = adapter.features() & adapter::OPTIONAL_FEATURES;
-        let (device, queue) =
-            pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
                 label: Some("dsup-wgpu"),
                 required_features,
                 required_limits,
                 experimental_features: wgpu::ExperimentalFeatures::disabled(),
                 memory_hints: wgpu::MemoryHints::Performance,
                 trace: wgpu::Trace::Off,
-            }))?;
-        let cache = opts
-            .pipeline_cache_dir
-            .as_deref()
-            .and_then(|dir| DiskCache::open(&device, &info, dir));
-        let mut engine = Self::wrap(device, queue, info);
-        if let Some(inner) = Arc::get_mut(&mut engine.inner) {
-            inner.disk_cache = cache;
-        }
-        Ok(engine)
+            })
+            .await?;
+        Ok(Self::wrap(device, queue, info))
     }
 
     /// Persists the driver's pipeline cache (when the engine was created with a cache folder
@@ -218,6 +229,12 @@ impl Engine {
     /// are the calling thread's, so concurrent callers do not see each other's errors. The
     /// scopes resolve without waiting for the GPU on native backends.
     pub fn checked<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+        // WebGPU resolves a popped scope on the browser's event loop, which a blocking wait
+        // would never let run: there errors go to the device's uncaptured-error handler (the
+        // console by default, or the application's).
+        if cfg!(target_arch = "wasm32") {
+            return Ok(f());
+        }
         let device = self.device();
         let memory = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -259,7 +276,9 @@ impl Engine {
             None => None,
         };
         let device = &self.inner.device;
-        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        // No scope on WebGPU (see `checked`): a compile error reaches the uncaptured-error handler.
+        let scope = (!cfg!(target_arch = "wasm32"))
+            .then(|| device.push_error_scope(wgpu::ErrorFilter::Validation));
         // Loop bounding (a hidden counter naga adds to every loop) cost the register-tiled
         // matmul a fifth of its speed on lavapipe (0.69 -> 0.87 GFLOP/s at 1024^3, 4x4 tiles).
         // Every loop in shaders/ has a uniform, finite bound, so it is off; bounds checks stay
@@ -327,7 +346,7 @@ impl Engine {
             compilation_options: Default::default(),
             cache: self.inner.disk_cache.as_ref().map(|c| &c.cache),
         });
-        if let Some(err) = pollster::block_on(scope.pop()) {
+        if let Some(err) = scope.and_then(|s| pollster::block_on(s.pop())) {
             let message = match dumped {
                 Some(path) => format!("{err} (expanded source: {})", path.display()),
                 None => format!("{err} (set DSUP_DUMP_SHADERS=DIR to keep the expanded source)"),

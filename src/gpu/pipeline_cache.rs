@@ -3,7 +3,7 @@
 //! wgpu stamps the data with the adapter and driver it came from and checks the stamp when it is
 //! loaded; with `fallback` set, stale or foreign data yields an empty cache instead of an error.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Where caches go unless the caller names a folder: `$DSUP_WGPU_CACHE_DIR`, else
 /// `$XDG_CACHE_HOME/dsup-wgpu`, else `$HOME/.cache/dsup-wgpu`.
@@ -19,6 +19,7 @@ pub fn default_cache_dir() -> Option<PathBuf> {
 }
 
 /// A driver's pipeline cache larger than this is not loaded.
+#[cfg(not(target_arch = "wasm32"))]
 const MAX_CACHE_BYTES: u64 = 1 << 30;
 
 #[derive(Debug)]
@@ -30,7 +31,12 @@ pub(crate) struct DiskCache {
 impl DiskCache {
     /// `None` when the device has no PIPELINE_CACHE feature or wgpu has no cache key for the
     /// backend.
-    pub fn open(device: &wgpu::Device, info: &wgpu::AdapterInfo, dir: &Path) -> Option<Self> {
+    #[cfg(not(target_arch = "wasm32"))]
+    pub fn open(
+        device: &wgpu::Device,
+        info: &wgpu::AdapterInfo,
+        dir: &std::path::Path,
+    ) -> Option<Self> {
         if !device.features().contains(wgpu::Features::PIPELINE_CACHE) {
             return None;
         }

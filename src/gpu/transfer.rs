@@ -1,4 +1,4 @@
-//! Allocation, uploads (storage and frozen weight textures) and blocking readback.
+//! Allocation, uploads (storage and frozen weight textures), blocking and asynchronous readback.
 
 use crate::error::{Error, Result};
 use crate::gpu::tensor::{extent_bytes, Storage, MIRROR_WIDTH, STORAGE};
@@ -170,6 +170,82 @@ impl Engine {
             .map_err(|e| Error::Readback(e.to_string()))?
             .map_err(|e| Error::Readback(e.to_string()))?;
         let data = slice
+            .get_mapped_range()
+            .map_err(|e| Error::Readback(e.to_string()))?
+            .to_vec();
+        staging.unmap();
+        Ok(data)
+    }
+}
+
+/// A map's outcome, filled in by its callback; the future waiting on it is woken then.
+#[derive(Default)]
+struct Landing {
+    outcome: Option<std::result::Result<(), String>>,
+    waker: Option<std::task::Waker>,
+}
+
+/// Resolves when the map of [`Engine::read_f32_async`]'s staging buffer lands.
+struct MapLanded(std::sync::Arc<std::sync::Mutex<Landing>>);
+
+impl std::future::Future for MapLanded {
+    type Output = std::result::Result<(), String>;
+
+    fn poll(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Self::Output> {
+        let mut landing = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        match landing.outcome.take() {
+            Some(outcome) => std::task::Poll::Ready(outcome),
+            None => {
+                landing.waker = Some(cx.waker().clone());
+                std::task::Poll::Pending
+            }
+        }
+    }
+}
+
+impl Engine {
+    /// As [`Engine::read_f32`] without blocking: resolves when the copy's map lands. In a
+    /// browser the map lands by itself; on native backends something must poll the device
+    /// (`device.poll`) for it, as for every wgpu map.
+    pub async fn read_f32_async(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        Ok(bytemuck::pod_collect_to_vec(&self.read_async(t).await?))
+    }
+
+    /// As [`Engine::read_f32_async`], for tensors of `u32` elements.
+    pub async fn read_u32_async(&self, t: &GpuTensor) -> Result<Vec<u32>> {
+        Ok(bytemuck::pod_collect_to_vec(&self.read_async(t).await?))
+    }
+
+    async fn read_async(&self, t: &GpuTensor) -> Result<Vec<u8>> {
+        let size = (t.len() * 4) as u64;
+        if size == 0 {
+            return Ok(Vec::new());
+        }
+        let staging = self.device().create_buffer(&wgpu::BufferDescriptor {
+            label: Some("async readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.device().create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(t.buffer()?, 0, &staging, 0, size);
+        self.queue().submit([encoder.finish()]);
+        let landing = std::sync::Arc::new(std::sync::Mutex::new(Landing::default()));
+        let callback = std::sync::Arc::clone(&landing);
+        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let mut l = callback.lock().unwrap_or_else(|p| p.into_inner());
+            l.outcome = Some(r.map_err(|e| e.to_string()));
+            if let Some(w) = l.waker.take() {
+                w.wake();
+            }
+        });
+        let _ = self.device().poll(wgpu::PollType::Poll);
+        MapLanded(landing).await.map_err(Error::Readback)?;
+        let data = staging
+            .slice(..)
             .get_mapped_range()
             .map_err(|e| Error::Readback(e.to_string()))?
             .to_vec();

@@ -179,13 +179,17 @@ struct EgoJson {
 
 /// Reads `ego.json`: `{"driving_command":[l,s,r,u], "velocity":[vx,vy], "acceleration":[ax,ay]}`.
 pub fn read_ego(path: &Path) -> Result<EgoStatus> {
+    parse_ego(&read_json_text(path)?, path)
+}
+
+/// Parses the text of an `ego.json` (see [`read_ego`]); `origin` names it in errors.
+pub fn parse_ego(text: &str, origin: &Path) -> Result<EgoStatus> {
     let err = |detail: String| Error::File {
-        path: path.to_path_buf(),
+        path: origin.to_path_buf(),
         detail,
     };
-    let text = read_json_text(path)?;
     let ego: EgoJson =
-        serde_json::from_str(&text).map_err(|e| err(format!("malformed ego status: {e}")))?;
+        serde_json::from_str(text).map_err(|e| err(format!("malformed ego status: {e}")))?;
     let fixed = |name: &str, v: &[f32], n: usize| -> Result<Vec<f32>> {
         if v.len() != n {
             return Err(err(format!(

@@ -1,0 +1,290 @@
+//! Kernels and the demo model on the browser's WebGPU adapter (headless Chromium through
+//! `wasm-bindgen-test-runner`; see tools/test_web.sh): each kernel against a CPU reference on
+//! awkward shapes, and the demo model's plans on the sample frames against the native build's.
+#![cfg(target_arch = "wasm32")]
+
+use dsup_wgpu::kernels::attention::{Attention, AttentionIo, View};
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo};
+use dsup_wgpu::kernels::topk::{SplitScratch, TopK, TopKIo};
+use dsup_wgpu::{Engine, GpuTensor};
+use dsup_wgpu_web::{browser_engine, WebPlanner, DEMO_WEIGHTS};
+use wasm_bindgen::prelude::*;
+use wasm_bindgen_test::*;
+
+wasm_bindgen_test_configure!(run_in_browser);
+
+#[wasm_bindgen(module = "/decode.js")]
+extern "C" {
+    #[wasm_bindgen(js_name = decodeRgba)]
+    async fn decode_rgba(bytes: &[u8]) -> JsValue;
+}
+
+/// A small deterministic generator (the same xorshift the native tests use).
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * ((self.next() >> 40) as f32 / (1u64 << 24) as f32)
+    }
+    fn vec(&mut self, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+        (0..n).map(|_| self.uniform(lo, hi)).collect()
+    }
+}
+
+fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= atol + rtol * w.abs(),
+            "{what}: element {i} is {g}, expected {w}"
+        );
+    }
+}
+
+async fn engine() -> Engine {
+    browser_engine().await.expect("a WebGPU adapter").0
+}
+
+async fn read(e: &Engine, t: &GpuTensor) -> Vec<f32> {
+    e.read_f32_async(t).await.expect("readback")
+}
+
+#[wasm_bindgen_test]
+async fn matmul_matches_the_cpu_on_awkward_shapes() {
+    let e = engine().await;
+    let shapes = [
+        (1, 1, 1),
+        (3, 5, 7),
+        (33, 17, 64),
+        (129, 31, 100),
+        (5, 300, 257),
+    ];
+    for (i, &(m, n, k)) in shapes.iter().enumerate() {
+        for layout in [BLayout::Transposed, BLayout::RowMajor] {
+            let mut rng = Rng(0x9E37_79B9 + i as u64);
+            let a = rng.vec(m * k, -1.0, 1.0);
+            let b = rng.vec(n * k, -1.0, 1.0);
+            let bias = rng.vec(n, -1.0, 1.0);
+            let ta = e.upload_f32("a", &a, &[a.len()]).unwrap();
+            let tb = e.upload_f32("b", &b, &[b.len()]).unwrap();
+            let tbias = e.upload_f32("bias", &bias, &[n]).unwrap();
+            let tc = e.tensor("c", &[m * n]).unwrap();
+            let p = Matmul::new(m, n, k).b_layout(layout).relu(true);
+            let d = p
+                .build(&e, MatmulIo::new(&ta, &tb, &tc).bias(Some(&tbias)))
+                .unwrap();
+            e.run(&[&d]).unwrap();
+            let got = read(&e, &tc).await;
+            let want: Vec<f32> = (0..m * n)
+                .map(|idx| {
+                    let (r, c) = (idx / n, idx % n);
+                    let dot: f64 = (0..k)
+                        .map(|j| {
+                            let bv = match layout {
+                                BLayout::Transposed => b[c * k + j],
+                                BLayout::RowMajor => b[j * n + c],
+                            };
+                            f64::from(a[r * k + j]) * f64::from(bv)
+                        })
+                        .sum();
+                    (dot as f32 + bias[c]).max(0.0)
+                })
+                .collect();
+            assert_close(
+                &format!("{p:?}"),
+                &got,
+                &want,
+                1e-5 * (k as f32).sqrt(),
+                1e-5,
+            );
+        }
+    }
+}
+
+#[wasm_bindgen_test]
+async fn attention_matches_the_cpu() {
+    let e = engine().await;
+    for (i, &(nq, nk, heads, dim)) in [(19, 23, 3, 8), (41, 77, 8, 32), (64, 64, 8, 4)]
+        .iter()
+        .enumerate()
+    {
+        let mut rng = Rng(77 + i as u64);
+        let width = heads * dim;
+        let q = rng.vec(nq * width, -1.0, 1.0);
+        let kv = rng.vec(nk * 2 * width, -1.0, 1.0);
+        let tq = e.upload_f32("q", &q, &[q.len()]).unwrap();
+        let tkv = e.upload_f32("kv", &kv, &[kv.len()]).unwrap();
+        let to = e.tensor("o", &[nq * width]).unwrap();
+        let kview = View::rows(2 * width).batched(nk * 2 * width);
+        let a = Attention::new(nq, nk, heads, dim).views(
+            View::rows(width).batched(nq * width),
+            kview,
+            kview.at(width),
+            View::rows(width).batched(nq * width),
+        );
+        let io = AttentionIo {
+            q: &tq,
+            k: &tkv,
+            v: &tkv,
+            o: &to,
+        };
+        e.run(&[&a.build(&e, io).unwrap()]).unwrap();
+        let got = read(&e, &to).await;
+        let scale = 1.0 / (dim as f64).sqrt();
+        let mut want = vec![0.0f32; nq * width];
+        for h in 0..heads {
+            for r in 0..nq {
+                let s: Vec<f64> = (0..nk)
+                    .map(|j| {
+                        (0..dim)
+                            .map(|d| {
+                                f64::from(q[r * width + h * dim + d])
+                                    * f64::from(kv[j * 2 * width + h * dim + d])
+                            })
+                            .sum::<f64>()
+                            * scale
+                    })
+                    .collect();
+                let top = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let w: Vec<f64> = s.iter().map(|x| (x - top).exp()).collect();
+                let total: f64 = w.iter().sum();
+                for d in 0..dim {
+                    let acc: f64 = (0..nk)
+                        .map(|j| w[j] * f64::from(kv[j * 2 * width + width + h * dim + d]))
+                        .sum();
+                    want[r * width + h * dim + d] = (acc / total) as f32;
+                }
+            }
+        }
+        assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
+    }
+}
+
+/// Descending, ties to the lower index: the order the kernel promises.
+fn top_indices(v: &[f32], k: usize) -> Vec<u32> {
+    let mut idx: Vec<u32> = (0..v.len() as u32).collect();
+    idx.sort_by(|&a, &b| v[b as usize].total_cmp(&v[a as usize]).then(a.cmp(&b)));
+    idx.truncate(k);
+    idx
+}
+
+#[wasm_bindgen_test]
+async fn top_k_whole_and_split_match_the_sort() {
+    let e = engine().await;
+    for (i, &(n, k)) in [(1000, 64), (8192, 256), (4099, 17)].iter().enumerate() {
+        let mut rng = Rng(5 + i as u64);
+        // Coarse values, so that ties are common.
+        let v: Vec<f32> = (0..n).map(|_| (rng.uniform(0.0, 50.0)).floor()).collect();
+        let tv = e.upload_f32("v", &v, &[n]).unwrap();
+        let ti = e.tensor("i", &[k]).unwrap();
+        let to = e.tensor("o", &[k]).unwrap();
+        let top = TopK {
+            n,
+            k,
+            batch: 1,
+            in_batch: n,
+        };
+        let io = TopKIo {
+            values: &tv,
+            indices: &ti,
+            top_values: &to,
+        };
+        let want = top_indices(&v, k);
+        e.run(&[&top.build(&e, io).unwrap()]).unwrap();
+        let whole = e.read_u32_async(&ti).await.unwrap();
+        assert_eq!(whole, want, "one workgroup, n {n} k {k}");
+        let parts = top.parts();
+        let si = e.tensor("split i", &[parts * k]).unwrap();
+        let sv = e.tensor("split v", &[parts * k]).unwrap();
+        let scratch = SplitScratch {
+            indices: &si,
+            values: &sv,
+        };
+        let [a, b] = top.build_split(&e, io, scratch).unwrap();
+        e.run(&[&a, &b]).unwrap();
+        let split = e.read_u32_async(&ti).await.unwrap();
+        assert_eq!(split, want, "{parts} parts, n {n} k {k}");
+    }
+}
+
+/// The sample frames' plans on the native build (lavapipe), checked there by
+/// tests/demo_drives.rs.
+const NATIVE_PLANS: &str = include_str!("native_plans.json");
+
+const SAMPLE_FRAMES: [(&str, [&[u8]; 3], &str); 3] = [
+    (
+        "0001",
+        [
+            include_bytes!("../../examples/frames/0001/CAM_L0.jpg"),
+            include_bytes!("../../examples/frames/0001/CAM_F0.jpg"),
+            include_bytes!("../../examples/frames/0001/CAM_R0.jpg"),
+        ],
+        include_str!("../../examples/frames/0001/ego.json"),
+    ),
+    (
+        "0002",
+        [
+            include_bytes!("../../examples/frames/0002/CAM_L0.jpg"),
+            include_bytes!("../../examples/frames/0002/CAM_F0.jpg"),
+            include_bytes!("../../examples/frames/0002/CAM_R0.jpg"),
+        ],
+        include_str!("../../examples/frames/0002/ego.json"),
+    ),
+    (
+        "0003",
+        [
+            include_bytes!("../../examples/frames/0003/CAM_L0.jpg"),
+            include_bytes!("../../examples/frames/0003/CAM_F0.jpg"),
+            include_bytes!("../../examples/frames/0003/CAM_R0.jpg"),
+        ],
+        include_str!("../../examples/frames/0003/ego.json"),
+    ),
+];
+
+async fn decoded(bytes: &[u8]) -> (usize, usize, Vec<u8>) {
+    let image = decode_rgba(bytes).await;
+    let get = |k: &str| js_sys::Reflect::get(&image, &k.into()).unwrap();
+    let width = get("width").as_f64().unwrap() as usize;
+    let height = get("height").as_f64().unwrap() as usize;
+    let data = js_sys::Uint8Array::new(&get("data")).to_vec();
+    (width, height, data)
+}
+
+#[wasm_bindgen_test]
+async fn the_demo_model_plans_as_the_native_build() {
+    let planner = WebPlanner::load(DEMO_WEIGHTS.to_vec(), "demo.safetensors".into())
+        .await
+        .unwrap_or_else(|e| panic!("{:?}", JsValue::from(e)));
+    let native: serde_json::Value = serde_json::from_str(NATIVE_PLANS).unwrap();
+    for (id, cams, ego) in SAMPLE_FRAMES {
+        let mut pixels = Vec::new();
+        let mut size = (0, 0);
+        for cam in cams {
+            let (w, h, data) = decoded(cam).await;
+            size = (w, h);
+            pixels.extend(data);
+        }
+        let promise = planner.plan(id.into(), pixels, size.0, size.1, Some(ego.into()));
+        let line = wasm_bindgen_futures::JsFuture::from(promise)
+            .await
+            .unwrap_or_else(|e| panic!("frame {id}: {e:?}"));
+        let plan: serde_json::Value = serde_json::from_str(&line.as_string().unwrap()).unwrap();
+        let want = &native[id];
+        assert_eq!(
+            plan["vocab_index"], want["vocab_index"],
+            "frame {id}: the browser's plan {} is not the native build's {}",
+            plan["vocab_index"], want["vocab_index"]
+        );
+        let (got, expected) = (plan["score"].as_f64(), want["score"].as_f64());
+        assert!(
+            matches!((got, expected), (Some(g), Some(w)) if (g - w).abs() <= 1e-3 * w.abs().max(1.0)),
+            "frame {id}: score {got:?}, native {expected:?}"
+        );
+    }
+}
