@@ -51,14 +51,18 @@ fn truth_turn(dir: &Path) -> String {
 const MAX_ADE_M: f32 = 2.5;
 const MAX_MEAN_ADE_M: f32 = 1.6;
 
-#[test]
-fn the_demo_model_follows_held_out_roads() {
-    let planner = Planner::load(
+fn demo_planner() -> Planner {
+    Planner::load(
         engine(),
         &root().join("weights/demo.safetensors"),
         &PlannerOptions::default(),
     )
-    .unwrap();
+    .unwrap()
+}
+
+#[test]
+fn the_demo_model_follows_held_out_roads() {
+    let planner = demo_planner();
     let entries = list_frames(&root().join("tests/fixtures/demo_heldout")).unwrap();
     assert!(
         entries.len() >= 6,
@@ -124,12 +128,7 @@ fn the_demo_model_follows_held_out_roads() {
 /// the native engine's.
 #[test]
 fn the_browser_tests_expect_the_native_plans() {
-    let planner = Planner::load(
-        engine(),
-        &root().join("weights/demo.safetensors"),
-        &PlannerOptions::default(),
-    )
-    .unwrap();
+    let planner = demo_planner();
     let text = std::fs::read_to_string(root().join("web/tests/native_plans.json")).unwrap();
     let expected: serde_json::Value = serde_json::from_str(&text).unwrap();
     let entries = list_frames(&root().join("examples/frames")).unwrap();

@@ -19,7 +19,7 @@ extern "C" {
     async fn decode_rgba(bytes: &[u8]) -> JsValue;
 }
 
-/// A small deterministic generator (the same xorshift the native tests use).
+/// A small deterministic generator (xorshift64; the draws need only be repeatable).
 struct Rng(u64);
 
 impl Rng {
