@@ -51,29 +51,33 @@ fn texel_w(i: u32) -> vec4<f32> {
     return textureLoad(weight, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
-fn put(v: f32, b: f32, pix: u32, co: u32) {
-    if (co >= p.out_c) {
+// Four output channels of one pixel, finished as one vector (one epilogue per tile element keeps
+// the unrolled shader small for SwiftShader's compiler), stored channel by channel below out_c.
+fn put4(v: vec4<f32>, b: vec4<f32>, pix: u32, npix: u32, co4: u32) {
+    let co = co4 * 4u;
+    if ((pix >= npix) | (co >= p.out_c)) {
         return;
     }
-    var r = v + b;
     let at = pix * p.out_c + co;
+    var r = v + b;
     if ((p.flags & FLAG_RESIDUAL) != 0u) {
-        r = r + residual[at];
+        let last = p.out_c - 1u - co;
+        r = r + vec4<f32>(residual[at], residual[at + min(1u, last)], residual[at + min(2u, last)],
+                          residual[at + min(3u, last)]);
     }
     if ((p.flags & FLAG_RELU) != 0u) {
-        r = max(r, 0.0);
+        r = max(r, vec4<f32>(0.0));
     }
-    dst[at] = r;
-}
-
-fn put4(v: vec4<f32>, b: vec4<f32>, pix: u32, npix: u32, co4: u32) {
-    if (pix >= npix) {
-        return;
+    dst[at] = r.x;
+    if (co + 1u < p.out_c) {
+        dst[at + 1u] = r.y;
     }
-    put(v.x, b.x, pix, co4 * 4u);
-    put(v.y, b.y, pix, co4 * 4u + 1u);
-    put(v.z, b.z, pix, co4 * 4u + 2u);
-    put(v.w, b.w, pix, co4 * 4u + 3u);
+    if (co + 2u < p.out_c) {
+        dst[at + 2u] = r.z;
+    }
+    if (co + 3u < p.out_c) {
+        dst[at + 3u] = r.w;
+    }
 }
 
 // The bias of four output channels, loaded once for all TM pixels (each storage load is a
@@ -113,7 +117,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             // unroll i < TM
             let iy{i} = iy0_{i} + i32(ky);
             let ix{i} = ix0_{i} + i32(kx);
-            let inside{i} = iy{i} >= 0 && iy{i} < i32(p.in_h) && ix{i} >= 0 && ix{i} < i32(p.in_w);
+            // `&`, not `&&`: a short-circuit becomes a branch per pixel, and SwiftShader (the
+            // browsers' fallback adapter) took 74 s to compile TM=8 with them, 0.8 s without.
+            let inside{i} = (iy{i} >= 0) & (iy{i} < i32(p.in_h)) & (ix{i} >= 0) & (ix{i} < i32(p.in_w));
             let base{i} = select(0u, (img{i} + u32(iy{i}) * p.in_w + u32(ix{i})) * p.in_c4, inside{i});
             // end unroll
             let tap_row = (ky * p.kw + kx) * p.in_c4 * 4u;

@@ -72,10 +72,6 @@ fn head_weight4(col4: u32) -> vec4<f32> {
                       head_weight[min(col + 2u, last)], head_weight[min(col + 3u, last)]);
     return select(vec4<f32>(0.0), w, vec4<u32>(col, col + 1u, col + 2u, col + 3u) < vec4<u32>(p.n));
 }
-
-fn finished(v: vec4<f32>) -> vec4<f32> {
-    return activated4(v);
-}
 // end unroll
 
 // erfc(z) for z >= 0 by the Chebyshev fit of Numerical Recipes (`erfcc`): relative error below
@@ -92,16 +88,6 @@ fn erfc_pos(z: f32) -> f32 {
 fn gelu(x: f32) -> f32 {
     let e = 0.5 * erfc_pos(abs(x) * 0.70710678118654752);
     return select(x * (1.0 - e), x * e, x < 0.0);
-}
-
-fn activated(r: f32) -> f32 {
-    if ((p.flags & FLAG_RELU) != 0u) {
-        return max(r, 0.0);
-    }
-    if ((p.flags & FLAG_GELU) != 0u) {
-        return gelu(r);
-    }
-    return r;
 }
 
 fn activated4(r: vec4<f32>) -> vec4<f32> {
@@ -122,46 +108,52 @@ fn texel_b(i: u32) -> vec4<f32> {
     return textureLoad(b_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
-fn put(v: f32, b: f32, row: u32, col: u32, z: u32) {
-    if (col >= p.n) {
-        return;
+// The four outputs at (row, columns 4 * col4 ..), finished as one vector: each tile element
+// inlines the activation once, which keeps the unrolled shader small (SwiftShader, the browsers'
+// fallback adapter, compiled the TM=16 variant in 6.8 s with a scalar path per column, 2.2 s
+// with one). Stored whole when rows are whole vec4s, else column by column below N. Returns the
+// finished outputs (zero past N or M) for the row partials.
+fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
+    let col = col4 * 4u;
+    if ((row >= p.m) | (col >= p.n)) {
+        return vec4<f32>(0.0);
     }
-    var r = v + b;
     let at = row * p.c_stride + col;
+    var r = v + b;
+    let ra = z * p.r_batch + at;
+    let vec4_rows = (p.flags & FLAG_VEC4_ROWS) != 0u;
     if ((p.flags & FLAG_ADDEND) != 0u) {
-        let ra = z * p.r_batch + at;
-        r = r + addend[ra >> 2u][ra & 3u];
+        if (vec4_rows) {
+            r = r + addend[ra >> 2u];
+        } else {
+            let last = p.n - 1u - col;
+            r = r + vec4<f32>(addend_at(ra), addend_at(ra + min(1u, last)),
+                              addend_at(ra + min(2u, last)), addend_at(ra + min(3u, last)));
+        }
     }
-    r = activated(r);
+    r = activated4(r);
     let ca = p.c_offset + z * p.c_batch + at;
-    c[ca >> 2u][ca & 3u] = r;
+    if (vec4_rows) {
+        c[ca >> 2u] = r;
+        return r;
+    }
+    c[ca >> 2u][ca & 3u] = r.x;
+    if (col + 1u < p.n) {
+        c[(ca + 1u) >> 2u][(ca + 1u) & 3u] = r.y;
+    }
+    if (col + 2u < p.n) {
+        c[(ca + 2u) >> 2u][(ca + 2u) & 3u] = r.z;
+    }
+    if (col + 3u < p.n) {
+        c[(ca + 3u) >> 2u][(ca + 3u) & 3u] = r.w;
+    }
+    return r;
 }
 
-fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) {
-    if (row >= p.m) {
-        return;
-    }
-    if ((p.flags & FLAG_VEC4_ROWS) != 0u) {
-        if (col4 * 4u >= p.n) {
-            return;
-        }
-        let at = row * p.c_stride + col4 * 4u;
-        var r = v + b;
-        if ((p.flags & FLAG_ADDEND) != 0u) {
-            r = r + addend[(z * p.r_batch + at) >> 2u];
-        }
-        r = activated4(r);
-        c[(p.c_offset + z * p.c_batch + at) >> 2u] = r;
-        return;
-    }
-    put(v.x, b.x, row, col4 * 4u, z);
-    put(v.y, b.y, row, col4 * 4u + 1u, z);
-    put(v.z, b.z, row, col4 * 4u + 2u, z);
-    put(v.w, b.w, row, col4 * 4u + 3u, z);
+fn addend_at(i: u32) -> f32 {
+    return addend[i >> 2u][i & 3u];
 }
 
-// The bias of four columns, loaded once for all TM rows (each storage load is a per-lane loop on
-// lavapipe); zero past N and without the bias flag.
 fn bias4(col4: u32) -> vec4<f32> {
     var b = vec4<f32>(0.0);
     if ((p.flags & FLAG_BIAS) != 0u) {
@@ -217,7 +209,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     // end unroll
     // unroll i < TM
     // unroll j < TN4
-    put4(acc{i}_{j}, bias{j}, row0 + {i}u, col40 + {j}u, gid.z);
+    let out{i}_{j} = put4(acc{i}_{j}, bias{j}, row0 + {i}u, col40 + {j}u, gid.z);
     // end unroll
     // end unroll
     // unroll q < ROW_PARTIALS
@@ -227,7 +219,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     // unroll i < TM
     var part{i} = 0.0;
     // unroll j < TN4
-    part{i} += dot(finished(acc{i}_{j} + bias{j}), hw{j});
+    part{i} += dot(out{i}_{j}, hw{j});
     // end unroll
     if (row0 + {i}u < p.m) {
         partials[(gid.z * p.m + row0 + {i}u) * p.partial_stride + gid.x] = part{i};

@@ -133,3 +133,41 @@ fn a_broken_shader_is_rejected() {
     let oversized = "var<workgroup> big: array<f32, 8192>;\n@compute @workgroup_size(64) fn main() { big[0] = 1.0; }";
     assert!(std::panic::catch_unwind(|| validate("oversized", oversized)).is_err());
 }
+
+/// Lines (1-based) inside `// unroll` blocks whose code uses `&&` or `||`. A short-circuit is a
+/// branch, and an unrolled block repeats it per tile element: SwiftShader, the browsers'
+/// fallback adapter, took 74 s to compile the TM=8 conv2d with one per pixel (0.8 s with `&`).
+fn unrolled_short_circuits(source: &str) -> Vec<usize> {
+    let mut depth = 0usize;
+    let mut found = Vec::new();
+    for (number, line) in source.lines().enumerate() {
+        let trimmed = line.trim();
+        if trimmed.starts_with("// unroll ") {
+            depth += 1;
+        } else if trimmed == "// end unroll" {
+            depth = depth.saturating_sub(1);
+        } else {
+            let code = line.split("//").next().unwrap_or("");
+            if depth > 0 && (code.contains("&&") || code.contains("||")) {
+                found.push(number + 1);
+            }
+        }
+    }
+    found
+}
+
+#[test]
+fn unrolled_blocks_do_not_branch_on_short_circuits() {
+    for k in ALL {
+        let lines = unrolled_short_circuits(k.source);
+        assert!(
+            lines.is_empty(),
+            "{}: `&&` / `||` inside `// unroll` at lines {lines:?}; use `&` / `|` on the bools",
+            k.name
+        );
+    }
+    // The scan itself must be able to fail.
+    let flagged =
+        "a\n// unroll i < TM\nlet x{i} = a && b; // ok && here\n// end unroll\nlet y = a || b;\n";
+    assert_eq!(unrolled_short_circuits(flagged), vec![3]);
+}
