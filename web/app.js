@@ -47,10 +47,27 @@ async function planner() {
   const started = performance.now();
   const loaded = await WebPlanner.load(bytes, weights.name);
   const times = JSON.parse(loaded.loadTimes());
-  $("adapter").textContent = loaded.adapter();
-  $("load").textContent = `${(performance.now() - started).toFixed(0)} ms (device ${times.device_ms.toFixed(0)} ms, weights and ${times.pipelines} pipelines ${times.build_ms.toFixed(0)} ms)`;
+  $("adapter").textContent = await adapterName(loaded.adapter());
+  $("load").textContent = `${(performance.now() - started).toFixed(0)} ms (device ${times.device_ms.toFixed(0)} ms, weights and ${times.pipelines} pipelines ${times.build_ms.toFixed(0)} ms, shader compilation and uploads on the GPU ${times.gpu_ms.toFixed(0)} ms)`;
   planners.set(weights.key, loaded);
   return loaded;
+}
+
+/// The browser's own words for its adapter (wgpu's web backend leaves the name empty), then
+/// the engine's.
+async function adapterName(fromEngine) {
+  try {
+    const adapter = await navigator.gpu.requestAdapter({ powerPreference: "high-performance" });
+    const info = adapter && adapter.info;
+    if (info) {
+      const name = [info.vendor, info.architecture, info.device, info.description].filter(Boolean).join(" ");
+      const fallback = (info.isFallbackAdapter ?? adapter.isFallbackAdapter) ? ", fallback adapter" : "";
+      return `${name || "unnamed adapter"}${fallback}; engine: ${fromEngine.trim()}`;
+    }
+  } catch (_) {
+    // No details: the engine's description stands alone.
+  }
+  return fromEngine;
 }
 
 /// Files of a drop, folders walked (one level of frame folder is enough, but any depth works).

@@ -99,6 +99,7 @@ impl DeviceErrors {
 struct LoadTimes {
     device_ms: f64,
     build_ms: f64,
+    gpu_ms: f64,
 }
 
 /// The planner on the page's WebGPU device.
@@ -146,13 +147,23 @@ impl WebPlanner {
         let device_ms = now_ms() - start;
         let planner = Planner::load_bytes(&engine, &name, weights, &PlannerOptions::default())
             .map_err(|e| js_error(&name, e))?;
+        let built = now_ms();
+        // WebGPU compiles pipelines and takes uploads in the GPU process, behind the calls that
+        // asked for them; a readback queued after them lands once all of that is done, so the
+        // first plan does not carry it.
+        let probe = engine.unused_storage().map_err(|e| js_error(&name, e))?;
+        engine
+            .read_f32_async(&probe)
+            .await
+            .map_err(|e| js_error(&format!("{name}: compiling the shaders"), e))?;
         errors.check(&name)?;
         Ok(WebPlanner {
             planner: Rc::new(planner),
             errors,
             times: LoadTimes {
                 device_ms,
-                build_ms: now_ms() - start - device_ms,
+                build_ms: built - start - device_ms,
+                gpu_ms: now_ms() - built,
             },
         })
     }
@@ -162,14 +173,15 @@ impl WebPlanner {
         self.planner.engine().adapter_description()
     }
 
-    /// `{"device_ms", "build_ms", "pipelines"}`: creating the device, then reading the weights
-    /// and building every buffer and pipeline (shader compilation included), and how many
-    /// pipelines that built.
+    /// `{"device_ms", "build_ms", "gpu_ms", "pipelines"}`: creating the device; reading the
+    /// weights and asking for every buffer and pipeline; the GPU process compiling those
+    /// pipelines and taking the uploads; and how many pipelines there are.
     #[wasm_bindgen(js_name = loadTimes)]
     pub fn load_times(&self) -> String {
         serde_json::json!({
             "device_ms": self.times.device_ms,
             "build_ms": self.times.build_ms,
+            "gpu_ms": self.times.gpu_ms,
             "pipelines": self.planner.engine().pipeline_count(),
         })
         .to_string()
