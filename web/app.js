@@ -37,19 +37,21 @@ async function chosenWeights() {
 
 async function planner() {
   const weights = await chosenWeights();
-  if (planners.has(weights.key)) {
-    return planners.get(weights.key);
+  const precision = $("half").checked ? "f16" : "f32";
+  const key = `${weights.key}:${precision}`;
+  if (planners.has(key)) {
+    return planners.get(key);
   }
   setState("loading");
   show(`reading ${weights.name}`, { busy: true });
   const bytes = await weights.bytes();
   show(`creating the WebGPU device, uploading ${(bytes.length / 1e6).toFixed(1)} MB of weights and compiling the shaders`, { busy: true });
   const started = performance.now();
-  const loaded = await WebPlanner.load(bytes, weights.name);
+  const loaded = await WebPlanner.loadAs(bytes, weights.name, precision);
   const times = JSON.parse(loaded.loadTimes());
   $("adapter").textContent = await adapterName(loaded.adapter());
   $("load").textContent = `${(performance.now() - started).toFixed(0)} ms (device ${times.device_ms.toFixed(0)} ms, weights and ${times.pipelines} pipelines ${times.build_ms.toFixed(0)} ms, shader compilation and uploads on the GPU ${times.gpu_ms.toFixed(0)} ms)`;
-  planners.set(weights.key, loaded);
+  planners.set(key, loaded);
   return loaded;
 }
 

@@ -10,7 +10,9 @@ use std::sync::{Arc, Mutex};
 
 use dsup_wgpu::io::output::{to_json, FrameResult};
 use dsup_wgpu::io::{frames::parse_ego, overlay};
-use dsup_wgpu::{EgoStatus, Engine, Frame, FrameImages, Plan, Planner, PlannerOptions, RgbImage};
+use dsup_wgpu::{
+    EgoStatus, Engine, Frame, FrameImages, Plan, Planner, PlannerOptions, Precision, RgbImage,
+};
 use wasm_bindgen::prelude::*;
 
 /// The committed demo model, so that the page works without a weight file.
@@ -140,12 +142,38 @@ fn status_from(ego_json: Option<String>) -> Result<EgoStatus, JsError> {
 #[wasm_bindgen]
 impl WebPlanner {
     /// Creates the WebGPU device and builds the planner from a safetensors file's bytes (every
-    /// buffer and pipeline, as the native load does). `name` stands for the file in errors.
+    /// buffer and pipeline, as the native load does), f32 weights. `name` stands for the file
+    /// in errors.
     pub async fn load(weights: Vec<u8>, name: String) -> Result<WebPlanner, JsError> {
+        Self::load_as(weights, name, "f32".into()).await
+    }
+
+    /// As [`WebPlanner::load`], with the GEMM, conv and attention weights stored as
+    /// `precision` (`"f32"`, or `"f16"`: half the memory, through `rgba16float` textures, so no
+    /// `shader-f16` is needed; arithmetic stays f32).
+    #[wasm_bindgen(js_name = loadAs)]
+    pub async fn load_as(
+        weights: Vec<u8>,
+        name: String,
+        precision: String,
+    ) -> Result<WebPlanner, JsError> {
+        let precision = match precision.as_str() {
+            "f32" => Precision::F32,
+            "f16" => Precision::F16,
+            other => {
+                return Err(JsError::new(&format!(
+                    "weight precision '{other}': expected \"f32\" or \"f16\""
+                )))
+            }
+        };
+        let options = PlannerOptions {
+            precision,
+            ..PlannerOptions::default()
+        };
         let start = now_ms();
         let (engine, errors) = browser_engine().await?;
         let device_ms = now_ms() - start;
-        let planner = Planner::load_bytes(&engine, &name, weights, &PlannerOptions::default())
+        let planner = Planner::load_bytes(&engine, &name, weights, &options)
             .map_err(|e| js_error(&name, e))?;
         let built = now_ms();
         // WebGPU compiles pipelines and takes uploads in the GPU process, behind the calls that

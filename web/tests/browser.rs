@@ -258,9 +258,25 @@ async fn decoded(bytes: &[u8]) -> (usize, usize, Vec<u8>) {
 
 #[wasm_bindgen_test]
 async fn the_demo_model_plans_as_the_native_build() {
-    let planner = WebPlanner::load(DEMO_WEIGHTS.to_vec(), "demo.safetensors".into())
-        .await
-        .unwrap_or_else(|e| panic!("{:?}", JsValue::from(e)));
+    plans_as_the_native_build("f32", 1e-3).await;
+}
+
+/// f16 weight textures (no `shader-f16` on SwiftShader): the same entries; the scores move by
+/// the rounding of the weights (native f16 on lavapipe: 14.0584 / 11.2099 / 13.2997 against
+/// f32's 14.0626 / 11.2269 / 13.2993).
+#[wasm_bindgen_test]
+async fn the_demo_model_with_f16_weights_plans_as_the_native_build() {
+    plans_as_the_native_build("f16", 5e-3).await;
+}
+
+async fn plans_as_the_native_build(precision: &str, score_rtol: f64) {
+    let planner = WebPlanner::load_as(
+        DEMO_WEIGHTS.to_vec(),
+        "demo.safetensors".into(),
+        precision.into(),
+    )
+    .await
+    .unwrap_or_else(|e| panic!("{:?}", JsValue::from(e)));
     let native: serde_json::Value = serde_json::from_str(NATIVE_PLANS).unwrap();
     for (id, cams, ego) in SAMPLE_FRAMES {
         let mut pixels = Vec::new();
@@ -278,13 +294,13 @@ async fn the_demo_model_plans_as_the_native_build() {
         let want = &native[id];
         assert_eq!(
             plan["vocab_index"], want["vocab_index"],
-            "frame {id}: the browser's plan {} is not the native build's {}",
+            "frame {id} ({precision}): the browser's plan {} is not the native build's {}",
             plan["vocab_index"], want["vocab_index"]
         );
         let (got, expected) = (plan["score"].as_f64(), want["score"].as_f64());
         assert!(
-            matches!((got, expected), (Some(g), Some(w)) if (g - w).abs() <= 1e-3 * w.abs().max(1.0)),
-            "frame {id}: score {got:?}, native {expected:?}"
+            matches!((got, expected), (Some(g), Some(w)) if (g - w).abs() <= score_rtol * w.abs().max(1.0)),
+            "frame {id} ({precision}): score {got:?}, native f32 {expected:?}"
         );
     }
 }
