@@ -168,6 +168,14 @@ impl Engine {
         self.inner.info.device_type == wgpu::DeviceType::Cpu
     }
 
+    /// Whether the adapter is llvmpipe (lavapipe, or Mesa's GL driver), the software rasteriser
+    /// the large software tiles were measured on. Other software adapters (SwiftShader, also
+    /// the browsers' fallback adapter, whose name WebGPU hides) compile large unrolled tiles
+    /// far more slowly.
+    pub fn is_llvmpipe(&self) -> bool {
+        self.is_software() && self.inner.info.name.contains("llvmpipe")
+    }
+
     /// The device's features.
     pub fn features(&self) -> wgpu::Features {
         self.inner.device.features()

@@ -112,10 +112,11 @@ impl Conv2d {
     /// 64x16 out, 256->512: 17.6 / 16.3 / 14.4; 1x1 stride 2: 11.0 / 10.1 / 9.2; stride-1 3x3
     /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
     /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
-    /// Everything else follows the GEMM policy.
+    /// Everything else follows the GEMM policy (also on software adapters other than llvmpipe,
+    /// whose compilers are slow on large tiles; see [`Tiles::for_problem`]).
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
-        if !engine.is_software() || pixels * self.out_c < 1 << 19 {
+        if !engine.is_llvmpipe() || pixels * self.out_c < 1 << 19 {
             return tiles;
         }
         let strided = self.stride == 2 || self.kernel == 1;

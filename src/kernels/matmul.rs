@@ -128,9 +128,24 @@ impl Tiles {
     /// paid once; Mesa's shader cache keeps it) when N fills the workgroup's 8 x 16 columns (at
     /// N = 64, 16x16 ran 5.0 against 9.5 for 16x8); small outputs (tests, the demo model) get
     /// 8x8, which compiles fastest. GPUs want occupancy. `m` counts the rows of every problem.
+    /// Software adapters other than llvmpipe keep at most 8 rows per invocation: on SwiftShader
+    /// (Chromium's, through Vulkan) the demo model loaded in 8.8-9.1 s with that cap against
+    /// 15.4-16.2 s without, most of it compiling the 16-row variants, at the same time per
+    /// frame (1.09-1.28 s against 1.24-1.25 s).
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
+        let tiles = Self::for_software_or_gpu(engine.is_software(), layout, m, n);
+        if engine.is_software() && !engine.is_llvmpipe() {
+            return Self {
+                tm: tiles.tm.min(8),
+                ..tiles
+            };
+        }
+        tiles
+    }
+
+    fn for_software_or_gpu(software: bool, layout: BLayout, m: usize, n: usize) -> Self {
         let tiles = |tm, tn, wg_x, wg_y| Self { tm, tn, wg_x, wg_y };
-        match (engine.is_software(), layout) {
+        match (software, layout) {
             (true, BLayout::RowMajor) if n <= 4 => tiles(16, 4, 1, 32),
             (true, BLayout::RowMajor) if m * n >= 1 << 20 && n >= 128 => tiles(16, 16, 8, 4),
             (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
