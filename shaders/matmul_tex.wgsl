@@ -110,9 +110,11 @@ fn texel_b(i: u32) -> vec4<f32> {
 
 // The four outputs at (row, columns 4 * col4 ..), finished as one vector: each tile element
 // inlines the activation once, which keeps the unrolled shader small (SwiftShader, the browsers'
-// fallback adapter, compiled the TM=16 variant in 6.8 s with a scalar path per column, 2.2 s
-// with one). Stored whole when rows are whole vec4s, else column by column below N. Returns the
-// finished outputs (zero past N or M) for the row partials.
+// fallback adapter, compiled the TM=16 variant with row partials in 6.8 s with an activation per
+// column, 4.8 s with one per vector). Stored whole when rows are whole vec4s, else column by
+// column below N. Returns the finished vector for the row partials: zero for a row past M or a
+// vec4 wholly past N; lanes past N in the last vec4 hold the clamped bias's value, which the
+// partials' zero weights cancel.
 fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
     let col = col4 * 4u;
     if ((row >= p.m) | (col >= p.n)) {

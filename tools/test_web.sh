@@ -15,6 +15,7 @@ not_run() {
 rustup target list --installed 2>/dev/null | grep -qx wasm32-unknown-unknown ||
     not_run "the wasm32-unknown-unknown target is not installed (rustup target add wasm32-unknown-unknown)"
 pinned=$(sed -n 's/^wasm-bindgen = "=\(.*\)"/\1/p' web/Cargo.toml)
+[ -n "$pinned" ] || not_run "web/Cargo.toml pins no wasm-bindgen version"
 [ "$(wasm-bindgen-test-runner --version 2>/dev/null | awk '{print $2}')" = "$pinned" ] ||
     not_run "wasm-bindgen-test-runner $pinned is not installed (cargo install wasm-bindgen-cli --version $pinned)"
 command -v chromium >/dev/null || not_run "chromium is not installed (apt-get install chromium)"

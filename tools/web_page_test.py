@@ -5,8 +5,9 @@ sample frame's files (examples/frames/0002: the three JPEG cameras and ego.json,
 choosing them would), and reads the plan back from the page: the JSON line in #plan-json must
 name the native build's vocabulary entry for the frame (web/tests/native_plans.json, which
 tests/demo_drives.rs checks against the native engine), and the overlay canvas must hold the
-plan's red line. Then plans the frame a few more times with the page's sample button and prints
-the load, shader compilation and per-frame times.
+plan's red line. Then plans the frame a few more times with the page's sample button, once more
+with f16 weight storage (the same entry), and prints the load, shader compilation and
+per-frame times.
 
     tools/web_page_test.py [--chromedriver /usr/bin/chromedriver] [--timeout 600] [--repeats 3]
 """
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -60,8 +62,11 @@ def call(base, method, path, body=None):
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(base + path, data=data, method=method,
                                  headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=120) as r:
-        return json.loads(r.read() or b"null")["value"]
+    try:
+        with urllib.request.urlopen(req, timeout=120) as r:
+            return json.loads(r.read() or b"null")["value"]
+    except urllib.error.HTTPError as e:
+        sys.exit(f"FAIL: WebDriver {method} {path}: {e.code} {e.read().decode(errors='replace')[:2000]}")
 
 
 def main():
@@ -159,7 +164,19 @@ def main():
             times.sort()
             print(f"again x{len(times)}: median {times[len(times) // 2]:.0f} ms per frame "
                   f"(min {times[0]:.0f}, max {times[-1]:.0f}), same entry each time")
-        print("ok: the page's plan is the native build's, and it is drawn")
+        # f16 weight storage: a new planner replaces the f32 one (which the page frees).
+        script("document.getElementById('half').checked = true; "
+               "document.body.dataset.state = 'clicked'; document.getElementById('sample').click();")
+        if wait_for(("done", "error")) != "done":
+            sys.exit("FAIL: planning with f16 weights ended in: "
+                     + script("return document.getElementById('status').textContent"))
+        half = plan_shown()
+        half_load = script("return document.getElementById('load').textContent")
+        print(f"f16 weights: load {half_load}; "
+              f"plan {half['ms']:.0f} ms, vocabulary entry {half['vocab_index']}, score {half['score']}")
+        if half["vocab_index"] != want["vocab_index"]:
+            sys.exit(f"FAIL: with f16 weights the page chose {half['vocab_index']}")
+        print("ok: the page's plan is the native build's (f32 and f16 weights), and it is drawn")
     finally:
         if session:
             try:

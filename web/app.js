@@ -1,7 +1,9 @@
-// The page: gathers a frame from dropped files, runs the planner (the wasm module built by
-// tools/build_web.sh into pkg/) and draws the plan. The page's state is also written to
-// document.body.dataset.state ("loading", "planning", "done", "error") and the plan's JSON line
-// to #plan-json, which is what tools/web_page_test.py reads back.
+// The page: gathers a frame from dropped or chosen files, runs the planner (the wasm module
+// built by tools/build_web.sh into pkg/) and draws the plan. The page's state is also written to
+// document.body.dataset.state ("loading", "ready", "planning", "done", "error") and the plan's
+// JSON line to #plan-json, which is what tools/web_page_test.py reads back. The planner is
+// loaded on the first plan, and again when the model or the weight precision changes (the
+// previous one is freed: one device and one copy of the weights at a time).
 import init, { WebPlanner, demoWeights } from "./pkg/dsup_wgpu_web.js";
 import { decodeRgba } from "./decode.js";
 
@@ -42,6 +44,10 @@ async function planner() {
   if (planners.has(key)) {
     return planners.get(key);
   }
+  for (const old of planners.values()) {
+    old.free();
+  }
+  planners.clear();
   setState("loading");
   show(`reading ${weights.name}`, { busy: true });
   const bytes = await weights.bytes();
@@ -55,8 +61,8 @@ async function planner() {
   return loaded;
 }
 
-/// The browser's own words for its adapter (wgpu's web backend leaves the name empty), then
-/// the engine's.
+/// The browser's own words for an adapter of the same request, then the engine's (wgpu's web
+/// backend names the adapter by its description, which browsers often leave empty).
 async function adapterName(fromEngine) {
   try {
     const adapter = await navigator.gpu.requestAdapter({ powerPreference: "high-performance" });
