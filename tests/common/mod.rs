@@ -4,6 +4,10 @@
 
 pub mod cli;
 pub mod golden;
+pub mod reference;
+
+#[allow(unused_imports)] // Not every test binary uses both.
+pub use reference::{assert_close, Rng};
 
 use std::sync::OnceLock;
 
@@ -19,73 +23,6 @@ pub fn engine() -> &'static Engine {
         eprintln!("adapter: {}", e.adapter_description());
         e
     })
-}
-
-/// SplitMix64: small, seeded, and identical on every platform.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [lo, hi).
-    pub fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
-        let u = (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
-        lo + (hi - lo) * u
-    }
-
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n as u64) as usize
-    }
-
-    pub fn vec(&mut self, n: usize, lo: f32, hi: f32) -> Vec<f32> {
-        (0..n).map(|_| self.uniform(lo, hi)).collect()
-    }
-}
-
-/// Asserts `|got - want| <= atol + rtol * |want|` everywhere; equal infinities match, and NaN
-/// matches only NaN. On failure reports the worst element and how many failed.
-pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    let mut worst: Option<(usize, f32)> = None;
-    let mut failures = 0usize;
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        let ok = if w.is_nan() || g.is_nan() {
-            w.is_nan() && g.is_nan()
-        } else if w.is_infinite() || g.is_infinite() {
-            g == w
-        } else {
-            (g - w).abs() <= atol + rtol * w.abs()
-        };
-        if !ok {
-            failures += 1;
-            let excess = if (g - w).is_finite() {
-                (g - w).abs() - (atol + rtol * w.abs())
-            } else {
-                f32::INFINITY
-            };
-            if worst.is_none_or(|(_, e)| excess > e) {
-                worst = Some((i, excess));
-            }
-        }
-    }
-    if let Some((i, _)) = worst {
-        panic!(
-            "{what}: {failures} of {} elements outside atol={atol} rtol={rtol}; worst at {i}: got {} want {}",
-            got.len(),
-            got[i],
-            want[i]
-        );
-    }
 }
 
 /// What cv2.resize (INTER_LINEAR, uint8) gives at an integer ratio r in {2, 4, 8}, as measured

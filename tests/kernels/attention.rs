@@ -1,48 +1,6 @@
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
 
-use crate::common::{assert_close, engine, Rng};
-
-/// Exact softmax attention in f64 over the row-major views of `a`.
-fn reference(a: &Attention, q: &[f32], k: &[f32], v: &[f32]) -> Vec<f32> {
-    let (qv, kv, vv) = (a.q, a.k, a.v);
-    let width = a.heads * a.head_dim;
-    let mut out = vec![0.0f32; a.batch * a.nq * width];
-    let scale = 1.0 / (a.head_dim as f64).sqrt();
-    for b in 0..a.batch {
-        for h in 0..a.heads {
-            for i in 0..a.nq {
-                let qrow = qv.offset + b * qv.batch_stride + i * qv.stride + h * a.head_dim;
-                let scores: Vec<f64> = (0..a.nk)
-                    .map(|j| {
-                        let krow = kv.offset + b * kv.batch_stride + j * kv.stride + h * a.head_dim;
-                        (0..a.head_dim)
-                            .map(|d| f64::from(q[qrow + d]) * f64::from(k[krow + d]))
-                            .sum::<f64>()
-                            * scale
-                    })
-                    .collect();
-                let mx = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let w: Vec<f64> = scores.iter().map(|s| (s - mx).exp()).collect();
-                let total: f64 = w.iter().sum();
-                for d in 0..a.head_dim {
-                    let acc: f64 = (0..a.nk)
-                        .map(|j| {
-                            w[j] * f64::from(
-                                v[vv.offset
-                                    + b * vv.batch_stride
-                                    + j * vv.stride
-                                    + h * a.head_dim
-                                    + d],
-                            )
-                        })
-                        .sum();
-                    out[(b * a.nq + i) * width + h * a.head_dim + d] = (acc / total) as f32;
-                }
-            }
-        }
-    }
-    out
-}
+use crate::common::{assert_close, engine, reference, Rng};
 
 fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
     let e = engine();
@@ -70,7 +28,7 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
         let a = a.views(qv, kv, vv, ov);
         e.run(&[&a.build(e, io).unwrap()]).unwrap();
         got = e.read_f32(&o).unwrap();
-        want = reference(&a, &qkv, &qkv, &qkv);
+        want = reference::attention(&a, &qkv, &qkv, &qkv);
     } else {
         let q = rng.vec(a.batch * a.nq * width, -spread, spread);
         let kvs = 2 * width;
@@ -90,7 +48,7 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
         let a = a.views(qv, kview, vview, ov);
         e.run(&[&a.build(e, io).unwrap()]).unwrap();
         got = e.read_f32(&o).unwrap();
-        want = reference(&a, &q, &kvbuf, &kvbuf);
+        want = reference::attention(&a, &q, &kvbuf, &kvbuf);
     }
     assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
 }

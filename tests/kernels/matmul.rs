@@ -1,58 +1,7 @@
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
 
+use crate::common::reference::{self, erfc};
 use crate::common::{assert_close, engine, Rng};
-
-/// f64 reference of `A·B(ᵀ) + bias`, ReLU, over strided views.
-fn reference(p: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
-    for z in 0..p.batch {
-        for m in 0..p.m {
-            for n in 0..p.n {
-                let mut acc = 0.0f64;
-                for k in 0..p.k {
-                    let av = a[p.a_offset + z * p.a_batch + m * p.a_stride + k];
-                    let bv = match p.b_layout {
-                        BLayout::Transposed => b[z * p.b_batch + n * p.k + k],
-                        BLayout::RowMajor => b[z * p.b_batch + k * p.n + n],
-                    };
-                    acc += f64::from(av) * f64::from(bv);
-                }
-                let mut v = acc as f32 + bias.map_or(0.0, |b| b[n]);
-                if p.relu {
-                    v = v.max(0.0);
-                }
-                if p.gelu {
-                    v = gelu(f64::from(v)) as f32;
-                }
-                c[p.c_offset + z * p.c_batch + m * p.c_stride + n] = v;
-            }
-        }
-    }
-}
-
-/// erfc in f64: the Maclaurin series of erf below 3, a continued fraction above.
-fn erfc(z: f64) -> f64 {
-    if z < 0.0 {
-        return 2.0 - erfc(-z);
-    }
-    if z < 3.0 {
-        let (mut term, mut sum) = (z, z);
-        for n in 1..200 {
-            term *= -z * z / n as f64;
-            sum += term / (2 * n + 1) as f64;
-        }
-        return 1.0 - 2.0 / std::f64::consts::PI.sqrt() * sum;
-    }
-    let mut frac = z;
-    for n in (1..80).rev() {
-        frac = z + (n as f64 / 2.0) / frac;
-    }
-    (-z * z).exp() / std::f64::consts::PI.sqrt() / frac
-}
-
-/// PyTorch's exact GELU.
-fn gelu(x: f64) -> f64 {
-    0.5 * x * erfc(-x / std::f64::consts::SQRT_2)
-}
 
 #[test]
 fn the_reference_erfc_is_right() {
@@ -150,7 +99,7 @@ fn check(p: Matmul, with_bias: bool, seed: u64) {
     e.run(&[&d]).unwrap();
     let got = e.read_f32(&tc).unwrap();
     let mut want = c0.clone();
-    reference(&p, &a, &b, with_bias.then_some(&bias[..]), &mut want);
+    reference::matmul(&p, &a, &b, with_bias.then_some(&bias[..]), &mut want);
     let tol = 1e-5 * (p.k as f32).sqrt();
     assert_close(&format!("{p:?}"), &got, &want, tol, 1e-5);
 }
@@ -297,7 +246,7 @@ fn addend_shared_across_problems() {
         .unwrap();
     e.run(&[&d]).unwrap();
     let mut want = vec![0.0; batch * m * n];
-    reference(
+    reference::matmul(
         &Matmul::new(m, n, k).batched(batch, m * k, 0, m * n),
         &a,
         &b,
@@ -437,7 +386,7 @@ fn check_row_partials(
     .unwrap();
     e.run(&[&gemm, &sums]).unwrap();
     let mut want_c = vec![0.0; m * n];
-    reference(&p, &a, &b, Some(&bias), &mut want_c);
+    reference::matmul(&p, &a, &b, Some(&bias), &mut want_c);
     let tol = 1e-5 * (k as f32).sqrt();
     assert_close(
         "row-partials GEMM output",

@@ -1,22 +1,6 @@
 use dsup_wgpu::kernels::topk::{SplitScratch, TopK, TopKIo};
 
-use crate::common::{engine, Rng};
-
-/// Stable sort by value descending, NaN last, -0 == +0; ties keep index order.
-fn reference(v: &[f32], k: usize) -> Vec<u32> {
-    let mut idx: Vec<u32> = (0..v.len() as u32).collect();
-    idx.sort_by(|&a, &b| {
-        let (x, y) = (v[a as usize], v[b as usize]);
-        match (x.is_nan(), y.is_nan()) {
-            (true, true) => std::cmp::Ordering::Equal,
-            (true, false) => std::cmp::Ordering::Greater,
-            (false, true) => std::cmp::Ordering::Less,
-            _ => y.partial_cmp(&x).unwrap(),
-        }
-    });
-    idx.truncate(k);
-    idx
-}
+use crate::common::{engine, reference, Rng};
 
 fn values(rng: &mut Rng, n: usize, kind: usize) -> Vec<f32> {
     (0..n)
@@ -83,7 +67,7 @@ fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64, split: bool) 
     let got_v = e.read_f32(&to).unwrap();
     for b in 0..batch {
         let row = &v[b * stride..b * stride + n];
-        let want = reference(row, k);
+        let want = reference::top_k(row, k);
         let got = &got_i[b * k..(b + 1) * k];
         if let Some(pos) = (0..k).find(|&i| got[i] != want[i]) {
             panic!(

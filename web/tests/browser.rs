@@ -13,38 +13,16 @@ use wasm_bindgen_test::*;
 
 wasm_bindgen_test_configure!(run_in_browser);
 
+// The CPU references (and generator, tolerance check) of the native kernel tests.
+#[path = "../../tests/common/reference.rs"]
+mod reference;
+
+use reference::{assert_close, Rng};
+
 #[wasm_bindgen(module = "/decode.js")]
 extern "C" {
     #[wasm_bindgen(js_name = decodeRgba)]
     async fn decode_rgba(bytes: &[u8]) -> JsValue;
-}
-
-/// A small deterministic generator (xorshift64; the draws need only be repeatable).
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        self.0
-    }
-    fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * ((self.next() >> 40) as f32 / (1u64 << 24) as f32)
-    }
-    fn vec(&mut self, n: usize, lo: f32, hi: f32) -> Vec<f32> {
-        (0..n).map(|_| self.uniform(lo, hi)).collect()
-    }
-}
-
-fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (g - w).abs() <= atol + rtol * w.abs(),
-            "{what}: element {i} is {g}, expected {w}"
-        );
-    }
 }
 
 async fn engine() -> Engine {
@@ -67,7 +45,7 @@ async fn matmul_matches_the_cpu_on_awkward_shapes() {
     ];
     for (i, &(m, n, k)) in shapes.iter().enumerate() {
         for layout in [BLayout::Transposed, BLayout::RowMajor] {
-            let mut rng = Rng(0x9E37_79B9 + i as u64);
+            let mut rng = Rng::new(0x9E37_79B9 + i as u64);
             let a = rng.vec(m * k, -1.0, 1.0);
             let b = rng.vec(n * k, -1.0, 1.0);
             let bias = rng.vec(n, -1.0, 1.0);
@@ -81,21 +59,8 @@ async fn matmul_matches_the_cpu_on_awkward_shapes() {
                 .unwrap();
             e.run(&[&d]).unwrap();
             let got = read(&e, &tc).await;
-            let want: Vec<f32> = (0..m * n)
-                .map(|idx| {
-                    let (r, c) = (idx / n, idx % n);
-                    let dot: f64 = (0..k)
-                        .map(|j| {
-                            let bv = match layout {
-                                BLayout::Transposed => b[c * k + j],
-                                BLayout::RowMajor => b[j * n + c],
-                            };
-                            f64::from(a[r * k + j]) * f64::from(bv)
-                        })
-                        .sum();
-                    (dot as f32 + bias[c]).max(0.0)
-                })
-                .collect();
+            let mut want = vec![0.0f32; m * n];
+            reference::matmul(&p, &a, &b, Some(&bias), &mut want);
             assert_close(
                 &format!("{p:?}"),
                 &got,
@@ -114,7 +79,7 @@ async fn attention_matches_the_cpu() {
         .iter()
         .enumerate()
     {
-        let mut rng = Rng(77 + i as u64);
+        let mut rng = Rng::new(77 + i as u64);
         let width = heads * dim;
         let q = rng.vec(nq * width, -1.0, 1.0);
         let kv = rng.vec(nk * 2 * width, -1.0, 1.0);
@@ -136,49 +101,16 @@ async fn attention_matches_the_cpu() {
         };
         e.run(&[&a.build(&e, io).unwrap()]).unwrap();
         let got = read(&e, &to).await;
-        let scale = 1.0 / (dim as f64).sqrt();
-        let mut want = vec![0.0f32; nq * width];
-        for h in 0..heads {
-            for r in 0..nq {
-                let s: Vec<f64> = (0..nk)
-                    .map(|j| {
-                        (0..dim)
-                            .map(|d| {
-                                f64::from(q[r * width + h * dim + d])
-                                    * f64::from(kv[j * 2 * width + h * dim + d])
-                            })
-                            .sum::<f64>()
-                            * scale
-                    })
-                    .collect();
-                let top = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let w: Vec<f64> = s.iter().map(|x| (x - top).exp()).collect();
-                let total: f64 = w.iter().sum();
-                for d in 0..dim {
-                    let acc: f64 = (0..nk)
-                        .map(|j| w[j] * f64::from(kv[j * 2 * width + width + h * dim + d]))
-                        .sum();
-                    want[r * width + h * dim + d] = (acc / total) as f32;
-                }
-            }
-        }
+        let want = reference::attention(&a, &q, &kv, &kv);
         assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
     }
-}
-
-/// Descending, ties to the lower index: the order the kernel promises.
-fn top_indices(v: &[f32], k: usize) -> Vec<u32> {
-    let mut idx: Vec<u32> = (0..v.len() as u32).collect();
-    idx.sort_by(|&a, &b| v[b as usize].total_cmp(&v[a as usize]).then(a.cmp(&b)));
-    idx.truncate(k);
-    idx
 }
 
 #[wasm_bindgen_test]
 async fn top_k_whole_and_split_match_the_sort() {
     let e = engine().await;
     for (i, &(n, k)) in [(1000, 64), (8192, 256), (4099, 17)].iter().enumerate() {
-        let mut rng = Rng(5 + i as u64);
+        let mut rng = Rng::new(5 + i as u64);
         // Coarse values, so that ties are common.
         let v: Vec<f32> = (0..n).map(|_| (rng.uniform(0.0, 50.0)).floor()).collect();
         let tv = e.upload_f32("v", &v, &[n]).unwrap();
@@ -195,7 +127,7 @@ async fn top_k_whole_and_split_match_the_sort() {
             indices: &ti,
             top_values: &to,
         };
-        let want = top_indices(&v, k);
+        let want = reference::top_k(&v, k);
         e.run(&[&top.build(&e, io).unwrap()]).unwrap();
         let whole = e.read_u32_async(&ti).await.unwrap();
         assert_eq!(whole, want, "one workgroup, n {n} k {k}");
