@@ -2,7 +2,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::tensor::{extent_bytes, Storage, MIRROR_WIDTH, STORAGE};
-use crate::gpu::{Engine, GpuTensor, Precision};
+use crate::gpu::{Engine, GpuTensor, MapState, Precision};
 
 impl Engine {
     /// A storage buffer of `bytes` (tensor usage), counted in [`Engine::bytes_allocated`].
@@ -178,34 +178,6 @@ impl Engine {
     }
 }
 
-/// A map's outcome, filled in by its callback; the future waiting on it is woken then.
-#[derive(Default)]
-struct Landing {
-    outcome: Option<std::result::Result<(), String>>,
-    waker: Option<std::task::Waker>,
-}
-
-/// Resolves when the map of [`Engine::read_f32_async`]'s staging buffer lands.
-struct MapLanded(std::sync::Arc<std::sync::Mutex<Landing>>);
-
-impl std::future::Future for MapLanded {
-    type Output = std::result::Result<(), String>;
-
-    fn poll(
-        self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<Self::Output> {
-        let mut landing = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        match landing.outcome.take() {
-            Some(outcome) => std::task::Poll::Ready(outcome),
-            None => {
-                landing.waker = Some(cx.waker().clone());
-                std::task::Poll::Pending
-            }
-        }
-    }
-}
-
 impl Engine {
     /// As [`Engine::read_f32`] without blocking: resolves when the copy's map lands. In a
     /// browser the map lands by itself; on native backends something must poll the device
@@ -233,17 +205,9 @@ impl Engine {
         let mut encoder = self.device().create_command_encoder(&Default::default());
         encoder.copy_buffer_to_buffer(t.buffer()?, 0, &staging, 0, size);
         self.queue().submit([encoder.finish()]);
-        let landing = std::sync::Arc::new(std::sync::Mutex::new(Landing::default()));
-        let callback = std::sync::Arc::clone(&landing);
-        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-            let mut l = callback.lock().unwrap_or_else(|p| p.into_inner());
-            l.outcome = Some(r.map_err(|e| e.to_string()));
-            if let Some(w) = l.waker.take() {
-                w.wake();
-            }
-        });
+        let state = MapState::start(&staging.slice(..));
         let _ = self.device().poll(wgpu::PollType::Poll);
-        MapLanded(landing).await.map_err(Error::Readback)?;
+        state.landed().await.map_err(Error::Readback)?;
         let data = staging
             .slice(..)
             .get_mapped_range()

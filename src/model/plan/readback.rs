@@ -3,12 +3,10 @@
 //! when the map lands. The next batch can be submitted before the last one is read.
 
 use std::sync::{Arc, Condvar, Mutex};
-use std::task::Waker;
-use std::time::Duration;
 
 use super::output::PlanLayout;
 use crate::error::{Error, Result};
-use crate::gpu::{Engine, GpuTensor};
+use crate::gpu::{Engine, GpuTensor, MapState};
 use crate::model::frame::Plan;
 
 /// Batches that may be submitted and not yet read back.
@@ -23,52 +21,6 @@ pub(super) struct Readback {
     /// is given back.
     busy: Mutex<[bool; IN_FLIGHT]>,
     freed: Condvar,
-}
-
-/// How the map of one staging buffer stands; the map callback fills it in (on whichever thread
-/// polls the device) and wakes the future waiting on it.
-#[derive(Default)]
-pub(super) struct MapState {
-    inner: Mutex<MapInner>,
-    landed: Condvar,
-}
-
-#[derive(Default)]
-struct MapInner {
-    result: Option<std::result::Result<(), String>>,
-    waker: Option<Waker>,
-}
-
-impl MapState {
-    /// The map's outcome once it landed; otherwise `waker` (if any) is woken when it does.
-    pub fn outcome(&self, waker: Option<&Waker>) -> Option<std::result::Result<(), String>> {
-        let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-        if inner.result.is_none() {
-            if let Some(w) = waker {
-                inner.waker = Some(w.clone());
-            }
-        }
-        inner.result.clone()
-    }
-
-    /// Waits up to `timeout` for the map's outcome.
-    pub fn wait_for(&self, timeout: Duration) -> Option<std::result::Result<(), String>> {
-        let inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-        let (inner, _) = self
-            .landed
-            .wait_timeout_while(inner, timeout, |i| i.result.is_none())
-            .unwrap_or_else(|p| p.into_inner());
-        inner.result.clone()
-    }
-
-    fn land(&self, result: std::result::Result<(), String>) {
-        let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-        inner.result = Some(result);
-        if let Some(w) = inner.waker.take() {
-            w.wake();
-        }
-        self.landed.notify_all();
-    }
 }
 
 impl Readback {
@@ -125,14 +77,7 @@ impl Readback {
 
     /// Starts mapping staging buffer `slot`; its copy must be on the queue already.
     pub fn start_map(&self, slot: usize) -> Arc<MapState> {
-        let state = Arc::new(MapState::default());
-        let landed = Arc::clone(&state);
-        self.staging[slot]
-            .slice(..)
-            .map_async(wgpu::MapMode::Read, move |r| {
-                landed.land(r.map_err(|e| e.to_string()));
-            });
-        state
+        MapState::start(&self.staging[slot].slice(..))
     }
 
     /// Unmaps staging buffer `slot` without reading it (an abandoned batch).

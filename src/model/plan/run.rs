@@ -13,11 +13,10 @@ use std::task::{Context, Poll};
 
 use wgpu::util::DeviceExt;
 
-use super::readback::MapState;
 use super::Planner;
 use crate::camera::CameraTextures;
 use crate::error::{Error, Result};
-use crate::gpu::{encode, Dispatch, GpuTensor, Profiler};
+use crate::gpu::{encode, Dispatch, GpuTensor, MapState, Profiler};
 use crate::model::frame::{EgoStatus, Frame, Plan};
 
 /// Where a batch's images come from.
