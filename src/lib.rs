@@ -88,7 +88,7 @@ mod size;
 
 pub use camera::CameraTextures;
 pub use error::{Error, Result};
-pub use gpu::{BackendChoice, Engine, EngineOptions, GpuTensor, Precision};
+pub use gpu::{AdapterClass, BackendChoice, Engine, EngineOptions, GpuTensor, Precision};
 pub use model::{
     EgoStatus, Frame, FrameImages, PendingPlans, Plan, PlanLayout, Planner, PlannerOptions,
     RecordedPlans, RgbImage, TextureFrame,

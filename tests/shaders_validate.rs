@@ -3,6 +3,7 @@
 
 use dsup_wgpu::gpu::shader::{fill_host_constants, specialise, Kernel, Spec};
 use dsup_wgpu::gpu::WORKGROUP_STORAGE_BYTES;
+use dsup_wgpu::kernels::matmul::{Staging, Tiles};
 use dsup_wgpu::kernels::ALL;
 
 fn validate(name: &str, source: &str) -> naga::Module {
@@ -107,6 +108,37 @@ fn specialised_variants_validate() {
                 &format!("{}[{tm}x{tn},{wx}x{wy}]", k.name),
                 &expand(k, &spec),
             );
+        }
+    }
+    // The staged GEMM at the tiles the GPU policy picks (and an awkward one), each depth the
+    // policy can give, both stage types: within the workgroup-memory limit (checked by
+    // `validate`).
+    for k in ALL.iter().filter(|k| k.name == "matmul_staged") {
+        for (tm, tn4, wx, wy) in [(4u32, 1u32, 16u32, 16u32), (8, 2, 16, 16), (3, 1, 8, 4)] {
+            let tiles = Tiles {
+                tm,
+                tn: tn4 * 4,
+                wg_x: wx,
+                wg_y: wy,
+            };
+            for f16 in [false, true] {
+                let bk4 = Staging::depth_for(tiles);
+                let spec = Spec::new()
+                    .with("TM", tm)
+                    .with("TN4", tn4)
+                    .with("WG_X", wx)
+                    .with("WG_Y", wy)
+                    .with("BK4", bk4)
+                    .with("ROW_PARTIALS", u32::from(k.bindings.len() == 8))
+                    .with("STAGE_F16", u32::from(f16))
+                    .with("STAGE_F32", u32::from(!f16));
+                let source = expand(k, &spec);
+                assert_eq!(source.contains("enable f16;"), f16);
+                validate(
+                    &format!("matmul_staged[{tm}x{tn4},{wx}x{wy},bk4 {bk4},f16 {f16}]"),
+                    &source,
+                );
+            }
         }
     }
     for k in ALL.iter().filter(|k| k.name == "attention") {

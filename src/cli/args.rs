@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use clap::{Args, ValueEnum};
 use dsup_wgpu::gpu::default_cache_dir;
 use dsup_wgpu::model::{Overrides, Planner, PlannerOptions, StatusCheck};
-use dsup_wgpu::{BackendChoice, Engine, EngineOptions, Precision, Size};
+use dsup_wgpu::{AdapterClass, BackendChoice, Engine, EngineOptions, Precision, Size};
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
 pub enum BackendArg {
@@ -41,6 +41,10 @@ pub struct DeviceArgs {
     /// else $XDG_CACHE_HOME/dsup-wgpu, else ~/.cache/dsup-wgpu).
     #[arg(long)]
     pub no_pipeline_cache: bool,
+    /// Tune the kernels for this adapter class instead of the adapter's own: llvmpipe,
+    /// software or gpu (the GPU kernels also run, slowly, on lavapipe).
+    #[arg(long, value_name = "CLASS")]
+    pub tuning: Option<AdapterClass>,
 }
 
 impl DeviceArgs {
@@ -53,6 +57,7 @@ impl DeviceArgs {
             } else {
                 default_cache_dir()
             },
+            tuning: self.tuning,
         })?;
         if engine.is_software() {
             eprintln!(

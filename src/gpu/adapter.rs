@@ -72,6 +72,9 @@ pub struct EngineOptions {
     /// Folder for the persisted pipeline cache (see [`crate::gpu::default_cache_dir`]); `None`
     /// keeps nothing on disk.
     pub pipeline_cache_dir: Option<std::path::PathBuf>,
+    /// Tune the kernels for this adapter class instead of the adapter's own (e.g. the GPU
+    /// kernels on lavapipe, to test them); `None` takes the adapter's.
+    pub tuning: Option<crate::gpu::tuning::AdapterClass>,
 }
 
 #[cfg(not(target_arch = "wasm32"))]

@@ -12,6 +12,7 @@ use crate::gpu::adapter;
 use crate::gpu::adapter::EngineOptions;
 use crate::gpu::pipeline_cache::DiskCache;
 use crate::gpu::shader::{specialise, Access, Kernel, Spec};
+use crate::gpu::tuning::{AdapterClass, Tuning};
 use crate::gpu::GpuTensor;
 
 /// A compiled kernel variant with the layout its bind groups must follow.
@@ -35,6 +36,7 @@ struct Inner {
     device: wgpu::Device,
     queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
+    tuning: Tuning,
     pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
     pool: crate::gpu::BufferPool,
     /// Bytes of every tensor buffer, texture mirror and staging buffer created so far.
@@ -68,8 +70,12 @@ impl Engine {
             .pipeline_cache_dir
             .as_deref()
             .and_then(|dir| DiskCache::open(engine.device(), &engine.inner.info, dir));
+        let features = engine.features();
         if let Some(inner) = Arc::get_mut(&mut engine.inner) {
             inner.disk_cache = cache;
+            if let Some(class) = opts.tuning {
+                inner.tuning = Tuning::new(class, features);
+            }
         }
         Ok(engine)
     }
@@ -126,11 +132,13 @@ impl Engine {
     }
 
     fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
+        let tuning = Tuning::new(AdapterClass::of(&info), device.features());
         Self {
             inner: Arc::new(Inner {
                 device,
                 queue,
                 info,
+                tuning,
                 pipelines: Mutex::new(HashMap::new()),
                 pool: Default::default(),
                 allocated: Default::default(),
@@ -168,12 +176,10 @@ impl Engine {
         self.inner.info.device_type == wgpu::DeviceType::Cpu
     }
 
-    /// Whether the adapter is llvmpipe (lavapipe, or Mesa's GL driver), the software rasteriser
-    /// the large software tiles were measured on. Other software adapters (SwiftShader, also
-    /// the browsers' fallback adapter, whose name WebGPU hides) compile large unrolled tiles
-    /// far more slowly.
-    pub fn is_llvmpipe(&self) -> bool {
-        self.is_software() && self.inner.info.name.contains("llvmpipe")
+    /// The kernel choices this engine makes (see [`Tuning`]): the adapter's class unless
+    /// [`EngineOptions::tuning`] named another.
+    pub fn tuning(&self) -> Tuning {
+        self.inner.tuning
     }
 
     /// The device's features.

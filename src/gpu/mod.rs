@@ -14,6 +14,7 @@ mod profiler;
 pub mod shader;
 mod tensor;
 mod transfer;
+pub mod tuning;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
@@ -26,3 +27,4 @@ pub use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
 pub use profiler::{Profiler, Timing};
 pub use tensor::{GpuTensor, Precision, TensorId, MIRROR_SHIFT, MIRROR_WIDTH};
+pub use tuning::{AdapterClass, Tuning};

@@ -224,6 +224,15 @@ impl GpuTensor {
             .is_some_and(|s| s.buffer.is_none())
     }
 
+    /// Whether the tensor's texture mirror holds f16 (weights loaded with `Precision::F16`).
+    pub(crate) fn stored_as_f16(&self) -> bool {
+        self.storage().is_ok_and(|s| {
+            s.mirror
+                .get()
+                .is_some_and(|m| m.texture.format() == wgpu::TextureFormat::Rgba16Float)
+        })
+    }
+
     /// The buffer holding the tensor (from byte 0), once placed; weights that exist only as
     /// textures have none.
     pub fn buffer(&self) -> Result<&wgpu::Buffer> {

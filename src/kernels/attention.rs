@@ -80,7 +80,11 @@ impl AttentionTiles {
     /// (not measured on a GPU).
     pub fn for_engine(engine: &Engine, nq: usize, head_dim: usize) -> Self {
         let tiles = |tq, tk, wg| Self { tq, tk, wg };
-        match (engine.is_software(), head_dim > 32, nq >= 4096) {
+        match (
+            engine.tuning().class.is_software(),
+            head_dim > 32,
+            nq >= 4096,
+        ) {
             (true, true, _) => tiles(8, 4, 64),
             (true, false, true) => tiles(32, 4, 64),
             (true, false, false) => tiles(8, 8, 16),

@@ -7,7 +7,7 @@ use super::matmul::{BLayout, Tiles};
 use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
 /// Bits of `Params::flags` (shared with the Winograd output transform's epilogue).
@@ -116,7 +116,7 @@ impl Conv2d {
     /// whose compilers are slow on large tiles; see [`Tiles::for_problem`]).
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
-        if !engine.is_llvmpipe() || pixels * self.out_c < 1 << 19 {
+        if engine.tuning().class != AdapterClass::Llvmpipe || pixels * self.out_c < 1 << 19 {
             return tiles;
         }
         let strided = self.stride == 2 || self.kernel == 1;

@@ -5,10 +5,17 @@ use bytemuck::{Pod, Zeroable};
 use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const SOURCE: &str = include_str!("../../shaders/matmul.wgsl");
-const TEX_SOURCE: &str = include_str!("../../shaders/matmul_tex.wgsl");
+const TEX_SOURCE: &str = concat!(
+    include_str!("../../shaders/matmul_tex.wgsl"),
+    include_str!("../../shaders/matmul_epilogue.wgsl")
+);
+const STAGED_SOURCE: &str = concat!(
+    include_str!("../../shaders/matmul_staged.wgsl"),
+    include_str!("../../shaders/matmul_epilogue.wgsl")
+);
 const SCALAR_SOURCE: &str = include_str!("../../shaders/matmul_scalar.wgsl");
 
 /// Bits of `Params::flags`.
@@ -83,6 +90,34 @@ pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
     params_bytes: PARAMS,
     host: TEX_HOST,
 };
+const STAGED_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Texture,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::Read,
+    Access::ReadWrite,
+];
+/// The workgroup-memory GEMM for GPUs: A from its storage buffer, B through its mirror.
+pub(crate) const MATMUL_STAGED: Kernel = Kernel {
+    name: "matmul_staged",
+    source: STAGED_SOURCE,
+    entry: "main",
+    bindings: STAGED_BINDINGS.split_at(6).0,
+    params_bytes: PARAMS,
+    host: TEX_HOST,
+};
+/// The staged GEMM with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
+pub(crate) const MATMUL_STAGED_PARTIALS: Kernel = Kernel {
+    name: "matmul_staged",
+    source: STAGED_SOURCE,
+    entry: "main",
+    bindings: STAGED_BINDINGS,
+    params_bytes: PARAMS,
+    host: TEX_HOST,
+};
 pub(crate) const SCALAR: Kernel = Kernel {
     name: "matmul_scalar",
     source: SCALAR_SOURCE,
@@ -127,14 +162,16 @@ impl Tiles {
     /// outputs of 2^20 elements or more, all problems of a batch counted, take it (the JIT is
     /// paid once; Mesa's shader cache keeps it) when N fills the workgroup's 8 x 16 columns (at
     /// N = 64, 16x16 ran 5.0 against 9.5 for 16x8); small outputs (tests, the demo model) get
-    /// 8x8, which compiles fastest. GPUs want occupancy. `m` counts the rows of every problem.
+    /// 8x8, which compiles fastest. On GPUs the tiles are the staged kernel's (see
+    /// [`Staging`]). `m` counts the rows of every problem.
     /// Software adapters other than llvmpipe keep at most 8 rows per invocation: on SwiftShader
     /// (Chromium's, through Vulkan) the demo model loaded in 8.8-9.1 s with that cap against
     /// 15.4-16.2 s without, most of it compiling the 16-row variants, at the same time per
     /// frame (1.09-1.28 s against 1.24-1.25 s).
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
-        let tiles = Self::for_software_or_gpu(engine.is_software(), layout, m, n);
-        if engine.is_software() && !engine.is_llvmpipe() {
+        let class = engine.tuning().class;
+        let tiles = Self::for_software_or_gpu(class.is_software(), layout, m, n);
+        if class == AdapterClass::Software {
             return Self {
                 tm: tiles.tm.min(8),
                 ..tiles
@@ -151,7 +188,10 @@ impl Tiles {
             (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
             (true, BLayout::RowMajor) => tiles(8, 8, 8, 4),
             (true, BLayout::Transposed) => tiles(8, 4, 8, 4),
-            (false, _) => tiles(4, 4, 16, 8),
+            // 128 x 128 outputs per workgroup of 256 where the output is large enough to
+            // fill a GPU with them, else 64 x 64. Not measured on a GPU yet.
+            (false, _) if m * n >= 1 << 22 && n >= 128 => tiles(8, 8, 16, 16),
+            (false, _) => tiles(4, 4, 16, 16),
         }
     }
 
@@ -169,6 +209,40 @@ impl Tiles {
             .with("TN4", self.tn / 4)
             .with("WG_X", self.wg_x)
             .with("WG_Y", self.wg_y)
+    }
+}
+
+/// Whether a product stages its operands through workgroup memory
+/// (`shaders/matmul_staged.wgsl`) or keeps register tiles over texture mirrors.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub enum Staging {
+    /// What the engine's [`Tuning`](crate::gpu::Tuning) picks: staged on GPUs, whenever the
+    /// product is vec4-aligned with a row-major B and A has a storage buffer within the
+    /// binding limit.
+    #[default]
+    Auto,
+    /// Register tiles over texture mirrors (`shaders/matmul_tex.wgsl`).
+    Registers,
+    /// Workgroup-memory tiles of `bk4` vec4s of K per step; `f16` holds and multiplies them in
+    /// f16 (needs SHADER_F16), with f32 running sums.
+    Workgroup {
+        /// vec4s of K staged per step.
+        bk4: u32,
+        /// Stage and multiply in f16.
+        f16: bool,
+    },
+}
+
+impl Staging {
+    /// vec4s of K per step for `tiles`: 4, 2 or 1, the most that keeps the two f32 tiles within
+    /// 8 KiB together, half the portable workgroup memory, so that a GPU core can hold two
+    /// workgroups.
+    pub fn depth_for(tiles: Tiles) -> u32 {
+        let bytes_per_k4 = (tiles.tm * tiles.wg_y + tiles.tn * tiles.wg_x) * 16;
+        [4, 2, 1]
+            .into_iter()
+            .find(|d| d * bytes_per_k4 <= 8192)
+            .unwrap_or(1)
     }
 }
 
@@ -221,6 +295,8 @@ pub struct Matmul {
     pub addend_batch: usize,
     /// Tiling to run with; `None` takes the choice of [`Tiles::for_problem`].
     pub tiles: Option<Tiles>,
+    /// Register or workgroup-memory kernel; `Auto` follows the engine's tuning.
+    pub staging: Staging,
 }
 
 /// The tensors of one product. `addend` (C's row layout) is added before the ReLU;
@@ -304,6 +380,7 @@ impl Matmul {
             c_batch: 0,
             addend_batch: 0,
             tiles: None,
+            staging: Staging::Auto,
         }
     }
 
@@ -364,6 +441,46 @@ impl Matmul {
     pub fn with_tiles(mut self, tiles: Tiles) -> Self {
         self.tiles = Some(tiles);
         self
+    }
+
+    /// Overrides the engine's choice between register and workgroup-memory tiles.
+    pub fn with_staging(mut self, staging: Staging) -> Self {
+        self.staging = staging;
+        self
+    }
+
+    /// The staging this product runs with for `io`: `Auto` resolved by the engine's tuning
+    /// (register tiles whenever the staged kernel cannot take the operands), or the one set,
+    /// which must be possible.
+    pub fn effective_staging(&self, engine: &Engine, io: &MatmulIo<'_>) -> Result<Staging> {
+        let tuning = engine.tuning();
+        let limit = engine.limits().max_storage_buffer_binding_size;
+        let possible = self.vectorised()
+            && self.b_layout == BLayout::RowMajor
+            && !io.a.is_texture_only()
+            && io.a.size_bytes() <= limit;
+        let tiles = self.effective_tiles(engine);
+        match self.staging {
+            Staging::Auto if tuning.staged_gemm && possible => Ok(Staging::Workgroup {
+                bk4: Staging::depth_for(tiles),
+                f16: tuning.f16_arithmetic && io.b.stored_as_f16(),
+            }),
+            Staging::Auto | Staging::Registers => Ok(Staging::Registers),
+            Staging::Workgroup { bk4, f16 } => {
+                require(possible, "matmul", || {
+                    "workgroup staging needs vec4-aligned A and K, a row-major B and A in a storage buffer within the binding limit".into()
+                })?;
+                require(bk4 > 0, "matmul", || {
+                    "staging depth must be positive".into()
+                })?;
+                require(
+                    !f16 || engine.features().contains(wgpu::Features::SHADER_F16),
+                    "matmul",
+                    || "f16 staging needs the SHADER_F16 feature".into(),
+                )?;
+                Ok(self.staging)
+            }
+        }
     }
 
     /// Floating-point operations of the whole batch: `2·M·N·K` per problem.
@@ -490,15 +607,30 @@ impl Matmul {
                 ))
             }
         };
-        let (kernel, spec, div) = match (vec, self.b_layout) {
-            (true, BLayout::Transposed) => (&LINEAR, tiles.spec(), 4),
-            (true, BLayout::RowMajor) if io.row_partials.is_some() => (
+        let staging = self.effective_staging(engine, &io)?;
+        let (kernel, spec, div) = match (vec, self.b_layout, staging) {
+            (true, BLayout::RowMajor, Staging::Workgroup { bk4, f16 }) => (
+                if io.row_partials.is_some() {
+                    &MATMUL_STAGED_PARTIALS
+                } else {
+                    &MATMUL_STAGED
+                },
+                tiles
+                    .tex_spec()
+                    .with("BK4", bk4)
+                    .with("ROW_PARTIALS", u32::from(io.row_partials.is_some()))
+                    .with("STAGE_F16", u32::from(f16))
+                    .with("STAGE_F32", u32::from(!f16)),
+                4,
+            ),
+            (true, BLayout::Transposed, _) => (&LINEAR, tiles.spec(), 4),
+            (true, BLayout::RowMajor, _) if io.row_partials.is_some() => (
                 &MATMUL_TEX_PARTIALS,
                 tiles.tex_spec().with("ROW_PARTIALS", 1u32),
                 4,
             ),
-            (true, BLayout::RowMajor) => (&MATMUL_TEX, tiles.tex_spec(), 4),
-            (false, layout) => (
+            (true, BLayout::RowMajor, _) => (&MATMUL_TEX, tiles.tex_spec(), 4),
+            (false, layout, _) => (
                 &SCALAR,
                 tiles
                     .spec()

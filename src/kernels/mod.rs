@@ -36,6 +36,8 @@ pub const ALL: &[&Kernel] = &[
     &matmul::LINEAR,
     &matmul::MATMUL_TEX,
     &matmul::MATMUL_TEX_PARTIALS,
+    &matmul::MATMUL_STAGED,
+    &matmul::MATMUL_STAGED_PARTIALS,
     &matmul::SCALAR,
     &partial_sums::KERNEL,
     &plan_output::KERNEL,

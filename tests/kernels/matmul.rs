@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Staging, Tiles};
 
 use crate::common::reference::{self, erfc};
 use crate::common::{assert_close, engine, Rng};
@@ -75,7 +75,7 @@ fn exact_gelu_epilogue() {
     );
 }
 
-fn check(p: Matmul, with_bias: bool, seed: u64) {
+pub(crate) fn check(p: Matmul, with_bias: bool, seed: u64) {
     let e = engine();
     let mut rng = Rng::new(seed);
     let a_len = p.a_offset + (p.batch - 1) * p.a_batch + (p.m - 1) * p.a_stride + p.k;
@@ -324,12 +324,13 @@ fn texture_mirrors_follow_writes_within_one_submit() {
 
 /// A GEMM with per-row partials, then the partial sums: equal to C itself and to the `N -> 1`
 /// layer of every column group over relu(C), computed in f64.
-fn check_row_partials(
+pub(crate) fn check_row_partials(
     m: usize,
     k: usize,
     group_cols: usize,
     groups: usize,
     tiles: Option<Tiles>,
+    staging: Staging,
     seed: u64,
 ) {
     use dsup_wgpu::kernels::partial_sums::{PartialSums, PartialSumsIo};
@@ -341,7 +342,10 @@ fn check_row_partials(
     let bias = rng.vec(n, -1.0, 1.0);
     let head_w = rng.vec(n, -1.0, 1.0);
     let head_b = rng.vec(groups, -1.0, 1.0);
-    let mut p = Matmul::new(m, n, k).b_layout(BLayout::RowMajor).relu(true);
+    let mut p = Matmul::new(m, n, k)
+        .b_layout(BLayout::RowMajor)
+        .relu(true)
+        .with_staging(staging);
     if let Some(t) = tiles {
         p = p.with_tiles(t);
     }
@@ -411,7 +415,7 @@ fn check_row_partials(
 #[test]
 fn row_partials_finish_the_following_gemv() {
     // The default small tiles, odd rows.
-    check_row_partials(37, 20, 24, 3, None, 600);
+    check_row_partials(37, 20, 24, 3, None, Staging::Auto, 600);
     // The full-size heads' tiles: 16 columns per partial, rows not a multiple of 64.
     let wide = Tiles {
         tm: 16,
@@ -419,7 +423,7 @@ fn row_partials_finish_the_following_gemv() {
         wg_x: 8,
         wg_y: 4,
     };
-    check_row_partials(70, 32, 64, 4, Some(wide), 601);
+    check_row_partials(70, 32, 64, 4, Some(wide), Staging::Auto, 601);
     // One group, as the imitation head's last layer.
     check_row_partials(
         9,
@@ -432,6 +436,7 @@ fn row_partials_finish_the_following_gemv() {
             wg_x: 8,
             wg_y: 4,
         }),
+        Staging::Auto,
         602,
     );
 }

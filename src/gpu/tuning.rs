@@ -1,0 +1,115 @@
+//! The one table of kernel choices per adapter class: which GEMM kernel, whether reductions use
+//! subgroups, whether GEMMs on f16 weights multiply in f16. The tile sizes within a class are
+//! chosen per problem by each kernel's wrapper (`Tiles::for_problem`, `AttentionTiles::for_engine`,
+//! `Conv2d`'s defaults), from the class recorded here.
+
+use crate::error::Error;
+
+/// The kind of adapter the kernels are tuned for.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
+pub enum AdapterClass {
+    /// llvmpipe (lavapipe, Mesa): each workgroup runs on one CPU thread, 8 lanes wide, and
+    /// large unrolled register tiles over texture mirrors are fastest; workgroup memory and
+    /// barriers only add work there (measured, `shared/reference/lavapipe.md`).
+    Llvmpipe,
+    /// Other software rasterisers (SwiftShader natively and as the browsers' fallback
+    /// adapter): register tiles as on llvmpipe but at most 8 rows per invocation, because their
+    /// compilers take minutes over the larger unrolled tiles.
+    Software,
+    /// A hardware GPU: GEMMs stage tiles through workgroup memory and read activations straight
+    /// from their storage buffers; reductions use subgroups and GEMMs on f16 weights multiply in
+    /// f16 where the device has those features.
+    Gpu,
+}
+
+impl AdapterClass {
+    /// The class of an adapter, from what wgpu reports about it.
+    pub fn of(info: &wgpu::AdapterInfo) -> Self {
+        match info.device_type {
+            wgpu::DeviceType::Cpu if info.name.contains("llvmpipe") => Self::Llvmpipe,
+            wgpu::DeviceType::Cpu => Self::Software,
+            _ => Self::Gpu,
+        }
+    }
+
+    /// Whether the class runs on a CPU.
+    pub fn is_software(self) -> bool {
+        self != Self::Gpu
+    }
+}
+
+impl std::str::FromStr for AdapterClass {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self, Error> {
+        Ok(match s.to_ascii_lowercase().as_str() {
+            "llvmpipe" | "lavapipe" => Self::Llvmpipe,
+            "software" | "swiftshader" => Self::Software,
+            "gpu" => Self::Gpu,
+            other => {
+                return Err(Error::Input(format!(
+                    "unknown adapter class '{other}': expected llvmpipe, software or gpu"
+                )))
+            }
+        })
+    }
+}
+
+/// The kernel choices an engine makes, fixed when it is created.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Tuning {
+    /// The class the choices below were made for.
+    pub class: AdapterClass,
+    /// GEMMs stage their operands through workgroup memory (`shaders/matmul_staged.wgsl`), A
+    /// read from its storage buffer instead of a texture mirror.
+    pub staged_gemm: bool,
+    /// Row reductions (LayerNorm, the scoring's normaliser) use subgroup operations.
+    pub subgroups: bool,
+    /// Staged GEMMs whose weights are stored as f16 multiply in f16 and accumulate in f32.
+    pub f16_arithmetic: bool,
+}
+
+impl Tuning {
+    /// The choices for `class` on a device with `features`: subgroups and f16 arithmetic only
+    /// where the device has them, and only on GPUs (on llvmpipe both were measured slower).
+    pub fn new(class: AdapterClass, features: wgpu::Features) -> Self {
+        let gpu = class == AdapterClass::Gpu;
+        Self {
+            class,
+            staged_gemm: gpu,
+            subgroups: gpu && features.contains(wgpu::Features::SUBGROUP),
+            f16_arithmetic: gpu && features.contains(wgpu::Features::SHADER_F16),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn features_gate_the_gpu_choices() {
+        let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
+        let gpu = Tuning::new(AdapterClass::Gpu, all);
+        assert!(gpu.staged_gemm && gpu.subgroups && gpu.f16_arithmetic);
+        let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty());
+        assert!(bare.staged_gemm && !bare.subgroups && !bare.f16_arithmetic);
+        for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
+            let t = Tuning::new(class, all);
+            assert!(!t.staged_gemm && !t.subgroups && !t.f16_arithmetic);
+        }
+    }
+
+    #[test]
+    fn classes_parse_and_bad_names_are_errors() {
+        assert_eq!("GPU".parse::<AdapterClass>().ok(), Some(AdapterClass::Gpu));
+        assert_eq!(
+            "lavapipe".parse::<AdapterClass>().ok(),
+            Some(AdapterClass::Llvmpipe)
+        );
+        let err = "tpu".parse::<AdapterClass>().unwrap_err().to_string();
+        assert!(
+            err.contains("tpu") && err.contains("llvmpipe, software or gpu"),
+            "{err}"
+        );
+    }
+}
