@@ -11,11 +11,11 @@ use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, View};
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::layernorm::{LayerNorm, LayerNormIo};
-use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
+use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Staging, Tiles};
 use dsup_wgpu::kernels::scoring::{Score, ScoreIo};
 use dsup_wgpu::kernels::topk::{SplitScratch, TopK, TopKIo};
 use dsup_wgpu::model::ScoreWeights;
-use dsup_wgpu::{Engine, EngineOptions, GpuTensor, Size};
+use dsup_wgpu::{Engine, EngineOptions, GpuTensor, Precision, Size};
 
 fn engine() -> Engine {
     let e = Engine::new(&EngineOptions::default()).expect("a wgpu adapter");
@@ -56,10 +56,14 @@ fn time(e: &Engine, ds: &[&Dispatch], iters: u64) -> Duration {
     }
 }
 
-/// The CPU's practical f32 peak in GFLOP/s, measured outside (`tools/cpu_peak.py`: numpy /
-/// OpenBLAS sgemm on the same cores) and given as `DSUP_CPU_PEAK_GFLOPS`.
-fn cpu_peak() -> Option<f64> {
-    std::env::var("DSUP_CPU_PEAK_GFLOPS").ok()?.parse().ok()
+/// The adapter's f32 peak in GFLOP/s, given from outside: `DSUP_PEAK_GFLOPS` (a GPU's data
+/// sheet figure), or for lavapipe `DSUP_CPU_PEAK_GFLOPS`, the CPU's practical peak measured
+/// by `tools/cpu_peak.py` (numpy / OpenBLAS sgemm on the same cores).
+fn adapter_peak() -> Option<(f64, &'static str)> {
+    let read = |var| std::env::var(var).ok()?.parse::<f64>().ok();
+    read("DSUP_PEAK_GFLOPS")
+        .map(|p| (p, "adapter's"))
+        .or_else(|| read("DSUP_CPU_PEAK_GFLOPS").map(|p| (p, "CPU's sgemm")))
 }
 
 fn bench_one(c: &mut Criterion, group: &str, id: &str, e: &Engine, d: &Dispatch, work: u64) {
@@ -81,9 +85,9 @@ fn bench_sequence(
     let rate = work as f64 / second.as_secs_f64() / 1e9;
     let flops: f64 = ds.iter().map(|d| d.flops()).sum();
     // Only arithmetic kernels: top-k, scoring and LayerNorm are bound by memory, not FLOPs.
-    let share = match (cpu_peak(), flops > 1e8) {
-        (Some(peak), true) => format!(
-            ", {:.1}% of the CPU's {peak} GFLOP/s sgemm",
+    let share = match (adapter_peak(), flops > 1e8) {
+        (Some((peak, whose)), true) => format!(
+            ", {:.1}% of the {whose} {peak} GFLOP/s",
             100.0 * rate / peak
         ),
         _ => String::new(),
@@ -131,6 +135,41 @@ fn linear(c: &mut Criterion) {
         p.tiles = t;
         let io = MatmulIo::new(&a, &wt, &out).bias(Some(&bias));
         let d = p.build(&e, io).expect("build");
+        bench_one(c, "linear_8192x256to1024", name, &e, &d, p.flops() as u64);
+    }
+    // The GPU class's workgroup-memory kernel at the GPU policy's tiles, in f32 and with f16
+    // arithmetic on f16 weights (where the device has SHADER_F16).
+    let gpu_tiles = Tiles {
+        tm: 8,
+        tn: 8,
+        wg_x: 16,
+        wg_y: 16,
+    };
+    let data: Vec<f32> = e.read_f32(&wt).expect("read back");
+    for (name, f16) in [("staged_f32", false), ("staged_f16", true)] {
+        if f16 && !e.features().contains(wgpu::Features::SHADER_F16) {
+            continue;
+        }
+        let precision = if f16 {
+            Precision::F16Arithmetic
+        } else {
+            Precision::F32
+        };
+        let weights = e
+            .upload_weights("w", &data, &[k, n], precision)
+            .expect("weights");
+        let staging = Staging::Workgroup {
+            bk4: Staging::depth_for(gpu_tiles),
+            f16,
+        };
+        let p = Matmul::new(m, n, k)
+            .b_layout(BLayout::RowMajor)
+            .relu(true)
+            .with_tiles(gpu_tiles)
+            .with_staging(staging);
+        let d = p
+            .build(&e, MatmulIo::new(&a, &weights, &out).bias(Some(&bias)))
+            .expect("build");
         bench_one(c, "linear_8192x256to1024", name, &e, &d, p.flops() as u64);
     }
     // PyTorch's [N, K] weight read from storage buffers, for comparison.

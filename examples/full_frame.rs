@@ -83,11 +83,11 @@ fn main() -> anyhow::Result<()> {
     let _ = timings;
     println!(
         "\nper stage (warm, GPU timestamps, batch {batch}):\n{}",
-        format_table(&group_by_stage(&timings2, 1))
+        format_table(&group_by_stage(&timings2, 1), None)
     );
     println!(
         "per sub-block:\n{}",
-        format_table(&group_by_stage(&timings2, 2))
+        format_table(&group_by_stage(&timings2, 2), None)
     );
     let t2 = Instant::now();
     for _ in 0..frames_n {

@@ -4,7 +4,10 @@
 // with a workgroup per row instead of an invocation: lane l holds vec4s l, l + WG, ... (PER of
 // them, in separate variables), and the mean and the two-pass variance are summed over the
 // lanes pairwise in workgroup memory, a fixed order. Keeping a whole 1024-wide row in one
-// invocation's registers would spill on every GPU.
+// invocation's registers would spill on every GPU, so GPUs run every LayerNorm here. With
+// SUBGROUPS = 1 (the device has SUBGROUP) each subgroup adds its lanes with subgroupAdd and one
+// barrier combines the subgroups' totals, instead of log2(WG) barrier steps; the subgroups'
+// layout within the workgroup does not matter (every lane but each subgroup's first writes 0).
 
 struct Params {
     rows: u32,
@@ -19,6 +22,8 @@ struct Params {
 
 const WG: u32 = 64u; // spec
 const PER: u32 = 4u; // spec
+const SUBGROUPS: u32 = 0u; // spec
+const NO_SUBGROUPS: u32 = 1u; // spec
 
 const FLAG_ADD_Y: u32 = host;
 
@@ -38,6 +43,25 @@ fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
     return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
+// unroll q < SUBGROUPS
+var<private> subgroup_lane: u32;
+
+// The sum of every lane's `v`, seen by all lanes: per subgroup, then the subgroups' totals in
+// slot order.
+fn workgroup_sum(v: f32, lid: u32) -> f32 {
+    let part = subgroupAdd(v);
+    lanes[lid] = select(0.0, part, subgroup_lane == 0u);
+    workgroupBarrier();
+    var total = 0.0;
+    for (var i = 0u; i < WG; i++) {
+        total += lanes[i];
+    }
+    workgroupBarrier();
+    return total;
+}
+// end unroll
+
+// unroll q < NO_SUBGROUPS
 // The sum of every lane's `v`, seen by all lanes.
 fn workgroup_sum(v: f32, lid: u32) -> f32 {
     lanes[lid] = v;
@@ -52,13 +76,20 @@ fn workgroup_sum(v: f32, lid: u32) -> f32 {
     workgroupBarrier();
     return total;
 }
+// end unroll
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
+    // unroll q < SUBGROUPS
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end unroll
 ) {
+    // unroll q < SUBGROUPS
+    subgroup_lane = lane;
+    // end unroll
     // Uniform per workgroup, so every lane reaches the barriers or none does.
     let row = wid.x + wid.y * nwg.x;
     if (row >= p.rows) {

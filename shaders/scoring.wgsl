@@ -13,7 +13,8 @@
 // A grid of (parts, batch rows) workgroups. Each workgroup reduces the whole row's imitation
 // logits (max, then the sum of exp: 2n cheap reads, in the same order in every workgroup, so
 // the result is identical across parts) and then scores only its part of the candidates, the
-// expensive pass, so a single frame spreads over `parts` workgroups.
+// expensive pass, so a single frame spreads over `parts` workgroups. With SUBGROUPS = 1 (GPUs
+// with SUBGROUP) the two reductions go through subgroupMax / subgroupAdd and one barrier each.
 
 struct Params {
     n: u32,
@@ -39,6 +40,8 @@ struct Params {
 }
 
 const WG: u32 = 256u;
+const SUBGROUPS: u32 = 0u; // spec
+const NO_SUBGROUPS: u32 = 1u; // spec
 const NC: u32 = 0u;
 const DAC: u32 = 1u;
 const TTC: u32 = 2u;
@@ -90,14 +93,42 @@ fn log_group(b: u32, i: u32) -> f32 {
     return m + log((e.x + e.y) + (e.z + e.w));
 }
 
-@compute @workgroup_size(WG, 1, 1)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let b = wid.y;
-    var mx = -3.402823e38;
-    for (var i = lid; i < p.n; i += WG) {
-        mx = max(mx, logit(b, IMI, i));
+// unroll q < SUBGROUPS
+var<private> subgroup_lane: u32;
+
+// The max / sum over the workgroup of every lane's `v`, seen by all lanes: per subgroup, then
+// over the subgroups' results in slot order (each subgroup's first lane holds its result; the
+// subgroups' layout does not matter).
+fn workgroup_max(v: f32, lid: u32) -> f32 {
+    let part = subgroupMax(v);
+    red[lid] = select(-3.402823e38, part, subgroup_lane == 0u);
+    workgroupBarrier();
+    var m = -3.402823e38;
+    for (var i = 0u; i < WG; i++) {
+        m = max(m, red[i]);
     }
-    red[lid] = mx;
+    workgroupBarrier();
+    return m;
+}
+
+fn workgroup_sum(v: f32, lid: u32) -> f32 {
+    let part = subgroupAdd(v);
+    red[lid] = select(0.0, part, subgroup_lane == 0u);
+    workgroupBarrier();
+    var total = 0.0;
+    for (var i = 0u; i < WG; i++) {
+        total += red[i];
+    }
+    workgroupBarrier();
+    return total;
+}
+// end unroll
+
+// unroll q < NO_SUBGROUPS
+// The max / sum over the workgroup of every lane's `v`, seen by all lanes: pairwise in
+// workgroup memory, a fixed order.
+fn workgroup_max(v: f32, lid: u32) -> f32 {
+    red[lid] = v;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s >>= 1u) {
         if (lid < s) {
@@ -105,13 +136,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         workgroupBarrier();
     }
-    let gmax = red[0];
+    let m = red[0];
     workgroupBarrier();
-    var sum = 0.0;
-    for (var i = lid; i < p.n; i += WG) {
-        sum += exp(logit(b, IMI, i) - gmax);
-    }
-    red[lid] = sum;
+    return m;
+}
+
+fn workgroup_sum(v: f32, lid: u32) -> f32 {
+    red[lid] = v;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s >>= 1u) {
         if (lid < s) {
@@ -120,6 +151,33 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         workgroupBarrier();
     }
     let total = red[0];
+    workgroupBarrier();
+    return total;
+}
+// end unroll
+
+@compute @workgroup_size(WG, 1, 1)
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    // unroll q < SUBGROUPS
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end unroll
+) {
+    // unroll q < SUBGROUPS
+    subgroup_lane = lane;
+    // end unroll
+    let b = wid.y;
+    var mx = -3.402823e38;
+    for (var i = lid; i < p.n; i += WG) {
+        mx = max(mx, logit(b, IMI, i));
+    }
+    let gmax = workgroup_max(mx, lid);
+    var sum = 0.0;
+    for (var i = lid; i < p.n; i += WG) {
+        sum += exp(logit(b, IMI, i) - gmax);
+    }
+    let total = workgroup_sum(sum, lid);
     let inv_total = 1.0 / total;
     let log_total = log(total);
     let stable = (p.flags & FLAG_STABLE) != 0u;

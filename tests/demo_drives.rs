@@ -11,7 +11,7 @@ use std::path::Path;
 use common::cli::root;
 use common::engine;
 use dsup_wgpu::io::frames::{list_frames, load_frame, read_trajectory};
-use dsup_wgpu::{Planner, PlannerOptions};
+use dsup_wgpu::{Planner, PlannerOptions, Precision};
 
 /// The heading at 4 s, degrees.
 fn final_heading(trajectory: &[[f32; 3]]) -> f32 {
@@ -153,4 +153,40 @@ fn the_browser_tests_expect_the_native_plans() {
             plan.score
         );
     }
+}
+
+/// The kernels a GPU runs, here on lavapipe, with f16 arithmetic in the GEMMs
+/// (`Precision::F16Arithmetic`: f16 weights, activations rounded to f16 on staging, f16
+/// four-product sums, f32 running sums): the same entries as the native f32 plans.
+#[test]
+fn f16_arithmetic_plans_the_native_entries() {
+    let e = common::gpu_tuned_engine();
+    let opts = PlannerOptions {
+        precision: Precision::F16Arithmetic,
+        ..Default::default()
+    };
+    let planner = Planner::load(e, &root().join("weights/demo.safetensors"), &opts).unwrap();
+    let text = std::fs::read_to_string(root().join("web/tests/native_plans.json")).unwrap();
+    let expected: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for entry in list_frames(&root().join("examples/frames")).unwrap() {
+        let plan = &planner.plan(&[load_frame(&entry, false).unwrap()]).unwrap()[0];
+        let want = &expected[&entry.id];
+        assert_eq!(
+            want["vocab_index"].as_u64(),
+            Some(plan.vocab_index as u64),
+            "{}: f16 arithmetic plans {} (score {}), f32 plans {}",
+            entry.id,
+            plan.vocab_index,
+            plan.score,
+            want["vocab_index"]
+        );
+    }
+    let compiled = e.pipelines_per_kernel();
+    let f16_gemms = compiled.get("matmul_staged").map_or(0, |specs| {
+        specs
+            .iter()
+            .filter(|s| s.entries().any(|(n, v)| n == "STAGE_F16" && v == "1u"))
+            .count()
+    });
+    assert!(f16_gemms > 0, "no GEMM multiplied in f16: {compiled:?}");
 }

@@ -100,6 +100,45 @@ fn f16_weights_select_the_same_trajectories_in_less_memory() {
     );
 }
 
+/// The kernels a GPU runs (workgroup-memory GEMMs with activations from storage buffers,
+/// subgroup LayerNorm and scoring), here on lavapipe: the same selections and top-k sets as
+/// PyTorch, with f32 and with f16 weights. f16 arithmetic is checked on the trained demo model
+/// (tests/demo_drives.rs): this random-weight model's best candidates are within 0.1-0.15% of
+/// each other, and activations rounded to f16 select another on one of the three frames.
+#[test]
+fn the_gpu_tuned_kernels_select_pytorchs_trajectories() {
+    let e = common::gpu_tuned_engine();
+    let cases = cases();
+    let frames = cases.frames();
+    let best = cases.i32("best_index");
+    let topk = cases.i32("topk_idx");
+    for precision in [Precision::F32, Precision::F16] {
+        let opts = PlannerOptions {
+            batch: 2,
+            precision,
+            ..Default::default()
+        };
+        let p = Planner::load(e, &fixture("weights.safetensors"), &opts).expect("golden weights");
+        let k = p.config().top_k;
+        for (i, plan) in p.plan(&frames).expect("plan").iter().enumerate() {
+            let what = format!("{precision:?} frame {i}");
+            assert_eq!(plan.vocab_index as i32, best[i], "{what}: selection");
+            if precision == Precision::F32 {
+                let got: BTreeSet<usize> = plan.top_k.iter().map(|c| c.vocab_index).collect();
+                let want: BTreeSet<usize> = topk[i * k..(i + 1) * k]
+                    .iter()
+                    .map(|&v| v as usize)
+                    .collect();
+                assert_eq!(got, want, "{what}: top-k set");
+            }
+        }
+    }
+    let compiled = e.pipelines_per_kernel();
+    assert!(compiled.contains_key("matmul_staged"), "{compiled:?}");
+    assert!(compiled.contains_key("layernorm_wide") && !compiled.contains_key("layernorm"));
+    assert!(!compiled.contains_key("matmul_tex"), "{compiled:?}");
+}
+
 #[test]
 fn intermediates_match_pytorch() {
     let cases = cases();

@@ -141,6 +141,18 @@ fn specialised_variants_validate() {
             }
         }
     }
+    // The subgroup reductions (GPUs with SUBGROUP).
+    for k in ALL
+        .iter()
+        .filter(|k| ["layernorm_wide", "scoring"].contains(&k.name))
+    {
+        let spec = Spec::new()
+            .with("SUBGROUPS", 1u32)
+            .with("NO_SUBGROUPS", 0u32);
+        let source = expand(k, &spec);
+        assert!(source.contains("subgroupAdd"), "{}", k.name);
+        validate(&format!("{}[subgroups]", k.name), &source);
+    }
     for k in ALL.iter().filter(|k| k.name == "attention") {
         for (tq, tk) in [(1u32, 4u32), (2, 8), (8, 16)] {
             let spec = Spec::new().with("TQ", tq).with("TK", tk);

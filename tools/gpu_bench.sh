@@ -7,7 +7,9 @@
 # (R34 and V2-99: 512x2048 input; ViT-L: 256x1024; 8192 vocabulary, top-256) is written by
 # tools/make_golden.py --full, which needs python3 with torch and numpy. Prints the
 # adapter, frame time and FPS at batch 1, the stage table, and frames/s at batch 4 and 8, for
-# f32 and f16 weights. Fails if only a software adapter is found. On a machine without network
+# f32 weights, f16 weights and f16 arithmetic, then the kernel benchmarks (each kernel's GFLOP/s
+# and, with DSUP_PEAK_GFLOPS set to the GPU's f32 peak, its share of it; the stage tables get
+# the same share). It prints the engine's tuning (`info`): on a GPU, the workgroup-memory GEMMs. Fails if only a software adapter is found. On a machine without network
 # or Rust, set DSUP_WGPU_BIN to a prebuilt binary (target/release/dsup-wgpu from a machine like
 # it) and pass a weight file.
 set -euo pipefail
@@ -35,11 +37,18 @@ if ! "$bin" info --backend vulkan | tee /dev/stderr | grep -qE "DiscreteGpu|Inte
     exit 1
 fi
 
-for precision in f32 f16; do
+for precision in f32 f16 f16-arithmetic; do
     echo "== batch 1, $precision weights"
-    "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --frames 30 --profile
+    "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --frames 30 --profile \
+        ${DSUP_PEAK_GFLOPS:+--peak-gflops "$DSUP_PEAK_GFLOPS"}
     for batch in 4 8; do
         echo "== batch $batch, $precision weights"
         "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --batch "$batch" --frames 10
     done
 done
+
+if [[ -z "${DSUP_WGPU_BIN:-}" ]]; then
+    echo "== kernel benchmarks (register and workgroup-memory GEMMs, conv, attention, top-k)"
+    WGPU_BACKEND=vulkan cargo bench --locked ${CARGO_OFFLINE:+--offline} --bench kernels 2>&1 \
+        | grep -E "^(adapter|[a-z0-9_]+/[a-z0-9_]+: first run)"
+fi

@@ -106,9 +106,10 @@ impl NativePlanner {
         let precision = match precision {
             "f32" => Precision::F32,
             "f16" => Precision::F16,
+            "f16-arithmetic" => Precision::F16Arithmetic,
             other => {
                 return Err(input_error(format!(
-                    "precision '{other}': expected 'f32' or 'f16'"
+                    "precision '{other}': expected 'f32', 'f16' or 'f16-arithmetic'"
                 )))
             }
         };

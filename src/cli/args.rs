@@ -73,6 +73,8 @@ impl DeviceArgs {
 pub enum PrecisionArg {
     F32,
     F16,
+    /// f16 weights, and f16 multiplies in the GEMMs on GPUs with SHADER_F16.
+    F16Arithmetic,
 }
 
 #[derive(Args)]
@@ -89,7 +91,8 @@ pub struct ModelArgs {
     /// Frames planned per GPU submit.
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
-    /// Storage of the GEMM, conv and attention weights; arithmetic is f32 either way.
+    /// Storage of the GEMM, conv and attention weights; arithmetic is f32 except with
+    /// f16-arithmetic on a GPU with SHADER_F16 (its GEMMs then multiply in f16, f32 sums).
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: PrecisionArg,
     /// Plan frames whose driving command is not one-hot (research use).
@@ -105,6 +108,7 @@ impl ModelArgs {
         match self.precision {
             PrecisionArg::F32 => "f32",
             PrecisionArg::F16 => "f16",
+            PrecisionArg::F16Arithmetic => "f16-arithmetic",
         }
     }
 
@@ -124,6 +128,7 @@ impl ModelArgs {
             precision: match self.precision {
                 PrecisionArg::F32 => Precision::F32,
                 PrecisionArg::F16 => Precision::F16,
+                PrecisionArg::F16Arithmetic => Precision::F16Arithmetic,
             },
             status_check: StatusCheck {
                 one_hot: !self.allow_any_command,

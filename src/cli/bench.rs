@@ -28,6 +28,10 @@ pub struct BenchArgs {
     /// Split the per-stage GPU times further, into each layer's sub-blocks.
     #[arg(long)]
     profile: bool,
+    /// The adapter's f32 peak in GFLOP/s (its data sheet's figure): the profile then gives
+    /// each stage's share of it.
+    #[arg(long, value_name = "GFLOPS")]
+    peak_gflops: Option<f64>,
     /// Instead: time the input path alone (reading and decoding the camera frames of DIR, as
     /// infer does), no GPU involved.
     #[arg(long, value_name = "DIR")]
@@ -91,6 +95,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     let load_s = t0.elapsed().as_secs_f64();
     let c = planner.config();
     println!("adapter: {}", engine.adapter_description());
+    println!("tuning: {}", engine.tuning());
     println!(
         "model: {} ({}x{}, vocabulary {}, top-{}), batch {}, load {load_s:.2} s, plan GPU memory {:.1} MiB",
         a.model.weights_path().display(),
@@ -149,11 +154,11 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             Ok((_, timings)) => {
                 println!(
                     "\nper stage (GPU timestamps):\n{}",
-                    format_table(&group_by_stage(&timings, 1))
+                    format_table(&group_by_stage(&timings, 1), a.peak_gflops)
                 );
                 println!(
                     "per sub-block:\n{}",
-                    format_table(&group_by_stage(&timings, 2))
+                    format_table(&group_by_stage(&timings, 2), a.peak_gflops)
                 );
             }
             Err(e) => println!("no profile: {e}"),

@@ -58,6 +58,7 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
     let weights = a.model.weights_path();
     let engine = a.device.engine()?;
     println!("chosen: {}", engine.adapter_description());
+    println!("tuning: {}", engine.tuning());
     let t0 = Instant::now();
     let planner = a.model.load(&engine)?;
     let c = planner.config();

@@ -237,6 +237,16 @@ impl Engine {
         self.lock_pipelines().len()
     }
 
+    /// The specialisations compiled so far of each kernel, by kernel name (which variants a
+    /// tuning picked, e.g. `matmul_staged` on GPUs).
+    pub fn pipelines_per_kernel(&self) -> std::collections::BTreeMap<&'static str, Vec<Spec>> {
+        let mut out = std::collections::BTreeMap::<&'static str, Vec<Spec>>::new();
+        for (name, _, spec) in self.lock_pipelines().keys() {
+            out.entry(*name).or_default().push(spec.clone());
+        }
+        out
+    }
+
     /// Runs `f` inside validation and out-of-memory error scopes: an error wgpu reports for
     /// what `f` created or submitted becomes [`Error::Gpu`] naming `context`, instead of
     /// reaching the device's uncaptured-error handler (which panics by default). The scopes

@@ -49,8 +49,9 @@ pub fn group_by_stage(timings: &[Timing], depth: usize) -> Vec<StageTime> {
     out
 }
 
-/// A plain-text table: stage, ms, GFLOP/s, share of the total.
-pub fn format_table(stages: &[StageTime]) -> String {
+/// A plain-text table: stage, ms, GFLOP/s, share of the total, and with `peak_gflops` (the
+/// adapter's f32 peak) each stage's share of that peak.
+pub fn format_table(stages: &[StageTime], peak_gflops: Option<f64>) -> String {
     let total: f64 = stages.iter().map(|s| s.nanos).sum();
     let width = stages
         .iter()
@@ -59,18 +60,26 @@ pub fn format_table(stages: &[StageTime]) -> String {
         .unwrap_or(5)
         .max(5);
     let mut out = format!(
-        "{:<width$} {:>10} {:>9} {:>7} {:>5}\n",
+        "{:<width$} {:>10} {:>9} {:>7} {:>5}",
         "stage", "ms", "GFLOP/s", "%", "n"
     );
+    if peak_gflops.is_some() {
+        out += &format!(" {:>8}", "of peak");
+    }
+    out.push('\n');
     for s in stages {
         out += &format!(
-            "{:<width$} {:>10.2} {:>9.2} {:>6.1}% {:>5}\n",
+            "{:<width$} {:>10.2} {:>9.2} {:>6.1}% {:>5}",
             s.name,
             s.nanos / 1e6,
             s.gflops(),
             100.0 * s.nanos / total.max(1.0),
             s.dispatches
         );
+        if let Some(peak) = peak_gflops.filter(|&p| p > 0.0) {
+            out += &format!(" {:>7.1}%", 100.0 * s.gflops() / peak);
+        }
+        out.push('\n');
     }
     out += &format!("{:<width$} {:>10.2}\n", "total", total / 1e6);
     out
@@ -126,6 +135,8 @@ mod tests {
             ]
         );
         assert_eq!(two[1].nanos, 7.0);
-        assert!(format_table(&one).contains("total"));
+        assert!(format_table(&one, None).contains("total"));
+        let with_peak = format_table(&one, Some(1000.0));
+        assert!(with_peak.contains("of peak"), "{with_peak}");
     }
 }

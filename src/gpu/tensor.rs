@@ -68,9 +68,9 @@ impl Storage {
     }
 }
 
-/// How weights are stored on the GPU. Kernels always compute in f32: an `rgba16float` texel is
-/// widened by the texture unit (or lavapipe's fetch code) on load, so f16 needs no shader
-/// variant and no SHADER_F16 feature.
+/// How weights are stored on the GPU, and whether GEMMs may multiply in f16. With `F32` and
+/// `F16` kernels compute in f32: an `rgba16float` texel is widened by the texture unit (or
+/// lavapipe's fetch code) on load, so f16 storage needs no shader variant and no SHADER_F16.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
 pub enum Precision {
     /// Weights kept as 32-bit floats (`rgba32float` mirrors).
@@ -78,6 +78,18 @@ pub enum Precision {
     F32,
     /// Weights rounded to 16-bit floats (`rgba16float` mirrors), half the memory.
     F16,
+    /// f16 weights as with `F16`, and the GEMMs reading them also round their activations to
+    /// f16 and multiply in f16 (f32 running sums) where the engine's tuning has f16 arithmetic
+    /// (GPUs with SHADER_F16); elsewhere the same as `F16`. Near-ties between candidates can
+    /// then select differently from f32.
+    F16Arithmetic,
+}
+
+impl Precision {
+    /// Whether weights are stored as f16.
+    pub fn stores_f16(self) -> bool {
+        self != Self::F32
+    }
 }
 
 /// A texture copy of a tensor's storage (`rgba32float`, or `rgba16float` for f16 weights). The
@@ -87,6 +99,8 @@ pub enum Precision {
 pub(crate) struct Mirror {
     pub texture: wgpu::Texture,
     pub view: wgpu::TextureView,
+    /// What the mirror was made for: f16 texels unless `F32`.
+    pub precision: Precision,
     /// Texels holding data (`ceil(len / 4)`).
     pub texels: u32,
 }
@@ -224,12 +238,12 @@ impl GpuTensor {
             .is_some_and(|s| s.buffer.is_none())
     }
 
-    /// Whether the tensor's texture mirror holds f16 (weights loaded with `Precision::F16`).
-    pub(crate) fn stored_as_f16(&self) -> bool {
+    /// Whether the tensor is weights loaded with [`Precision::F16Arithmetic`].
+    pub(crate) fn allows_f16_arithmetic(&self) -> bool {
         self.storage().is_ok_and(|s| {
             s.mirror
                 .get()
-                .is_some_and(|m| m.texture.format() == wgpu::TextureFormat::Rgba16Float)
+                .is_some_and(|m| m.precision == Precision::F16Arithmetic)
         })
     }
 
@@ -350,19 +364,21 @@ impl Engine {
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
-            format: match precision {
-                Precision::F32 => wgpu::TextureFormat::Rgba32Float,
-                Precision::F16 => wgpu::TextureFormat::Rgba16Float,
+            format: if precision.stores_f16() {
+                wgpu::TextureFormat::Rgba16Float
+            } else {
+                wgpu::TextureFormat::Rgba32Float
             },
             usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
         let view = texture.create_view(&Default::default());
-        let texel_bytes = if precision == Precision::F16 { 8 } else { 16 };
+        let texel_bytes = if precision.stores_f16() { 8 } else { 16 };
         self.count_allocation(u64::from(MIRROR_WIDTH) * height as u64 * texel_bytes);
         Ok(Mirror {
             texture,
             view,
+            precision,
             texels: texels as u32,
         })
     }

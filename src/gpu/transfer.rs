@@ -58,7 +58,7 @@ impl Engine {
                 padded.resize(texels * 4, 0.0);
                 (bytemuck::cast_slice::<f32, u8>(&padded).to_vec(), 16)
             }
-            Precision::F16 => {
+            Precision::F16 | Precision::F16Arithmetic => {
                 let mut padded: Vec<half::f16> =
                     data.iter().map(|&v| half::f16::from_f32(v)).collect();
                 padded.resize(texels * 4, half::f16::ZERO);

@@ -64,7 +64,8 @@ pub struct Tuning {
     pub staged_gemm: bool,
     /// Row reductions (LayerNorm, the scoring's normaliser) use subgroup operations.
     pub subgroups: bool,
-    /// Staged GEMMs whose weights are stored as f16 multiply in f16 and accumulate in f32.
+    /// Staged GEMMs whose weights were loaded with `Precision::F16Arithmetic` multiply in f16
+    /// and accumulate in f32.
     pub f16_arithmetic: bool,
 }
 
@@ -79,6 +80,20 @@ impl Tuning {
             subgroups: gpu && features.contains(wgpu::Features::SUBGROUP),
             f16_arithmetic: gpu && features.contains(wgpu::Features::SHADER_F16),
         }
+    }
+}
+
+impl std::fmt::Display for Tuning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let yes_no = |on: bool| if on { "yes" } else { "no" };
+        write!(
+            f,
+            "{:?} (workgroup-memory GEMMs: {}, subgroup reductions: {}, f16 arithmetic: {})",
+            self.class,
+            yes_no(self.staged_gemm),
+            yes_no(self.subgroups),
+            yes_no(self.f16_arithmetic)
+        )
     }
 }
 

@@ -5,7 +5,7 @@ use bytemuck::{Pod, Zeroable};
 use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{grid_2d, AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const BINDINGS: &[Access] = &[
     Access::Uniform,
@@ -81,8 +81,9 @@ impl LayerNorm {
         }
     }
 
-    /// Checks the tensor lengths and returns the dispatch; rows over 256 channels take the
-    /// workgroup-per-row kernel.
+    /// Checks the tensor lengths and returns the dispatch; rows over 256 channels, and every
+    /// row on a GPU (a 256-wide row would fill one invocation's registers), take the
+    /// workgroup-per-row kernel, with subgroup sums where the tuning has them.
     pub fn build(&self, engine: &Engine, io: LayerNormIo<'_>) -> Result<Dispatch> {
         let (rows, width) = (self.rows, self.width);
         let period = |p: usize| if p == 0 { rows } else { p };
@@ -115,17 +116,19 @@ impl LayerNorm {
             _pad: [0; 2],
         };
         let c4 = width / 4;
-        let (kernel, spec, groups) = if c4 <= MAX_ROW4_PER_INVOCATION {
+        let tuning = engine.tuning();
+        let gpu = tuning.class == AdapterClass::Gpu;
+        let (kernel, spec, groups) = if c4 <= MAX_ROW4_PER_INVOCATION && !gpu {
             // The row is unrolled: one pipeline per width.
             let spec = Spec::new().with("C4", to_u32(what, c4)?);
             (&KERNEL, spec, grid_2d(groups(what, rows, WG)?))
         } else {
             let per = to_u32(what, c4.div_ceil(WG))?;
-            (
-                &WIDE,
-                Spec::new().with("PER", per),
-                grid_2d(to_u32(what, rows)?),
-            )
+            let spec = Spec::new()
+                .with("PER", per)
+                .with("SUBGROUPS", u32::from(tuning.subgroups))
+                .with("NO_SUBGROUPS", u32::from(!tuning.subgroups));
+            (&WIDE, spec, grid_2d(to_u32(what, rows)?))
         };
         engine.dispatch(DispatchDesc {
             kernel,

@@ -463,7 +463,7 @@ impl Matmul {
         match self.staging {
             Staging::Auto if tuning.staged_gemm && possible => Ok(Staging::Workgroup {
                 bk4: Staging::depth_for(tiles),
-                f16: tuning.f16_arithmetic && io.b.stored_as_f16(),
+                f16: tuning.f16_arithmetic && io.b.allows_f16_arithmetic(),
             }),
             Staging::Auto | Staging::Registers => Ok(Staging::Registers),
             Staging::Workgroup { bk4, f16 } => {

@@ -91,9 +91,12 @@ impl Score {
             _pad: [0; 2],
             w,
         };
+        let subgroups = engine.tuning().subgroups;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
-            spec: Spec::new(),
+            spec: Spec::new()
+                .with("SUBGROUPS", u32::from(subgroups))
+                .with("NO_SUBGROUPS", u32::from(!subgroups)),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.logits, io.scores],
             groups: [to_u32(what, parts)?, to_u32(what, batch)?, 1],

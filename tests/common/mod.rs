@@ -25,6 +25,32 @@ pub fn engine() -> &'static Engine {
     })
 }
 
+/// A second engine on the same adapter, tuned as a GPU (`AdapterClass::Gpu`): the kernels GPUs
+/// run, here on lavapipe, which has SUBGROUP and SHADER_F16 as well.
+pub fn gpu_tuned_engine() -> &'static Engine {
+    static ENGINE: OnceLock<Engine> = OnceLock::new();
+    ENGINE.get_or_init(|| {
+        let e = Engine::new(&EngineOptions {
+            tuning: Some(dsup_wgpu::AdapterClass::Gpu),
+            ..Default::default()
+        })
+        .expect("a wgpu adapter (install lavapipe)");
+        let t = e.tuning();
+        assert!(
+            t.subgroups && t.f16_arithmetic,
+            "{}: the GPU kernels need SUBGROUP and SHADER_F16 to be tested (lavapipe has both)",
+            e.adapter_description()
+        );
+        e
+    })
+}
+
+/// The engine the tests ran on first, and the GPU-tuned one: every kernel test that has a GPU
+/// variant runs on both.
+pub fn both_engines() -> [&'static Engine; 2] {
+    [engine(), gpu_tuned_engine()]
+}
+
 /// What cv2.resize (INTER_LINEAR, uint8) gives at an integer ratio r in {2, 4, 8}, as measured
 /// against OpenCV: the rounded mean of the 2x2 block at rows/columns (r*i + r/2 - 1, r*i + r/2).
 pub fn block_mean(src: &[u8], sw: usize, r: usize, dw: usize, dh: usize) -> Vec<u8> {

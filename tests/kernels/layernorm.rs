@@ -1,10 +1,17 @@
 use dsup_wgpu::kernels::layernorm::{LayerNorm, LayerNormIo};
 
-use crate::common::{assert_close, engine, Rng};
+use dsup_wgpu::Engine;
+
+use crate::common::{assert_close, both_engines, engine, Rng};
 
 #[test]
 fn residual_layer_norm_any_rows() {
-    let e = engine();
+    for e in both_engines() {
+        residual_rows(e);
+    }
+}
+
+fn residual_rows(e: &Engine) {
     for (seed, &(rows, width, residual)) in [
         (1, 4, false),
         (7, 256, true),
@@ -64,7 +71,7 @@ fn residual_layer_norm_any_rows() {
             }
         }
         assert_close(
-            &format!("layernorm {rows}x{width}"),
+            &format!("layernorm {rows}x{width} ({:?})", e.tuning().class),
             &got,
             &want,
             2e-5,

@@ -7,7 +7,9 @@ enum LogMode {
     Stable,
 }
 
-use crate::common::{assert_close, engine, Rng};
+use dsup_wgpu::Engine;
+
+use crate::common::{assert_close, both_engines, Rng};
 
 fn idx(h: Head) -> usize {
     Head::ALL.iter().position(|&x| x == h).unwrap()
@@ -102,7 +104,22 @@ fn logits(rng: &mut Rng, n: usize, extreme: bool) -> Vec<f32> {
 }
 
 fn run(n: usize, batch: usize, l: &[f32], w: &ScoreWeights, mode: LogMode) -> Vec<f32> {
-    let e = engine();
+    let [e, gpu] = both_engines();
+    let got = run_on(e, n, batch, l, w, mode);
+    // The GPU tuning's subgroup reductions add in another order: within f32 rounding.
+    let on_gpu = run_on(gpu, n, batch, l, w, mode);
+    assert_close("scores with subgroup reductions", &on_gpu, &got, 2e-5, 2e-6);
+    got
+}
+
+fn run_on(
+    e: &Engine,
+    n: usize,
+    batch: usize,
+    l: &[f32],
+    w: &ScoreWeights,
+    mode: LogMode,
+) -> Vec<f32> {
     let tl = e.upload_f32("logits", l, &[l.len()]).unwrap();
     let out_batch = n + 3;
     let ts = e.tensor("scores", &[batch * out_batch]).unwrap();

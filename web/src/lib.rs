@@ -150,7 +150,8 @@ impl WebPlanner {
 
     /// As [`WebPlanner::load`], with the GEMM, conv and attention weights stored as
     /// `precision` (`"f32"`, or `"f16"`: half the memory, through `rgba16float` textures, so no
-    /// `shader-f16` is needed; arithmetic stays f32).
+    /// `shader-f16` is needed; arithmetic stays f32; or `"f16-arithmetic"`: f16 weights, and
+    /// f16 multiplies in the GEMMs where the adapter is a GPU with `shader-f16`).
     #[wasm_bindgen(js_name = loadAs)]
     pub async fn load_as(
         weights: Vec<u8>,
@@ -160,9 +161,10 @@ impl WebPlanner {
         let precision = match precision.as_str() {
             "f32" => Precision::F32,
             "f16" => Precision::F16,
+            "f16-arithmetic" => Precision::F16Arithmetic,
             other => {
                 return Err(JsError::new(&format!(
-                    "weight precision '{other}': expected \"f32\" or \"f16\""
+                    "weight precision '{other}': expected \"f32\", \"f16\" or \"f16-arithmetic\""
                 )))
             }
         };
