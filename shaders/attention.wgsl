@@ -9,6 +9,11 @@
 // Q, K and V are read through texture mirrors (much faster than storage loads on lavapipe; see
 // src/gpu/tensor.rs). They are separate bindings with their own row strides and offsets (in vec4), so the same
 // kernel reads self-attention from one packed QKV buffer and cross-attention from two.
+//
+// With STAGED = 1 (GPUs) Q, K and V are storage buffers instead (no buffer-to-texture copies)
+// and the workgroup, whose queries all belong to one head, loads KV_TILE keys and values of that
+// head into workgroup memory once per tile, each element by one invocation, for all of its
+// WG * TQ queries to read from there; the stream over the keys is otherwise the same.
 
 struct Params {
     nq: u32,
@@ -33,6 +38,9 @@ const TQ: u32 = 4u; // spec
 const TK: u32 = 8u; // spec
 const HD4: u32 = 8u; // spec
 const WG: u32 = 64u; // spec
+const STAGED: u32 = 0u; // spec
+const REGISTERS: u32 = 1u; // spec
+const KV_TILE: u32 = 32u; // spec
 
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;
@@ -41,28 +49,82 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(4) var<storage, read_write> o_out: array<vec4<f32>>;
+
+// unroll s < REGISTERS
 @group(0) @binding(1) var q_in: texture_2d<f32>;
 @group(0) @binding(2) var k_in: texture_2d<f32>;
 @group(0) @binding(3) var v_in: texture_2d<f32>;
-@group(0) @binding(4) var<storage, read_write> o_out: array<vec4<f32>>;
 
 // vec4 i of a tensor is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH) of its mirror (src/gpu/tensor.rs).
 fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
     return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
+fn load_q(i: u32) -> vec4<f32> {
+    return texel(q_in, i);
+}
+
+// Channels d of key (value) j, whose rows start at `base`.
+fn load_k(base: u32, j: u32, d: u32) -> vec4<f32> {
+    return texel(k_in, base + j * p.k_stride + d);
+}
+
+fn load_v(base: u32, j: u32, d: u32) -> vec4<f32> {
+    return texel(v_in, base + j * p.v_stride + d);
+}
+// end unroll
+
+// unroll s < STAGED
+@group(0) @binding(1) var<storage, read> q_in: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> k_in: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> v_in: array<vec4<f32>>;
+
+var<workgroup> k_tile: array<vec4<f32>, KV_TILE * HD4>;
+var<workgroup> v_tile: array<vec4<f32>, KV_TILE * HD4>;
+
+fn load_q(i: u32) -> vec4<f32> {
+    return q_in[i];
+}
+
+// From the tile holding key j (keys past the end were staged as copies of the last one).
+fn load_k(base: u32, j: u32, d: u32) -> vec4<f32> {
+    return k_tile[(j % KV_TILE) * HD4 + d];
+}
+
+fn load_v(base: u32, j: u32, d: u32) -> vec4<f32> {
+    return v_tile[(j % KV_TILE) * HD4 + d];
+}
+
+// Keys and values tile0 .. tile0 + KV_TILE of this head into workgroup memory.
+fn stage_tile(k_base: u32, v_base: u32, tile0: u32, lid: u32) {
+    for (var t = lid; t < KV_TILE * HD4; t += WG) {
+        let j = min(tile0 + t / HD4, p.nk - 1u);
+        let d = t % HD4;
+        k_tile[t] = k_in[k_base + j * p.k_stride + d];
+        v_tile[t] = v_in[v_base + j * p.v_stride + d];
+    }
+}
+// end unroll
+
 @compute @workgroup_size(WG, 1, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn main(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
     let q0 = gid.x * TQ;
+    // The staged kernel's invocations past the queries still help load the tiles.
+    // unroll s < REGISTERS
     if (q0 >= p.nq) {
         return;
     }
+    // end unroll
     let h = gid.y;
     let bz = gid.z;
     // unroll t < TQ
     let qbase{t} = p.q_offset + bz * p.q_batch + min(q0 + {t}u, p.nq - 1u) * p.q_stride + h * HD4;
     // unroll d < HD4
-    let q{t}_{d} = texel(q_in, qbase{t} + {d}u) * p.scale;
+    let q{t}_{d} = load_q(qbase{t} + {d}u) * p.scale;
     var acc{t}_{d} = vec4<f32>(0.0);
     // end unroll
     var m{t} = NEG_BIG;
@@ -71,11 +133,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let k_base = p.k_offset + bz * p.kv_batch + h * HD4;
     let v_base = p.v_offset + bz * p.kv_batch + h * HD4;
     for (var j0 = 0u; j0 < p.nk; j0 += TK) {
+        // unroll s < STAGED
+        if (j0 % KV_TILE == 0u) {
+            workgroupBarrier();
+            stage_tile(k_base, v_base, j0, lid);
+            workgroupBarrier();
+        }
+        // end unroll
         // unroll jj < TK
         let j{jj} = min(j0 + {jj}u, p.nk - 1u);
         let ok{jj} = j0 + {jj}u < p.nk;
         // unroll d < HD4
-        let k{jj}_{d} = texel(k_in, k_base + j{jj} * p.k_stride + {d}u);
+        let k{jj}_{d} = load_k(k_base, j{jj}, {d}u);
         // end unroll
         // end unroll
         // Query-major: each query vec4 is loaded once for all TK keys.
@@ -107,7 +176,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // end unroll
         // unroll jj < TK
         // unroll d < HD4
-        let v{jj}_{d} = texel(v_in, v_base + j{jj} * p.v_stride + {d}u);
+        let v{jj}_{d} = load_v(v_base, j{jj}, {d}u);
         // end unroll
         // end unroll
         // Accumulator-major: each accumulator is rescaled and takes all TK keys while it sits in

@@ -3,6 +3,7 @@
 
 use dsup_wgpu::gpu::shader::{fill_host_constants, specialise, Kernel, Spec};
 use dsup_wgpu::gpu::WORKGROUP_STORAGE_BYTES;
+use dsup_wgpu::kernels::attention::KvStaging;
 use dsup_wgpu::kernels::matmul::{Staging, Tiles};
 use dsup_wgpu::kernels::ALL;
 
@@ -152,6 +153,26 @@ fn specialised_variants_validate() {
         let source = expand(k, &spec);
         assert!(source.contains("subgroupAdd"), "{}", k.name);
         validate(&format!("{}[subgroups]", k.name), &source);
+    }
+    // Staged attention at the GPU policy's tiles (heads of 32 and 64) and an awkward one.
+    for k in ALL.iter().filter(|k| k.name == "attention_staged") {
+        for (tq, tk, hd4, wg) in [(2u32, 8u32, 8u32, 64u32), (1, 2, 16, 64), (3, 4, 5, 32)] {
+            let kv_tile = KvStaging::tile_for(hd4 as usize * 4, tk);
+            let spec = Spec::new()
+                .with("TQ", tq)
+                .with("TK", tk)
+                .with("HD4", hd4)
+                .with("WG", wg)
+                .with("STAGED", 1u32)
+                .with("REGISTERS", 0u32)
+                .with("KV_TILE", kv_tile);
+            let source = expand(k, &spec);
+            assert!(source.contains("var<workgroup> k_tile"));
+            validate(
+                &format!("attention_staged[{tq}x{tk},hd4 {hd4},tile {kv_tile}]"),
+                &source,
+            );
+        }
     }
     for k in ALL.iter().filter(|k| k.name == "attention") {
         for (tq, tk) in [(1u32, 4u32), (2, 8), (8, 16)] {

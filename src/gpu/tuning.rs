@@ -59,9 +59,10 @@ impl std::str::FromStr for AdapterClass {
 pub struct Tuning {
     /// The class the choices below were made for.
     pub class: AdapterClass,
-    /// GEMMs stage their operands through workgroup memory (`shaders/matmul_staged.wgsl`), A
-    /// read from its storage buffer instead of a texture mirror.
-    pub staged_gemm: bool,
+    /// GEMMs and attention stage operand tiles through workgroup memory
+    /// (`shaders/matmul_staged.wgsl`, `attention.wgsl` with STAGED), reading activations
+    /// from their storage buffers instead of texture mirrors.
+    pub workgroup_memory: bool,
     /// Row reductions (LayerNorm, the scoring's normaliser) use subgroup operations.
     pub subgroups: bool,
     /// Staged GEMMs whose weights were loaded with `Precision::F16Arithmetic` multiply in f16
@@ -76,7 +77,7 @@ impl Tuning {
         let gpu = class == AdapterClass::Gpu;
         Self {
             class,
-            staged_gemm: gpu,
+            workgroup_memory: gpu,
             subgroups: gpu && features.contains(wgpu::Features::SUBGROUP),
             f16_arithmetic: gpu && features.contains(wgpu::Features::SHADER_F16),
         }
@@ -88,9 +89,9 @@ impl std::fmt::Display for Tuning {
         let yes_no = |on: bool| if on { "yes" } else { "no" };
         write!(
             f,
-            "{:?} (workgroup-memory GEMMs: {}, subgroup reductions: {}, f16 arithmetic: {})",
+            "{:?} (workgroup-memory GEMMs and attention: {}, subgroup reductions: {}, f16 arithmetic: {})",
             self.class,
-            yes_no(self.staged_gemm),
+            yes_no(self.workgroup_memory),
             yes_no(self.subgroups),
             yes_no(self.f16_arithmetic)
         )
@@ -105,12 +106,12 @@ mod tests {
     fn features_gate_the_gpu_choices() {
         let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let gpu = Tuning::new(AdapterClass::Gpu, all);
-        assert!(gpu.staged_gemm && gpu.subgroups && gpu.f16_arithmetic);
+        assert!(gpu.workgroup_memory && gpu.subgroups && gpu.f16_arithmetic);
         let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty());
-        assert!(bare.staged_gemm && !bare.subgroups && !bare.f16_arithmetic);
+        assert!(bare.workgroup_memory && !bare.subgroups && !bare.f16_arithmetic);
         for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
             let t = Tuning::new(class, all);
-            assert!(!t.staged_gemm && !t.subgroups && !t.f16_arithmetic);
+            assert!(!t.workgroup_memory && !t.subgroups && !t.f16_arithmetic);
         }
     }
 

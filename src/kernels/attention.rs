@@ -21,6 +21,48 @@ pub(crate) const KERNEL: Kernel = Kernel {
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
 };
+/// The same shader with STAGED = 1 (GPUs): Q, K and V from storage buffers, key and value
+/// tiles through workgroup memory.
+pub(crate) const STAGED: Kernel = Kernel {
+    name: "attention_staged",
+    source: include_str!("../../shaders/attention.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
+};
+
+/// Whether keys and values stream from texture mirrors into registers or through
+/// workgroup-memory tiles.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub enum KvStaging {
+    /// The engine's tuning: workgroup tiles on GPUs when Q, K and V have storage buffers within
+    /// the binding limit, of [`KvStaging::tile_for`] keys.
+    #[default]
+    Auto,
+    /// Every invocation reads its keys and values through the texture mirrors.
+    Registers,
+    /// The workgroup stages `kv_tile` keys and values at a time (a multiple of the tiles' `tk`).
+    Workgroup {
+        /// Keys per staged tile.
+        kv_tile: u32,
+    },
+}
+
+impl KvStaging {
+    /// Keys per staged tile: K and V tiles of 4 KiB each (32 keys of 32 channels, 16 of 64),
+    /// rounded down to a multiple of `tk`, at least `tk`.
+    pub fn tile_for(head_dim: usize, tk: u32) -> u32 {
+        let keys = (4096 / (head_dim.max(1) * 4)) as u32;
+        (keys / tk * tk).max(tk)
+    }
+}
 
 /// Where rows of one operand live: `offset + b * batch_stride + row * stride` (in floats, all
 /// multiples of 4); head `h` occupies channels `h * head_dim ..`.
@@ -118,6 +160,8 @@ pub struct Attention {
     pub o: View,
     /// Tiling to run with; `None` takes the choice of [`AttentionTiles::for_engine`].
     pub tiles: Option<AttentionTiles>,
+    /// Texture mirrors or workgroup tiles for K and V; `Auto` follows the engine's tuning.
+    pub staging: KvStaging,
 }
 
 /// The tensors one attention reads (`q`, `k`, `v`: through texture mirrors) and writes.
@@ -148,6 +192,7 @@ impl Attention {
             v: rows,
             o: rows,
             tiles: None,
+            staging: KvStaging::Auto,
         }
     }
 
@@ -167,6 +212,47 @@ impl Attention {
     pub fn with_tiles(mut self, tiles: AttentionTiles) -> Self {
         self.tiles = Some(tiles);
         self
+    }
+
+    /// Overrides the engine's choice between texture reads and workgroup tiles.
+    pub fn with_staging(mut self, staging: KvStaging) -> Self {
+        self.staging = staging;
+        self
+    }
+
+    /// The staging this attention runs with: `Auto` resolved by the engine's tuning, or the
+    /// one set, which must be possible.
+    pub fn effective_staging(
+        &self,
+        engine: &Engine,
+        io: &AttentionIo<'_>,
+        tiles: AttentionTiles,
+    ) -> Result<KvStaging> {
+        let limit = engine.limits().max_storage_buffer_binding_size;
+        let possible = [io.q, io.k, io.v]
+            .iter()
+            .all(|t| !t.is_texture_only() && t.size_bytes() <= limit);
+        match self.staging {
+            KvStaging::Auto if engine.tuning().workgroup_memory && possible => {
+                Ok(KvStaging::Workgroup {
+                    kv_tile: KvStaging::tile_for(self.head_dim, tiles.tk),
+                })
+            }
+            KvStaging::Auto | KvStaging::Registers => Ok(KvStaging::Registers),
+            KvStaging::Workgroup { kv_tile } => {
+                require(possible, "attention", || {
+                    "workgroup staging needs Q, K and V in storage buffers within the binding limit"
+                        .into()
+                })?;
+                require(kv_tile > 0 && kv_tile % tiles.tk == 0, "attention", || {
+                    format!(
+                        "staged tile {kv_tile} must be a positive multiple of tk {}",
+                        tiles.tk
+                    )
+                })?;
+                Ok(self.staging)
+            }
+        }
     }
 
     /// Floating-point operations: `4·nq·nk·heads·head_dim` per problem (scores, weighted sum).
@@ -242,13 +328,23 @@ impl Attention {
             o_batch: v4(self.o.batch_stride)?,
             _pad: 0,
         };
-        let spec = Spec::new()
+        let mut spec = Spec::new()
             .with("TQ", tiles.tq)
             .with("TK", tiles.tk)
             .with("HD4", to_u32(what, self.head_dim / 4)?)
             .with("WG", tiles.wg);
+        let kernel = match self.effective_staging(engine, &io, tiles)? {
+            KvStaging::Workgroup { kv_tile } => {
+                spec = spec
+                    .with("STAGED", 1u32)
+                    .with("REGISTERS", 0u32)
+                    .with("KV_TILE", kv_tile);
+                &STAGED
+            }
+            _ => &KERNEL,
+        };
         engine.dispatch(DispatchDesc {
-            kernel: &KERNEL,
+            kernel,
             spec,
             params: bytemuck::bytes_of(&params),
             tensors: &[io.q, io.k, io.v, io.o],

@@ -461,7 +461,7 @@ impl Matmul {
             && io.a.size_bytes() <= limit;
         let tiles = self.effective_tiles(engine);
         match self.staging {
-            Staging::Auto if tuning.staged_gemm && possible => Ok(Staging::Workgroup {
+            Staging::Auto if tuning.workgroup_memory && possible => Ok(Staging::Workgroup {
                 bk4: Staging::depth_for(tiles),
                 f16: tuning.f16_arithmetic && io.b.allows_f16_arithmetic(),
             }),

@@ -29,6 +29,7 @@ use crate::gpu::GpuTensor;
 /// Every kernel, for validation without a GPU (each shader file at least once).
 pub const ALL: &[&Kernel] = &[
     &attention::KERNEL,
+    &attention::STAGED,
     &conv2d::KERNEL,
     &gather::KERNEL,
     &layernorm::KERNEL,

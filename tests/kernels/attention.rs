@@ -1,4 +1,4 @@
-use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
+use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, KvStaging, View};
 
 use crate::common::{assert_close, engine, reference, Rng};
 
@@ -97,4 +97,105 @@ fn tile_variants() {
         let a = Attention::new(67, 131, 2, 64).with_tiles(AttentionTiles { tq, tk, wg: 64 });
         check(a, false, 1.0, 40 + i as u64);
     }
+}
+
+/// The GPU class's kernel: keys and values staged through workgroup memory, Q, K and V from
+/// storage buffers, at the GPU policy's tiles (heads of 32 and 64) and an awkward tile whose
+/// staged tile is not a power of two; lengths that leave partial tiles and idle invocations.
+#[test]
+fn staged_tiles_equal_the_reference() {
+    let staged = |kv_tile| KvStaging::Workgroup { kv_tile };
+    let mut seed = 50;
+    for (tiles, head_dim, kv_tile) in [
+        (
+            AttentionTiles {
+                tq: 2,
+                tk: 8,
+                wg: 64,
+            },
+            32,
+            32,
+        ),
+        (
+            AttentionTiles {
+                tq: 1,
+                tk: 2,
+                wg: 64,
+            },
+            64,
+            16,
+        ),
+        (
+            AttentionTiles {
+                tq: 3,
+                tk: 4,
+                wg: 32,
+            },
+            32,
+            12,
+        ),
+    ] {
+        assert_eq!(
+            kv_tile,
+            KvStaging::tile_for(head_dim, tiles.tk).min(kv_tile),
+            "test tiles within the policy's size"
+        );
+        for &(nq, nk) in &[(1, 1), (41, 77), (200, 1031)] {
+            let a = Attention::new(nq, nk, 3, head_dim)
+                .with_tiles(tiles)
+                .with_staging(staged(kv_tile));
+            check(a, false, 1.0, seed);
+            seed += 1;
+        }
+        let a = Attention::new(37, 37, 2, head_dim)
+            .batched(2)
+            .with_tiles(tiles)
+            .with_staging(staged(kv_tile));
+        check(a, true, 6.0, seed);
+        seed += 1;
+    }
+}
+
+#[test]
+fn staging_that_cannot_work_is_an_error_and_gpus_pick_it() {
+    let e = engine();
+    let t = e.tensor("t", &[4096]).unwrap();
+    let w = e
+        .upload_weights("w", &[0.5; 4096], &[4096], dsup_wgpu::Precision::F32)
+        .unwrap();
+    let tiles = AttentionTiles {
+        tq: 2,
+        tk: 8,
+        wg: 64,
+    };
+    let a = Attention::new(4, 4, 1, 32).with_tiles(tiles);
+    let io = |q| AttentionIo {
+        q,
+        k: &t,
+        v: &t,
+        o: &t,
+    };
+    let bad_tile = a.with_staging(KvStaging::Workgroup { kv_tile: 12 });
+    let err = bad_tile.build(e, io(&t)).unwrap_err().to_string();
+    assert!(err.contains("multiple of tk 8"), "{err}");
+    let texture_q = a.with_staging(KvStaging::Workgroup { kv_tile: 16 });
+    let err = texture_q.build(e, io(&w)).unwrap_err().to_string();
+    assert!(err.contains("storage buffers"), "{err}");
+    assert_eq!(
+        a.effective_staging(e, &io(&t), tiles).unwrap(),
+        KvStaging::Registers,
+        "software tuning"
+    );
+    let gpu = crate::common::gpu_tuned_engine();
+    let t = gpu.tensor("t", &[4096]).unwrap();
+    let io = AttentionIo {
+        q: &t,
+        k: &t,
+        v: &t,
+        o: &t,
+    };
+    assert_eq!(
+        a.effective_staging(gpu, &io, tiles).unwrap(),
+        KvStaging::Workgroup { kv_tile: 32 }
+    );
 }

@@ -6,11 +6,11 @@
 //! relative); f16 below.
 
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Staging, Tiles};
-use dsup_wgpu::{AdapterClass, Engine, EngineOptions, Precision};
+use dsup_wgpu::{AdapterClass, Precision};
 
 use super::matmul::{check, check_row_partials};
 use crate::common::reference;
-use crate::common::{assert_close, engine, Rng};
+use crate::common::{assert_close, engine, gpu_tuned_engine, Rng};
 
 fn tiles(tm: u32, tn: u32, wg_x: u32, wg_y: u32) -> Tiles {
     Tiles { tm, tn, wg_x, wg_y }
@@ -123,32 +123,26 @@ fn what_cannot_be_staged_is_an_error() {
     }
 }
 
-/// An engine on this machine's adapter tuned as a GPU (lavapipe has subgroups and f16).
-fn gpu_tuned() -> Engine {
-    Engine::new(&EngineOptions {
-        tuning: Some(AdapterClass::Gpu),
-        ..Default::default()
-    })
-    .expect("an adapter")
-}
-
 #[test]
-fn the_gpu_tuning_stages_and_multiplies_f16_weights_in_f16() {
-    let e = gpu_tuned();
+fn the_gpu_tuning_stages_and_multiplies_in_f16_when_asked() {
+    let e = gpu_tuned_engine();
     let tuning = e.tuning();
     assert_eq!(tuning.class, AdapterClass::Gpu);
-    assert!(tuning.staged_gemm);
+    assert!(tuning.workgroup_memory);
     let a = e.tensor("a", &[64 * 32]).unwrap();
     let c = e.tensor("c", &[64 * 16]).unwrap();
     let p = Matmul::new(64, 16, 32).b_layout(BLayout::RowMajor);
-    let choice = |b| p.effective_staging(&e, &MatmulIo::new(&a, b, &c)).unwrap();
+    let choice = |b| p.effective_staging(e, &MatmulIo::new(&a, b, &c)).unwrap();
     let w32 = e
         .upload_weights("w32", &[0.25; 512], &[32, 16], Precision::F32)
         .unwrap();
     let w16 = e
         .upload_weights("w16", &[0.25; 512], &[32, 16], Precision::F16)
         .unwrap();
-    let depth = Staging::depth_for(p.effective_tiles(&e));
+    let w16_arithmetic = e
+        .upload_weights("w16a", &[0.25; 512], &[32, 16], Precision::F16Arithmetic)
+        .unwrap();
+    let depth = Staging::depth_for(p.effective_tiles(e));
     assert_eq!(
         choice(&w32),
         Staging::Workgroup {
@@ -156,11 +150,20 @@ fn the_gpu_tuning_stages_and_multiplies_f16_weights_in_f16() {
             f16: false
         }
     );
+    // f16 storage alone keeps f32 arithmetic; F16Arithmetic opts into f16 multiplies.
     assert_eq!(
         choice(&w16),
         Staging::Workgroup {
             bk4: depth,
-            f16: tuning.f16_arithmetic
+            f16: false
+        }
+    );
+    assert!(tuning.f16_arithmetic);
+    assert_eq!(
+        choice(&w16_arithmetic),
+        Staging::Workgroup {
+            bk4: depth,
+            f16: true
         }
     );
     // The software tuning of the shared engine keeps register tiles.
