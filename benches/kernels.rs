@@ -201,6 +201,7 @@ fn conv(c: &mut Criterion) {
         pad: 1,
         relu: true,
         tiles: None,
+        staging: Default::default(),
     };
     let x = filled(&e, 32 * 128 * 256, 1);
     let w = filled(&e, cv.weight_len(), 2);

@@ -146,6 +146,7 @@ fn main() -> anyhow::Result<()> {
                 pad: dims[4] / 2,
                 relu: true,
                 tiles: None,
+                staging: Default::default(),
             };
             let x = filled(&e, dims[0] * dims[1] * dims[2])?;
             let w = filled(&e, cv.weight_len())?;

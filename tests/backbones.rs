@@ -12,23 +12,31 @@ use common::{assert_close, engine};
 use dsup_wgpu::model::backbone::pos_embed;
 use dsup_wgpu::model::config::BackboneKind;
 use dsup_wgpu::model::{Intermediate, Planner, PlannerOptions};
-use dsup_wgpu::Precision;
+use dsup_wgpu::{Engine, Precision};
 
 fn planner(set: &str, batch: usize, precision: Precision) -> Planner {
+    planner_on(engine(), set, batch, precision)
+}
+
+fn planner_on(e: &Engine, set: &str, batch: usize, precision: Precision) -> Planner {
     let opts = PlannerOptions {
         batch,
         precision,
         ..Default::default()
     };
-    Planner::load(engine(), &fixture(set, "weights.safetensors"), &opts)
-        .unwrap_or_else(|e| panic!("{set} weights load: {e}"))
+    Planner::load(e, &fixture(set, "weights.safetensors"), &opts)
+        .unwrap_or_else(|err| panic!("{set} weights load: {err}"))
 }
 
 /// Selected vocabulary index, top-k set and trajectory of every frame equal the reference's.
 fn selections_match(set: &str, batch: usize, precision: Precision) {
+    selections_match_on(engine(), set, batch, precision)
+}
+
+fn selections_match_on(e: &Engine, set: &str, batch: usize, precision: Precision) {
     let cases = Cases::load(set);
     let frames = cases.frames();
-    let p = planner(set, batch, precision);
+    let p = planner_on(e, set, batch, precision);
     let plans = p.plan(&frames).expect("plan");
     let (best, topk, traj) = (
         cases.i32("best_index"),
@@ -37,7 +45,10 @@ fn selections_match(set: &str, batch: usize, precision: Precision) {
     );
     let k = p.config().top_k;
     for (i, plan) in plans.iter().enumerate() {
-        let what = format!("{set} {precision:?} batch {batch} frame {i}");
+        let what = format!(
+            "{set} {precision:?} batch {batch} frame {i} ({:?} tuning)",
+            e.tuning().class
+        );
         assert_eq!(plan.vocab_index as i32, best[i], "{what}: selected index");
         let got: BTreeSet<usize> = plan.top_k.iter().map(|c| c.vocab_index).collect();
         let want: BTreeSet<usize> = topk[i * k..(i + 1) * k]
@@ -95,6 +106,19 @@ fn vit_selects_the_reference_trajectories() {
     assert_eq!(p.config().backbone, BackboneKind::Vit);
     selections_match("golden_vit", 1, Precision::F32);
     selections_match("golden_vit", 3, Precision::F32);
+}
+
+/// Both backbones through the kernels a GPU runs (workgroup-memory GEMMs, convs and attention,
+/// subgroup reductions), here on lavapipe.
+#[test]
+fn gpu_tuned_kernels_select_the_reference_trajectories() {
+    let gpu = common::gpu_tuned_engine();
+    selections_match_on(gpu, "golden_vov", 2, Precision::F32);
+    selections_match_on(gpu, "golden_vit", 2, Precision::F32);
+    let compiled = gpu.pipelines_per_kernel();
+    for kernel in ["conv2d_staged", "matmul_staged", "attention_staged"] {
+        assert!(compiled.contains_key(kernel), "{kernel}: {compiled:?}");
+    }
 }
 
 /// f16 weight storage moves a backbone's features by what rounding its weights to f16 moves

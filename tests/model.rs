@@ -100,8 +100,8 @@ fn f16_weights_select_the_same_trajectories_in_less_memory() {
     );
 }
 
-/// The kernels a GPU runs (workgroup-memory GEMMs and attention with activations from storage
-/// buffers, subgroup LayerNorm and scoring), here on lavapipe: the same selections and top-k sets as
+/// The kernels a GPU runs (workgroup-memory GEMMs, convs and attention with activations from
+/// storage buffers, subgroup LayerNorm and scoring), here on lavapipe: the same selections and top-k sets as
 /// PyTorch, with f32 and with f16 weights. f16 arithmetic is checked on the trained demo model
 /// (tests/demo_drives.rs): this random-weight model's best candidates are within 0.1-0.15% of
 /// each other, and activations rounded to f16 select another on one of the three frames.
@@ -136,6 +136,7 @@ fn the_gpu_tuned_kernels_select_pytorchs_trajectories() {
     let compiled = e.pipelines_per_kernel();
     assert!(compiled.contains_key("matmul_staged"), "{compiled:?}");
     assert!(compiled.contains_key("attention_staged") && !compiled.contains_key("attention"));
+    assert!(compiled.contains_key("conv2d_staged") && !compiled.contains_key("conv2d"));
     assert!(compiled.contains_key("layernorm_wide") && !compiled.contains_key("layernorm"));
     assert!(!compiled.contains_key("matmul_tex"), "{compiled:?}");
 }

@@ -114,6 +114,27 @@ fn specialised_variants_validate() {
     // The staged GEMM at the tiles the GPU policy picks (and an awkward one), each depth the
     // policy can give, both stage types: within the workgroup-memory limit (checked by
     // `validate`).
+    for k in ALL.iter().filter(|k| k.name == "conv2d_staged") {
+        for (tm, tn4, wx, wy) in [(4u32, 1u32, 16u32, 16u32), (8, 2, 16, 16), (3, 2, 4, 2)] {
+            let tiles = Tiles {
+                tm,
+                tn: tn4 * 4,
+                wg_x: wx,
+                wg_y: wy,
+            };
+            let bk4 = Staging::depth_for(tiles);
+            let spec = Spec::new()
+                .with("TM", tm)
+                .with("TN4", tn4)
+                .with("WG_X", wx)
+                .with("WG_Y", wy)
+                .with("BK4", bk4);
+            validate(
+                &format!("conv2d_staged[{tm}x{tn4},{wx}x{wy},bk4 {bk4}]"),
+                &expand(k, &spec),
+            );
+        }
+    }
     for k in ALL.iter().filter(|k| k.name == "matmul_staged") {
         for (tm, tn4, wx, wy) in [(4u32, 1u32, 16u32, 16u32), (8, 2, 16, 16), (3, 1, 8, 4)] {
             let tiles = Tiles {

@@ -3,7 +3,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::matmul::{BLayout, Tiles};
+use super::matmul::{BLayout, Staging, Tiles};
 use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
@@ -20,11 +20,35 @@ pub(crate) const EPILOGUE_HOST: &[(&str, u32)] =
 
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "conv2d",
-    source: include_str!("../../shaders/conv2d.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/conv2d.wgsl"),
+        include_str!("../../shaders/conv2d_epilogue.wgsl")
+    ),
     entry: "main",
     bindings: &[
         Access::Uniform,
         Access::Texture,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: EPILOGUE_HOST,
+};
+
+/// The implicit GEMM for GPUs: the input from its storage buffer, tiles through workgroup
+/// memory.
+pub(crate) const STAGED: Kernel = Kernel {
+    name: "conv2d_staged",
+    source: concat!(
+        include_str!("../../shaders/conv2d_staged.wgsl"),
+        include_str!("../../shaders/conv2d_epilogue.wgsl")
+    ),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
         Access::Texture,
         Access::Read,
         Access::Read,
@@ -59,6 +83,9 @@ pub struct Conv2d {
     /// Tiling to run with; `None` takes the GEMM policy, retuned for large convs on software
     /// adapters.
     pub tiles: Option<Tiles>,
+    /// Register tiles over the input's mirror or workgroup-memory tiles; `Auto` follows the
+    /// engine's tuning (f16 staging is the GEMMs' only).
+    pub staging: Staging,
 }
 
 /// The tensors of one convolution; `residual`, when given, has the output's shape and is added
@@ -105,6 +132,31 @@ impl Conv2d {
     pub fn with_tiles(mut self, tiles: Tiles) -> Self {
         self.tiles = Some(tiles);
         self
+    }
+
+    /// Overrides the engine's choice between register and workgroup-memory tiles.
+    pub fn with_staging(mut self, staging: Staging) -> Self {
+        self.staging = staging;
+        self
+    }
+
+    /// vec4s of input channels staged per step: `Auto` resolved by the tuning (`None` for
+    /// register tiles), or the depth set, which must be possible.
+    fn staged_depth(&self, engine: &Engine, io: &ConvIo<'_>, tiles: Tiles) -> Result<Option<u32>> {
+        let possible = !io.input.is_texture_only()
+            && io.input.size_bytes() <= engine.limits().max_storage_buffer_binding_size;
+        match self.staging {
+            Staging::Auto if engine.tuning().workgroup_memory && possible => {
+                Ok(Some(Staging::depth_for(tiles).min((self.in_c / 4) as u32)))
+            }
+            Staging::Auto | Staging::Registers => Ok(None),
+            Staging::Workgroup { bk4, f16 } => {
+                require(possible && bk4 > 0 && !f16, "conv2d", || {
+                    "workgroup staging needs the input in a storage buffer within the binding limit, a positive depth and f32".into()
+                })?;
+                Ok(Some(bk4))
+            }
+        }
     }
 
     /// Large convs on a software adapter, measured on lavapipe (examples/tile_sweep.rs, GFLOP/s
@@ -189,11 +241,18 @@ impl Conv2d {
             batch: to_u32(what, self.batch)?,
             flags: bit(io.residual.is_some(), flag::RESIDUAL) | bit(self.relu, flag::RELU),
         };
-        let spec = Spec::new()
+        let mut spec = Spec::new()
             .with("TM", tiles.tm)
             .with("TN4", tiles.tn / 4)
             .with("WG_X", tiles.wg_x)
             .with("WG_Y", tiles.wg_y);
+        let kernel = match self.staged_depth(engine, &io, tiles)? {
+            Some(bk4) => {
+                spec = spec.with("BK4", bk4);
+                &STAGED
+            }
+            None => &KERNEL,
+        };
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(
             what,
@@ -201,7 +260,7 @@ impl Conv2d {
             (tiles.tm * tiles.wg_y) as usize,
         )?;
         engine.dispatch(DispatchDesc {
-            kernel: &KERNEL,
+            kernel,
             spec,
             params: bytemuck::bytes_of(&params),
             // Without a residual the binding still needs a buffer: the bias, unread.

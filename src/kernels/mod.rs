@@ -31,6 +31,7 @@ pub const ALL: &[&Kernel] = &[
     &attention::KERNEL,
     &attention::STAGED,
     &conv2d::KERNEL,
+    &conv2d::STAGED,
     &gather::KERNEL,
     &layernorm::KERNEL,
     &layernorm::WIDE,

@@ -1,5 +1,5 @@
 use dsup_wgpu::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d, ConvIo};
-use dsup_wgpu::kernels::matmul::Tiles;
+use dsup_wgpu::kernels::matmul::{Staging, Tiles};
 use dsup_wgpu::Size;
 
 use crate::common::{assert_close, engine, Rng};
@@ -84,6 +84,7 @@ fn conv(h: usize, w: usize, cin: usize, cout: usize, k: usize, s: usize, p: usiz
         pad: p,
         relu: false,
         tiles: None,
+        staging: Default::default(),
     }
 }
 
@@ -182,6 +183,65 @@ fn tile_variants() {
             10 + i as u64,
         );
     }
+}
+
+/// The GPU class's implicit GEMM through workgroup memory, at the GPU policy's tiles and an
+/// awkward one, every staging depth (more channels than one step and fewer), the ResNet's and
+/// the stems' shapes with residuals, batches, ragged pixel and channel counts.
+#[test]
+fn staged_tiles_equal_the_reference() {
+    let gpu = |tm, tn| Tiles {
+        tm,
+        tn,
+        wg_x: 16,
+        wg_y: 16,
+    };
+    let awkward = Tiles {
+        tm: 3,
+        tn: 8,
+        wg_x: 4,
+        wg_y: 2,
+    };
+    let mut seed = 60;
+    for t in [gpu(4, 4), gpu(8, 8), awkward] {
+        for bk4 in [1, 2, 4] {
+            let staged = Staging::Workgroup { bk4, f16: false };
+            for (c, residual) in [
+                (relu(conv(17, 23, 8, 12, 3, 1, 1)), true),
+                (
+                    Conv2d {
+                        batch: 2,
+                        ..relu(conv(15, 16, 20, 36, 3, 2, 1))
+                    },
+                    false,
+                ),
+                (conv(9, 13, 8, 20, 1, 2, 0), true),
+                (relu(conv(37, 53, 4, 16, 7, 2, 3)), false),
+            ] {
+                check(c.with_tiles(t).with_staging(staged), residual, seed);
+                seed += 1;
+            }
+        }
+    }
+}
+
+#[test]
+fn staged_conv_on_texture_only_input_is_an_error() {
+    let e = engine();
+    let c = conv(4, 4, 4, 4, 3, 1, 1).with_staging(Staging::Workgroup { bk4: 1, f16: false });
+    let w = e
+        .upload_weights("w", &[0.5; 256], &[256], dsup_wgpu::Precision::F32)
+        .unwrap();
+    let t = e.tensor("t", &[256]).unwrap();
+    let io = ConvIo {
+        input: &w,
+        weight: &w,
+        bias: &t,
+        residual: None,
+        output: &t,
+    };
+    let err = c.build(e, io).unwrap_err().to_string();
+    assert!(err.contains("workgroup staging"), "{err}");
 }
 
 #[test]

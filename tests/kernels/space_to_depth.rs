@@ -42,6 +42,7 @@ fn check(
         pad,
         relu: true,
         tiles: None,
+        staging: Default::default(),
     };
     let want = reference(&direct, &image, &weight, &bias, None);
 
@@ -56,6 +57,7 @@ fn check(
         pad: bc.block_pad(),
         relu: true,
         tiles: None,
+        staging: Default::default(),
     };
     assert_eq!(blocks.out_size(), direct.out_size(), "{bc:?} on {size}");
     let (w_blocks, _) = to_channels_last(

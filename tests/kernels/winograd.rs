@@ -26,6 +26,7 @@ fn check(
         pad: 1,
         relu: true,
         tiles: None,
+        staging: Default::default(),
     };
     let wino = Winograd3x3 {
         batch,

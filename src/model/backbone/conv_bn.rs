@@ -234,6 +234,7 @@ impl ConvBn {
             pad: self.pad,
             relu,
             tiles: None,
+            staging: Default::default(),
         }
     }
 
