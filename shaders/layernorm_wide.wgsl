@@ -24,6 +24,8 @@ const WG: u32 = 64u; // spec
 const PER: u32 = 4u; // spec
 const SUBGROUPS: u32 = 0u; // spec
 const NO_SUBGROUPS: u32 = 1u; // spec
+const STORAGE: u32 = 0u; // spec
+const MIRROR: u32 = 1u; // spec
 
 const FLAG_ADD_Y: u32 = host;
 
@@ -31,8 +33,6 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var x: texture_2d<f32>;
-@group(0) @binding(2) var y: texture_2d<f32>;
 @group(0) @binding(3) var gamma: texture_2d<f32>;
 @group(0) @binding(4) var beta: texture_2d<f32>;
 @group(0) @binding(5) var<storage, read_write> dst: array<vec4<f32>>;
@@ -42,6 +42,33 @@ var<workgroup> lanes: array<f32, WG>;
 fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
     return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
+
+// With STORAGE = 1 (GPUs) x and y are read from their storage buffers instead of texture
+// mirrors (gamma and beta are frozen weight textures either way).
+// unroll q < MIRROR
+@group(0) @binding(1) var x: texture_2d<f32>;
+@group(0) @binding(2) var y: texture_2d<f32>;
+
+fn load_x(i: u32) -> vec4<f32> {
+    return texel(x, i);
+}
+
+fn load_y(i: u32) -> vec4<f32> {
+    return texel(y, i);
+}
+// end unroll
+// unroll q < STORAGE
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> y: array<vec4<f32>>;
+
+fn load_x(i: u32) -> vec4<f32> {
+    return x[i];
+}
+
+fn load_y(i: u32) -> vec4<f32> {
+    return y[i];
+}
+// end unroll
 
 // unroll q < SUBGROUPS
 var<private> subgroup_lane: u32;
@@ -104,9 +131,9 @@ fn main(
     let inside{i} = at{i} < p.c4;
     var z{i} = vec4<f32>(0.0);
     if (inside{i}) {
-        z{i} = texel(x, x_row + at{i});
+        z{i} = load_x(x_row + at{i});
         if (add_y) {
-            z{i} += texel(y, y_row + at{i});
+            z{i} += load_y(y_row + at{i});
         }
     }
     sum += z{i};

@@ -24,17 +24,32 @@ struct Params {
 
 const WG: u32 = 64u; // spec
 
+const STORAGE: u32 = 0u; // spec
+const MIRROR: u32 = 1u; // spec
+
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var src_tex: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
+
+// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// texture mirrors, so nothing is copied into a texture before this kernel runs.
+// unroll q < MIRROR
+@group(0) @binding(1) var src_tex: texture_2d<f32>;
 
 // vec4 i of the input is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH) of its mirror (src/gpu/tensor.rs).
 fn src(i: u32) -> vec4<f32> {
     return textureLoad(src_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
+// end unroll
+// unroll q < STORAGE
+@group(0) @binding(1) var<storage, read> src_buf: array<vec4<f32>>;
+
+fn src(i: u32) -> vec4<f32> {
+    return src_buf[i];
+}
+// end unroll
 
 fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.x + wid.y * nwg.x) * WG + lid;

@@ -24,19 +24,38 @@ const C: u32 = 3u; // spec
 const OUT_C4: u32 = 3u; // spec
 const WG: u32 = 64u; // spec
 
+const STORAGE: u32 = 0u; // spec
+const MIRROR: u32 = 1u; // spec
+
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var src: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
+
+// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// texture mirrors, so nothing is copied into a texture before this kernel runs.
+// unroll q < MIRROR
+@group(0) @binding(1) var src: texture_2d<f32>;
+
+fn load_src(i: u32) -> vec4<f32> {
+    return textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
+}
+// end unroll
+// unroll q < STORAGE
+@group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
+
+fn load_src(i: u32) -> vec4<f32> {
+    return src[i];
+}
+// end unroll
 
 fn pixel(img: u32, y: i32, x: i32) -> vec4<f32> {
     if (y < 0 || x < 0 || y >= i32(p.in_h) || x >= i32(p.in_w)) {
         return vec4<f32>(0.0);
     }
     let i = (img * p.in_h + u32(y)) * p.in_w + u32(x);
-    return textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
+    return load_src(i);
 }
 
 @compute @workgroup_size(WG, 1, 1)

@@ -24,11 +24,13 @@ struct Params {
     _pad1: u32,
 }
 
+const STORAGE: u32 = 0u; // spec
+const MIRROR: u32 = 1u; // spec
+
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var src: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
 
 fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
@@ -36,9 +38,25 @@ fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
     let yy = u32(clamp(y, 0, i32(p.h) - 1));
     let xx = u32(clamp(x, 0, i32(p.w) - 1));
     let i = (base + yy * p.w + xx) * p.c4 + c;
-    let d = textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-    return select(vec4<f32>(0.0), d, inside);
+    return select(vec4<f32>(0.0), load_src(i), inside);
 }
+
+// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// texture mirrors, so nothing is copied into a texture before this kernel runs.
+// unroll q < MIRROR
+@group(0) @binding(1) var src: texture_2d<f32>;
+
+fn load_src(i: u32) -> vec4<f32> {
+    return textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
+}
+// end unroll
+// unroll q < STORAGE
+@group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
+
+fn load_src(i: u32) -> vec4<f32> {
+    return src[i];
+}
+// end unroll
 
 @compute @workgroup_size(64, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -31,21 +31,49 @@ struct Params {
 const FLAG_RESIDUAL: u32 = host;
 const FLAG_RELU: u32 = host;
 
+const STORAGE: u32 = 0u; // spec
+const MIRROR: u32 = 1u; // spec
+
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var m: texture_2d<f32>;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
-@group(0) @binding(3) var residual: texture_2d<f32>;
 @group(0) @binding(4) var<storage, read_write> dst: array<vec4<f32>>;
+
+// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// texture mirrors, so nothing is copied into a texture before this kernel runs.
+// unroll q < MIRROR
+@group(0) @binding(1) var m: texture_2d<f32>;
+@group(0) @binding(3) var residual: texture_2d<f32>;
 
 fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
     return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
+fn load_m(i: u32) -> vec4<f32> {
+    return texel(m, i);
+}
+
+fn load_residual(i: u32) -> vec4<f32> {
+    return texel(residual, i);
+}
+// end unroll
+// unroll q < STORAGE
+@group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> residual: array<vec4<f32>>;
+
+fn load_m(i: u32) -> vec4<f32> {
+    return m[i];
+}
+
+fn load_residual(i: u32) -> vec4<f32> {
+    return residual[i];
+}
+// end unroll
+
 fn product(xi: u32, at: u32) -> vec4<f32> {
-    return texel(m, xi * p.tiles * p.out_c4 + at);
+    return load_m(xi * p.tiles * p.out_c4 + at);
 }
 
 fn put4(v: vec4<f32>, b: vec4<f32>, base: u32, y: u32, x: u32, c4: u32) {
@@ -55,7 +83,7 @@ fn put4(v: vec4<f32>, b: vec4<f32>, base: u32, y: u32, x: u32, c4: u32) {
     let at = (base + y * p.w + x) * p.out_c4 + c4;
     var r = v + b;
     if ((p.flags & FLAG_RESIDUAL) != 0u) {
-        r = r + texel(residual, at);
+        r = r + load_residual(at);
     }
     if ((p.flags & FLAG_RELU) != 0u) {
         r = max(r, vec4<f32>(0.0));

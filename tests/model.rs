@@ -137,7 +137,23 @@ fn the_gpu_tuned_kernels_select_pytorchs_trajectories() {
     assert!(compiled.contains_key("matmul_staged"), "{compiled:?}");
     assert!(compiled.contains_key("attention_staged") && !compiled.contains_key("attention"));
     assert!(compiled.contains_key("conv2d_staged") && !compiled.contains_key("conv2d"));
-    assert!(compiled.contains_key("layernorm_wide") && !compiled.contains_key("layernorm"));
+    // No activation went through a texture mirror: only the storage-reading variants ran.
+    for (mirrored, storage) in [
+        ("layernorm_wide", "layernorm_wide_storage"),
+        ("winograd_in", "winograd_in_storage"),
+        ("winograd_out", "winograd_out_storage"),
+        ("pool", "pool_storage"),
+        ("space_to_depth", "space_to_depth_storage"),
+    ] {
+        assert!(
+            compiled.contains_key(storage) && !compiled.contains_key(mirrored),
+            "{storage}: {compiled:?}"
+        );
+    }
+    assert!(
+        !compiled.contains_key("layernorm"),
+        "one invocation per row: {compiled:?}"
+    );
     assert!(!compiled.contains_key("matmul_tex"), "{compiled:?}");
 }
 

@@ -163,6 +163,18 @@ fn specialised_variants_validate() {
             }
         }
     }
+    // The variants reading activations from storage buffers (GPUs).
+    let storage: Vec<_> = ALL
+        .iter()
+        .filter(|k| k.name.ends_with("_storage"))
+        .collect();
+    assert!(storage.len() >= 6, "{}", storage.len());
+    for k in storage {
+        let spec = Spec::new().with("STORAGE", 1u32).with("MIRROR", 0u32);
+        let source = expand(k, &spec);
+        assert!(source.contains("var<storage, read>"), "{}", k.name);
+        validate(&format!("{}::{}[storage]", k.name, k.entry), &source);
+    }
     // The subgroup reductions (GPUs with SUBGROUP).
     for k in ALL
         .iter()

@@ -63,6 +63,10 @@ pub struct Tuning {
     /// (`shaders/matmul_staged.wgsl`, `attention.wgsl` with STAGED), reading activations
     /// from their storage buffers instead of texture mirrors.
     pub workgroup_memory: bool,
+    /// Every other kernel that has both variants (LayerNorm, the Winograd transforms, pooling,
+    /// the stem's space-to-depth) reads activations from their storage buffers: no
+    /// buffer-to-texture copies.
+    pub storage_activations: bool,
     /// Row reductions (LayerNorm, the scoring's normaliser) use subgroup operations.
     pub subgroups: bool,
     /// Staged GEMMs whose weights were loaded with `Precision::F16Arithmetic` multiply in f16
@@ -78,6 +82,7 @@ impl Tuning {
         Self {
             class,
             workgroup_memory: gpu,
+            storage_activations: gpu,
             subgroups: gpu && features.contains(wgpu::Features::SUBGROUP),
             f16_arithmetic: gpu && features.contains(wgpu::Features::SHADER_F16),
         }
@@ -89,9 +94,10 @@ impl std::fmt::Display for Tuning {
         let yes_no = |on: bool| if on { "yes" } else { "no" };
         write!(
             f,
-            "{:?} (workgroup-memory GEMMs and attention: {}, subgroup reductions: {}, f16 arithmetic: {})",
+            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {})",
             self.class,
             yes_no(self.workgroup_memory),
+            yes_no(self.storage_activations),
             yes_no(self.subgroups),
             yes_no(self.f16_arithmetic)
         )
@@ -106,12 +112,14 @@ mod tests {
     fn features_gate_the_gpu_choices() {
         let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let gpu = Tuning::new(AdapterClass::Gpu, all);
-        assert!(gpu.workgroup_memory && gpu.subgroups && gpu.f16_arithmetic);
+        assert!(gpu.workgroup_memory && gpu.storage_activations);
+        assert!(gpu.subgroups && gpu.f16_arithmetic);
         let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty());
         assert!(bare.workgroup_memory && !bare.subgroups && !bare.f16_arithmetic);
         for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
             let t = Tuning::new(class, all);
-            assert!(!t.workgroup_memory && !t.subgroups && !t.f16_arithmetic);
+            assert!(!t.workgroup_memory && !t.storage_activations);
+            assert!(!t.subgroups && !t.f16_arithmetic);
         }
     }
 

@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{bit, groups, require, require_len, to_u32};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_storage};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -20,6 +20,22 @@ pub(crate) const KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/layernorm.wgsl"),
     entry: "main",
     bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
+};
+/// The workgroup-per-row kernel reading x and y from storage buffers (GPUs).
+pub(crate) const WIDE_STORAGE: Kernel = Kernel {
+    name: "layernorm_wide_storage",
+    source: include_str!("../../shaders/layernorm_wide.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Texture,
+        Access::Texture,
+        Access::ReadWrite,
+    ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
 };
@@ -124,11 +140,17 @@ impl LayerNorm {
             (&KERNEL, spec, grid_2d(groups(what, rows, WG)?))
         } else {
             let per = to_u32(what, c4.div_ceil(WG))?;
+            let storage = reads_storage(engine, &[io.x, io.y.unwrap_or(io.x)]);
             let spec = Spec::new()
                 .with("PER", per)
                 .with("SUBGROUPS", u32::from(tuning.subgroups))
                 .with("NO_SUBGROUPS", u32::from(!tuning.subgroups));
-            (&WIDE, spec, grid_2d(to_u32(what, rows)?))
+            let kernel = if storage { &WIDE_STORAGE } else { &WIDE };
+            (
+                kernel,
+                with_storage(spec, storage),
+                grid_2d(to_u32(what, rows)?),
+            )
         };
         engine.dispatch(DispatchDesc {
             kernel,

@@ -23,8 +23,8 @@ pub mod topk;
 pub mod winograd;
 
 use crate::error::{Error, Result};
-use crate::gpu::shader::Kernel;
-use crate::gpu::GpuTensor;
+use crate::gpu::shader::{Kernel, Spec};
+use crate::gpu::{Engine, GpuTensor};
 
 /// Every kernel, for validation without a GPU (each shader file at least once).
 pub const ALL: &[&Kernel] = &[
@@ -35,6 +35,7 @@ pub const ALL: &[&Kernel] = &[
     &gather::KERNEL,
     &layernorm::KERNEL,
     &layernorm::WIDE,
+    &layernorm::WIDE_STORAGE,
     &matmul::LINEAR,
     &matmul::MATMUL_TEX,
     &matmul::MATMUL_TEX_PARTIALS,
@@ -45,17 +46,39 @@ pub const ALL: &[&Kernel] = &[
     &plan_output::KERNEL,
     &pool::MAX,
     &pool::ADAPTIVE,
+    &pool::MAX_STORAGE,
+    &pool::ADAPTIVE_STORAGE,
     &preprocess::KERNEL,
     &preprocess::TEXTURES,
     &scoring::KERNEL,
     &space_to_depth::KERNEL,
+    &space_to_depth::STORAGE,
     &squeeze_excite::MEAN,
     &squeeze_excite::EXCITE,
     &tokens::KERNEL,
     &topk::KERNEL,
     &winograd::INPUT,
     &winograd::OUTPUT,
+    &winograd::INPUT_STORAGE,
+    &winograd::OUTPUT_STORAGE,
 ];
+
+/// Whether a kernel with a storage-buffer variant reads `tensors` from their buffers rather than
+/// texture mirrors: the tuning's choice (GPUs), when every one has a buffer within the binding
+/// limit.
+pub(crate) fn reads_storage(engine: &Engine, tensors: &[&GpuTensor]) -> bool {
+    let limit = engine.limits().max_storage_buffer_binding_size;
+    engine.tuning().storage_activations
+        && tensors
+            .iter()
+            .all(|t| !t.is_texture_only() && t.size_bytes() <= limit)
+}
+
+/// `spec` with the STORAGE / MIRROR switch of the shaders that have both variants.
+pub(crate) fn with_storage(spec: Spec, storage: bool) -> Spec {
+    spec.with("STORAGE", u32::from(storage))
+        .with("MIRROR", u32::from(!storage))
+}
 
 /// `flag` when `on`: one bit of a uniform's `flags`.
 pub(crate) fn bit(on: bool, flag: u32) -> u32 {

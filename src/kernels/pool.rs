@@ -3,7 +3,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{groups, require, require_len, to_u32};
+use super::{groups, reads_storage, require, require_len, to_u32, with_storage};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -24,6 +24,24 @@ pub(crate) const ADAPTIVE: Kernel = Kernel {
     source: SOURCE,
     entry: "adaptive_avg",
     bindings: BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
+};
+const STORAGE_BINDINGS: &[Access] = &[Access::Uniform, Access::Read, Access::ReadWrite];
+/// The pools reading their input from its storage buffer (GPUs).
+pub(crate) const MAX_STORAGE: Kernel = Kernel {
+    name: "pool_storage",
+    source: SOURCE,
+    entry: "max_pool",
+    bindings: STORAGE_BINDINGS,
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
+};
+pub(crate) const ADAPTIVE_STORAGE: Kernel = Kernel {
+    name: "pool_storage",
+    source: SOURCE,
+    entry: "adaptive_avg",
+    bindings: STORAGE_BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
 };
@@ -224,9 +242,15 @@ impl Pool {
             PoolOp::Max { kernel, .. } => (total * 4 * kernel * kernel) as f64,
             PoolOp::AdaptiveAvg { .. } => (self.batch * input.pixels() * c) as f64,
         };
+        let storage = reads_storage(engine, &[io.input]);
+        let k = match (storage, k.entry) {
+            (true, "max_pool") => &MAX_STORAGE,
+            (true, _) => &ADAPTIVE_STORAGE,
+            (false, _) => k,
+        };
         engine.dispatch(DispatchDesc {
             kernel: k,
-            spec: Spec::new(),
+            spec: with_storage(Spec::new(), storage),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.input, io.output],
             groups: grid_2d(groups(what, total, WG)?),

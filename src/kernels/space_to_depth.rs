@@ -10,7 +10,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{groups, require, require_len, to_u32};
+use super::{groups, reads_storage, require, require_len, to_u32, with_storage};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -25,6 +25,16 @@ pub(crate) const KERNEL: Kernel = Kernel {
     host: &[],
 };
 const WG: usize = 64;
+
+/// The same reading its input from its storage buffer (GPUs).
+pub(crate) const STORAGE: Kernel = Kernel {
+    name: "space_to_depth_storage",
+    source: include_str!("../../shaders/space_to_depth.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    params_bytes: std::mem::size_of::<Params>(),
+    host: &[],
+};
 
 /// The rewrite of one stride-2 convolution; `channels` (1 to 4) are the input's real channels,
 /// stored in the first lanes of 4-channel pixels.
@@ -152,11 +162,13 @@ impl SpaceToDepth {
             shift: to_u32(what, b.pad % 2)?,
             _pad: [0; 2],
         };
+        let storage = reads_storage(engine, &[io.input]);
+        let spec = Spec::new()
+            .with("C", to_u32(what, b.channels)?)
+            .with("OUT_C4", to_u32(what, b.channels)?);
         engine.dispatch(DispatchDesc {
-            kernel: &KERNEL,
-            spec: Spec::new()
-                .with("C", to_u32(what, b.channels)?)
-                .with("OUT_C4", to_u32(what, b.channels)?),
+            kernel: if storage { &STORAGE } else { &KERNEL },
+            spec: with_storage(spec, storage),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.input, io.output],
             groups: grid_2d(groups(what, blocks, WG)?),

@@ -9,7 +9,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::conv2d::{flag, ConvIo, EPILOGUE_HOST};
 use super::matmul::{BLayout, Matmul, MatmulIo};
-use super::{bit, groups, require, require_len, to_u32};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_storage};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -22,6 +22,32 @@ pub(crate) const INPUT: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
     params_bytes: std::mem::size_of::<InputParams>(),
     host: &[],
+};
+
+/// The input transform reading its input from its storage buffer (GPUs).
+pub(crate) const INPUT_STORAGE: Kernel = Kernel {
+    name: "winograd_in_storage",
+    source: include_str!("../../shaders/winograd_in.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    params_bytes: std::mem::size_of::<InputParams>(),
+    host: &[],
+};
+
+/// The output transform reading the products and the residual from storage buffers (GPUs).
+pub(crate) const OUTPUT_STORAGE: Kernel = Kernel {
+    name: "winograd_out_storage",
+    source: include_str!("../../shaders/winograd_out.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params_bytes: std::mem::size_of::<OutputParams>(),
+    host: EPILOGUE_HOST,
 };
 
 pub(crate) const OUTPUT: Kernel = Kernel {
@@ -162,9 +188,10 @@ impl Winograd3x3 {
                 first_image: to_u32(what, first)?,
                 _pad: 0,
             };
+            let storage_in = reads_storage(engine, &[input]);
             work.push(engine.dispatch(DispatchDesc {
-                kernel: &INPUT,
-                spec: Spec::new(),
+                kernel: if storage_in { &INPUT_STORAGE } else { &INPUT },
+                spec: with_storage(Spec::new(), storage_in),
                 params: bytemuck::bytes_of(&input_params),
                 tensors: &[input, &scratch.v],
                 groups: grid_2d(groups(what, tiles * self.in_c / 4, WG)?),
@@ -193,9 +220,14 @@ impl Winograd3x3 {
                 first_image: to_u32(what, first)?,
                 _pad: [0; 3],
             };
+            let storage_out = reads_storage(engine, &[&scratch.m, residual.unwrap_or(&scratch.m)]);
             work.push(engine.dispatch(DispatchDesc {
-                kernel: &OUTPUT,
-                spec: Spec::new(),
+                kernel: if storage_out {
+                    &OUTPUT_STORAGE
+                } else {
+                    &OUTPUT
+                },
+                spec: with_storage(Spec::new(), storage_out),
                 params: bytemuck::bytes_of(&output_params),
                 // Without a residual the binding still needs a texture: m's, already fresh.
                 tensors: &[&scratch.m, bias, residual.unwrap_or(&scratch.m), output],

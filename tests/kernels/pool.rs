@@ -1,10 +1,30 @@
 use dsup_wgpu::kernels::pool::{Pool, PoolIo, PoolOp};
-use dsup_wgpu::Size;
+use dsup_wgpu::{Engine, Size};
 
-use crate::common::{assert_close, engine, Rng};
+use crate::common::{assert_close, both_engines, engine, Rng};
 
+/// The pool on the software tuning (texture mirror), checked equal, bit for bit, to the GPU
+/// tuning's (storage reads).
 fn run(op: PoolOp, batch: usize, h: usize, w: usize, c: usize, x: &[f32]) -> Vec<f32> {
-    let e = engine();
+    let [software, gpu] = both_engines();
+    let got = run_on(software, op, batch, h, w, c, x);
+    assert_eq!(
+        got,
+        run_on(gpu, op, batch, h, w, c, x),
+        "{op:?}: storage reads"
+    );
+    got
+}
+
+fn run_on(
+    e: &Engine,
+    op: PoolOp,
+    batch: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    x: &[f32],
+) -> Vec<f32> {
     let pool = Pool::new(op, batch, Size::new(w, h), c);
     let out = pool.out_size();
     let tx = e.upload_f32("x", x, &[x.len()]).unwrap();

@@ -1,14 +1,29 @@
 use dsup_wgpu::kernels::conv2d::{to_channels_last, Conv2d, ConvIo};
 use dsup_wgpu::kernels::space_to_depth::{BlockConv, SpaceToDepth, SpaceToDepthIo};
-use dsup_wgpu::Size;
+use dsup_wgpu::{Engine, Size};
 
-use crate::common::{assert_close, engine, Rng};
+use crate::common::{assert_close, both_engines, Rng};
 use crate::conv2d::reference;
 
 /// The block conv (space-to-depth, then a stride-1 conv over 2x2 blocks) against the direct
 /// f64 stride-2 conv. Input pixels carry 4 lanes, of which only the first `channels` are the
 /// image: the others hold noise that must not leak in.
+/// On the software tuning (texture mirrors) and the GPU one (storage reads, staged conv).
 fn check(
+    batch: usize,
+    size: (usize, usize),
+    channels: usize,
+    out_c: usize,
+    kernel: usize,
+    seed: u64,
+) {
+    for e in both_engines() {
+        check_on(e, batch, size, channels, out_c, kernel, seed);
+    }
+}
+
+fn check_on(
+    e: &Engine,
     batch: usize,
     (h, w): (usize, usize),
     channels: usize,
@@ -16,7 +31,6 @@ fn check(
     kernel: usize,
     seed: u64,
 ) {
-    let e = engine();
     let mut rng = Rng::new(seed);
     let pad = kernel / 2;
     let bc = BlockConv {
@@ -98,7 +112,7 @@ fn check(
     let got = e.read_f32(&to).unwrap();
     let taps = (kernel * kernel * channels) as f32;
     assert_close(
-        &format!("{bc:?} on {batch}x{h}x{w}"),
+        &format!("{bc:?} on {batch}x{h}x{w} ({:?})", e.tuning().class),
         &got,
         &want,
         2e-6 * taps.sqrt(),

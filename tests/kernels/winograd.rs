@@ -1,19 +1,32 @@
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
-use dsup_wgpu::{Precision, Size};
+use dsup_wgpu::{Engine, Precision, Size};
 
-use crate::common::{assert_close, engine, Rng};
+use crate::common::{assert_close, both_engines, Rng};
 use crate::conv2d::reference;
 
 /// Winograd F(4x4, 3x3) against the direct f64 convolution (3x3, stride 1, padding 1).
+/// On the software tuning (texture mirrors) and the GPU one (storage reads, staged GEMMs).
 fn check(
+    batch: (usize, Option<usize>),
+    size: (usize, usize),
+    channels: (usize, usize),
+    residual: bool,
+    seed: u64,
+) {
+    for e in both_engines() {
+        check_on(e, batch, size, channels, residual, seed);
+    }
+}
+
+fn check_on(
+    e: &Engine,
     (batch, per_pass): (usize, Option<usize>),
     (h, w): (usize, usize),
     (in_c, out_c): (usize, usize),
     residual: bool,
     seed: u64,
 ) {
-    let e = engine();
     let mut rng = Rng::new(seed);
     let size = Size::new(w, h);
     let direct = Conv2d {
@@ -70,7 +83,13 @@ fn check(
     let want = reference(&direct, &x, &wt, &bias, residual.then_some(&res[..]));
     // The transforms add and subtract up to 16 terms before and after the products.
     let taps = (9 * in_c) as f32;
-    assert_close(&format!("{wino:?}"), &got, &want, 1e-5 * taps.sqrt(), 1e-5);
+    assert_close(
+        &format!("{wino:?} ({:?})", e.tuning().class),
+        &got,
+        &want,
+        1e-5 * taps.sqrt(),
+        1e-5,
+    );
 }
 
 #[test]
