@@ -70,14 +70,13 @@ impl Engine {
             .pipeline_cache_dir
             .as_deref()
             .and_then(|dir| DiskCache::open(engine.device(), &engine.inner.info, dir));
-        let features = engine.features();
         if let Some(inner) = Arc::get_mut(&mut engine.inner) {
             inner.disk_cache = cache;
-            if let Some(class) = opts.tuning {
-                inner.tuning = Tuning::new(class, features);
-            }
         }
-        Ok(engine)
+        match opts.tuning {
+            Some(class) => engine.tuned_for(class),
+            None => Ok(engine),
+        }
     }
 
     /// Creates a device on `adapter` with the limits the kernels need and the optional
@@ -174,6 +173,22 @@ impl Engine {
     /// Whether the adapter is a software rasteriser (lavapipe, WARP, SwiftShader).
     pub fn is_software(&self) -> bool {
         self.inner.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// The engine with its kernels tuned for `class` instead of its adapter's (e.g. the GPU
+    /// kernels on a software adapter, to test them), before anything is built on it: an
+    /// engine that has been cloned cannot change its tuning.
+    pub fn tuned_for(mut self, class: AdapterClass) -> Result<Self> {
+        let features = self.features();
+        match Arc::get_mut(&mut self.inner) {
+            Some(inner) => {
+                inner.tuning = Tuning::new(class, features);
+                Ok(self)
+            }
+            None => Err(Error::Input(
+                "the engine's tuning can only change before it is cloned".into(),
+            )),
+        }
     }
 
     /// The kernel choices this engine makes (see [`Tuning`]): the adapter's class unless

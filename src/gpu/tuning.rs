@@ -83,7 +83,11 @@ impl Tuning {
             class,
             workgroup_memory: gpu,
             storage_activations: gpu,
-            subgroups: gpu && features.contains(wgpu::Features::SUBGROUP),
+            // Browsers require `enable subgroups;` before subgroup builtins, a directive naga 30
+            // rejects, so a WebGPU build keeps the workgroup-memory reductions.
+            subgroups: gpu
+                && features.contains(wgpu::Features::SUBGROUP)
+                && !cfg!(target_arch = "wasm32"),
             f16_arithmetic: gpu && features.contains(wgpu::Features::SHADER_F16),
         }
     }

@@ -11,7 +11,8 @@ use std::sync::{Arc, Mutex};
 use dsup_wgpu::io::output::{to_json, FrameResult};
 use dsup_wgpu::io::{frames::parse_ego, overlay};
 use dsup_wgpu::{
-    EgoStatus, Engine, Frame, FrameImages, Plan, Planner, PlannerOptions, Precision, RgbImage,
+    AdapterClass, EgoStatus, Engine, Frame, FrameImages, Plan, Planner, PlannerOptions, Precision,
+    RgbImage,
 };
 use wasm_bindgen::prelude::*;
 
@@ -64,10 +65,23 @@ async fn webgpu_adapter() -> Result<wgpu::Adapter, JsError> {
 /// A WebGPU engine on the browser's adapter. Errors the device reports outside the planner's
 /// own checks are kept and returned by the next call instead of being lost in the console.
 pub async fn browser_engine() -> Result<(Engine, DeviceErrors), JsError> {
+    browser_engine_tuned(None).await
+}
+
+/// [`browser_engine`] with its kernels tuned for `class` instead of the adapter's own (the GPU
+/// kernels on the fallback adapter, to test them).
+pub async fn browser_engine_tuned(
+    class: Option<AdapterClass>,
+) -> Result<(Engine, DeviceErrors), JsError> {
     let adapter = webgpu_adapter().await?;
-    let engine = Engine::from_adapter(&adapter)
+    let mut engine = Engine::from_adapter(&adapter)
         .await
         .map_err(|e| js_error("creating the WebGPU device", e))?;
+    if let Some(class) = class {
+        engine = engine
+            .tuned_for(class)
+            .map_err(|e| js_error("tuning the engine", e))?;
+    }
     let errors = DeviceErrors::default();
     let sink = Arc::clone(&errors.0);
     engine
@@ -145,19 +159,26 @@ impl WebPlanner {
     /// buffer and pipeline, as the native load does), f32 weights. `name` stands for the file
     /// in errors.
     pub async fn load(weights: Vec<u8>, name: String) -> Result<WebPlanner, JsError> {
-        Self::load_as(weights, name, "f32".into()).await
+        Self::load_as(weights, name, "f32".into(), None).await
     }
 
     /// As [`WebPlanner::load`], with the GEMM, conv and attention weights stored as
     /// `precision` (`"f32"`, or `"f16"`: half the memory, through `rgba16float` textures, so no
     /// `shader-f16` is needed; arithmetic stays f32; or `"f16-arithmetic"`: f16 weights, and
-    /// f16 multiplies in the GEMMs where the adapter is a GPU with `shader-f16`).
+    /// f16 multiplies in the GEMMs where the adapter is a GPU with `shader-f16`). `tuning`
+    /// (`"llvmpipe"`, `"software"` or `"gpu"`; absent: the adapter's own) picks the kernels'
+    /// adapter class, e.g. the GPU kernels on the fallback adapter.
     #[wasm_bindgen(js_name = loadAs)]
     pub async fn load_as(
         weights: Vec<u8>,
         name: String,
         precision: String,
+        tuning: Option<String>,
     ) -> Result<WebPlanner, JsError> {
+        let tuning = tuning
+            .map(|t| t.parse::<AdapterClass>())
+            .transpose()
+            .map_err(|e| js_error("tuning", e))?;
         let precision = match precision.as_str() {
             "f32" => Precision::F32,
             "f16" => Precision::F16,
@@ -173,7 +194,7 @@ impl WebPlanner {
             ..PlannerOptions::default()
         };
         let start = now_ms();
-        let (engine, errors) = browser_engine().await?;
+        let (engine, errors) = browser_engine_tuned(tuning).await?;
         let device_ms = now_ms() - start;
         let planner = Planner::load_bytes(&engine, &name, weights, &options)
             .map_err(|e| js_error(&name, e))?;
@@ -201,6 +222,14 @@ impl WebPlanner {
     /// The adapter, as `dsup-wgpu info` names it.
     pub fn adapter(&self) -> String {
         self.planner.engine().adapter_description()
+    }
+
+    /// The kernels' tuning, as `dsup-wgpu info` prints it, and the kernels compiled for the
+    /// plan: `{"tuning", "kernels": [name, ..]}`.
+    pub fn kernels(&self) -> String {
+        let engine = self.planner.engine();
+        let names: Vec<&str> = engine.pipelines_per_kernel().into_keys().collect();
+        serde_json::json!({"tuning": engine.tuning().to_string(), "kernels": names}).to_string()
     }
 
     /// `{"device_ms", "build_ms", "gpu_ms", "pipelines"}`: creating the device; reading the

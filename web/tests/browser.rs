@@ -190,7 +190,15 @@ async fn decoded(bytes: &[u8]) -> (usize, usize, Vec<u8>) {
 
 #[wasm_bindgen_test]
 async fn the_demo_model_plans_as_the_native_build() {
-    plans_as_the_native_build("f32", 1e-3).await;
+    plans_as_the_native_build("f32", None, 1e-3).await;
+}
+
+/// The kernels a browser with a hardware GPU gets (workgroup-memory GEMMs, convs and attention,
+/// activations from storage buffers), compiled by the browser's own WGSL compiler and run on
+/// the fallback adapter: the native entries.
+#[wasm_bindgen_test]
+async fn the_gpu_kernels_plan_as_the_native_build() {
+    plans_as_the_native_build("f32", Some("gpu"), 1e-3).await;
 }
 
 /// f16 weight textures (no `shader-f16` on SwiftShader): the same entries; the scores move by
@@ -198,17 +206,23 @@ async fn the_demo_model_plans_as_the_native_build() {
 /// f32's 14.0626 / 11.2269 / 13.2993).
 #[wasm_bindgen_test]
 async fn the_demo_model_with_f16_weights_plans_as_the_native_build() {
-    plans_as_the_native_build("f16", 5e-3).await;
+    plans_as_the_native_build("f16", None, 5e-3).await;
 }
 
-async fn plans_as_the_native_build(precision: &str, score_rtol: f64) {
+async fn plans_as_the_native_build(precision: &str, tuning: Option<&str>, score_rtol: f64) {
     let planner = WebPlanner::load_as(
         DEMO_WEIGHTS.to_vec(),
         "demo.safetensors".into(),
         precision.into(),
+        tuning.map(String::from),
     )
     .await
     .unwrap_or_else(|e| panic!("{:?}", JsValue::from(e)));
+    let kernels: serde_json::Value = serde_json::from_str(&planner.kernels()).unwrap();
+    let staged = kernels["kernels"]
+        .as_array()
+        .is_some_and(|k| k.iter().any(|n| n == "matmul_staged"));
+    assert_eq!(staged, tuning == Some("gpu"), "{kernels}");
     let native: serde_json::Value = serde_json::from_str(NATIVE_PLANS).unwrap();
     for (id, cams, ego) in SAMPLE_FRAMES {
         let mut pixels = Vec::new();
