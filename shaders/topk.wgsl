@@ -12,6 +12,10 @@
 // position back through `index_map` (the first dispatch's indices, local to their part) to its
 // index in the row. Within a part the winners are in order and parts are in index order, so
 // ties between equal keys still go to the lower row index.
+//
+// The radix digit search and the compaction's prefix sums are serial loops in one invocation
+// (cheapest on a CPU, where a workgroup is one thread) or, with PARALLEL_SCAN = 1 (GPUs),
+// log2(WG)-step prefix sums over all invocations: the same results.
 
 struct Params {
     n: u32,
@@ -25,6 +29,8 @@ struct Params {
 }
 
 const WG: u32 = 256u;
+const PARALLEL_SCAN: u32 = 0u; // spec
+const SERIAL_SCAN: u32 = 1u; // spec
 const KMAX: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -56,6 +62,25 @@ fn order_key(v: f32) -> u32 {
     return u | 0x80000000u;
 }
 
+// unroll q < PARALLEL_SCAN
+// Inclusive prefix sums of scan_gt and scan_eq over the invocations, in place (Hillis-Steele),
+// for every invocation to read when it returns. The values must be stored and behind a barrier.
+fn inclusive_scan(lid: u32) {
+    for (var offset = 1u; offset < WG; offset <<= 1u) {
+        var g = scan_gt[lid];
+        var e = scan_eq[lid];
+        if (lid >= offset) {
+            g += scan_gt[lid - offset];
+            e += scan_eq[lid - offset];
+        }
+        workgroupBarrier();
+        scan_gt[lid] = g;
+        scan_eq[lid] = e;
+        workgroupBarrier();
+    }
+}
+// end unroll
+
 fn comes_first(ka: u32, ia: u32, kb: u32, ib: u32) -> bool {
     return ka > kb || (ka == kb && ia < ib);
 }
@@ -82,12 +107,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             }
         }
         workgroupBarrier();
+        // The highest digit whose count, with every higher digit's, reaches `need`.
+        // unroll q < SERIAL_SCAN
         if (lid == 0u) {
             var above = 0u;
             var digit = 255u;
             loop {
                 let c = atomicLoad(&hist[digit]);
-                if (above + c >= need || digit == 0u) {
+                if ((above + c >= need) | (digit == 0u)) {
                     break;
                 }
                 above += c;
@@ -96,6 +123,22 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             sh_prefix = prefix | (digit << shift);
             sh_need = need - above;
         }
+        // end unroll
+        // unroll q < PARALLEL_SCAN
+        // Invocation i holds digit 255 - i: after the scan, scan_gt[i] counts the keys at or
+        // above that digit and scan_gt[i - 1] those above it; one invocation sees the crossing.
+        scan_gt[lid] = atomicLoad(&hist[255u - lid]);
+        scan_eq[lid] = 0u;
+        workgroupBarrier();
+        inclusive_scan(lid);
+        let digit = 255u - lid;
+        let at_or_above = scan_gt[lid];
+        let above = select(0u, scan_gt[max(lid, 1u) - 1u], lid > 0u);
+        if (((at_or_above >= need) | (digit == 0u)) & (above < need)) {
+            sh_prefix = prefix | (digit << shift);
+            sh_need = need - above;
+        }
+        // end unroll
         workgroupBarrier();
         prefix = sh_prefix;
         need = sh_need;
@@ -118,6 +161,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     scan_gt[lid] = gt;
     scan_eq[lid] = eq;
     workgroupBarrier();
+    // unroll q < SERIAL_SCAN
     if (lid == 0u) {
         var run_gt = 0u;
         var run_eq = 0u;
@@ -135,6 +179,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let total_gt = sh_prefix;
     var slot_gt = scan_gt[lid];
     var slot_eq = scan_eq[lid];
+    // end unroll
+    // unroll q < PARALLEL_SCAN
+    inclusive_scan(lid);
+    let total_gt = scan_gt[WG - 1u];
+    var slot_gt = scan_gt[lid] - gt;
+    var slot_eq = scan_eq[lid] - eq;
+    // end unroll
     for (var i = start; i < end; i++) {
         let key = order_key(values[base + i]);
         if (key > threshold) {

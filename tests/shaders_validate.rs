@@ -175,6 +175,15 @@ fn specialised_variants_validate() {
         assert!(source.contains("var<storage, read>"), "{}", k.name);
         validate(&format!("{}::{}[storage]", k.name, k.entry), &source);
     }
+    // Top-k's parallel prefix sums (GPUs).
+    for k in ALL.iter().filter(|k| k.name == "topk") {
+        let spec = Spec::new()
+            .with("PARALLEL_SCAN", 1u32)
+            .with("SERIAL_SCAN", 0u32);
+        let source = expand(k, &spec);
+        assert!(source.contains("fn inclusive_scan"));
+        validate("topk[parallel scans]", &source);
+    }
     // The subgroup reductions (GPUs with SUBGROUP).
     for k in ALL
         .iter()

@@ -7,7 +7,7 @@ use bytemuck::{Pod, Zeroable};
 use super::{require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "topk",
@@ -93,9 +93,12 @@ impl TopK {
         groups: usize,
     ) -> Result<Dispatch> {
         let what = "topk";
+        let parallel = engine.tuning().class == AdapterClass::Gpu;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
-            spec: Spec::new(),
+            spec: Spec::new()
+                .with("PARALLEL_SCAN", u32::from(parallel))
+                .with("SERIAL_SCAN", u32::from(!parallel)),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.values, io.indices, io.top_values, index_map],
             groups: [to_u32(what, groups)?, 1, 1],

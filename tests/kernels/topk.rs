@@ -1,6 +1,8 @@
 use dsup_wgpu::kernels::topk::{SplitScratch, TopK, TopKIo};
 
-use crate::common::{engine, reference, Rng};
+use dsup_wgpu::Engine;
+
+use crate::common::{both_engines, engine, reference, Rng};
 
 fn values(rng: &mut Rng, n: usize, kind: usize) -> Vec<f32> {
     (0..n)
@@ -22,8 +24,14 @@ fn values(rng: &mut Rng, n: usize, kind: usize) -> Vec<f32> {
         .collect()
 }
 
+/// On the software tuning (serial scans) and the GPU one (parallel prefix sums).
 fn check(n: usize, k: usize, batch: usize, kind: usize, seed: u64, split: bool) {
-    let e = engine();
+    for e in both_engines() {
+        check_on(e, n, k, batch, kind, seed, split);
+    }
+}
+
+fn check_on(e: &Engine, n: usize, k: usize, batch: usize, kind: usize, seed: u64, split: bool) {
     let mut rng = Rng::new(seed);
     let stride = n + 5;
     let v: Vec<f32> = (0..batch * stride).map(|_| 0.0).collect::<Vec<_>>();
