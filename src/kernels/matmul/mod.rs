@@ -4,19 +4,22 @@ use bytemuck::{Pod, Zeroable};
 
 use super::{bit, groups, require, require_len, to_u32};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::shader::{Access, Kernel};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
-const SOURCE: &str = include_str!("../../shaders/matmul.wgsl");
+mod tiles;
+pub use tiles::{Staging, Tiles};
+
+const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
 const TEX_SOURCE: &str = concat!(
-    include_str!("../../shaders/matmul_tex.wgsl"),
-    include_str!("../../shaders/matmul_epilogue.wgsl")
+    include_str!("../../../shaders/matmul_tex.wgsl"),
+    include_str!("../../../shaders/matmul_epilogue.wgsl")
 );
 const STAGED_SOURCE: &str = concat!(
-    include_str!("../../shaders/matmul_staged.wgsl"),
-    include_str!("../../shaders/matmul_epilogue.wgsl")
+    include_str!("../../../shaders/matmul_staged.wgsl"),
+    include_str!("../../../shaders/matmul_epilogue.wgsl")
 );
-const SCALAR_SOURCE: &str = include_str!("../../shaders/matmul_scalar.wgsl");
+const SCALAR_SOURCE: &str = include_str!("../../../shaders/matmul_scalar.wgsl");
 
 /// Bits of `Params::flags`.
 mod flag {
@@ -135,115 +138,6 @@ pub enum BLayout {
     /// `[K, N]`: `C = A·B`, both operands read through texture mirrors (the fast path; the
     /// model stores its Linear weights this way).
     RowMajor,
-}
-
-/// Register tile per invocation and workgroup shape.
-#[derive(Copy, Clone, Debug, PartialEq, Eq)]
-pub struct Tiles {
-    /// Output rows each invocation computes.
-    pub tm: u32,
-    /// Output columns each invocation computes (a multiple of 4 for the vec4 kernels).
-    pub tn: u32,
-    /// Invocations per workgroup along the columns of C.
-    pub wg_x: u32,
-    /// Invocations per workgroup along the rows of C.
-    pub wg_y: u32,
-}
-
-impl Tiles {
-    /// Tiles for an `m x n` output. Software rasterisers reward many outputs per invocation,
-    /// but LLVM's compile time grows faster than the tile: on lavapipe (one core, the texture
-    /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.3 s of JIT, 16x8 6.4 after 3.2 s,
-    /// 16x16 7.7 after 8.9 s. On two cores 16x16 beat 16x8 at every full-size shape (GFLOP/s:
-    /// heads 2048x9216x256 15.2 vs 13.0, imitation 2730x1024x1024 17.7 vs 14.6, FFN
-    /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), and so did the batched
-    /// Winograd GEMMs of the backbone's later stages (as one 9216x256x256 product 16.0 vs 13.5,
-    /// 2304x512x512 17.3 vs 14.4; 8x8 gave 11.2 and 11.6), so
-    /// outputs of 2^20 elements or more, all problems of a batch counted, take it (the JIT is
-    /// paid once; Mesa's shader cache keeps it) when N fills the workgroup's 8 x 16 columns (at
-    /// N = 64, 16x16 ran 5.0 against 9.5 for 16x8); small outputs (tests, the demo model) get
-    /// 8x8, which compiles fastest. On GPUs the tiles are the staged kernel's (see
-    /// [`Staging`]). `m` counts the rows of every problem.
-    /// Software adapters other than llvmpipe keep at most 8 rows per invocation: on SwiftShader
-    /// (Chromium's, through Vulkan) the demo model loaded in 8.8-9.1 s with that cap against
-    /// 15.4-16.2 s without, most of it compiling the 16-row variants, at the same time per
-    /// frame (1.09-1.28 s against 1.24-1.25 s).
-    pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
-        let class = engine.tuning().class;
-        let tiles = Self::for_software_or_gpu(class.is_software(), layout, m, n);
-        if class == AdapterClass::Software {
-            return Self {
-                tm: tiles.tm.min(8),
-                ..tiles
-            };
-        }
-        tiles
-    }
-
-    fn for_software_or_gpu(software: bool, layout: BLayout, m: usize, n: usize) -> Self {
-        let tiles = |tm, tn, wg_x, wg_y| Self { tm, tn, wg_x, wg_y };
-        match (software, layout) {
-            (true, BLayout::RowMajor) if n <= 4 => tiles(16, 4, 1, 32),
-            (true, BLayout::RowMajor) if m * n >= 1 << 20 && n >= 128 => tiles(16, 16, 8, 4),
-            (true, BLayout::RowMajor) if m * n >= 1 << 17 => tiles(16, 8, 8, 4),
-            (true, BLayout::RowMajor) => tiles(8, 8, 8, 4),
-            (true, BLayout::Transposed) => tiles(8, 4, 8, 4),
-            // 128 x 128 outputs per workgroup of 256 where the output is large enough to
-            // fill a GPU with them, else 64 x 64. Not measured on a GPU yet.
-            (false, _) if m * n >= 1 << 22 && n >= 128 => tiles(8, 8, 16, 16),
-            (false, _) => tiles(4, 4, 16, 16),
-        }
-    }
-
-    fn spec(self) -> Spec {
-        Spec::new()
-            .with("TM", self.tm)
-            .with("TN", self.tn)
-            .with("WG_X", self.wg_x)
-            .with("WG_Y", self.wg_y)
-    }
-
-    fn tex_spec(self) -> Spec {
-        Spec::new()
-            .with("TM", self.tm)
-            .with("TN4", self.tn / 4)
-            .with("WG_X", self.wg_x)
-            .with("WG_Y", self.wg_y)
-    }
-}
-
-/// Whether a product stages its operands through workgroup memory
-/// (`shaders/matmul_staged.wgsl`) or keeps register tiles over texture mirrors.
-#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
-pub enum Staging {
-    /// What the engine's [`Tuning`](crate::gpu::Tuning) picks: staged on GPUs, whenever the
-    /// product is vec4-aligned with a row-major B and A has a storage buffer within the
-    /// binding limit.
-    #[default]
-    Auto,
-    /// Register tiles over texture mirrors (`shaders/matmul_tex.wgsl`).
-    Registers,
-    /// Workgroup-memory tiles of `bk4` vec4s of K per step; `f16` holds and multiplies them in
-    /// f16 (needs SHADER_F16), with f32 running sums.
-    Workgroup {
-        /// vec4s of K staged per step.
-        bk4: u32,
-        /// Stage and multiply in f16.
-        f16: bool,
-    },
-}
-
-impl Staging {
-    /// vec4s of K per step for `tiles`: 4, 2 or 1, the most that keeps the two f32 tiles within
-    /// 8 KiB together, half the portable workgroup memory, so that a GPU core can hold two
-    /// workgroups.
-    pub fn depth_for(tiles: Tiles) -> u32 {
-        let bytes_per_k4 = (tiles.tm * tiles.wg_y + tiles.tn * tiles.wg_x) * 16;
-        [4, 2, 1]
-            .into_iter()
-            .find(|d| d * bytes_per_k4 <= 8192)
-            .unwrap_or(1)
-    }
 }
 
 /// The partial sums a GEMM with [`MatmulIo::row_partials`] writes: `stride` per row of C, each
