@@ -215,6 +215,27 @@ fn unknown_backend_lists_the_choices() {
 }
 
 #[test]
+fn tuning_is_named_and_a_bad_class_lists_the_choices() {
+    let o = dsup(&["info", "--tuning", "tpu"]);
+    assert_eq!(o.status.code(), Some(2));
+    let stderr = text(&o.stderr);
+    assert!(stderr.contains("llvmpipe, software or gpu"), "{stderr}");
+    let o = dsup(&[
+        "info",
+        "--weights",
+        "weights/demo.safetensors",
+        "--tuning",
+        "gpu",
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let stdout = text(&o.stdout);
+    assert!(
+        stdout.contains("tuning: Gpu (workgroup-memory GEMMs, convs and attention: yes"),
+        "{stdout}"
+    );
+}
+
+#[test]
 fn augment_writes_views_that_infer_plans_like_rotate() {
     let out = scratch("augment");
     let views = out.join("views");
