@@ -147,7 +147,9 @@ class Planner:
     and ``top_k`` override the file's configuration; ``batch`` frames go to the GPU per submit; ``precision`` is ``"f32"``,
     ``"f16"`` (weight storage) or ``"f16-arithmetic"`` (f16 weights, and f16 multiplies in the
     GEMMs on GPUs with SHADER_F16); ``backend`` is ``"auto"``, ``"vulkan"``, ``"metal"``,
-    ``"dx12"`` or ``"gl"``; ``adapter`` picks an adapter by a substring of its name. The GIL is
+    ``"dx12"`` or ``"gl"``; ``adapter`` picks an adapter by a substring of its name; ``tuning``
+    (``"llvmpipe"``, ``"software"`` or ``"gpu"``; ``None``: the adapter's own class) picks the
+    kernels, e.g. the GPU kernels on a software adapter. The GIL is
     released while the planner loads and while the GPU works, so threads may plan at once.
     """
 
@@ -161,6 +163,7 @@ class Planner:
         precision: str = "f32",
         backend: str = "auto",
         adapter: Optional[str] = None,
+        tuning: Optional[str] = None,
     ) -> None:
         if not isinstance(batch, int) or batch < 1:
             raise InputError(f"batch {batch!r}: expected a positive integer")
@@ -174,6 +177,7 @@ class Planner:
             precision,
             backend,
             adapter,
+            tuning,
         )
 
     @property
@@ -183,14 +187,15 @@ class Planner:
 
     @property
     def adapter(self) -> Dict[str, Any]:
-        """The adapter the planner runs on."""
-        name, backend, device_type, software, description = self._native.adapter()
+        """The adapter the planner runs on, and the kernels' tuning (``dsup-wgpu info``'s line)."""
+        name, backend, device_type, software, description, tuning = self._native.adapter()
         return {
             "name": name,
             "backend": backend,
             "device_type": device_type,
             "software": software,
             "description": description,
+            "tuning": tuning,
         }
 
     @property

@@ -8,8 +8,8 @@ use dsup_wgpu::io::frames::{frame_id, list_frames, load_frame, FrameEntry};
 use dsup_wgpu::io::output::{record, Format, FrameResult};
 use dsup_wgpu::model::Overrides;
 use dsup_wgpu::{
-    BackendChoice, EgoStatus, Engine, EngineOptions, Error, Frame, FrameImages, Plan, Planner,
-    PlannerOptions, Precision, RgbImage, Size,
+    AdapterClass, BackendChoice, EgoStatus, Engine, EngineOptions, Error, Frame, FrameImages, Plan,
+    Planner, PlannerOptions, Precision, RgbImage, Size,
 };
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
@@ -92,7 +92,7 @@ impl NativePlanner {
     // One argument per keyword of the Python constructor.
     #[allow(clippy::too_many_arguments)]
     #[new]
-    #[pyo3(signature = (weights, image_size, top_k, batch, precision, backend, adapter))]
+    #[pyo3(signature = (weights, image_size, top_k, batch, precision, backend, adapter, tuning))]
     fn new(
         py: Python<'_>,
         weights: Option<PathBuf>,
@@ -102,7 +102,12 @@ impl NativePlanner {
         precision: &str,
         backend: &str,
         adapter: Option<String>,
+        tuning: Option<String>,
     ) -> PyResult<Self> {
+        let tuning = tuning
+            .map(|t| t.parse::<AdapterClass>())
+            .transpose()
+            .map_err(to_py)?;
         let precision = match precision {
             "f32" => Precision::F32,
             "f16" => Precision::F16,
@@ -128,6 +133,7 @@ impl NativePlanner {
             let engine = Engine::new(&EngineOptions {
                 backend,
                 adapter_name: adapter,
+                tuning,
                 ..Default::default()
             })?;
             match &weights {
@@ -146,7 +152,7 @@ impl NativePlanner {
     }
 
     /// `(name, backend, device type, is_software, description)` of the adapter.
-    fn adapter(&self) -> (String, String, String, bool, String) {
+    fn adapter(&self) -> (String, String, String, bool, String, String) {
         let engine = self.planner.engine();
         let info = engine.adapter_info();
         (
@@ -155,6 +161,7 @@ impl NativePlanner {
             format!("{:?}", info.device_type),
             engine.is_software(),
             engine.adapter_description(),
+            engine.tuning().to_string(),
         )
     }
 

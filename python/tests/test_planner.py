@@ -54,8 +54,20 @@ def test_config_and_adapter(planner):
     cfg = planner.config
     assert cfg["backbone"] == "resnet34" and cfg["vocab_size"] > 0
     info = planner.adapter
-    assert set(info) == {"name", "backend", "device_type", "software", "description"}
+    assert set(info) == {"name", "backend", "device_type", "software", "description", "tuning"}
     assert isinstance(info["software"], bool)
+
+
+def test_gpu_kernels_plan_what_the_adapters_own_plan(planner):
+    # The kernels a GPU runs, forced on this adapter: the same vocabulary entry.
+    gpu = dsup_wgpu.Planner(tuning="gpu")
+    assert gpu.adapter["tuning"].startswith("Gpu (")
+    cams, ego = load_cameras(FRAMES / "0002")
+    a, b = planner.plan(cams, ego), gpu.plan(cams, ego)
+    assert a["vocab_index"] == b["vocab_index"]
+    assert abs(a["score"] - b["score"]) <= 1e-4 * abs(a["score"])
+    with pytest.raises(dsup_wgpu.InputError, match="llvmpipe, software or gpu"):
+        dsup_wgpu.Planner(tuning="tpu")
 
 
 def test_bad_inputs_raise_typed_errors(planner, tmp_path):
