@@ -1,5 +1,6 @@
-//! The one table of kernel choices per adapter class: which GEMM kernel, whether reductions use
-//! subgroups, whether GEMMs on f16 weights multiply in f16. The tile sizes within a class are
+//! The one table of kernel choices per adapter class: register or workgroup-memory tiles for the
+//! GEMMs, convs and attention, texture mirrors or storage buffers for activations, subgroup
+//! reductions, top-k's scans, f16 multiplies. The tile sizes within a class are
 //! chosen per problem by each kernel's wrapper (`Tiles::for_problem`, `AttentionTiles::for_engine`,
 //! `Conv2d`'s defaults), from the class recorded here.
 
@@ -16,9 +17,10 @@ pub enum AdapterClass {
     /// adapter): register tiles as on llvmpipe but at most 8 rows per invocation, because their
     /// compilers take minutes over the larger unrolled tiles.
     Software,
-    /// A hardware GPU: GEMMs stage tiles through workgroup memory and read activations straight
-    /// from their storage buffers; reductions use subgroups and GEMMs on f16 weights multiply in
-    /// f16 where the device has those features.
+    /// A hardware GPU: GEMMs, convs and attention stage tiles through workgroup memory, every
+    /// kernel reads activations straight from their storage buffers, top-k scans in parallel;
+    /// reductions use subgroups and GEMMs on `F16Arithmetic` weights multiply in f16 where the
+    /// device has those features.
     Gpu,
 }
 
@@ -59,9 +61,9 @@ impl std::str::FromStr for AdapterClass {
 pub struct Tuning {
     /// The class the choices below were made for.
     pub class: AdapterClass,
-    /// GEMMs and attention stage operand tiles through workgroup memory
-    /// (`shaders/matmul_staged.wgsl`, `attention.wgsl` with STAGED), reading activations
-    /// from their storage buffers instead of texture mirrors.
+    /// GEMMs, convs and attention stage operand tiles through workgroup memory
+    /// (`matmul_staged.wgsl`, `conv2d_staged.wgsl`, `attention.wgsl` with STAGED), reading
+    /// activations from their storage buffers instead of texture mirrors.
     pub workgroup_memory: bool,
     /// Every other kernel that has both variants (LayerNorm, the Winograd transforms, pooling,
     /// the stem's space-to-depth) reads activations from their storage buffers: no
@@ -69,6 +71,10 @@ pub struct Tuning {
     pub storage_activations: bool,
     /// Row reductions (LayerNorm, the scoring's normaliser) use subgroup operations.
     pub subgroups: bool,
+    /// Top-k's radix digit search and compaction use prefix sums over the whole workgroup
+    /// instead of one invocation's loops (which a CPU, running a workgroup on one thread,
+    /// does faster).
+    pub parallel_scans: bool,
     /// Staged GEMMs whose weights were loaded with `Precision::F16Arithmetic` multiply in f16
     /// and accumulate in f32.
     pub f16_arithmetic: bool,
@@ -83,6 +89,7 @@ impl Tuning {
             class,
             workgroup_memory: gpu,
             storage_activations: gpu,
+            parallel_scans: gpu,
             // Browsers require `enable subgroups;` before subgroup builtins, a directive naga 30
             // rejects, so a WebGPU build keeps the workgroup-memory reductions.
             subgroups: gpu
@@ -116,13 +123,13 @@ mod tests {
     fn features_gate_the_gpu_choices() {
         let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let gpu = Tuning::new(AdapterClass::Gpu, all);
-        assert!(gpu.workgroup_memory && gpu.storage_activations);
+        assert!(gpu.workgroup_memory && gpu.storage_activations && gpu.parallel_scans);
         assert!(gpu.subgroups && gpu.f16_arithmetic);
         let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty());
         assert!(bare.workgroup_memory && !bare.subgroups && !bare.f16_arithmetic);
         for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
             let t = Tuning::new(class, all);
-            assert!(!t.workgroup_memory && !t.storage_activations);
+            assert!(!t.workgroup_memory && !t.storage_activations && !t.parallel_scans);
             assert!(!t.subgroups && !t.f16_arithmetic);
         }
     }

@@ -7,7 +7,7 @@ use bytemuck::{Pod, Zeroable};
 use super::{require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "topk",
@@ -93,7 +93,7 @@ impl TopK {
         groups: usize,
     ) -> Result<Dispatch> {
         let what = "topk";
-        let parallel = engine.tuning().class == AdapterClass::Gpu;
+        let parallel = engine.tuning().parallel_scans;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
             spec: Spec::new()
