@@ -82,7 +82,9 @@ pub struct Tuning {
 
 impl Tuning {
     /// The choices for `class` on a device with `features`: subgroups and f16 arithmetic only
-    /// where the device has them, and only on GPUs (on llvmpipe both were measured slower).
+    /// where the device has them, and only on GPUs (f16 arithmetic was measured slower than f32
+    /// on llvmpipe, `shared/reference/lavapipe.md`; software adapters keep the kernels measured
+    /// fastest there).
     pub fn new(class: AdapterClass, features: wgpu::Features) -> Self {
         let gpu = class == AdapterClass::Gpu;
         Self {

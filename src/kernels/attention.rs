@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{groups, require, require_len, to_u32};
+use super::{groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -228,10 +228,7 @@ impl Attention {
         io: &AttentionIo<'_>,
         tiles: AttentionTiles,
     ) -> Result<KvStaging> {
-        let limit = engine.limits().max_storage_buffer_binding_size;
-        let possible = [io.q, io.k, io.v]
-            .iter()
-            .all(|t| !t.is_texture_only() && t.size_bytes() <= limit);
+        let possible = storage_bindable(engine, &[io.q, io.k, io.v]);
         match self.staging {
             KvStaging::Auto if engine.tuning().workgroup_memory && possible => {
                 Ok(KvStaging::Workgroup {

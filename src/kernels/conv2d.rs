@@ -4,7 +4,7 @@
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{BLayout, Staging, Tiles};
-use super::{bit, groups, require, require_len, to_u32};
+use super::{bit, groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -143,8 +143,7 @@ impl Conv2d {
     /// vec4s of input channels staged per step: `Auto` resolved by the tuning (`None` for
     /// register tiles), or the depth set, which must be possible.
     fn staged_depth(&self, engine: &Engine, io: &ConvIo<'_>, tiles: Tiles) -> Result<Option<u32>> {
-        let possible = !io.input.is_texture_only()
-            && io.input.size_bytes() <= engine.limits().max_storage_buffer_binding_size;
+        let possible = storage_bindable(engine, &[io.input]);
         match self.staging {
             Staging::Auto if engine.tuning().workgroup_memory && possible => {
                 Ok(Some(Staging::depth_for(tiles).min((self.in_c / 4) as u32)))

@@ -63,15 +63,19 @@ pub const ALL: &[&Kernel] = &[
     &winograd::OUTPUT_STORAGE,
 ];
 
-/// Whether a kernel with a storage-buffer variant reads `tensors` from their buffers rather than
-/// texture mirrors: the tuning's choice (GPUs), when every one has a buffer within the binding
-/// limit.
-pub(crate) fn reads_storage(engine: &Engine, tensors: &[&GpuTensor]) -> bool {
+/// Whether every one of `tensors` can be bound as a storage buffer: it has one (weights may
+/// exist only as textures) and it is within the binding limit.
+pub(crate) fn storage_bindable(engine: &Engine, tensors: &[&GpuTensor]) -> bool {
     let limit = engine.limits().max_storage_buffer_binding_size;
-    engine.tuning().storage_activations
-        && tensors
-            .iter()
-            .all(|t| !t.is_texture_only() && t.size_bytes() <= limit)
+    tensors
+        .iter()
+        .all(|t| !t.is_texture_only() && t.size_bytes() <= limit)
+}
+
+/// Whether a kernel with a storage-buffer variant reads `tensors` from their buffers rather than
+/// texture mirrors: the tuning's choice (GPUs), when they can be bound so.
+pub(crate) fn reads_storage(engine: &Engine, tensors: &[&GpuTensor]) -> bool {
+    engine.tuning().storage_activations && storage_bindable(engine, tensors)
 }
 
 /// `spec` with the STORAGE / MIRROR switch of the shaders that have both variants.

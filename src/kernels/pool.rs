@@ -180,7 +180,7 @@ impl Pool {
         require(c.is_multiple_of(4) && c > 0, what, || {
             format!("channels {c} must be a positive multiple of 4")
         })?;
-        let (kernel, stride, pad, k) = match self.op {
+        let (kernel, stride, pad, variants) = match self.op {
             PoolOp::Max {
                 kernel,
                 stride,
@@ -195,11 +195,11 @@ impl Pool {
                     what,
                     || format!("window {kernel} stride {stride} pad {pad} does not fit {input}"),
                 )?;
-                (kernel, stride, pad, &MAX)
+                (kernel, stride, pad, [&MAX, &MAX_STORAGE])
             }
             PoolOp::AdaptiveAvg { out } => {
                 require(out.pixels() > 0, what, || "empty output grid".into())?;
-                (0, 1, 0, &ADAPTIVE)
+                (0, 1, 0, [&ADAPTIVE, &ADAPTIVE_STORAGE])
             }
         };
         let out = self.out_size();
@@ -243,11 +243,8 @@ impl Pool {
             PoolOp::AdaptiveAvg { .. } => (self.batch * input.pixels() * c) as f64,
         };
         let storage = reads_storage(engine, &[io.input]);
-        let k = match (storage, k.entry) {
-            (true, "max_pool") => &MAX_STORAGE,
-            (true, _) => &ADAPTIVE_STORAGE,
-            (false, _) => k,
-        };
+        // The mirror-reading kernel, or its storage-reading twin.
+        let k = variants[usize::from(storage)];
         engine.dispatch(DispatchDesc {
             kernel: k,
             spec: with_storage(Spec::new(), storage),

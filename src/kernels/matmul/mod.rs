@@ -1,134 +1,16 @@
 //! `C = A·Wᵀ (+bias)(ReLU or GELU)` and `C = A·B`: every Linear layer, the fused head GEMMs and 1×1 convs.
 
-use bytemuck::{Pod, Zeroable};
-
-use super::{bit, groups, require, require_len, to_u32};
+use super::{bit, groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
+mod kernels;
 mod tiles;
+use kernels::{flag, Params};
+pub(crate) use kernels::{
+    LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_TEX, MATMUL_TEX_PARTIALS, SCALAR,
+};
 pub use tiles::{Staging, Tiles};
-
-const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
-const TEX_SOURCE: &str = concat!(
-    include_str!("../../../shaders/matmul_tex.wgsl"),
-    include_str!("../../../shaders/matmul_epilogue.wgsl")
-);
-const STAGED_SOURCE: &str = concat!(
-    include_str!("../../../shaders/matmul_staged.wgsl"),
-    include_str!("../../../shaders/matmul_epilogue.wgsl")
-);
-const SCALAR_SOURCE: &str = include_str!("../../../shaders/matmul_scalar.wgsl");
-
-/// Bits of `Params::flags`.
-mod flag {
-    pub const BIAS: u32 = 1 << 0;
-    pub const RELU: u32 = 1 << 1;
-    pub const ADDEND: u32 = 1 << 2;
-    /// Rows of C (and the addend) are whole vec4s: the texture kernel stores four columns.
-    pub const VEC4_ROWS: u32 = 1 << 3;
-    /// The exact (erf) GELU instead of ReLU; texture kernel only.
-    pub const GELU: u32 = 1 << 4;
-}
-const HOST: &[(&str, u32)] = &[
-    ("FLAG_BIAS", flag::BIAS),
-    ("FLAG_RELU", flag::RELU),
-    ("FLAG_ADDEND", flag::ADDEND),
-];
-const TEX_HOST: &[(&str, u32)] = &[
-    ("FLAG_BIAS", flag::BIAS),
-    ("FLAG_RELU", flag::RELU),
-    ("FLAG_GELU", flag::GELU),
-    ("FLAG_ADDEND", flag::ADDEND),
-    ("FLAG_VEC4_ROWS", flag::VEC4_ROWS),
-];
-const PARAMS: usize = std::mem::size_of::<Params>();
-const BINDINGS: &[Access] = &[
-    Access::Uniform,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::Read,
-    Access::ReadWrite,
-];
-pub(crate) const LINEAR: Kernel = Kernel {
-    name: "matmul",
-    source: SOURCE,
-    entry: "linear",
-    bindings: BINDINGS,
-    params_bytes: PARAMS,
-    host: HOST,
-};
-pub(crate) const MATMUL_TEX: Kernel = Kernel {
-    name: "matmul_tex",
-    source: TEX_SOURCE,
-    entry: "main",
-    bindings: &[
-        Access::Uniform,
-        Access::Texture,
-        Access::Texture,
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-    ],
-    params_bytes: PARAMS,
-    host: TEX_HOST,
-};
-/// The texture kernel with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
-pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
-    name: "matmul_tex",
-    source: TEX_SOURCE,
-    entry: "main",
-    bindings: &[
-        Access::Uniform,
-        Access::Texture,
-        Access::Texture,
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-        Access::Read,
-        Access::ReadWrite,
-    ],
-    params_bytes: PARAMS,
-    host: TEX_HOST,
-};
-const STAGED_BINDINGS: &[Access] = &[
-    Access::Uniform,
-    Access::Read,
-    Access::Texture,
-    Access::Read,
-    Access::Read,
-    Access::ReadWrite,
-    Access::Read,
-    Access::ReadWrite,
-];
-/// The workgroup-memory GEMM for GPUs: A from its storage buffer, B through its mirror.
-pub(crate) const MATMUL_STAGED: Kernel = Kernel {
-    name: "matmul_staged",
-    source: STAGED_SOURCE,
-    entry: "main",
-    bindings: STAGED_BINDINGS.split_at(6).0,
-    params_bytes: PARAMS,
-    host: TEX_HOST,
-};
-/// The staged GEMM with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
-pub(crate) const MATMUL_STAGED_PARTIALS: Kernel = Kernel {
-    name: "matmul_staged",
-    source: STAGED_SOURCE,
-    entry: "main",
-    bindings: STAGED_BINDINGS,
-    params_bytes: PARAMS,
-    host: TEX_HOST,
-};
-pub(crate) const SCALAR: Kernel = Kernel {
-    name: "matmul_scalar",
-    source: SCALAR_SOURCE,
-    entry: "main",
-    bindings: BINDINGS,
-    params_bytes: PARAMS,
-    host: HOST,
-};
 
 /// Layout of the second operand.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
@@ -348,11 +230,9 @@ impl Matmul {
     /// which must be possible.
     pub fn effective_staging(&self, engine: &Engine, io: &MatmulIo<'_>) -> Result<Staging> {
         let tuning = engine.tuning();
-        let limit = engine.limits().max_storage_buffer_binding_size;
         let possible = self.vectorised()
             && self.b_layout == BLayout::RowMajor
-            && !io.a.is_texture_only()
-            && io.a.size_bytes() <= limit;
+            && storage_bindable(engine, &[io.a]);
         let tiles = self.effective_tiles(engine);
         match self.staging {
             Staging::Auto if tuning.workgroup_memory && possible => Ok(Staging::Workgroup {
@@ -590,25 +470,4 @@ impl Matmul {
         .iter()
         .all(|v| v.is_multiple_of(4))
     }
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,
-    a_stride: u32,
-    a_offset: u32,
-    c_stride: u32,
-    c_offset: u32,
-    batch: u32,
-    a_batch: u32,
-    b_batch: u32,
-    c_batch: u32,
-    r_batch: u32,
-    b_stride: u32,
-    partial_stride: u32,
-    _pad: u32,
 }

@@ -1,0 +1,146 @@
+//! The GEMM shaders as kernels: sources, bindings, flag bits and the uniform they share.
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::shader::{Access, Kernel};
+
+const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
+const TEX_SOURCE: &str = concat!(
+    include_str!("../../../shaders/matmul_tex.wgsl"),
+    include_str!("../../../shaders/matmul_epilogue.wgsl")
+);
+const STAGED_SOURCE: &str = concat!(
+    include_str!("../../../shaders/matmul_staged.wgsl"),
+    include_str!("../../../shaders/matmul_epilogue.wgsl")
+);
+const SCALAR_SOURCE: &str = include_str!("../../../shaders/matmul_scalar.wgsl");
+
+/// Bits of `Params::flags`.
+pub(super) mod flag {
+    pub const BIAS: u32 = 1 << 0;
+    pub const RELU: u32 = 1 << 1;
+    pub const ADDEND: u32 = 1 << 2;
+    /// Rows of C (and the addend) are whole vec4s: the texture kernel stores four columns.
+    pub const VEC4_ROWS: u32 = 1 << 3;
+    /// The exact (erf) GELU instead of ReLU; texture kernel only.
+    pub const GELU: u32 = 1 << 4;
+}
+const HOST: &[(&str, u32)] = &[
+    ("FLAG_BIAS", flag::BIAS),
+    ("FLAG_RELU", flag::RELU),
+    ("FLAG_ADDEND", flag::ADDEND),
+];
+const TEX_HOST: &[(&str, u32)] = &[
+    ("FLAG_BIAS", flag::BIAS),
+    ("FLAG_RELU", flag::RELU),
+    ("FLAG_GELU", flag::GELU),
+    ("FLAG_ADDEND", flag::ADDEND),
+    ("FLAG_VEC4_ROWS", flag::VEC4_ROWS),
+];
+const PARAMS: usize = std::mem::size_of::<Params>();
+const BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
+pub(crate) const LINEAR: Kernel = Kernel {
+    name: "matmul",
+    source: SOURCE,
+    entry: "linear",
+    bindings: BINDINGS,
+    params_bytes: PARAMS,
+    host: HOST,
+};
+pub(crate) const MATMUL_TEX: Kernel = Kernel {
+    name: "matmul_tex",
+    source: TEX_SOURCE,
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Texture,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params_bytes: PARAMS,
+    host: TEX_HOST,
+};
+/// The texture kernel with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
+pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
+    name: "matmul_tex",
+    source: TEX_SOURCE,
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Texture,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params_bytes: PARAMS,
+    host: TEX_HOST,
+};
+const STAGED_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Texture,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::Read,
+    Access::ReadWrite,
+];
+/// The workgroup-memory GEMM for GPUs: A from its storage buffer, B through its mirror.
+pub(crate) const MATMUL_STAGED: Kernel = Kernel {
+    name: "matmul_staged",
+    source: STAGED_SOURCE,
+    entry: "main",
+    bindings: STAGED_BINDINGS.split_at(6).0,
+    params_bytes: PARAMS,
+    host: TEX_HOST,
+};
+/// The staged GEMM with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
+pub(crate) const MATMUL_STAGED_PARTIALS: Kernel = Kernel {
+    name: "matmul_staged",
+    source: STAGED_SOURCE,
+    entry: "main",
+    bindings: STAGED_BINDINGS,
+    params_bytes: PARAMS,
+    host: TEX_HOST,
+};
+pub(crate) const SCALAR: Kernel = Kernel {
+    name: "matmul_scalar",
+    source: SCALAR_SOURCE,
+    entry: "main",
+    bindings: BINDINGS,
+    params_bytes: PARAMS,
+    host: HOST,
+};
+
+#[repr(C)]
+#[derive(Copy, Clone, Pod, Zeroable)]
+pub(super) struct Params {
+    pub(super) m: u32,
+    pub(super) n: u32,
+    pub(super) k: u32,
+    pub(super) flags: u32,
+    pub(super) a_stride: u32,
+    pub(super) a_offset: u32,
+    pub(super) c_stride: u32,
+    pub(super) c_offset: u32,
+    pub(super) batch: u32,
+    pub(super) a_batch: u32,
+    pub(super) b_batch: u32,
+    pub(super) c_batch: u32,
+    pub(super) r_batch: u32,
+    pub(super) b_stride: u32,
+    pub(super) partial_stride: u32,
+    pub(super) _pad: u32,
+}
