@@ -544,10 +544,35 @@ fn profiled_planning_covers_every_batch_and_mixed_inputs() {
     assert_eq!(p.plan(&frames).unwrap(), want, "batched plans");
     let (plans, timings) = p.plan_profiled(&frames).unwrap();
     assert_eq!(plans, want, "profiled plans");
-    // Two batches: every dispatch of the frame twice, plus one preprocess per frame.
+    // Two batches: every dispatch of the frame twice, plus one preprocess per frame; the
+    // mirror refreshes are timed entries of their own where the device allows it.
+    let (copies, dispatches): (Vec<_>, Vec<_>) = timings.iter().partition(|t| t.bytes > 0.0);
     let per_batch = p.dispatch_count() - p.batch();
-    assert_eq!(timings.len(), 2 * per_batch + frames.len());
-    let parts: Vec<_> = timings
+    assert_eq!(dispatches.len(), 2 * per_batch + frames.len());
+    let inside_encoders = wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
+    if p.engine().features().contains(inside_encoders) {
+        // The same refreshes in both batches (each encoding starts with every mirror unknown),
+        // whole texels, labelled by the stage of the dispatch that reads them.
+        assert!(
+            !copies.is_empty() && copies.len() % 2 == 0,
+            "{} copies",
+            copies.len()
+        );
+        let (first, second) = copies.split_at(copies.len() / 2);
+        let bytes = |c: &[&dsup_wgpu::gpu::Timing]| c.iter().map(|t| t.bytes).sum::<f64>();
+        assert_eq!(bytes(first), bytes(second));
+        for c in &copies {
+            assert_eq!(c.bytes % 16.0, 0.0, "{}", c.label);
+            assert_eq!(c.label.part.as_deref(), Some("mirror_refresh"));
+            assert_eq!(c.label.kernel, "copy");
+        }
+        assert!(copies
+            .iter()
+            .any(|t| t.label.stage.as_deref() == Some("backbone")));
+    } else {
+        assert!(copies.is_empty());
+    }
+    let parts: Vec<_> = dispatches
         .iter()
         .filter(|t| t.label.stage.as_deref() == Some("preprocess"))
         .map(|t| t.label.part.as_deref().unwrap_or(""))

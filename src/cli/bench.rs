@@ -6,11 +6,11 @@ use std::time::Instant;
 
 use anyhow::bail;
 use clap::Args;
-use dsup_wgpu::gpu::{format_table, group_by_stage};
+use dsup_wgpu::gpu::{format_table, group_by_stage, Timing};
 use dsup_wgpu::io::frames::{find_image, list_frames, load_frame, read_rgb};
 use dsup_wgpu::io::prefetch;
 use dsup_wgpu::model::Planner;
-use dsup_wgpu::Frame;
+use dsup_wgpu::{Engine, Frame};
 
 use super::args::{DeviceArgs, ModelArgs};
 use super::infer::default_jobs;
@@ -160,11 +160,38 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                     "per sub-block:\n{}",
                     format_table(&group_by_stage(&timings, 2), a.peak_gflops)
                 );
+                println!("{}", refresh_summary(&timings, planner.engine()));
             }
             Err(e) => println!("no profile: {e}"),
         }
     }
     Ok(())
+}
+
+/// The profiled frames' buffer-to-texture mirror copies in one line (they are timed only where
+/// the device writes timestamps between commands).
+fn refresh_summary(timings: &[Timing], engine: &Engine) -> String {
+    let copies: Vec<&Timing> = timings.iter().filter(|t| t.bytes > 0.0).collect();
+    if copies.is_empty() {
+        return if engine
+            .features()
+            .contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
+        {
+            "texture mirror refreshes: none".into()
+        } else {
+            "texture mirror refreshes: not timed (no timestamps between commands on this device)"
+                .into()
+        };
+    }
+    let bytes: f64 = copies.iter().map(|t| t.bytes).sum();
+    let nanos: f64 = copies.iter().map(|t| t.nanos).sum();
+    format!(
+        "texture mirror refreshes (in the table as mirror_refresh): {} groups, {:.1} MB, {:.2} ms ({:.2} GB/s)",
+        copies.len(),
+        bytes / 1e6,
+        nanos / 1e6,
+        bytes / nanos.max(1.0)
+    )
 }
 
 /// Per-image decode time on one thread, then the frames per second `jobs` threads sustain

@@ -134,6 +134,7 @@ pub(crate) fn choose_adapter(
 pub(crate) const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
     .union(wgpu::Features::TIMESTAMP_QUERY)
+    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
     .union(wgpu::Features::PIPELINE_CACHE);
 
 /// The limits the kernels need. Buffer sizes are raised to what the adapter offers (large frames

@@ -356,7 +356,10 @@ pub fn encode<'a>(
         }
         Some(prof) => {
             for ((d, b), stale) in work.iter().zip(&bound).zip(&copies) {
-                record_refreshes(encoder, stale);
+                if !stale.is_empty() {
+                    let bytes = refresh_bytes(stale) as f64;
+                    prof.time_copies(encoder, &d.label, bytes, |e| record_refreshes(e, stale));
+                }
                 let name = d.label.to_string();
                 let writes = prof.next_pass(&d.label, d.flops);
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -400,6 +403,19 @@ fn stale_mirrors<'a>(work: &[&'a Bound]) -> Vec<Vec<&'a GpuTensor>> {
             stale
         })
         .collect()
+}
+
+/// Bytes the refreshes of `stale` copy (each reader's extent, capped at its mirror).
+fn refresh_bytes(stale: &[&GpuTensor]) -> u64 {
+    stale
+        .iter()
+        .filter_map(|t| {
+            let storage = t.storage().ok()?;
+            storage.buffer.as_ref()?;
+            let m = storage.mirror.get()?;
+            Some(u64::from(m.texels.min(t.len().div_ceil(4) as u32)) * 16)
+        })
+        .sum()
 }
 
 fn record_refreshes(encoder: &mut wgpu::CommandEncoder, stale: &[&GpuTensor]) {

@@ -104,6 +104,7 @@ mod tests {
             },
             nanos,
             flops: 2.0 * nanos,
+            bytes: 0.0,
         }
     }
 

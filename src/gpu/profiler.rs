@@ -12,6 +12,8 @@ pub struct Timing {
     pub nanos: f64,
     /// The dispatch's floating-point operations.
     pub flops: f64,
+    /// Bytes copied, for a timed group of texture-mirror refreshes (0 for a dispatch).
+    pub bytes: f64,
 }
 
 impl Timing {
@@ -27,7 +29,10 @@ impl Timing {
 
 /// Timestamp queries for up to a fixed number of dispatches per encoding: [`encode`] with a
 /// profiler gives each dispatch its own timed pass (those past the capacity run untimed), and
-/// [`Profiler::finish`] reads the times back.
+/// [`Profiler::finish`] reads the times back. Made [`Profiler::with_copies`] on a device that
+/// writes timestamps between commands (`TIMESTAMP_QUERY_INSIDE_ENCODERS`), it also times the
+/// buffer-to-texture copies that refresh a dispatch's mirrors, as a `mirror_refresh` part of
+/// the dispatch's stage; otherwise they fall between the timed passes.
 ///
 /// [`encode`]: crate::gpu::encode
 pub struct Profiler {
@@ -35,8 +40,9 @@ pub struct Profiler {
     resolve: wgpu::Buffer,
     staging: wgpu::Buffer,
     capacity: u32,
-    entries: Vec<(Label, f64)>,
+    entries: Vec<(Label, f64, f64)>,
     period_ns: f32,
+    time_copies: bool,
 }
 
 impl Profiler {
@@ -67,7 +73,43 @@ impl Profiler {
             capacity: max_dispatches.max(1),
             entries: Vec::new(),
             period_ns: engine.queue().get_timestamp_period(),
+            time_copies: false,
         })
+    }
+
+    /// As [`Profiler::new`], and also timing each dispatch's mirror refreshes (room for as
+    /// many refresh groups as dispatches) where the device allows.
+    pub fn with_copies(engine: &Engine, max_dispatches: u32) -> Option<Self> {
+        let mut p = Self::new(engine, max_dispatches.max(1).saturating_mul(2))?;
+        p.time_copies = engine
+            .features()
+            .contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS);
+        Some(p)
+    }
+
+    /// Records `copy` (the refreshes before the dispatch labelled `reader`, `bytes` in all)
+    /// between two timestamps when the device can write them there; else just records it.
+    pub(crate) fn time_copies(
+        &mut self,
+        encoder: &mut wgpu::CommandEncoder,
+        reader: &Label,
+        bytes: f64,
+        copy: impl FnOnce(&mut wgpu::CommandEncoder),
+    ) {
+        let i = self.entries.len() as u32;
+        if !self.time_copies || i >= self.capacity {
+            copy(encoder);
+            return;
+        }
+        let label = Label {
+            stage: reader.stage.clone(),
+            part: Some("mirror_refresh".into()),
+            kernel: "copy".into(),
+        };
+        self.entries.push((label, 0.0, bytes));
+        encoder.write_timestamp(&self.queries, 2 * i);
+        copy(encoder);
+        encoder.write_timestamp(&self.queries, 2 * i + 1);
     }
 
     pub(crate) fn next_pass(
@@ -79,7 +121,7 @@ impl Profiler {
         if i >= self.capacity {
             return None;
         }
-        self.entries.push((label.clone(), flops));
+        self.entries.push((label.clone(), flops, 0.0));
         Some(wgpu::ComputePassTimestampWrites {
             query_set: &self.queries,
             beginning_of_pass_write_index: Some(2 * i),
@@ -108,11 +150,12 @@ impl Profiler {
         Ok(entries
             .into_iter()
             .enumerate()
-            .map(|(i, (label, flops))| Timing {
+            .map(|(i, (label, flops, bytes))| Timing {
                 label,
                 nanos: stamps[2 * i + 1].saturating_sub(stamps[2 * i]) as f64
                     * f64::from(self.period_ns),
                 flops,
+                bytes,
             })
             .collect())
     }

@@ -303,8 +303,9 @@ impl Planner {
     /// in order.
     pub fn plan_profiled(&self, frames: &[Frame]) -> Result<(Vec<Plan>, Vec<Timing>)> {
         self.validate_all(frames)?;
-        let mut prof = Profiler::new(&self.engine, (self.dispatch_count() + self.batch) as u32)
-            .ok_or_else(|| Error::Input("the adapter has no timestamp queries".into()))?;
+        let mut prof =
+            Profiler::with_copies(&self.engine, (self.dispatch_count() + self.batch) as u32)
+                .ok_or_else(|| Error::Input("the adapter has no timestamp queries".into()))?;
         let (mut plans, mut timings) = (Vec::new(), Vec::new());
         for chunk in frames.chunks(self.batch) {
             let source = Source::Frames(chunk);
