@@ -6,7 +6,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_GELU, FLAG_ADDEND (R), FLAG_VEC4_ROWS (rows of whole vec4s)
+    flags: u32,       // FLAG_BIAS, FLAG_RELU, FLAG_GELU, FLAG_ADDEND (R), FLAG_VEC4_ROWS (rows of whole vec4s), FLAG_DISCARD (row partials only)
     a_stride: u32,    // A row stride, in vec4
     a_offset: u32,    // A start, in vec4
     c_stride: u32,    // C row stride, in floats
@@ -26,6 +26,7 @@ const FLAG_RELU: u32 = host;
 const FLAG_GELU: u32 = host;
 const FLAG_ADDEND: u32 = host;
 const FLAG_VEC4_ROWS: u32 = host;
+const FLAG_DISCARD: u32 = host;
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
@@ -90,7 +91,8 @@ fn texel_b(i: u32) -> vec4<f32> {
 // inlines the activation once, which keeps the unrolled shader small (SwiftShader, the browsers'
 // fallback adapter, compiled the TM=16 variant with row partials in 6.8 s with an activation per
 // column, 4.8 s with one per vector). Stored whole when rows are whole vec4s, else column by
-// column below N. Returns the finished vector for the row partials: zero for a row past M or a
+// column below N; not stored at all with FLAG_DISCARD (a layer whose only reader is the
+// following N -> 1 layer, fused as row partials). Returns the finished vector for the row partials: zero for a row past M or a
 // vec4 wholly past N; lanes past N in the last vec4 hold the clamped bias's value, which the
 // partials' zero weights cancel.
 fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
@@ -112,6 +114,9 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
         }
     }
     r = activated4(r);
+    if ((p.flags & FLAG_DISCARD) != 0u) {
+        return r;
+    }
     let ca = p.c_offset + z * p.c_batch + at;
     if (vec4_rows) {
         c[ca >> 2u] = r;

@@ -1,4 +1,5 @@
-//! The nine scoring heads, with their first Linear layers fused into one GEMM.
+//! The nine scoring heads: the eight metric heads' first Linear layers as one GEMM, the
+//! imitation head's three layers on their own.
 //!
 //! Each head ends in an `ffn -> 1` layer. Where the texture GEMM runs, those layers are fused
 //! into the GEMMs before them: each GEMM tile also dots its finished outputs with the last
@@ -75,14 +76,16 @@ impl Head {
 /// One set of the nine scoring heads (stage 1's or the refinement's), each an MLP from a
 /// `d`-wide query row to one logit.
 pub struct Heads {
-    /// `[9 * ffn, d]`: every head's first layer, in [`Head::ALL`] order.
-    first: Linear,
+    /// `[8 * ffn, d]`: the eight metric heads' first layers, in [`Head::ALL`] order.
+    metric_first: Linear,
+    /// The imitation head's first layer `[ffn, d]`.
+    imi_first: Linear,
     /// The imitation head's middle layer `[ffn, ffn]`.
     imi_mid: Linear,
     /// Each head's last layer `[1, ffn]`, for the unfused path.
     last: Vec<Linear>,
-    /// The last layers as one weight per column of `first`'s output (zero under the imitation
-    /// head, whose last layer follows `imi_mid`), and their biases, for the fused path.
+    /// The metric heads' last layers as one weight per column of `metric_first`'s output, and
+    /// their biases, for the fused path.
     logit_weight: GpuTensor,
     logit_bias: GpuTensor,
     imi_logit_weight: GpuTensor,
@@ -91,11 +94,17 @@ pub struct Heads {
     pub ffn: usize,
 }
 
-/// Intermediates of [`Heads::build`], sized for one chunk of rows.
+/// Intermediates of [`Heads::build`], sized for one chunk of rows. On the fused path only the
+/// imitation head's first layer is stored (its middle layer reads it); the other hidden layers
+/// exist only as row partials.
 pub struct HeadScratch {
+    /// The metric heads' hidden layer (unfused path only; one element otherwise).
     hidden: GpuTensor,
+    /// The imitation head's first hidden layer.
+    imi_in: GpuTensor,
+    /// The imitation head's second hidden layer (unfused path only; one element otherwise).
     imi_hidden: GpuTensor,
-    /// Row partials of the two GEMMs (one element when the heads are not fused).
+    /// Row partials of the two fused GEMMs (one element when the heads are not fused).
     partials: GpuTensor,
     imi_partials: GpuTensor,
 }
@@ -103,7 +112,7 @@ pub struct HeadScratch {
 /// The fused path's fixed tiles and the partial layouts they give.
 #[derive(Copy, Clone)]
 struct Fused {
-    first: (Tiles, RowPartials),
+    metric: (Tiles, RowPartials),
     imi: (Tiles, RowPartials),
 }
 
@@ -130,33 +139,38 @@ impl Heads {
             .first()
             .copied()
             .unwrap_or(0);
-        let heads = Head::COUNT;
-        let mut w = Vec::with_capacity(heads * ffn * d);
-        let mut b = Vec::with_capacity(heads * ffn);
-        let mut last = Vec::with_capacity(heads);
-        let mut logit_weight = vec![0.0f32; heads * ffn];
+        let mut w = Vec::with_capacity(IMI * ffn * d);
+        let mut b = Vec::with_capacity(IMI * ffn);
+        let mut last = Vec::with_capacity(Head::COUNT);
+        let mut logit_weight = Vec::with_capacity(IMI * ffn);
         let mut logit_bias = Vec::with_capacity(IMI);
         let (mut imi_weight, mut imi_bias) = (Vec::new(), Vec::new());
-        for (h, head) in Head::ALL.into_iter().enumerate() {
+        let (mut imi_w, mut imi_b) = (Vec::new(), Vec::new());
+        for head in Head::ALL {
             let p = format!("{prefix}.{}", head.key());
-            w.extend(l.take(&format!("{p}.0.weight"), &[ffn, d])?);
-            b.extend(l.take(&format!("{p}.0.bias"), &[ffn])?);
+            let fw = l.take(&format!("{p}.0.weight"), &[ffn, d])?;
+            let fb = l.take(&format!("{p}.0.bias"), &[ffn])?;
             let out = format!("{p}.{}", if head == Head::Imitation { "4" } else { "2" });
             let lw = l.take(&format!("{out}.weight"), &[1, ffn])?;
             let lb = l.take(&format!("{out}.bias"), &[1])?;
             last.push(Linear::from_data(l, &out, &lw, Some(&lb), 1, ffn)?);
-            if h == IMI {
+            if head == Head::Imitation {
+                (imi_w, imi_b) = (fw, fb);
                 (imi_weight, imi_bias) = (lw, lb);
             } else {
-                logit_weight[h * ffn..(h + 1) * ffn].copy_from_slice(&lw);
+                w.extend(fw);
+                b.extend(fb);
+                logit_weight.extend(lw);
                 logit_bias.extend(lb);
             }
         }
+        let imi0 = format!("{prefix}.imi.0");
         Ok(Self {
-            first: Linear::from_data(l, prefix, &w, Some(&b), heads * ffn, d)?,
+            metric_first: Linear::from_data(l, prefix, &w, Some(&b), IMI * ffn, d)?,
+            imi_first: Linear::from_data(l, &imi0, &imi_w, Some(&imi_b), ffn, d)?,
             imi_mid: Linear::load(l, &format!("{prefix}.imi.2"), ffn, ffn, true)?,
             last,
-            logit_weight: l.f32("head logit weights", &logit_weight, &[heads * ffn])?,
+            logit_weight: l.f32("head logit weights", &logit_weight, &[IMI * ffn])?,
             logit_bias: l.f32("head logit biases", &logit_bias, &[IMI])?,
             imi_logit_weight: l.f32("imitation logit weight", &imi_weight, &[ffn])?,
             imi_logit_bias: l.f32("imitation logit bias", &imi_bias, &[1])?,
@@ -164,32 +178,38 @@ impl Heads {
         })
     }
 
-    /// Rows per chunk: the fused hidden layer (`rows x 9 * ffn`) must fit one storage binding.
-    /// The rows are spread evenly over the fewest chunks (8192 rows in 96 MiB: four chunks of
-    /// 2048, not three of 2730 and one of 2).
+    /// Rows per chunk: every stored intermediate (`rows x 8 * ffn` unfused, `rows x ffn` and
+    /// the partials fused) must fit one storage binding. The rows are spread evenly over the
+    /// fewest chunks (8192 rows unfused in 96 MiB: three of 2731, not two of 3072 and one of
+    /// 2048).
     pub fn chunk_rows(&self, engine: &Engine, n: usize) -> usize {
         let limit = engine
             .limits()
             .max_storage_buffer_binding_size
             .min(96 << 20) as usize;
-        let most = (limit / (Head::COUNT * self.ffn * 4)).clamp(1, n.max(1));
+        let row_bytes = match self.fused(engine, n.max(1)) {
+            Some(f) => 4 * self.ffn.max(f.metric.1.stride).max(f.imi.1.stride),
+            None => 4 * IMI * self.ffn,
+        };
+        let most = (limit / row_bytes.max(1)).clamp(1, n.max(1));
         let chunks = n.max(1).div_ceil(most);
         n.max(1).div_ceil(chunks)
     }
 
-    fn first_product(&self, rows: usize) -> Matmul {
-        self.first.product(rows).relu(true)
+    fn metric_product(&self, rows: usize) -> Matmul {
+        self.metric_first.product(rows).relu(true)
+    }
+
+    fn imi_first_product(&self, rows: usize) -> Matmul {
+        self.imi_first.product(rows).relu(true)
     }
 
     fn imi_product(&self, rows: usize) -> Matmul {
-        self.imi_mid
-            .product(rows)
-            .relu(true)
-            .a_view(Head::COUNT * self.ffn, IMI * self.ffn)
+        self.imi_mid.product(rows).relu(true)
     }
 
-    /// The fused path, when both GEMMs run the texture kernel with tiles that do not straddle
-    /// two heads; the tiles of a full chunk serve every chunk.
+    /// The fused path, when both partial-writing GEMMs run the texture kernel with tiles that
+    /// do not straddle two heads; the tiles of a full chunk serve every chunk.
     fn fused(&self, engine: &Engine, chunk: usize) -> Option<Fused> {
         let layout = |m: Matmul| {
             let tiles = m.effective_tiles(engine);
@@ -197,28 +217,35 @@ impl Heads {
             self.ffn.is_multiple_of(rp.columns).then_some((tiles, rp))
         };
         Some(Fused {
-            first: layout(self.first_product(chunk))?,
+            metric: layout(self.metric_product(chunk))?,
             imi: layout(self.imi_product(chunk))?,
         })
     }
 
-    /// Scratch for GEMMs of up to `chunk` rows; the partials are sized for the fused path when
-    /// it runs at that chunk.
+    /// Scratch for GEMMs of up to `chunk` rows, for the path that runs at that chunk.
     pub fn scratch(&self, engine: &Engine, arena: &mut Arena, chunk: usize) -> HeadScratch {
-        let (p, pi) = self.fused(engine, chunk).map_or((1, 1), |f| {
-            (chunk * f.first.1.stride, chunk * f.imi.1.stride)
-        });
-        HeadScratch {
-            hidden: arena.tensor("head hidden", &[chunk, Head::COUNT * self.ffn]),
-            imi_hidden: arena.tensor("imitation hidden", &[chunk, self.ffn]),
-            partials: arena.tensor("head partials", &[p]),
-            imi_partials: arena.tensor("imitation partials", &[pi]),
+        let f = self.ffn;
+        match self.fused(engine, chunk) {
+            Some(fu) => HeadScratch {
+                hidden: arena.tensor("head hidden", &[1]),
+                imi_in: arena.tensor("imitation input", &[chunk, f]),
+                imi_hidden: arena.tensor("imitation hidden", &[1]),
+                partials: arena.tensor("head partials", &[chunk * fu.metric.1.stride]),
+                imi_partials: arena.tensor("imitation partials", &[chunk * fu.imi.1.stride]),
+            },
+            None => HeadScratch {
+                hidden: arena.tensor("head hidden", &[chunk, IMI * f]),
+                imi_in: arena.tensor("imitation input", &[chunk, f]),
+                imi_hidden: arena.tensor("imitation hidden", &[chunk, f]),
+                partials: arena.tensor("head partials", &[1]),
+                imi_partials: arena.tensor("imitation partials", &[1]),
+            },
         }
     }
 
     /// Logits `[batch, 9, n]` (head-major, as the scoring kernel reads them) from `x`
     /// (`[batch * n, d]`), `rows.chunk` rows at a time; each dispatch labelled with its part
-    /// (`hidden`, `imitation`, `logits`).
+    /// (`hidden` for the metric heads, `imitation`, `logits`).
     pub fn build(
         &self,
         engine: &Engine,
@@ -229,30 +256,40 @@ impl Heads {
     ) -> Result<Vec<Dispatch>> {
         let HeadRows { batch, n, chunk } = rows;
         let f = self.ffn;
-        let d = self.first.in_features;
+        let d = self.metric_first.in_features;
         let fused = self.fused(engine, chunk);
         let mut work = Vec::new();
         for b in 0..batch {
             for c0 in (0..n).step_by(chunk) {
                 let rows = chunk.min(n - c0);
-                let first = self.first_product(rows).a_view(d, (b * n + c0) * d);
+                let at = (b * n + c0) * d;
+                let metric = self.metric_product(rows).a_view(d, at);
+                let imi_first = self
+                    .imi_first_product(rows)
+                    .a_view(d, at)
+                    .build(engine, self.imi_first.io(x, &s.imi_in))?;
                 let imi = self.imi_product(rows);
-                let first_io = self.first.io(x, &s.hidden);
-                let imi_io = self.imi_mid.io(&s.hidden, &s.imi_hidden);
                 let Some(fu) = fused else {
-                    work.push(first.build(engine, first_io)?.in_part("hidden"));
+                    let metric_io = self.metric_first.io(x, &s.hidden);
+                    work.push(metric.build(engine, metric_io)?.in_part("hidden"));
+                    work.push(imi_first.in_part("imitation"));
+                    let imi_io = self.imi_mid.io(&s.imi_in, &s.imi_hidden);
                     work.push(imi.build(engine, imi_io)?.in_part("imitation"));
                     let gemvs = self.gemvs(engine, s, (b, n, c0, rows), logits)?;
                     work.extend(gemvs.into_iter().map(|d| d.in_part("logits")));
                     continue;
                 };
-                let hidden = first.with_tiles(fu.first.0).build(
+                let hidden = metric.with_tiles(fu.metric.0).build(
                     engine,
-                    first_io.row_partials(&self.logit_weight, &s.partials),
+                    self.metric_first
+                        .io(x, &s.hidden)
+                        .partials_only(&self.logit_weight, &s.partials),
                 )?;
                 let imitation = imi.with_tiles(fu.imi.0).build(
                     engine,
-                    imi_io.row_partials(&self.imi_logit_weight, &s.imi_partials),
+                    self.imi_mid
+                        .io(&s.imi_in, &s.imi_hidden)
+                        .partials_only(&self.imi_logit_weight, &s.imi_partials),
                 )?;
                 let sums = |rp: RowPartials, groups, head: usize| PartialSums {
                     rows,
@@ -263,7 +300,7 @@ impl Heads {
                     out_offset: (b * Head::COUNT + head) * n + c0,
                 };
                 let logit_sums = [
-                    sums(fu.first.1, IMI, 0).build(
+                    sums(fu.metric.1, IMI, 0).build(
                         engine,
                         PartialSumsIo {
                             partials: &s.partials,
@@ -281,6 +318,7 @@ impl Heads {
                     )?,
                 ];
                 work.push(hidden.in_part("hidden"));
+                work.push(imi_first.in_part("imitation"));
                 work.push(imitation.in_part("imitation"));
                 work.extend(logit_sums.into_iter().map(|d| d.in_part("logits")));
             }
@@ -304,7 +342,7 @@ impl Heads {
                 let (a, stride, offset) = if h == IMI {
                     (&s.imi_hidden, f, 0)
                 } else {
-                    (&s.hidden, Head::COUNT * f, h * f)
+                    (&s.hidden, IMI * f, h * f)
                 };
                 last.product(rows)
                     .a_view(stride, offset)

@@ -410,6 +410,42 @@ pub(crate) fn check_row_partials(
     }
     let tol = tol * (group_cols as f32).sqrt();
     assert_close("partial sums", &e.read_f32(&out).unwrap(), &want, tol, 1e-4);
+
+    // Partials only: the same partials bit for bit with C a one-element tensor, too short for
+    // the product (a C store would land in the partials, which the kernel binds in its place).
+    let sentinel = e.upload_f32("sentinel", &[3.5], &[1]).unwrap();
+    let only = e.tensor("partials only", &[m * layout.stride]).unwrap();
+    let partials_only = p
+        .build(
+            e,
+            MatmulIo::new(&ta, &tb, &sentinel)
+                .bias(Some(&tbias))
+                .partials_only(&tw, &only),
+        )
+        .unwrap();
+    e.run(&[&partials_only]).unwrap();
+    assert_eq!(
+        e.read_f32(&only).unwrap(),
+        e.read_f32(&partials).unwrap(),
+        "partials only"
+    );
+}
+
+#[test]
+fn discarding_c_needs_row_partials() {
+    let e = engine();
+    let t = |n: usize| e.tensor("t", &[n]).unwrap();
+    let (a, b) = (t(8 * 8), t(8 * 8));
+    let io = MatmulIo {
+        discard_c: true,
+        ..MatmulIo::new(&a, &b, &a)
+    };
+    let err = Matmul::new(8, 8, 8)
+        .b_layout(BLayout::RowMajor)
+        .build(e, io)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("row partials"), "{err}");
 }
 
 #[test]

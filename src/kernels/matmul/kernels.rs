@@ -24,6 +24,8 @@ pub(super) mod flag {
     pub const VEC4_ROWS: u32 = 1 << 3;
     /// The exact (erf) GELU instead of ReLU; texture kernel only.
     pub const GELU: u32 = 1 << 4;
+    /// C is not stored: only the row partials are wanted (texture and staged kernels).
+    pub const DISCARD: u32 = 1 << 5;
 }
 const HOST: &[(&str, u32)] = &[
     ("FLAG_BIAS", flag::BIAS),
@@ -36,6 +38,7 @@ const TEX_HOST: &[(&str, u32)] = &[
     ("FLAG_GELU", flag::GELU),
     ("FLAG_ADDEND", flag::ADDEND),
     ("FLAG_VEC4_ROWS", flag::VEC4_ROWS),
+    ("FLAG_DISCARD", flag::DISCARD),
 ];
 const PARAMS: usize = std::mem::size_of::<Params>();
 const BINDINGS: &[Access] = &[

@@ -92,6 +92,8 @@ pub struct MatmulIo<'a> {
     pub addend: Option<&'a GpuTensor>,
     /// Optional per-row partial dot products for a following N -> 1 layer.
     pub row_partials: Option<RowPartialsIo<'a>>,
+    /// Leave C unwritten (see [`MatmulIo::partials_only`]).
+    pub discard_c: bool,
 }
 
 /// `weight` (`[N]`): the following N -> 1 layer's weight; `out`: `[batch * M, stride]` partials.
@@ -113,6 +115,7 @@ impl<'a> MatmulIo<'a> {
             bias: None,
             addend: None,
             row_partials: None,
+            discard_c: false,
         }
     }
 
@@ -131,6 +134,14 @@ impl<'a> MatmulIo<'a> {
     /// Also writes each row's partial dot products with `weight` into `out` (texture kernel only).
     pub fn row_partials(mut self, weight: &'a GpuTensor, out: &'a GpuTensor) -> Self {
         self.row_partials = Some(RowPartialsIo { weight, out });
+        self
+    }
+
+    /// Writes only the row partials: C is neither stored nor checked, for a layer whose only
+    /// reader is the following N -> 1 layer (the heads' hidden layers).
+    pub fn partials_only(mut self, weight: &'a GpuTensor, out: &'a GpuTensor) -> Self {
+        self.row_partials = Some(RowPartialsIo { weight, out });
+        self.discard_c = true;
         self
     }
 }
@@ -335,11 +346,13 @@ impl Matmul {
             }
         };
         require_len("matmul B", io.b, last * self.b_batch + b_len)?;
-        require_len(
-            "matmul C",
-            io.c,
-            self.c_offset + last * self.c_batch + (self.m - 1) * self.c_stride + self.n,
-        )?;
+        if !io.discard_c {
+            require_len(
+                "matmul C",
+                io.c,
+                self.c_offset + last * self.c_batch + (self.m - 1) * self.c_stride + self.n,
+            )?;
+        }
         if let Some(bias) = io.bias {
             require_len("matmul bias", bias, self.n)?;
         }
@@ -361,7 +374,12 @@ impl Matmul {
             || "GELU needs the texture kernel (vec4-aligned A and K, row-major B)".into(),
         )?;
         let partial_stride = match (io.row_partials, self.row_partials(engine)) {
-            (None, _) => 0,
+            (None, _) => {
+                require(!io.discard_c, what, || {
+                    "a product that stores no C needs row partials".into()
+                })?;
+                0
+            }
             (Some(rp), Some(layout)) => {
                 require(io.addend.is_none(), what, || {
                     "row partials take no addend".into()
@@ -425,7 +443,8 @@ impl Matmul {
                 | bit(self.relu, flag::RELU)
                 | bit(self.gelu, flag::GELU)
                 | bit(io.addend.is_some(), flag::ADDEND)
-                | bit(vec4_rows, flag::VEC4_ROWS),
+                | bit(vec4_rows, flag::VEC4_ROWS)
+                | bit(io.discard_c, flag::DISCARD),
             a_stride: to_u32(what, self.a_stride / div)?,
             a_offset: to_u32(what, self.a_offset / div)?,
             c_stride: to_u32(what, self.c_stride)?,
@@ -450,7 +469,12 @@ impl Matmul {
             params: bytemuck::bytes_of(&params),
             tensors: &match io.row_partials {
                 None => vec![io.a, io.b, bias, io.addend.unwrap_or(&unused), io.c],
-                Some(rp) => vec![io.a, io.b, bias, &unused, io.c, rp.weight, rp.out],
+                // A discarded C binds the partials again: both are written bindings, which
+                // may alias, where the read-only placeholder may not.
+                Some(rp) => {
+                    let c = if io.discard_c { rp.out } else { io.c };
+                    vec![io.a, io.b, bias, &unused, c, rp.weight, rp.out]
+                }
             },
             groups: [gx, gy, to_u32(what, self.batch)?],
             flops: self.flops(),
