@@ -356,9 +356,11 @@ pub fn encode<'a>(
         }
         Some(prof) => {
             for ((d, b), stale) in work.iter().zip(&bound).zip(&copies) {
-                if !stale.is_empty() {
-                    let bytes = refresh_bytes(stale) as f64;
-                    prof.time_copies(encoder, &d.label, bytes, |e| record_refreshes(e, stale));
+                match refresh_bytes(stale) {
+                    0 => record_refreshes(encoder, stale),
+                    bytes => prof.time_copies(encoder, &d.label, bytes as f64, |e| {
+                        record_refreshes(e, stale)
+                    }),
                 }
                 let name = d.label.to_string();
                 let writes = prof.next_pass(&d.label, d.flops);

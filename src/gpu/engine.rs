@@ -43,6 +43,7 @@ struct Inner {
     allocated: std::sync::atomic::AtomicU64,
     disk_cache: Option<DiskCache>,
     unused: std::sync::OnceLock<GpuTensor>,
+    discarded: std::sync::OnceLock<GpuTensor>,
     /// `$DSUP_DUMP_SHADERS`: where every expanded shader source is written before it compiles,
     /// so a compiler message's line number can be read against it.
     dump_dir: Option<PathBuf>,
@@ -143,6 +144,7 @@ impl Engine {
                 allocated: Default::default(),
                 disk_cache: None,
                 unused: Default::default(),
+                discarded: Default::default(),
                 dump_dir: std::env::var_os("DSUP_DUMP_SHADERS")
                     .filter(|d| !d.is_empty())
                     .map(PathBuf::from),
@@ -241,6 +243,16 @@ impl Engine {
         }
         let t = self.tensor("unused binding", &[4])?;
         Ok(self.inner.unused.get_or_init(|| t).clone())
+    }
+
+    /// A 16-byte storage tensor for written bindings whose stores a kernel's flags skip (a
+    /// tensor of its own: WebGPU forbids two written bindings of one buffer in a dispatch).
+    pub fn discarded_storage(&self) -> Result<GpuTensor> {
+        if let Some(t) = self.inner.discarded.get() {
+            return Ok(t.clone());
+        }
+        let t = self.tensor("discarded output", &[4])?;
+        Ok(self.inner.discarded.get_or_init(|| t).clone())
     }
 
     pub(crate) fn count_allocation(&self, bytes: u64) {

@@ -411,8 +411,8 @@ pub(crate) fn check_row_partials(
     let tol = tol * (group_cols as f32).sqrt();
     assert_close("partial sums", &e.read_f32(&out).unwrap(), &want, tol, 1e-4);
 
-    // Partials only: the same partials bit for bit with C a one-element tensor, too short for
-    // the product (a C store would land in the partials, which the kernel binds in its place).
+    // Partials only: the same partials bit for bit, with C a one-element tensor too short for
+    // the product.
     let sentinel = e.upload_f32("sentinel", &[3.5], &[1]).unwrap();
     let only = e.tensor("partials only", &[m * layout.stride]).unwrap();
     let partials_only = p
@@ -429,6 +429,10 @@ pub(crate) fn check_row_partials(
         e.read_f32(&partials).unwrap(),
         "partials only"
     );
+    // The kernel binds the engine's sink in C's place; a store of row 0 would land in it.
+    let sink = e.discarded_storage().unwrap();
+    assert_eq!(e.read_f32(&sink).unwrap(), [0.0; 4], "C was stored");
+    assert_eq!(e.read_f32(&sentinel).unwrap(), [3.5]);
 }
 
 #[test]

@@ -460,6 +460,7 @@ impl Matmul {
         };
         // Bias and addend bindings exist even when the flags leave them unread.
         let unused = engine.unused_storage()?;
+        let discarded = engine.discarded_storage()?;
         let gx = groups(what, self.n, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(what, self.m, (tiles.tm * tiles.wg_y) as usize)?;
         let bias = io.bias.unwrap_or(&unused);
@@ -469,10 +470,8 @@ impl Matmul {
             params: bytemuck::bytes_of(&params),
             tensors: &match io.row_partials {
                 None => vec![io.a, io.b, bias, io.addend.unwrap_or(&unused), io.c],
-                // A discarded C binds the partials again: both are written bindings, which
-                // may alias, where the read-only placeholder may not.
                 Some(rp) => {
-                    let c = if io.discard_c { rp.out } else { io.c };
+                    let c = if io.discard_c { &discarded } else { io.c };
                     vec![io.a, io.b, bias, &unused, c, rp.weight, rp.out]
                 }
             },
