@@ -549,8 +549,7 @@ fn profiled_planning_covers_every_batch_and_mixed_inputs() {
     let (copies, dispatches): (Vec<_>, Vec<_>) = timings.iter().partition(|t| t.bytes > 0.0);
     let per_batch = p.dispatch_count() - p.batch();
     assert_eq!(dispatches.len(), 2 * per_batch + frames.len());
-    let inside_encoders = wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
-    if p.engine().features().contains(inside_encoders) {
+    if p.engine().has_timestamps_between_commands() {
         // The same refreshes in both batches (each encoding starts with every mirror unknown),
         // whole texels, labelled by the stage of the dispatch that reads them.
         assert!(

@@ -173,10 +173,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
 fn refresh_summary(timings: &[Timing], engine: &Engine) -> String {
     let copies: Vec<&Timing> = timings.iter().filter(|t| t.bytes > 0.0).collect();
     if copies.is_empty() {
-        return if engine
-            .features()
-            .contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
-        {
+        return if engine.has_timestamps_between_commands() {
             "texture mirror refreshes: none".into()
         } else {
             "texture mirror refreshes: not timed (no timestamps between commands on this device)"

@@ -214,6 +214,13 @@ impl Engine {
         self.features().contains(wgpu::Features::TIMESTAMP_QUERY)
     }
 
+    /// Whether timestamps can be written between commands (not only around passes), which
+    /// the profiler uses to time the texture-mirror copies.
+    pub fn has_timestamps_between_commands(&self) -> bool {
+        self.features()
+            .contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
+    }
+
     /// The compiled pipeline for `kernel` specialised by `spec`, built on first request.
     pub fn pipeline(&self, kernel: &Kernel, spec: &Spec) -> Result<Arc<Pipeline>> {
         let key = (kernel.name, kernel.entry, spec.clone());

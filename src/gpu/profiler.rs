@@ -81,9 +81,7 @@ impl Profiler {
     /// many refresh groups as dispatches) where the device allows.
     pub fn with_copies(engine: &Engine, max_dispatches: u32) -> Option<Self> {
         let mut p = Self::new(engine, max_dispatches.max(1).saturating_mul(2))?;
-        p.time_copies = engine
-            .features()
-            .contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS);
+        p.time_copies = engine.has_timestamps_between_commands();
         Some(p)
     }
 

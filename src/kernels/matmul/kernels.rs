@@ -57,18 +57,21 @@ pub(crate) const LINEAR: Kernel = Kernel {
     params_bytes: PARAMS,
     host: HOST,
 };
+const TEX_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Texture,
+    Access::Texture,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::Read,
+    Access::ReadWrite,
+];
 pub(crate) const MATMUL_TEX: Kernel = Kernel {
     name: "matmul_tex",
     source: TEX_SOURCE,
     entry: "main",
-    bindings: &[
-        Access::Uniform,
-        Access::Texture,
-        Access::Texture,
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-    ],
+    bindings: TEX_BINDINGS.split_at(6).0,
     params_bytes: PARAMS,
     host: TEX_HOST,
 };
@@ -77,16 +80,7 @@ pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
     name: "matmul_tex",
     source: TEX_SOURCE,
     entry: "main",
-    bindings: &[
-        Access::Uniform,
-        Access::Texture,
-        Access::Texture,
-        Access::Read,
-        Access::Read,
-        Access::ReadWrite,
-        Access::Read,
-        Access::ReadWrite,
-    ],
+    bindings: TEX_BINDINGS,
     params_bytes: PARAMS,
     host: TEX_HOST,
 };
