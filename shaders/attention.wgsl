@@ -10,6 +10,12 @@
 // src/gpu/tensor.rs). They are separate bindings with their own row strides and offsets (in vec4), so the same
 // kernel reads self-attention from one packed QKV buffer and cross-attention from two.
 //
+// With SHARED = 1 (llvmpipe with subgroups; TK is the subgroup size) lane l of a subgroup fetches
+// key (and value) j0 + l of each tile and subgroupBroadcast hands every key to every lane: one
+// fetch per key and channel group per subgroup instead of one per lane. All invocations of a
+// workgroup stream the same keys of one head, so none may leave early: those past the queries
+// compute clamped copies and store nothing.
+//
 // With STAGED = 1 (GPUs) Q, K and V are storage buffers instead (no buffer-to-texture copies)
 // and the workgroup, whose queries all belong to one head, loads KV_TILE keys and values of that
 // head into workgroup memory once per tile, each element by one invocation, for all of its
@@ -41,6 +47,8 @@ const WG: u32 = 64u; // spec
 const STAGED: u32 = 0u; // spec
 const REGISTERS: u32 = 1u; // spec
 const KV_TILE: u32 = 32u; // spec
+const SHARED: u32 = 0u; // spec
+const UNSHARED: u32 = 1u; // spec
 
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;
@@ -111,13 +119,18 @@ fn stage_tile(k_base: u32, v_base: u32, tile0: u32, lid: u32) {
 fn main(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
+    // unroll s < SHARED
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end unroll
 ) {
     let q0 = gid.x * TQ;
     // The staged kernel's invocations past the queries still help load the tiles.
     // unroll s < REGISTERS
+    // unroll u < UNSHARED
     if (q0 >= p.nq) {
         return;
     }
+    // end unroll
     // end unroll
     let h = gid.y;
     let bz = gid.z;
@@ -140,11 +153,23 @@ fn main(
             workgroupBarrier();
         }
         // end unroll
+        // unroll s < SHARED
+        let js = min(j0 + lane, p.nk - 1u);
+        // unroll d < HD4
+        let ks{d} = load_k(k_base, js, {d}u);
+        let vs{d} = load_v(v_base, js, {d}u);
+        // end unroll
+        // end unroll
         // unroll jj < TK
         let j{jj} = min(j0 + {jj}u, p.nk - 1u);
         let ok{jj} = j0 + {jj}u < p.nk;
         // unroll d < HD4
+        // unroll u < UNSHARED
         let k{jj}_{d} = load_k(k_base, j{jj}, {d}u);
+        // end unroll
+        // unroll s < SHARED
+        let k{jj}_{d} = subgroupBroadcast(ks{d}, {jj}u);
+        // end unroll
         // end unroll
         // end unroll
         // Query-major: each query vec4 is loaded once for all TK keys.
@@ -176,7 +201,12 @@ fn main(
         // end unroll
         // unroll jj < TK
         // unroll d < HD4
+        // unroll u < UNSHARED
         let v{jj}_{d} = load_v(v_base, j{jj}, {d}u);
+        // end unroll
+        // unroll s < SHARED
+        let v{jj}_{d} = subgroupBroadcast(vs{d}, {jj}u);
+        // end unroll
         // end unroll
         // end unroll
         // Accumulator-major: each accumulator is rescaled and takes all TK keys while it sits in

@@ -221,6 +221,39 @@ fn specialised_variants_validate() {
             let spec = Spec::new().with("TQ", tq).with("TK", tk);
             validate(&format!("attention[{tq}x{tk}]"), &expand(k, &spec));
         }
+        // Keys and values fetched once per subgroup (llvmpipe with SUBGROUP): one key per lane.
+        for (tq, lanes, hd4) in [(8u32, 8u32, 8u32), (4, 8, 16), (3, 16, 2)] {
+            let spec = Spec::new()
+                .with("TQ", tq)
+                .with("TK", lanes)
+                .with("HD4", hd4)
+                .with("SHARED", 1u32)
+                .with("UNSHARED", 0u32);
+            let source = expand(k, &spec);
+            assert!(source.contains("subgroupBroadcast"));
+            validate(
+                &format!("attention[{tq}x{lanes},hd4 {hd4},shared]"),
+                &source,
+            );
+        }
+    }
+    // Rows of A fetched once per subgroup, at the tiles the llvmpipe policy gives subgroups of
+    // 8 and 16, with and without row partials.
+    for k in ALL.iter().filter(|k| k.name == "matmul_tex_sg") {
+        for (tm, tn4, lanes) in [(8u32, 2u32, 8u32), (16, 2, 8), (32, 2, 8), (32, 2, 16)] {
+            let spec = Spec::new()
+                .with("TM", tm)
+                .with("TN4", tn4)
+                .with("WG_X", lanes)
+                .with("WG_Y", 1u32)
+                .with("SG", lanes)
+                .with("TMS", tm / lanes)
+                .with("ROW_PARTIALS", u32::from(k.bindings.len() == 8));
+            validate(
+                &format!("matmul_tex_sg[{tm}x{tn4},{lanes} lanes]"),
+                &expand(k, &spec),
+            );
+        }
     }
 }
 

@@ -132,7 +132,11 @@ impl Engine {
     }
 
     fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
-        let tuning = Tuning::new(AdapterClass::of(&info), device.features());
+        let tuning = Tuning::new(
+            AdapterClass::of(&info),
+            device.features(),
+            fixed_subgroup_size(&info),
+        );
         Self {
             inner: Arc::new(Inner {
                 device,
@@ -184,7 +188,7 @@ impl Engine {
         let features = self.features();
         match Arc::get_mut(&mut self.inner) {
             Some(inner) => {
-                inner.tuning = Tuning::new(class, features);
+                inner.tuning = Tuning::new(class, features, fixed_subgroup_size(&inner.info));
                 Ok(self)
             }
             None => Err(Error::Input(
@@ -442,4 +446,9 @@ fn dump_shader(dir: &Path, name: &str, source: &str) -> Result<PathBuf> {
             detail: format!("cannot dump the expanded shader (DSUP_DUMP_SHADERS): {e}"),
         })?;
     Ok(path)
+}
+
+/// The adapter's subgroup size where it has only one.
+fn fixed_subgroup_size(info: &wgpu::AdapterInfo) -> Option<u32> {
+    (info.subgroup_min_size == info.subgroup_max_size).then_some(info.subgroup_min_size)
 }

@@ -78,6 +78,11 @@ pub struct Tuning {
     /// Staged GEMMs whose weights were loaded with `Precision::F16Arithmetic` multiply in f16
     /// and accumulate in f32.
     pub f16_arithmetic: bool,
+    /// Lanes per subgroup that share operand fetches in the register-tile GEMMs and attention
+    /// (`matmul_tex_sg.wgsl`, `attention.wgsl` with SHARED): each lane fetches one of the
+    /// lanes' rows of A (keys and values of a tile) and subgroup broadcasts hand them to the
+    /// others, instead of every lane fetching all of them. 0: every lane fetches its own.
+    pub subgroup_operands: u32,
 }
 
 impl Tuning {
@@ -85,8 +90,16 @@ impl Tuning {
     /// where the device has them, and only on GPUs (f16 arithmetic was measured slower than f32
     /// on llvmpipe, `shared/reference/lavapipe.md`; software adapters keep the kernels measured
     /// fastest there).
-    pub fn new(class: AdapterClass, features: wgpu::Features) -> Self {
+    ///
+    /// `subgroup_size` is the device's when it is fixed (wgpu's `subgroup_min_size` equals its
+    /// `subgroup_max_size`): llvmpipe's register tiles share operand fetches across a subgroup
+    /// of 4, 8 or 16 lanes when the device has SUBGROUP (on two cores, GEMMs of 256-1024 deep
+    /// ran 1.2-2x faster so, attention over heads of 32 1.1-1.9x; see docs/PERFORMANCE.md).
+    pub fn new(class: AdapterClass, features: wgpu::Features, subgroup_size: Option<u32>) -> Self {
         let gpu = class == AdapterClass::Gpu;
+        let native_subgroups =
+            features.contains(wgpu::Features::SUBGROUP) && !cfg!(target_arch = "wasm32");
+        let shared_lanes = subgroup_size.filter(|s| matches!(s, 4 | 8 | 16));
         Self {
             class,
             workgroup_memory: gpu,
@@ -94,10 +107,12 @@ impl Tuning {
             parallel_scans: gpu,
             // Browsers require `enable subgroups;` before subgroup builtins, a directive naga 30
             // rejects, so a WebGPU build keeps the workgroup-memory reductions.
-            subgroups: gpu
-                && features.contains(wgpu::Features::SUBGROUP)
-                && !cfg!(target_arch = "wasm32"),
+            subgroups: gpu && native_subgroups,
             f16_arithmetic: gpu && features.contains(wgpu::Features::SHADER_F16),
+            subgroup_operands: match (class, native_subgroups, shared_lanes) {
+                (AdapterClass::Llvmpipe, true, Some(lanes)) => lanes,
+                _ => 0,
+            },
         }
     }
 }
@@ -107,12 +122,16 @@ impl std::fmt::Display for Tuning {
         let yes_no = |on: bool| if on { "yes" } else { "no" };
         write!(
             f,
-            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {})",
+            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {}, operand fetches shared by subgroups: {})",
             self.class,
             yes_no(self.workgroup_memory),
             yes_no(self.storage_activations),
             yes_no(self.subgroups),
-            yes_no(self.f16_arithmetic)
+            yes_no(self.f16_arithmetic),
+            match self.subgroup_operands {
+                0 => "no".to_string(),
+                lanes => format!("{lanes} lanes"),
+            }
         )
     }
 }
@@ -124,16 +143,30 @@ mod tests {
     #[test]
     fn features_gate_the_gpu_choices() {
         let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
-        let gpu = Tuning::new(AdapterClass::Gpu, all);
+        let gpu = Tuning::new(AdapterClass::Gpu, all, Some(32));
         assert!(gpu.workgroup_memory && gpu.storage_activations && gpu.parallel_scans);
         assert!(gpu.subgroups && gpu.f16_arithmetic);
-        let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty());
+        assert_eq!(gpu.subgroup_operands, 0);
+        let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty(), None);
         assert!(bare.workgroup_memory && !bare.subgroups && !bare.f16_arithmetic);
         for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
-            let t = Tuning::new(class, all);
+            let t = Tuning::new(class, all, Some(8));
             assert!(!t.workgroup_memory && !t.storage_activations && !t.parallel_scans);
             assert!(!t.subgroups && !t.f16_arithmetic);
+            let shared = if class == AdapterClass::Llvmpipe {
+                8
+            } else {
+                0
+            };
+            assert_eq!(t.subgroup_operands, shared, "{class:?}");
         }
+        // Only a known, fixed subgroup size of a device with SUBGROUP shares fetches.
+        let llvmpipe = |features, size| Tuning::new(AdapterClass::Llvmpipe, features, size);
+        assert_eq!(llvmpipe(all, Some(16)).subgroup_operands, 16);
+        assert_eq!(llvmpipe(all, None).subgroup_operands, 0);
+        assert_eq!(llvmpipe(all, Some(32)).subgroup_operands, 0);
+        let no_subgroups = wgpu::Features::SHADER_F16;
+        assert_eq!(llvmpipe(no_subgroups, Some(8)).subgroup_operands, 0);
     }
 
     #[test]

@@ -120,8 +120,24 @@ impl AttentionTiles {
     /// of JIT, 16/4 24.6 after 8.5 s, 8/8 (workgroup 16) 22.0. On GPUs every query's head lives
     /// in registers, with its accumulators and a key tile: wide heads get one query and two keys
     /// (not measured on a GPU).
+    ///
+    /// Where the tuning shares operand fetches across subgroups
+    /// ([`Tuning::subgroup_operands`](crate::gpu::Tuning::subgroup_operands), llvmpipe), a key
+    /// tile is one key per lane, fetched once and broadcast, so fetches no longer dictate many
+    /// queries per invocation: on two cores, alternating runs, 8192 x 8192 x 8 heads of 32
+    /// 8/8 ran 25.7-26.2 GFLOP/s against 20.2-23.7 for 32/4, 1024 x 1024 8/8 (workgroup 16)
+    /// 20.1-32.4 against 13.8-16.8, and the ViT's 1025 x 1025 x 16 heads of 64 4/8 14.3-18.9
+    /// against 12.0-15.7 for 8/4.
     pub fn for_engine(engine: &Engine, nq: usize, head_dim: usize) -> Self {
         let tiles = |tq, tk, wg| Self { tq, tk, wg };
+        let lanes = engine.tuning().subgroup_operands;
+        if lanes > 0 {
+            return match (head_dim > 32, nq >= 4096) {
+                (true, _) => tiles(4, lanes, 64),
+                (false, true) => tiles(8, lanes, 64),
+                (false, false) => tiles(8, lanes, 16),
+            };
+        }
         match (
             engine.tuning().class.is_software(),
             head_dim > 32,
@@ -337,6 +353,10 @@ impl Attention {
                     .with("REGISTERS", 0u32)
                     .with("KV_TILE", kv_tile);
                 &STAGED
+            }
+            _ if engine.tuning().subgroup_operands == tiles.tk => {
+                spec = spec.with("SHARED", 1u32).with("UNSHARED", 0u32);
+                &KERNEL
             }
             _ => &KERNEL,
         };

@@ -39,6 +39,8 @@ pub const ALL: &[&Kernel] = &[
     &matmul::LINEAR,
     &matmul::MATMUL_TEX,
     &matmul::MATMUL_TEX_PARTIALS,
+    &matmul::MATMUL_TEX_SG,
+    &matmul::MATMUL_TEX_SG_PARTIALS,
     &matmul::MATMUL_STAGED,
     &matmul::MATMUL_STAGED_PARTIALS,
     &matmul::SCALAR,

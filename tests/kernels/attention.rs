@@ -2,7 +2,8 @@ use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, KvSt
 
 use crate::common::{assert_close, engine, reference, Rng};
 
-fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
+/// Checks one attention against the f64 reference; returns the kernel variant that ran.
+fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
     let e = engine();
     let mut rng = Rng::new(seed);
     let width = a.heads * a.head_dim;
@@ -10,6 +11,7 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
     let ov = View::rows(width).batched(a.nq * width);
     let got;
     let want;
+    let variant;
     if packed_qkv {
         // Self-attention from one [batch, n, 3 * width] buffer, as the decoder's in_proj writes it.
         assert_eq!(a.nq, a.nk);
@@ -26,7 +28,9 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
             o: &o,
         };
         let a = a.views(qv, kv, vv, ov);
-        e.run(&[&a.build(e, io).unwrap()]).unwrap();
+        let d = a.build(e, io).unwrap();
+        e.run(&[&d]).unwrap();
+        variant = d.variant().to_string();
         got = e.read_f32(&o).unwrap();
         want = reference::attention(&a, &qkv, &qkv, &qkv);
     } else {
@@ -46,11 +50,51 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) {
             o: &o,
         };
         let a = a.views(qv, kview, vview, ov);
-        e.run(&[&a.build(e, io).unwrap()]).unwrap();
+        let d = a.build(e, io).unwrap();
+        e.run(&[&d]).unwrap();
+        variant = d.variant().to_string();
         got = e.read_f32(&o).unwrap();
         want = reference::attention(&a, &q, &kvbuf, &kvbuf);
     }
     assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
+    variant
+}
+
+/// Keys and values fetched once per subgroup and broadcast (llvmpipe's kernel; lavapipe has
+/// SUBGROUP with 8 lanes): the policy's tiles for heads of 32 and 64, an awkward query tile,
+/// key counts that leave partial tiles, workgroups with idle invocations, batches.
+#[test]
+fn subgroup_shared_keys_equal_the_reference() {
+    let lanes = engine().tuning().subgroup_operands;
+    assert_eq!(lanes, 8, "{}", engine().adapter_description());
+    let tiles = |tq, wg| AttentionTiles { tq, tk: lanes, wg };
+    let mut seed = 60;
+    for (t, head_dim) in [
+        (tiles(8, 64), 32),
+        (tiles(8, 16), 32),
+        (tiles(4, 64), 64),
+        (tiles(3, 16), 16),
+    ] {
+        for (nq, nk, batch, packed) in [(41, 77, 1, false), (1, 1, 2, false), (37, 37, 2, true)] {
+            let a = Attention::new(nq, nk, 3, head_dim)
+                .batched(batch)
+                .with_tiles(t);
+            let variant = check(a, packed, 1.0, seed);
+            assert!(variant.contains("SHARED=1u"), "{variant}");
+            seed += 1;
+        }
+    }
+    // Large logits through the shared path too.
+    check(
+        Attention::new(33, 70, 8, 32).with_tiles(tiles(8, 16)),
+        false,
+        6.0,
+        seed,
+    );
+    for (nq, head_dim) in [(8192, 32), (256, 32), (1025, 64)] {
+        let t = AttentionTiles::for_engine(engine(), nq, head_dim);
+        assert_eq!(t.tk, lanes, "{nq} x {head_dim}: {t:?}");
+    }
 }
 
 #[test]

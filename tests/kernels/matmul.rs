@@ -75,7 +75,8 @@ fn exact_gelu_epilogue() {
     );
 }
 
-pub(crate) fn check(p: Matmul, with_bias: bool, seed: u64) {
+/// Checks one product against the f64 reference; returns the kernel variant that ran.
+pub(crate) fn check(p: Matmul, with_bias: bool, seed: u64) -> String {
     let e = engine();
     let mut rng = Rng::new(seed);
     let a_len = p.a_offset + (p.batch - 1) * p.a_batch + (p.m - 1) * p.a_stride + p.k;
@@ -102,6 +103,7 @@ pub(crate) fn check(p: Matmul, with_bias: bool, seed: u64) {
     reference::matmul(&p, &a, &b, with_bias.then_some(&bias[..]), &mut want);
     let tol = 1e-5 * (p.k as f32).sqrt();
     assert_close(&format!("{p:?}"), &got, &want, tol, 1e-5);
+    d.variant().to_string()
 }
 
 const SHAPES: &[(usize, usize, usize)] = &[
@@ -181,6 +183,62 @@ fn every_tile_variant() {
             310 + i as u64,
         );
         check(Matmul::new(19, 23, 13).with_tiles(t), true, 320 + i as u64);
+    }
+}
+
+/// The kernel that fetches rows of A once per subgroup (llvmpipe's, lavapipe has SUBGROUP with
+/// 8 lanes): every tile the policy gives it, a workgroup of two subgroups, odd rows, columns
+/// that leave idle lanes, K not a multiple of the tile, batches and strided views.
+#[test]
+fn subgroup_shared_rows_equal_the_reference() {
+    let lanes = engine().tuning().subgroup_operands;
+    assert_eq!(
+        lanes,
+        8,
+        "{}: lavapipe shares fetches across subgroups of 8",
+        engine().adapter_description()
+    );
+    let tiles = |tm, wg_x| Tiles {
+        tm,
+        tn: 8,
+        wg_x,
+        wg_y: 1,
+    };
+    let mut seed = 700;
+    for t in [tiles(8, 8), tiles(16, 8), tiles(32, 8), tiles(16, 16)] {
+        for (m, n, k) in [
+            (45, 72, 132),
+            (1, 4, 4),
+            (33, 20, 64),
+            (129, 36, 100),
+            (7, 300, 256),
+        ] {
+            let p = Matmul::new(m, n, k)
+                .b_layout(BLayout::RowMajor)
+                .relu(seed % 2 == 0)
+                .with_tiles(t);
+            let variant = check(p, true, seed);
+            assert!(variant.starts_with("matmul_tex_sg::"), "{variant}");
+            seed += 1;
+        }
+    }
+    let strided = Matmul {
+        a_stride: 40,
+        a_offset: 4,
+        c_stride: 30,
+        c_offset: 3,
+        batch: 3,
+        a_batch: 24 * 40,
+        b_batch: 36 * 20,
+        c_batch: 23 * 30,
+        ..Matmul::new(23, 20, 36).b_layout(BLayout::RowMajor)
+    }
+    .with_tiles(tiles(16, 8));
+    assert!(check(strided, true, seed).starts_with("matmul_tex_sg::"));
+    // The policy at full-size shapes picks the kernel (the golden model tests run it).
+    for (m, n) in [(8192, 1024), (2304, 512), (147_456, 64), (256, 64)] {
+        let t = Tiles::for_problem(engine(), BLayout::RowMajor, m, n);
+        assert_eq!(t.subgroup_rows(engine()), Some(lanes), "{m}x{n}: {t:?}");
     }
 }
 
@@ -464,6 +522,14 @@ fn row_partials_finish_the_following_gemv() {
         wg_y: 4,
     };
     check_row_partials(70, 32, 64, 4, Some(wide), Staging::Auto, 601);
+    // The subgroup kernel's, at the full-size heads' tiles (32 rows by 8 per invocation).
+    let shared = Tiles {
+        tm: 32,
+        tn: 8,
+        wg_x: 8,
+        wg_y: 1,
+    };
+    check_row_partials(70, 32, 64, 4, Some(shared), Staging::Auto, 603);
     // One group, as the imitation head's last layer.
     check_row_partials(
         9,

@@ -8,7 +8,8 @@ mod kernels;
 mod tiles;
 use kernels::{flag, Params};
 pub(crate) use kernels::{
-    LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_TEX, MATMUL_TEX_PARTIALS, SCALAR,
+    LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_TEX, MATMUL_TEX_PARTIALS, MATMUL_TEX_SG,
+    MATMUL_TEX_SG_PARTIALS, SCALAR,
 };
 pub use tiles::{Staging, Tiles};
 
@@ -416,12 +417,30 @@ impl Matmul {
                 4,
             ),
             (true, BLayout::Transposed, _) => (&LINEAR, tiles.spec(), 4),
-            (true, BLayout::RowMajor, _) if io.row_partials.is_some() => (
-                &MATMUL_TEX_PARTIALS,
-                tiles.tex_spec().with("ROW_PARTIALS", 1u32),
-                4,
-            ),
-            (true, BLayout::RowMajor, _) => (&MATMUL_TEX, tiles.tex_spec(), 4),
+            (true, BLayout::RowMajor, _) => {
+                let partials = io.row_partials.is_some();
+                let (kernel, spec) = match (tiles.subgroup_rows(engine), partials) {
+                    (Some(lanes), _) => (
+                        if partials {
+                            &MATMUL_TEX_SG_PARTIALS
+                        } else {
+                            &MATMUL_TEX_SG
+                        },
+                        tiles
+                            .tex_spec()
+                            .with("SG", lanes)
+                            .with("TMS", tiles.tm / lanes),
+                    ),
+                    (None, true) => (&MATMUL_TEX_PARTIALS, tiles.tex_spec()),
+                    (None, false) => (&MATMUL_TEX, tiles.tex_spec()),
+                };
+                let spec = if partials {
+                    spec.with("ROW_PARTIALS", 1u32)
+                } else {
+                    spec
+                };
+                (kernel, spec, 4)
+            }
             (false, layout, _) => (
                 &SCALAR,
                 tiles

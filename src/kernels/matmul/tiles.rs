@@ -36,8 +36,31 @@ impl Tiles {
     /// (Chromium's, through Vulkan) the demo model loaded in 8.8-9.1 s with that cap against
     /// 15.4-16.2 s without, most of it compiling the 16-row variants, at the same time per
     /// frame (1.09-1.28 s against 1.24-1.25 s).
+    ///
+    /// Where the tuning shares operand fetches across subgroups of `s` lanes
+    /// ([`Tuning::subgroup_operands`](crate::gpu::Tuning::subgroup_operands), llvmpipe), a
+    /// workgroup is one subgroup over 8 columns per invocation and 4s, 2s or s rows (for the
+    /// same three output sizes): on two cores 32 rows by 8 beat the 16 x 16 tile at every
+    /// full-size shape tried (GFLOP/s, alternating runs: 8192x1024x256 33.5 vs 27.0,
+    /// 8192x256x1024 28.7 vs 14.5, 9216x256x256 27.8 vs 19.2, 2304x512x512 18.6 vs 14.5),
+    /// and tied at K = 64 (9.0-9.6 vs 8.9-12.8).
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
-        let class = engine.tuning().class;
+        let tuning = engine.tuning();
+        let class = tuning.class;
+        let lanes = tuning.subgroup_operands;
+        if lanes > 0 && layout == BLayout::RowMajor && n > 4 {
+            let rows = match m * n {
+                s if s >= 1 << 20 => 4,
+                s if s >= 1 << 17 => 2,
+                _ => 1,
+            };
+            return Self {
+                tm: rows * lanes,
+                tn: 8,
+                wg_x: lanes,
+                wg_y: 1,
+            };
+        }
         let tiles = Self::for_software_or_gpu(class.is_software(), layout, m, n);
         if class == AdapterClass::Software {
             return Self {
@@ -61,6 +84,18 @@ impl Tiles {
             (false, _) if m * n >= 1 << 22 && n >= 128 => tiles(8, 8, 16, 16),
             (false, _) => tiles(4, 4, 16, 16),
         }
+    }
+
+    /// The subgroup size when these tiles run the kernel that fetches rows of A once per
+    /// subgroup (`matmul_tex_sg.wgsl`): the tuning shares operands, the workgroup is one row of
+    /// whole subgroups and each invocation's rows are a multiple of the subgroup.
+    pub fn subgroup_rows(self, engine: &Engine) -> Option<u32> {
+        let lanes = engine.tuning().subgroup_operands;
+        (lanes > 0
+            && self.wg_y == 1
+            && self.wg_x.is_multiple_of(lanes)
+            && self.tm.is_multiple_of(lanes))
+        .then_some(lanes)
     }
 
     pub(super) fn spec(self) -> Spec {
