@@ -1,8 +1,11 @@
 //! Tile sweep for the texture kernels: JIT (first run minus steady) and steady GFLOP/s.
 //!
 //!     cargo run --release --example tile_sweep -- attention [TQxTKxWG,...] [NxHEADSxHEAD_DIM]
-//!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN,...]]
-//!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN,...]]
+//!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN[xWG_XxWG_Y],...]]
+//!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN[xWG_XxWG_Y],...]]
+//!
+//! Tiles with a workgroup of one row of whole subgroups and rows a multiple of the subgroup run
+//! the subgroup-shared kernels where the engine's tuning has them (llvmpipe with SUBGROUP).
 //!
 //! GPU time from timestamp queries; run with MESA_SHADER_CACHE_DISABLE=true to see JIT cost.
 
@@ -46,17 +49,25 @@ fn report(e: &Engine, name: &str, d: &Dispatch) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `TMxTN,...` from the third argument, else `default`.
-fn tile_list(default: &[(u32, u32)]) -> Vec<(u32, u32)> {
+/// `TMxTN[xWG_XxWG_Y],...` from the third argument (workgroups of 8 x 4 unless given), else
+/// `default`.
+fn tile_list(default: &[(u32, u32)]) -> Vec<(u32, u32, u32, u32)> {
     match std::env::args().nth(3) {
         Some(list) => list
             .split(',')
             .filter_map(|t| {
-                let (a, b) = t.split_once('x')?;
-                Some((a.parse().ok()?, b.parse().ok()?))
+                let v: Vec<u32> = t
+                    .split('x')
+                    .map(|x| x.parse().ok())
+                    .collect::<Option<_>>()?;
+                match v[..] {
+                    [tm, tn] => Some((tm, tn, 8, 4)),
+                    [tm, tn, wx, wy] => Some((tm, tn, wx, wy)),
+                    _ => None,
+                }
             })
             .collect(),
-        None => default.to_vec(),
+        None => default.iter().map(|&(m, n)| (m, n, 8, 4)).collect(),
     }
 }
 
@@ -114,7 +125,7 @@ fn main() -> anyhow::Result<()> {
             let b = filled(&e, k * n)?;
             let c = e.tensor("c", &[m * n])?;
             let tiles = tile_list(&[(8, 8), (16, 8), (16, 16), (32, 8), (8, 16)]);
-            for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
+            for (tm, tn, wx, wy) in tiles {
                 let mm = Matmul::new(m, n, k)
                     .b_layout(BLayout::RowMajor)
                     .with_tiles(Tiles {
@@ -153,7 +164,7 @@ fn main() -> anyhow::Result<()> {
             let b = filled(&e, dims[3])?;
             let o = e.tensor("o", &cv.output_shape())?;
             let tiles = tile_list(&[(8, 8), (16, 8), (16, 16), (32, 8), (32, 4), (8, 16)]);
-            for (tm, tn, wx, wy) in tiles.into_iter().map(|(m, n)| (m, n, 8, 4)) {
+            for (tm, tn, wx, wy) in tiles {
                 let t = Tiles {
                     tm,
                     tn,

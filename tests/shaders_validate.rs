@@ -237,6 +237,21 @@ fn specialised_variants_validate() {
             );
         }
     }
+    for k in ALL.iter().filter(|k| k.name == "conv2d_sg") {
+        for (tm, tn4, lanes) in [(8u32, 2u32, 8u32), (32, 2, 8), (16, 4, 8), (32, 2, 16)] {
+            let spec = Spec::new()
+                .with("TM", tm)
+                .with("TN4", tn4)
+                .with("WG_X", lanes)
+                .with("WG_Y", 1u32)
+                .with("SG", lanes)
+                .with("TMS", tm / lanes);
+            validate(
+                &format!("conv2d_sg[{tm}x{tn4},{lanes} lanes]"),
+                &expand(k, &spec),
+            );
+        }
+    }
     // Rows of A fetched once per subgroup, at the tiles the llvmpipe policy gives subgroups of
     // 8 and 16, with and without row partials.
     for k in ALL.iter().filter(|k| k.name == "matmul_tex_sg") {

@@ -37,6 +37,17 @@ pub(crate) const KERNEL: Kernel = Kernel {
     host: EPILOGUE_HOST,
 };
 
+/// The register-tile kernel with input pixels fetched once per subgroup and broadcast (llvmpipe
+/// with SUBGROUP; tiles for which [`Tiles::subgroup_rows`] holds).
+pub(crate) const SUBGROUP: Kernel = Kernel {
+    name: "conv2d_sg",
+    source: concat!(
+        include_str!("../../shaders/conv2d_sg.wgsl"),
+        include_str!("../../shaders/conv2d_epilogue.wgsl")
+    ),
+    ..KERNEL
+};
+
 /// The implicit GEMM for GPUs: the input from its storage buffer, tiles through workgroup
 /// memory.
 pub(crate) const STAGED: Kernel = Kernel {
@@ -163,12 +174,25 @@ impl Conv2d {
     /// 64x16 out, 256->512: 17.6 / 16.3 / 14.4; 1x1 stride 2: 11.0 / 10.1 / 9.2; stride-1 3x3
     /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
     /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
-    /// Everything else follows the GEMM policy (also on software adapters other than llvmpipe,
+    /// With subgroups sharing the input fetches (llvmpipe with SUBGROUP) large convs with
+    /// taps take 4s pixels by 8 channels per invocation over one subgroup (3x3 stride 1,
+    /// 128->128 at 32x128: 19.9 against 10.6 for 32x8 without sharing; stride 2 at 256x64 out,
+    /// 64->128: 18.1 against 13.7 for 16x16); 1x1 ones keep their tiles (6.5 shared against
+    /// 8.0). Everything else follows the GEMM policy (also on software adapters other than llvmpipe,
     /// whose compilers are slow on large tiles; see [`Tiles::for_problem`]).
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
         if engine.tuning().class != AdapterClass::Llvmpipe || pixels * self.out_c < 1 << 19 {
             return tiles;
+        }
+        let lanes = engine.tuning().subgroup_operands;
+        if lanes > 0 && self.kernel > 1 {
+            return Tiles {
+                tm: 4 * lanes,
+                tn: 8,
+                wg_x: lanes,
+                wg_y: 1,
+            };
         }
         let strided = self.stride == 2 || self.kernel == 1;
         let (tm, tn) = if strided && self.out_c >= 128 {
@@ -250,7 +274,13 @@ impl Conv2d {
                 spec = spec.with("BK4", bk4);
                 &STAGED
             }
-            None => &KERNEL,
+            None => match tiles.subgroup_rows(engine) {
+                Some(lanes) => {
+                    spec = spec.with("SG", lanes).with("TMS", tiles.tm / lanes);
+                    &SUBGROUP
+                }
+                None => &KERNEL,
+            },
         };
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(

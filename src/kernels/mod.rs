@@ -32,6 +32,7 @@ pub const ALL: &[&Kernel] = &[
     &attention::STAGED,
     &conv2d::KERNEL,
     &conv2d::STAGED,
+    &conv2d::SUBGROUP,
     &gather::KERNEL,
     &layernorm::KERNEL,
     &layernorm::WIDE,

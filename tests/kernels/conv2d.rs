@@ -42,7 +42,8 @@ pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f
     out
 }
 
-fn check(c: Conv2d, with_residual: bool, seed: u64) {
+/// Checks one conv against the f64 reference; returns the kernel variant that ran.
+fn check(c: Conv2d, with_residual: bool, seed: u64) -> String {
     let e = engine();
     let mut rng = Rng::new(seed);
     let x = rng.vec(c.batch * c.input.pixels() * c.in_c, -1.0, 1.0);
@@ -70,6 +71,7 @@ fn check(c: Conv2d, with_residual: bool, seed: u64) {
     let want = reference(&c, &x, &w, &bias, with_residual.then_some(&res[..]));
     let taps = (c.kernel * c.kernel * c.in_c) as f32;
     assert_close(&format!("{c:?}"), &got, &want, 2e-6 * taps.sqrt(), 1e-5);
+    d.variant().to_string()
 }
 
 /// Batch 1, no ReLU: `Conv2d { batch, relu, ..conv(..) }` for others.
@@ -144,6 +146,54 @@ fn v299_and_vit_shapes() {
         false,
         23,
     );
+}
+
+/// The kernel that fetches input pixels once per subgroup (llvmpipe's; lavapipe has SUBGROUP
+/// with 8 lanes) at the tiles its policy gives and a workgroup of two subgroups: every conv
+/// kind of the three backbones, batches, residuals, pixel counts that leave idle lanes and
+/// channel counts that leave idle columns.
+#[test]
+fn subgroup_shared_pixels_equal_the_reference() {
+    let lanes = engine().tuning().subgroup_operands;
+    assert_eq!(lanes, 8, "{}", engine().adapter_description());
+    let tiles = |tm, tn, wg_x| Tiles {
+        tm,
+        tn,
+        wg_x,
+        wg_y: 1,
+    };
+    let mut seed = 40;
+    for t in [
+        tiles(32, 8, 8),
+        tiles(16, 8, 8),
+        tiles(8, 8, 16),
+        tiles(16, 16, 8),
+    ] {
+        for (c, residual) in [
+            (
+                Conv2d {
+                    batch: 2,
+                    ..relu(conv(17, 23, 8, 12, 3, 1, 1))
+                },
+                true,
+            ),
+            (relu(conv(15, 16, 16, 8, 3, 2, 1)), false),
+            (
+                Conv2d {
+                    batch: 2,
+                    ..conv(9, 13, 8, 20, 1, 2, 0)
+                },
+                false,
+            ),
+            (relu(conv(37, 53, 4, 16, 7, 2, 3)), false),
+            (conv(32, 48, 4, 20, 16, 16, 0), false),
+            (relu(conv(1, 1, 4, 1, 3, 1, 1)), true),
+        ] {
+            let variant = check(c.with_tiles(t), residual, seed);
+            assert!(variant.starts_with("conv2d_sg::"), "{variant}");
+            seed += 1;
+        }
+    }
 }
 
 #[test]
