@@ -175,7 +175,8 @@ impl Conv2d {
     /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
     /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
     /// With subgroups sharing the input fetches (llvmpipe with SUBGROUP) large convs with
-    /// taps take 4s pixels by 8 channels per invocation over one subgroup (3x3 stride 1,
+    /// taps take 32 pixels (a multiple of the subgroup) by 8 channels per invocation over one
+    /// subgroup (3x3 stride 1,
     /// 128->128 at 32x128: 19.9 against 10.6 for 32x8 without sharing; stride 2 at 256x64 out,
     /// 64->128: 18.1 against 13.7 for 16x16); 1x1 ones keep their tiles (6.5 shared against
     /// 8.0). Everything else follows the GEMM policy (also on software adapters other than llvmpipe,
@@ -188,7 +189,7 @@ impl Conv2d {
         let lanes = engine.tuning().subgroup_operands;
         if lanes > 0 && self.kernel > 1 {
             return Tiles {
-                tm: 4 * lanes,
+                tm: 32u32.max(lanes).next_multiple_of(lanes),
                 tn: 8,
                 wg_x: lanes,
                 wg_y: 1,

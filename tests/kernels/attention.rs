@@ -66,7 +66,7 @@ fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
 #[test]
 fn subgroup_shared_keys_equal_the_reference() {
     let lanes = engine().tuning().subgroup_operands;
-    assert_eq!(lanes, 8, "{}", engine().adapter_description());
+    assert!(lanes > 0, "{}", engine().adapter_description());
     let tiles = |tq, wg| AttentionTiles { tq, tk: lanes, wg };
     let mut seed = 60;
     for (t, head_dim) in [

@@ -155,7 +155,7 @@ fn v299_and_vit_shapes() {
 #[test]
 fn subgroup_shared_pixels_equal_the_reference() {
     let lanes = engine().tuning().subgroup_operands;
-    assert_eq!(lanes, 8, "{}", engine().adapter_description());
+    assert!(lanes > 0, "{}", engine().adapter_description());
     let tiles = |tm, tn, wg_x| Tiles {
         tm,
         tn,
@@ -164,10 +164,10 @@ fn subgroup_shared_pixels_equal_the_reference() {
     };
     let mut seed = 40;
     for t in [
-        tiles(32, 8, 8),
-        tiles(16, 8, 8),
-        tiles(8, 8, 16),
-        tiles(16, 16, 8),
+        tiles(4 * lanes, 8, lanes),
+        tiles(2 * lanes, 8, lanes),
+        tiles(lanes, 8, 2 * lanes),
+        tiles(2 * lanes, 16, lanes),
     ] {
         for (c, residual) in [
             (

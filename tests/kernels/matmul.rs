@@ -187,15 +187,14 @@ fn every_tile_variant() {
 }
 
 /// The kernel that fetches rows of A once per subgroup (llvmpipe's, lavapipe has SUBGROUP with
-/// 8 lanes): every tile the policy gives it, a workgroup of two subgroups, odd rows, columns
+/// 8 lanes, 16 with `LP_NATIVE_VECTOR_WIDTH=512`): every tile the policy gives it, a workgroup of two subgroups, odd rows, columns
 /// that leave idle lanes, K not a multiple of the tile, batches and strided views.
 #[test]
 fn subgroup_shared_rows_equal_the_reference() {
     let lanes = engine().tuning().subgroup_operands;
-    assert_eq!(
-        lanes,
-        8,
-        "{}: lavapipe shares fetches across subgroups of 8",
+    assert!(
+        lanes > 0,
+        "{}: lavapipe shares fetches across its subgroups",
         engine().adapter_description()
     );
     let tiles = |tm, wg_x| Tiles {
@@ -205,7 +204,12 @@ fn subgroup_shared_rows_equal_the_reference() {
         wg_y: 1,
     };
     let mut seed = 700;
-    for t in [tiles(8, 8), tiles(16, 8), tiles(32, 8), tiles(16, 16)] {
+    for t in [
+        tiles(lanes, lanes),
+        tiles(2 * lanes, lanes),
+        tiles(4 * lanes, lanes),
+        tiles(2 * lanes, 2 * lanes),
+    ] {
         for (m, n, k) in [
             (45, 72, 132),
             (1, 4, 4),
@@ -233,7 +237,7 @@ fn subgroup_shared_rows_equal_the_reference() {
         c_batch: 23 * 30,
         ..Matmul::new(23, 20, 36).b_layout(BLayout::RowMajor)
     }
-    .with_tiles(tiles(16, 8));
+    .with_tiles(tiles(2 * lanes, lanes));
     assert!(check(strided, true, seed).starts_with("matmul_tex_sg::"));
     // The policy at full-size shapes picks the kernel (the golden model tests run it).
     for (m, n) in [(8192, 1024), (2304, 512), (147_456, 64), (256, 64)] {
@@ -523,10 +527,11 @@ fn row_partials_finish_the_following_gemv() {
     };
     check_row_partials(70, 32, 64, 4, Some(wide), Staging::Auto, 601);
     // The subgroup kernel's, at the full-size heads' tiles (32 rows by 8 per invocation).
+    let lanes = engine().tuning().subgroup_operands.max(1);
     let shared = Tiles {
-        tm: 32,
+        tm: 32u32.next_multiple_of(lanes),
         tn: 8,
-        wg_x: 8,
+        wg_x: lanes,
         wg_y: 1,
     };
     check_row_partials(70, 32, 64, 4, Some(shared), Staging::Auto, 603);

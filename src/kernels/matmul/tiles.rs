@@ -39,8 +39,8 @@ impl Tiles {
     ///
     /// Where the tuning shares operand fetches across subgroups of `s` lanes
     /// ([`Tuning::subgroup_operands`](crate::gpu::Tuning::subgroup_operands), llvmpipe), a
-    /// workgroup is one subgroup over 8 columns per invocation and 4s, 2s or s rows (for the
-    /// same three output sizes): on two cores 32 rows by 8 beat the 16 x 16 tile at every
+    /// workgroup is one subgroup over 8 columns per invocation and 32, 16 or 8 rows (for the
+    /// same three output sizes; at least one row per lane, a multiple of the subgroup): on two cores 32 rows by 8 beat the 16 x 16 tile at every
     /// full-size shape tried (GFLOP/s, alternating runs: 8192x1024x256 33.5 vs 27.0,
     /// 8192x256x1024 28.7 vs 14.5, 9216x256x256 27.8 vs 19.2, 2304x512x512 18.6 vs 14.5),
     /// and tied at K = 64 (9.0-9.6 vs 8.9-12.8).
@@ -49,13 +49,13 @@ impl Tiles {
         let class = tuning.class;
         let lanes = tuning.subgroup_operands;
         if lanes > 0 && layout == BLayout::RowMajor && n > 4 {
-            let rows = match m * n {
-                s if s >= 1 << 20 => 4,
-                s if s >= 1 << 17 => 2,
-                _ => 1,
+            let rows: u32 = match m * n {
+                s if s >= 1 << 20 => 32,
+                s if s >= 1 << 17 => 16,
+                _ => 8,
             };
             return Self {
-                tm: rows * lanes,
+                tm: rows.max(lanes).next_multiple_of(lanes),
                 tn: 8,
                 wg_x: lanes,
                 wg_y: 1,
