@@ -186,9 +186,10 @@ fn expanded_shaders_are_dumped_on_request() {
         .map(|e| e.unwrap().path())
         .collect();
     assert!(dumped.len() >= 10, "{} shaders dumped", dumped.len());
+    // The texture GEMM, plain or with subgroup-shared rows (llvmpipe with SUBGROUP).
     assert!(dumped
         .iter()
-        .any(|p| p.to_string_lossy().contains("matmul_tex__main")));
+        .any(|p| p.to_string_lossy().contains("matmul_tex")));
     for path in &dumped {
         // What the driver compiles: host constants filled in, unroll blocks expanded.
         let source = std::fs::read_to_string(path).unwrap();
