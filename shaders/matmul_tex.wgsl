@@ -10,15 +10,28 @@
 //
 // Each invocation owns TM rows by TN4 vec4 columns of C, held in separate variables (the
 // `// unroll` blocks of src/gpu/shader.rs): an indexed accumulator array would live in scratch
-// memory on lavapipe. Per group of 4 k, it fetches TM texels of A and 4 * TN4 of B for
+// memory on lavapipe. Per group of 4 k it needs TM texels of A and 4 * TN4 of B for
 // 4 * TM * TN4 vec4 multiply-adds. The uniform, B's binding and the epilogue are in
 // matmul_epilogue.wgsl, which follows this file in the kernel's source.
+//
+// The lanes of a subgroup own different columns of C, so they all need the same rows of A.
+// With SHARED = 1 (llvmpipe with subgroups, kernel `matmul_tex_sg`) lane l of a subgroup of SG
+// fetches rows l, l + SG, ... of the invocation's TM and subgroupBroadcast hands each to every
+// lane: TMS = TM / SG fetches of A per group of 4 k instead of TM (on llvmpipe a broadcast from
+// a constant lane is a register shuffle, a texel fetch an address computation, a bounds check
+// and a gather for every lane). All invocations of such a workgroup share its rows (WG_Y = 1),
+// so the lanes agree on what they broadcast, and none leaves early, because a broadcast reads
+// every lane. Without it (SG = 1, TMS = TM) each invocation fetches its rows itself.
 
 const TM: u32 = 16u; // spec
 const TN4: u32 = 2u; // spec
 const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
 const ROW_PARTIALS: u32 = 0u; // spec
+const SG: u32 = 1u; // spec
+const TMS: u32 = 16u; // spec
+const SHARED: u32 = 0u; // spec
+const UNSHARED: u32 = 1u; // spec
 
 @group(0) @binding(1) var a_tex: texture_2d<f32>;
 
@@ -27,21 +40,33 @@ fn texel_a(i: u32) -> vec4<f32> {
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn main(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    // unroll s < SHARED
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end unroll
+) {
+    // unroll u < UNSHARED
+    let lane = 0u;
+    // end unroll
     let row0 = gid.y * TM;
     let col40 = gid.x * TN4;
     let k4 = p.k / 4u;
     let n4 = (p.n + 3u) / 4u;
     let bs = p.b_stride4;
-    if (row0 >= p.m || col40 >= n4) {
+    // unroll u < UNSHARED
+    if ((row0 >= p.m) | (col40 >= n4)) {
         return;
     }
+    // end unroll
     let a0 = p.a_offset + gid.z * p.a_batch;
     let b0 = gid.z * p.b_batch;
-    // unroll i < TM
-    let a_row{i} = a0 + min(row0 + {i}u, p.m - 1u) * p.a_stride;
+    // unroll r < TMS
+    let a_row{r} = a0 + min(row0 + {r}u * SG + lane, p.m - 1u) * p.a_stride;
+    // unroll l < SG
     // unroll j < TN4
-    var acc{i}_{j} = vec4<f32>(0.0);
+    var acc{r}_{l}_{j} = vec4<f32>(0.0);
+    // end unroll
     // end unroll
     // end unroll
     // unroll j < TN4
@@ -55,36 +80,48 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         let w2_{j} = texel_b(b_row + 2u * bs + b_col{j});
         let w3_{j} = texel_b(b_row + 3u * bs + b_col{j});
         // end unroll
-        // unroll i < TM
-        let x{i} = texel_a(a_row{i} + kk);
+        // unroll r < TMS
+        let xs{r} = texel_a(a_row{r} + kk);
+        // unroll l < SG
+        // unroll s < SHARED
+        let x{r}_{l} = subgroupBroadcast(xs{r}, {l}u);
+        // end unroll
+        // unroll u < UNSHARED
+        let x{r}_{l} = xs{r};
+        // end unroll
         // unroll j < TN4
-        acc{i}_{j} += x{i}.x * w0_{j};
-        acc{i}_{j} += x{i}.y * w1_{j};
-        acc{i}_{j} += x{i}.z * w2_{j};
-        acc{i}_{j} += x{i}.w * w3_{j};
+        acc{r}_{l}_{j} += x{r}_{l}.x * w0_{j};
+        acc{r}_{l}_{j} += x{r}_{l}.y * w1_{j};
+        acc{r}_{l}_{j} += x{r}_{l}.z * w2_{j};
+        acc{r}_{l}_{j} += x{r}_{l}.w * w3_{j};
+        // end unroll
         // end unroll
         // end unroll
     }
     // unroll j < TN4
     let bias{j} = bias4(col40 + {j}u);
     // end unroll
-    // unroll i < TM
+    // unroll r < TMS
+    // unroll l < SG
     // unroll j < TN4
-    let out{i}_{j} = put4(acc{i}_{j}, bias{j}, row0 + {i}u, col40 + {j}u, gid.z);
+    let out{r}_{l}_{j} = put4(acc{r}_{l}_{j}, bias{j}, row0 + {r}u * SG + {l}u, col40 + {j}u, gid.z);
+    // end unroll
     // end unroll
     // end unroll
     // unroll q < ROW_PARTIALS
     // unroll j < TN4
     let hw{j} = head_weight4(col40 + {j}u);
     // end unroll
-    // unroll i < TM
-    var part{i} = 0.0;
+    // unroll r < TMS
+    // unroll l < SG
+    var part{r}_{l} = 0.0;
     // unroll j < TN4
-    part{i} += dot(out{i}_{j}, hw{j});
+    part{r}_{l} += dot(out{r}_{l}_{j}, hw{j});
     // end unroll
-    if (row0 + {i}u < p.m) {
-        partials[(gid.z * p.m + row0 + {i}u) * p.partial_stride + gid.x] = part{i};
+    if (row0 + {r}u * SG + {l}u < p.m) {
+        partials[(gid.z * p.m + row0 + {r}u * SG + {l}u) * p.partial_stride + gid.x] = part{r}_{l};
     }
+    // end unroll
     // end unroll
     // end unroll
 }

@@ -102,6 +102,10 @@ fn specialised_variants_validate() {
                 .with(width, tn)
                 .with("WG_X", wx)
                 .with("WG_Y", wy);
+            if width == "TN4" {
+                // Every invocation fetches its own rows of A (input pixels).
+                spec = spec.with("SG", 1u32).with("TMS", tm);
+            }
             if k.name == "matmul_tex" && k.bindings.len() == 8 {
                 spec = spec.with("ROW_PARTIALS", 1u32);
             }
@@ -237,37 +241,34 @@ fn specialised_variants_validate() {
             );
         }
     }
-    for k in ALL.iter().filter(|k| k.name == "conv2d_sg") {
-        for (tm, tn4, lanes) in [(8u32, 2u32, 8u32), (32, 2, 8), (16, 4, 8), (32, 2, 16)] {
-            let spec = Spec::new()
-                .with("TM", tm)
-                .with("TN4", tn4)
-                .with("WG_X", lanes)
-                .with("WG_Y", 1u32)
-                .with("SG", lanes)
-                .with("TMS", tm / lanes);
-            validate(
-                &format!("conv2d_sg[{tm}x{tn4},{lanes} lanes]"),
-                &expand(k, &spec),
-            );
-        }
-    }
-    // Rows of A fetched once per subgroup, at the tiles the llvmpipe policy gives subgroups of
-    // 8 and 16, with and without row partials.
-    for k in ALL.iter().filter(|k| k.name == "matmul_tex_sg") {
-        for (tm, tn4, lanes) in [(8u32, 2u32, 8u32), (16, 2, 8), (32, 2, 8), (32, 2, 16)] {
-            let spec = Spec::new()
+    // Rows of A (input pixels) fetched once per subgroup, at the tiles the llvmpipe policy
+    // gives subgroups of 8 and 16 and a wider one; the GEMM with and without row partials.
+    for k in ALL
+        .iter()
+        .filter(|k| ["conv2d_sg", "matmul_tex_sg"].contains(&k.name))
+    {
+        for (tm, tn4, lanes) in [
+            (8u32, 2u32, 8u32),
+            (16, 2, 8),
+            (32, 2, 8),
+            (16, 4, 8),
+            (32, 2, 16),
+        ] {
+            let mut spec = Spec::new()
                 .with("TM", tm)
                 .with("TN4", tn4)
                 .with("WG_X", lanes)
                 .with("WG_Y", 1u32)
                 .with("SG", lanes)
                 .with("TMS", tm / lanes)
-                .with("ROW_PARTIALS", u32::from(k.bindings.len() == 8));
-            validate(
-                &format!("matmul_tex_sg[{tm}x{tn4},{lanes} lanes]"),
-                &expand(k, &spec),
-            );
+                .with("SHARED", 1u32)
+                .with("UNSHARED", 0u32);
+            if k.bindings.len() == 8 {
+                spec = spec.with("ROW_PARTIALS", 1u32);
+            }
+            let source = expand(k, &spec);
+            assert!(source.contains("subgroupBroadcast"), "{}", k.name);
+            validate(&format!("{}[{tm}x{tn4},{lanes} lanes]", k.name), &source);
         }
     }
 }

@@ -78,10 +78,11 @@ pub struct Tuning {
     /// Staged GEMMs whose weights were loaded with `Precision::F16Arithmetic` multiply in f16
     /// and accumulate in f32.
     pub f16_arithmetic: bool,
-    /// Lanes per subgroup that share operand fetches in the register-tile GEMMs and attention
-    /// (`matmul_tex_sg.wgsl`, `attention.wgsl` with SHARED): each lane fetches one of the
-    /// lanes' rows of A (keys and values of a tile) and subgroup broadcasts hand them to the
-    /// others, instead of every lane fetching all of them. 0: every lane fetches its own.
+    /// Lanes per subgroup that share operand fetches in the register-tile GEMMs, convs and
+    /// attention (`matmul_tex.wgsl`, `conv2d.wgsl` and `attention.wgsl` with SHARED): each lane
+    /// fetches one of the lanes' rows of A (input pixels, keys and values of a tile) and
+    /// subgroup broadcasts hand them to the others, instead of every lane fetching all of them.
+    /// 0: every lane fetches its own.
     pub subgroup_operands: u32,
 }
 

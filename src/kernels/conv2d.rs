@@ -37,14 +37,10 @@ pub(crate) const KERNEL: Kernel = Kernel {
     host: EPILOGUE_HOST,
 };
 
-/// The register-tile kernel with input pixels fetched once per subgroup and broadcast (llvmpipe
-/// with SUBGROUP; tiles for which [`Tiles::subgroup_rows`] holds).
+/// The register-tile kernel with input pixels fetched once per subgroup and broadcast (SHARED = 1;
+/// llvmpipe with SUBGROUP, tiles for which [`Tiles::subgroup_rows`] holds).
 pub(crate) const SUBGROUP: Kernel = Kernel {
     name: "conv2d_sg",
-    source: concat!(
-        include_str!("../../shaders/conv2d_sg.wgsl"),
-        include_str!("../../shaders/conv2d_epilogue.wgsl")
-    ),
     ..KERNEL
 };
 
@@ -275,13 +271,20 @@ impl Conv2d {
                 spec = spec.with("BK4", bk4);
                 &STAGED
             }
-            None => match tiles.subgroup_rows(engine) {
-                Some(lanes) => {
-                    spec = spec.with("SG", lanes).with("TMS", tiles.tm / lanes);
+            None => {
+                let lanes = tiles.subgroup_rows(engine);
+                let shared = lanes.unwrap_or(1);
+                spec = spec
+                    .with("SG", shared)
+                    .with("TMS", tiles.tm / shared)
+                    .with("SHARED", u32::from(shared > 1))
+                    .with("UNSHARED", u32::from(shared == 1));
+                if lanes.is_some() {
                     &SUBGROUP
+                } else {
+                    &KERNEL
                 }
-                None => &KERNEL,
-            },
+            }
         };
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(

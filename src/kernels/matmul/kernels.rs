@@ -9,10 +9,6 @@ const TEX_SOURCE: &str = concat!(
     include_str!("../../../shaders/matmul_tex.wgsl"),
     include_str!("../../../shaders/matmul_epilogue.wgsl")
 );
-const TEX_SG_SOURCE: &str = concat!(
-    include_str!("../../../shaders/matmul_tex_sg.wgsl"),
-    include_str!("../../../shaders/matmul_epilogue.wgsl")
-);
 const STAGED_SOURCE: &str = concat!(
     include_str!("../../../shaders/matmul_staged.wgsl"),
     include_str!("../../../shaders/matmul_epilogue.wgsl")
@@ -88,10 +84,10 @@ pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
     params_bytes: PARAMS,
     host: TEX_HOST,
 };
-/// The texture kernel with rows of A fetched once per subgroup and broadcast.
+/// The texture kernel with rows of A fetched once per subgroup and broadcast (SHARED = 1).
 pub(crate) const MATMUL_TEX_SG: Kernel = Kernel {
     name: "matmul_tex_sg",
-    source: TEX_SG_SOURCE,
+    source: TEX_SOURCE,
     entry: "main",
     bindings: TEX_BINDINGS.split_at(6).0,
     params_bytes: PARAMS,
@@ -100,7 +96,7 @@ pub(crate) const MATMUL_TEX_SG: Kernel = Kernel {
 /// The subgroup kernel with per-row partial dot products (ROW_PARTIALS = 1).
 pub(crate) const MATMUL_TEX_SG_PARTIALS: Kernel = Kernel {
     name: "matmul_tex_sg",
-    source: TEX_SG_SOURCE,
+    source: TEX_SOURCE,
     entry: "main",
     bindings: TEX_BINDINGS,
     params_bytes: PARAMS,

@@ -419,21 +419,14 @@ impl Matmul {
             (true, BLayout::Transposed, _) => (&LINEAR, tiles.spec(), 4),
             (true, BLayout::RowMajor, _) => {
                 let partials = io.row_partials.is_some();
-                let (kernel, spec) = match (tiles.subgroup_rows(engine), partials) {
-                    (Some(lanes), _) => (
-                        if partials {
-                            &MATMUL_TEX_SG_PARTIALS
-                        } else {
-                            &MATMUL_TEX_SG
-                        },
-                        tiles
-                            .tex_spec()
-                            .with("SG", lanes)
-                            .with("TMS", tiles.tm / lanes),
-                    ),
-                    (None, true) => (&MATMUL_TEX_PARTIALS, tiles.tex_spec()),
-                    (None, false) => (&MATMUL_TEX, tiles.tex_spec()),
+                let lanes = tiles.subgroup_rows(engine);
+                let kernel = match (lanes, partials) {
+                    (Some(_), true) => &MATMUL_TEX_SG_PARTIALS,
+                    (Some(_), false) => &MATMUL_TEX_SG,
+                    (None, true) => &MATMUL_TEX_PARTIALS,
+                    (None, false) => &MATMUL_TEX,
                 };
+                let spec = tiles.register_spec(lanes.unwrap_or(1));
                 let spec = if partials {
                     spec.with("ROW_PARTIALS", 1u32)
                 } else {

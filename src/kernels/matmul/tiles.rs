@@ -87,7 +87,7 @@ impl Tiles {
     }
 
     /// The subgroup size when these tiles run the kernel that fetches rows of A once per
-    /// subgroup (`matmul_tex_sg.wgsl`): the tuning shares operands, the workgroup is one row of
+    /// subgroup (`matmul_tex.wgsl` with SHARED): the tuning shares operands, the workgroup is one row of
     /// whole subgroups and each invocation's rows are a multiple of the subgroup.
     pub fn subgroup_rows(self, engine: &Engine) -> Option<u32> {
         let lanes = engine.tuning().subgroup_operands;
@@ -104,6 +104,15 @@ impl Tiles {
             .with("TN", self.tn)
             .with("WG_X", self.wg_x)
             .with("WG_Y", self.wg_y)
+    }
+
+    /// The texture kernel's specialisation: `lanes` share each fetch of A (1: none).
+    pub(super) fn register_spec(self, lanes: u32) -> Spec {
+        self.tex_spec()
+            .with("SG", lanes)
+            .with("TMS", self.tm / lanes)
+            .with("SHARED", u32::from(lanes > 1))
+            .with("UNSHARED", u32::from(lanes == 1))
     }
 
     pub(super) fn tex_spec(self) -> Spec {
