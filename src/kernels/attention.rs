@@ -354,7 +354,8 @@ impl Attention {
                     .with("KV_TILE", kv_tile);
                 &STAGED
             }
-            _ if engine.tuning().subgroup_operands == tiles.tk => {
+            // One key per lane: tiles whose key tile is the sharing subgroup.
+            _ if tiles.tk > 0 && engine.tuning().subgroup_operands == tiles.tk => {
                 spec = spec.with("SHARED", 1u32).with("UNSHARED", 0u32);
                 &KERNEL
             }

@@ -6,7 +6,7 @@ use bytemuck::{Pod, Zeroable};
 use super::matmul::{BLayout, Staging, Tiles};
 use super::{bit, groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel};
 use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -170,13 +170,13 @@ impl Conv2d {
     /// 64x16 out, 256->512: 17.6 / 16.3 / 14.4; 1x1 stride 2: 11.0 / 10.1 / 9.2; stride-1 3x3
     /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
     /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
-    /// With subgroups sharing the input fetches (llvmpipe with SUBGROUP) large convs with
-    /// taps take 32 pixels (a multiple of the subgroup) by 8 channels per invocation over one
-    /// subgroup (3x3 stride 1,
-    /// 128->128 at 32x128: 19.9 against 10.6 for 32x8 without sharing; stride 2 at 256x64 out,
-    /// 64->128: 18.1 against 13.7 for 16x16); 1x1 ones keep their tiles (6.5 shared against
-    /// 8.0). Everything else follows the GEMM policy (also on software adapters other than llvmpipe,
-    /// whose compilers are slow on large tiles; see [`Tiles::for_problem`]).
+    /// With subgroups sharing the input fetches (llvmpipe with SUBGROUP) large convs with taps
+    /// take 32 pixels (a multiple of the subgroup) by 8 channels per invocation over one
+    /// subgroup (3x3 stride 1, 128->128 at 32x128: 19.9 against 10.6 for 32x8 without sharing;
+    /// stride 2 at 256x64 out, 64->128: 18.1 against 13.7 for 16x16); 1x1 ones keep their
+    /// tiles (6.5 shared against 8.0). Everything else follows the GEMM policy (also on
+    /// software adapters other than llvmpipe, whose compilers are slow on large tiles; see
+    /// [`Tiles::for_problem`]).
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
         if engine.tuning().class != AdapterClass::Llvmpipe || pixels * self.out_c < 1 << 19 {
@@ -261,29 +261,12 @@ impl Conv2d {
             batch: to_u32(what, self.batch)?,
             flags: bit(io.residual.is_some(), flag::RESIDUAL) | bit(self.relu, flag::RELU),
         };
-        let mut spec = Spec::new()
-            .with("TM", tiles.tm)
-            .with("TN4", tiles.tn / 4)
-            .with("WG_X", tiles.wg_x)
-            .with("WG_Y", tiles.wg_y);
-        let kernel = match self.staged_depth(engine, &io, tiles)? {
-            Some(bk4) => {
-                spec = spec.with("BK4", bk4);
-                &STAGED
-            }
+        let (kernel, spec) = match self.staged_depth(engine, &io, tiles)? {
+            Some(bk4) => (&STAGED, tiles.tex_spec().with("BK4", bk4)),
             None => {
                 let lanes = tiles.subgroup_rows(engine);
-                let shared = lanes.unwrap_or(1);
-                spec = spec
-                    .with("SG", shared)
-                    .with("TMS", tiles.tm / shared)
-                    .with("SHARED", u32::from(shared > 1))
-                    .with("UNSHARED", u32::from(shared == 1));
-                if lanes.is_some() {
-                    &SUBGROUP
-                } else {
-                    &KERNEL
-                }
+                let kernel = if lanes.is_some() { &SUBGROUP } else { &KERNEL };
+                (kernel, tiles.register_spec(lanes.unwrap_or(1)))
             }
         };
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;

@@ -87,20 +87,12 @@ pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
 /// The texture kernel with rows of A fetched once per subgroup and broadcast (SHARED = 1).
 pub(crate) const MATMUL_TEX_SG: Kernel = Kernel {
     name: "matmul_tex_sg",
-    source: TEX_SOURCE,
-    entry: "main",
-    bindings: TEX_BINDINGS.split_at(6).0,
-    params_bytes: PARAMS,
-    host: TEX_HOST,
+    ..MATMUL_TEX
 };
 /// The subgroup kernel with per-row partial dot products (ROW_PARTIALS = 1).
 pub(crate) const MATMUL_TEX_SG_PARTIALS: Kernel = Kernel {
     name: "matmul_tex_sg",
-    source: TEX_SOURCE,
-    entry: "main",
-    bindings: TEX_BINDINGS,
-    params_bytes: PARAMS,
-    host: TEX_HOST,
+    ..MATMUL_TEX_PARTIALS
 };
 const STAGED_BINDINGS: &[Access] = &[
     Access::Uniform,

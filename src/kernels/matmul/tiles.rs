@@ -40,10 +40,12 @@ impl Tiles {
     /// Where the tuning shares operand fetches across subgroups of `s` lanes
     /// ([`Tuning::subgroup_operands`](crate::gpu::Tuning::subgroup_operands), llvmpipe), a
     /// workgroup is one subgroup over 8 columns per invocation and 32, 16 or 8 rows (for the
-    /// same three output sizes; at least one row per lane, a multiple of the subgroup): on two cores 32 rows by 8 beat the 16 x 16 tile at every
-    /// full-size shape tried (GFLOP/s, alternating runs: 8192x1024x256 33.5 vs 27.0,
-    /// 8192x256x1024 28.7 vs 14.5, 9216x256x256 27.8 vs 19.2, 2304x512x512 18.6 vs 14.5),
-    /// and tied at K = 64 (9.0-9.6 vs 8.9-12.8).
+    /// same three output sizes; at least one row per lane, a multiple of the subgroup). On two
+    /// cores 32 rows by 8 so beat the plain 16 x 16 tile at the full-size shapes tried (GFLOP/s:
+    /// 8192x1024x256 15.6-15.9 vs 12.5-12.9 in alternating runs, 8192x256x1024 28.7 vs 14.5,
+    /// 9216x256x256 15.8 vs 13.3, 2304x512x512 18.6 vs 14.5) and the plain 16 x 8 at the
+    /// narrower Winograd GEMMs (36864x128x128 19.1-24.4 vs 16.6, 9216x256x256 16.7-27.8 vs
+    /// 14.1-19.2), and tied at K = 64 (8.9-9.6 vs 8.9-12.8).
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
         let tuning = engine.tuning();
         let class = tuning.class;
@@ -86,9 +88,10 @@ impl Tiles {
         }
     }
 
-    /// The subgroup size when these tiles run the kernel that fetches rows of A once per
-    /// subgroup (`matmul_tex.wgsl` with SHARED): the tuning shares operands, the workgroup is one row of
-    /// whole subgroups and each invocation's rows are a multiple of the subgroup.
+    /// The subgroup size when these tiles run the kernels that fetch rows of A (input pixels)
+    /// once per subgroup (`matmul_tex.wgsl`, `conv2d.wgsl` with SHARED): the tuning shares
+    /// operands, the workgroup is one row of whole subgroups and each invocation's rows are a
+    /// multiple of the subgroup.
     pub fn subgroup_rows(self, engine: &Engine) -> Option<u32> {
         let lanes = engine.tuning().subgroup_operands;
         (lanes > 0
@@ -106,8 +109,9 @@ impl Tiles {
             .with("WG_Y", self.wg_y)
     }
 
-    /// The texture kernel's specialisation: `lanes` share each fetch of A (1: none).
-    pub(super) fn register_spec(self, lanes: u32) -> Spec {
+    /// The register-tile GEMM's and conv's specialisation: `lanes` share each fetch of A or of
+    /// the input (1: none).
+    pub(crate) fn register_spec(self, lanes: u32) -> Spec {
         self.tex_spec()
             .with("SG", lanes)
             .with("TMS", self.tm / lanes)
@@ -115,7 +119,7 @@ impl Tiles {
             .with("UNSHARED", u32::from(lanes == 1))
     }
 
-    pub(super) fn tex_spec(self) -> Spec {
+    pub(crate) fn tex_spec(self) -> Spec {
         Spec::new()
             .with("TM", self.tm)
             .with("TN4", self.tn / 4)
