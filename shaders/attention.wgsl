@@ -60,26 +60,21 @@ const MIRROR_SHIFT: u32 = host;
 @group(0) @binding(4) var<storage, read_write> o_out: array<vec4<f32>>;
 
 // unroll s < REGISTERS
-@group(0) @binding(1) var q_in: texture_2d<f32>;
-@group(0) @binding(2) var k_in: texture_2d<f32>;
-@group(0) @binding(3) var v_in: texture_2d<f32>;
-
-// vec4 i of a tensor is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH) of its mirror (src/gpu/tensor.rs).
-fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
+// mirror 1 q_in texel_q
+// mirror 2 k_in texel_k
+// mirror 3 v_in texel_v
 
 fn load_q(i: u32) -> vec4<f32> {
-    return texel(q_in, i);
+    return texel_q(i);
 }
 
 // Channels d of key (value) j, whose rows start at `base`.
 fn load_k(base: u32, j: u32, d: u32) -> vec4<f32> {
-    return texel(k_in, base + j * p.k_stride + d);
+    return texel_k(base + j * p.k_stride + d);
 }
 
 fn load_v(base: u32, j: u32, d: u32) -> vec4<f32> {
-    return texel(v_in, base + j * p.v_stride + d);
+    return texel_v(base + j * p.v_stride + d);
 }
 // end unroll
 

@@ -24,14 +24,10 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(2) var weight: texture_2d<f32>;
+// mirror 2 weight texel_w
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> residual: array<f32>;
 @group(0) @binding(5) var<storage, read_write> dst: array<f32>;
-
-fn texel_w(i: u32) -> vec4<f32> {
-    return textureLoad(weight, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
 
 // Four output channels of one pixel, finished as one vector (one epilogue per tile element keeps
 // the unrolled shader small for SwiftShader's compiler), stored channel by channel below out_c.

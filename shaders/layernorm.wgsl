@@ -29,15 +29,11 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var x: texture_2d<f32>;
-@group(0) @binding(2) var y: texture_2d<f32>;
-@group(0) @binding(3) var gamma: texture_2d<f32>;
-@group(0) @binding(4) var beta: texture_2d<f32>;
+// mirror 1 x texel_x
+// mirror 2 y texel_y
+// mirror 3 gamma texel_gamma
+// mirror 4 beta texel_beta
 @group(0) @binding(5) var<storage, read_write> dst: array<vec4<f32>>;
-
-fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
@@ -54,9 +50,9 @@ fn main(
     let add_y = (p.flags & FLAG_ADD_Y) != 0u;
     var sum = vec4<f32>(0.0);
     // unroll i < C4
-    var z{i} = texel(x, x_row + {i}u);
+    var z{i} = texel_x(x_row + {i}u);
     if (add_y) {
-        z{i} += texel(y, y_row + {i}u);
+        z{i} += texel_y(y_row + {i}u);
     }
     sum += z{i};
     // end unroll
@@ -71,6 +67,6 @@ fn main(
     let rstd = 1.0 / sqrt(variance + p.eps);
     let beta_row = (row / p.beta_period) * C4;
     // unroll i < C4
-    dst[y_row + {i}u] = d{i} * rstd * texel(gamma, {i}u) + texel(beta, beta_row + {i}u);
+    dst[y_row + {i}u] = d{i} * rstd * texel_gamma({i}u) + texel_beta(beta_row + {i}u);
     // end unroll
 }

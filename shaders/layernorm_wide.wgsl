@@ -33,29 +33,17 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(3) var gamma: texture_2d<f32>;
-@group(0) @binding(4) var beta: texture_2d<f32>;
+// mirror 3 gamma texel_gamma
+// mirror 4 beta texel_beta
 @group(0) @binding(5) var<storage, read_write> dst: array<vec4<f32>>;
 
 var<workgroup> lanes: array<f32, WG>;
 
-fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
-
 // With STORAGE = 1 (GPUs) x and y are read from their storage buffers instead of texture
 // mirrors (gamma and beta are frozen weight textures either way).
 // unroll q < MIRROR
-@group(0) @binding(1) var x: texture_2d<f32>;
-@group(0) @binding(2) var y: texture_2d<f32>;
-
-fn load_x(i: u32) -> vec4<f32> {
-    return texel(x, i);
-}
-
-fn load_y(i: u32) -> vec4<f32> {
-    return texel(y, i);
-}
+// mirror 1 x load_x
+// mirror 2 y load_y
 // end unroll
 // unroll q < STORAGE
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
@@ -150,7 +138,7 @@ fn main(
     let beta_row = (row / p.beta_period) * p.c4;
     // unroll i < PER
     if (inside{i}) {
-        dst[y_row + at{i}] = d{i} * rstd * texel(gamma, at{i}) + texel(beta, beta_row + at{i});
+        dst[y_row + at{i}] = d{i} * rstd * texel_gamma(at{i}) + texel_beta(beta_row + at{i});
     }
     // end unroll
 }

@@ -32,7 +32,7 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(2) var b_tex: texture_2d<f32>;
+// mirror 2 b_tex texel_b
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 // C and R are float arrays viewed as vec4s: a vec4 store is one per-lane loop on lavapipe where
 // four scalar stores are four. Unaligned outputs index single components.
@@ -81,10 +81,6 @@ fn activated4(r: vec4<f32>) -> vec4<f32> {
         return max(r, vec4<f32>(0.0));
     }
     return r;
-}
-
-fn texel_b(i: u32) -> vec4<f32> {
-    return textureLoad(b_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
 }
 
 // The four outputs at (row, columns 4 * col4 ..), finished as one vector: each tile element

@@ -33,11 +33,7 @@ const TMS: u32 = 16u; // spec
 const SHARED: u32 = 0u; // spec
 const UNSHARED: u32 = 1u; // spec
 
-@group(0) @binding(1) var a_tex: texture_2d<f32>;
-
-fn texel_a(i: u32) -> vec4<f32> {
-    return textureLoad(a_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
+// mirror 1 a_tex texel_a
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(

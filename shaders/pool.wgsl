@@ -36,12 +36,7 @@ const MIRROR_SHIFT: u32 = host;
 // With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
 // unroll q < MIRROR
-@group(0) @binding(1) var src_tex: texture_2d<f32>;
-
-// vec4 i of the input is texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH) of its mirror (src/gpu/tensor.rs).
-fn src(i: u32) -> vec4<f32> {
-    return textureLoad(src_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
+// mirror 1 src_tex src
 // end unroll
 // unroll q < STORAGE
 @group(0) @binding(1) var<storage, read> src_buf: array<vec4<f32>>;

@@ -36,11 +36,7 @@ const MIRROR_SHIFT: u32 = host;
 // With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
 // unroll q < MIRROR
-@group(0) @binding(1) var src: texture_2d<f32>;
-
-fn load_src(i: u32) -> vec4<f32> {
-    return textureLoad(src, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
+// mirror 1 src load_src
 // end unroll
 // unroll q < STORAGE
 @group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;

@@ -44,20 +44,8 @@ const MIRROR_SHIFT: u32 = host;
 // With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
 // unroll q < MIRROR
-@group(0) @binding(1) var m: texture_2d<f32>;
-@group(0) @binding(3) var residual: texture_2d<f32>;
-
-fn texel(t: texture_2d<f32>, i: u32) -> vec4<f32> {
-    return textureLoad(t, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0);
-}
-
-fn load_m(i: u32) -> vec4<f32> {
-    return texel(m, i);
-}
-
-fn load_residual(i: u32) -> vec4<f32> {
-    return texel(residual, i);
-}
+// mirror 1 m load_m
+// mirror 3 residual load_residual
 // end unroll
 // unroll q < STORAGE
 @group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;

@@ -1,7 +1,7 @@
 //! Every shader parses and validates with naga, stays inside the portable workgroup limits, and
 //! declares a uniform the size of its wrapper's Rust `Params`. Needs no GPU.
 
-use dsup_wgpu::gpu::shader::{fill_host_constants, specialise, Kernel, Spec};
+use dsup_wgpu::gpu::shader::{fill_host_constants, specialise, Access, Kernel, MirrorReads, Spec};
 use dsup_wgpu::gpu::WORKGROUP_STORAGE_BYTES;
 use dsup_wgpu::kernels::attention::KvStaging;
 use dsup_wgpu::kernels::matmul::{Staging, Tiles};
@@ -40,24 +40,99 @@ fn validate(name: &str, source: &str) -> naga::Module {
 }
 
 fn expand(k: &Kernel, spec: &Spec) -> String {
-    specialise(k, spec).unwrap_or_else(|e| panic!("{}: {e}", k.name))
+    let spec = if spec.is_empty() {
+        own_variant(k)
+    } else {
+        spec.clone()
+    };
+    specialise(k, &spec, MirrorReads::Sampled).unwrap_or_else(|e| panic!("{}: {e}", k.name))
 }
+
+/// The specialisation a kernel's bindings describe: the shader's defaults, except for the
+/// kernels that read storage buffers where their shader's defaults read mirrors.
+fn own_variant(k: &Kernel) -> Spec {
+    if k.name.ends_with("_storage") {
+        Spec::new().with("STORAGE", 1u32).with("MIRROR", 0u32)
+    } else if k.name == "attention_staged" {
+        Spec::new().with("STAGED", 1u32).with("REGISTERS", 0u32)
+    } else {
+        Spec::new()
+    }
+}
+
+/// Sampled reads, storage reads of f32 mirrors, and of f16 mirrors at every binding.
+const READS: [MirrorReads; 3] = [
+    MirrorReads::Sampled,
+    MirrorReads::Storage { f16_bindings: 0 },
+    MirrorReads::Storage {
+        f16_bindings: u32::MAX,
+    },
+];
 
 #[test]
 fn every_kernel_validates_with_its_defaults() {
     assert!(ALL.len() >= 15);
     for k in ALL {
-        let module = validate(
-            &format!("{}::{}", k.name, k.entry),
-            &expand(k, &Spec::new()),
-        );
-        assert!(
-            module.entry_points.iter().any(|e| e.name == k.entry),
-            "{}: no entry point {}",
-            k.name,
-            k.entry
-        );
+        for reads in READS {
+            let source =
+                specialise(k, &own_variant(k), reads).unwrap_or_else(|e| panic!("{}: {e}", k.name));
+            let module = validate(&format!("{}::{} {reads:?}", k.name, k.entry), &source);
+            assert!(
+                module.entry_points.iter().any(|e| e.name == k.entry),
+                "{}: no entry point {}",
+                k.name,
+                k.entry
+            );
+        }
     }
+}
+
+/// Each mirror binding a kernel declares is what the engine's layout will make of it: a
+/// storage texture of the asked format under storage reads, a sampled one otherwise. A raw
+/// `texture_2d` at an `Access::Texture` binding would fail pipeline creation under storage reads.
+#[test]
+fn mirror_bindings_follow_the_reads() {
+    let mut storage_bindings = 0;
+    for k in ALL {
+        for reads in READS {
+            let source =
+                specialise(k, &own_variant(k), reads).unwrap_or_else(|e| panic!("{}: {e}", k.name));
+            let module = validate(k.name, &source);
+            for (_, var) in module.global_variables.iter() {
+                let Some(binding) = &var.binding else {
+                    continue;
+                };
+                let access = k.bindings.get(binding.binding as usize);
+                let naga::TypeInner::Image { class, .. } = &module.types[var.ty].inner else {
+                    continue;
+                };
+                let expected = match (access, reads.storage_format(binding.binding)) {
+                    (Some(Access::Texture), Some(f)) => Some(f),
+                    _ => None,
+                };
+                match (class, expected) {
+                    (naga::ImageClass::Storage { format, access }, Some(f)) => {
+                        let want = if f == wgpu::TextureFormat::Rgba16Float {
+                            naga::StorageFormat::Rgba16Float
+                        } else {
+                            naga::StorageFormat::Rgba32Float
+                        };
+                        assert_eq!(*format, want, "{} binding {}", k.name, binding.binding);
+                        assert_eq!(*access, naga::StorageAccess::LOAD, "{}", k.name);
+                        storage_bindings += 1;
+                    }
+                    (naga::ImageClass::Sampled { .. }, None) => {}
+                    (class, _) => panic!(
+                        "{} binding {} ({access:?}) under {reads:?} is {class:?}",
+                        k.name, binding.binding
+                    ),
+                }
+            }
+        }
+    }
+    // GEMM (2 bindings), conv (2), attention (3), LayerNorm (4 + 2), pooling, the stem and the
+    // Winograd transforms, each for two storage modes.
+    assert!(storage_bindings >= 2 * 16, "{storage_bindings}");
 }
 
 #[test]

@@ -125,6 +125,19 @@ impl Dispatch {
             }
             let resource = if *access == Access::Texture {
                 let mirror = engine.mirror(name, t)?;
+                let binding = first + i as u32;
+                if let Some(format) = self.pipeline.reads.storage_format(binding) {
+                    if mirror.texture.format() != format {
+                        return Err(Error::shape(
+                            name.clone(),
+                            format!(
+                                "binding {binding} reads tensor '{}' as a {format:?} storage texture; its mirror is {:?}",
+                                t.label(),
+                                mirror.texture.format()
+                            ),
+                        ));
+                    }
+                }
                 let shares_mirror =
                     |r: &GpuTensor| r.storage().is_ok_and(|s| Arc::ptr_eq(s, storage));
                 if !t.is_texture_only() && !refresh.iter().any(shares_mirror) {
@@ -199,10 +212,20 @@ pub struct DispatchDesc<'a> {
 impl Engine {
     /// Checks `desc` and records the dispatch; its bind group is made by [`Dispatch::bind`].
     pub fn dispatch(&self, desc: DispatchDesc<'_>) -> Result<Dispatch> {
-        let pipeline = self.pipeline(desc.kernel, &desc.spec)?;
-        let name = &pipeline.name;
         let with_uniform = desc.kernel.bindings.first() == Some(&Access::Uniform);
         let accesses = &desc.kernel.bindings[usize::from(with_uniform)..];
+        // Weights may have f16 mirrors, which a storage-texture read must declare.
+        let f16_bindings = accesses
+            .iter()
+            .zip(desc.tensors)
+            .enumerate()
+            .filter(|(_, (a, t))| **a == Access::Texture && t.has_f16_mirror())
+            .fold(0u32, |bits, (i, _)| {
+                bits | 1 << (i + usize::from(with_uniform))
+            });
+        let pipeline =
+            self.pipeline_reading(desc.kernel, &desc.spec, self.mirror_reads(f16_bindings))?;
+        let name = &pipeline.name;
         if desc.tensors.len() != accesses.len() {
             return Err(Error::shape(
                 name.clone(),

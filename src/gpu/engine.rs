@@ -11,7 +11,7 @@ use crate::gpu::adapter;
 #[cfg(not(target_arch = "wasm32"))]
 use crate::gpu::adapter::EngineOptions;
 use crate::gpu::pipeline_cache::DiskCache;
-use crate::gpu::shader::{specialise, Access, Kernel, Spec};
+use crate::gpu::shader::{specialise, Access, Kernel, MirrorReads, Spec};
 use crate::gpu::tuning::{AdapterClass, Tuning};
 use crate::gpu::GpuTensor;
 
@@ -21,9 +21,11 @@ pub struct Pipeline {
     pub(crate) name: String,
     pub(crate) pipeline: wgpu::ComputePipeline,
     pub(crate) layout: wgpu::BindGroupLayout,
+    /// How the kernel reads its mirrors, which their formats must match.
+    pub(crate) reads: MirrorReads,
 }
 
-type PipelineKey = (&'static str, &'static str, Spec);
+type PipelineKey = (&'static str, &'static str, Spec, MirrorReads);
 
 /// Owns (or borrows, via [`Engine::from_device`]) a wgpu device and caches every pipeline built
 /// on it. Cloning is cheap: clones share the device and the cache.
@@ -134,6 +136,7 @@ impl Engine {
     fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
         let tuning = Tuning::new(
             AdapterClass::of(&info),
+            info.backend,
             device.features(),
             fixed_subgroup_size(&info),
         );
@@ -184,11 +187,24 @@ impl Engine {
     /// The engine with its kernels tuned for `class` instead of its adapter's (e.g. the GPU
     /// kernels on a software adapter, to test them), before anything is built on it: an
     /// engine that has been cloned cannot change its tuning.
-    pub fn tuned_for(mut self, class: AdapterClass) -> Result<Self> {
-        let features = self.features();
+    pub fn tuned_for(self, class: AdapterClass) -> Result<Self> {
+        let info = self.adapter_info();
+        let tuning = Tuning::new(
+            class,
+            info.backend,
+            self.features(),
+            fixed_subgroup_size(info),
+        );
+        self.with_tuning(tuning)
+    }
+
+    /// The engine making exactly the choices of `tuning` (one of [`Engine::tuning`]'s with a
+    /// field changed, e.g. sampled mirrors on llvmpipe to compare), before anything is built on
+    /// it. Choices the device lacks the features for fail when a kernel needs them.
+    pub fn with_tuning(mut self, tuning: Tuning) -> Result<Self> {
         match Arc::get_mut(&mut self.inner) {
             Some(inner) => {
-                inner.tuning = Tuning::new(class, features, fixed_subgroup_size(&inner.info));
+                inner.tuning = tuning;
                 Ok(self)
             }
             None => Err(Error::Input(
@@ -225,13 +241,35 @@ impl Engine {
             .contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
     }
 
-    /// The compiled pipeline for `kernel` specialised by `spec`, built on first request.
+    /// The compiled pipeline for `kernel` specialised by `spec`, built on first request, reading
+    /// its mirrors as this engine's tuning does, all of them `rgba32float` (activations).
     pub fn pipeline(&self, kernel: &Kernel, spec: &Spec) -> Result<Arc<Pipeline>> {
-        let key = (kernel.name, kernel.entry, spec.clone());
+        self.pipeline_reading(kernel, spec, self.mirror_reads(0))
+    }
+
+    /// How this engine's kernels read mirrors, given the bindings whose mirrors are
+    /// `rgba16float` (bit `b`: binding `b`); only storage-texture reads tell the formats apart.
+    pub fn mirror_reads(&self, f16_bindings: u32) -> MirrorReads {
+        if self.tuning().storage_mirrors {
+            MirrorReads::Storage { f16_bindings }
+        } else {
+            MirrorReads::Sampled
+        }
+    }
+
+    /// The compiled pipeline for `kernel` specialised by `spec` reading its mirrors as
+    /// `reads` says, built on first request.
+    pub fn pipeline_reading(
+        &self,
+        kernel: &Kernel,
+        spec: &Spec,
+        reads: MirrorReads,
+    ) -> Result<Arc<Pipeline>> {
+        let key = (kernel.name, kernel.entry, spec.clone(), reads);
         if let Some(p) = self.lock_pipelines().get(&key) {
             return Ok(p.clone());
         }
-        let built = Arc::new(self.build_pipeline(kernel, spec)?);
+        let built = Arc::new(self.build_pipeline(kernel, spec, reads)?);
         self.lock_pipelines().insert(key, built.clone());
         Ok(built)
     }
@@ -279,7 +317,7 @@ impl Engine {
     /// tuning picked, e.g. `matmul_staged` on GPUs).
     pub fn pipelines_per_kernel(&self) -> std::collections::BTreeMap<&'static str, Vec<Spec>> {
         let mut out = std::collections::BTreeMap::<&'static str, Vec<Spec>>::new();
-        for (name, _, spec) in self.lock_pipelines().keys() {
+        for (name, _, spec, _) in self.lock_pipelines().keys() {
             out.entry(*name).or_default().push(spec.clone());
         }
         out
@@ -322,14 +360,14 @@ impl Engine {
             .unwrap_or_else(|poison| poison.into_inner())
     }
 
-    fn build_pipeline(&self, kernel: &Kernel, spec: &Spec) -> Result<Pipeline> {
+    fn build_pipeline(&self, kernel: &Kernel, spec: &Spec, reads: MirrorReads) -> Result<Pipeline> {
         let name = if spec.is_empty() {
             format!("{}::{}", kernel.name, kernel.entry)
         } else {
             let parts: Vec<String> = spec.entries().map(|(k, v)| format!("{k}={v}")).collect();
             format!("{}::{}[{}]", kernel.name, kernel.entry, parts.join(","))
         };
-        let source = specialise(kernel, spec).map_err(|message| Error::Shader {
+        let source = specialise(kernel, spec, reads).map_err(|message| Error::Shader {
             kernel: name.clone(),
             message,
         })?;
@@ -382,7 +420,16 @@ impl Engine {
                             min_binding_size: None,
                         }
                     }
-                    Access::Texture => wgpu::BindingType::Texture {
+                    Access::Texture if reads.storage_format(i as u32).is_some() => {
+                        wgpu::BindingType::StorageTexture {
+                            access: wgpu::StorageTextureAccess::ReadOnly,
+                            format: reads
+                                .storage_format(i as u32)
+                                .unwrap_or(wgpu::TextureFormat::Rgba32Float),
+                            view_dimension: wgpu::TextureViewDimension::D2,
+                        }
+                    }
+                    Access::Texture | Access::Sampled => wgpu::BindingType::Texture {
                         sample_type: wgpu::TextureSampleType::Float { filterable: false },
                         view_dimension: wgpu::TextureViewDimension::D2,
                         multisampled: false,
@@ -422,6 +469,7 @@ impl Engine {
             name,
             pipeline,
             layout,
+            reads,
         })
     }
 }

@@ -32,6 +32,17 @@
 //!
 //! and filled from [`Kernel::host`] (or, for the mirror layout, from [`GLOBAL_HOST`]); a missing
 //! or unused value is an error, so the two sides cannot drift apart.
+//!
+//! A tensor's texture mirror (see `gpu::tensor`) is declared with its binding, its name and the
+//! function that reads vec4 `i` of the tensor,
+//!
+//! ```text
+//! // mirror 2 b_tex texel_b
+//! ```
+//!
+//! which expands, after the unrolls, to the binding and that function in the form
+//! [`MirrorReads`] asks for: a sampled `texture_2d<f32>` or a read-only storage texture of the
+//! mirror's format. The binding must be an [`Access::Texture`] of the kernel.
 
 use std::fmt::Write as _;
 
@@ -50,14 +61,21 @@ pub enum Access {
     /// A `read_write` storage binding whose previous contents the kernel reads (an
     /// accumulation): a read and a write for the memory planner.
     Update,
-    /// `texture_2d<f32>` bound to the tensor's mirror (see `gpu::tensor`).
+    /// The tensor's texture mirror (see `gpu::tensor`), declared by a `// mirror` line and read
+    /// as [`MirrorReads`] says.
     Texture,
+    /// An application's `texture_2d<f32>` (camera images), bound per call outside
+    /// [`Engine::dispatch`](crate::Engine::dispatch).
+    Sampled,
 }
 
 impl Access {
     /// Whether the dispatch reads the tensor's contents.
     pub fn reads(self) -> bool {
-        matches!(self, Access::Read | Access::Texture | Access::Update)
+        matches!(
+            self,
+            Access::Read | Access::Texture | Access::Sampled | Access::Update
+        )
     }
 
     /// Whether the dispatch writes the tensor.
@@ -138,10 +156,92 @@ impl SpecValue for bool {
     }
 }
 
-/// The kernel's source with its host constants filled in and `spec` applied.
-pub fn specialise(kernel: &Kernel, spec: &Spec) -> Result<String, String> {
+/// How a pipeline's kernels read texture mirrors.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq, Hash)]
+pub enum MirrorReads {
+    /// `textureLoad` of a sampled `texture_2d<f32>` at level 0: what every adapter has.
+    #[default]
+    Sampled,
+    /// `textureLoad` of a read-only storage texture (`rgba32float`; `rgba16float` for the
+    /// bindings whose bit is set in `f16_bindings`). On llvmpipe this skips the per-lane mip
+    /// level arithmetic of a sampled fetch (see [`Tuning`](crate::gpu::Tuning)).
+    Storage {
+        /// Bit `b` set: binding `b` is an `rgba16float` mirror (f16 weights).
+        f16_bindings: u32,
+    },
+}
+
+impl MirrorReads {
+    /// The storage texture format of binding `b`'s mirror, `None` when sampled.
+    pub fn storage_format(self, binding: u32) -> Option<wgpu::TextureFormat> {
+        match self {
+            Self::Sampled => None,
+            Self::Storage { f16_bindings } if f16_bindings >> binding & 1 == 1 => {
+                Some(wgpu::TextureFormat::Rgba16Float)
+            }
+            Self::Storage { .. } => Some(wgpu::TextureFormat::Rgba32Float),
+        }
+    }
+}
+
+/// The kernel's source with its host constants filled in, `spec` applied and its mirrors read
+/// as `reads` says.
+pub fn specialise(kernel: &Kernel, spec: &Spec, reads: MirrorReads) -> Result<String, String> {
     let filled = fill_host_constants(kernel.name, kernel.source, kernel.host)?;
-    specialise_source(kernel.name, &filled, spec)
+    let unrolled = specialise_source(kernel.name, &filled, spec)?;
+    expand_mirrors(kernel, &unrolled, reads)
+}
+
+/// Replaces each `// mirror BINDING NAME FUNCTION` line by the binding and its read function.
+fn expand_mirrors(kernel: &Kernel, source: &str, reads: MirrorReads) -> Result<String, String> {
+    let mut out = String::with_capacity(source.len() + 256);
+    for line in source.lines() {
+        let Some(decl) = line.trim().strip_prefix("// mirror ") else {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        };
+        let name = kernel.name;
+        let parts: Vec<&str> = decl.split_whitespace().collect();
+        let [binding, var, function] = parts[..] else {
+            return Err(format!(
+                "kernel '{name}': expected `// mirror BINDING NAME FUNCTION`, got `{}`",
+                line.trim()
+            ));
+        };
+        let binding: u32 = binding
+            .parse()
+            .map_err(|_| format!("kernel '{name}': mirror binding `{binding}` is not a number"))?;
+        if kernel.bindings.get(binding as usize) != Some(&Access::Texture) {
+            return Err(format!(
+                "kernel '{name}': mirror '{var}' at binding {binding}, which the kernel does not declare as Access::Texture"
+            ));
+        }
+        let at = "vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT)";
+        let (ty, load) = match reads.storage_format(binding) {
+            None => (
+                "texture_2d<f32>".to_string(),
+                format!("textureLoad({var}, {at}, 0)"),
+            ),
+            Some(format) => (
+                format!(
+                    "texture_storage_2d<{}, read>",
+                    if format == wgpu::TextureFormat::Rgba16Float {
+                        "rgba16float"
+                    } else {
+                        "rgba32float"
+                    }
+                ),
+                format!("textureLoad({var}, {at})"),
+            ),
+        };
+        let _ = writeln!(out, "@group(0) @binding({binding}) var {var}: {ty};");
+        let _ = writeln!(
+            out,
+            "fn {function}(i: u32) -> vec4<f32> {{\n    return {load};\n}}"
+        );
+    }
+    Ok(out)
 }
 
 /// Replaces every `const NAME: u32 = host;` with the value from `own` or [`GLOBAL_HOST`].
@@ -359,6 +459,59 @@ fn parse_spec_line(line: &str) -> Option<(&str, &str, &str)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const MIRRORED: Kernel = Kernel {
+        name: "t",
+        source: "// unroll q < 1\n// mirror 2 w texel_w\n// end unroll\n",
+        entry: "main",
+        bindings: &[Access::Uniform, Access::Read, Access::Texture],
+        params_bytes: 0,
+        host: &[],
+    };
+
+    #[test]
+    fn mirrors_expand_to_the_asked_reads() {
+        let sampled = specialise(&MIRRORED, &Spec::new(), MirrorReads::Sampled).unwrap();
+        assert!(sampled.starts_with(
+            "@group(0) @binding(2) var w: texture_2d<f32>;\nfn texel_w(i: u32) -> vec4<f32> {\n"
+        ));
+        assert!(
+            sampled.contains("textureLoad(w, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), 0)")
+        );
+        let f32_storage = MirrorReads::Storage {
+            f16_bindings: 0b011,
+        };
+        let storage = specialise(&MIRRORED, &Spec::new(), f32_storage).unwrap();
+        assert!(storage.contains("var w: texture_storage_2d<rgba32float, read>;"));
+        assert!(storage.contains("textureLoad(w, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT))"));
+        let f16_storage = MirrorReads::Storage {
+            f16_bindings: 0b100,
+        };
+        let storage = specialise(&MIRRORED, &Spec::new(), f16_storage).unwrap();
+        assert!(storage.contains("var w: texture_storage_2d<rgba16float, read>;"));
+    }
+
+    #[test]
+    fn a_mirror_must_be_a_texture_binding_of_the_kernel() {
+        for (line, needle) in [
+            (
+                "// mirror 1 w texel_w",
+                "does not declare as Access::Texture",
+            ),
+            (
+                "// mirror 7 w texel_w",
+                "does not declare as Access::Texture",
+            ),
+            ("// mirror x w texel_w", "not a number"),
+            (
+                "// mirror 2 w",
+                "expected `// mirror BINDING NAME FUNCTION`",
+            ),
+        ] {
+            let err = expand_mirrors(&MIRRORED, line, MirrorReads::Sampled).unwrap_err();
+            assert!(err.contains(needle) && err.contains("'t'"), "{line}: {err}");
+        }
+    }
 
     #[test]
     fn replaces_only_named_constants() {

@@ -238,6 +238,13 @@ impl GpuTensor {
             .is_some_and(|s| s.buffer.is_none())
     }
 
+    /// Whether the tensor's mirror holds f16 texels (weights loaded as f16); mirrors made on
+    /// first read (activations) are f32.
+    pub(crate) fn has_f16_mirror(&self) -> bool {
+        self.storage()
+            .is_ok_and(|s| s.mirror.get().is_some_and(|m| m.precision.stores_f16()))
+    }
+
     /// Whether the tensor is weights loaded with [`Precision::F16Arithmetic`].
     pub(crate) fn allows_f16_arithmetic(&self) -> bool {
         self.storage().is_ok_and(|s| {
@@ -369,7 +376,13 @@ impl Engine {
             } else {
                 wgpu::TextureFormat::Rgba32Float
             },
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING
+                | wgpu::TextureUsages::COPY_DST
+                | if self.tuning().storage_mirrors {
+                    wgpu::TextureUsages::STORAGE_BINDING
+                } else {
+                    wgpu::TextureUsages::empty()
+                },
             view_formats: &[],
         });
         let view = texture.create_view(&Default::default());

@@ -84,6 +84,12 @@ pub struct Tuning {
     /// subgroup broadcasts hand them to the others, instead of every lane fetching all of them.
     /// 0: every lane fetches its own.
     pub subgroup_operands: u32,
+    /// Kernels read texture mirrors as read-only storage textures instead of sampled ones
+    /// (`// mirror` in `gpu::shader`): llvmpipe's sampled `textureLoad` computes every lane's
+    /// mip level size and row stride before the load, its storage-image load does not, which
+    /// made attention and the convs about a fifth faster and the frame 8-9% (Vulkan; not
+    /// measured on its GL driver).
+    pub storage_mirrors: bool,
 }
 
 impl Tuning {
@@ -96,7 +102,12 @@ impl Tuning {
     /// `subgroup_max_size`): llvmpipe's register tiles share operand fetches across a subgroup
     /// of 4, 8 or 16 lanes when the device has SUBGROUP (on two cores, GEMMs of 256-1024 deep
     /// ran 1.2-2x faster so, attention over heads of 32 1.1-1.9x; see docs/PERFORMANCE.md).
-    pub fn new(class: AdapterClass, features: wgpu::Features, subgroup_size: Option<u32>) -> Self {
+    pub fn new(
+        class: AdapterClass,
+        backend: wgpu::Backend,
+        features: wgpu::Features,
+        subgroup_size: Option<u32>,
+    ) -> Self {
         let gpu = class == AdapterClass::Gpu;
         let native_subgroups =
             features.contains(wgpu::Features::SUBGROUP) && !cfg!(target_arch = "wasm32");
@@ -114,6 +125,9 @@ impl Tuning {
                 (AdapterClass::Llvmpipe, true, Some(lanes)) => lanes,
                 _ => 0,
             },
+            storage_mirrors: class == AdapterClass::Llvmpipe
+                && backend == wgpu::Backend::Vulkan
+                && !cfg!(target_arch = "wasm32"),
         }
     }
 }
@@ -123,7 +137,7 @@ impl std::fmt::Display for Tuning {
         let yes_no = |on: bool| if on { "yes" } else { "no" };
         write!(
             f,
-            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {}, operand fetches shared by subgroups: {})",
+            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {}, operand fetches shared by subgroups: {}, mirrors read as storage textures: {})",
             self.class,
             yes_no(self.workgroup_memory),
             yes_no(self.storage_activations),
@@ -132,7 +146,8 @@ impl std::fmt::Display for Tuning {
             match self.subgroup_operands {
                 0 => "no".to_string(),
                 lanes => format!("{lanes} lanes"),
-            }
+            },
+            yes_no(self.storage_mirrors),
         )
     }
 }
@@ -144,14 +159,16 @@ mod tests {
     #[test]
     fn features_gate_the_gpu_choices() {
         let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
-        let gpu = Tuning::new(AdapterClass::Gpu, all, Some(32));
+        let vulkan = wgpu::Backend::Vulkan;
+        let gpu = Tuning::new(AdapterClass::Gpu, vulkan, all, Some(32));
         assert!(gpu.workgroup_memory && gpu.storage_activations && gpu.parallel_scans);
         assert!(gpu.subgroups && gpu.f16_arithmetic);
         assert_eq!(gpu.subgroup_operands, 0);
-        let bare = Tuning::new(AdapterClass::Gpu, wgpu::Features::empty(), None);
+        assert!(!gpu.storage_mirrors);
+        let bare = Tuning::new(AdapterClass::Gpu, vulkan, wgpu::Features::empty(), None);
         assert!(bare.workgroup_memory && !bare.subgroups && !bare.f16_arithmetic);
         for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
-            let t = Tuning::new(class, all, Some(8));
+            let t = Tuning::new(class, vulkan, all, Some(8));
             assert!(!t.workgroup_memory && !t.storage_activations && !t.parallel_scans);
             assert!(!t.subgroups && !t.f16_arithmetic);
             let shared = if class == AdapterClass::Llvmpipe {
@@ -160,9 +177,13 @@ mod tests {
                 0
             };
             assert_eq!(t.subgroup_operands, shared, "{class:?}");
+            assert_eq!(t.storage_mirrors, class == AdapterClass::Llvmpipe);
         }
+        // Storage-texture reads were measured on lavapipe only, not on llvmpipe's GL driver.
+        let gl = Tuning::new(AdapterClass::Llvmpipe, wgpu::Backend::Gl, all, Some(8));
+        assert!(!gl.storage_mirrors);
         // Only a known, fixed subgroup size of a device with SUBGROUP shares fetches.
-        let llvmpipe = |features, size| Tuning::new(AdapterClass::Llvmpipe, features, size);
+        let llvmpipe = |features, size| Tuning::new(AdapterClass::Llvmpipe, vulkan, features, size);
         assert_eq!(llvmpipe(all, Some(16)).subgroup_operands, 16);
         assert_eq!(llvmpipe(all, None).subgroup_operands, 0);
         assert_eq!(llvmpipe(all, Some(32)).subgroup_operands, 0);

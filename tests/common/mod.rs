@@ -51,6 +51,33 @@ pub fn both_engines() -> [&'static Engine; 2] {
     [engine(), gpu_tuned_engine()]
 }
 
+/// A third engine on the same adapter, tuned as the first but reading texture mirrors as
+/// sampled textures, as adapters other than lavapipe do (the first reads them as storage
+/// textures on lavapipe).
+pub fn sampled_engine() -> &'static Engine {
+    static ENGINE: OnceLock<Engine> = OnceLock::new();
+    ENGINE.get_or_init(|| {
+        let first = engine().tuning();
+        assert!(
+            first.storage_mirrors,
+            "{}: lavapipe reads mirrors as storage textures",
+            engine().adapter_description()
+        );
+        let sampled = dsup_wgpu::gpu::Tuning {
+            storage_mirrors: false,
+            ..first
+        };
+        Engine::new(&EngineOptions::default())
+            .and_then(|e| e.with_tuning(sampled))
+            .expect("a wgpu adapter (install lavapipe)")
+    })
+}
+
+/// The engines that read mirrors, storage and sampled, and the GPU-tuned one.
+pub fn every_engine() -> [&'static Engine; 3] {
+    [engine(), sampled_engine(), gpu_tuned_engine()]
+}
+
 /// What cv2.resize (INTER_LINEAR, uint8) gives at an integer ratio r in {2, 4, 8}, as measured
 /// against OpenCV: the rounded mean of the 2x2 block at rows/columns (r*i + r/2 - 1, r*i + r/2).
 pub fn block_mean(src: &[u8], sw: usize, r: usize, dw: usize, dh: usize) -> Vec<u8> {

@@ -1,10 +1,24 @@
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, KvStaging, View};
 
-use crate::common::{assert_close, engine, reference, Rng};
+use crate::common::{assert_close, engine, reference, sampled_engine, Rng};
+use dsup_wgpu::Engine;
 
 /// Checks one attention against the f64 reference; returns the kernel variant that ran.
 fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
-    let e = engine();
+    check_on(engine(), a, packed_qkv, spread, seed)
+}
+
+/// [`check`] with mirrors read as storage and as sampled textures; returns the variant.
+fn check_both_reads(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
+    let variant = check_on(engine(), a, packed_qkv, spread, seed);
+    assert_eq!(
+        check_on(sampled_engine(), a, packed_qkv, spread, seed),
+        variant
+    );
+    variant
+}
+
+fn check_on(e: &Engine, a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
     let mut rng = Rng::new(seed);
     let width = a.heads * a.head_dim;
     let out_len = a.batch * a.nq * width;
@@ -79,13 +93,13 @@ fn subgroup_shared_keys_equal_the_reference() {
             let a = Attention::new(nq, nk, 3, head_dim)
                 .batched(batch)
                 .with_tiles(t);
-            let variant = check(a, packed, 1.0, seed);
+            let variant = check_both_reads(a, packed, 1.0, seed);
             assert!(variant.contains("SHARED=1u"), "{variant}");
             seed += 1;
         }
     }
     // Large logits through the shared path too.
-    check(
+    check_both_reads(
         Attention::new(33, 70, 8, 32).with_tiles(tiles(8, 16)),
         false,
         6.0,

@@ -2,11 +2,11 @@ use dsup_wgpu::kernels::layernorm::{LayerNorm, LayerNormIo};
 
 use dsup_wgpu::Engine;
 
-use crate::common::{assert_close, both_engines, engine, Rng};
+use crate::common::{assert_close, engine, every_engine, Rng};
 
 #[test]
 fn residual_layer_norm_any_rows() {
-    for e in both_engines() {
+    for e in every_engine() {
         residual_rows(e);
     }
 }

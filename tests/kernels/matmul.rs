@@ -1,7 +1,8 @@
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Staging, Tiles};
 
 use crate::common::reference::{self, erfc};
-use crate::common::{assert_close, engine, Rng};
+use crate::common::{assert_close, engine, sampled_engine, Rng};
+use dsup_wgpu::Engine;
 
 #[test]
 fn the_reference_erfc_is_right() {
@@ -77,7 +78,17 @@ fn exact_gelu_epilogue() {
 
 /// Checks one product against the f64 reference; returns the kernel variant that ran.
 pub(crate) fn check(p: Matmul, with_bias: bool, seed: u64) -> String {
-    let e = engine();
+    check_on(engine(), p, with_bias, seed)
+}
+
+/// [`check`] with mirrors read as storage and as sampled textures; returns the variant.
+fn check_both_reads(p: Matmul, with_bias: bool, seed: u64) -> String {
+    let variant = check_on(engine(), p, with_bias, seed);
+    assert_eq!(check_on(sampled_engine(), p, with_bias, seed), variant);
+    variant
+}
+
+fn check_on(e: &Engine, p: Matmul, with_bias: bool, seed: u64) -> String {
     let mut rng = Rng::new(seed);
     let a_len = p.a_offset + (p.batch - 1) * p.a_batch + (p.m - 1) * p.a_stride + p.k;
     let b_len = (p.batch - 1) * p.b_batch + p.n * p.k;
@@ -221,7 +232,7 @@ fn subgroup_shared_rows_equal_the_reference() {
                 .b_layout(BLayout::RowMajor)
                 .relu(seed % 2 == 0)
                 .with_tiles(t);
-            let variant = check(p, true, seed);
+            let variant = check_both_reads(p, true, seed);
             assert!(variant.starts_with("matmul_tex_sg::"), "{variant}");
             seed += 1;
         }
@@ -238,7 +249,7 @@ fn subgroup_shared_rows_equal_the_reference() {
         ..Matmul::new(23, 20, 36).b_layout(BLayout::RowMajor)
     }
     .with_tiles(tiles(2 * lanes, lanes));
-    assert!(check(strided, true, seed).starts_with("matmul_tex_sg::"));
+    assert!(check_both_reads(strided, true, seed).starts_with("matmul_tex_sg::"));
     // The policy at full-size shapes picks the kernel (the golden model tests run it).
     for (m, n) in [(8192, 1024), (2304, 512), (147_456, 64), (256, 64)] {
         let t = Tiles::for_problem(engine(), BLayout::RowMajor, m, n);

@@ -1,13 +1,19 @@
 use dsup_wgpu::kernels::pool::{Pool, PoolIo, PoolOp};
 use dsup_wgpu::{Engine, Size};
 
-use crate::common::{assert_close, both_engines, engine, Rng};
+use crate::common::{assert_close, both_engines, engine, sampled_engine, Rng};
 
-/// The pool on the software tuning (texture mirror), checked equal, bit for bit, to the GPU
-/// tuning's (storage reads).
+/// The pool on the software tuning (texture mirror read as a storage texture), checked equal,
+/// bit for bit, to the same read as a sampled texture and to the GPU tuning's (storage buffer
+/// reads).
 fn run(op: PoolOp, batch: usize, h: usize, w: usize, c: usize, x: &[f32]) -> Vec<f32> {
     let [software, gpu] = both_engines();
     let got = run_on(software, op, batch, h, w, c, x);
+    assert_eq!(
+        got,
+        run_on(sampled_engine(), op, batch, h, w, c, x),
+        "{op:?}: sampled mirror"
+    );
     assert_eq!(
         got,
         run_on(gpu, op, batch, h, w, c, x),

@@ -2,7 +2,7 @@ use dsup_wgpu::kernels::conv2d::{to_channels_last, Conv2d, ConvIo};
 use dsup_wgpu::kernels::space_to_depth::{BlockConv, SpaceToDepth, SpaceToDepthIo};
 use dsup_wgpu::{Engine, Size};
 
-use crate::common::{assert_close, both_engines, Rng};
+use crate::common::{assert_close, every_engine, Rng};
 use crate::conv2d::reference;
 
 /// The block conv (space-to-depth, then a stride-1 conv over 2x2 blocks) against the direct
@@ -17,7 +17,7 @@ fn check(
     kernel: usize,
     seed: u64,
 ) {
-    for e in both_engines() {
+    for e in every_engine() {
         check_on(e, batch, size, channels, out_c, kernel, seed);
     }
 }

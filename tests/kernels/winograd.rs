@@ -2,11 +2,12 @@ use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
 use dsup_wgpu::{Engine, Precision, Size};
 
-use crate::common::{assert_close, both_engines, Rng};
+use crate::common::{assert_close, every_engine, Rng};
 use crate::conv2d::reference;
 
 /// Winograd F(4x4, 3x3) against the direct f64 convolution (3x3, stride 1, padding 1).
-/// On the software tuning (texture mirrors) and the GPU one (storage reads, staged GEMMs).
+/// On the software tuning (texture mirrors, read as storage and as sampled textures) and the GPU
+/// one (storage reads, staged GEMMs).
 fn check(
     batch: (usize, Option<usize>),
     size: (usize, usize),
@@ -14,7 +15,7 @@ fn check(
     residual: bool,
     seed: u64,
 ) {
-    for e in both_engines() {
+    for e in every_engine() {
         check_on(e, batch, size, channels, residual, seed);
     }
 }
