@@ -475,3 +475,61 @@ fn the_planner_and_its_pending_plans_cross_threads() {
     send::<dsup_wgpu::PendingPlans<'static>>();
     send::<dsup_wgpu::RecordedPlans<'static>>();
 }
+
+/// An application device with fewer storage textures per stage than a kernel's mirrors reads
+/// them as sampled textures, with the same bits as the engine that reads them as storage
+/// textures; and an engine's tuning cannot change once it has made a tensor.
+#[test]
+fn devices_without_storage_textures_read_mirrors_sampled() {
+    use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo};
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends: wgpu::Backends::PRIMARY,
+        ..wgpu::InstanceDescriptor::new_without_display_handle_from_env()
+    });
+    let adapter = pollster::block_on(instance.request_adapter(&Default::default())).unwrap();
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        required_limits: wgpu::Limits {
+            max_storage_textures_per_shader_stage: 3,
+            ..adapter.limits()
+        },
+        required_features: adapter.features(),
+        ..Default::default()
+    }))
+    .unwrap();
+    let few = Engine::from_device(device, queue, adapter.get_info()).unwrap();
+    let full = app_engine();
+    assert!(
+        full.tuning().storage_mirrors,
+        "{}",
+        full.adapter_description()
+    );
+    assert!(!few.tuning().storage_mirrors);
+    let (m, n, k) = (45, 36, 132);
+    let a: Vec<f32> = (0..m * k)
+        .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+        .collect();
+    let b: Vec<f32> = (0..k * n)
+        .map(|i| ((i * 53) % 97) as f32 / 48.0 - 1.0)
+        .collect();
+    let product = |e: &Engine| {
+        let ta = e.upload_f32("a", &a, &[m * k]).unwrap();
+        let tb = e.upload_f32("b", &b, &[k * n]).unwrap();
+        let tc = e.tensor("c", &[m * n]).unwrap();
+        let d = Matmul::new(m, n, k)
+            .b_layout(BLayout::RowMajor)
+            .build(e, MatmulIo::new(&ta, &tb, &tc))
+            .unwrap();
+        e.run(&[&d]).unwrap();
+        (e.read_f32(&tc).unwrap(), d.variant().to_string())
+    };
+    let (sampled, variant) = product(&few);
+    assert!(variant.starts_with("matmul_tex"), "{variant}");
+    assert_eq!(sampled, product(full).0);
+    let tuning = few.tuning();
+    let err = few.with_tuning(tuning).err().map(|e| e.to_string());
+    assert!(
+        err.as_deref()
+            .is_some_and(|e| e.contains("before any tensor or pipeline")),
+        "{err:?}"
+    );
+}

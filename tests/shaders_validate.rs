@@ -1,7 +1,9 @@
 //! Every shader parses and validates with naga, stays inside the portable workgroup limits, and
 //! declares a uniform the size of its wrapper's Rust `Params`. Needs no GPU.
 
-use dsup_wgpu::gpu::shader::{fill_host_constants, specialise, Access, Kernel, MirrorReads, Spec};
+use dsup_wgpu::gpu::shader::{
+    fill_host_constants, specialise, Access, Kernel, MirrorReads, Spec, MAX_MIRRORS_PER_KERNEL,
+};
 use dsup_wgpu::gpu::WORKGROUP_STORAGE_BYTES;
 use dsup_wgpu::kernels::attention::KvStaging;
 use dsup_wgpu::kernels::matmul::{Staging, Tiles};
@@ -84,6 +86,20 @@ fn every_kernel_validates_with_its_defaults() {
                 k.entry
             );
         }
+    }
+}
+
+/// A device with `MAX_MIRRORS_PER_KERNEL` storage textures per stage can run every kernel with
+/// storage-texture reads.
+#[test]
+fn no_kernel_reads_more_mirrors_than_the_engine_checks_for() {
+    for k in ALL {
+        let mirrors = k.bindings.iter().filter(|a| **a == Access::Texture).count();
+        assert!(
+            mirrors <= MAX_MIRRORS_PER_KERNEL as usize,
+            "{}: {mirrors} mirrors",
+            k.name
+        );
     }
 }
 

@@ -214,6 +214,12 @@ impl Engine {
     pub fn dispatch(&self, desc: DispatchDesc<'_>) -> Result<Dispatch> {
         let with_uniform = desc.kernel.bindings.first() == Some(&Access::Uniform);
         let accesses = &desc.kernel.bindings[usize::from(with_uniform)..];
+        if accesses.contains(&Access::Sampled) {
+            return Err(Error::shape(
+                desc.kernel.name,
+                "a kernel reading an application's textures is bound per call, not through Engine::dispatch",
+            ));
+        }
         // Weights may have f16 mirrors, which a storage-texture read must declare.
         let f16_bindings = accesses
             .iter()

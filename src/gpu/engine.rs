@@ -134,11 +134,14 @@ impl Engine {
     }
 
     fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
-        let tuning = Tuning::new(
-            AdapterClass::of(&info),
-            info.backend,
-            device.features(),
-            fixed_subgroup_size(&info),
+        let tuning = fitted(
+            Tuning::new(
+                AdapterClass::of(&info),
+                info.backend,
+                device.features(),
+                fixed_subgroup_size(&info),
+            ),
+            &device.limits(),
         );
         Self {
             inner: Arc::new(Inner {
@@ -195,13 +198,21 @@ impl Engine {
             self.features(),
             fixed_subgroup_size(info),
         );
+        let tuning = fitted(tuning, &self.limits());
         self.with_tuning(tuning)
     }
 
     /// The engine making exactly the choices of `tuning` (one of [`Engine::tuning`]'s with a
     /// field changed, e.g. sampled mirrors on llvmpipe to compare), before anything is built on
-    /// it. Choices the device lacks the features for fail when a kernel needs them.
+    /// it: no tensor, mirror or pipeline yet, since mirrors are made for the tuning's reads.
+    /// Choices the device lacks the features or limits for fail when a kernel needs them.
     pub fn with_tuning(mut self, tuning: Tuning) -> Result<Self> {
+        if self.bytes_allocated() != 0 || self.pipeline_count() != 0 {
+            return Err(Error::Input(
+                "the engine's tuning can only change before any tensor or pipeline is made on it"
+                    .into(),
+            ));
+        }
         match Arc::get_mut(&mut self.inner) {
             Some(inner) => {
                 inner.tuning = tuning;
@@ -320,6 +331,11 @@ impl Engine {
         for (name, _, spec, _) in self.lock_pipelines().keys() {
             out.entry(*name).or_default().push(spec.clone());
         }
+        // One specialisation may have been built for several mirror formats.
+        for specs in out.values_mut() {
+            specs.sort();
+            specs.dedup();
+        }
         out
     }
 
@@ -366,6 +382,18 @@ impl Engine {
         } else {
             let parts: Vec<String> = spec.entries().map(|(k, v)| format!("{k}={v}")).collect();
             format!("{}::{}[{}]", kernel.name, kernel.entry, parts.join(","))
+        };
+        // The read mode makes another pipeline of the same spec: its name (dumps, profiles,
+        // errors) says so where it is not the plain case of sampled or all-f32 storage reads.
+        let name = match reads {
+            MirrorReads::Storage { f16_bindings } if f16_bindings != 0 => {
+                let f16: Vec<String> = (0..32)
+                    .filter(|b| f16_bindings >> b & 1 == 1)
+                    .map(|b| b.to_string())
+                    .collect();
+                format!("{name}{{f16-mirrors={}}}", f16.join("-"))
+            }
+            _ => name,
         };
         let source = specialise(kernel, spec, reads).map_err(|message| Error::Shader {
             kernel: name.clone(),
@@ -494,6 +522,13 @@ fn dump_shader(dir: &Path, name: &str, source: &str) -> Result<PathBuf> {
             detail: format!("cannot dump the expanded shader (DSUP_DUMP_SHADERS): {e}"),
         })?;
     Ok(path)
+}
+
+/// `tuning` without the choices the device's limits rule out.
+fn fitted(mut tuning: Tuning, limits: &wgpu::Limits) -> Tuning {
+    tuning.storage_mirrors &=
+        limits.max_storage_textures_per_shader_stage >= crate::gpu::shader::MAX_MIRRORS_PER_KERNEL;
+    tuning
 }
 
 /// The adapter's subgroup size where it has only one.

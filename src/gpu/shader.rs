@@ -156,6 +156,10 @@ impl SpecValue for bool {
     }
 }
 
+/// The most mirrors one kernel reads (LayerNorm: x, y, gamma and beta): storage-texture reads
+/// need as many storage textures per shader stage.
+pub const MAX_MIRRORS_PER_KERNEL: u32 = 4;
+
 /// How a pipeline's kernels read texture mirrors.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, Hash)]
 pub enum MirrorReads {

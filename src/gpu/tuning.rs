@@ -87,8 +87,10 @@ pub struct Tuning {
     /// Kernels read texture mirrors as read-only storage textures instead of sampled ones
     /// (`// mirror` in `gpu::shader`): llvmpipe's sampled `textureLoad` computes every lane's
     /// mip level size and row stride before the load, its storage-image load does not, which
-    /// made attention and the convs about a fifth faster and the frame 8-9% (Vulkan; not
-    /// measured on its GL driver).
+    /// made attention and the convs about a fifth faster and the full-size frame 10-15%
+    /// (Vulkan; not measured on its GL driver). Needs
+    /// [`MAX_MIRRORS_PER_KERNEL`](crate::gpu::shader::MAX_MIRRORS_PER_KERNEL) storage textures
+    /// per shader stage; an engine turns it off on a device with fewer.
     pub storage_mirrors: bool,
 }
 
@@ -102,6 +104,8 @@ impl Tuning {
     /// `subgroup_max_size`): llvmpipe's register tiles share operand fetches across a subgroup
     /// of 4, 8 or 16 lanes when the device has SUBGROUP (on two cores, GEMMs of 256-1024 deep
     /// ran 1.2-2x faster so, attention over heads of 32 1.1-1.9x; see docs/PERFORMANCE.md).
+    ///
+    /// `backend` decides the storage-texture mirror reads, measured on llvmpipe's Vulkan driver.
     pub fn new(
         class: AdapterClass,
         backend: wgpu::Backend,

@@ -53,16 +53,20 @@ pub fn both_engines() -> [&'static Engine; 2] {
 
 /// A third engine on the same adapter, tuned as the first but reading texture mirrors as
 /// sampled textures, as adapters other than lavapipe do (the first reads them as storage
-/// textures on lavapipe).
+/// textures on lavapipe; where it already samples them, this is the first).
 pub fn sampled_engine() -> &'static Engine {
     static ENGINE: OnceLock<Engine> = OnceLock::new();
     ENGINE.get_or_init(|| {
         let first = engine().tuning();
-        assert!(
-            first.storage_mirrors,
-            "{}: lavapipe reads mirrors as storage textures",
-            engine().adapter_description()
-        );
+        let info = engine().adapter_info();
+        if !first.storage_mirrors {
+            assert!(
+                !(info.name.contains("llvmpipe") && info.backend == wgpu::Backend::Vulkan),
+                "{}: lavapipe reads mirrors as storage textures",
+                engine().adapter_description()
+            );
+            return engine().clone();
+        }
         let sampled = dsup_wgpu::gpu::Tuning {
             storage_mirrors: false,
             ..first
