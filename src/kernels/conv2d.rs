@@ -174,18 +174,26 @@ impl Conv2d {
     /// take 32 pixels (a multiple of the subgroup) by 8 channels per invocation over one
     /// subgroup (3x3 stride 1, 128->128 at 32x128: 19.9 against 10.6 for 32x8 without sharing;
     /// stride 2 at 256x64 out, 64->128: 18.1 against 13.7 for 16x16); 1x1 ones keep their
-    /// tiles (6.5 shared against 8.0). Everything else follows the GEMM policy (also on
-    /// software adapters other than llvmpipe, whose compilers are slow on large tiles; see
-    /// [`Tiles::for_problem`]).
+    /// tiles (6.5 shared against 8.0). With mirrors read as storage textures
+    /// (`Tuning::storage_mirrors`) every large conv, 1x1 ones too, takes 16 pixels by 8
+    /// channels over one subgroup (GFLOP/s, two runs each, against 32 x 8 shared: 3x3 s1
+    /// 128->128 at 32x128 55.6 / 52.7 vs 49.0 / 51.1, 64->64 at 64x256 52.0 / 39.3 vs 45.9 /
+    /// 40.8, 256->256 at 16x64 58.0 / 57.8 vs 47.2 / 48.3, 3x3 s2 64->128 from 128x512 48.2 /
+    /// 52.6 vs 44.5 / 44.3; 1x1 s2 64->128 from 128x512 14.0 / 15.1 vs 10.9 / 10.7 for the
+    /// plain 16 x 16, 256->512 from 32x128 26.0 / 25.1 vs 17.1 / 18.1). Everything else
+    /// follows the GEMM policy (also on software adapters other than llvmpipe, whose
+    /// compilers are slow on large tiles; see [`Tiles::for_problem`]).
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
         if engine.tuning().class != AdapterClass::Llvmpipe || pixels * self.out_c < 1 << 19 {
             return tiles;
         }
-        let lanes = engine.tuning().subgroup_operands;
-        if lanes > 0 && self.kernel > 1 {
+        let tuning = engine.tuning();
+        let lanes = tuning.subgroup_operands;
+        if lanes > 0 && (self.kernel > 1 || tuning.storage_mirrors) {
+            let rows: u32 = if tuning.storage_mirrors { 16 } else { 32 };
             return Tiles {
-                tm: 32u32.max(lanes).next_multiple_of(lanes),
+                tm: rows.max(lanes).next_multiple_of(lanes),
                 tn: 8,
                 wg_x: lanes,
                 wg_y: 1,

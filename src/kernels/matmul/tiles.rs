@@ -45,14 +45,21 @@ impl Tiles {
     /// 8192x1024x256 15.6-15.9 vs 12.5-12.9 in alternating runs, 8192x256x1024 28.7 vs 14.5,
     /// 9216x256x256 15.8 vs 13.3, 2304x512x512 18.6 vs 14.5) and the plain 16 x 8 at the
     /// narrower Winograd GEMMs (36864x128x128 19.1-24.4 vs 16.6, 9216x256x256 16.7-27.8 vs
-    /// 14.1-19.2), and tied at K = 64 (8.9-9.6 vs 8.9-12.8).
+    /// 14.1-19.2), and tied at K = 64 (8.9-9.6 vs 8.9-12.8). Those rows amortised sampled
+    /// texel fetches; with mirrors read as storage textures (`Tuning::storage_mirrors`), whose
+    /// loads cost a quarter as much, 16 rows beat 32 at every one of those shapes (GFLOP/s,
+    /// two runs each: 8192x1024x256 42.3 / 42.9 vs 35.4 / 35.0, 8192x256x1024 51.8 / 53.3 vs
+    /// 48.0 / 48.2, 9216x256x256 45.7 / 45.3 vs 34.1 / 36.6, 36864x128x128 34.0 / 33.2 vs
+    /// 30.3 / 30.3, 2304x512x512 54.0 / 53.9 vs 42.8 / 44.7, 147456x64x64 22.9 / 23.5 vs
+    /// 19.1 / 20.6; 8 rows: 39.3, 48.9, 39.7, 30.0, 46.0, 22.7).
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
         let tuning = engine.tuning();
         let class = tuning.class;
         let lanes = tuning.subgroup_operands;
         if lanes > 0 && layout == BLayout::RowMajor && n > 4 {
+            let most = if tuning.storage_mirrors { 16 } else { 32 };
             let rows: u32 = match m * n {
-                s if s >= 1 << 20 => 32,
+                s if s >= 1 << 20 => most,
                 s if s >= 1 << 17 => 16,
                 _ => 8,
             };
