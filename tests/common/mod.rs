@@ -77,6 +77,14 @@ pub fn sampled_engine() -> &'static Engine {
     })
 }
 
+/// `run` on the first engine and on [`sampled_engine`]: the results must be equal (the two read
+/// the same bits); returns the first's.
+pub fn on_both_mirror_reads<T: PartialEq + std::fmt::Debug>(run: impl Fn(&Engine) -> T) -> T {
+    let storage = run(engine());
+    assert_eq!(run(sampled_engine()), storage, "sampled mirror reads");
+    storage
+}
+
 /// The engines that read mirrors, storage and sampled, and the GPU-tuned one.
 pub fn every_engine() -> [&'static Engine; 3] {
     [engine(), sampled_engine(), gpu_tuned_engine()]

@@ -1,24 +1,21 @@
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, KvStaging, View};
 
-use crate::common::{assert_close, engine, reference, sampled_engine, Rng};
+use crate::common::{assert_close, engine, on_both_mirror_reads, reference, Rng};
 use dsup_wgpu::Engine;
 
 /// Checks one attention against the f64 reference; returns the kernel variant that ran.
 fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
-    check_on(engine(), a, packed_qkv, spread, seed)
+    check_on(engine(), a, packed_qkv, spread, seed).0
 }
 
-/// [`check`] with mirrors read as storage and as sampled textures; returns the variant.
-fn check_both_reads(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
-    let variant = check_on(engine(), a, packed_qkv, spread, seed);
-    assert_eq!(
-        check_on(sampled_engine(), a, packed_qkv, spread, seed),
-        variant
-    );
-    variant
-}
-
-fn check_on(e: &Engine, a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
+/// [`check`] on `e`: the variant and what it computed.
+fn check_on(
+    e: &Engine,
+    a: Attention,
+    packed_qkv: bool,
+    spread: f32,
+    seed: u64,
+) -> (String, Vec<f32>) {
     let mut rng = Rng::new(seed);
     let width = a.heads * a.head_dim;
     let out_len = a.batch * a.nq * width;
@@ -71,7 +68,7 @@ fn check_on(e: &Engine, a: Attention, packed_qkv: bool, spread: f32, seed: u64) 
         want = reference::attention(&a, &q, &kvbuf, &kvbuf);
     }
     assert_close(&format!("{a:?}"), &got, &want, 2e-5, 1e-4);
-    variant
+    (variant, got)
 }
 
 /// Keys and values fetched once per subgroup and broadcast (llvmpipe's kernel; lavapipe has
@@ -93,18 +90,14 @@ fn subgroup_shared_keys_equal_the_reference() {
             let a = Attention::new(nq, nk, 3, head_dim)
                 .batched(batch)
                 .with_tiles(t);
-            let variant = check_both_reads(a, packed, 1.0, seed);
+            let variant = on_both_mirror_reads(|e| check_on(e, a, packed, 1.0, seed)).0;
             assert!(variant.contains("SHARED=1u"), "{variant}");
             seed += 1;
         }
     }
     // Large logits through the shared path too.
-    check_both_reads(
-        Attention::new(33, 70, 8, 32).with_tiles(tiles(8, 16)),
-        false,
-        6.0,
-        seed,
-    );
+    let large_logits = Attention::new(33, 70, 8, 32).with_tiles(tiles(8, 16));
+    on_both_mirror_reads(|e| check_on(e, large_logits, false, 6.0, seed));
     for (nq, head_dim) in [(8192, 32), (256, 32), (1025, 64)] {
         let t = AttentionTiles::for_engine(engine(), nq, head_dim);
         assert_eq!(t.tk, lanes, "{nq} x {head_dim}: {t:?}");

@@ -2,7 +2,7 @@ use dsup_wgpu::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d, Conv
 use dsup_wgpu::kernels::matmul::{Staging, Tiles};
 use dsup_wgpu::{Engine, Size};
 
-use crate::common::{assert_close, engine, sampled_engine, Rng};
+use crate::common::{assert_close, engine, on_both_mirror_reads, Rng};
 
 /// Direct NHWC convolution in f64, weight in PyTorch's `[co, ci, ky, kx]`.
 pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f32]>) -> Vec<f32> {
@@ -44,17 +44,11 @@ pub fn reference(c: &Conv2d, x: &[f32], w: &[f32], bias: &[f32], res: Option<&[f
 
 /// Checks one conv against the f64 reference; returns the kernel variant that ran.
 fn check(c: Conv2d, with_residual: bool, seed: u64) -> String {
-    check_on(engine(), c, with_residual, seed)
+    check_on(engine(), c, with_residual, seed).0
 }
 
-/// [`check`] with mirrors read as storage and as sampled textures; returns the variant.
-fn check_both_reads(c: Conv2d, with_residual: bool, seed: u64) -> String {
-    let variant = check_on(engine(), c, with_residual, seed);
-    assert_eq!(check_on(sampled_engine(), c, with_residual, seed), variant);
-    variant
-}
-
-fn check_on(e: &Engine, c: Conv2d, with_residual: bool, seed: u64) -> String {
+/// [`check`] on `e`: the variant and what it computed.
+fn check_on(e: &Engine, c: Conv2d, with_residual: bool, seed: u64) -> (String, Vec<f32>) {
     let mut rng = Rng::new(seed);
     let x = rng.vec(c.batch * c.input.pixels() * c.in_c, -1.0, 1.0);
     let w = rng.vec(c.out_c * c.in_c * c.kernel * c.kernel, -0.5, 0.5);
@@ -81,7 +75,7 @@ fn check_on(e: &Engine, c: Conv2d, with_residual: bool, seed: u64) -> String {
     let want = reference(&c, &x, &w, &bias, with_residual.then_some(&res[..]));
     let taps = (c.kernel * c.kernel * c.in_c) as f32;
     assert_close(&format!("{c:?}"), &got, &want, 2e-6 * taps.sqrt(), 1e-5);
-    d.variant().to_string()
+    (d.variant().to_string(), got)
 }
 
 /// Batch 1, no ReLU: `Conv2d { batch, relu, ..conv(..) }` for others.
@@ -199,7 +193,7 @@ fn subgroup_shared_pixels_equal_the_reference() {
             (conv(32, 48, 4, 20, 16, 16, 0), false),
             (relu(conv(1, 1, 4, 1, 3, 1, 1)), true),
         ] {
-            let variant = check_both_reads(c.with_tiles(t), residual, seed);
+            let variant = on_both_mirror_reads(|e| check_on(e, c.with_tiles(t), residual, seed)).0;
             assert!(variant.starts_with("conv2d_sg::"), "{variant}");
             seed += 1;
         }

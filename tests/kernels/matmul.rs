@@ -1,7 +1,7 @@
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Staging, Tiles};
 
 use crate::common::reference::{self, erfc};
-use crate::common::{assert_close, engine, sampled_engine, Rng};
+use crate::common::{assert_close, engine, on_both_mirror_reads, Rng};
 use dsup_wgpu::Engine;
 
 #[test]
@@ -78,17 +78,11 @@ fn exact_gelu_epilogue() {
 
 /// Checks one product against the f64 reference; returns the kernel variant that ran.
 pub(crate) fn check(p: Matmul, with_bias: bool, seed: u64) -> String {
-    check_on(engine(), p, with_bias, seed)
+    check_on(engine(), p, with_bias, seed).0
 }
 
-/// [`check`] with mirrors read as storage and as sampled textures; returns the variant.
-fn check_both_reads(p: Matmul, with_bias: bool, seed: u64) -> String {
-    let variant = check_on(engine(), p, with_bias, seed);
-    assert_eq!(check_on(sampled_engine(), p, with_bias, seed), variant);
-    variant
-}
-
-fn check_on(e: &Engine, p: Matmul, with_bias: bool, seed: u64) -> String {
+/// [`check`] on `e`: the variant and what it computed.
+fn check_on(e: &Engine, p: Matmul, with_bias: bool, seed: u64) -> (String, Vec<f32>) {
     let mut rng = Rng::new(seed);
     let a_len = p.a_offset + (p.batch - 1) * p.a_batch + (p.m - 1) * p.a_stride + p.k;
     let b_len = (p.batch - 1) * p.b_batch + p.n * p.k;
@@ -114,7 +108,7 @@ fn check_on(e: &Engine, p: Matmul, with_bias: bool, seed: u64) -> String {
     reference::matmul(&p, &a, &b, with_bias.then_some(&bias[..]), &mut want);
     let tol = 1e-5 * (p.k as f32).sqrt();
     assert_close(&format!("{p:?}"), &got, &want, tol, 1e-5);
-    d.variant().to_string()
+    (d.variant().to_string(), got)
 }
 
 const SHAPES: &[(usize, usize, usize)] = &[
@@ -232,7 +226,7 @@ fn subgroup_shared_rows_equal_the_reference() {
                 .b_layout(BLayout::RowMajor)
                 .relu(seed % 2 == 0)
                 .with_tiles(t);
-            let variant = check_both_reads(p, true, seed);
+            let variant = on_both_mirror_reads(|e| check_on(e, p, true, seed)).0;
             assert!(variant.starts_with("matmul_tex_sg::"), "{variant}");
             seed += 1;
         }
@@ -249,7 +243,9 @@ fn subgroup_shared_rows_equal_the_reference() {
         ..Matmul::new(23, 20, 36).b_layout(BLayout::RowMajor)
     }
     .with_tiles(tiles(2 * lanes, lanes));
-    assert!(check_both_reads(strided, true, seed).starts_with("matmul_tex_sg::"));
+    assert!(on_both_mirror_reads(|e| check_on(e, strided, true, seed))
+        .0
+        .starts_with("matmul_tex_sg::"));
     // The policy at full-size shapes picks the kernel (the golden model tests run it).
     for (m, n) in [(8192, 1024), (2304, 512), (147_456, 64), (256, 64)] {
         let t = Tiles::for_problem(engine(), BLayout::RowMajor, m, n);
