@@ -60,6 +60,7 @@ impl KvStaging {
     /// rounded down to a multiple of `tk`, at least `tk`.
     pub fn tile_for(head_dim: usize, tk: u32) -> u32 {
         let keys = (4096 / (head_dim.max(1) * 4)) as u32;
+        let tk = tk.max(1);
         (keys / tk * tk).max(tk)
     }
 }
@@ -257,12 +258,16 @@ impl Attention {
                     "workgroup staging needs Q, K and V in storage buffers within the binding limit"
                         .into()
                 })?;
-                require(kv_tile > 0 && kv_tile % tiles.tk == 0, "attention", || {
-                    format!(
-                        "staged tile {kv_tile} must be a positive multiple of tk {}",
-                        tiles.tk
-                    )
-                })?;
+                require(
+                    kv_tile > 0 && tiles.tk > 0 && kv_tile % tiles.tk == 0,
+                    "attention",
+                    || {
+                        format!(
+                            "staged tile {kv_tile} must be a positive multiple of tk {}",
+                            tiles.tk
+                        )
+                    },
+                )?;
                 Ok(self.staging)
             }
         }
@@ -322,6 +327,10 @@ impl Attention {
         let tiles = self
             .tiles
             .unwrap_or_else(|| AttentionTiles::for_engine(engine, self.nq, self.head_dim));
+        // A zero key tile would never advance the stream over the keys.
+        require(tiles.tq > 0 && tiles.tk > 0 && tiles.wg > 0, what, || {
+            format!("tiles {tiles:?} must all be positive")
+        })?;
         let v4 = |x: usize| to_u32(what, x / 4);
         let params = Params {
             nq: to_u32(what, self.nq)?,

@@ -137,6 +137,34 @@ fn batches_small_heads_and_peaked_scores() {
     check(Attention::new(33, 70, 8, 32), false, 6.0, 21);
 }
 
+/// Tiles with a zero are errors that name them, not a kernel that never finishes.
+#[test]
+fn zero_tiles_are_errors() {
+    let e = engine();
+    let t = e
+        .upload_f32("qkv", &[0.0; 3 * 8 * 4], &[3 * 8 * 4])
+        .unwrap();
+    let o = e.tensor("o", &[8 * 4]).unwrap();
+    let io = AttentionIo {
+        q: &t,
+        k: &t,
+        v: &t,
+        o: &o,
+    };
+    for (tq, tk, wg) in [(0, 8, 64), (8, 0, 64), (8, 8, 0)] {
+        let err = Attention::new(8, 8, 1, 4)
+            .with_tiles(AttentionTiles { tq, tk, wg })
+            .build(e, io)
+            .err()
+            .map(|e| e.to_string());
+        assert!(
+            err.as_deref()
+                .is_some_and(|m| m.contains("must all be positive")),
+            "{tq}x{tk}x{wg}: {err:?}"
+        );
+    }
+}
+
 #[test]
 fn tile_variants() {
     for (i, (tq, tk)) in [(1, 4), (2, 8), (8, 16), (3, 5)].into_iter().enumerate() {
