@@ -134,15 +134,7 @@ impl Engine {
     }
 
     fn wrap(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
-        let tuning = fitted(
-            Tuning::new(
-                AdapterClass::of(&info),
-                info.backend,
-                device.features(),
-                fixed_subgroup_size(&info),
-            ),
-            &device.limits(),
-        );
+        let tuning = device_tuning(AdapterClass::of(&info), &device, &info);
         Self {
             inner: Arc::new(Inner {
                 device,
@@ -191,14 +183,7 @@ impl Engine {
     /// kernels on a software adapter, to test them), before anything is built on it: an
     /// engine that has been cloned cannot change its tuning.
     pub fn tuned_for(self, class: AdapterClass) -> Result<Self> {
-        let info = self.adapter_info();
-        let tuning = Tuning::new(
-            class,
-            info.backend,
-            self.features(),
-            fixed_subgroup_size(info),
-        );
-        let tuning = fitted(tuning, &self.limits());
+        let tuning = device_tuning(class, self.device(), self.adapter_info());
         self.with_tuning(tuning)
     }
 
@@ -448,20 +433,20 @@ impl Engine {
                             min_binding_size: None,
                         }
                     }
-                    Access::Texture if reads.storage_format(i as u32).is_some() => {
-                        wgpu::BindingType::StorageTexture {
-                            access: wgpu::StorageTextureAccess::ReadOnly,
-                            format: reads
-                                .storage_format(i as u32)
-                                .unwrap_or(wgpu::TextureFormat::Rgba32Float),
-                            view_dimension: wgpu::TextureViewDimension::D2,
+                    Access::Texture | Access::Sampled => {
+                        match (access, reads.storage_format(i as u32)) {
+                            (Access::Texture, Some(format)) => wgpu::BindingType::StorageTexture {
+                                access: wgpu::StorageTextureAccess::ReadOnly,
+                                format,
+                                view_dimension: wgpu::TextureViewDimension::D2,
+                            },
+                            _ => wgpu::BindingType::Texture {
+                                sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                                view_dimension: wgpu::TextureViewDimension::D2,
+                                multisampled: false,
+                            },
                         }
                     }
-                    Access::Texture | Access::Sampled => wgpu::BindingType::Texture {
-                        sample_type: wgpu::TextureSampleType::Float { filterable: false },
-                        view_dimension: wgpu::TextureViewDimension::D2,
-                        multisampled: false,
-                    },
                 },
                 count: None,
             })
@@ -524,11 +509,15 @@ fn dump_shader(dir: &Path, name: &str, source: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// `tuning` without the choices the device's limits rule out.
-fn fitted(mut tuning: Tuning, limits: &wgpu::Limits) -> Tuning {
-    tuning.storage_mirrors &=
-        limits.max_storage_textures_per_shader_stage >= crate::gpu::shader::MAX_MIRRORS_PER_KERNEL;
-    tuning
+/// The choices for `class` on `device`, from its backend, features, limits and subgroup size.
+fn device_tuning(class: AdapterClass, device: &wgpu::Device, info: &wgpu::AdapterInfo) -> Tuning {
+    Tuning::new(
+        class,
+        info.backend,
+        device.features(),
+        &device.limits(),
+        fixed_subgroup_size(info),
+    )
 }
 
 /// The adapter's subgroup size where it has only one.

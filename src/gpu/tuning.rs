@@ -5,6 +5,7 @@
 //! `Conv2d`'s defaults), from the class recorded here.
 
 use crate::error::Error;
+use crate::gpu::shader::MAX_MIRRORS_PER_KERNEL;
 
 /// The kind of adapter the kernels are tuned for.
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
@@ -88,9 +89,8 @@ pub struct Tuning {
     /// (`// mirror` in `gpu::shader`): llvmpipe's sampled `textureLoad` computes every lane's
     /// mip level size and row stride before the load, its storage-image load does not, which
     /// made attention and the convs about a fifth faster and the full-size frame 10-15%
-    /// (Vulkan; not measured on its GL driver). Needs
-    /// [`MAX_MIRRORS_PER_KERNEL`](crate::gpu::shader::MAX_MIRRORS_PER_KERNEL) storage textures
-    /// per shader stage; an engine turns it off on a device with fewer.
+    /// (Vulkan; not measured on its GL driver). Off on a device with fewer than
+    /// [`MAX_MIRRORS_PER_KERNEL`] storage textures per shader stage.
     pub storage_mirrors: bool,
 }
 
@@ -105,11 +105,13 @@ impl Tuning {
     /// of 4, 8 or 16 lanes when the device has SUBGROUP (on two cores, GEMMs of 256-1024 deep
     /// ran 1.2-2x faster so, attention over heads of 32 1.1-1.9x; see docs/PERFORMANCE.md).
     ///
-    /// `backend` decides the storage-texture mirror reads, measured on llvmpipe's Vulkan driver.
+    /// `backend` and `limits` decide the storage-texture mirror reads, measured on llvmpipe's
+    /// Vulkan driver, which need [`MAX_MIRRORS_PER_KERNEL`] storage textures per shader stage.
     pub fn new(
         class: AdapterClass,
         backend: wgpu::Backend,
         features: wgpu::Features,
+        limits: &wgpu::Limits,
         subgroup_size: Option<u32>,
     ) -> Self {
         let gpu = class == AdapterClass::Gpu;
@@ -131,6 +133,7 @@ impl Tuning {
             },
             storage_mirrors: class == AdapterClass::Llvmpipe
                 && backend == wgpu::Backend::Vulkan
+                && limits.max_storage_textures_per_shader_stage >= MAX_MIRRORS_PER_KERNEL
                 && !cfg!(target_arch = "wasm32"),
         }
     }
@@ -164,15 +167,22 @@ mod tests {
     fn features_gate_the_gpu_choices() {
         let all = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let vulkan = wgpu::Backend::Vulkan;
-        let gpu = Tuning::new(AdapterClass::Gpu, vulkan, all, Some(32));
+        let limits = wgpu::Limits::default();
+        let gpu = Tuning::new(AdapterClass::Gpu, vulkan, all, &limits, Some(32));
         assert!(gpu.workgroup_memory && gpu.storage_activations && gpu.parallel_scans);
         assert!(gpu.subgroups && gpu.f16_arithmetic);
         assert_eq!(gpu.subgroup_operands, 0);
         assert!(!gpu.storage_mirrors);
-        let bare = Tuning::new(AdapterClass::Gpu, vulkan, wgpu::Features::empty(), None);
+        let bare = Tuning::new(
+            AdapterClass::Gpu,
+            vulkan,
+            wgpu::Features::empty(),
+            &limits,
+            None,
+        );
         assert!(bare.workgroup_memory && !bare.subgroups && !bare.f16_arithmetic);
         for class in [AdapterClass::Llvmpipe, AdapterClass::Software] {
-            let t = Tuning::new(class, vulkan, all, Some(8));
+            let t = Tuning::new(class, vulkan, all, &limits, Some(8));
             assert!(!t.workgroup_memory && !t.storage_activations && !t.parallel_scans);
             assert!(!t.subgroups && !t.f16_arithmetic);
             let shared = if class == AdapterClass::Llvmpipe {
@@ -184,10 +194,24 @@ mod tests {
             assert_eq!(t.storage_mirrors, class == AdapterClass::Llvmpipe);
         }
         // Storage-texture reads were measured on lavapipe only, not on llvmpipe's GL driver.
-        let gl = Tuning::new(AdapterClass::Llvmpipe, wgpu::Backend::Gl, all, Some(8));
+        let gl = Tuning::new(
+            AdapterClass::Llvmpipe,
+            wgpu::Backend::Gl,
+            all,
+            &limits,
+            Some(8),
+        );
         assert!(!gl.storage_mirrors);
+        // Nor on a device with too few storage textures for a kernel's mirrors.
+        let few = wgpu::Limits {
+            max_storage_textures_per_shader_stage: MAX_MIRRORS_PER_KERNEL - 1,
+            ..limits.clone()
+        };
+        let few = Tuning::new(AdapterClass::Llvmpipe, vulkan, all, &few, Some(8));
+        assert!(!few.storage_mirrors);
         // Only a known, fixed subgroup size of a device with SUBGROUP shares fetches.
-        let llvmpipe = |features, size| Tuning::new(AdapterClass::Llvmpipe, vulkan, features, size);
+        let llvmpipe =
+            |features, size| Tuning::new(AdapterClass::Llvmpipe, vulkan, features, &limits, size);
         assert_eq!(llvmpipe(all, Some(16)).subgroup_operands, 16);
         assert_eq!(llvmpipe(all, None).subgroup_operands, 0);
         assert_eq!(llvmpipe(all, Some(32)).subgroup_operands, 0);
