@@ -11,7 +11,7 @@ use dsup_wgpu::gpu::Liveness;
 use dsup_wgpu::model::{
     EgoStatus, Frame, FrameImages, Intermediate, Overrides, Planner, PlannerOptions, RgbImage,
 };
-use dsup_wgpu::Precision;
+use dsup_wgpu::{Engine, EngineOptions, Precision};
 use safetensors::SafeTensors;
 
 fn fixture(name: &str) -> PathBuf {
@@ -76,14 +76,16 @@ fn selected_trajectory_and_top_k_match_pytorch() {
 fn f16_weights_select_the_same_trajectories_in_less_memory() {
     let cases = cases();
     let frames = cases.frames();
+    // An engine of its own: a plan's bytes are what the engine allocated during its load, and
+    // the other tests allocate on the shared engine at the same time.
+    let own = Engine::new(&EngineOptions::default()).expect("a wgpu adapter");
     let load = |precision| {
         let opts = PlannerOptions {
             batch: 3,
             precision,
             ..Default::default()
         };
-        Planner::load(engine(), &fixture("weights.safetensors"), &opts)
-            .expect("golden weights load")
+        Planner::load(&own, &fixture("weights.safetensors"), &opts).expect("golden weights load")
     };
     let full = load(Precision::F32);
     let half = load(Precision::F16);

@@ -211,6 +211,28 @@ impl GpuTensor {
         self.shape.iter().product()
     }
 
+    /// The tensor's first `shape.iter().product()` elements, viewed as `shape`: the same memory
+    /// and identity (liveness, placement and writes are the whole tensor's), but a kernel
+    /// reading the view through its mirror refreshes only the view's texels. Scratch and ring
+    /// buffers sized for their largest use hand each smaller use such a view.
+    pub fn leading(&self, shape: &[usize]) -> Result<Self> {
+        let len: usize = shape.iter().product();
+        if len > self.len() {
+            return Err(Error::shape(
+                self.memory.label.clone(),
+                format!(
+                    "a view of shape {shape:?} needs {len} elements; the tensor {:?} has {}",
+                    self.shape,
+                    self.len()
+                ),
+            ));
+        }
+        Ok(Self {
+            memory: Arc::clone(&self.memory),
+            shape: shape.to_vec(),
+        })
+    }
+
     /// Whether some dimension is zero, so the tensor has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0

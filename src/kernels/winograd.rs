@@ -138,7 +138,6 @@ impl Winograd3x3 {
             residual,
             output,
         } = io.conv;
-        let scratch = io.scratch;
         let (h, w) = (self.size.height, self.size.width);
         require(
             self.in_c.is_multiple_of(4) && self.out_c.is_multiple_of(4) && self.in_c > 0,
@@ -167,8 +166,14 @@ impl Winograd3x3 {
         require_len("winograd weights", u, XI * self.in_c * self.out_c)?;
         require_len("winograd bias", bias, self.out_c)?;
         require_len("winograd output", output, pixels * self.out_c)?;
-        require_len("winograd scratch v", &scratch.v, v_len)?;
-        require_len("winograd scratch m", &scratch.m, m_len)?;
+        require_len("winograd scratch v", &io.scratch.v, v_len)?;
+        require_len("winograd scratch m", &io.scratch.m, m_len)?;
+        // The scratch may be sized for a larger conv: views of this one's extent keep the
+        // mirror refreshes to what its passes read.
+        let scratch = &WinogradScratch {
+            v: io.scratch.v.leading(&[v_len])?,
+            m: io.scratch.m.leading(&[m_len])?,
+        };
         if let Some(r) = residual {
             require_len("winograd residual", r, pixels * self.out_c)?;
         }

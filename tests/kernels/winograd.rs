@@ -1,3 +1,4 @@
+use dsup_wgpu::gpu::{encode, Profiler};
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
 use dsup_wgpu::{Engine, Precision, Size};
@@ -107,4 +108,101 @@ fn batches_split_into_passes() {
     // Three images, one per pass, as when one image's transform fills a storage binding.
     check((3, Some(1)), (5, 6), (8, 8), true, 6);
     check((3, Some(2)), (4, 3), (4, 8), false, 7);
+}
+
+/// Scratch and activation buffers sized for a larger conv (as the ResNet's ring and shared
+/// scratch are): the result is the same, and the mirror refreshes before the kernels copy only
+/// this conv's extents (profiled copy bytes), not the buffers' whole length.
+#[test]
+fn oversized_buffers_refresh_only_the_extent_read() {
+    let e = crate::common::engine();
+    assert!(
+        e.tuning().storage_mirrors,
+        "lavapipe reads mirrors as storage textures"
+    );
+    let (batch, h, w, in_c, out_c) = (1, 6, 10, 8, 12);
+    let size = Size::new(w, h);
+    let wino = Winograd3x3 {
+        batch,
+        size,
+        in_c,
+        out_c,
+        relu: true,
+        max_images_per_pass: None,
+    };
+    let direct = Conv2d {
+        batch,
+        input: size,
+        in_c,
+        out_c,
+        kernel: 3,
+        stride: 1,
+        pad: 1,
+        relu: true,
+        tiles: None,
+        staging: Default::default(),
+    };
+    let mut rng = Rng::new(11);
+    let (x_len, out_len) = (h * w * in_c, h * w * out_c);
+    let x = rng.vec(x_len, -1.0, 1.0);
+    let wt = rng.vec(out_c * in_c * 9, -0.5, 0.5);
+    let bias = rng.vec(out_c, -1.0, 1.0);
+    let res = rng.vec(out_len, -1.0, 1.0);
+    // Three times the lengths; the tails hold values that would show in the output if read.
+    let padded = |v: &[f32]| {
+        let mut p = v.to_vec();
+        p.resize(3 * v.len(), 1e6);
+        p
+    };
+    let u = transform_weights(&wt, out_c, in_c);
+    let tx = e.upload_f32("x", &padded(&x), &[3 * x_len]).unwrap();
+    let tu = e
+        .upload_weights("u", &u, &[u.len()], Precision::F32)
+        .unwrap();
+    let tb = e.upload_f32("b", &bias, &[out_c]).unwrap();
+    let tr = e.upload_f32("r", &padded(&res), &[3 * out_len]).unwrap();
+    let to = e.tensor("o", &[3 * out_len]).unwrap();
+    let (v_len, m_len) = wino.scratch_len(e);
+    let scratch = WinogradScratch {
+        v: e.tensor("v", &[3 * v_len]).unwrap(),
+        m: e.tensor("m", &[3 * m_len]).unwrap(),
+    };
+    let views = |t: &dsup_wgpu::GpuTensor, len| t.leading(&[len]).unwrap();
+    let (vx, vr, vo) = (views(&tx, x_len), views(&tr, out_len), views(&to, out_len));
+    let io = WinogradIo {
+        conv: ConvIo {
+            input: &vx,
+            weight: &tu,
+            bias: &tb,
+            residual: Some(&vr),
+            output: &vo,
+        },
+        scratch: &scratch,
+    };
+    let work = wino.build(e, io).unwrap();
+    let mut profiler = Profiler::with_copies(e, work.len() as u32).expect("timestamps");
+    let mut encoder = e.device().create_command_encoder(&Default::default());
+    encode(e, &mut encoder, work.iter(), Some(&mut profiler)).unwrap();
+    e.queue().submit([encoder.finish()]);
+    let copied: f64 = profiler.finish(e).unwrap().iter().map(|t| t.bytes).sum();
+    let texel_bytes = |len: usize| (len.div_ceil(4) * 16) as f64;
+    assert_eq!(
+        copied,
+        texel_bytes(x_len) + texel_bytes(v_len) + texel_bytes(m_len) + texel_bytes(out_len),
+        "refreshes of x, v, m and the residual"
+    );
+    let got = e.read_f32(&vo).unwrap();
+    let want = reference(&direct, &x, &wt, &bias, Some(&res));
+    assert_close(
+        "oversized buffers",
+        &got,
+        &want,
+        1e-5 * (9.0 * in_c as f32).sqrt(),
+        1e-5,
+    );
+    let err = tx.leading(&[3 * x_len + 1]).unwrap_err().to_string();
+    assert!(
+        err.contains(&format!("needs {} elements", 3 * x_len + 1)),
+        "{err}"
+    );
 }

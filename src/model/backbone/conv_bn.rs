@@ -290,6 +290,26 @@ impl ConvBn {
             relu,
             io,
         } = step;
+        // Ring buffers are sized for the largest activation: views of this conv's extents
+        // keep the mirror refreshes of its reads to what it reads.
+        let out = self.out_size(input);
+        let (x, residual, y);
+        let io = if matches!(self.lowering, Lowering::Blocks(_)) {
+            io
+        } else {
+            x = io
+                .input
+                .leading(&[batch, input.height, input.width, self.in_c])?;
+            let out_shape = [batch, out.height, out.width, self.out_c];
+            residual = io.residual.map(|r| r.leading(&out_shape)).transpose()?;
+            y = io.output.leading(&out_shape)?;
+            ConvIo {
+                input: &x,
+                residual: residual.as_ref(),
+                output: &y,
+                ..io
+            }
+        };
         if let Some(wg) = self.winograd(batch, input, relu) {
             return wg.build(
                 engine,

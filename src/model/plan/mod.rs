@@ -216,7 +216,9 @@ impl Planner {
         self.parameters
     }
 
-    /// GPU memory of every buffer and texture mirror the plan allocated (weights included).
+    /// GPU memory of every buffer and texture mirror the plan allocated (weights included):
+    /// what its engine allocated while it loaded, so plans loading at the same time on one
+    /// engine each count the other's allocations too.
     pub fn gpu_bytes(&self) -> u64 {
         self.peak_bytes
     }
