@@ -21,6 +21,9 @@ struct Params {
     _pad: u32,
 }
 
+const C_BUFFER: u32 = 1u; // spec
+const C_TEXTURE: u32 = 0u; // spec
+
 const FLAG_BIAS: u32 = host;
 const FLAG_RELU: u32 = host;
 const FLAG_GELU: u32 = host;
@@ -37,7 +40,18 @@ const MIRROR_SHIFT: u32 = host;
 // C and R are float arrays viewed as vec4s: a vec4 store is one per-lane loop on lavapipe where
 // four scalar stores are four. Unaligned outputs index single components.
 @group(0) @binding(4) var<storage, read> addend: array<vec4<f32>>;
+// With C_TEXTURE = 1 (llvmpipe's Winograd products) C exists only as its texture mirror, which
+// the next kernel reads; its rows are whole vec4s (the host checks), stored as texels.
+// unroll q < C_BUFFER
 @group(0) @binding(5) var<storage, read_write> c: array<vec4<f32>>;
+
+fn store_c(i: u32, value: vec4<f32>) {
+    c[i] = value;
+}
+// end unroll
+// unroll q < C_TEXTURE
+// mirror_store 5 c_tex store_c
+// end unroll
 
 // With ROW_PARTIALS = 1 (an `// unroll` of one, so the bindings exist only then), each
 // invocation also dots its finished outputs of every row with `head_weight` (one weight per
@@ -115,9 +129,10 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
     }
     let ca = p.c_offset + z * p.c_batch + at;
     if (vec4_rows) {
-        c[ca >> 2u] = r;
+        store_c(ca >> 2u, r);
         return r;
     }
+    // unroll q < C_BUFFER
     c[ca >> 2u][ca & 3u] = r.x;
     if (col + 1u < p.n) {
         c[(ca + 1u) >> 2u][(ca + 1u) & 3u] = r.y;
@@ -128,6 +143,7 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
     if (col + 3u < p.n) {
         c[(ca + 3u) >> 2u][(ca + 3u) & 3u] = r.w;
     }
+    // end unroll
     return r;
 }
 

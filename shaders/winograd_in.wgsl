@@ -11,7 +11,9 @@
 // Input: NHWC with C a multiple of 4, read through its texture mirror (vec4 i at texel
 // (i % MIRROR_WIDTH, i / MIRROR_WIDTH), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
 // Output: V as 36 matrices [tiles, C], element xi = 6 * row + col of the transformed patch, so
-// that the product with the transformed weights is 36 independent GEMMs.
+// that the product with the transformed weights is 36 independent GEMMs. With V_TEXTURE = 1
+// (llvmpipe) V exists only as its texture mirror, which the GEMM reads: stored there directly,
+// nothing is copied from a buffer into it.
 
 struct Params {
     h: u32,
@@ -26,12 +28,23 @@ struct Params {
 
 const STORAGE: u32 = 0u; // spec
 const MIRROR: u32 = 1u; // spec
+const V_BUFFER: u32 = 1u; // spec
+const V_TEXTURE: u32 = 0u; // spec
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
+// unroll q < V_BUFFER
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
+
+fn store_v(i: u32, value: vec4<f32>) {
+    v[i] = value;
+}
+// end unroll
+// unroll q < V_TEXTURE
+// mirror_store 2 v_tex store_v
+// end unroll
 
 fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
     let inside = y >= 0 && y < i32(p.h) && x >= 0 && x < i32(p.w);
@@ -86,11 +99,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let plane = p.tiles * p.c4;
     let at = t * p.c4 + c;
     // unroll i < 6
-    v[({i}u * 6u + 0u) * plane + at] = 4.0 * e{i}_0 - 5.0 * e{i}_2 + e{i}_4;
-    v[({i}u * 6u + 1u) * plane + at] = -4.0 * e{i}_1 - 4.0 * e{i}_2 + e{i}_3 + e{i}_4;
-    v[({i}u * 6u + 2u) * plane + at] = 4.0 * e{i}_1 - 4.0 * e{i}_2 - e{i}_3 + e{i}_4;
-    v[({i}u * 6u + 3u) * plane + at] = -2.0 * e{i}_1 - e{i}_2 + 2.0 * e{i}_3 + e{i}_4;
-    v[({i}u * 6u + 4u) * plane + at] = 2.0 * e{i}_1 - e{i}_2 - 2.0 * e{i}_3 + e{i}_4;
-    v[({i}u * 6u + 5u) * plane + at] = 4.0 * e{i}_1 - 5.0 * e{i}_3 + e{i}_5;
+    store_v(({i}u * 6u + 0u) * plane + at, 4.0 * e{i}_0 - 5.0 * e{i}_2 + e{i}_4);
+    store_v(({i}u * 6u + 1u) * plane + at, -4.0 * e{i}_1 - 4.0 * e{i}_2 + e{i}_3 + e{i}_4);
+    store_v(({i}u * 6u + 2u) * plane + at, 4.0 * e{i}_1 - 4.0 * e{i}_2 - e{i}_3 + e{i}_4);
+    store_v(({i}u * 6u + 3u) * plane + at, -2.0 * e{i}_1 - e{i}_2 + 2.0 * e{i}_3 + e{i}_4);
+    store_v(({i}u * 6u + 4u) * plane + at, 2.0 * e{i}_1 - e{i}_2 - 2.0 * e{i}_3 + e{i}_4);
+    store_v(({i}u * 6u + 5u) * plane + at, 4.0 * e{i}_1 - 5.0 * e{i}_3 + e{i}_5);
     // end unroll
 }

@@ -51,10 +51,15 @@ fn expand(k: &Kernel, spec: &Spec) -> String {
 }
 
 /// The specialisation a kernel's bindings describe: the shader's defaults, except for the
-/// kernels that read storage buffers where their shader's defaults read mirrors.
+/// kernels that read storage buffers where their shader's defaults read mirrors, and those
+/// storing into a texture where the defaults store into a buffer.
 fn own_variant(k: &Kernel) -> Spec {
     if k.name.ends_with("_storage") {
         Spec::new().with("STORAGE", 1u32).with("MIRROR", 0u32)
+    } else if k.name == "winograd_in_to_texture" {
+        Spec::new().with("V_BUFFER", 0u32).with("V_TEXTURE", 1u32)
+    } else if k.name.ends_with("_to_texture") {
+        Spec::new().with("C_BUFFER", 0u32).with("C_TEXTURE", 1u32)
     } else if k.name == "attention_staged" {
         Spec::new().with("STAGED", 1u32).with("REGISTERS", 0u32)
     } else {
@@ -109,6 +114,7 @@ fn no_kernel_reads_more_mirrors_than_the_engine_checks_for() {
 #[test]
 fn mirror_bindings_follow_the_reads() {
     let mut storage_bindings = 0;
+    let mut stored_bindings = 0;
     for k in ALL {
         for reads in READS {
             let source =
@@ -122,6 +128,22 @@ fn mirror_bindings_follow_the_reads() {
                 let naga::TypeInner::Image { class, .. } = &module.types[var.ty].inner else {
                     continue;
                 };
+                if access == Some(&Access::TextureStore) {
+                    assert!(
+                        matches!(
+                            class,
+                            naga::ImageClass::Storage {
+                                format: naga::StorageFormat::Rgba32Float,
+                                access: naga::StorageAccess::STORE
+                            }
+                        ),
+                        "{} binding {} stores into {class:?}",
+                        k.name,
+                        binding.binding
+                    );
+                    stored_bindings += 1;
+                    continue;
+                }
                 let expected = match (access, reads.storage_format(binding.binding)) {
                     (Some(Access::Texture), Some(f)) => Some(f),
                     _ => None,
@@ -149,6 +171,8 @@ fn mirror_bindings_follow_the_reads() {
     // GEMM (2 bindings), conv (2), attention (3), LayerNorm (4 + 2), pooling, the stem and the
     // Winograd transforms, each for two storage modes.
     assert!(storage_bindings >= 2 * 16, "{storage_bindings}");
+    // The two GEMMs storing C and the input transform storing V, in all three read modes.
+    assert_eq!(stored_bindings, 3 * 3);
 }
 
 #[test]

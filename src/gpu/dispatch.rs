@@ -14,7 +14,7 @@ use crate::gpu::engine::Pipeline;
 use crate::gpu::label::Label;
 use crate::gpu::profiler::Profiler;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{Engine, GpuTensor};
+use crate::gpu::{Engine, GpuTensor, Precision};
 
 /// Most workgroups allowed along one grid dimension (WebGPU's limit).
 pub const MAX_GROUPS_PER_DIM: u32 = 65535;
@@ -120,10 +120,26 @@ impl Dispatch {
         let mut writes = Vec::new();
         for (i, (access, t)) in self.bindings.iter().enumerate() {
             let storage = t.storage()?;
-            if access.writes() {
+            if access.is_buffer() && access.writes() {
                 writes.push(t.buffer()?.clone());
             }
-            let resource = if *access == Access::Texture {
+            let resource = if *access == Access::TextureStore {
+                let stored = storage
+                    .mirror
+                    .get()
+                    .filter(|m| t.is_texture_only() && m.writable && m.precision == Precision::F32);
+                let Some(mirror) = stored else {
+                    return Err(Error::shape(
+                        name.clone(),
+                        format!(
+                            "binding {} stores into tensor '{}' as a texture; only a tensor made by Engine::texture_tensor can be",
+                            first + i as u32,
+                            t.label()
+                        ),
+                    ));
+                };
+                wgpu::BindingResource::TextureView(&mirror.view)
+            } else if *access == Access::Texture {
                 let mirror = engine.mirror(name, t)?;
                 let binding = first + i as u32;
                 if let Some(format) = self.pipeline.reads.storage_format(binding) {
@@ -264,7 +280,7 @@ impl Engine {
         }
         let max_binding = self.limits().max_storage_buffer_binding_size;
         for (t, access) in desc.tensors.iter().zip(accesses) {
-            if *access == Access::Texture {
+            if !access.is_buffer() {
                 continue;
             }
             if t.size_bytes() > max_binding {

@@ -433,6 +433,11 @@ impl Engine {
                             min_binding_size: None,
                         }
                     }
+                    Access::TextureStore => wgpu::BindingType::StorageTexture {
+                        access: wgpu::StorageTextureAccess::WriteOnly,
+                        format: wgpu::TextureFormat::Rgba32Float,
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                    },
                     Access::Texture | Access::Sampled => {
                         match (access, reads.storage_format(i as u32)) {
                             (Access::Texture, Some(format)) => wgpu::BindingType::StorageTexture {

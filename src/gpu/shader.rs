@@ -42,7 +42,15 @@
 //!
 //! which expands, after the unrolls, to the binding and that function in the form
 //! [`MirrorReads`] asks for: a sampled `texture_2d<f32>` or a read-only storage texture of the
-//! mirror's format. The binding must be an [`Access::Texture`] of the kernel.
+//! mirror's format. The binding must be an [`Access::Texture`] of the kernel. A kernel writing
+//! a texture-only tensor's mirror declares it the same way,
+//!
+//! ```text
+//! // mirror_store 2 v_tex store_v
+//! ```
+//!
+//! which expands to a write-only `rgba32float` storage texture and `fn store_v(i: u32, value:
+//! vec4<f32>)` storing vec4 `i`; the binding must be an [`Access::TextureStore`].
 
 use std::fmt::Write as _;
 
@@ -67,6 +75,12 @@ pub enum Access {
     /// An application's `texture_2d<f32>` (camera images), bound per call outside
     /// [`Engine::dispatch`](crate::Engine::dispatch).
     Sampled,
+    /// The mirror of a tensor that exists only as its texture (made by
+    /// [`Engine::texture_tensor`](crate::Engine::texture_tensor)), written whole texels as a
+    /// write-only `rgba32float` storage texture: declared by a `// mirror_store` line. Its
+    /// readers read that texture, so no copy from a buffer ever precedes them. Like
+    /// [`Access::ReadWrite`], what was there before is never read.
+    TextureStore,
 }
 
 impl Access {
@@ -80,7 +94,15 @@ impl Access {
 
     /// Whether the dispatch writes the tensor.
     pub fn writes(self) -> bool {
-        matches!(self, Access::ReadWrite | Access::Update)
+        matches!(
+            self,
+            Access::ReadWrite | Access::Update | Access::TextureStore
+        )
+    }
+
+    /// Whether the binding is a buffer of the tensor (not its texture).
+    pub fn is_buffer(self) -> bool {
+        matches!(self, Access::Read | Access::ReadWrite | Access::Update)
     }
 }
 
@@ -196,11 +218,17 @@ pub fn specialise(kernel: &Kernel, spec: &Spec, reads: MirrorReads) -> Result<St
     expand_mirrors(kernel, &unrolled, reads)
 }
 
-/// Replaces each `// mirror BINDING NAME FUNCTION` line by the binding and its read function.
+/// Replaces each `// mirror BINDING NAME FUNCTION` line by the binding and its read function,
+/// and each `// mirror_store BINDING NAME FUNCTION` line by the binding and its store function.
 fn expand_mirrors(kernel: &Kernel, source: &str, reads: MirrorReads) -> Result<String, String> {
     let mut out = String::with_capacity(source.len() + 256);
     for line in source.lines() {
-        let Some(decl) = line.trim().strip_prefix("// mirror ") else {
+        let trimmed = line.trim();
+        let (decl, directive, access) = if let Some(d) = trimmed.strip_prefix("// mirror ") {
+            (d, "mirror", Access::Texture)
+        } else if let Some(d) = trimmed.strip_prefix("// mirror_store ") {
+            (d, "mirror_store", Access::TextureStore)
+        } else {
             out.push_str(line);
             out.push('\n');
             continue;
@@ -209,19 +237,29 @@ fn expand_mirrors(kernel: &Kernel, source: &str, reads: MirrorReads) -> Result<S
         let parts: Vec<&str> = decl.split_whitespace().collect();
         let [binding, var, function] = parts[..] else {
             return Err(format!(
-                "kernel '{name}': expected `// mirror BINDING NAME FUNCTION`, got `{}`",
-                line.trim()
+                "kernel '{name}': expected `// {directive} BINDING NAME FUNCTION`, got `{trimmed}`"
             ));
         };
         let binding: u32 = binding
             .parse()
             .map_err(|_| format!("kernel '{name}': mirror binding `{binding}` is not a number"))?;
-        if kernel.bindings.get(binding as usize) != Some(&Access::Texture) {
+        if kernel.bindings.get(binding as usize) != Some(&access) {
             return Err(format!(
-                "kernel '{name}': mirror '{var}' at binding {binding}, which the kernel does not declare as Access::Texture"
+                "kernel '{name}': mirror '{var}' at binding {binding}, which the kernel does not declare as Access::{access:?}"
             ));
         }
         let at = "vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT)";
+        if access == Access::TextureStore {
+            let _ = writeln!(
+                out,
+                "@group(0) @binding({binding}) var {var}: texture_storage_2d<rgba32float, write>;"
+            );
+            let _ = writeln!(
+                out,
+                "fn {function}(i: u32, value: vec4<f32>) {{\n    textureStore({var}, {at}, value);\n}}"
+            );
+            continue;
+        }
         let (ty, load) = match reads.storage_format(binding) {
             None => (
                 "texture_2d<f32>".to_string(),
@@ -493,6 +531,43 @@ mod tests {
         };
         let storage = specialise(&MIRRORED, &Spec::new(), f16_storage).unwrap();
         assert!(storage.contains("var w: texture_storage_2d<rgba16float, read>;"));
+    }
+
+    #[test]
+    fn stored_mirrors_expand_to_write_only_storage_textures() {
+        const STORING: Kernel = Kernel {
+            name: "t",
+            source: "// mirror_store 1 v_tex store_v\n",
+            entry: "main",
+            bindings: &[Access::Uniform, Access::TextureStore],
+            params_bytes: 0,
+            host: &[],
+        };
+        for reads in [
+            MirrorReads::Sampled,
+            MirrorReads::Storage { f16_bindings: 0 },
+        ] {
+            let out = specialise(&STORING, &Spec::new(), reads).unwrap();
+            assert!(out.starts_with(
+                "@group(0) @binding(1) var v_tex: texture_storage_2d<rgba32float, write>;\nfn store_v(i: u32, value: vec4<f32>) {\n"
+            ));
+            assert!(out.contains(
+                "textureStore(v_tex, vec2<u32>(i & MIRROR_MASK, i >> MIRROR_SHIFT), value);"
+            ));
+        }
+        let read_as_store = expand_mirrors(
+            &MIRRORED,
+            "// mirror_store 2 w store_w",
+            MirrorReads::Sampled,
+        )
+        .unwrap_err();
+        assert!(
+            read_as_store.contains("Access::TextureStore"),
+            "{read_as_store}"
+        );
+        let store_as_read =
+            expand_mirrors(&STORING, "// mirror 1 w texel_w", MirrorReads::Sampled).unwrap_err();
+        assert!(store_as_read.contains("Access::Texture"), "{store_as_read}");
     }
 
     #[test]

@@ -103,6 +103,8 @@ pub(crate) struct Mirror {
     pub precision: Precision,
     /// Texels holding data (`ceil(len / 4)`).
     pub texels: u32,
+    /// Kernels may store into it ([`Access::TextureStore`](crate::gpu::shader::Access)).
+    pub writable: bool,
 }
 
 impl Mirror {
@@ -329,7 +331,7 @@ impl Engine {
             }
             return Ok(m);
         }
-        let m = self.new_mirror(label, t, Precision::F32)?;
+        let m = self.new_mirror(label, t, Precision::F32, false)?;
         // Another thread may have won the race; either mirror is equivalent and unfilled.
         let _ = storage.mirror.set(m);
         storage
@@ -338,13 +340,32 @@ impl Engine {
             .ok_or_else(|| Error::shape(label, "texture mirror vanished"))
     }
 
-    /// A mirror for `t`'s storage: frozen (written once by the caller) when `t` is texture-only,
-    /// else refreshed from the buffer.
+    /// A tensor of `shape` (whole vec4s) that exists only as an `rgba32float` texture mirror,
+    /// with no buffer: kernels store into it ([`Access::TextureStore`]) and read it through
+    /// their mirror bindings ([`Access::Texture`]), so no refresh ever copies into it. For
+    /// intermediates whose producer and readers all run texture kernels (the Winograd scratch
+    /// on llvmpipe); a storage binding of it is an error.
+    ///
+    /// [`Access::TextureStore`]: crate::gpu::shader::Access::TextureStore
+    /// [`Access::Texture`]: crate::gpu::shader::Access::Texture
+    pub fn texture_tensor(&self, label: &str, shape: &[usize]) -> Result<GpuTensor> {
+        let t = GpuTensor::placed(label, shape, Storage::new(None));
+        let mirror = self.new_mirror(label, &t, Precision::F32, true)?;
+        t.storage()?
+            .mirror
+            .set(mirror)
+            .map_err(|_| Error::shape(label, "texture tensor already had a mirror"))?;
+        Ok(t)
+    }
+
+    /// A mirror for `t`'s storage: frozen (written once by the caller) or written by kernels
+    /// (`writable`) when `t` is texture-only, else refreshed from the buffer.
     pub(crate) fn new_mirror(
         &self,
         label: &str,
         t: &GpuTensor,
         precision: Precision,
+        writable: bool,
     ) -> Result<Mirror> {
         let needed = t.len().max(1).div_ceil(4);
         let max = self.limits().max_texture_dimension_2d as usize;
@@ -400,7 +421,7 @@ impl Engine {
             },
             usage: wgpu::TextureUsages::TEXTURE_BINDING
                 | wgpu::TextureUsages::COPY_DST
-                | if self.tuning().storage_mirrors {
+                | if self.tuning().storage_mirrors || writable {
                     wgpu::TextureUsages::STORAGE_BINDING
                 } else {
                     wgpu::TextureUsages::empty()
@@ -415,6 +436,7 @@ impl Engine {
             view,
             precision,
             texels: texels as u32,
+            writable,
         })
     }
 }

@@ -49,7 +49,7 @@ impl Engine {
             ));
         }
         let t = GpuTensor::placed(label, shape, Storage::new(None));
-        let mirror = self.new_mirror(label, &t, precision)?;
+        let mirror = self.new_mirror(label, &t, precision, false)?;
         let size = mirror.texture.size();
         let texels = (size.width * size.height) as usize;
         let (bytes, texel_bytes) = match precision {

@@ -42,6 +42,8 @@ pub const ALL: &[&Kernel] = &[
     &matmul::MATMUL_TEX_PARTIALS,
     &matmul::MATMUL_TEX_SG,
     &matmul::MATMUL_TEX_SG_PARTIALS,
+    &matmul::MATMUL_TEX_TO_TEXTURE,
+    &matmul::MATMUL_TEX_SG_TO_TEXTURE,
     &matmul::MATMUL_STAGED,
     &matmul::MATMUL_STAGED_PARTIALS,
     &matmul::SCALAR,
@@ -63,6 +65,7 @@ pub const ALL: &[&Kernel] = &[
     &winograd::INPUT,
     &winograd::OUTPUT,
     &winograd::INPUT_STORAGE,
+    &winograd::INPUT_TO_TEXTURE,
     &winograd::OUTPUT_STORAGE,
 ];
 

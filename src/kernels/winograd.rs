@@ -24,6 +24,14 @@ pub(crate) const INPUT: Kernel = Kernel {
     host: &[],
 };
 
+/// The input transform storing V into its texture-only mirror (V_TEXTURE = 1), which the GEMM
+/// reads (llvmpipe): no copy from a buffer.
+pub(crate) const INPUT_TO_TEXTURE: Kernel = Kernel {
+    name: "winograd_in_to_texture",
+    bindings: &[Access::Uniform, Access::Texture, Access::TextureStore],
+    ..INPUT
+};
+
 /// The input transform reading its input from its storage buffer (GPUs).
 pub(crate) const INPUT_STORAGE: Kernel = Kernel {
     name: "winograd_in_storage",
@@ -177,6 +185,16 @@ impl Winograd3x3 {
         if let Some(r) = residual {
             require_len("winograd residual", r, pixels * self.out_c)?;
         }
+        // Scratch that exists only as textures (llvmpipe) is stored into and read as textures:
+        // the GEMM and both transforms must then read through mirrors.
+        let v_texture = scratch.v.is_texture_only();
+        require(
+            !(v_texture || scratch.m.is_texture_only()) || !reads_storage(engine, &[input]),
+            what,
+            || {
+                "texture-only scratch needs the transforms reading mirrors (not this tuning's storage reads)".into()
+            },
+        )?;
         let tiles_w = w.div_ceil(TILE);
         let per_image = self.tiles_per_image();
         let mut work = Vec::new();
@@ -194,9 +212,17 @@ impl Winograd3x3 {
                 _pad: 0,
             };
             let storage_in = reads_storage(engine, &[input]);
+            let (kernel, spec) = match (storage_in, v_texture) {
+                (true, _) => (&INPUT_STORAGE, Spec::new()),
+                (false, false) => (&INPUT, Spec::new()),
+                (false, true) => (
+                    &INPUT_TO_TEXTURE,
+                    Spec::new().with("V_BUFFER", 0u32).with("V_TEXTURE", 1u32),
+                ),
+            };
             work.push(engine.dispatch(DispatchDesc {
-                kernel: if storage_in { &INPUT_STORAGE } else { &INPUT },
-                spec: with_storage(Spec::new(), storage_in),
+                kernel,
+                spec: with_storage(spec, storage_in),
                 params: bytemuck::bytes_of(&input_params),
                 tensors: &[input, &scratch.v],
                 groups: grid_2d(groups(what, tiles * self.in_c / 4, WG)?),

@@ -558,3 +558,82 @@ fn row_partials_finish_the_following_gemv() {
         602,
     );
 }
+
+/// C stored into a texture-only tensor (the Winograd products on llvmpipe), by the plain and
+/// the subgroup texture kernel, then read through its mirror by a product with the identity
+/// (exact: one term per output) into a buffer: the f64 reference, on both mirror reads; a C
+/// whose rows are not whole vec4s is a typed error.
+#[test]
+fn c_stored_as_a_texture_is_read_through_its_mirror() {
+    let lanes = engine().tuning().subgroup_operands;
+    let plain = Tiles {
+        tm: 4,
+        tn: 8,
+        wg_x: 4,
+        wg_y: 4,
+    };
+    let shared = Tiles {
+        tm: 2 * lanes,
+        tn: 8,
+        wg_x: lanes,
+        wg_y: 1,
+    };
+    let mut seed = 900;
+    for e in [engine(), crate::common::sampled_engine()] {
+        for (tiles, kernel) in [
+            (plain, "matmul_tex_to_texture::"),
+            (shared, "matmul_tex_sg_to_texture::"),
+        ] {
+            for (m, n, k) in [(37, 24, 20), (130, 36, 64), (1, 4, 4)] {
+                let mut rng = Rng::new(seed);
+                seed += 1;
+                let a = rng.vec(m * k, -1.0, 1.0);
+                let b = rng.vec(k * n, -1.0, 1.0);
+                let ta = e.upload_f32("a", &a, &[m * k]).unwrap();
+                let tb = e.upload_f32("b", &b, &[k * n]).unwrap();
+                let tc = e.texture_tensor("c", &[m * n]).unwrap();
+                let ab = Matmul::new(m, n, k)
+                    .b_layout(BLayout::RowMajor)
+                    .with_tiles(tiles)
+                    .build(e, MatmulIo::new(&ta, &tb, &tc))
+                    .unwrap();
+                assert!(ab.variant().starts_with(kernel), "{}", ab.variant());
+                let identity: Vec<f32> = (0..n * n)
+                    .map(|i| if i / n == i % n { 1.0 } else { 0.0 })
+                    .collect();
+                let ti = e.upload_f32("identity", &identity, &[n * n]).unwrap();
+                let out = e.tensor("out", &[m * n]).unwrap();
+                let read = Matmul::new(m, n, n)
+                    .b_layout(BLayout::RowMajor)
+                    .build(e, MatmulIo::new(&tc, &ti, &out))
+                    .unwrap();
+                e.run(&[&ab, &read]).unwrap();
+                assert_close(
+                    &format!("{m}x{n}x{k} {kernel} ({:?})", e.tuning().class),
+                    &e.read_f32(&out).unwrap(),
+                    &product(&a, &b, m, k, n),
+                    1e-5,
+                    1e-5,
+                );
+            }
+        }
+    }
+    let e = engine();
+    let (ta, tb) = (
+        e.tensor("a", &[3 * 4]).unwrap(),
+        e.tensor("b", &[4 * 6]).unwrap(),
+    );
+    let tc = e.texture_tensor("c", &[3 * 6]).unwrap();
+    let err = Matmul::new(3, 6, 4)
+        .b_layout(BLayout::RowMajor)
+        .build(e, MatmulIo::new(&ta, &tb, &tc))
+        .expect_err("rows of 6 floats cannot be stored as texels");
+    assert!(
+        err.to_string().contains("exists only as a texture"),
+        "{err}"
+    );
+    assert!(
+        e.read_f32(&tc).is_err(),
+        "a texture-only tensor has no buffer to read"
+    );
+}

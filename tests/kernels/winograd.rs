@@ -17,7 +17,7 @@ fn check(
     seed: u64,
 ) {
     for e in every_engine() {
-        check_on(e, batch, size, channels, residual, seed);
+        check_on(e, batch, size, channels, residual, seed, (false, false));
     }
 }
 
@@ -28,6 +28,7 @@ fn check_on(
     (in_c, out_c): (usize, usize),
     residual: bool,
     seed: u64,
+    (v_texture, m_texture): (bool, bool),
 ) {
     let mut rng = Rng::new(seed);
     let size = Size::new(w, h);
@@ -65,9 +66,16 @@ fn check_on(
     let tr = e.upload_f32("r", &res, &[out_len]).unwrap();
     let to = e.tensor("o", &[out_len]).unwrap();
     let (v_len, m_len) = wino.scratch_len(e);
+    let scratch_tensor = |label, len, texture| {
+        if texture {
+            e.texture_tensor(label, &[len]).unwrap()
+        } else {
+            e.tensor(label, &[len]).unwrap()
+        }
+    };
     let scratch = WinogradScratch {
-        v: e.tensor("v", &[v_len]).unwrap(),
-        m: e.tensor("m", &[m_len]).unwrap(),
+        v: scratch_tensor("v", v_len, v_texture),
+        m: scratch_tensor("m", m_len, m_texture),
     };
     let io = WinogradIo {
         conv: ConvIo {
@@ -86,7 +94,10 @@ fn check_on(
     // The transforms add and subtract up to 16 terms before and after the products.
     let taps = (9 * in_c) as f32;
     assert_close(
-        &format!("{wino:?} ({:?})", e.tuning().class),
+        &format!(
+            "{wino:?} ({:?}, texture-only v {v_texture}, m {m_texture})",
+            e.tuning().class
+        ),
         &got,
         &want,
         1e-5 * taps.sqrt(),
@@ -101,6 +112,51 @@ fn matches_direct_convolution_on_odd_and_even_sizes() {
     check((1, None), (1, 1), (4, 8), true, 3);
     check((1, None), (13, 2), (16, 4), false, 4);
     check((1, None), (6, 37), (12, 20), true, 5);
+}
+
+/// The scratch as texture-only tensors, stored into as textures by the input transform (V)
+/// and the GEMM (M) and read as mirrors: the same convolution on both mirror reads, and a
+/// typed error where the tuning reads activations from storage buffers.
+#[test]
+fn texture_only_scratch_is_stored_into_and_read_as_textures() {
+    for e in [crate::common::engine(), crate::common::sampled_engine()] {
+        for textures in [(false, true), (true, false), (true, true)] {
+            check_on(e, (1, None), (7, 9), (8, 12), true, 8, textures);
+            check_on(e, (3, Some(2)), (5, 6), (4, 8), false, 9, textures);
+        }
+    }
+    let e = crate::common::gpu_tuned_engine();
+    let wino = Winograd3x3 {
+        batch: 1,
+        size: Size::new(4, 4),
+        in_c: 4,
+        out_c: 4,
+        relu: false,
+        max_images_per_pass: None,
+    };
+    let (v_len, m_len) = wino.scratch_len(e);
+    let x = e.tensor("x", &[64]).unwrap();
+    let u = e.tensor("u", &[36 * 16]).unwrap();
+    let b = e.tensor("b", &[4]).unwrap();
+    let o = e.tensor("o", &[64]).unwrap();
+    let scratch = WinogradScratch {
+        v: e.tensor("v", &[v_len]).unwrap(),
+        m: e.texture_tensor("m", &[m_len]).unwrap(),
+    };
+    let io = WinogradIo {
+        conv: ConvIo {
+            input: &x,
+            weight: &u,
+            bias: &b,
+            residual: None,
+            output: &o,
+        },
+        scratch: &scratch,
+    };
+    let err = wino
+        .build(e, io)
+        .expect_err("storage reads cannot feed texture-only scratch");
+    assert!(err.to_string().contains("texture-only scratch"), "{err}");
 }
 
 #[test]

@@ -75,6 +75,25 @@ pub(crate) const MATMUL_TEX: Kernel = Kernel {
     params_bytes: PARAMS,
     host: TEX_HOST,
 };
+/// The texture kernels storing C into a texture-only tensor's mirror (C_TEXTURE = 1).
+const TEX_TO_TEXTURE_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Texture,
+    Access::Texture,
+    Access::Read,
+    Access::Read,
+    Access::TextureStore,
+];
+pub(crate) const MATMUL_TEX_TO_TEXTURE: Kernel = Kernel {
+    name: "matmul_tex_to_texture",
+    bindings: TEX_TO_TEXTURE_BINDINGS,
+    ..MATMUL_TEX
+};
+pub(crate) const MATMUL_TEX_SG_TO_TEXTURE: Kernel = Kernel {
+    name: "matmul_tex_sg_to_texture",
+    bindings: TEX_TO_TEXTURE_BINDINGS,
+    ..MATMUL_TEX_SG
+};
 /// The texture kernel with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
 pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
     name: "matmul_tex",

@@ -9,7 +9,7 @@ mod tiles;
 use kernels::{flag, Params};
 pub(crate) use kernels::{
     LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_TEX, MATMUL_TEX_PARTIALS, MATMUL_TEX_SG,
-    MATMUL_TEX_SG_PARTIALS, SCALAR,
+    MATMUL_TEX_SG_PARTIALS, MATMUL_TEX_SG_TO_TEXTURE, MATMUL_TEX_TO_TEXTURE, SCALAR,
 };
 pub use tiles::{Staging, Tiles};
 
@@ -401,6 +401,24 @@ impl Matmul {
             }
         };
         let staging = self.effective_staging(engine, &io)?;
+        // A C that exists only as its texture mirror is stored as whole texels by the texture
+        // kernels.
+        let c_texture = io.c.is_texture_only();
+        require(
+            !c_texture
+                || (vec
+                    && self.b_layout == BLayout::RowMajor
+                    && matches!(staging, Staging::Registers)
+                    && io.row_partials.is_none()
+                    && self.whole_vec4_rows(io.addend.map(|_| self.addend_batch))),
+            what,
+            || {
+                format!(
+                    "C '{}' exists only as a texture: that needs the texture kernel (vec4-aligned A and K, row-major B, no workgroup staging, no row partials) and rows of whole vec4s",
+                    io.c.label()
+                )
+            },
+        )?;
         let (kernel, spec, div) = match (vec, self.b_layout, staging) {
             (true, BLayout::RowMajor, Staging::Workgroup { bk4, f16 }) => (
                 if io.row_partials.is_some() {
@@ -420,13 +438,20 @@ impl Matmul {
             (true, BLayout::RowMajor, _) => {
                 let partials = io.row_partials.is_some();
                 let lanes = tiles.subgroup_rows(engine);
-                let kernel = match (lanes, partials) {
-                    (Some(_), true) => &MATMUL_TEX_SG_PARTIALS,
-                    (Some(_), false) => &MATMUL_TEX_SG,
-                    (None, true) => &MATMUL_TEX_PARTIALS,
-                    (None, false) => &MATMUL_TEX,
+                let kernel = match (lanes, partials, c_texture) {
+                    (Some(_), true, _) => &MATMUL_TEX_SG_PARTIALS,
+                    (Some(_), false, true) => &MATMUL_TEX_SG_TO_TEXTURE,
+                    (Some(_), false, false) => &MATMUL_TEX_SG,
+                    (None, true, _) => &MATMUL_TEX_PARTIALS,
+                    (None, false, true) => &MATMUL_TEX_TO_TEXTURE,
+                    (None, false, false) => &MATMUL_TEX,
                 };
                 let spec = tiles.register_spec(lanes.unwrap_or(1));
+                let spec = if c_texture {
+                    spec.with("C_BUFFER", 0u32).with("C_TEXTURE", 1u32)
+                } else {
+                    spec
+                };
                 let spec = if partials {
                     spec.with("ROW_PARTIALS", 1u32)
                 } else {

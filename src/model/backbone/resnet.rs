@@ -120,15 +120,28 @@ impl ResNet34 {
             }
         }
         let blocks_len = self.stem.block_image_len(batch, input).max(1);
+        // Where the GEMMs and the transforms read activations through mirrors, the GEMMs store
+        // the products straight into a texture-only tensor that the output transform reads:
+        // no buffer and no copy (on llvmpipe those texel stores are also cheaper than the
+        // buffer's). The transformed input keeps its buffer and its copy: stored as texels by
+        // the input transform it took 40% longer than the copy saves. Products too large for
+        // one texture keep a buffer too.
+        let m_label = "winograd products";
+        let through_mirrors = !engine.tuning().storage_activations;
+        let m = match through_mirrors.then(|| engine.texture_tensor(m_label, &[m_len])) {
+            Some(Ok(t)) => t,
+            _ => arena.tensor(m_label, &[m_len]),
+        };
+        let winograd = WinogradScratch {
+            v: arena.tensor("winograd transformed input", &[v_len]),
+            m,
+        };
         BackboneBuffers {
             stem: arena.tensor("stem", &stem),
             ring: ["backbone a", "backbone b", "backbone c"].map(|l| arena.tensor(l, &[ring_len])),
             down: arena.tensor("backbone downsample", &[down_len]),
             scratch: ConvScratch {
-                winograd: WinogradScratch {
-                    v: arena.tensor("winograd transformed input", &[v_len]),
-                    m: arena.tensor("winograd products", &[m_len]),
-                },
+                winograd,
                 blocks: arena.tensor("stem block image", &[blocks_len]),
             },
         }
