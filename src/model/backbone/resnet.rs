@@ -122,10 +122,9 @@ impl ResNet34 {
         let blocks_len = self.stem.block_image_len(batch, input).max(1);
         // Where the GEMMs and the transforms read activations through mirrors, the GEMMs store
         // the products straight into a texture-only tensor that the output transform reads:
-        // no buffer and no copy (on llvmpipe those texel stores are also cheaper than the
-        // buffer's). The transformed input keeps its buffer and its copy: stored as texels by
-        // the input transform it took 40% longer than the copy saves. Products too large for
-        // one texture keep a buffer too.
+        // no buffer and no copy. The transformed input keeps its buffer and its copy: storing
+        // it as texels made the input transform 40% slower on llvmpipe, more than the copy
+        // costs. Products too large for one texture keep a buffer too.
         let m_label = "winograd products";
         let through_mirrors = !engine.tuning().storage_activations;
         let m = match through_mirrors.then(|| engine.texture_tensor(m_label, &[m_len])) {
