@@ -128,7 +128,8 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
         return r;
     }
     let ca = p.c_offset + z * p.c_batch + at;
-    if (vec4_rows) {
+    // A texture C always has whole-vec4 rows (the host refuses others): never left unstored.
+    if (vec4_rows || C_TEXTURE == 1u) {
         store_c(ca >> 2u, r);
         return r;
     }

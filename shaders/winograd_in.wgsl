@@ -11,9 +11,10 @@
 // Input: NHWC with C a multiple of 4, read through its texture mirror (vec4 i at texel
 // (i % MIRROR_WIDTH, i / MIRROR_WIDTH), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
 // Output: V as 36 matrices [tiles, C], element xi = 6 * row + col of the transformed patch, so
-// that the product with the transformed weights is 36 independent GEMMs. With V_TEXTURE = 1
-// (llvmpipe) V exists only as its texture mirror, which the GEMM reads: stored there directly,
-// nothing is copied from a buffer into it.
+// that the product with the transformed weights is 36 independent GEMMs. With V_TEXTURE = 1 V
+// exists only as its texture mirror, which the GEMM reads: stored there directly, nothing is
+// copied from a buffer into it (not used by the ResNet: on llvmpipe these stores cost more than
+// the copy).
 
 struct Params {
     h: u32,

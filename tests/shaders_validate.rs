@@ -99,7 +99,12 @@ fn every_kernel_validates_with_its_defaults() {
 #[test]
 fn no_kernel_reads_more_mirrors_than_the_engine_checks_for() {
     for k in ALL {
-        let mirrors = k.bindings.iter().filter(|a| **a == Access::Texture).count();
+        // A stored mirror takes a storage-texture slot too.
+        let mirrors = k
+            .bindings
+            .iter()
+            .filter(|a| matches!(a, Access::Texture | Access::TextureStore))
+            .count();
         assert!(
             mirrors <= MAX_MIRRORS_PER_KERNEL as usize,
             "{}: {mirrors} mirrors",

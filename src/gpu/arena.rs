@@ -30,12 +30,28 @@ use crate::gpu::{Dispatch, Engine, GpuTensor};
 #[derive(Default)]
 pub struct Arena {
     requested: Vec<GpuTensor>,
+    sizing_only: bool,
 }
 
 impl Arena {
     /// An arena with no tensors requested yet.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An arena for recording a plan only to check it (a batch size against the adapter's
+    /// limits): whoever draws from it allocates nothing else either.
+    pub fn sizing_only() -> Self {
+        Self {
+            sizing_only: true,
+            ..Self::default()
+        }
+    }
+
+    /// Whether the plan drawing from this arena is one that runs (not [`Arena::sizing_only`]),
+    /// so tensors made outside the arena may be allocated for it.
+    pub fn allocates(&self) -> bool {
+        !self.sizing_only
     }
 
     /// A `shape` tensor that gets memory in [`Arena::place`].

@@ -154,10 +154,16 @@ impl Dispatch {
                         ));
                     }
                 }
+                // One refresh per mirror, of the longest extent bound (views of one tensor may
+                // be bound side by side).
                 let shares_mirror =
-                    |r: &GpuTensor| r.storage().is_ok_and(|s| Arc::ptr_eq(s, storage));
-                if !t.is_texture_only() && !refresh.iter().any(shares_mirror) {
-                    refresh.push(t.clone());
+                    |r: &&mut GpuTensor| r.storage().is_ok_and(|s| Arc::ptr_eq(s, storage));
+                if !t.is_texture_only() {
+                    match refresh.iter_mut().find(shares_mirror) {
+                        Some(r) if r.len() < t.len() => *r = t.clone(),
+                        Some(_) => {}
+                        None => refresh.push(t.clone()),
+                    }
                 }
                 wgpu::BindingResource::TextureView(&mirror.view)
             } else {
@@ -165,7 +171,7 @@ impl Dispatch {
                     Error::shape(
                         name.clone(),
                         format!(
-                            "binding {} needs a storage buffer, but tensor '{}' {:?} exists only as a texture (weights)",
+                            "binding {} needs a storage buffer, but tensor '{}' {:?} exists only as a texture (weights, or a texture-only intermediate)",
                             first + i as u32,
                             t.label(),
                             t.shape()
@@ -173,7 +179,7 @@ impl Dispatch {
                     )
                 })?;
                 // Bound to its own extent: a tensor sharing its buffer with a larger one sees
-                // only its own bytes.
+                // only its own bytes (a view, its whole tensor's).
                 wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer,
                     offset: 0,
@@ -295,7 +301,7 @@ impl Engine {
                 return Err(Error::shape(
                     name.clone(),
                     format!(
-                        "a storage binding needs a buffer, but tensor '{}' {:?} exists only as a texture (weights)",
+                        "a storage binding needs a buffer, but tensor '{}' {:?} exists only as a texture (weights, or a texture-only intermediate)",
                         t.label(),
                         t.shape()
                     ),

@@ -51,8 +51,8 @@ pub(crate) struct Memory {
     storage: OnceLock<Arc<Storage>>,
 }
 
-/// A buffer (absent for weights that exist only as their frozen mirror) and its texture mirror,
-/// shared by every tensor placed in it.
+/// A buffer (absent for weights that exist only as their frozen mirror, and for tensors made by
+/// [`Engine::texture_tensor`]) and its texture mirror, shared by every tensor placed in it.
 #[derive(Debug)]
 pub(crate) struct Storage {
     pub(crate) buffer: Option<wgpu::Buffer>,
@@ -93,8 +93,9 @@ impl Precision {
 }
 
 /// A texture copy of a tensor's storage (`rgba32float`, or `rgba16float` for f16 weights). The
-/// mirror of texture-only weights holds constants written once; any other is refreshed from the
-/// buffer before a dispatch reads it, when the buffer was written since.
+/// mirror of texture-only weights holds constants written once, that of a texture-only tensor
+/// what kernels store into it; any other is refreshed from the buffer before a dispatch reads
+/// it, when the buffer was written since.
 #[derive(Debug)]
 pub(crate) struct Mirror {
     pub texture: wgpu::Texture,
@@ -240,7 +241,8 @@ impl GpuTensor {
         self.len() == 0
     }
 
-    /// Bytes this tensor occupies (whole vec4s); its storage may be larger when shared.
+    /// Bytes this tensor occupies (whole vec4s); its storage may be larger when shared. A
+    /// [`GpuTensor::leading`] view reports (and binds as a storage buffer) the whole tensor's.
     pub fn size_bytes(&self) -> u64 {
         self.memory.bytes
     }
@@ -254,7 +256,8 @@ impl GpuTensor {
         })
     }
 
-    /// Whether the tensor exists only as a frozen texture (weights).
+    /// Whether the tensor exists only as a texture: frozen weights, or a tensor made by
+    /// [`Engine::texture_tensor`].
     pub(crate) fn is_texture_only(&self) -> bool {
         self.memory
             .storage
@@ -284,7 +287,8 @@ impl GpuTensor {
         self.storage()?.buffer.as_ref().ok_or_else(|| {
             Error::shape(
                 self.memory.label.clone(),
-                "exists only as a texture (weights), not as a buffer".to_string(),
+                "exists only as a texture (weights, or a texture-only intermediate), not as a buffer"
+                    .to_string(),
             )
         })
     }
@@ -340,11 +344,11 @@ impl Engine {
             .ok_or_else(|| Error::shape(label, "texture mirror vanished"))
     }
 
-    /// A tensor of `shape` (whole vec4s) that exists only as an `rgba32float` texture mirror,
+    /// A tensor of `shape` (rounded up to whole texels) that exists only as an `rgba32float` texture mirror,
     /// with no buffer: kernels store into it ([`Access::TextureStore`]) and read it through
     /// their mirror bindings ([`Access::Texture`]), so no refresh ever copies into it. For
-    /// intermediates whose producer and readers all run texture kernels (the Winograd scratch
-    /// on llvmpipe); a storage binding of it is an error.
+    /// intermediates whose producer and readers all run texture kernels (the Winograd products
+    /// where activations are read through mirrors); a storage binding of it is an error.
     ///
     /// [`Access::TextureStore`]: crate::gpu::shader::Access::TextureStore
     /// [`Access::Texture`]: crate::gpu::shader::Access::Texture

@@ -25,7 +25,8 @@ pub(crate) const INPUT: Kernel = Kernel {
 };
 
 /// The input transform storing V into its texture-only mirror (V_TEXTURE = 1), which the GEMM
-/// reads (llvmpipe): no copy from a buffer.
+/// reads: no copy from a buffer. The ResNet keeps V in a buffer (on llvmpipe these texel
+/// stores cost more than the copy); tests run this variant.
 pub(crate) const INPUT_TO_TEXTURE: Kernel = Kernel {
     name: "winograd_in_to_texture",
     bindings: &[Access::Uniform, Access::Texture, Access::TextureStore],

@@ -618,22 +618,59 @@ fn c_stored_as_a_texture_is_read_through_its_mirror() {
             }
         }
     }
+    // B padded to rows of 8 (so the texture kernel applies) and C rows of 6 floats: only the
+    // texture C's whole-vec4 rule refuses it.
     let e = engine();
     let (ta, tb) = (
         e.tensor("a", &[3 * 4]).unwrap(),
-        e.tensor("b", &[4 * 6]).unwrap(),
+        e.tensor("b", &[4 * 8]).unwrap(),
     );
     let tc = e.texture_tensor("c", &[3 * 6]).unwrap();
-    let err = Matmul::new(3, 6, 4)
-        .b_layout(BLayout::RowMajor)
+    let padded_b = Matmul {
+        b_stride: 8,
+        ..Matmul::new(3, 6, 4).b_layout(BLayout::RowMajor)
+    };
+    let buffer_c = e.tensor("c buffer", &[3 * 6]).unwrap();
+    let fine = padded_b
+        .build(e, MatmulIo::new(&ta, &tb, &buffer_c))
+        .unwrap();
+    assert!(
+        fine.variant().starts_with("matmul_tex"),
+        "{}",
+        fine.variant()
+    );
+    let err = padded_b
         .build(e, MatmulIo::new(&ta, &tb, &tc))
         .expect_err("rows of 6 floats cannot be stored as texels");
-    assert!(
-        err.to_string().contains("exists only as a texture"),
-        "{err}"
-    );
+    assert!(err.to_string().contains("rows of whole vec4s"), "{err}");
     assert!(
         e.read_f32(&tc).is_err(),
         "a texture-only tensor has no buffer to read"
     );
+}
+
+/// One tensor bound twice through its mirror, as a short view (A) and whole (B): the refresh
+/// before the dispatch covers the longer extent, so B's tail is current.
+#[test]
+fn two_views_of_one_tensor_refresh_the_longer_extent() {
+    let (m, k, n) = (4, 8, 16);
+    for e in [engine(), crate::common::sampled_engine()] {
+        let mut rng = Rng::new(950);
+        let x = rng.vec(k * n, -1.0, 1.0);
+        let tx = e.upload_f32("x", &x, &[k * n]).unwrap();
+        let a = tx.leading(&[m * k]).unwrap();
+        let out = e.tensor("out", &[m * n]).unwrap();
+        let d = Matmul::new(m, n, k)
+            .b_layout(BLayout::RowMajor)
+            .build(e, MatmulIo::new(&a, &tx, &out))
+            .unwrap();
+        e.run(&[&d]).unwrap();
+        assert_close(
+            &format!("A a view of B's tensor ({:?})", e.tuning().class),
+            &e.read_f32(&out).unwrap(),
+            &product(&x[..m * k], &x, m, k, n),
+            1e-5,
+            1e-5,
+        );
+    }
 }

@@ -173,8 +173,8 @@ fn batches_split_into_passes() {
 fn oversized_buffers_refresh_only_the_extent_read() {
     let e = crate::common::engine();
     assert!(
-        e.tuning().storage_mirrors,
-        "lavapipe reads mirrors as storage textures"
+        !e.tuning().storage_activations && e.has_timestamps_between_commands(),
+        "lavapipe reads activations through mirrors and times their refreshes"
     );
     let (batch, h, w, in_c, out_c) = (1, 6, 10, 8, 12);
     let size = Size::new(w, h);
@@ -204,7 +204,8 @@ fn oversized_buffers_refresh_only_the_extent_read() {
     let wt = rng.vec(out_c * in_c * 9, -0.5, 0.5);
     let bias = rng.vec(out_c, -1.0, 1.0);
     let res = rng.vec(out_len, -1.0, 1.0);
-    // Three times the lengths; the tails hold values that would show in the output if read.
+    // Three times the lengths. The copied bytes test the views; the tails check that no kernel
+    // reads past them.
     let padded = |v: &[f32]| {
         let mut p = v.to_vec();
         p.resize(3 * v.len(), 1e6);

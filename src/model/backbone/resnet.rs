@@ -120,13 +120,15 @@ impl ResNet34 {
             }
         }
         let blocks_len = self.stem.block_image_len(batch, input).max(1);
-        // Where the GEMMs and the transforms read activations through mirrors, the GEMMs store
-        // the products straight into a texture-only tensor that the output transform reads:
-        // no buffer and no copy. The transformed input keeps its buffer and its copy: storing
-        // it as texels made the input transform 40% slower on llvmpipe, more than the copy
-        // costs. Products too large for one texture keep a buffer too.
+        // Where the GEMMs and the transforms read activations through mirrors (llvmpipe, the
+        // software adapters), the GEMMs store the products straight into a texture-only tensor
+        // that the output transform reads: no buffer and no copy. The transformed input keeps
+        // its buffer and its copy: storing it as texels made the input transform 40% slower on
+        // llvmpipe (about 110 ms a frame), more than its copy costs (about 50 ms). Products
+        // too large for one texture keep a buffer too, and a sizing-only plan allocates
+        // nothing.
         let m_label = "winograd products";
-        let through_mirrors = !engine.tuning().storage_activations;
+        let through_mirrors = !engine.tuning().storage_activations && arena.allocates();
         let m = match through_mirrors.then(|| engine.texture_tensor(m_label, &[m_len])) {
             Some(Ok(t)) => t,
             _ => arena.tensor(m_label, &[m_len]),

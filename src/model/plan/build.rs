@@ -169,6 +169,7 @@ pub(super) fn largest_batch(
     let fits = |b: usize| {
         let mut ctx = Ctx {
             dry: true,
+            arena: Arena::sizing_only(),
             ..context(engine, cfg, graph, b)
         };
         record(&mut ctx, opts).is_ok()
