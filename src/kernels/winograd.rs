@@ -177,12 +177,7 @@ impl Winograd3x3 {
         require_len("winograd output", output, pixels * self.out_c)?;
         require_len("winograd scratch v", &io.scratch.v, v_len)?;
         require_len("winograd scratch m", &io.scratch.m, m_len)?;
-        // The scratch may be sized for a larger conv: views of this one's extent keep the
-        // mirror refreshes to what its passes read.
-        let scratch = &WinogradScratch {
-            v: io.scratch.v.leading(&[v_len])?,
-            m: io.scratch.m.leading(&[m_len])?,
-        };
+        let scratch = io.scratch;
         if let Some(r) = residual {
             require_len("winograd residual", r, pixels * self.out_c)?;
         }
@@ -202,6 +197,12 @@ impl Winograd3x3 {
         for first in (0..self.batch).step_by(per_pass) {
             let images = per_pass.min(self.batch - first);
             let tiles = images * per_image;
+            // The scratch may be sized for a larger conv or pass: views of this pass's extent
+            // keep the mirror refreshes to what it reads.
+            let scratch = &WinogradScratch {
+                v: scratch.v.leading(&[XI * tiles * self.in_c])?,
+                m: scratch.m.leading(&[XI * tiles * self.out_c])?,
+            };
             let input_params = InputParams {
                 h: to_u32(what, h)?,
                 w: to_u32(what, w)?,

@@ -171,12 +171,18 @@ fn batches_split_into_passes() {
 /// this conv's extents (profiled copy bytes), not the buffers' whole length.
 #[test]
 fn oversized_buffers_refresh_only_the_extent_read() {
+    check_extents(1, None);
+    // Three images in passes of two and one: each pass refreshes its own scratch extent.
+    check_extents(3, Some(2));
+}
+
+fn check_extents(batch: usize, per_pass: Option<usize>) {
     let e = crate::common::engine();
     assert!(
         !e.tuning().storage_activations && e.has_timestamps_between_commands(),
         "lavapipe reads activations through mirrors and times their refreshes"
     );
-    let (batch, h, w, in_c, out_c) = (1, 6, 10, 8, 12);
+    let (h, w, in_c, out_c) = (6, 10, 8, 12);
     let size = Size::new(w, h);
     let wino = Winograd3x3 {
         batch,
@@ -184,7 +190,7 @@ fn oversized_buffers_refresh_only_the_extent_read() {
         in_c,
         out_c,
         relu: true,
-        max_images_per_pass: None,
+        max_images_per_pass: per_pass,
     };
     let direct = Conv2d {
         batch,
@@ -199,7 +205,7 @@ fn oversized_buffers_refresh_only_the_extent_read() {
         staging: Default::default(),
     };
     let mut rng = Rng::new(11);
-    let (x_len, out_len) = (h * w * in_c, h * w * out_c);
+    let (x_len, out_len) = (batch * h * w * in_c, batch * h * w * out_c);
     let x = rng.vec(x_len, -1.0, 1.0);
     let wt = rng.vec(out_c * in_c * 9, -0.5, 0.5);
     let bias = rng.vec(out_c, -1.0, 1.0);
@@ -243,10 +249,20 @@ fn oversized_buffers_refresh_only_the_extent_read() {
     e.queue().submit([encoder.finish()]);
     let copied: f64 = profiler.finish(e).unwrap().iter().map(|t| t.bytes).sum();
     let texel_bytes = |len: usize| (len.div_ceil(4) * 16) as f64;
+    // x and the residual once; each pass's own V and M (36 transformed elements per tile).
+    let tiles_per_image = h.div_ceil(4) * w.div_ceil(4);
+    let per_pass = per_pass.unwrap_or(batch);
+    let scratch_bytes: f64 = (0..batch)
+        .step_by(per_pass)
+        .map(|first| {
+            let tiles = per_pass.min(batch - first) * tiles_per_image;
+            texel_bytes(36 * tiles * in_c) + texel_bytes(36 * tiles * out_c)
+        })
+        .sum();
     assert_eq!(
         copied,
-        texel_bytes(x_len) + texel_bytes(v_len) + texel_bytes(m_len) + texel_bytes(out_len),
-        "refreshes of x, v, m and the residual"
+        texel_bytes(x_len) + texel_bytes(out_len) + scratch_bytes,
+        "refreshes of x, the residual, and each pass's v and m"
     );
     let got = e.read_f32(&vo).unwrap();
     let want = reference(&direct, &x, &wt, &bias, Some(&res));
