@@ -21,17 +21,14 @@ fn check(
     }
 }
 
-fn check_on(
-    e: &Engine,
-    (batch, per_pass): (usize, Option<usize>),
-    (h, w): (usize, usize),
-    (in_c, out_c): (usize, usize),
-    residual: bool,
-    seed: u64,
-    (v_texture, m_texture): (bool, bool),
-) {
-    let mut rng = Rng::new(seed);
-    let size = Size::new(w, h);
+/// The Winograd conv and the direct one (3x3, stride 1, padding 1, ReLU) it must equal.
+fn convs(
+    batch: usize,
+    per_pass: Option<usize>,
+    size: Size,
+    in_c: usize,
+    out_c: usize,
+) -> (Conv2d, Winograd3x3) {
     let direct = Conv2d {
         batch,
         input: size,
@@ -52,6 +49,20 @@ fn check_on(
         relu: true,
         max_images_per_pass: per_pass,
     };
+    (direct, wino)
+}
+
+fn check_on(
+    e: &Engine,
+    (batch, per_pass): (usize, Option<usize>),
+    (h, w): (usize, usize),
+    (in_c, out_c): (usize, usize),
+    residual: bool,
+    seed: u64,
+    (v_texture, m_texture): (bool, bool),
+) {
+    let mut rng = Rng::new(seed);
+    let (direct, wino) = convs(batch, per_pass, Size::new(w, h), in_c, out_c);
     let x = rng.vec(batch * h * w * in_c, -1.0, 1.0);
     let wt = rng.vec(out_c * in_c * 9, -0.5, 0.5);
     let bias = rng.vec(out_c, -1.0, 1.0);
@@ -183,27 +194,7 @@ fn check_extents(batch: usize, per_pass: Option<usize>) {
         "lavapipe reads activations through mirrors and times their refreshes"
     );
     let (h, w, in_c, out_c) = (6, 10, 8, 12);
-    let size = Size::new(w, h);
-    let wino = Winograd3x3 {
-        batch,
-        size,
-        in_c,
-        out_c,
-        relu: true,
-        max_images_per_pass: per_pass,
-    };
-    let direct = Conv2d {
-        batch,
-        input: size,
-        in_c,
-        out_c,
-        kernel: 3,
-        stride: 1,
-        pad: 1,
-        relu: true,
-        tiles: None,
-        staging: Default::default(),
-    };
+    let (direct, wino) = convs(batch, per_pass, Size::new(w, h), in_c, out_c);
     let mut rng = Rng::new(11);
     let (x_len, out_len) = (batch * h * w * in_c, batch * h * w * out_c);
     let x = rng.vec(x_len, -1.0, 1.0);
