@@ -3,6 +3,7 @@
 //!     cargo run --release --example tile_sweep -- attention [TQxTKxWG,...] [NxHEADSxHEAD_DIM]
 //!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN[xWG_XxWG_Y],...]]
 //!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN[xWG_XxWG_Y],...]]
+//!     cargo run --release --example tile_sweep -- winograd [HxWxCIxCO]
 //!
 //! Tiles with a workgroup of one row of whole subgroups and rows a multiple of the subgroup run
 //! the subgroup-shared kernels where the engine's tuning has them (llvmpipe with SUBGROUP).
@@ -15,6 +16,7 @@ use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
+use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
 use dsup_wgpu::Size;
 use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
 
@@ -136,6 +138,64 @@ fn main() -> anyhow::Result<()> {
                     });
                 let disp = mm.build(&e, MatmulIo::new(&a, &b, &c))?;
                 report(&e, &format!("matmul {tm}x{tn} wg{wx}x{wy}"), &disp)?;
+            }
+        }
+        "winograd" => {
+            // HxWxCIxCO of the input; default a layer-1 conv of the full-size R34. Each of the
+            // three steps is timed on its own, with the scratch the ResNet gives it (the
+            // products texture-only where the GEMMs read mirrors).
+            let dims: Vec<usize> = std::env::args()
+                .nth(2)
+                .unwrap_or_else(|| "128x512x64x64".into())
+                .split('x')
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            anyhow::ensure!(dims.len() == 4, "winograd shape is HxWxCIxCO");
+            let wg = Winograd3x3 {
+                batch: 1,
+                size: Size::new(dims[1], dims[0]),
+                in_c: dims[2],
+                out_c: dims[3],
+                relu: true,
+                max_images_per_pass: None,
+            };
+            let x = filled(&e, dims[0] * dims[1] * dims[2])?;
+            let raw: Vec<f32> = (0..dims[3] * dims[2] * 9)
+                .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+                .collect();
+            let u = e.upload_f32(
+                "u",
+                &transform_weights(&raw, dims[3], dims[2]),
+                &[raw.len() * 4],
+            )?;
+            let b = filled(&e, dims[3])?;
+            let o = e.tensor("o", &[dims[0] * dims[1] * dims[3]])?;
+            let (v_len, m_len) = wg.scratch_len(&e);
+            let m = if e.tuning().storage_activations {
+                e.tensor("m", &[m_len])?
+            } else {
+                e.texture_tensor("m", &[m_len])?
+            };
+            let scratch = WinogradScratch {
+                v: e.tensor("v", &[v_len])?,
+                m,
+            };
+            let io = WinogradIo {
+                conv: ConvIo {
+                    input: &x,
+                    weight: &u,
+                    bias: &b,
+                    residual: Some(&x).filter(|_| dims[2] == dims[3]),
+                    output: &o,
+                },
+                scratch: &scratch,
+            };
+            let steps = wg.build(&e, io)?;
+            for (name, d) in ["input transform", "GEMMs", "output transform"]
+                .iter()
+                .zip(&steps)
+            {
+                report(&e, &format!("winograd {name}"), d)?;
             }
         }
         _ => {

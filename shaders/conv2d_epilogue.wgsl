@@ -24,6 +24,19 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// The flags are compiled in where the tuning says so (`Tuning::compiled_flags`: llvmpipe runs
+// both sides of every `if` under a lane mask, so a branch a flag switches off still costs),
+// else read from the uniform.
+const FLAGS_COMPILED: u32 = 0u; // spec
+const FLAGS: u32 = 0u; // spec
+
+fn flag(f: u32) -> bool {
+    if (FLAGS_COMPILED == 1u) {
+        return (FLAGS & f) != 0u;
+    }
+    return (p.flags & f) != 0u;
+}
 // mirror 2 weight texel_w
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> residual: array<f32>;
@@ -38,12 +51,12 @@ fn put4(v: vec4<f32>, b: vec4<f32>, pix: u32, npix: u32, co4: u32) {
     }
     let at = pix * p.out_c + co;
     var r = v + b;
-    if ((p.flags & FLAG_RESIDUAL) != 0u) {
+    if (flag(FLAG_RESIDUAL)) {
         let last = p.out_c - 1u - co;
         r = r + vec4<f32>(residual[at], residual[at + min(1u, last)], residual[at + min(2u, last)],
                           residual[at + min(3u, last)]);
     }
-    if ((p.flags & FLAG_RELU) != 0u) {
+    if (flag(FLAG_RELU)) {
         r = max(r, vec4<f32>(0.0));
     }
     dst[at] = r.x;

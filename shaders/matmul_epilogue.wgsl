@@ -35,6 +35,19 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// The flags are compiled in where the tuning says so (`Tuning::compiled_flags`: llvmpipe runs
+// both sides of every `if` under a lane mask, so a branch a flag switches off still costs),
+// else read from the uniform.
+const FLAGS_COMPILED: u32 = 0u; // spec
+const FLAGS: u32 = 0u; // spec
+
+fn flag(f: u32) -> bool {
+    if (FLAGS_COMPILED == 1u) {
+        return (FLAGS & f) != 0u;
+    }
+    return (p.flags & f) != 0u;
+}
 // mirror 2 b_tex texel_b
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 // C and R are float arrays viewed as vec4s: a vec4 store is one per-lane loop on lavapipe where
@@ -88,10 +101,10 @@ fn gelu(x: f32) -> f32 {
 }
 
 fn activated4(r: vec4<f32>) -> vec4<f32> {
-    if ((p.flags & FLAG_GELU) != 0u) {
+    if (flag(FLAG_GELU)) {
         return vec4<f32>(gelu(r.x), gelu(r.y), gelu(r.z), gelu(r.w));
     }
-    if ((p.flags & FLAG_RELU) != 0u) {
+    if (flag(FLAG_RELU)) {
         return max(r, vec4<f32>(0.0));
     }
     return r;
@@ -113,8 +126,8 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
     let at = row * p.c_stride + col;
     var r = v + b;
     let ra = z * p.r_batch + at;
-    let vec4_rows = (p.flags & FLAG_VEC4_ROWS) != 0u;
-    if ((p.flags & FLAG_ADDEND) != 0u) {
+    let vec4_rows = flag(FLAG_VEC4_ROWS);
+    if (flag(FLAG_ADDEND)) {
         if (vec4_rows) {
             r = r + addend[ra >> 2u];
         } else {
@@ -124,7 +137,7 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
         }
     }
     r = activated4(r);
-    if ((p.flags & FLAG_DISCARD) != 0u) {
+    if (flag(FLAG_DISCARD)) {
         return r;
     }
     let ca = p.c_offset + z * p.c_batch + at;
@@ -154,7 +167,7 @@ fn addend_at(i: u32) -> f32 {
 
 fn bias4(col4: u32) -> vec4<f32> {
     var b = vec4<f32>(0.0);
-    if ((p.flags & FLAG_BIAS) != 0u) {
+    if (flag(FLAG_BIAS)) {
         let col = col4 * 4u;
         let last = p.n - 1u;
         b = vec4<f32>(bias[min(col, last)], bias[min(col + 1u, last)], bias[min(col + 2u, last)],

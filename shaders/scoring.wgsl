@@ -55,6 +55,19 @@ const IMI: u32 = 8u;
 const FLAG_STABLE: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// The flags are compiled in where the tuning says so (`Tuning::compiled_flags`: llvmpipe runs
+// both sides of every `if` under a lane mask, so a branch a flag switches off still costs),
+// else read from the uniform.
+const FLAGS_COMPILED: u32 = 0u; // spec
+const FLAGS: u32 = 0u; // spec
+
+fn flag(f: u32) -> bool {
+    if (FLAGS_COMPILED == 1u) {
+        return (FLAGS & f) != 0u;
+    }
+    return (p.flags & f) != 0u;
+}
 @group(0) @binding(1) var<storage, read> logits: array<f32>;
 @group(0) @binding(2) var<storage, read_write> score: array<f32>;
 
@@ -69,7 +82,7 @@ fn log_or_neg_inf(x: f32) -> f32 {
 }
 
 fn log_sigmoid(x: f32) -> f32 {
-    if ((p.flags & FLAG_STABLE) != 0u) {
+    if (flag(FLAG_STABLE)) {
         return min(x, 0.0) - log(1.0 + exp(-abs(x)));
     }
     return log_or_neg_inf(1.0 / (1.0 + exp(-x)));
@@ -81,7 +94,7 @@ fn log_sigmoid(x: f32) -> f32 {
 fn log_group(b: u32, i: u32) -> f32 {
     let x = vec4<f32>(logit(b, TTC, i), logit(b, EP, i), logit(b, LK, i), logit(b, HC, i));
     let c = vec4<f32>(p.c_ttc, p.c_ep, p.c_lk, p.c_hc);
-    if ((p.flags & FLAG_STABLE) == 0u) {
+    if (!flag(FLAG_STABLE)) {
         let s = 1.0 / (1.0 + exp(-x));
         return log_or_neg_inf(dot(c, s));
     }
@@ -180,7 +193,7 @@ fn main(
     let total = workgroup_sum(sum, lid);
     let inv_total = 1.0 / total;
     let log_total = log(total);
-    let stable = (p.flags & FLAG_STABLE) != 0u;
+    let stable = flag(FLAG_STABLE);
     let part_end = min((wid.x + 1u) * p.part_len, p.n);
     for (var i = wid.x * p.part_len + lid; i < part_end; i += WG) {
         let z = logit(b, IMI, i) - gmax;

@@ -70,6 +70,28 @@ fn selected_trajectory_and_top_k_match_pytorch() {
             p.vocabulary_entry(plan.vocab_index)
         );
     }
+    assert_flags_compiled_as_tuned(engine());
+}
+
+/// Every pipeline of the kernels with epilogue flags (bias, addend, residual, activation) has
+/// them compiled in exactly where the engine's tuning says so (`Tuning::compiled_flags`:
+/// llvmpipe), and reads them from its uniform elsewhere.
+fn assert_flags_compiled_as_tuned(e: &Engine) {
+    let want = e.tuning().compiled_flags;
+    let mut checked = 0;
+    for (name, specs) in e.pipelines_per_kernel() {
+        let flagged = ["matmul", "conv2d", "winograd_out", "layernorm", "scoring"]
+            .iter()
+            .any(|k| name.starts_with(k));
+        for spec in specs.iter().filter(|_| flagged) {
+            let compiled = spec
+                .entries()
+                .any(|(n, v)| n == "FLAGS_COMPILED" && v == "1u");
+            assert_eq!(compiled, want, "{name} {spec:?}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 0, "no kernel with flags was compiled");
 }
 
 #[test]
@@ -157,6 +179,7 @@ fn the_gpu_tuned_kernels_select_pytorchs_trajectories() {
         "one invocation per row: {compiled:?}"
     );
     assert!(!compiled.contains_key("matmul_tex"), "{compiled:?}");
+    assert_flags_compiled_as_tuned(e);
 }
 
 #[test]

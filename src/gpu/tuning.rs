@@ -92,6 +92,14 @@ pub struct Tuning {
     /// (Vulkan; not measured on its GL driver). Off on a device with fewer than
     /// [`MAX_MIRRORS_PER_KERNEL`] storage textures per shader stage.
     pub storage_mirrors: bool,
+    /// Kernels with epilogue flags (bias, addend, residual, ReLU, GELU) get them compiled in,
+    /// one pipeline per combination, instead of reading them from their uniform: llvmpipe
+    /// runs both sides of every `if` under a lane mask, even a condition every lane shares,
+    /// so a branch a flag switches off still costs (the exact GELU and the unaligned-store and
+    /// addend paths took 38% of a 147456x64x64 GEMM that used none of them). GPUs branch on
+    /// uniforms, and other software adapters keep one pipeline per kernel (their compile
+    /// times).
+    pub compiled_flags: bool,
 }
 
 impl Tuning {
@@ -135,6 +143,7 @@ impl Tuning {
                 && backend == wgpu::Backend::Vulkan
                 && limits.max_storage_textures_per_shader_stage >= MAX_MIRRORS_PER_KERNEL
                 && !cfg!(target_arch = "wasm32"),
+            compiled_flags: class == AdapterClass::Llvmpipe,
         }
     }
 }
@@ -144,7 +153,7 @@ impl std::fmt::Display for Tuning {
         let yes_no = |on: bool| if on { "yes" } else { "no" };
         write!(
             f,
-            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {}, operand fetches shared by subgroups: {}, mirrors read as storage textures: {})",
+            "{:?} (workgroup-memory GEMMs, convs and attention: {}, activations from storage buffers: {}, subgroup reductions: {}, f16 arithmetic: {}, operand fetches shared by subgroups: {}, mirrors read as storage textures: {}, epilogue flags compiled in: {})",
             self.class,
             yes_no(self.workgroup_memory),
             yes_no(self.storage_activations),
@@ -155,6 +164,7 @@ impl std::fmt::Display for Tuning {
                 lanes => format!("{lanes} lanes"),
             },
             yes_no(self.storage_mirrors),
+            yes_no(self.compiled_flags),
         )
     }
 }
@@ -172,7 +182,7 @@ mod tests {
         assert!(gpu.workgroup_memory && gpu.storage_activations && gpu.parallel_scans);
         assert!(gpu.subgroups && gpu.f16_arithmetic);
         assert_eq!(gpu.subgroup_operands, 0);
-        assert!(!gpu.storage_mirrors);
+        assert!(!gpu.storage_mirrors && !gpu.compiled_flags);
         let bare = Tuning::new(
             AdapterClass::Gpu,
             vulkan,
@@ -192,6 +202,7 @@ mod tests {
             };
             assert_eq!(t.subgroup_operands, shared, "{class:?}");
             assert_eq!(t.storage_mirrors, class == AdapterClass::Llvmpipe);
+            assert_eq!(t.compiled_flags, class == AdapterClass::Llvmpipe);
         }
         // Storage-texture reads were measured on lavapipe only, not on llvmpipe's GL driver.
         let gl = Tuning::new(

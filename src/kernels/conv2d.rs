@@ -4,7 +4,7 @@
 use bytemuck::{Pod, Zeroable};
 
 use super::matmul::{BLayout, Staging, Tiles};
-use super::{bit, groups, require, require_len, storage_bindable, to_u32};
+use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel};
 use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -255,6 +255,7 @@ impl Conv2d {
         require(tiles.tn.is_multiple_of(4), what, || {
             format!("tile width {} must be a multiple of 4", tiles.tn)
         })?;
+        let flags = bit(io.residual.is_some(), flag::RESIDUAL) | bit(self.relu, flag::RELU);
         let params = Params {
             in_h: to_u32(what, in_h)?,
             in_w: to_u32(what, in_w)?,
@@ -267,7 +268,7 @@ impl Conv2d {
             stride: to_u32(what, self.stride)?,
             pad: to_u32(what, self.pad)?,
             batch: to_u32(what, self.batch)?,
-            flags: bit(io.residual.is_some(), flag::RESIDUAL) | bit(self.relu, flag::RELU),
+            flags,
         };
         let (kernel, spec) = match self.staged_depth(engine, &io, tiles)? {
             Some(bk4) => (&STAGED, tiles.tex_spec().with("BK4", bk4)),
@@ -277,6 +278,7 @@ impl Conv2d {
                 (kernel, tiles.register_spec(lanes.unwrap_or(1)))
             }
         };
+        let spec = with_flags(engine, spec, flags);
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(
             what,

@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{bit, groups, reads_storage, require, require_len, to_u32, with_storage};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags, with_storage};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -154,7 +154,7 @@ impl LayerNorm {
         };
         engine.dispatch(DispatchDesc {
             kernel,
-            spec,
+            spec: with_flags(engine, spec, params.flags),
             params: bytemuck::bytes_of(&params),
             // Without y the binding still needs a texture: x's, already read.
             tensors: &[io.x, io.y.unwrap_or(io.x), io.gamma, io.beta, io.out],

@@ -90,6 +90,17 @@ pub(crate) fn with_storage(spec: Spec, storage: bool) -> Spec {
         .with("MIRROR", u32::from(!storage))
 }
 
+/// `spec` with a kernel's epilogue `flags` compiled in where the tuning asks for it
+/// (`Tuning::compiled_flags`, llvmpipe: its masked `if`s pay for branches a flag switches
+/// off); the uniform carries them too, which is where the kernel reads them otherwise.
+pub(crate) fn with_flags(engine: &Engine, spec: Spec, flags: u32) -> Spec {
+    if engine.tuning().compiled_flags {
+        spec.with("FLAGS_COMPILED", 1u32).with("FLAGS", flags)
+    } else {
+        spec
+    }
+}
+
 /// `flag` when `on`: one bit of a uniform's `flags`.
 pub(crate) fn bit(on: bool, flag: u32) -> u32 {
     if on {

@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{bit, require, require_len, to_u32};
+use super::{bit, require, require_len, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -94,9 +94,13 @@ impl Score {
         let subgroups = engine.tuning().subgroups;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
-            spec: Spec::new()
-                .with("SUBGROUPS", u32::from(subgroups))
-                .with("NO_SUBGROUPS", u32::from(!subgroups)),
+            spec: with_flags(
+                engine,
+                Spec::new()
+                    .with("SUBGROUPS", u32::from(subgroups))
+                    .with("NO_SUBGROUPS", u32::from(!subgroups)),
+                params.flags,
+            ),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.logits, io.scores],
             groups: [to_u32(what, parts)?, to_u32(what, batch)?, 1],

@@ -3,7 +3,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{bit, groups, require, require_len, to_u32};
+use super::{bit, groups, require, require_len, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -131,7 +131,7 @@ impl SqueezeExcite {
         let unused = engine.unused_storage()?;
         engine.dispatch(DispatchDesc {
             kernel: &EXCITE,
-            spec: Spec::new(),
+            spec: with_flags(engine, Spec::new(), params.flags),
             params: bytemuck::bytes_of(&params),
             tensors: &[
                 io.input,

@@ -9,7 +9,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::conv2d::{flag, ConvIo, EPILOGUE_HOST};
 use super::matmul::{BLayout, Matmul, MatmulIo};
-use super::{bit, groups, reads_storage, require, require_len, to_u32, with_storage};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags, with_storage};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
@@ -260,7 +260,11 @@ impl Winograd3x3 {
                 } else {
                     &OUTPUT
                 },
-                spec: with_storage(Spec::new(), storage_out),
+                spec: with_flags(
+                    engine,
+                    with_storage(Spec::new(), storage_out),
+                    output_params.flags,
+                ),
                 params: bytemuck::bytes_of(&output_params),
                 // Without a residual the binding still needs a texture: m's, already fresh.
                 tensors: &[&scratch.m, bias, residual.unwrap_or(&scratch.m), output],

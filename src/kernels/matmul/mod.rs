@@ -1,6 +1,6 @@
 //! `C = A·Wᵀ (+bias)(ReLU or GELU)` and `C = A·B`: every Linear layer, the fused head GEMMs and 1×1 convs.
 
-use super::{bit, groups, require, require_len, storage_bindable, to_u32};
+use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
@@ -472,16 +472,18 @@ impl Matmul {
         })?;
         let addend_batch = io.addend.map_or(0, |_| self.addend_batch);
         let vec4_rows = vec && self.whole_vec4_rows(io.addend.map(|_| addend_batch));
+        let flags = bit(io.bias.is_some(), flag::BIAS)
+            | bit(self.relu, flag::RELU)
+            | bit(self.gelu, flag::GELU)
+            | bit(io.addend.is_some(), flag::ADDEND)
+            | bit(vec4_rows, flag::VEC4_ROWS)
+            | bit(io.discard_c, flag::DISCARD);
+        let spec = with_flags(engine, spec, flags);
         let params = Params {
             m: to_u32(what, self.m)?,
             n: to_u32(what, self.n)?,
             k: to_u32(what, self.k)?,
-            flags: bit(io.bias.is_some(), flag::BIAS)
-                | bit(self.relu, flag::RELU)
-                | bit(self.gelu, flag::GELU)
-                | bit(io.addend.is_some(), flag::ADDEND)
-                | bit(vec4_rows, flag::VEC4_ROWS)
-                | bit(io.discard_c, flag::DISCARD),
+            flags,
             a_stride: to_u32(what, self.a_stride / div)?,
             a_offset: to_u32(what, self.a_offset / div)?,
             c_stride: to_u32(what, self.c_stride)?,
