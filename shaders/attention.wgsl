@@ -49,6 +49,9 @@ const REGISTERS: u32 = 1u; // spec
 const KV_TILE: u32 = 32u; // spec
 const SHARED: u32 = 0u; // spec
 const UNSHARED: u32 = 1u; // spec
+// 1: the keys fill whole tiles of TK, so no tile has keys past the end to mask (compiled in on
+// llvmpipe, `Tuning::compiled_flags`, whose masked selects cost even where nothing is masked).
+const WHOLE_KEY_TILES: u32 = 0u; // spec
 
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;
@@ -157,7 +160,7 @@ fn main(
         // end unroll
         // unroll jj < TK
         let j{jj} = min(j0 + {jj}u, p.nk - 1u);
-        let ok{jj} = j0 + {jj}u < p.nk;
+        let ok{jj} = WHOLE_KEY_TILES == 1u || j0 + {jj}u < p.nk;
         // unroll d < HD4
         // unroll u < UNSHARED
         let k{jj}_{d} = load_k(k_base, j{jj}, {d}u);

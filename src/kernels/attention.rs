@@ -355,6 +355,9 @@ impl Attention {
             .with("TK", tiles.tk)
             .with("HD4", to_u32(what, self.head_dim / 4)?)
             .with("WG", tiles.wg);
+        if engine.tuning().compiled_flags && self.nk.is_multiple_of(tiles.tk as usize) {
+            spec = spec.with("WHOLE_KEY_TILES", 1u32);
+        }
         let kernel = match self.effective_staging(engine, &io, tiles)? {
             KvStaging::Workgroup { kv_tile } => {
                 spec = spec

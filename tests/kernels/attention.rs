@@ -112,6 +112,17 @@ fn cross_attention_any_lengths() {
     {
         check(Attention::new(nq, nk, 8, 32), false, 1.0, i as u64);
     }
+    // Where the tuning compiles such choices in, 1024 keys (whole tiles) ran without the
+    // masking of keys past the end, and 1031 with it.
+    if engine().tuning().compiled_flags {
+        let specs = &engine().pipelines_per_kernel()["attention"];
+        let whole = |s: &&dsup_wgpu::gpu::shader::Spec| {
+            s.entries()
+                .any(|(n, v)| n == "WHOLE_KEY_TILES" && v == "1u")
+        };
+        assert!(specs.iter().any(|s| whole(&s)), "{specs:?}");
+        assert!(specs.iter().any(|s| !whole(&s)), "{specs:?}");
+    }
 }
 
 #[test]
