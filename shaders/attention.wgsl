@@ -160,7 +160,7 @@ fn main(
         // end unroll
         // unroll jj < TK
         let j{jj} = min(j0 + {jj}u, p.nk - 1u);
-        let ok{jj} = WHOLE_KEY_TILES == 1u || j0 + {jj}u < p.nk;
+        let ok{jj} = (WHOLE_KEY_TILES == 1u) | (j0 + {jj}u < p.nk);
         // unroll d < HD4
         // unroll u < UNSHARED
         let k{jj}_{d} = load_k(k_base, j{jj}, {d}u);
