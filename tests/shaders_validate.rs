@@ -393,6 +393,37 @@ fn specialised_variants_validate() {
     }
 }
 
+/// The variants llvmpipe's tuning compiles (`Tuning::compiled_flags`): every kernel with
+/// epilogue flags reads them only through `flag()`, and validates with them compiled in, all
+/// off and all on; attention validates with its keys in whole tiles.
+#[test]
+fn compiled_flag_variants_validate() {
+    let mut flagged = 0;
+    for k in ALL {
+        let plain = expand(k, &Spec::new());
+        if !plain.contains("flags: u32") {
+            continue;
+        }
+        assert!(
+            plain.contains("const FLAGS_COMPILED") && plain.matches("p.flags").count() == 1,
+            "{}: flags read past flag()",
+            k.name
+        );
+        for flags in [0u32, u32::MAX] {
+            let spec = own_variant(k)
+                .with("FLAGS_COMPILED", 1u32)
+                .with("FLAGS", flags);
+            validate(&format!("{}[FLAGS {flags:#x}]", k.name), &expand(k, &spec));
+        }
+        flagged += 1;
+    }
+    assert!(flagged >= 8, "{flagged} kernels with flags");
+    for k in ALL.iter().filter(|k| k.name.starts_with("attention")) {
+        let spec = own_variant(k).with("WHOLE_KEY_TILES", 1u32);
+        validate(&format!("{}[whole key tiles]", k.name), &expand(k, &spec));
+    }
+}
+
 #[test]
 fn host_constants_are_checked() {
     // Every `= host;` value comes from the Rust side: a kernel missing one does not expand.

@@ -278,7 +278,7 @@ impl Conv2d {
                 (kernel, tiles.register_spec(lanes.unwrap_or(1)))
             }
         };
-        let spec = with_flags(engine, spec, flags);
+        let spec = with_flags(engine, kernel, spec, flags);
         let gx = groups(what, self.out_c, (tiles.tn * tiles.wg_x) as usize)?;
         let gy = groups(
             what,

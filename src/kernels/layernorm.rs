@@ -154,7 +154,7 @@ impl LayerNorm {
         };
         engine.dispatch(DispatchDesc {
             kernel,
-            spec: with_flags(engine, spec, params.flags),
+            spec: with_flags(engine, kernel, spec, params.flags),
             params: bytemuck::bytes_of(&params),
             // Without y the binding still needs a texture: x's, already read.
             tensors: &[io.x, io.y.unwrap_or(io.x), io.gamma, io.beta, io.out],

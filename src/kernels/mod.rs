@@ -90,15 +90,22 @@ pub(crate) fn with_storage(spec: Spec, storage: bool) -> Spec {
         .with("MIRROR", u32::from(!storage))
 }
 
-/// `spec` with a kernel's epilogue `flags` compiled in where the tuning asks for it
+/// `spec` with `kernel`'s epilogue `flags` compiled in where the tuning asks for it
 /// (`Tuning::compiled_flags`, llvmpipe: its masked `if`s pay for branches a flag switches
-/// off); the uniform carries them too, which is where the kernel reads them otherwise.
-pub(crate) fn with_flags(engine: &Engine, spec: Spec, flags: u32) -> Spec {
-    if engine.tuning().compiled_flags {
-        spec.with("FLAGS_COMPILED", 1u32).with("FLAGS", flags)
-    } else {
-        spec
+/// off); the uniform carries them too, which is where the kernel reads them otherwise. Only
+/// the flags the kernel declares (its `FLAG_*` host constants) are compiled in, so flags it
+/// ignores do not make identical pipelines.
+pub(crate) fn with_flags(engine: &Engine, kernel: &Kernel, spec: Spec, flags: u32) -> Spec {
+    if !engine.tuning().compiled_flags {
+        return spec;
     }
+    let declared = kernel
+        .host
+        .iter()
+        .filter(|(name, _)| name.starts_with("FLAG_"))
+        .fold(0, |mask, (_, bit)| mask | bit);
+    spec.with("FLAGS_COMPILED", 1u32)
+        .with("FLAGS", flags & declared)
 }
 
 /// `flag` when `on`: one bit of a uniform's `flags`.

@@ -96,6 +96,7 @@ impl Score {
             kernel: &KERNEL,
             spec: with_flags(
                 engine,
+                &KERNEL,
                 Spec::new()
                     .with("SUBGROUPS", u32::from(subgroups))
                     .with("NO_SUBGROUPS", u32::from(!subgroups)),

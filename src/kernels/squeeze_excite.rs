@@ -131,7 +131,7 @@ impl SqueezeExcite {
         let unused = engine.unused_storage()?;
         engine.dispatch(DispatchDesc {
             kernel: &EXCITE,
-            spec: with_flags(engine, Spec::new(), params.flags),
+            spec: with_flags(engine, &EXCITE, Spec::new(), params.flags),
             params: bytemuck::bytes_of(&params),
             tensors: &[
                 io.input,

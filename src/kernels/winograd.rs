@@ -254,14 +254,16 @@ impl Winograd3x3 {
                 _pad: [0; 3],
             };
             let storage_out = reads_storage(engine, &[&scratch.m, residual.unwrap_or(&scratch.m)]);
+            let output_kernel = if storage_out {
+                &OUTPUT_STORAGE
+            } else {
+                &OUTPUT
+            };
             work.push(engine.dispatch(DispatchDesc {
-                kernel: if storage_out {
-                    &OUTPUT_STORAGE
-                } else {
-                    &OUTPUT
-                },
+                kernel: output_kernel,
                 spec: with_flags(
                     engine,
+                    output_kernel,
                     with_storage(Spec::new(), storage_out),
                     output_params.flags,
                 ),

@@ -1,7 +1,7 @@
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, KvStaging, View};
 
 use crate::common::{assert_close, engine, on_both_mirror_reads, reference, Rng};
-use dsup_wgpu::Engine;
+use dsup_wgpu::{Engine, EngineOptions};
 
 /// Checks one attention against the f64 reference; returns the kernel variant that ran.
 fn check(a: Attention, packed_qkv: bool, spread: f32, seed: u64) -> String {
@@ -112,16 +112,26 @@ fn cross_attention_any_lengths() {
     {
         check(Attention::new(nq, nk, 8, 32), false, 1.0, i as u64);
     }
-    // Where the tuning compiles such choices in, 1024 keys (whole tiles) ran without the
-    // masking of keys past the end, and 1031 with it.
-    if engine().tuning().compiled_flags {
-        let specs = &engine().pipelines_per_kernel()["attention"];
-        let whole = |s: &&dsup_wgpu::gpu::shader::Spec| {
-            s.entries()
-                .any(|(n, v)| n == "WHOLE_KEY_TILES" && v == "1u")
+    // Where the tuning compiles such choices in, keys that fill whole tiles (1024) run
+    // without the masking of keys past the end and 1031 keys with it; on an engine of its
+    // own, so that no other test's pipelines count.
+    let own = Engine::new(&EngineOptions::default()).expect("a wgpu adapter");
+    if own.tuning().compiled_flags {
+        let whole_tiles = |e: &Engine| -> Vec<bool> {
+            e.pipelines_per_kernel()["attention"]
+                .iter()
+                .map(|s| {
+                    s.entries()
+                        .any(|(n, v)| n == "WHOLE_KEY_TILES" && v == "1u")
+                })
+                .collect()
         };
-        assert!(specs.iter().any(|s| whole(&s)), "{specs:?}");
-        assert!(specs.iter().any(|s| !whole(&s)), "{specs:?}");
+        check_on(&own, Attention::new(300, 1024, 8, 32), false, 1.0, 3);
+        assert_eq!(whole_tiles(&own), [true]);
+        check_on(&own, Attention::new(5, 1031, 8, 32), false, 1.0, 4);
+        let mut both = whole_tiles(&own);
+        both.sort();
+        assert_eq!(both, [false, true]);
     }
 }
 

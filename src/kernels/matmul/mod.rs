@@ -478,7 +478,7 @@ impl Matmul {
             | bit(io.addend.is_some(), flag::ADDEND)
             | bit(vec4_rows, flag::VEC4_ROWS)
             | bit(io.discard_c, flag::DISCARD);
-        let spec = with_flags(engine, spec, flags);
+        let spec = with_flags(engine, kernel, spec, flags);
         let params = Params {
             m: to_u32(what, self.m)?,
             n: to_u32(what, self.n)?,
