@@ -35,19 +35,6 @@ const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-
-// The flags are compiled in where the tuning says so (`Tuning::compiled_flags`: llvmpipe runs
-// both sides of every `if` under a lane mask, so a branch a flag switches off still costs),
-// else read from the uniform.
-const FLAGS_COMPILED: u32 = 0u; // spec
-const FLAGS: u32 = 0u; // spec
-
-fn flag(f: u32) -> bool {
-    if (FLAGS_COMPILED == 1u) {
-        return (FLAGS & f) != 0u;
-    }
-    return (p.flags & f) != 0u;
-}
 // mirror 2 b_tex texel_b
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 // C and R are float arrays viewed as vec4s: a vec4 store is one per-lane loop on lavapipe where

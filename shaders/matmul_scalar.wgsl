@@ -31,19 +31,6 @@ const FLAG_RELU: u32 = host;
 const FLAG_ADDEND: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-
-// The flags are compiled in where the tuning says so (`Tuning::compiled_flags`: llvmpipe runs
-// both sides of every `if` under a lane mask, so a branch a flag switches off still costs),
-// else read from the uniform.
-const FLAGS_COMPILED: u32 = 0u; // spec
-const FLAGS: u32 = 0u; // spec
-
-fn flag(f: u32) -> bool {
-    if (FLAGS_COMPILED == 1u) {
-        return (FLAGS & f) != 0u;
-    }
-    return (p.flags & f) != 0u;
-}
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;

@@ -80,9 +80,9 @@ fn assert_flags_compiled_as_tuned(e: &Engine) {
     let want = e.tuning().compiled_flags;
     let mut checked = 0;
     for (name, specs) in e.pipelines_per_kernel() {
-        let flagged = ["matmul", "conv2d", "winograd_out", "layernorm", "scoring"]
+        let flagged = dsup_wgpu::kernels::ALL
             .iter()
-            .any(|k| name.starts_with(k));
+            .any(|k| k.name == name && k.source.contains("fn flag("));
         for spec in specs.iter().filter(|_| flagged) {
             let compiled = spec
                 .entries()

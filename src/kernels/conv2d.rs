@@ -22,7 +22,8 @@ pub(crate) const KERNEL: Kernel = Kernel {
     name: "conv2d",
     source: concat!(
         include_str!("../../shaders/conv2d.wgsl"),
-        include_str!("../../shaders/conv2d_epilogue.wgsl")
+        include_str!("../../shaders/conv2d_epilogue.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
     ),
     entry: "main",
     bindings: &[
@@ -50,7 +51,8 @@ pub(crate) const STAGED: Kernel = Kernel {
     name: "conv2d_staged",
     source: concat!(
         include_str!("../../shaders/conv2d_staged.wgsl"),
-        include_str!("../../shaders/conv2d_epilogue.wgsl")
+        include_str!("../../shaders/conv2d_epilogue.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
     ),
     entry: "main",
     bindings: &[

@@ -17,7 +17,10 @@ const BINDINGS: &[Access] = &[
 ];
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "layernorm",
-    source: include_str!("../../shaders/layernorm.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/layernorm.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
     entry: "main",
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
@@ -26,7 +29,10 @@ pub(crate) const KERNEL: Kernel = Kernel {
 /// The workgroup-per-row kernel reading x and y from storage buffers (GPUs).
 pub(crate) const WIDE_STORAGE: Kernel = Kernel {
     name: "layernorm_wide_storage",
-    source: include_str!("../../shaders/layernorm_wide.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/layernorm_wide.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
     entry: "main",
     bindings: &[
         Access::Uniform,
@@ -42,7 +48,10 @@ pub(crate) const WIDE_STORAGE: Kernel = Kernel {
 /// A workgroup per row, for rows too wide for one invocation's registers.
 pub(crate) const WIDE: Kernel = Kernel {
     name: "layernorm_wide",
-    source: include_str!("../../shaders/layernorm_wide.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/layernorm_wide.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
     entry: "main",
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),

@@ -9,7 +9,10 @@ use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "scoring",
-    source: include_str!("../../shaders/scoring.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/scoring.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
     entry: "main",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
     params_bytes: std::mem::size_of::<Params>(),

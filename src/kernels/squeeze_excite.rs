@@ -9,7 +9,10 @@ use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const FLAG_RESIDUAL: u32 = 1;
-const SOURCE: &str = include_str!("../../shaders/squeeze_excite.wgsl");
+const SOURCE: &str = concat!(
+    include_str!("../../shaders/squeeze_excite.wgsl"),
+    include_str!("../../shaders/flags.wgsl")
+);
 const BINDINGS: &[Access] = &[
     Access::Uniform,
     Access::Read,
@@ -106,7 +109,8 @@ impl SqueezeExcite {
         let unused = engine.unused_storage()?;
         engine.dispatch(DispatchDesc {
             kernel: &MEAN,
-            spec: Spec::new(),
+            // It shares the excitation's source, flags included, and reads none of them.
+            spec: with_flags(engine, &MEAN, Spec::new(), params.flags),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.input, &unused, &unused, io.mean],
             groups: [

@@ -46,7 +46,10 @@ pub(crate) const INPUT_STORAGE: Kernel = Kernel {
 /// The output transform reading the products and the residual from storage buffers (GPUs).
 pub(crate) const OUTPUT_STORAGE: Kernel = Kernel {
     name: "winograd_out_storage",
-    source: include_str!("../../shaders/winograd_out.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/winograd_out.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
     entry: "main",
     bindings: &[
         Access::Uniform,
@@ -61,7 +64,10 @@ pub(crate) const OUTPUT_STORAGE: Kernel = Kernel {
 
 pub(crate) const OUTPUT: Kernel = Kernel {
     name: "winograd_out",
-    source: include_str!("../../shaders/winograd_out.wgsl"),
+    source: concat!(
+        include_str!("../../shaders/winograd_out.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
     entry: "main",
     bindings: &[
         Access::Uniform,

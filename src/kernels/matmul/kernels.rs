@@ -4,16 +4,24 @@ use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::shader::{Access, Kernel};
 
-const SOURCE: &str = include_str!("../../../shaders/matmul.wgsl");
+const SOURCE: &str = concat!(
+    include_str!("../../../shaders/matmul.wgsl"),
+    include_str!("../../../shaders/flags.wgsl")
+);
 const TEX_SOURCE: &str = concat!(
     include_str!("../../../shaders/matmul_tex.wgsl"),
-    include_str!("../../../shaders/matmul_epilogue.wgsl")
+    include_str!("../../../shaders/matmul_epilogue.wgsl"),
+    include_str!("../../../shaders/flags.wgsl")
 );
 const STAGED_SOURCE: &str = concat!(
     include_str!("../../../shaders/matmul_staged.wgsl"),
-    include_str!("../../../shaders/matmul_epilogue.wgsl")
+    include_str!("../../../shaders/matmul_epilogue.wgsl"),
+    include_str!("../../../shaders/flags.wgsl")
 );
-const SCALAR_SOURCE: &str = include_str!("../../../shaders/matmul_scalar.wgsl");
+const SCALAR_SOURCE: &str = concat!(
+    include_str!("../../../shaders/matmul_scalar.wgsl"),
+    include_str!("../../../shaders/flags.wgsl")
+);
 
 /// Bits of `Params::flags`.
 pub(super) mod flag {
