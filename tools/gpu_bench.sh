@@ -9,9 +9,15 @@
 # adapter, frame time and FPS at batch 1, the stage table, and frames/s at batch 4 and 8, for
 # f32 weights, f16 weights and f16 arithmetic, then the kernel benchmarks (each kernel's GFLOP/s
 # and, with DSUP_PEAK_GFLOPS set to the GPU's f32 peak, its share of it; the stage tables get
-# the same share). It prints the engine's tuning (`info`): on a GPU, the workgroup-memory GEMMs. Fails if only a software adapter is found. On a machine without network
-# or Rust, set DSUP_WGPU_BIN to a prebuilt binary (target/release/dsup-wgpu from a machine like
-# it) and pass a weight file.
+# the same share). It prints the engine's tuning (`info`): on a GPU, the workgroup-memory GEMMs.
+# Fails if only a software adapter is found; a configuration that fails is reported and the
+# others still run (the exit status is then 1).
+#
+# On a machine without network or Rust, run tools/pack_for_gpu.sh where both are and copy the
+# checkout with its .gpu/ folder: without cargo this script takes .gpu/dsup-wgpu (or
+# DSUP_WGPU_BIN), and where no Vulkan loader is installed it unpacks the packed one into
+# .gpu/root and puts it on LD_LIBRARY_PATH. A driver's ICD file outside the loader's search
+# path (NVIDIA's under /usr/local/nvidia in some containers) is used when nothing else is found.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -25,30 +31,67 @@ case "$choice" in
         ;;
     *) weights="$choice" ;;
 esac
+prebuilt=""
 if [[ -n "${DSUP_WGPU_BIN:-}" ]]; then
-    bin="$DSUP_WGPU_BIN"
+    prebuilt="$DSUP_WGPU_BIN"
+elif ! command -v cargo >/dev/null && [[ -x .gpu/dsup-wgpu ]]; then
+    prebuilt=.gpu/dsup-wgpu
+fi
+if [[ -n "$prebuilt" ]]; then
+    bin="$prebuilt"
 else
     cargo build --release --locked ${CARGO_OFFLINE:+--offline}
     bin=target/release/dsup-wgpu
 fi
 
-if ! "$bin" info --backend vulkan | tee /dev/stderr | grep -qE "DiscreteGpu|IntegratedGpu"; then
-    echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
-    exit 1
+if ! ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1' && compgen -G '.gpu/debs/*.deb' >/dev/null; then
+    for deb in .gpu/debs/*.deb; do
+        dpkg-deb -x "$deb" .gpu/root
+    done
+    export LD_LIBRARY_PATH=".gpu/root/usr/lib/x86_64-linux-gnu${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 fi
 
+# The whole report first: grep -q stopping early would fail the pipe under pipefail.
+hardware_adapter() {
+    local report
+    report="$("$bin" info --backend vulkan 2>&1)" || true
+    echo "$report" >&2
+    grep -qE "DiscreteGpu|IntegratedGpu" <<<"$report"
+}
+if ! hardware_adapter; then
+    icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+    if [[ -z "${VK_DRIVER_FILES:-}${VK_ICD_FILENAMES:-}" && -f "$icd" ]]; then
+        echo "gpu_bench: trying the driver's ICD $icd" >&2
+        export VK_DRIVER_FILES="$icd"
+    fi
+    if [[ -z "${VK_DRIVER_FILES:-}" ]] || ! hardware_adapter; then
+        echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
+        exit 1
+    fi
+fi
+
+failed=0
+run() {
+    echo "== $1"
+    shift
+    if ! "$bin" "$@"; then
+        echo "gpu_bench: FAILED: $bin $*" >&2
+        failed=1
+    fi
+}
 for precision in f32 f16 f16-arithmetic; do
-    echo "== batch 1, $precision weights"
-    "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --frames 30 --profile \
+    run "batch 1, $precision weights" bench --backend vulkan --weights "$weights" \
+        --precision "$precision" --frames 30 --profile \
         ${DSUP_PEAK_GFLOPS:+--peak-gflops "$DSUP_PEAK_GFLOPS"}
     for batch in 4 8; do
-        echo "== batch $batch, $precision weights"
-        "$bin" bench --backend vulkan --weights "$weights" --precision "$precision" --batch "$batch" --frames 10
+        run "batch $batch, $precision weights" bench --backend vulkan --weights "$weights" \
+            --precision "$precision" --batch "$batch" --frames 10
     done
 done
 
-if [[ -z "${DSUP_WGPU_BIN:-}" ]]; then
+if [[ -z "$prebuilt" ]]; then
     echo "== kernel benchmarks (register and workgroup-memory GEMMs, conv, attention, top-k)"
     WGPU_BACKEND=vulkan cargo bench --locked ${CARGO_OFFLINE:+--offline} --bench kernels 2>&1 \
         | grep -E "^(adapter|[a-z0-9_]+/[a-z0-9_]+: first run)"
 fi
+exit "$failed"
