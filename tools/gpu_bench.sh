@@ -44,14 +44,18 @@ else
     bin=target/release/dsup-wgpu
 fi
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1' && compgen -G '.gpu/debs/*.deb' >/dev/null; then
+# Whole outputs are read before matching: grep -q stopping early would fail a pipe under
+# pipefail.
+prepend_library_path() {
+    export LD_LIBRARY_PATH="$1${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+}
+if ! ldconfig -p 2>/dev/null | grep 'libvulkan\.so\.1' >/dev/null && compgen -G '.gpu/debs/*.deb' >/dev/null; then
     for deb in .gpu/debs/*.deb; do
         dpkg-deb -x "$deb" .gpu/root
     done
-    export LD_LIBRARY_PATH=".gpu/root/usr/lib/x86_64-linux-gnu${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+    prepend_library_path "$PWD/.gpu/root/usr/lib/x86_64-linux-gnu"
 fi
 
-# The whole report first: grep -q stopping early would fail the pipe under pipefail.
 hardware_adapter() {
     local report
     report="$("$bin" info --backend vulkan 2>&1)" || true
@@ -63,6 +67,11 @@ if ! hardware_adapter; then
     if [[ -z "${VK_DRIVER_FILES:-}${VK_ICD_FILENAMES:-}" && -f "$icd" ]]; then
         echo "gpu_bench: trying the driver's ICD $icd" >&2
         export VK_DRIVER_FILES="$icd"
+        for lib in /usr/local/nvidia/lib64 /usr/local/nvidia/lib; do
+            if [[ -d "$lib" ]]; then
+                prepend_library_path "$lib"
+            fi
+        done
     fi
     if [[ -z "${VK_DRIVER_FILES:-}" ]] || ! hardware_adapter; then
         echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
