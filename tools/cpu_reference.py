@@ -10,18 +10,10 @@ of 3 after a warm-up, on 2 threads unless --threads says otherwise; needs numpy 
 """
 import argparse
 import os
-import statistics
-import time
+import pathlib
+import sys
 
-
-def median_seconds(fn, runs=3):
-    fn()
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+RUNS = 3
 
 
 def main():
@@ -34,24 +26,27 @@ def main():
     import numpy as np
     import torch
 
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    from bench_peers import median_time
+
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     m, k, n = 8192, 256, 8192
     a = rng.standard_normal((m, k), dtype=np.float32)
     b = rng.standard_normal((k, n), dtype=np.float32)
     gemm_flops = 2 * m * n * k
-    s = median_seconds(lambda: a @ b)
+    s = median_time(lambda: a @ b, RUNS)
     print(f"numpy {np.__version__} matmul {m}x{k} @ {k}x{n}: {s * 1e3:.0f} ms, "
           f"{gemm_flops / s / 1e9:.1f} GFLOP/s")
     ta, tb = torch.from_numpy(a), torch.from_numpy(b)
-    s = median_seconds(lambda: ta @ tb)
+    s = median_time(lambda: ta @ tb, RUNS)
     print(f"torch {torch.__version__} matmul {m}x{k} @ {k}x{n}: {s * 1e3:.0f} ms, "
           f"{gemm_flops / s / 1e9:.1f} GFLOP/s")
     queries, heads, head_dim = 8192, 8, 32
     q = torch.from_numpy(rng.standard_normal((1, heads, queries, head_dim), dtype=np.float32))
     attention_flops = 4 * queries * queries * heads * head_dim
     with torch.no_grad():
-        s = median_seconds(lambda: torch.nn.functional.scaled_dot_product_attention(q, q, q))
+        s = median_time(lambda: torch.nn.functional.scaled_dot_product_attention(q, q, q), RUNS)
     print(f"torch scaled_dot_product_attention {queries}^2 x {heads} heads of {head_dim}: "
           f"{s * 1e3:.0f} ms, {attention_flops / s / 1e9:.1f} GFLOP/s")
     print(f"threads: {args.threads}")

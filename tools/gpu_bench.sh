@@ -62,21 +62,22 @@ hardware_adapter() {
     echo "$report" >&2
     grep -qE "DiscreteGpu|IntegratedGpu" <<<"$report"
 }
-if ! hardware_adapter; then
-    icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
-    if [[ -z "${VK_DRIVER_FILES:-}${VK_ICD_FILENAMES:-}" && -f "$icd" ]]; then
-        echo "gpu_bench: trying the driver's ICD $icd" >&2
-        export VK_DRIVER_FILES="$icd"
-        for lib in /usr/local/nvidia/lib64 /usr/local/nvidia/lib; do
-            if [[ -d "$lib" ]]; then
-                prepend_library_path "$lib"
-            fi
-        done
-    fi
-    if [[ -z "${VK_DRIVER_FILES:-}" ]] || ! hardware_adapter; then
-        echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
-        exit 1
-    fi
+# NVIDIA's ICD where some containers mount the driver, tried only when the user chose no ICD.
+nvidia_icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+try_nvidia_icd() {
+    [[ -z "${VK_DRIVER_FILES:-}${VK_ICD_FILENAMES:-}" && -f "$nvidia_icd" ]] || return 1
+    echo "gpu_bench: trying the driver's ICD $nvidia_icd" >&2
+    export VK_DRIVER_FILES="$nvidia_icd"
+    for lib in /usr/local/nvidia/lib64 /usr/local/nvidia/lib; do
+        if [[ -d "$lib" ]]; then
+            prepend_library_path "$lib"
+        fi
+    done
+    hardware_adapter
+}
+if ! hardware_adapter && ! try_nvidia_icd; then
+    echo "gpu_bench: no hardware Vulkan adapter; refusing to report software numbers" >&2
+    exit 1
 fi
 
 failed=0

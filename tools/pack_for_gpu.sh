@@ -10,7 +10,7 @@
 # Copy the checkout with .gpu/ to the GPU machine (about 30 MB with the sources) and run
 # tools/gpu_bench.sh there from the repository root: it takes .gpu/dsup-wgpu where there is no
 # cargo, and unpacks the loader into .gpu/root (no system folder is touched) where the machine
-# has none. The binary links only glibc; a newer glibc on the GPU machine runs it.
+# has none. The binary needs only glibc and libgcc_s from the machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
