@@ -3,7 +3,7 @@
 //!     cargo run --release --example tile_sweep -- attention [TQxTKxWG,...] [NxHEADSxHEAD_DIM]
 //!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN[xWG_XxWG_Y],...]]
 //!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN[xWG_XxWG_Y],...]]
-//!     cargo run --release --example tile_sweep -- winograd [HxWxCIxCO]
+//!     cargo run --release --example tile_sweep -- winograd [HxWxCIxCO [f2|f4]]
 //!
 //! Tiles with a workgroup of one row of whole subgroups and rows a multiple of the subgroup run
 //! the subgroup-shared kernels where the engine's tuning has them (llvmpipe with SUBGROUP).
@@ -16,7 +16,9 @@ use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
 use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
-use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
+use dsup_wgpu::kernels::winograd::{
+    transform_weights, Winograd3x3, WinogradIo, WinogradScratch, WinogradTile,
+};
 use dsup_wgpu::Size;
 use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
 
@@ -151,7 +153,13 @@ fn main() -> anyhow::Result<()> {
                 .filter_map(|x| x.parse().ok())
                 .collect();
             anyhow::ensure!(dims.len() == 4, "winograd shape is HxWxCIxCO");
+            let tile = match std::env::args().nth(3).as_deref() {
+                None | Some("f4") => WinogradTile::F4x4,
+                Some("f2") => WinogradTile::F2x2,
+                Some(other) => anyhow::bail!("winograd tile is f2 or f4, not {other}"),
+            };
             let wg = Winograd3x3 {
+                tile,
                 batch: 1,
                 size: Size::new(dims[1], dims[0]),
                 in_c: dims[2],
@@ -163,11 +171,8 @@ fn main() -> anyhow::Result<()> {
             let raw: Vec<f32> = (0..dims[3] * dims[2] * 9)
                 .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
                 .collect();
-            let u = e.upload_f32(
-                "u",
-                &transform_weights(&raw, dims[3], dims[2]),
-                &[raw.len() * 4],
-            )?;
+            let transformed = transform_weights(tile, &raw, dims[3], dims[2]);
+            let u = e.upload_f32("u", &transformed, &[transformed.len()])?;
             let b = filled(&e, dims[3])?;
             let o = e.tensor("o", &[dims[0] * dims[1] * dims[3]])?;
             let (v_len, m_len) = wg.scratch_len(&e);
@@ -195,7 +200,7 @@ fn main() -> anyhow::Result<()> {
                 .iter()
                 .zip(&steps)
             {
-                report(&e, &format!("winograd {name}"), d)?;
+                report(&e, &format!("winograd {tile:?} {name}"), d)?;
             }
         }
         _ => {

@@ -1,20 +1,16 @@
-// Winograd F(4x4, 3x3), input side: every 6x6 input patch d (stride 4, starting one pixel above
-// and left of its 4x4 output tile) becomes V = Bᵀ d B, per channel, with
-//
-//   Bᵀ = [4  0 -5  0  1  0]
-//        [0 -4 -4  1  1  0]
-//        [0  4 -4 -1  1  0]
-//        [0 -2 -1  2  1  0]
-//        [0  2 -1 -2  1  0]
-//        [0  4  0 -5  0  1]
+// Winograd F(m x m, 3x3), input side: every (m + 2) x (m + 2) input patch d (stride m, starting
+// one pixel above and left of its m x m output tile) becomes V = Bᵀ d B, per channel. The tile
+// size TILE and the transform itself (`fn transform`) come from the file that follows this one
+// in the kernel's source: winograd_in_f4.wgsl (F(4x4), 36 products) or winograd_in_f2.wgsl
+// (F(2x2), 16).
 //
 // Input: NHWC with C a multiple of 4, read through its texture mirror (vec4 i at texel
 // (i % MIRROR_WIDTH, i / MIRROR_WIDTH), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
-// Output: V as 36 matrices [tiles, C], element xi = 6 * row + col of the transformed patch, so
-// that the product with the transformed weights is 36 independent GEMMs. With V_TEXTURE = 1 V
-// exists only as its texture mirror, which the GEMM reads: stored there directly, nothing is
-// copied from a buffer into it (not used by the ResNet: on llvmpipe these stores cost more than
-// the copy).
+// Output: V as XI = (m + 2)^2 matrices [tiles, C], element xi = (m + 2) * row + col of the
+// transformed patch, so that the product with the transformed weights is XI independent GEMMs.
+// With V_TEXTURE = 1 V exists only as its texture mirror, which the GEMM reads: stored there
+// directly, nothing is copied from a buffer into it (not used by the ResNet: on llvmpipe these
+// stores cost more than the copy).
 
 struct Params {
     h: u32,
@@ -78,33 +74,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let t = idx / p.c4;
     let img = p.first_image + t / p.tiles_per_image;
     let r = t % p.tiles_per_image;
-    let y0 = i32((r / p.tiles_w) * 4u) - 1;
-    let x0 = i32((r % p.tiles_w) * 4u) - 1;
-    let base = img * p.h * p.w;
-    // Bᵀ d, one column j at a time.
-    // unroll j < 6
-    let d0_{j} = pixel(base, y0, x0 + {j}, c);
-    let d1_{j} = pixel(base, y0 + 1, x0 + {j}, c);
-    let d2_{j} = pixel(base, y0 + 2, x0 + {j}, c);
-    let d3_{j} = pixel(base, y0 + 3, x0 + {j}, c);
-    let d4_{j} = pixel(base, y0 + 4, x0 + {j}, c);
-    let d5_{j} = pixel(base, y0 + 5, x0 + {j}, c);
-    let e0_{j} = 4.0 * d0_{j} - 5.0 * d2_{j} + d4_{j};
-    let e1_{j} = -4.0 * d1_{j} - 4.0 * d2_{j} + d3_{j} + d4_{j};
-    let e2_{j} = 4.0 * d1_{j} - 4.0 * d2_{j} - d3_{j} + d4_{j};
-    let e3_{j} = -2.0 * d1_{j} - d2_{j} + 2.0 * d3_{j} + d4_{j};
-    let e4_{j} = 2.0 * d1_{j} - d2_{j} - 2.0 * d3_{j} + d4_{j};
-    let e5_{j} = 4.0 * d1_{j} - 5.0 * d3_{j} + d5_{j};
-    // end unroll
-    // (Bᵀ d) B, one row i at a time.
-    let plane = p.tiles * p.c4;
-    let at = t * p.c4 + c;
-    // unroll i < 6
-    store_v(({i}u * 6u + 0u) * plane + at, 4.0 * e{i}_0 - 5.0 * e{i}_2 + e{i}_4);
-    store_v(({i}u * 6u + 1u) * plane + at, -4.0 * e{i}_1 - 4.0 * e{i}_2 + e{i}_3 + e{i}_4);
-    store_v(({i}u * 6u + 2u) * plane + at, 4.0 * e{i}_1 - 4.0 * e{i}_2 - e{i}_3 + e{i}_4);
-    store_v(({i}u * 6u + 3u) * plane + at, -2.0 * e{i}_1 - e{i}_2 + 2.0 * e{i}_3 + e{i}_4);
-    store_v(({i}u * 6u + 4u) * plane + at, 2.0 * e{i}_1 - e{i}_2 - 2.0 * e{i}_3 + e{i}_4);
-    store_v(({i}u * 6u + 5u) * plane + at, 4.0 * e{i}_1 - 5.0 * e{i}_3 + e{i}_5);
-    // end unroll
+    let y0 = i32((r / p.tiles_w) * TILE) - 1;
+    let x0 = i32((r % p.tiles_w) * TILE) - 1;
+    transform(img * p.h * p.w, y0, x0, c, t * p.c4 + c, p.tiles * p.c4);
 }

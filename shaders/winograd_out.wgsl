@@ -1,17 +1,13 @@
-// Winograd F(4x4, 3x3), output side: the 36 GEMM results m of a tile become its 4x4 outputs
-// Y = Aᵀ m A, with
+// Winograd F(m x m, 3x3), output side: the XI = (m + 2)^2 GEMM results m of a tile become its
+// m x m outputs Y = Aᵀ m A, followed by the convolution's epilogue: + bias (+ residual) (ReLU).
+// The tile size TILE and the transform (`fn transform`) come from the file that follows this one
+// in the kernel's source: winograd_out_f4.wgsl or winograd_out_f2.wgsl.
 //
-//   Aᵀ = [1  1  1  1  1  0]
-//        [0  1 -1  2 -2  0]
-//        [0  1  1  4  4  0]
-//        [0  1 -1  8 -8  1]
-//
-// followed by the convolution's epilogue: + bias (+ residual) (ReLU). m is read through its
-// texture mirror as 36 matrices [tiles, out_c4] (vec4 i at texel (i % MIRROR_WIDTH, i / MIRROR_WIDTH)), and so
-// is the residual (NHWC like the output): on lavapipe one texel fetch costs far less than four
-// storage loads. The bias of the invocation's four channels is loaded once. The output is NHWC
-// with out_c a multiple of 4, written a vec4 at a time; tile pixels past the image edge are not
-// written.
+// m is read through its texture mirror as XI matrices [tiles, out_c4] (vec4 i at texel
+// (i % MIRROR_WIDTH, i / MIRROR_WIDTH)), and so is the residual (NHWC like the output): on
+// lavapipe one texel fetch costs far less than four storage loads. The bias of the
+// invocation's four channels is loaded once. The output is NHWC with out_c a multiple of 4,
+// written a vec4 at a time; tile pixels past the image edge are not written.
 
 struct Params {
     h: u32,
@@ -89,29 +85,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let t = idx / p.out_c4;
     let img = p.first_image + t / p.tiles_per_image;
     let r = t % p.tiles_per_image;
-    let y0 = (r / p.tiles_w) * 4u;
-    let x0 = (r % p.tiles_w) * 4u;
-    let at = t * p.out_c4 + c4;
-    // Aᵀ m, one column j at a time.
-    // unroll j < 6
-    let m0_{j} = product(0u * 6u + {j}u, at);
-    let m1_{j} = product(1u * 6u + {j}u, at);
-    let m2_{j} = product(2u * 6u + {j}u, at);
-    let m3_{j} = product(3u * 6u + {j}u, at);
-    let m4_{j} = product(4u * 6u + {j}u, at);
-    let m5_{j} = product(5u * 6u + {j}u, at);
-    let g0_{j} = m0_{j} + m1_{j} + m2_{j} + m3_{j} + m4_{j};
-    let g1_{j} = m1_{j} - m2_{j} + 2.0 * m3_{j} - 2.0 * m4_{j};
-    let g2_{j} = m1_{j} + m2_{j} + 4.0 * m3_{j} + 4.0 * m4_{j};
-    let g3_{j} = m1_{j} - m2_{j} + 8.0 * m3_{j} - 8.0 * m4_{j} + m5_{j};
-    // end unroll
-    // (Aᵀ m) A, one output row i at a time.
-    let base = img * p.h * p.w;
+    let y0 = (r / p.tiles_w) * TILE;
+    let x0 = (r % p.tiles_w) * TILE;
     let b = vec4<f32>(bias[c4 * 4u], bias[c4 * 4u + 1u], bias[c4 * 4u + 2u], bias[c4 * 4u + 3u]);
-    // unroll i < 4
-    put4(g{i}_0 + g{i}_1 + g{i}_2 + g{i}_3 + g{i}_4, b, base, y0 + {i}u, x0, c4);
-    put4(g{i}_1 - g{i}_2 + 2.0 * g{i}_3 - 2.0 * g{i}_4, b, base, y0 + {i}u, x0 + 1u, c4);
-    put4(g{i}_1 + g{i}_2 + 4.0 * g{i}_3 + 4.0 * g{i}_4, b, base, y0 + {i}u, x0 + 2u, c4);
-    put4(g{i}_1 - g{i}_2 + 8.0 * g{i}_3 - 8.0 * g{i}_4 + g{i}_5, b, base, y0 + {i}u, x0 + 3u, c4);
-    // end unroll
+    transform(t * p.out_c4 + c4, b, img * p.h * p.w, y0, x0, c4);
 }

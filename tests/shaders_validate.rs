@@ -56,7 +56,7 @@ fn expand(k: &Kernel, spec: &Spec) -> String {
 fn own_variant(k: &Kernel) -> Spec {
     if k.name.ends_with("_storage") {
         Spec::new().with("STORAGE", 1u32).with("MIRROR", 0u32)
-    } else if k.name == "winograd_in_to_texture" {
+    } else if k.name.starts_with("winograd") && k.name.ends_with("_in_to_texture") {
         Spec::new().with("V_BUFFER", 0u32).with("V_TEXTURE", 1u32)
     } else if k.name.ends_with("_to_texture") {
         Spec::new().with("C_BUFFER", 0u32).with("C_TEXTURE", 1u32)
@@ -176,8 +176,9 @@ fn mirror_bindings_follow_the_reads() {
     // GEMM (2 bindings), conv (2), attention (3), LayerNorm (4 + 2), pooling, the stem and the
     // Winograd transforms, each for two storage modes.
     assert!(storage_bindings >= 2 * 16, "{storage_bindings}");
-    // The two GEMMs storing C and the input transform storing V, in all three read modes.
-    assert_eq!(stored_bindings, 3 * 3);
+    // The two GEMMs storing C and the two input transforms (F(4x4), F(2x2)) storing V, in all
+    // three read modes.
+    assert_eq!(stored_bindings, 4 * 3);
 }
 
 #[test]

@@ -67,6 +67,11 @@ pub const ALL: &[&Kernel] = &[
     &winograd::INPUT_STORAGE,
     &winograd::INPUT_TO_TEXTURE,
     &winograd::OUTPUT_STORAGE,
+    &winograd::INPUT_F2,
+    &winograd::OUTPUT_F2,
+    &winograd::INPUT_STORAGE_F2,
+    &winograd::INPUT_TO_TEXTURE_F2,
+    &winograd::OUTPUT_STORAGE_F2,
 ];
 
 /// Whether every one of `tensors` can be bound as a storage buffer: it has one (weights may

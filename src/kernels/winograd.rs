@@ -1,9 +1,10 @@
-//! 3x3 / stride 1 / padding 1 convolution by Winograd F(4x4, 3x3): an input transform, 36
-//! independent GEMMs on the transformed tensors (the texture matmul, batched) and an output
-//! transform with the bias + residual + ReLU epilogue. The GEMMs do 4x fewer multiply-adds than
-//! the direct convolution (36 per 4x4 outputs instead of 144); the transforms are additions and
-//! small constant multiples. F(2x2, 3x3) (2.25x, better conditioned) measured 8.1 s for the
-//! full-size backbone on lavapipe.
+//! 3x3 / stride 1 / padding 1 convolution by Winograd F(m x m, 3x3): an input transform, one
+//! independent GEMM per element of the transformed (m + 2) x (m + 2) tile (the texture matmul,
+//! batched) and an output transform with the bias + residual + ReLU epilogue. F(4x4) does 4x
+//! fewer multiply-adds than the direct convolution (36 per 4x4 outputs instead of 144), F(2x2)
+//! 2.25x fewer (16 per 2x2 instead of 36) with transforms of additions only, so its rounding
+//! stays close to the direct convolution's where F(4x4)'s multiples of up to 8 and weight
+//! fractions of 1/24 do not.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -15,9 +16,85 @@ use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
+/// The output tile of a Winograd convolution.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
+pub enum WinogradTile {
+    /// F(2x2, 3x3): 4x4 transformed tiles, 16 GEMMs.
+    F2x2,
+    /// F(4x4, 3x3): 6x6 transformed tiles, 36 GEMMs.
+    F4x4,
+}
+
+impl WinogradTile {
+    /// Output pixels along one side of a tile.
+    pub fn side(self) -> usize {
+        match self {
+            Self::F2x2 => 2,
+            Self::F4x4 => 4,
+        }
+    }
+
+    /// Elements of one transformed tile, which is also the number of GEMMs.
+    pub fn products(self) -> usize {
+        (self.side() + 2) * (self.side() + 2)
+    }
+
+    fn kernels(self) -> &'static TileKernels {
+        match self {
+            Self::F2x2 => &F2X2,
+            Self::F4x4 => &F4X4,
+        }
+    }
+}
+
+/// One tile's transforms: the input side reading mirrors, storing V as a texture, reading
+/// storage buffers; the output side reading mirrors and storage buffers.
+struct TileKernels {
+    input: &'static Kernel,
+    input_to_texture: &'static Kernel,
+    input_storage: &'static Kernel,
+    output: &'static Kernel,
+    output_storage: &'static Kernel,
+}
+
+const F4X4: TileKernels = TileKernels {
+    input: &INPUT,
+    input_to_texture: &INPUT_TO_TEXTURE,
+    input_storage: &INPUT_STORAGE,
+    output: &OUTPUT,
+    output_storage: &OUTPUT_STORAGE,
+};
+
+const F2X2: TileKernels = TileKernels {
+    input: &INPUT_F2,
+    input_to_texture: &INPUT_TO_TEXTURE_F2,
+    input_storage: &INPUT_STORAGE_F2,
+    output: &OUTPUT_F2,
+    output_storage: &OUTPUT_STORAGE_F2,
+};
+
+macro_rules! input_source {
+    ($tile:literal) => {
+        concat!(
+            include_str!("../../shaders/winograd_in.wgsl"),
+            include_str!(concat!("../../shaders/winograd_in_", $tile, ".wgsl"))
+        )
+    };
+}
+
+macro_rules! output_source {
+    ($tile:literal) => {
+        concat!(
+            include_str!("../../shaders/winograd_out.wgsl"),
+            include_str!(concat!("../../shaders/winograd_out_", $tile, ".wgsl")),
+            include_str!("../../shaders/flags.wgsl")
+        )
+    };
+}
+
 pub(crate) const INPUT: Kernel = Kernel {
     name: "winograd_in",
-    source: include_str!("../../shaders/winograd_in.wgsl"),
+    source: input_source!("f4"),
     entry: "main",
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
     params_bytes: std::mem::size_of::<InputParams>(),
@@ -36,21 +113,28 @@ pub(crate) const INPUT_TO_TEXTURE: Kernel = Kernel {
 /// The input transform reading its input from its storage buffer (GPUs).
 pub(crate) const INPUT_STORAGE: Kernel = Kernel {
     name: "winograd_in_storage",
-    source: include_str!("../../shaders/winograd_in.wgsl"),
-    entry: "main",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
-    params_bytes: std::mem::size_of::<InputParams>(),
-    host: &[],
+    ..INPUT
+};
+
+pub(crate) const OUTPUT: Kernel = Kernel {
+    name: "winograd_out",
+    source: output_source!("f4"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Texture,
+        Access::Read,
+        Access::Texture,
+        Access::ReadWrite,
+    ],
+    params_bytes: std::mem::size_of::<OutputParams>(),
+    host: EPILOGUE_HOST,
 };
 
 /// The output transform reading the products and the residual from storage buffers (GPUs).
 pub(crate) const OUTPUT_STORAGE: Kernel = Kernel {
     name: "winograd_out_storage",
-    source: concat!(
-        include_str!("../../shaders/winograd_out.wgsl"),
-        include_str!("../../shaders/flags.wgsl")
-    ),
-    entry: "main",
     bindings: &[
         Access::Uniform,
         Access::Read,
@@ -58,38 +142,47 @@ pub(crate) const OUTPUT_STORAGE: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<OutputParams>(),
-    host: EPILOGUE_HOST,
+    ..OUTPUT
 };
 
-pub(crate) const OUTPUT: Kernel = Kernel {
-    name: "winograd_out",
-    source: concat!(
-        include_str!("../../shaders/winograd_out.wgsl"),
-        include_str!("../../shaders/flags.wgsl")
-    ),
-    entry: "main",
-    bindings: &[
-        Access::Uniform,
-        Access::Texture,
-        Access::Read,
-        Access::Texture,
-        Access::ReadWrite,
-    ],
-    params_bytes: std::mem::size_of::<OutputParams>(),
-    host: EPILOGUE_HOST,
+pub(crate) const INPUT_F2: Kernel = Kernel {
+    name: "winograd2_in",
+    source: input_source!("f2"),
+    ..INPUT
+};
+
+pub(crate) const INPUT_TO_TEXTURE_F2: Kernel = Kernel {
+    name: "winograd2_in_to_texture",
+    source: input_source!("f2"),
+    ..INPUT_TO_TEXTURE
+};
+
+pub(crate) const INPUT_STORAGE_F2: Kernel = Kernel {
+    name: "winograd2_in_storage",
+    source: input_source!("f2"),
+    ..INPUT_STORAGE
+};
+
+pub(crate) const OUTPUT_F2: Kernel = Kernel {
+    name: "winograd2_out",
+    source: output_source!("f2"),
+    ..OUTPUT
+};
+
+pub(crate) const OUTPUT_STORAGE_F2: Kernel = Kernel {
+    name: "winograd2_out_storage",
+    source: output_source!("f2"),
+    ..OUTPUT_STORAGE
 };
 
 const WG: usize = 64;
-
-/// Output pixels along one side of a tile, and elements of one transformed tile (6 x 6).
-const TILE: usize = 4;
-const XI: usize = 36;
 
 /// Geometry: input `[batch, size.height, size.width, in_c]`, output the same with `out_c`
 /// channels, both channel counts multiples of 4; weights from [`transform_weights`].
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Winograd3x3 {
+    /// The output tile, which sets the transforms and the number of GEMMs.
+    pub tile: WinogradTile,
     /// Images in the input.
     pub batch: usize,
     /// Size of each image, input and output alike (stride 1, padding 1).
@@ -106,9 +199,9 @@ pub struct Winograd3x3 {
 
 /// Scratch for the transformed input (`v`) and the GEMM results (`m`).
 pub struct WinogradScratch {
-    /// The transformed input of one pass: `[36, tiles, in_c]` floats.
+    /// The transformed input of one pass: `[products, tiles, in_c]` floats.
     pub v: GpuTensor,
-    /// The 36 GEMMs' results for one pass: `[36, tiles, out_c]` floats.
+    /// The GEMMs' results for one pass: `[products, tiles, out_c]` floats.
     pub m: GpuTensor,
 }
 
@@ -123,14 +216,16 @@ pub struct WinogradIo<'a> {
 
 impl Winograd3x3 {
     fn tiles_per_image(&self) -> usize {
-        self.size.height.div_ceil(TILE) * self.size.width.div_ceil(TILE)
+        let side = self.tile.side();
+        self.size.height.div_ceil(side) * self.size.width.div_ceil(side)
     }
 
     /// Images transformed per pass: as many as keep the scratch within one storage binding
     /// (0 when not even one does).
     pub fn images_per_pass(&self, engine: &Engine) -> usize {
         let limit = engine.limits().max_storage_buffer_binding_size as usize;
-        let per_image = 4 * XI * self.tiles_per_image() * self.in_c.max(self.out_c);
+        let per_image =
+            4 * self.tile.products() * self.tiles_per_image() * self.in_c.max(self.out_c);
         (limit / per_image.max(1))
             .min(self.batch)
             .min(self.max_images_per_pass.unwrap_or(usize::MAX))
@@ -139,7 +234,8 @@ impl Winograd3x3 {
     /// Elements of the scratch `(v, m)` for one pass.
     pub fn scratch_len(&self, engine: &Engine) -> (usize, usize) {
         let tiles = self.images_per_pass(engine).max(1) * self.tiles_per_image();
-        (XI * tiles * self.in_c, XI * tiles * self.out_c)
+        let xi = self.tile.products();
+        (xi * tiles * self.in_c, xi * tiles * self.out_c)
     }
 
     /// The steps writing `output` from `input` (three per pass): `residual` (the output's
@@ -177,8 +273,10 @@ impl Winograd3x3 {
             )
         })?;
         let (v_len, m_len) = self.scratch_len(engine);
+        let xi = self.tile.products();
+        let kernels = self.tile.kernels();
         require_len("winograd input", input, pixels * self.in_c)?;
-        require_len("winograd weights", u, XI * self.in_c * self.out_c)?;
+        require_len("winograd weights", u, xi * self.in_c * self.out_c)?;
         require_len("winograd bias", bias, self.out_c)?;
         require_len("winograd output", output, pixels * self.out_c)?;
         require_len("winograd scratch v", &io.scratch.v, v_len)?;
@@ -197,7 +295,7 @@ impl Winograd3x3 {
                 "texture-only scratch needs the transforms reading mirrors (not this tuning's storage reads)".into()
             },
         )?;
-        let tiles_w = w.div_ceil(TILE);
+        let tiles_w = w.div_ceil(self.tile.side());
         let per_image = self.tiles_per_image();
         let mut work = Vec::new();
         for first in (0..self.batch).step_by(per_pass) {
@@ -206,8 +304,8 @@ impl Winograd3x3 {
             // The scratch may be sized for a larger conv or pass: views of this pass's extent
             // keep the mirror refreshes to what it reads.
             let scratch = &WinogradScratch {
-                v: scratch.v.leading(&[XI * tiles * self.in_c])?,
-                m: scratch.m.leading(&[XI * tiles * self.out_c])?,
+                v: scratch.v.leading(&[xi * tiles * self.in_c])?,
+                m: scratch.m.leading(&[xi * tiles * self.out_c])?,
             };
             let input_params = InputParams {
                 h: to_u32(what, h)?,
@@ -221,10 +319,10 @@ impl Winograd3x3 {
             };
             let storage_in = reads_storage(engine, &[input]);
             let (kernel, spec) = match (storage_in, v_texture) {
-                (true, _) => (&INPUT_STORAGE, Spec::new()),
-                (false, false) => (&INPUT, Spec::new()),
+                (true, _) => (kernels.input_storage, Spec::new()),
+                (false, false) => (kernels.input, Spec::new()),
                 (false, true) => (
-                    &INPUT_TO_TEXTURE,
+                    kernels.input_to_texture,
                     Spec::new().with("V_BUFFER", 0u32).with("V_TEXTURE", 1u32),
                 ),
             };
@@ -240,7 +338,7 @@ impl Winograd3x3 {
                 Matmul::new(tiles, self.out_c, self.in_c)
                     .b_layout(BLayout::RowMajor)
                     .batched(
-                        XI,
+                        xi,
                         tiles * self.in_c,
                         self.in_c * self.out_c,
                         tiles * self.out_c,
@@ -261,9 +359,9 @@ impl Winograd3x3 {
             };
             let storage_out = reads_storage(engine, &[&scratch.m, residual.unwrap_or(&scratch.m)]);
             let output_kernel = if storage_out {
-                &OUTPUT_STORAGE
+                kernels.output_storage
             } else {
-                &OUTPUT
+                kernels.output
             };
             work.push(engine.dispatch(DispatchDesc {
                 kernel: output_kernel,
@@ -285,9 +383,14 @@ impl Winograd3x3 {
 }
 
 /// PyTorch's `[out_c, in_c, 3, 3]` weight to `U = G g Gᵀ` for every (out, in) pair, laid out
-/// `[36, in_c4, out_c]` (`in_c4` = `in_c` rounded up to 4, zero rows), computed in f64.
-pub fn transform_weights(weight: &[f32], out_c: usize, in_c: usize) -> Vec<f32> {
-    const G: [[f64; 3]; 6] = [
+/// `[products, in_c4, out_c]` (`in_c4` = `in_c` rounded up to 4, zero rows), computed in f64.
+pub fn transform_weights(
+    tile: WinogradTile,
+    weight: &[f32],
+    out_c: usize,
+    in_c: usize,
+) -> Vec<f32> {
+    const G4: [[f64; 3]; 6] = [
         [1.0 / 4.0, 0.0, 0.0],
         [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
         [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
@@ -295,20 +398,31 @@ pub fn transform_weights(weight: &[f32], out_c: usize, in_c: usize) -> Vec<f32> 
         [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
         [0.0, 0.0, 1.0],
     ];
+    const G2: [[f64; 3]; 4] = [
+        [1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+    let g_rows: &[[f64; 3]] = match tile {
+        WinogradTile::F2x2 => &G2,
+        WinogradTile::F4x4 => &G4,
+    };
+    let n = g_rows.len();
     let in_c4 = in_c.next_multiple_of(4);
-    let mut u = vec![0.0f32; XI * in_c4 * out_c];
+    let mut u = vec![0.0f32; n * n * in_c4 * out_c];
     for co in 0..out_c {
         for ci in 0..in_c {
             let g = &weight[(co * in_c + ci) * 9..(co * in_c + ci + 1) * 9];
-            for (r, gr) in G.iter().enumerate() {
-                for (s, gs) in G.iter().enumerate() {
+            for (r, gr) in g_rows.iter().enumerate() {
+                for (s, gs) in g_rows.iter().enumerate() {
                     let mut acc = 0.0f64;
                     for a in 0..3 {
                         for b in 0..3 {
                             acc += gr[a] * f64::from(g[a * 3 + b]) * gs[b];
                         }
                     }
-                    u[((r * 6 + s) * in_c4 + ci) * out_c + co] = acc as f32;
+                    u[((r * n + s) * in_c4 + ci) * out_c + co] = acc as f32;
                 }
             }
         }

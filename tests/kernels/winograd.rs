@@ -1,12 +1,17 @@
 use dsup_wgpu::gpu::{encode, Profiler};
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
-use dsup_wgpu::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
+use dsup_wgpu::kernels::winograd::{
+    transform_weights, Winograd3x3, WinogradIo, WinogradScratch, WinogradTile,
+};
 use dsup_wgpu::{Engine, Precision, Size};
 
 use crate::common::{assert_close, every_engine, Rng};
 use crate::conv2d::reference;
 
-/// Winograd F(4x4, 3x3) against the direct f64 convolution (3x3, stride 1, padding 1).
+const TILES: [WinogradTile; 2] = [WinogradTile::F2x2, WinogradTile::F4x4];
+
+/// Winograd F(2x2, 3x3) and F(4x4, 3x3) against the direct f64 convolution (3x3, stride 1,
+/// padding 1).
 /// On the software tuning (texture mirrors, read as storage and as sampled textures) and the GPU
 /// one (storage reads, staged GEMMs).
 fn check(
@@ -17,12 +22,24 @@ fn check(
     seed: u64,
 ) {
     for e in every_engine() {
-        check_on(e, batch, size, channels, residual, seed, (false, false));
+        for tile in TILES {
+            check_on(
+                e,
+                tile,
+                batch,
+                size,
+                channels,
+                residual,
+                seed,
+                (false, false),
+            );
+        }
     }
 }
 
 /// The Winograd conv and the direct one (3x3, stride 1, padding 1, ReLU) it must equal.
 fn convs(
+    tile: WinogradTile,
     batch: usize,
     per_pass: Option<usize>,
     size: Size,
@@ -42,6 +59,7 @@ fn convs(
         staging: Default::default(),
     };
     let wino = Winograd3x3 {
+        tile,
         batch,
         size,
         in_c,
@@ -52,8 +70,10 @@ fn convs(
     (direct, wino)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn check_on(
     e: &Engine,
+    tile: WinogradTile,
     (batch, per_pass): (usize, Option<usize>),
     (h, w): (usize, usize),
     (in_c, out_c): (usize, usize),
@@ -62,13 +82,13 @@ fn check_on(
     (v_texture, m_texture): (bool, bool),
 ) {
     let mut rng = Rng::new(seed);
-    let (direct, wino) = convs(batch, per_pass, Size::new(w, h), in_c, out_c);
+    let (direct, wino) = convs(tile, batch, per_pass, Size::new(w, h), in_c, out_c);
     let x = rng.vec(batch * h * w * in_c, -1.0, 1.0);
     let wt = rng.vec(out_c * in_c * 9, -0.5, 0.5);
     let bias = rng.vec(out_c, -1.0, 1.0);
     let out_len = batch * h * w * out_c;
     let res = rng.vec(out_len, -1.0, 1.0);
-    let u = transform_weights(&wt, out_c, in_c);
+    let u = transform_weights(tile, &wt, out_c, in_c);
     let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
     let tu = e
         .upload_weights("u", &u, &[u.len()], Precision::F32)
@@ -131,13 +151,16 @@ fn matches_direct_convolution_on_odd_and_even_sizes() {
 #[test]
 fn texture_only_scratch_is_stored_into_and_read_as_textures() {
     for e in [crate::common::engine(), crate::common::sampled_engine()] {
-        for textures in [(false, true), (true, false), (true, true)] {
-            check_on(e, (1, None), (7, 9), (8, 12), true, 8, textures);
-            check_on(e, (3, Some(2)), (5, 6), (4, 8), false, 9, textures);
+        for (tile, textures) in TILES.into_iter().flat_map(|tile| {
+            [(false, true), (true, false), (true, true)].map(|textures| (tile, textures))
+        }) {
+            check_on(e, tile, (1, None), (7, 9), (8, 12), true, 8, textures);
+            check_on(e, tile, (3, Some(2)), (5, 6), (4, 8), false, 9, textures);
         }
     }
     let e = crate::common::gpu_tuned_engine();
     let wino = Winograd3x3 {
+        tile: WinogradTile::F4x4,
         batch: 1,
         size: Size::new(4, 4),
         in_c: 4,
@@ -182,19 +205,21 @@ fn batches_split_into_passes() {
 /// this conv's extents (profiled copy bytes), not the buffers' whole length.
 #[test]
 fn oversized_buffers_refresh_only_the_extent_read() {
-    check_extents(1, None);
-    // Three images in passes of two and one: each pass refreshes its own scratch extent.
-    check_extents(3, Some(2));
+    for tile in TILES {
+        check_extents(tile, 1, None);
+        // Three images in passes of two and one: each pass refreshes its own scratch extent.
+        check_extents(tile, 3, Some(2));
+    }
 }
 
-fn check_extents(batch: usize, per_pass: Option<usize>) {
+fn check_extents(tile: WinogradTile, batch: usize, per_pass: Option<usize>) {
     let e = crate::common::engine();
     assert!(
         !e.tuning().storage_activations && e.has_timestamps_between_commands(),
         "lavapipe reads activations through mirrors and times their refreshes"
     );
     let (h, w, in_c, out_c) = (6, 10, 8, 12);
-    let (direct, wino) = convs(batch, per_pass, Size::new(w, h), in_c, out_c);
+    let (direct, wino) = convs(tile, batch, per_pass, Size::new(w, h), in_c, out_c);
     let mut rng = Rng::new(11);
     let (x_len, out_len) = (batch * h * w * in_c, batch * h * w * out_c);
     let x = rng.vec(x_len, -1.0, 1.0);
@@ -208,7 +233,7 @@ fn check_extents(batch: usize, per_pass: Option<usize>) {
         p.resize(3 * v.len(), 1e6);
         p
     };
-    let u = transform_weights(&wt, out_c, in_c);
+    let u = transform_weights(tile, &wt, out_c, in_c);
     let tx = e.upload_f32("x", &padded(&x), &[3 * x_len]).unwrap();
     let tu = e
         .upload_weights("u", &u, &[u.len()], Precision::F32)
@@ -240,14 +265,19 @@ fn check_extents(batch: usize, per_pass: Option<usize>) {
     e.queue().submit([encoder.finish()]);
     let copied: f64 = profiler.finish(e).unwrap().iter().map(|t| t.bytes).sum();
     let texel_bytes = |len: usize| (len.div_ceil(4) * 16) as f64;
-    // x and the residual once; each pass's own V and M (36 transformed elements per tile).
-    let tiles_per_image = h.div_ceil(4) * w.div_ceil(4);
+    // x and the residual once; each pass's own V and M (16 or 36 transformed elements per
+    // tile).
+    let (side, xi) = match tile {
+        WinogradTile::F2x2 => (2, 16),
+        WinogradTile::F4x4 => (4, 36),
+    };
+    let tiles_per_image = h.div_ceil(side) * w.div_ceil(side);
     let per_pass = per_pass.unwrap_or(batch);
     let scratch_bytes: f64 = (0..batch)
         .step_by(per_pass)
         .map(|first| {
             let tiles = per_pass.min(batch - first) * tiles_per_image;
-            texel_bytes(36 * tiles * in_c) + texel_bytes(36 * tiles * out_c)
+            texel_bytes(xi * tiles * in_c) + texel_bytes(xi * tiles * out_c)
         })
         .sum();
     assert_eq!(

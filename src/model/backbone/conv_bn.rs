@@ -5,7 +5,9 @@ use crate::error::{Error, Result};
 use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
 use crate::kernels::conv2d::{fold_batch_norm, to_channels_last, Conv2d, ConvIo};
 use crate::kernels::space_to_depth::{BlockConv, SpaceToDepth, SpaceToDepthIo};
-use crate::kernels::winograd::{transform_weights, Winograd3x3, WinogradIo, WinogradScratch};
+use crate::kernels::winograd::{
+    transform_weights, Winograd3x3, WinogradIo, WinogradScratch, WinogradTile,
+};
 use crate::model::weights::Loader;
 use crate::Size;
 
@@ -15,8 +17,8 @@ pub(super) const BN_EPS: f32 = 1e-5;
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 enum Lowering {
     Direct,
-    /// Winograd F(4x4, 3x3), for 3x3 / stride-1 convs.
-    Winograd,
+    /// Winograd, for 3x3 / stride-1 convs.
+    Winograd(WinogradTile),
     /// Space-to-depth, then a stride-1 conv over 2x2 pixel blocks (the RGB stem).
     Blocks(BlockConv),
 }
@@ -45,10 +47,11 @@ pub(super) struct ConvStep<'a> {
 /// Which lowerings a conv may take.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub(super) enum ConvLowering {
-    /// Winograd where it applies (4x fewer multiply-adds, and several times the rounding error
-    /// of a direct convolution).
+    /// Winograd F(4x4) where it applies (4x fewer multiply-adds, and several times the
+    /// rounding error of a direct convolution).
     Fastest,
-    /// Never Winograd: PyTorch's own float32 accuracy through a long chain of convs.
+    /// Winograd F(2x2) where it applies (2.25x fewer multiply-adds): PyTorch's own float32
+    /// accuracy through a long chain of convs.
     Accurate,
 }
 
@@ -163,12 +166,16 @@ impl ConvBn {
             in_c,
             kernel: k,
         } = folded;
-        let winograd = allowed == ConvLowering::Fastest
-            && k == 3
+        let tile = match allowed {
+            ConvLowering::Fastest => WinogradTile::F4x4,
+            ConvLowering::Accurate => WinogradTile::F2x2,
+        };
+        let winograd = k == 3
             && stride == 1
             && in_c.is_multiple_of(4)
             && out_c.is_multiple_of(4)
             && Winograd3x3 {
+                tile,
                 batch: 1,
                 size: input,
                 in_c,
@@ -179,7 +186,7 @@ impl ConvBn {
             .images_per_pass(l.engine)
                 > 0;
         let lowering = if winograd {
-            Lowering::Winograd
+            Lowering::Winograd(tile)
         } else if BlockConv::applies(in_c, k, stride, pad) {
             Lowering::Blocks(BlockConv {
                 channels: in_c,
@@ -190,7 +197,9 @@ impl ConvBn {
             Lowering::Direct
         };
         let (w_gpu, in_c4, kernel, stride, pad) = match lowering {
-            Lowering::Winograd => (transform_weights(&folded, out_c, in_c), in_c, k, 1, 1),
+            Lowering::Winograd(tile) => {
+                (transform_weights(tile, &folded, out_c, in_c), in_c, k, 1, 1)
+            }
             Lowering::Blocks(bc) => {
                 let (w, c4) = to_channels_last(
                     &bc.weights(&folded, out_c),
@@ -251,7 +260,11 @@ impl ConvBn {
     }
 
     pub(super) fn winograd(&self, batch: usize, size: Size, relu: bool) -> Option<Winograd3x3> {
-        (self.lowering == Lowering::Winograd).then_some(Winograd3x3 {
+        let Lowering::Winograd(tile) = self.lowering else {
+            return None;
+        };
+        Some(Winograd3x3 {
+            tile,
             batch,
             size,
             in_c: self.in_c,

@@ -21,10 +21,11 @@ use crate::model::weights::Loader;
 use crate::Size;
 
 const PREFIX: &str = "_backbone.image_encoder";
-/// Direct convolutions: through a stage's chains of five 3x3 convs Winograd F(4x4, 3x3)
-/// measured four times PyTorch's own float32 error (V2-99 fixture: features within 1.0e-3 of
-/// the float64 reference against 2.5e-4 for PyTorch in float32, scores within 1.4e-2 of
-/// PyTorch against its own 3.9e-3), direct convolutions within it (2.4e-4, 3.4e-3).
+/// Winograd F(2x2, 3x3) where it fits a binding, else direct: through a stage's chains of five
+/// 3x3 convs F(4x4, 3x3) measured four times PyTorch's own float32 error (V2-99 fixture:
+/// features within 1.0e-3 of the float64 reference against 2.5e-4 for PyTorch in float32,
+/// scores within 1.4e-2 of PyTorch against its own 3.9e-3); F(2x2), whose transforms only add,
+/// stays within it (2.8e-4 and 3.4e-3, as direct convolutions: 2.4e-4, 3.4e-3).
 const LOWERING: ConvLowering = ConvLowering::Accurate;
 /// DriveSuprim's VoV permutes its RGB input to BGR: new channel i is old `BGR[i]`.
 const BGR: [usize; 3] = [2, 1, 0];
@@ -270,7 +271,7 @@ impl VoVNet {
             })
             .collect();
         format!(
-            "stem {}, stages 2-5 {}, direct convolutions",
+            "stem {}, stages 2-5 {}, 3x3 convolutions as Winograd F(2x2) where they fit",
             stem.join("/"),
             stages.join(", ")
         )
