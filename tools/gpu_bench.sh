@@ -89,6 +89,11 @@ run() {
         failed=1
     fi
 }
+# The built-in tile rules first, then the tuner's measurements (the table it prints), which
+# every run after it reuses.
+run "batch 1, f32 weights, built-in tiles" bench --backend vulkan --weights "$weights" \
+    --autotune off --frames 30 --profile
+run "tile tuner, every shape measured afresh" tune --backend vulkan --weights "$weights" --fresh
 for precision in f32 f16 f16-arithmetic; do
     run "batch 1, $precision weights" bench --backend vulkan --weights "$weights" \
         --precision "$precision" --frames 30 --profile \

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
-use dsup_wgpu::gpu::default_cache_dir;
+use dsup_wgpu::gpu::{default_cache_dir, AutotuneMode};
 use dsup_wgpu::model::{Overrides, Planner, PlannerOptions, StatusCheck};
 use dsup_wgpu::{AdapterClass, BackendChoice, Engine, EngineOptions, Precision, Size};
 
@@ -45,6 +45,19 @@ pub struct DeviceArgs {
     /// software or gpu (the GPU kernels also run, slowly, on lavapipe).
     #[arg(long, value_name = "CLASS")]
     pub tuning: Option<AdapterClass>,
+    /// Measured tile choices, kept beside the pipeline cache: auto measures the shapes a model
+    /// needs on its first load on a hardware GPU and reuses them later (on a software adapter
+    /// it only reuses what `dsup-wgpu tune` measured); off uses the built-in rules.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub autotune: AutotuneArg,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AutotuneArg {
+    Auto,
+    Off,
+    Reuse,
+    Measure,
 }
 
 impl DeviceArgs {
@@ -58,7 +71,15 @@ impl DeviceArgs {
                 default_cache_dir()
             },
             tuning: self.tuning,
+            autotune: AutotuneMode::Off,
         })?;
+        let mode = match self.autotune {
+            AutotuneArg::Auto => AutotuneMode::for_adapter(engine.is_software()),
+            AutotuneArg::Off => AutotuneMode::Off,
+            AutotuneArg::Reuse => AutotuneMode::Reuse,
+            AutotuneArg::Measure => AutotuneMode::Measure,
+        };
+        let engine = self.with_autotune(engine, mode)?;
         if engine.is_software() {
             eprintln!(
                 "note: running on the software adapter {} (no hardware GPU found or chosen); expect seconds per frame",
@@ -66,6 +87,13 @@ impl DeviceArgs {
             );
         }
         Ok(engine)
+    }
+
+    /// `engine` with measured tile choices in `mode`, kept in the cache folder (in memory only
+    /// with --no-pipeline-cache).
+    pub fn with_autotune(&self, engine: Engine, mode: AutotuneMode) -> anyhow::Result<Engine> {
+        let dir = (!self.no_pipeline_cache).then(default_cache_dir).flatten();
+        Ok(engine.with_autotune(mode, dir.as_deref())?)
     }
 }
 

@@ -8,6 +8,7 @@ mod infer;
 mod info;
 mod robustness;
 mod signal;
+mod tune;
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -38,6 +39,9 @@ enum Command {
     Augment(augment::AugmentArgs),
     /// Plan on rotated views and measure how far the plan moves from the unrotated one.
     Robustness(robustness::RobustnessArgs),
+    /// Measure the GEMM and attention tile candidates for a model's shapes on this adapter and
+    /// keep the fastest for later loads.
+    Tune(tune::TuneArgs),
 }
 
 /// Mesa's device-select Vulkan layer probes for a Wayland display and, without
@@ -60,6 +64,7 @@ pub fn main() -> ExitCode {
         Command::Bench(a) => bench::run(a).map(|_| ExitCode::SUCCESS),
         Command::Augment(a) => augment::run(a),
         Command::Robustness(a) => robustness::run(a),
+        Command::Tune(a) => tune::run(a).map(|_| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -75,6 +75,9 @@ pub struct EngineOptions {
     /// Tune the kernels for this adapter class instead of the adapter's own (e.g. the GPU
     /// kernels on lavapipe, to test them); `None` takes the adapter's.
     pub tuning: Option<crate::gpu::tuning::AdapterClass>,
+    /// Whether tile choices are measured on the adapter and kept in `pipeline_cache_dir`
+    /// (see [`crate::gpu::autotune`]); off by default.
+    pub autotune: crate::gpu::AutotuneMode,
 }
 
 #[cfg(not(target_arch = "wasm32"))]

@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::gpu::adapter;
 #[cfg(not(target_arch = "wasm32"))]
 use crate::gpu::adapter::EngineOptions;
+use crate::gpu::autotune::{AutotuneMode, TuneTable};
 use crate::gpu::pipeline_cache::DiskCache;
 use crate::gpu::shader::{specialise, Access, Kernel, MirrorReads, Spec};
 use crate::gpu::tuning::{AdapterClass, Tuning};
@@ -44,6 +45,8 @@ struct Inner {
     /// Bytes of every tensor buffer, texture mirror and staging buffer created so far.
     allocated: std::sync::atomic::AtomicU64,
     disk_cache: Option<DiskCache>,
+    /// Measured kernel choices (see [`crate::gpu::autotune`]); `None`: the built-in rules.
+    autotune: Option<TuneTable>,
     unused: std::sync::OnceLock<GpuTensor>,
     discarded: std::sync::OnceLock<GpuTensor>,
     /// `$DSUP_DUMP_SHADERS`: where every expanded shader source is written before it compiles,
@@ -76,9 +79,13 @@ impl Engine {
         if let Some(inner) = Arc::get_mut(&mut engine.inner) {
             inner.disk_cache = cache;
         }
-        match opts.tuning {
-            Some(class) => engine.tuned_for(class),
-            None => Ok(engine),
+        let engine = match opts.tuning {
+            Some(class) => engine.tuned_for(class)?,
+            None => engine,
+        };
+        match opts.autotune {
+            AutotuneMode::Off => Ok(engine),
+            mode => engine.with_autotune(mode, opts.pipeline_cache_dir.as_deref()),
         }
     }
 
@@ -145,6 +152,7 @@ impl Engine {
                 pool: Default::default(),
                 allocated: Default::default(),
                 disk_cache: None,
+                autotune: None,
                 unused: Default::default(),
                 discarded: Default::default(),
                 dump_dir: std::env::var_os("DSUP_DUMP_SHADERS")
@@ -201,12 +209,48 @@ impl Engine {
         match Arc::get_mut(&mut self.inner) {
             Some(inner) => {
                 inner.tuning = tuning;
+                // Measured choices belong to one tuning: the table for the new one.
+                inner.autotune = inner.autotune.take().map(|t| {
+                    TuneTable::open(
+                        t.mode(),
+                        t.path().and_then(Path::parent),
+                        &inner.info,
+                        &tuning,
+                    )
+                });
                 Ok(self)
             }
             None => Err(Error::Input(
                 "the engine's tuning can only change before it is cloned".into(),
             )),
         }
+    }
+
+    /// The engine with measured kernel choices ([`crate::gpu::autotune`]) kept in `dir` (`None`:
+    /// in memory only), before anything is built on it and before it is cloned. `Off` removes
+    /// them.
+    pub fn with_autotune(mut self, mode: AutotuneMode, dir: Option<&Path>) -> Result<Self> {
+        if self.pipeline_count() != 0 {
+            return Err(Error::Input(
+                "measured kernel choices can only be set before any pipeline is made".into(),
+            ));
+        }
+        let table = (mode != AutotuneMode::Off)
+            .then(|| TuneTable::open(mode, dir, &self.inner.info, &self.inner.tuning));
+        match Arc::get_mut(&mut self.inner) {
+            Some(inner) => {
+                inner.autotune = table;
+                Ok(self)
+            }
+            None => Err(Error::Input(
+                "measured kernel choices can only be set before the engine is cloned".into(),
+            )),
+        }
+    }
+
+    /// The measured kernel choices, when the engine uses any.
+    pub fn autotune(&self) -> Option<&TuneTable> {
+        self.inner.autotune.as_ref()
     }
 
     /// The kernel choices this engine makes (see [`Tuning`]): the adapter's class unless

@@ -3,6 +3,7 @@
 
 mod adapter;
 pub mod arena;
+pub mod autotune;
 mod dispatch;
 mod engine;
 mod label;
@@ -18,6 +19,7 @@ pub mod tuning;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
+pub use autotune::{AttentionShape, AutotuneMode, GemmShape, TileChoice, TuneShape, TuneTable};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
 pub use engine::{Engine, Pipeline};
 pub use label::Label;

@@ -5,7 +5,7 @@ use bytemuck::{Pod, Zeroable};
 use super::{groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
-use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{AttentionShape, Dispatch, DispatchDesc, Engine, GpuTensor, TuneShape};
 
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "attention",
@@ -273,6 +273,28 @@ impl Attention {
         }
     }
 
+    /// The tiles measured fastest for this shape on the adapter ([`crate::kernels::tune`]), else
+    /// those of [`AttentionTiles::for_engine`].
+    fn tuned_tiles(&self, engine: &Engine) -> AttentionTiles {
+        let shape = self.tune_shape();
+        engine
+            .autotune()
+            .and_then(|table| table.choice(&TuneShape::Attention(shape)))
+            .and_then(|choice| crate::kernels::tune::attention::checked(engine, &shape, choice))
+            .unwrap_or_else(|| AttentionTiles::for_engine(engine, self.nq, self.head_dim))
+    }
+
+    /// The attention's shape as the tile measurements key it.
+    pub fn tune_shape(&self) -> AttentionShape {
+        AttentionShape {
+            nq: self.nq,
+            nk: self.nk,
+            heads: self.heads,
+            head_dim: self.head_dim,
+            batch: self.batch,
+        }
+    }
+
     /// Floating-point operations: `4·nq·nk·heads·head_dim` per problem (scores, weighted sum).
     pub fn flops(&self) -> f64 {
         4.0 * (self.batch * self.nq * self.nk * self.heads * self.head_dim) as f64
@@ -324,9 +346,7 @@ impl Attention {
                     + width,
             )?;
         }
-        let tiles = self
-            .tiles
-            .unwrap_or_else(|| AttentionTiles::for_engine(engine, self.nq, self.head_dim));
+        let tiles = self.tiles.unwrap_or_else(|| self.tuned_tiles(engine));
         // A zero key tile would never advance the stream over the keys.
         require(tiles.tq > 0 && tiles.tk > 0 && tiles.wg > 0, what, || {
             format!("tiles {tiles:?} must all be positive")

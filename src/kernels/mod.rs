@@ -20,6 +20,7 @@ pub mod space_to_depth;
 pub mod squeeze_excite;
 pub mod tokens;
 pub mod topk;
+pub mod tune;
 pub mod winograd;
 
 use crate::error::{Error, Result};

@@ -299,3 +299,42 @@ fn staging_that_cannot_work_is_an_error_and_gpus_pick_it() {
         KvStaging::Workgroup { kv_tile: 32 }
     );
 }
+
+/// Every candidate the tile tuner may choose (`kernels::tune::attention`), on llvmpipe's
+/// kernels and on the GPU ones, against the f64 reference: heads of 32 and 64, key counts that
+/// leave partial tiles, batches, packed QKV and separate K/V.
+#[test]
+fn every_tuning_candidate_equals_the_reference() {
+    let shapes = [
+        (37, 37, 2, 32, 1, true),
+        (21, 50, 3, 64, 2, false),
+        (65, 65, 1, 64, 1, true),
+    ];
+    for e in crate::common::both_engines() {
+        let mut checked = 0;
+        for (i, &(nq, nk, heads, head_dim, batch, packed)) in shapes.iter().enumerate() {
+            let shape = dsup_wgpu::gpu::AttentionShape {
+                nq,
+                nk,
+                heads,
+                head_dim,
+                batch,
+            };
+            for (j, tiles) in dsup_wgpu::kernels::tune::attention::candidates(e, &shape)
+                .into_iter()
+                .enumerate()
+            {
+                let a = Attention::new(nq, nk, heads, head_dim)
+                    .batched(batch)
+                    .with_tiles(tiles);
+                check_on(e, a, packed, 2.0, 500 + 10 * i as u64 + j as u64);
+                checked += 1;
+            }
+        }
+        assert!(
+            checked > 2 * shapes.len(),
+            "{:?}: candidates",
+            e.tuning().class
+        );
+    }
+}

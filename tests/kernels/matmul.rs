@@ -674,3 +674,44 @@ fn two_views_of_one_tensor_refresh_the_longer_extent() {
         );
     }
 }
+
+/// Every candidate the tile tuner may choose (`kernels::tune::gemm`), on llvmpipe's kernels
+/// and on the GPU ones, against the CPU reference: odd rows, a 1025-row product, batches, both
+/// layouts of B.
+#[test]
+fn every_tuning_candidate_equals_the_reference() {
+    let shapes = [
+        (45, 72, 132, 1, true),
+        (1025, 64, 64, 1, true),
+        (19, 24, 16, 3, true),
+        (130, 256, 128, 2, true),
+        (33, 20, 36, 1, false),
+    ];
+    for e in crate::common::both_engines() {
+        let mut timed = 0;
+        for (i, &(m, n, k, batch, row_major_b)) in shapes.iter().enumerate() {
+            let shape = dsup_wgpu::gpu::GemmShape {
+                m,
+                n,
+                k,
+                batch,
+                row_major_b,
+            };
+            let layout = if row_major_b {
+                BLayout::RowMajor
+            } else {
+                BLayout::Transposed
+            };
+            let list = dsup_wgpu::kernels::tune::gemm::candidates(e, &shape);
+            timed += list.len();
+            for (j, tiles) in list.into_iter().enumerate() {
+                let p = Matmul::new(m, n, k)
+                    .b_layout(layout)
+                    .batched(batch, m * k, 0, m * n)
+                    .with_tiles(tiles);
+                check_on(e, p, j % 2 == 0, 400 + 10 * i as u64 + j as u64);
+            }
+        }
+        assert!(timed > shapes.len(), "{:?}: candidates", e.tuning().class);
+    }
+}

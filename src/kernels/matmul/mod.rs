@@ -2,7 +2,7 @@
 
 use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};
 use crate::error::Result;
-use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{Dispatch, DispatchDesc, Engine, GemmShape, GpuTensor, TuneShape};
 
 mod kernels;
 mod tiles;
@@ -298,11 +298,33 @@ impl Matmul {
         })
     }
 
-    /// The tiles the product runs with: those set, else the policy of [`Tiles::for_problem`].
+    /// The tiles the product runs with: those set, else those measured fastest for its shape on
+    /// this adapter ([`crate::kernels::tune`]; vec4 products only), else the policy of
+    /// [`Tiles::for_problem`].
     pub fn effective_tiles(&self, engine: &Engine) -> Tiles {
-        self.tiles.unwrap_or_else(|| {
-            Tiles::for_problem(engine, self.b_layout, self.m * self.batch, self.n)
-        })
+        if let Some(tiles) = self.tiles {
+            return tiles;
+        }
+        let shape = self.tune_shape();
+        engine
+            .autotune()
+            .filter(|_| self.vectorised())
+            .and_then(|table| table.choice(&TuneShape::Gemm(shape)))
+            .and_then(|choice| crate::kernels::tune::gemm::checked(engine, &shape, choice))
+            .unwrap_or_else(|| {
+                Tiles::for_problem(engine, self.b_layout, self.m * self.batch, self.n)
+            })
+    }
+
+    /// The product's shape as the tile measurements key it.
+    pub fn tune_shape(&self) -> GemmShape {
+        GemmShape {
+            m: self.m,
+            n: self.n,
+            k: self.k,
+            batch: self.batch,
+            row_major_b: self.b_layout == BLayout::RowMajor,
+        }
     }
 
     /// The dispatch writing `io.c`. With row partials, every row of C also gets the dot product

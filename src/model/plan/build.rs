@@ -157,6 +157,24 @@ fn context<'a>(
     }
 }
 
+/// Records the plan without allocating it, so that every kernel asks the engine's measured
+/// choices for its shape: those it had none for are then measured (`kernels::matmul::tune`).
+/// A plan that does not fit fails here silently; the real build reports why.
+pub(super) fn ask_for_shapes(
+    engine: &Engine,
+    cfg: &ModelConfig,
+    graph: &Graph,
+    batch: usize,
+    opts: &PlannerOptions,
+) {
+    let mut ctx = Ctx {
+        dry: true,
+        arena: Arena::sizing_only(),
+        ..context(engine, cfg, graph, batch)
+    };
+    let _ = record(&mut ctx, opts);
+}
+
 /// The largest batch below `batch` whose dispatches the adapter's binding limits allow (at
 /// least 1), found by recording the plan without allocating it.
 pub(super) fn largest_batch(

@@ -22,7 +22,9 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::gpu::Timing;
-use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule};
+use crate::gpu::{
+    Arena, AutotuneMode, Dispatch, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule,
+};
 use crate::kernels::scoring::{Score, ScoreIo};
 use crate::model::config::{resolve_config, ModelConfig, Overrides};
 use crate::model::frame::{EgoStatus, Frame, Plan, StatusCheck};
@@ -135,6 +137,23 @@ pub struct Planner {
     status_check: StatusCheck,
 }
 
+/// Where the engine measures kernel choices and has none for some of this plan's shapes, times
+/// the candidates for those (see [`crate::gpu::autotune`]); returns the bytes its scratch took.
+fn measure_tiles(
+    engine: &Engine,
+    config: &ModelConfig,
+    graph: &Graph,
+    batch: usize,
+    opts: &PlannerOptions,
+) -> Result<u64> {
+    let before = engine.bytes_allocated();
+    if engine.autotune().map(|t| t.mode()) == Some(AutotuneMode::Measure) {
+        build::ask_for_shapes(engine, config, graph, batch, opts);
+        crate::kernels::tune::measure_missing(engine)?;
+    }
+    Ok(engine.bytes_allocated() - before)
+}
+
 impl Planner {
     /// Loads `path` strictly and builds every pipeline, buffer and dispatch.
     pub fn load(engine: &Engine, path: &Path, opts: &PlannerOptions) -> Result<Self> {
@@ -167,6 +186,7 @@ impl Planner {
                 "a batch of 0 frames plans nothing; use 1 or more".into(),
             ));
         }
+        let tuning_bytes = measure_tiles(engine, &config, &graph, batch, opts)?;
         let plan = match build::build(engine, &config, &graph, batch, opts) {
             Err(e @ Error::BindingTooLarge { .. }) if batch > 1 => {
                 let fits = build::largest_batch(engine, &config, &graph, batch, opts);
@@ -183,7 +203,7 @@ impl Planner {
             // Everything the load created (weights, their mirrors, the shared activation
             // buffers and theirs, staging): the plan frees nothing while it lives, so this is
             // its peak.
-            peak_bytes: engine.bytes_allocated() - allocated_before,
+            peak_bytes: engine.bytes_allocated() - allocated_before - tuning_bytes,
             status_check: opts.status_check,
             config,
             graph,
