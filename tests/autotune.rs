@@ -131,3 +131,26 @@ fn a_choice_outside_the_candidates_is_not_followed() {
     );
     assert_eq!(product.effective_tiles(&e), other);
 }
+
+/// A product larger than one binding (a head's hidden layer, whose C is never stored) is timed
+/// on the rows that fit one, and gets a choice like any other.
+#[test]
+fn products_past_one_binding_are_measured_on_the_rows_that_fit() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = engine(AdapterClass::Llvmpipe, AutotuneMode::Measure, dir.path());
+    let limit = e.limits().max_storage_buffer_binding_size as usize;
+    let shape = GemmShape {
+        m: limit / (4 * 512) + 4096,
+        n: 512,
+        k: 8,
+        batch: 1,
+        row_major_b: true,
+    };
+    let table = e.autotune().unwrap();
+    assert_eq!(table.choice(&TuneShape::Gemm(shape)), None);
+    let measured = dsup_wgpu::kernels::tune::measure_missing(&e).unwrap();
+    assert_eq!(measured.len(), 1);
+    assert!(measured[0].chosen.is_some(), "{:?}", measured[0].error);
+    assert!(table.failures().is_empty());
+    assert!(table.choice(&TuneShape::Gemm(shape)).is_some());
+}

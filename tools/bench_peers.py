@@ -8,7 +8,9 @@ the same machine, the same full-size configuration of one backbone and the same 
     python3 tools/bench_peers.py --backbone vit --frames 3          # ViT-L, 1024x256
 
 The PyTorch model is the independent reference of tools/make_golden.py (official module order and
-state_dict names). Its weights are written to a safetensors file that `dsup-wgpu bench` then
+state_dict names), with its vocabulary attention run in memory-bounded blocks as the official code
+runs it (`--unblocked-attention`: as the fixtures' reference writes it, about 7 s slower per frame
+here, all of it page faults on its 2 GiB score tensors). Its weights are written to a safetensors file that `dsup-wgpu bench` then
 loads, so both engines run the same parameters. PyTorch runs twice: as the official forward
 does (the input-independent vocabulary branch every frame; that branch's own time is printed
 too), and with the branch computed once and reused, which is what dsup-wgpu does at load. ONNX
@@ -26,6 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import types
 
 import numpy as np
 import torch
@@ -68,6 +71,57 @@ def bench_torch(model, img, status, frames):
         finally:
             model.cache_vocabulary, model._cached_queries = False, None
     return total, vocab, cached
+
+
+def blocked_attention(self, x, q_block=512, k_block=1024):
+    """make_golden.Attention's forward over blocks of queries and keys, the way the official
+    vocabulary encoder bounds its memory (its `memory_efficient` attention works on 512-query x
+    1024-key blocks of scores). The unblocked form builds four [1, 8, 8192, 8192] score tensors
+    (2 GiB each) per frame, and on these machines each fresh allocation past glibc's 32 MiB mmap
+    threshold is paid again in page faults (about 7 s per frame); these blocks are 16 MiB and
+    reused. Streaming softmax: each query block keeps a running row maximum, rescaling its
+    partial sums whenever a key block raises it; the same value up to rounding."""
+    b, n, d = x.shape
+    heads = self.heads
+    split = lambda t: t.view(b, n, heads, d // heads).transpose(1, 2)
+    q = split(self.to_q(x)) * (d // heads) ** -0.5
+    k, v = split(self.to_k(x)), split(self.to_v(x))
+    rows = []
+    for qb in q.split(q_block, dim=2):
+        peak = torch.full(qb.shape[:-1] + (1,), -torch.inf)
+        total = torch.zeros_like(peak)
+        acc = torch.zeros_like(qb)
+        for kb, vb in zip(k.split(k_block, dim=2), v.split(k_block, dim=2)):
+            s = qb @ kb.transpose(-1, -2)
+            new_peak = torch.maximum(peak, s.amax(-1, keepdim=True))
+            rescale = torch.exp(peak - new_peak)
+            e = torch.exp(s - new_peak)
+            total = total * rescale + e.sum(-1, keepdim=True)
+            acc = acc * rescale + e @ vb
+            peak = new_peak
+        rows.append(acc / (total + 1e-8))
+    o = torch.cat(rows, dim=2)
+    return self.to_out(o.transpose(1, 2).reshape(b, n, d))
+
+
+@contextlib.contextmanager
+def blocked_vocabulary_attention(model):
+    """The vocabulary encoder's attention of this one model instance runs blocked (the golden
+    fixtures' make_golden.Attention is untouched); checked first against the unblocked form on
+    the first 1024 vocabulary entries."""
+    th = model._trajectory_head
+    att = th.encoder.self_attn
+    with torch.no_grad():
+        x = th.pos_embed(th.vocab.view(th.vocab.shape[0], -1))[None, :1024]
+        want, got = att(x), blocked_attention(att, x, 256, 384)
+        err = float((got - want).abs().max() / want.abs().max())
+    if not err <= 1e-4:
+        raise AssertionError(f"blocked attention differs from the unblocked one by {err:.3g} (relative)")
+    att.forward = types.MethodType(blocked_attention, att)
+    try:
+        yield
+    finally:
+        del att.forward
 
 
 class Traced(torch.nn.Module):
@@ -213,7 +267,13 @@ def bench_onnx(model, img, status, frames, threads, workdir):
     return median_time(lambda: sess.run(None, feed), frames)
 
 
-def bench_wgpu(binary, weights, frames, extra):
+def bench_wgpu(binary, weights, frames, extra, tune):
+    if tune:
+        # Measures this model's GEMM tiles on this adapter into the cache folder; the bench then
+        # reuses them (`--autotune auto` reuses on a software adapter, measures on a GPU).
+        cmd = [str(binary), "tune", "--weights", str(weights), "--fresh"]
+        print("+", " ".join(cmd), flush=True)
+        print(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout, flush=True)
     cmd = [str(binary), "bench", "--weights", str(weights), "--frames", str(frames), *extra]
     print("+", " ".join(cmd), flush=True)
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
@@ -233,6 +293,11 @@ def main():
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
     ap.add_argument("--binary", default=str(ROOT / "target" / "release" / "dsup-wgpu"))
     ap.add_argument("--skip-wgpu", action="store_true", help="time the peers only")
+    ap.add_argument("--unblocked-attention", action="store_true",
+                    help="time PyTorch with the vocabulary attention unblocked, as the golden fixtures' reference "
+                         "writes it, instead of in the official code's memory-bounded blocks")
+    ap.add_argument("--tune", action="store_true",
+                    help="run `dsup-wgpu tune` on the model first, so that its bench uses measured tiles")
     ap.add_argument("--wgpu-args", default="", help="extra arguments for dsup-wgpu bench, as one string: --wgpu-args='--batch 2 --profile'")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.image_size.lower().split("x")) if args.image_size else None
@@ -252,12 +317,17 @@ def main():
     status[0, 1] = 1.0
     status[0, 4:] = torch.tensor([5.0, 0.1, 0.3, -0.2])
 
+    attention_form = "unblocked (the fixtures' form)" if args.unblocked_attention else "in blocks (the official form)"
     print(f"config: {args.backbone}, {width}x{height}, vocabulary {model._trajectory_head.vocab.shape[0]}, top-256, "
-          f"batch 1, {args.threads} threads; torch {torch.__version__}", flush=True)
+          f"batch 1, {args.threads} threads; torch {torch.__version__}; vocabulary attention "
+          f"{attention_form}",
+          flush=True)
     results = {}
     # The official forward's work only: no fixture intermediates.
     model.with_intermediates = False
-    total, vocab, cached = bench_torch(model, img, status, args.frames)
+    attention = contextlib.nullcontext() if args.unblocked_attention else blocked_vocabulary_attention(model)
+    with attention:
+        total, vocab, cached = bench_torch(model, img, status, args.frames)
     results["pytorch eager"] = total
     results["pytorch, vocab once"] = cached
     print(f"pytorch eager: {total * 1e3:.0f} ms per frame (of which the vocabulary branch {vocab * 1e3:.0f} ms)",
@@ -279,7 +349,7 @@ def main():
             weights = tmp / f"{args.backbone}.safetensors"
             mg.save_safetensors(weights, mg.state_dict(model), {"dsup_config": mg.metadata(cfg),
                                               "provenance": "random weights from tools/bench_peers.py"})
-            results["dsup-wgpu"] = bench_wgpu(args.binary, weights, args.frames, args.wgpu_args.split())
+            results["dsup-wgpu"] = bench_wgpu(args.binary, weights, args.frames, args.wgpu_args.split(), args.tune)
     print("\nms per frame, and each engine's time over dsup-wgpu's (above 1: dsup-wgpu is faster)")
     ours = results.get("dsup-wgpu")
     for name, t in results.items():

@@ -60,6 +60,9 @@ pub fn run(a: TuneArgs) -> anyhow::Result<()> {
             .collect();
         println!("  {key:40} {}", row.join(", "));
     }
+    for (key, why) in table.failures() {
+        println!("  {key:40} not measured (the built-in rules decide): {why}");
+    }
     match table.path() {
         Some(p) => println!("table: {}", p.display()),
         None => println!("table: in memory only (--no-pipeline-cache)"),

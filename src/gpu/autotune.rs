@@ -137,6 +137,8 @@ pub struct TuneTable {
     missing: Mutex<BTreeMap<String, TuneShape>>,
     /// Each candidate's best time (ms) for the shapes measured by this process, by key.
     timings: Mutex<BTreeMap<String, Vec<(TileChoice, f64)>>>,
+    /// Why measuring failed, for the shapes whose measurement did (the rules decide those).
+    failures: Mutex<BTreeMap<String, String>>,
     measured: AtomicUsize,
 }
 
@@ -177,6 +179,7 @@ impl TuneTable {
             choices: Mutex::new(choices),
             missing: Mutex::new(BTreeMap::new()),
             timings: Mutex::new(BTreeMap::new()),
+            failures: Mutex::new(BTreeMap::new()),
             measured: AtomicUsize::new(0),
         }
     }
@@ -213,6 +216,16 @@ impl TuneTable {
         lock(&self.choices).insert(shape.key(), tiles);
         self.measured.fetch_add(times.len(), Ordering::Relaxed);
         lock(&self.timings).insert(shape.key(), times);
+    }
+
+    /// Records that measuring `shape` failed, and why.
+    pub fn note_failure(&self, shape: &TuneShape, why: String) {
+        lock(&self.failures).insert(shape.key(), why);
+    }
+
+    /// The shapes this process failed to measure, and why, by key.
+    pub fn failures(&self) -> BTreeMap<String, String> {
+        lock(&self.failures).clone()
     }
 
     /// Forgets every choice (the next load measures all its shapes again).

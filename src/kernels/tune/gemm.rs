@@ -62,7 +62,7 @@ fn layout_of(shape: &GemmShape) -> BLayout {
 }
 
 /// The candidates and, where there is more than one, each one's time on scratch operands of
-/// the shape (one B shared by the batch, as a weight is).
+/// the shape (one B shared by the batch, as a weight is; at most a binding's worth of rows).
 pub(super) fn measure(engine: &Engine, shape: &GemmShape) -> Result<super::Timed> {
     let list = candidates(engine, shape);
     let choices: Vec<TileChoice> = list.iter().copied().map(to_choice).collect();
@@ -71,7 +71,13 @@ pub(super) fn measure(engine: &Engine, shape: &GemmShape) -> Result<super::Timed
     }
     let n4 = shape.n.next_multiple_of(4);
     let b_stride = if shape.row_major_b { n4 } else { shape.n };
-    let (m, n, k, batch) = (shape.m, shape.n, shape.k, shape.batch);
+    let (n, k, batch) = (shape.n, shape.k, shape.batch);
+    // A product whose C is never stored (a head's hidden layer) or lives only as a texture may
+    // be larger than one binding: it is timed on as many rows as fit one, which decides the
+    // tiles as well (every row block does the same work).
+    let limit = engine.limits().max_storage_buffer_binding_size as usize / 4;
+    let widest = batch * k.max(n);
+    let m = shape.m.min((limit / widest.max(1)).max(1));
     let a = engine.tensor("autotune A", &[batch * m * k])?;
     let b = engine.tensor("autotune B", &[k * n4])?;
     let c = engine.tensor("autotune C", &[batch * m * n])?;

@@ -23,21 +23,38 @@ pub struct Measured {
     pub shape: TuneShape,
     /// Each candidate and its time.
     pub times: Vec<(TileChoice, f64)>,
-    /// The fastest candidate.
-    pub chosen: TileChoice,
+    /// The fastest candidate; `None` where the measurement failed (the rules then decide).
+    pub chosen: Option<TileChoice>,
+    /// Why the measurement failed.
+    pub error: Option<String>,
 }
 
 /// Measures every shape the engine's table was asked for and had no choice for, stores the
-/// winners and saves the table. Returns what was measured (nothing without a table).
+/// winners and saves the table. Returns what was measured (nothing without a table). A shape
+/// whose measurement fails keeps the built-in rules and is reported, not fatal: the model
+/// still loads.
 pub fn measure_missing(engine: &Engine) -> Result<Vec<Measured>> {
     let Some(table) = engine.autotune() else {
         return Ok(Vec::new());
     };
     let mut done = Vec::new();
     for shape in table.take_missing() {
-        let (candidates, times) = match &shape {
-            TuneShape::Gemm(g) => gemm::measure(engine, g)?,
-            TuneShape::Attention(a) => attention::measure(engine, a)?,
+        let measured = match &shape {
+            TuneShape::Gemm(g) => gemm::measure(engine, g),
+            TuneShape::Attention(a) => attention::measure(engine, a),
+        };
+        let (candidates, times) = match measured {
+            Ok(m) => m,
+            Err(e) => {
+                table.note_failure(&shape, e.to_string());
+                done.push(Measured {
+                    shape,
+                    times: Vec::new(),
+                    chosen: None,
+                    error: Some(e.to_string()),
+                });
+                continue;
+            }
         };
         let chosen = times
             .iter()
@@ -47,7 +64,8 @@ pub fn measure_missing(engine: &Engine) -> Result<Vec<Measured>> {
         done.push(Measured {
             shape,
             times,
-            chosen,
+            chosen: Some(chosen),
+            error: None,
         });
     }
     if !done.is_empty() {
