@@ -196,6 +196,14 @@ fn refresh_summary(timings: &[Timing], engine: &Engine) -> String {
 fn decode(dir: &std::path::Path, frames: usize, jobs: usize) -> anyhow::Result<()> {
     let entries = list_frames(dir)?;
     let first = &entries[0];
+    println!(
+        "JPEG decoder: libjpeg-turbo, {}",
+        if dsup_wgpu::io::jpeg::simd_decoding() {
+            "SIMD code"
+        } else {
+            "portable C code (no nasm at build time)"
+        }
+    );
     for stem in dsup_wgpu::camera::FRONT_CAMERAS {
         let Some(path) = find_image(&first.dir, stem) else {
             bail!("{}: no {stem} image", first.dir.display());

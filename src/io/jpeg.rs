@@ -2,6 +2,8 @@
 //! `np.array(PIL.Image.open(path))`: Pillow on libjpeg-turbo with the accurate integer IDCT and
 //! fancy upsampling, the EXIF orientation not applied. Decoding with libjpeg-turbo itself, with
 //! the same settings, gives the same bytes (tests/jpeg.rs checks every layout against Pillow).
+//! The library is the decoder of libjpeg-turbo as MozJPEG carries it, built by `cc` alone
+//! (`mozjpeg-sys`), through its TurboJPEG interface (`turbo.rs`).
 //! Greyscale files decode to equal R, G and B (Pillow's `.convert("RGB")` and cv2's alike); CMYK
 //! and YCCK files to Pillow's `.convert("RGB")` of them (cv2.imread converts CMYK differently).
 
@@ -10,6 +12,9 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::model::RgbImage;
 use crate::Size;
+
+#[cfg(feature = "jpeg-turbo")]
+mod turbo;
 
 fn error(path: &Path, detail: impl Into<String>) -> Error {
     Error::File {
@@ -52,35 +57,35 @@ fn decode_complete(
     bytes: &[u8],
     check: impl FnOnce(Size) -> Result<()>,
 ) -> Result<RgbImage> {
-    use turbojpeg::{Colorspace, Decompressor, Image, PixelFormat};
-
-    let bad = |e: turbojpeg::Error| error(path, format!("not a decodable JPEG: {e}"));
-    let mut decoder = Decompressor::new().map_err(bad)?;
+    let bad = |detail: String| error(path, format!("not a decodable JPEG: {detail}"));
+    let mut decoder = turbo::Decompressor::new().map_err(bad)?;
     let header = decoder.read_header(bytes).map_err(bad)?;
     let size = Size::new(header.width, header.height);
     check(size)?;
-    let (format, channels) = match header.colorspace {
-        Colorspace::CMYK | Colorspace::YCCK => (PixelFormat::CMYK, 4),
-        _ => (PixelFormat::RGB, 3),
-    };
-    let mut image = Image {
-        pixels: vec![0u8; size.pixels() * channels],
-        width: size.width,
-        pitch: size.width * channels,
-        height: size.height,
-        format,
-    };
-    // libjpeg-turbo's defaults are Pillow's: the accurate integer IDCT, fancy upsampling. Any
-    // libjpeg warning (corrupt data, a premature end) is an error here.
+    let channels = if header.cmyk { 4 } else { 3 };
+    let mut pixels = vec![0u8; size.pixels() * channels];
     decoder
-        .decompress(bytes, image.as_deref_mut())
+        .decompress(bytes, &header, &mut pixels)
         .map_err(bad)?;
-    let data = if channels == 4 {
-        cmyk_to_rgb(&image.pixels)
+    let data = if header.cmyk {
+        cmyk_to_rgb(&pixels)
     } else {
-        image.pixels
+        pixels
     };
     RgbImage::new(size.width, size.height, data)
+}
+
+/// Whether libjpeg-turbo's SIMD code is in this build (it is when `nasm` was on the PATH at build
+/// time on x86, always on ARM); without it the portable C code decodes to the same bytes, slower.
+pub fn simd_decoding() -> bool {
+    #[cfg(feature = "jpeg-turbo")]
+    {
+        turbo::simd_idct()
+    }
+    #[cfg(not(feature = "jpeg-turbo"))]
+    {
+        false
+    }
 }
 
 #[cfg(not(feature = "jpeg-turbo"))]
