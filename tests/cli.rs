@@ -417,3 +417,34 @@ fn shards_together_are_the_whole_run() {
         );
     }
 }
+
+#[test]
+fn the_first_run_on_an_adapter_says_later_runs_reuse_the_caches() {
+    let cache = scratch("first-run-cache");
+    let env = [("DSUP_WGPU_CACHE_DIR", cache.as_path())];
+    let args = ["info", "--weights", "weights/demo.safetensors"];
+    let first = dsup_with(&args, &env);
+    assert!(first.status.success(), "{}", text(&first.stderr));
+    let second = dsup_with(&args, &env);
+    assert!(second.status.success(), "{}", text(&second.stderr));
+    let notice = "first run on this adapter";
+    if std::fs::read_dir(&cache).map_or(0, |d| d.count()) == 0 {
+        // No driver pipeline cache on this backend: nothing to reuse, nothing said.
+        assert!(
+            !text(&first.stderr).contains(notice),
+            "{}",
+            text(&first.stderr)
+        );
+        return;
+    }
+    assert!(
+        text(&first.stderr).contains(notice),
+        "{}",
+        text(&first.stderr)
+    );
+    assert!(
+        !text(&second.stderr).contains(notice),
+        "{}",
+        text(&second.stderr)
+    );
+}

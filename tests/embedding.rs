@@ -533,3 +533,58 @@ fn devices_without_storage_textures_read_mirrors_sampled() {
         "{err:?}"
     );
 }
+
+#[test]
+fn a_load_reports_its_steps_and_pipelines_while_it_runs() {
+    use dsup_wgpu::gpu::LoadStep;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    // A device of its own: no pipeline built before this load.
+    let engine = app_device().expect("a wgpu adapter (install lavapipe)");
+    assert_eq!(engine.load_progress().step, None);
+    let done = AtomicBool::new(false);
+    let (seen, planner) = std::thread::scope(|s| {
+        let watcher = s.spawn(|| {
+            let mut seen = Vec::new();
+            let mut last = 0;
+            while !done.load(Ordering::Relaxed) {
+                let p = engine.load_progress();
+                assert!(
+                    p.pipelines >= last,
+                    "pipelines went from {last} to {}",
+                    p.pipelines
+                );
+                last = p.pipelines;
+                if let Some(step) = p.step {
+                    if seen.last().map(|&(s, _)| s) != Some(step) {
+                        seen.push((step, p.pipelines));
+                    }
+                }
+                std::thread::yield_now();
+            }
+            seen
+        });
+        let planner = planner(&engine, 1);
+        done.store(true, Ordering::Relaxed);
+        (watcher.join().unwrap(), planner)
+    });
+    let steps: Vec<LoadStep> = seen.iter().map(|&(s, _)| s).collect();
+    assert!(
+        steps.contains(&LoadStep::Pipelines),
+        "the pipeline step was never seen: {seen:?}"
+    );
+    // Steps only move forward.
+    let order = |s: &LoadStep| {
+        [LoadStep::Weights, LoadStep::Tiles, LoadStep::Pipelines]
+            .iter()
+            .position(|x| x == s)
+    };
+    assert!(
+        steps.windows(2).all(|w| order(&w[0]) < order(&w[1])),
+        "{seen:?}"
+    );
+    let after = engine.load_progress();
+    assert_eq!(after.step, None, "a finished load still reports a step");
+    assert!(after.pipelines > 0 && after.pipelines == engine.pipeline_count());
+    drop(planner);
+}

@@ -164,7 +164,8 @@ impl ModelArgs {
             },
             ..Default::default()
         };
-        let planner = Planner::load(engine, &path, &opts)?;
+        let planner =
+            super::loading::with_progress(engine, &path, || Planner::load(engine, &path, &opts))?;
         if let Err(e) = engine.save_pipeline_cache() {
             eprintln!("warning: {e}");
         }

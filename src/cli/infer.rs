@@ -176,6 +176,11 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         start: Instant::now(),
         enabled: std::io::stderr().is_terminal(),
     };
+    if progress.enabled && !todo.is_empty() {
+        // Until the first batch is written nothing else moves, and on a driver that compiles
+        // at first dispatch that batch is the slowest.
+        eprint!("\r0/{} frames, planning the first", todo.len());
+    }
     let (tx, rx) = mpsc::sync_channel::<(usize, Done)>(2 * planner.batch());
     let written = std::thread::scope(|s| {
         let out = Output {

@@ -6,6 +6,7 @@ mod batches;
 mod bench;
 mod infer;
 mod info;
+mod loading;
 mod robustness;
 mod signal;
 mod tune;

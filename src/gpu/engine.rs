@@ -52,6 +52,7 @@ struct Inner {
     /// `$DSUP_DUMP_SHADERS`: where every expanded shader source is written before it compiles,
     /// so a compiler message's line number can be read against it.
     dump_dir: Option<PathBuf>,
+    load_step: super::progress::StepCell,
 }
 
 impl std::fmt::Debug for Engine {
@@ -158,6 +159,7 @@ impl Engine {
                 dump_dir: std::env::var_os("DSUP_DUMP_SHADERS")
                     .filter(|d| !d.is_empty())
                     .map(PathBuf::from),
+                load_step: Default::default(),
             }),
         }
     }
@@ -351,6 +353,27 @@ impl Engine {
     /// Pipelines built so far.
     pub fn pipeline_count(&self) -> usize {
         self.lock_pipelines().len()
+    }
+
+    /// What a model load on this engine is doing now: for a progress display on another
+    /// thread while [`crate::Planner::load`] runs.
+    pub fn load_progress(&self) -> super::LoadProgress {
+        super::LoadProgress {
+            step: self.inner.load_step.get(),
+            pipelines: self.pipeline_count(),
+        }
+    }
+
+    /// Marks `step` as in progress until the returned guard drops (then no step is).
+    pub(crate) fn load_step(&self, step: super::LoadStep) -> super::progress::StepGuard<'_> {
+        self.inner.load_step.set(Some(step));
+        super::progress::StepGuard(&self.inner.load_step)
+    }
+
+    /// Whether the driver's pipeline cache came from an earlier run: `None` without a cache
+    /// folder or where the backend keeps none (wgpu caches pipelines on Vulkan only).
+    pub fn pipeline_cache_reused(&self) -> Option<bool> {
+        self.inner.disk_cache.as_ref().map(|c| c.reused)
     }
 
     /// The specialisations compiled so far of each kernel, by kernel name (which variants a

@@ -26,6 +26,9 @@ const MAX_CACHE_BYTES: u64 = 1 << 30;
 pub(crate) struct DiskCache {
     pub cache: wgpu::PipelineCache,
     path: PathBuf,
+    /// Whether an earlier run's data was there to load (wgpu may still have refused it as
+    /// stale, then starting empty).
+    pub reused: bool,
 }
 
 impl DiskCache {
@@ -52,7 +55,11 @@ impl DiskCache {
                 fallback: true,
             })
         };
-        Some(Self { cache, path })
+        Some(Self {
+            cache,
+            path,
+            reused: data.is_some(),
+        })
     }
 
     /// Writes the cache under a fresh temporary name next to its final one, then renames it

@@ -23,7 +23,8 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::gpu::Timing;
 use crate::gpu::{
-    Arena, AutotuneMode, Dispatch, Engine, GpuTensor, MemoryPlan, Precision, Profiler, Schedule,
+    Arena, AutotuneMode, Dispatch, Engine, GpuTensor, LoadStep, MemoryPlan, Precision, Profiler,
+    Schedule,
 };
 use crate::kernels::scoring::{Score, ScoreIo};
 use crate::model::config::{resolve_config, ModelConfig, Overrides};
@@ -174,6 +175,7 @@ impl Planner {
     fn from_weights(engine: &Engine, file: &WeightFile, opts: &PlannerOptions) -> Result<Self> {
         let config = resolve_config(file, &opts.overrides)?;
         let allocated_before = engine.bytes_allocated();
+        let mut step = engine.load_step(LoadStep::Weights);
         let loader = Loader {
             engine,
             file,
@@ -186,7 +188,13 @@ impl Planner {
                 "a batch of 0 frames plans nothing; use 1 or more".into(),
             ));
         }
+        if engine.autotune().map(|t| t.mode()) == Some(AutotuneMode::Measure) {
+            drop(step);
+            step = engine.load_step(LoadStep::Tiles);
+        }
         let tuning_bytes = measure_tiles(engine, &config, &graph, batch, opts)?;
+        drop(step);
+        let _step = engine.load_step(LoadStep::Pipelines);
         let plan = match build::build(engine, &config, &graph, batch, opts) {
             Err(e @ Error::BindingTooLarge { .. }) if batch > 1 => {
                 let fits = build::largest_batch(engine, &config, &graph, batch, opts);
