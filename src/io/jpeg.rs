@@ -75,8 +75,9 @@ fn decode_complete(
     RgbImage::new(size.width, size.height, data)
 }
 
-/// Whether libjpeg-turbo's SIMD code is in this build (it is when `nasm` was on the PATH at build
-/// time on x86, always on ARM); without it the portable C code decodes to the same bytes, slower.
+/// Whether libjpeg-turbo's SIMD code is in this build: on x86 when `nasm` was on the PATH at
+/// build time, on ARM when gcc or clang built it. Without it the portable C code decodes to the
+/// same bytes, slower.
 pub fn simd_decoding() -> bool {
     #[cfg(feature = "jpeg-turbo")]
     {
