@@ -132,6 +132,33 @@ fn damaged_files_are_refused() {
     }
 }
 
+/// Pillow (NAVSIM's loader) and libjpeg stop at the end-of-image marker and ignore what follows
+/// it: padding, an appended thumbnail, another file's bytes.
+#[test]
+fn bytes_after_the_end_of_image_are_ignored_as_pillow_does() {
+    let dir = fixtures("jpeg");
+    let name = "pil_95x61_q95_420";
+    let good = std::fs::read(dir.join(format!("{name}.jpg"))).unwrap();
+    let want = std::fs::read(dir.join(format!("{name}.rgb"))).unwrap();
+    let mut trailers: Vec<(&str, Vec<u8>)> = vec![
+        ("zeros", vec![0; 4096]),
+        ("every byte", (0..=255u8).cycle().take(5000).collect()),
+    ];
+    // A second JPEG appended whole (its own start and end markers).
+    trailers.push(("another jpeg", good.clone()));
+    for (what, trailer) in trailers {
+        let mut bytes = good.clone();
+        bytes.extend_from_slice(&trailer);
+        let path = scratch(&format!("trailing-{}.jpg", what.replace(' ', "-")), &bytes);
+        let img = read_rgb(&path).unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(
+            img.data == want,
+            "{what}: decoded to other bytes than Pillow's"
+        );
+        let _ = std::fs::remove_file(path);
+    }
+}
+
 #[test]
 fn the_size_is_checked_before_decoding() {
     let path = fixtures("jpeg").join("pil_95x61_q95_420.jpg");

@@ -673,3 +673,99 @@ fn two_runs_at_once_both_succeed() {
         std::fs::read(dir.join("b.jsonl")).unwrap()
     );
 }
+
+/// Splits RFC 4180 text into records of fields (quoted fields may hold separators, quotes and
+/// line breaks; outside quotes CR, LF or CRLF ends a record, as Python's csv module reads it).
+fn rfc4180_records(text: &str) -> Vec<Vec<String>> {
+    let (mut records, mut record, mut field) = (Vec::new(), Vec::new(), String::new());
+    let mut chars = text.chars().peekable();
+    let mut quoted = false;
+    while let Some(c) = chars.next() {
+        match (quoted, c) {
+            (true, '"') if chars.peek() == Some(&'"') => {
+                chars.next();
+                field.push('"');
+            }
+            (true, '"') => quoted = false,
+            (true, c) => field.push(c),
+            (false, '"') if field.is_empty() => quoted = true,
+            (false, ',') => record.push(std::mem::take(&mut field)),
+            (false, '\r' | '\n') => {
+                if c == '\r' && chars.peek() == Some(&'\n') {
+                    chars.next();
+                }
+                record.push(std::mem::take(&mut field));
+                records.push(std::mem::take(&mut record));
+            }
+            (false, c) => field.push(c),
+        }
+    }
+    if !field.is_empty() || !record.is_empty() {
+        record.push(field);
+        records.push(record);
+    }
+    records
+}
+
+#[test]
+fn csv_rows_survive_any_frame_name() {
+    let dir = scratch("csv-names");
+    let input = dir.join("frames");
+    let good = root().join("examples/frames/0001");
+    let names = [
+        "cr\rinside",
+        "lf\ninside",
+        "comma,inside",
+        "quote\"inside",
+        "plain",
+    ];
+    for name in names {
+        copy_frame(&good, &input.join(name));
+    }
+    let o = dsup(&["infer", input.to_str().unwrap(), "--format", "csv"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let records = rfc4180_records(&text(&o.stdout));
+    assert_eq!(records[0].len(), 9, "header: {:?}", records[0]);
+    for r in &records[1..] {
+        assert_eq!(r.len(), 9, "a row split or merged: {r:?}");
+    }
+    let mut frames: Vec<&str> = records[1..].iter().map(|r| r[0].as_str()).collect();
+    frames.dedup();
+    let mut want = names.to_vec();
+    want.sort();
+    assert_eq!(frames, want);
+    assert_eq!(records.len(), 1 + names.len() * 40);
+}
+
+#[test]
+fn frame_names_cannot_forge_log_lines_or_drive_the_terminal() {
+    let dir = scratch("forged-lines");
+    let input = dir.join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("0001"));
+    // No cameras in it: the frame fails, and its error line carries the name.
+    let forged = "x\n0002: planned fine\r\u{1b}[2Jcleared";
+    std::fs::create_dir_all(input.join(forged)).unwrap();
+    let o = dsup(&["infer", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    let stderr = text(&o.stderr);
+    assert!(
+        !stderr.contains('\u{1b}') && !stderr.contains('\r'),
+        "{stderr:?}"
+    );
+    assert!(
+        !stderr.lines().any(|l| l.starts_with("0002")),
+        "a forged line: {stderr:?}"
+    );
+    assert!(
+        stderr.contains(r"x\n0002: planned fine\r\u{1b}[2Jcleared"),
+        "the name, escaped: {stderr:?}"
+    );
+    // The JSON record keeps the real name.
+    let failed: Vec<serde_json::Value> = text(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|v: &serde_json::Value| v.get("error").is_some())
+        .collect();
+    assert_eq!(failed.len(), 1);
+    assert_eq!(failed[0]["frame"], forged);
+}

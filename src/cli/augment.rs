@@ -115,7 +115,7 @@ pub fn run(a: AugmentArgs) -> anyhow::Result<ExitCode> {
                 } else {
                     ""
                 };
-                eprintln!("{}: {err:#}{note}", e.id);
+                eprintln!("{}", super::printable(&format!("{}: {err:#}{note}", e.id)));
             }
         }
     }

@@ -278,7 +278,7 @@ fn write_results(
             Err(err) => {
                 failed += 1;
                 let newline = if progress.enabled { "\n" } else { "" };
-                eprintln!("{newline}{}: {err}", e.id);
+                eprintln!("{newline}{}", super::printable(&format!("{}: {err}", e.id)));
             }
         }
         let stop = outcome.is_err() && a.fail_fast;

@@ -70,10 +70,35 @@ pub fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // A compiler's message spans lines: they stay lines, indented so that none can pass
+            // for a line of its own.
+            let lines: Vec<_> = format!("{e:#}")
+                .split('\n')
+                .map(|l| printable(l).into_owned())
+                .collect();
+            eprintln!("error: {}", lines.join("\n  "));
             ExitCode::from(2)
         }
     }
+}
+
+/// `text` with every control character (line breaks, carriage returns, terminal escapes)
+/// spelled as a Rust escape: a frame folder named `x\n0001: fake` cannot forge a log line, nor
+/// a name holding ESC sequences repaint the terminal.
+pub fn printable(text: &str) -> std::borrow::Cow<'_, str> {
+    if !text.chars().any(char::is_control) {
+        return text.into();
+    }
+    text.chars()
+        .map(|c| {
+            if c.is_control() {
+                c.escape_default().to_string()
+            } else {
+                c.to_string()
+            }
+        })
+        .collect::<String>()
+        .into()
 }
 
 fn failed_suffix(failed: usize) -> String {

@@ -57,7 +57,7 @@ pub fn run(a: RobustnessArgs) -> anyhow::Result<ExitCode> {
             Ok(f) => f,
             Err(err) => {
                 failed += 1;
-                eprintln!("{}: {err}", e.id);
+                eprintln!("{}", super::printable(&format!("{}: {err}", e.id)));
                 frames_json.push(serde_json::json!({"frame": e.id, "error": err.to_string()}));
                 continue;
             }

@@ -23,16 +23,17 @@ fn error(path: &Path, detail: impl Into<String>) -> Error {
     }
 }
 
-/// Decoders fill a truncated scan with grey and carry on; Pillow refuses such a file, and so do
-/// we. The end-of-image marker must close the file (trailing padding allowed); inside
-/// entropy-coded data 0xFF is always stuffed, so the marker cannot occur early in the last bytes
-/// by accident.
-fn check_complete(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tail = &bytes[bytes.len().saturating_sub(64)..];
-    if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
-        return Err(error(path, "truncated JPEG (no end-of-image marker)"));
+/// libjpeg fills a truncated scan with grey and warns; the decoder stops at any warning, so such
+/// a file is refused (as Pillow refuses it). Bytes after the end-of-image marker are ignored, as
+/// libjpeg and Pillow ignore them. A file with no end-of-image marker at all is said to be
+/// truncated, whatever libjpeg called it.
+#[cfg_attr(not(feature = "jpeg-turbo"), allow(dead_code))]
+fn truncation_named(bytes: &[u8], detail: String) -> String {
+    if bytes.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        detail
+    } else {
+        format!("truncated JPEG (no end-of-image marker; libjpeg-turbo: {detail})")
     }
-    Ok(())
 }
 
 /// Whether `bytes` start like a JPEG file.
@@ -47,7 +48,6 @@ pub fn decode(
     bytes: &[u8],
     check: impl FnOnce(Size) -> Result<()>,
 ) -> Result<RgbImage> {
-    check_complete(path, bytes)?;
     decode_complete(path, bytes, check)
 }
 
@@ -57,7 +57,12 @@ fn decode_complete(
     bytes: &[u8],
     check: impl FnOnce(Size) -> Result<()>,
 ) -> Result<RgbImage> {
-    let bad = |detail: String| error(path, format!("not a decodable JPEG: {detail}"));
+    let bad = |detail: String| {
+        error(
+            path,
+            format!("not a decodable JPEG: {}", truncation_named(bytes, detail)),
+        )
+    };
     let mut decoder = turbo::Decompressor::new().map_err(bad)?;
     let header = decoder.read_header(bytes).map_err(bad)?;
     let size = Size::new(header.width, header.height);
@@ -133,6 +138,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "jpeg-turbo")]
     fn truncated_and_foreign_files_are_refused() {
         let p = Path::new("x.jpg");
         assert!(decode(p, &[0xFF, 0xD8, 0xFF, 0xE0, 0, 0], |_| Ok(()))

@@ -77,8 +77,10 @@ pub fn to_json(r: &FrameResult, with_top_k: bool) -> Value {
     }
 }
 
+/// A field quoted as RFC 4180 asks wherever it holds a separator, a quote or a line break (a
+/// lone carriage return included: readers end a row there too).
 fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n']) {
+    if s.contains([',', '"', '\n', '\r']) {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
         s.to_string()
