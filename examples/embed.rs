@@ -53,7 +53,7 @@ fn main() -> anyhow::Result<()> {
         id: frame_id(dir.file_name().context("the frame folder has no name")?),
         dir: dir.clone(),
     };
-    let frame = load_frame(&entry, false)?;
+    let frame = load_frame(&entry, None)?;
     let FrameImages::Cameras { left, front, right } = &frame.images else {
         bail!("{}: expected three cameras", dir.display());
     };

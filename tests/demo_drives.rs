@@ -71,7 +71,7 @@ fn the_demo_model_follows_held_out_roads() {
     );
     let frames: Vec<_> = entries
         .iter()
-        .map(|e| load_frame(e, false).unwrap())
+        .map(|e| load_frame(e, None).unwrap())
         .collect();
     let plans = planner.plan(&frames).unwrap();
     let mut kinds = std::collections::BTreeSet::new();
@@ -134,7 +134,7 @@ fn the_browser_tests_expect_the_native_plans() {
     let entries = list_frames(&root().join("examples/frames")).unwrap();
     assert_eq!(entries.len(), 3);
     for entry in entries {
-        let plan = &planner.plan(&[load_frame(&entry, false).unwrap()]).unwrap()[0];
+        let plan = &planner.plan(&[load_frame(&entry, None).unwrap()]).unwrap()[0];
         let want = &expected[&entry.id];
         assert_eq!(
             want["vocab_index"].as_u64(),
@@ -169,7 +169,7 @@ fn f16_arithmetic_plans_the_native_entries() {
     let text = std::fs::read_to_string(root().join("web/tests/native_plans.json")).unwrap();
     let expected: serde_json::Value = serde_json::from_str(&text).unwrap();
     for entry in list_frames(&root().join("examples/frames")).unwrap() {
-        let plan = &planner.plan(&[load_frame(&entry, false).unwrap()]).unwrap()[0];
+        let plan = &planner.plan(&[load_frame(&entry, None).unwrap()]).unwrap()[0];
         let want = &expected[&entry.id];
         assert_eq!(
             want["vocab_index"].as_u64(),

@@ -69,7 +69,7 @@ fn entry(id: &str) -> FrameEntry {
 fn demo_frames() -> Vec<Frame> {
     ["0001", "0002", "0003"]
         .iter()
-        .map(|id| load_frame(&entry(id), false).unwrap())
+        .map(|id| load_frame(&entry(id), None).unwrap())
         .collect()
 }
 

@@ -184,7 +184,7 @@ fn mutated_frames_give_a_named_error_or_a_frame() {
                 (camera.clone(), mutate(&mut rng, &ego, 0))
             };
             write_frame(&frame, &c, &e);
-            match load_frame(&entry, false) {
+            match load_frame(&entry, None) {
                 Ok(_) => loaded += 1,
                 Err(err) => {
                     let message = err.to_string();

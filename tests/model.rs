@@ -662,7 +662,7 @@ fn jpeg_cameras_give_the_official_model_input_bit_for_bit() {
     .unwrap();
     assert_eq!(frames.len(), 3);
     for entry in &frames {
-        let three = dsup_wgpu::io::frames::load_frame(entry, false).unwrap();
+        let three = dsup_wgpu::io::frames::load_frame(entry, None).unwrap();
         let panorama = dsup_wgpu::io::frames::load_panorama(entry, 0.0).unwrap();
         for (what, frame) in [
             ("three-camera input", three),

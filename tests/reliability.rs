@@ -769,3 +769,65 @@ fn frame_names_cannot_forge_log_lines_or_drive_the_terminal() {
     assert_eq!(failed.len(), 1);
     assert_eq!(failed[0]["frame"], forged);
 }
+
+/// `weights` with the header entry of its first tensor written a second time, unchanged, at the
+/// end of the header: a file any JSON parser reads as valid, the duplicate silently merged.
+fn with_duplicated_entry(weights: &Path) -> (Vec<u8>, String) {
+    let bytes = std::fs::read(weights).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap().trim_end();
+    let parsed: serde_json::Map<String, serde_json::Value> = serde_json::from_str(header).unwrap();
+    let (name, entry) = parsed.iter().find(|(k, _)| *k != "__metadata__").unwrap();
+    let mut doubled = header.strip_suffix('}').unwrap().to_string();
+    doubled += &format!(",{}:{}}}", serde_json::to_string(name).unwrap(), entry);
+    while doubled.len() % 8 != 0 {
+        doubled.push(' ');
+    }
+    let mut out = (doubled.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(doubled.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    (out, name.clone())
+}
+
+#[test]
+fn a_tensor_named_twice_in_the_header_is_refused() {
+    let dir = scratch("duplicate-names");
+    let (bytes, name) = with_duplicated_entry(&demo_weights());
+    // The file is otherwise valid: the safetensors crate alone accepts it.
+    assert!(safetensors::SafeTensors::deserialize(&bytes).is_ok());
+    let path = dir.join("doubled.safetensors");
+    std::fs::write(&path, bytes).unwrap();
+    let o = dsup(&["info", "--weights", path.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+    let errors = error_lines(&o);
+    assert!(
+        errors
+            .iter()
+            .any(|l| l.contains(&format!("'{name}' twice")) && l.contains("doubled.safetensors")),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+#[test]
+fn a_stitched_image_of_the_wrong_size_is_refused_from_its_header() {
+    let dir = scratch("stitched-size");
+    let frame = dir.join("frames/f");
+    std::fs::create_dir_all(&frame).unwrap();
+    std::fs::copy(
+        root().join("examples/frames/0001/ego.json"),
+        frame.join("ego.json"),
+    )
+    .unwrap();
+    // Within the pixel ceiling, so only the model's input size can refuse it; the header alone
+    // (no image data) shows it is refused before any decoding.
+    std::fs::write(frame.join("stitched.png"), png_header_only(4096, 4096)).unwrap();
+    let o = dsup(&["infer", dir.join("frames").to_str().unwrap(), "--stitched"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
+    let record: serde_json::Value = serde_json::from_str(text(&o.stdout).trim()).unwrap();
+    let error = record["error"].as_str().unwrap();
+    assert!(
+        error.contains("4096x4096 image; the model's input is"),
+        "{error}"
+    );
+}

@@ -212,7 +212,7 @@ impl NativePlanner {
                 .collect();
             let loaded: Vec<Result<Frame, String>> = entries
                 .iter()
-                .map(|e| load_frame(e, false).map_err(|err| err.to_string()))
+                .map(|e| load_frame(e, None).map_err(|err| err.to_string()))
                 .collect();
             let good: Vec<Frame> = loaded.iter().filter_map(|f| f.clone().ok()).collect();
             let mut plans = self.planner.plan_each(&good).into_iter();

@@ -229,7 +229,7 @@ fn decode(dir: &std::path::Path, frames: usize, jobs: usize) -> anyhow::Result<(
         &items,
         jobs,
         2 * jobs,
-        |e| load_frame(e, false),
+        |e| load_frame(e, None),
         |_, frame| match frame {
             Ok(_) => ControlFlow::Continue(()),
             Err(e) => {

@@ -21,7 +21,7 @@ use dsup_wgpu::io::output::{record, Format, FrameResult, CSV_HEADER};
 use dsup_wgpu::io::sink::Sink;
 use dsup_wgpu::io::{overlay, prefetch};
 use dsup_wgpu::model::Planner;
-use dsup_wgpu::{Frame, Plan};
+use dsup_wgpu::{Frame, Plan, Size};
 
 use super::args::{DeviceArgs, FormatArg, ModelArgs};
 use super::batches::{Batcher, Done};
@@ -93,7 +93,11 @@ pub fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
-fn load_input(e: &FrameEntry, stitched: bool, rotate: Option<f64>) -> dsup_wgpu::Result<Frame> {
+fn load_input(
+    e: &FrameEntry,
+    stitched: Option<Size>,
+    rotate: Option<f64>,
+) -> dsup_wgpu::Result<Frame> {
     match rotate {
         Some(theta) => load_panorama(e, theta),
         None => load_frame(e, stitched),
@@ -181,6 +185,7 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         // at first dispatch that batch is the slowest.
         eprint!("\r0/{} frames, planning the first", todo.len());
     }
+    let stitched = a.stitched.then(|| planner.config().image_size());
     let (tx, rx) = mpsc::sync_channel::<(usize, Done)>(2 * planner.batch());
     let written = std::thread::scope(|s| {
         let out = Output {
@@ -196,7 +201,7 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
             &todo,
             jobs,
             window,
-            |e| load_input(e, a.stitched, a.rotate),
+            |e| load_input(e, stitched, a.rotate),
             |i, frame| batcher.push(i, frame),
         );
         batcher.finish();

@@ -212,16 +212,21 @@ pub fn parse_ego(text: &str, origin: &Path) -> Result<EgoStatus> {
     })
 }
 
-/// Loads one frame: the three cameras (or `stitched.png` when `stitched`) and `ego.json`.
-pub fn load_frame(entry: &FrameEntry, stitched: bool) -> Result<Frame> {
+/// Loads one frame: the three cameras, or with `stitched` set `stitched.png`, which must be of
+/// that size (checked from its header, before decoding), and `ego.json`.
+pub fn load_frame(entry: &FrameEntry, stitched: Option<Size>) -> Result<Frame> {
     let status = read_ego(&entry.dir.join("ego.json"))?;
     let missing = |stem: &str| Error::File {
         path: entry.dir.clone(),
         detail: format!("no {stem}.jpg, {stem}.jpeg or {stem}.png"),
     };
-    let images = if stitched {
+    let images = if let Some(size) = stitched {
         let path = find_image(&entry.dir, "stitched").ok_or_else(|| missing("stitched"))?;
-        FrameImages::Stitched(read_rgb(&path)?)
+        FrameImages::Stitched(read_rgb_sized(
+            &path,
+            size,
+            &format!("the model's input is {size}"),
+        )?)
     } else {
         let mut cams = Vec::with_capacity(3);
         for stem in FRONT_CAMERAS {

@@ -65,6 +65,39 @@ impl Bytes {
     }
 }
 
+/// The first key the header's JSON object holds twice, if any. serde keeps the last of
+/// duplicates silently, so they are looked for in the raw header, which `read_metadata` has
+/// already checked for length and syntax.
+fn duplicate_key(file: &[u8]) -> Option<String> {
+    use serde::de::{Deserializer, IgnoredAny, MapAccess, Visitor};
+
+    struct FirstDuplicate;
+    impl<'de> Visitor<'de> for FirstDuplicate {
+        type Value = Option<String>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a JSON object")
+        }
+        fn visit_map<A: MapAccess<'de>>(
+            self,
+            mut map: A,
+        ) -> std::result::Result<Self::Value, A::Error> {
+            let mut seen = std::collections::HashSet::new();
+            while let Some(key) = map.next_key::<String>()? {
+                map.next_value::<IgnoredAny>()?;
+                if !seen.insert(key.clone()) {
+                    return Ok(Some(key));
+                }
+            }
+            Ok(None)
+        }
+    }
+
+    let length = u64::from_le_bytes(file.get(..8)?.try_into().ok()?);
+    let header = file.get(8..8usize.checked_add(usize::try_from(length).ok()?)?)?;
+    let mut json = serde_json::Deserializer::from_slice(header);
+    json.deserialize_map(FirstDuplicate).ok().flatten()
+}
+
 impl WeightFile {
     /// Maps the safetensors file at `path` (a regular file).
     pub fn open(path: &Path) -> Result<Self> {
@@ -97,6 +130,11 @@ impl WeightFile {
             unsafe { std::slice::from_raw_parts(slice.as_ptr(), slice.len()) };
         let (_, header) = SafeTensors::read_metadata(view)
             .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
+        if let Some(name) = duplicate_key(view) {
+            return Err(err(format!(
+                "the header names the tensor '{name}' twice (which one is meant is ambiguous)"
+            )));
+        }
         let metadata = header.metadata().clone();
         let tensors = SafeTensors::deserialize(view)
             .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
