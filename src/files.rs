@@ -32,6 +32,42 @@ pub fn temp_prefix(target: &Path) -> String {
 /// Suffix of the temporaries [`AtomicFile`] writes: an interrupted run leaves one behind.
 pub const PARTIAL_SUFFIX: &str = ".partial";
 
+/// Random letters and digits between a temporary's prefix and its suffix.
+pub const TEMP_RANDOM_CHARS: usize = 8;
+
+/// Takes an exclusive advisory lock on `file` without waiting (`flock`): `false` when another
+/// process holds one. The lock lasts while the file stays open in this process, and ends with
+/// it however the process ends. Elsewhere than Unix there is no lock, and `true`.
+pub fn try_lock(file: &std::fs::File) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::io::AsRawFd;
+        // SAFETY: a plain flock call on a descriptor `file` owns.
+        unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) == 0 }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = file;
+        true
+    }
+}
+
+/// Whether `file` belongs to the user this process runs as (always, elsewhere than Unix).
+pub fn owned_by_this_user(file: &std::fs::File) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        // SAFETY: geteuid cannot fail.
+        let me = unsafe { libc::geteuid() };
+        file.metadata().is_ok_and(|m| m.uid() == me)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = file;
+        true
+    }
+}
+
 /// A regular file being written under a temporary name next to `target`.
 pub struct AtomicFile {
     tmp: tempfile::NamedTempFile,
@@ -63,7 +99,7 @@ impl AtomicFile {
         let tmp = builder
             .prefix(&temp_prefix(target))
             .suffix(PARTIAL_SUFFIX)
-            .rand_bytes(8)
+            .rand_bytes(TEMP_RANDOM_CHARS)
             .tempfile_in(dir)
             .map_err(|e| {
                 if !dir.is_dir() {
@@ -79,6 +115,8 @@ impl AtomicFile {
                     .map_or(message.as_str(), |(why, _)| why);
                 file_error(target, format!("cannot write in {}: {why}", dir.display()))
             })?;
+        // Held for the run's life: a --resume beside it sees a live run and leaves it alone.
+        try_lock(tmp.as_file());
         Ok(Self {
             tmp,
             target: target.to_path_buf(),

@@ -831,3 +831,176 @@ fn a_stitched_image_of_the_wrong_size_is_refused_from_its_header() {
         "{error}"
     );
 }
+
+/// One planned record of the demo model for frame `0001`, as `infer` writes it.
+fn planned_record_0001() -> String {
+    let o = dsup(&["infer", "examples/frames"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let line = text(&o.stdout).lines().next().unwrap().to_string();
+    assert!(line.contains("\"frame\":\"0001\""), "{line}");
+    line + "\n"
+}
+
+fn resume_into(input: &Path, out: &Path) -> std::process::Output {
+    dsup(&[
+        "infer",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--resume",
+    ])
+}
+
+#[test]
+fn resume_adopts_only_this_outputs_temporaries() {
+    let dir = scratch("resume-names");
+    let input = dir.join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("0001"));
+    let record = planned_record_0001();
+    // A killed run's temporary of another output whose name starts the same.
+    let other = dir.join(".p.jsonl.model2.AbCdEfGh.partial");
+    std::fs::write(&other, &record).unwrap();
+    let o = resume_into(&input, &dir.join("p.jsonl"));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("0 recovered"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert!(other.exists(), "another output's temporary was removed");
+    // Its own killed temporary is adopted and removed.
+    std::fs::remove_file(dir.join("p.jsonl")).unwrap();
+    let own = dir.join(".p.jsonl.Zz09Yy18.partial");
+    std::fs::write(&own, &record).unwrap();
+    let o = resume_into(&input, &dir.join("p.jsonl"));
+    assert!(
+        text(&o.stderr).contains("1 recovered"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert!(!own.exists());
+}
+
+#[test]
+fn resume_reads_damaged_records_as_bytes_and_drops_them() {
+    let dir = scratch("resume-bytes");
+    let input = dir.join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("0001"));
+    copy_frame(&root().join("examples/frames/0002"), &input.join("0002"));
+    let out = dir.join("r.jsonl");
+    let record = planned_record_0001();
+    // A whole line of invalid UTF-8, then a line cut inside a two-byte character.
+    let mut bytes = record.clone().into_bytes();
+    bytes.extend_from_slice(b"{\"frame\":\"0002\xff\xfe\"}\n{\"frame\":\"caf\xc3");
+    std::fs::write(&out, &bytes).unwrap();
+    let o = resume_into(&input, &out);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(text(&o.stderr).contains("1 kept"), "{}", text(&o.stderr));
+    let got = lines(&out);
+    assert_eq!(got.len(), 2);
+    assert_eq!(got[0]["frame"], "0001");
+    assert_eq!(got[1]["frame"], "0002");
+}
+
+#[test]
+fn resume_keeps_only_whole_records_of_this_model_from_this_users_files() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = scratch("resume-planted");
+    let input = dir.join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("0001"));
+    let out = dir.join("p2.jsonl");
+    // Records no run of this model writes: each is dropped, and its frame planned.
+    for bogus in [
+        r#"{"frame":"0001","vocab_index":3,"score":99,"trajectory":"bogus"}"#,
+        r#"{"frame":"0001","vocab_index":3,"score":99,"trajectory":[[0,0,0]]}"#,
+        r#"{"frame":"0001","vocab_index":99999,"score":1,"trajectory":[]}"#,
+    ] {
+        std::fs::write(&out, format!("{bogus}\n")).unwrap();
+        let o = resume_into(&input, &out);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let got = lines(&out);
+        assert_eq!(got.len(), 1);
+        assert_eq!(
+            got[0]["trajectory"].as_array().unwrap().len(),
+            40,
+            "{bogus}"
+        );
+    }
+    // A full-length record with an out-of-range index is dropped too.
+    let mut wrong_index: serde_json::Value = serde_json::from_str(&planned_record_0001()).unwrap();
+    wrong_index["vocab_index"] = 1024.into();
+    std::fs::write(&out, format!("{wrong_index}\n")).unwrap();
+    let o = resume_into(&input, &out);
+    assert!(text(&o.stderr).contains("0 kept"), "{}", text(&o.stderr));
+    // A well-formed temporary planted by another user in a shared folder is not adopted.
+    std::fs::remove_file(&out).unwrap();
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o1777)).unwrap();
+    let planted = dir.join(".p2.jsonl.EVILEVIL.partial");
+    let mut fake: serde_json::Value = serde_json::from_str(&planned_record_0001()).unwrap();
+    fake["score"] = 99.0.into();
+    std::fs::write(&planted, format!("{fake}\n")).unwrap();
+    let nobody = 65534;
+    // SAFETY: chown of a file this test created.
+    let path = std::ffi::CString::new(planted.to_str().unwrap()).unwrap();
+    if unsafe { libc::chown(path.as_ptr(), nobody, nobody) } != 0 {
+        eprintln!("not root: the planted file's owner cannot be changed; that case is skipped");
+        return;
+    }
+    let o = resume_into(&input, &out);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("0 recovered"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert_ne!(lines(&out)[0]["score"], 99.0);
+    assert!(planted.exists(), "another user's file was removed");
+}
+
+#[test]
+fn resume_beside_a_live_run_is_refused_and_the_live_run_loses_nothing() {
+    let dir = scratch("resume-live");
+    let many = demo_frames(&dir.join("many"), 12);
+    let one = dir.join("one");
+    copy_frame(&root().join("examples/frames/0001"), &one.join("0001"));
+    let out = dir.join("out.jsonl");
+    let mut a = command(&[
+        "infer",
+        many.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--resume",
+    ])
+    .stdout(std::process::Stdio::piped())
+    .stderr(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    let start = Instant::now();
+    while partials(&dir)
+        .iter()
+        .map(|p| {
+            std::fs::read_to_string(p)
+                .unwrap_or_default()
+                .lines()
+                .count()
+        })
+        .sum::<usize>()
+        < 2
+    {
+        assert!(start.elapsed() < HANG_LIMIT, "run A wrote nothing");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let b = resume_into(&one, &out);
+    assert_eq!(b.status.code(), Some(2), "{}", text(&b.stderr));
+    assert!(
+        error_lines(&b)
+            .iter()
+            .any(|l| l.contains("another run is writing this output")),
+        "{}",
+        text(&b.stderr)
+    );
+    let a = a.wait_with_output().unwrap();
+    assert!(a.status.success(), "{}", text(&a.stderr));
+    assert_eq!(lines(&out).len(), 36, "run A's records");
+    assert!(partials(&dir).is_empty());
+}

@@ -4,6 +4,9 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 use dsup_wgpu::gpu::{default_cache_dir, AutotuneMode};
+use dsup_wgpu::io::sink::RecordShape;
+use dsup_wgpu::model::config::resolve_config;
+use dsup_wgpu::model::weights::WeightFile;
 use dsup_wgpu::model::{Overrides, Planner, PlannerOptions, StatusCheck};
 use dsup_wgpu::{AdapterClass, BackendChoice, Engine, EngineOptions, Precision, Size};
 
@@ -144,15 +147,30 @@ impl ModelArgs {
         self.weights.clone().unwrap_or_else(default_weights)
     }
 
+    fn overrides(&self) -> Overrides {
+        Overrides {
+            image_size: self.image_size,
+            top_k: self.topk,
+            ..Default::default()
+        }
+    }
+
+    /// What this model's planned records look like, from the weight file's header alone (no
+    /// device needed): what a resumed output's records must match.
+    pub fn record_shape(&self) -> anyhow::Result<RecordShape> {
+        let file = WeightFile::open(&self.weights_path())?;
+        let config = resolve_config(&file, &self.overrides())?;
+        Ok(RecordShape {
+            poses: config.poses,
+            vocabulary: config.vocab_size,
+        })
+    }
+
     pub fn load(&self, engine: &Engine) -> anyhow::Result<Planner> {
         let path = self.weights_path();
         let opts = PlannerOptions {
             batch: self.batch,
-            overrides: Overrides {
-                image_size: self.image_size,
-                top_k: self.topk,
-                ..Default::default()
-            },
+            overrides: self.overrides(),
             precision: match self.precision {
                 PrecisionArg::F32 => Precision::F32,
                 PrecisionArg::F16 => Precision::F16,

@@ -152,7 +152,12 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         bail!("--resume continues JSON Lines output; it cannot be combined with --format csv");
     }
     // Every output is checked (and a file's temporary created) before anything is loaded.
-    let (mut sink, resumed) = Sink::open(a.output.as_deref(), a.resume)?;
+    let shape = if a.resume {
+        Some(a.model.record_shape()?)
+    } else {
+        None
+    };
+    let (mut sink, resumed) = Sink::open(a.output.as_deref(), shape)?;
     if let Some(dir) = &a.overlay {
         prepare_folder(dir)?;
     }

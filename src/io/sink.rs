@@ -24,7 +24,7 @@ enum Kind {
     /// A device or FIFO, written in place.
     Direct(File, PathBuf),
     /// A regular file, replaced at the end; and the leftovers of interrupted runs it absorbed.
-    Atomic(AtomicFile, Vec<PathBuf>),
+    Atomic(AtomicFile, Vec<Adopted>),
 }
 
 /// The output of a run: standard output, a special file written in place, or a regular file
@@ -44,11 +44,35 @@ pub struct Resumed {
     pub recovered: usize,
 }
 
-/// The frame a JSON Lines record is about, if it is a complete, planned one (a record with an
-/// error is dropped on resume, so the frame is tried again).
-fn planned_frame(line: &str) -> Option<String> {
-    let v: serde_json::Value = serde_json::from_str(line).ok()?;
-    if v.get("error").is_some() || v.get("trajectory").is_none() {
+/// What a planned record of this run's model looks like: resumed records must match it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RecordShape {
+    /// Poses per trajectory (the vocabulary's).
+    pub poses: usize,
+    /// Vocabulary entries: a record's index must be one of them.
+    pub vocabulary: usize,
+}
+
+/// The frame a JSON Lines record is about, if it is a complete, planned one: a frame id, a
+/// vocabulary index in range, a finite score and a trajectory of `shape.poses` poses of 3 finite numbers (the
+/// optional top-k candidates are not looked into). A record with an error, or anything else, is
+/// dropped on resume, so the frame is planned again.
+fn planned_frame(line: &[u8], shape: &RecordShape) -> Option<String> {
+    let v: serde_json::Value = serde_json::from_slice(line).ok()?;
+    if v.get("error").is_some() {
+        return None;
+    }
+    v.get("vocab_index")?
+        .as_u64()
+        .filter(|&i| i < shape.vocabulary as u64)?;
+    v.get("score")?.as_f64().filter(|s| s.is_finite())?;
+    let poses = v.get("trajectory")?.as_array()?;
+    let pose_ok = |p: &serde_json::Value| {
+        p.as_array().is_some_and(|xyz| {
+            xyz.len() == 3 && xyz.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))
+        })
+    };
+    if poses.len() != shape.poses || !poses.iter().all(pose_ok) {
         return None;
     }
     v.get("frame")?.as_str().map(str::to_string)
@@ -56,11 +80,11 @@ fn planned_frame(line: &str) -> Option<String> {
 
 impl Sink {
     /// The sink for `target` (`None` or `-`: standard output). With `resume`, a regular file's
-    /// planned records (and those of interrupted runs' temporaries beside it) are carried into
-    /// the new output first, and reported.
-    pub fn open(target: Option<&Path>, resume: bool) -> Result<(Sink, Resumed)> {
+    /// planned records of that shape (and those of interrupted runs' temporaries beside it) are
+    /// carried into the new output first, and reported.
+    pub fn open(target: Option<&Path>, resume: Option<RecordShape>) -> Result<(Sink, Resumed)> {
         let Some(target) = target.filter(|t| t.as_os_str() != "-") else {
-            if resume {
+            if resume.is_some() {
                 return Err(Error::Input(
                     "--resume needs an output file to continue".into(),
                 ));
@@ -77,7 +101,7 @@ impl Sink {
         match std::fs::metadata(&resolved) {
             Ok(m) if m.is_dir() => return Err(error(target, "is a directory")),
             Ok(m) if !m.is_file() => {
-                if resume {
+                if resume.is_some() {
                     return Err(error(target, "--resume needs a regular output file"));
                 }
                 let file = open_special(&resolved)?;
@@ -93,12 +117,24 @@ impl Sink {
         let mut out = AtomicFile::create(&resolved)?;
         let mut resumed = Resumed::default();
         let mut leftovers = Vec::new();
-        if resume {
+        if let Some(shape) = resume {
             if resolved.is_file() {
-                resumed.kept = carry_over(&resolved, &mut out, &mut resumed.planned)?;
+                let existing = crate::files::open_regular(&resolved, |d| error(target, d))?;
+                resumed.kept =
+                    carry_over(&resolved, existing, &shape, &mut out, &mut resumed.planned)?;
             }
-            for partial in interrupted_runs(&resolved, out.temp_path()) {
-                resumed.recovered += carry_over(&partial, &mut out, &mut resumed.planned)?;
+            for partial in interrupted_runs(&resolved, out.temp_path())? {
+                let reader = partial
+                    .file
+                    .try_clone()
+                    .map_err(|e| error(&partial.path, format!("cannot read: {e}")))?;
+                resumed.recovered += carry_over(
+                    &partial.path,
+                    reader,
+                    &shape,
+                    &mut out,
+                    &mut resumed.planned,
+                )?;
                 leftovers.push(partial);
             }
         }
@@ -146,8 +182,10 @@ impl Sink {
     pub fn finish(self) -> Result<()> {
         if let Kind::Atomic(f, leftovers) = self.kind {
             f.commit()?;
+            // Removed while their locks are still held, so no other run adopts them meanwhile.
             for p in leftovers {
-                let _ = std::fs::remove_file(p);
+                let _ = std::fs::remove_file(&p.path);
+                drop(p.file);
             }
         }
         Ok(())
@@ -189,50 +227,92 @@ fn open_special(path: &Path) -> Result<File> {
     Ok(file)
 }
 
-/// Temporaries an interrupted run (killed before it could rename) left next to `target`.
-fn interrupted_runs(target: &Path, own: &Path) -> Vec<PathBuf> {
+/// An interrupted run's temporary, adopted: its lock is held until the run ends, so no other
+/// run adopts it meanwhile.
+struct Adopted {
+    path: PathBuf,
+    file: File,
+}
+
+/// Whether `name` is exactly what [`AtomicFile`] calls a temporary of a target whose temporaries
+/// start with `prefix`: the prefix, 8 random letters or digits, the suffix (and not the
+/// temporary of another output whose name merely starts the same).
+fn is_temporary_name(name: &str, prefix: &str) -> bool {
+    name.strip_prefix(prefix)
+        .and_then(|rest| rest.strip_suffix(PARTIAL_SUFFIX))
+        .is_some_and(|random| {
+            random.len() == crate::files::TEMP_RANDOM_CHARS
+                && random.bytes().all(|b| b.is_ascii_alphanumeric())
+        })
+}
+
+/// Temporaries interrupted runs (killed before they could rename) left next to `target`: files
+/// of this user's, named exactly as this target's temporaries are. A temporary whose run is
+/// still writing it (it holds the temporary's lock) is an error: resuming beside a live run
+/// would take its records from under it.
+fn interrupted_runs(target: &Path, own: &Path) -> Result<Vec<Adopted>> {
     let dir = target
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     let prefix = temp_prefix(target);
     let Ok(entries) = std::fs::read_dir(dir) else {
-        return Vec::new();
+        return Ok(Vec::new());
     };
-    let mut found: Vec<PathBuf> = entries
+    let mut candidates: Vec<PathBuf> = entries
         .filter_map(|e| e.ok())
-        .filter(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            name.starts_with(&prefix)
-                && name.ends_with(PARTIAL_SUFFIX)
-                && e.file_type().is_ok_and(|t| t.is_file())
-        })
+        .filter(|e| is_temporary_name(&e.file_name().to_string_lossy(), &prefix))
         .map(|e| e.path())
         .filter(|p| p != own)
         .collect();
-    found.sort();
-    found
+    candidates.sort();
+    let mut adopted = Vec::new();
+    for path in candidates {
+        let Ok(file) = crate::files::open_regular(&path, |d| error(&path, d)) else {
+            continue;
+        };
+        if !crate::files::owned_by_this_user(&file) {
+            continue;
+        }
+        if !crate::files::try_lock(&file) {
+            return Err(error(
+                target,
+                format!(
+                    "another run is writing this output now (its records are in {}); resume when it has ended, or write elsewhere",
+                    path.display()
+                ),
+            ));
+        }
+        adopted.push(Adopted { path, file });
+    }
+    Ok(adopted)
 }
 
-/// Copies the planned records of `from` not seen yet into `out`; returns how many.
-fn carry_over(from: &Path, out: &mut AtomicFile, planned: &mut HashSet<String>) -> Result<usize> {
-    let file = File::open(from).map_err(|e| error(from, format!("cannot read: {e}")))?;
+/// Copies the planned records of `from` not seen yet into `out`; returns how many. The input is
+/// read as bytes: a record cut inside a character (a full disk, a kill) is dropped, not fatal.
+fn carry_over(
+    from: &Path,
+    file: File,
+    shape: &RecordShape,
+    out: &mut AtomicFile,
+    planned: &mut HashSet<String>,
+) -> Result<usize> {
     let mut reader = BufReader::new(file);
-    let mut line = String::new();
+    let mut line = Vec::new();
     let mut kept = 0;
     loop {
         line.clear();
         let n = reader
-            .read_line(&mut line)
+            .read_until(b'\n', &mut line)
             .map_err(|e| error(from, format!("cannot read: {e}")))?;
         // The last line of a killed run may be cut short.
-        if n == 0 || !line.ends_with('\n') {
+        if n == 0 || !line.ends_with(b"\n") {
             break;
         }
-        if let Some(frame) = planned_frame(line.trim_end()) {
+        if let Some(frame) = planned_frame(&line, shape) {
             if planned.insert(frame) {
                 out.file()
-                    .write_all(line.as_bytes())
+                    .write_all(&line)
                     .map_err(|e| error(out.temp_path(), format!("cannot write: {e}")))?;
                 kept += 1;
             }
