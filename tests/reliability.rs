@@ -780,7 +780,7 @@ fn with_duplicated_entry(weights: &Path) -> (Vec<u8>, String) {
     let (name, entry) = parsed.iter().find(|(k, _)| *k != "__metadata__").unwrap();
     let mut doubled = header.strip_suffix('}').unwrap().to_string();
     doubled += &format!(",{}:{}}}", serde_json::to_string(name).unwrap(), entry);
-    while doubled.len() % 8 != 0 {
+    while !doubled.len().is_multiple_of(8) {
         doubled.push(' ');
     }
     let mut out = (doubled.len() as u64).to_le_bytes().to_vec();
@@ -964,7 +964,7 @@ fn resume_beside_a_live_run_is_refused_and_the_live_run_loses_nothing() {
     let one = dir.join("one");
     copy_frame(&root().join("examples/frames/0001"), &one.join("0001"));
     let out = dir.join("out.jsonl");
-    let mut a = command(&[
+    let a = command(&[
         "infer",
         many.to_str().unwrap(),
         "--output",
