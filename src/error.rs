@@ -113,6 +113,16 @@ pub enum Error {
     /// A frame, option or call the planner cannot take, with the reason.
     #[error("invalid input: {0}")]
     Input(String),
+
+    /// Reading or writing a stream that has no path (standard output, a pipe) failed: the
+    /// system's error, not the input's fault.
+    #[error("cannot {doing}: {source}")]
+    Io {
+        /// What was being done, e.g. "write the output".
+        doing: String,
+        /// The system's error.
+        source: std::io::Error,
+    },
 }
 
 /// The library's result type.

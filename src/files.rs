@@ -72,6 +72,7 @@ pub fn owned_by_this_user(file: &std::fs::File) -> bool {
 pub struct AtomicFile {
     tmp: tempfile::NamedTempFile,
     target: PathBuf,
+    keep_on_failure: bool,
 }
 
 impl AtomicFile {
@@ -84,6 +85,14 @@ impl AtomicFile {
             .unwrap_or(Path::new("."));
         if target.file_name().is_none() {
             return Err(file_error(target, "not a file path"));
+        }
+        // `a/b/` names a folder: found out now, not by the rename after the whole run.
+        let text = target.as_os_str().to_string_lossy();
+        if text.ends_with('/') || text.ends_with(std::path::MAIN_SEPARATOR) {
+            return Err(file_error(
+                target,
+                "ends in a path separator, so it names a folder; give a file name",
+            ));
         }
         if target.is_dir() {
             return Err(file_error(target, "is a directory"));
@@ -120,7 +129,14 @@ impl AtomicFile {
         Ok(Self {
             tmp,
             target: target.to_path_buf(),
+            keep_on_failure: false,
         })
+    }
+
+    /// Makes a failed [`AtomicFile::commit`] leave the temporary in place (records a later
+    /// `--resume` can pick up) instead of removing it.
+    pub fn keep_on_failure(&mut self) {
+        self.keep_on_failure = true;
     }
 
     /// The open temporary, to write the contents into; nothing reaches the target before
@@ -140,16 +156,55 @@ impl AtomicFile {
         self.tmp.keep().ok().map(|(_, path)| path)
     }
 
-    /// Flushes the contents to disk and renames them over the target.
+    /// Flushes the contents to disk and renames them over the target, keeping an existing
+    /// target's permissions (and its owner and group, where this process may set them). When
+    /// that fails with [`AtomicFile::keep_on_failure`] set, the temporary stays, with every
+    /// record in it, and the error says where.
     pub fn commit(self) -> Result<()> {
         let target = self.target;
-        let err = |e: std::io::Error| file_error(&target, format!("cannot write: {e}"));
-        self.tmp.as_file().sync_all().map_err(err)?;
-        if let Ok(existing) = std::fs::metadata(&target) {
-            std::fs::set_permissions(self.tmp.path(), existing.permissions()).map_err(err)?;
-        }
-        self.tmp.persist(&target).map_err(|e| err(e.error))?;
-        Ok(())
+        let keep_on_failure = self.keep_on_failure;
+        let tmp = self.tmp;
+        let prepared = tmp
+            .as_file()
+            .sync_all()
+            .and_then(|()| match std::fs::metadata(&target) {
+                Ok(existing) => {
+                    keep_owner(tmp.as_file(), &existing);
+                    std::fs::set_permissions(tmp.path(), existing.permissions())
+                }
+                Err(_) => Ok(()),
+            });
+        let failure = match prepared {
+            Ok(()) => match tmp.persist(&target) {
+                Ok(_) => return Ok(()),
+                Err(e) => (e.error, e.file),
+            },
+            Err(e) => (e, tmp),
+        };
+        let (why, tmp) = failure;
+        let kept = match keep_on_failure.then(|| tmp.keep()) {
+            Some(Ok((_, path))) => format!(
+                "; every record is kept in {} (run again with --resume once the path is writable)",
+                path.display()
+            ),
+            _ => String::new(),
+        };
+        Err(file_error(&target, format!("cannot write: {why}{kept}")))
+    }
+}
+
+/// Gives the temporary `existing`'s owner and group, as far as this process may (root may; an
+/// owner may set a group it belongs to); what it may not is left as created.
+fn keep_owner(file: &std::fs::File, existing: &std::fs::Metadata) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        let _ = std::os::unix::fs::fchown(file, Some(existing.uid()), Some(existing.gid()));
+        let _ = std::os::unix::fs::fchown(file, None, Some(existing.gid()));
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = (file, existing);
     }
 }
 

@@ -183,7 +183,7 @@ fn bad_outputs_fail_before_anything_is_planned() {
 }
 
 #[test]
-fn long_names_work_and_a_frame_that_cannot_be_written_fails_alone() {
+fn long_names_work_and_an_overlay_that_cannot_be_written_keeps_its_plan() {
     let dir = scratch("names");
     // A legal 251-character output name: its temporary must still fit.
     let out = dir.join("o".repeat(245) + ".jsonl");
@@ -202,15 +202,18 @@ fn long_names_work_and_a_frame_that_cannot_be_written_fails_alone() {
         "--overlay",
         overlays.to_str().unwrap(),
     ]);
+    // The plan is written; the overlay's failure is reported beside it and in the exit status.
     assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
     let got = lines(&out);
     assert_eq!(got.len(), 3);
-    assert!(got[0]["vocab_index"].is_u64() && got[2]["vocab_index"].is_u64());
+    assert!(got.iter().all(|r| r["vocab_index"].is_u64()), "{got:?}");
+    let stderr = text(&o.stderr);
     assert!(
-        got[1]["error"].as_str().unwrap().contains(&long[..20]),
-        "{}",
-        got[1]
+        stderr.lines().any(|l| l.starts_with(&long[..20])
+            && l.contains("planned, but its overlay was not written")),
+        "{stderr}"
     );
+    assert!(stderr.contains("1 overlays not written"), "{stderr}");
     assert!(overlays.join("a.png").is_file() && overlays.join("c.png").is_file());
 }
 
@@ -1003,4 +1006,101 @@ fn resume_beside_a_live_run_is_refused_and_the_live_run_loses_nothing() {
     assert!(a.status.success(), "{}", text(&a.stderr));
     assert_eq!(lines(&out).len(), 36, "run A's records");
     assert!(partials(&dir).is_empty());
+}
+
+#[test]
+fn a_folder_as_output_fails_before_planning_or_keeps_every_record() {
+    let dir = scratch("output-folder");
+    let many = demo_frames(&dir.join("many"), 12);
+    // A trailing separator names a folder: refused before anything is planned.
+    let slashed = format!("{}/", dir.join("new.jsonl").display());
+    let o = dsup(&["infer", many.to_str().unwrap(), "--output", &slashed]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+    assert!(o.stdout.is_empty() && partials(&dir).is_empty());
+    assert!(
+        error_lines(&o)[0].contains("names a folder"),
+        "{}",
+        text(&o.stderr)
+    );
+    // A folder appearing at the output path mid-run: the rename fails, the records stay.
+    let out = dir.join("out.jsonl");
+    let run = command(&[
+        "infer",
+        many.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ])
+    .stdout(std::process::Stdio::piped())
+    .stderr(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    let start = Instant::now();
+    while partials(&dir).is_empty() {
+        assert!(start.elapsed() < HANG_LIMIT);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("occupied"), "x").unwrap();
+    let o = run.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
+    let kept = partials(&dir);
+    assert_eq!(kept.len(), 1, "{}", text(&o.stderr));
+    assert!(
+        error_lines(&o)[0].contains(&kept[0].display().to_string()),
+        "the error says where the records are: {}",
+        text(&o.stderr)
+    );
+    assert_eq!(lines(&kept[0]).len(), 36);
+    std::fs::remove_dir_all(&out).unwrap();
+    let o = resume_into(&many, &out);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("36 recovered"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert_eq!(lines(&out).len(), 36);
+    assert!(partials(&dir).is_empty());
+}
+
+#[test]
+fn io_failures_are_not_called_invalid_input_and_replacing_keeps_the_owner() {
+    use std::os::unix::fs::MetadataExt;
+    let full = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/full")
+        .unwrap();
+    let o = command(&["infer", "examples/frames"])
+        .stdout(full)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let errors = error_lines(&o);
+    assert!(
+        errors[0].contains("No space left on device") && !errors[0].contains("invalid input"),
+        "{}",
+        text(&o.stderr)
+    );
+    // An existing output keeps its owner and group when replaced (root may set them).
+    let dir = scratch("owner");
+    let out = dir.join("owned.jsonl");
+    std::fs::write(&out, "").unwrap();
+    let nobody = 65534;
+    let path = std::ffi::CString::new(out.to_str().unwrap()).unwrap();
+    // SAFETY: chown of a file this test created.
+    if unsafe { libc::chown(path.as_ptr(), nobody, nobody) } != 0 {
+        eprintln!("not root: owners cannot be given away; the owner case is skipped");
+        return;
+    }
+    let o = dsup(&[
+        "infer",
+        "examples/frames",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let meta = std::fs::metadata(&out).unwrap();
+    assert_eq!((meta.uid(), meta.gid()), (nobody, nobody));
+    assert_eq!(lines(&out).len(), 3);
 }

@@ -25,7 +25,7 @@ const DEMO: &[u8] = include_bytes!("../../weights/demo.safetensors");
 fn to_py(e: Error) -> PyErr {
     let kind = match &e {
         Error::Input(_) | Error::Shape { .. } | Error::Texture { .. } => "input",
-        Error::File { .. } => "file",
+        Error::File { .. } | Error::Io { .. } => "file",
         Error::Weights { .. } | Error::Tensor { .. } => "weights",
         _ => "gpu",
     };

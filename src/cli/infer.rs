@@ -217,7 +217,11 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
     if progress.enabled {
         eprintln!();
     }
-    let (planned, failed) = match written {
+    let Written {
+        planned,
+        failed,
+        overlays_failed,
+    } = match written {
         Ok(counts) => counts,
         Err(e) => {
             let kept = sink.abandon();
@@ -244,14 +248,19 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         );
         return Ok(ExitCode::from(signal.exit_code()));
     }
+    let overlays = if overlays_failed > 0 {
+        format!("; {overlays_failed} overlays not written")
+    } else {
+        String::new()
+    };
     eprintln!(
-        "planned {planned} of {} frames in {secs:.1} s ({:.2} frames/s) on {}{}",
+        "planned {planned} of {} frames in {secs:.1} s ({:.2} frames/s) on {}{}{overlays}",
         todo.len(),
         planned as f64 / secs.max(1e-9),
         engine.adapter_description(),
         failed_suffix(failed)
     );
-    Ok(exit_for(failed))
+    Ok(exit_for(failed + overlays_failed))
 }
 
 /// Where the writer thread puts records.
@@ -262,7 +271,7 @@ struct Output<'s> {
 
 /// The writer thread: overlays and records, in input order, each written and flushed as it
 /// comes; with `--fail-fast` it stops after the first failure (the batcher then stops too, when
-/// it next sends). Returns the frames planned and failed, or the error that stopped the output.
+/// it next sends). Returns the counts written, or the error that stopped the output.
 fn write_results(
     a: &InferArgs,
     entries: &[FrameEntry],
@@ -270,24 +279,34 @@ fn write_results(
     progress: &Progress,
     rx: mpsc::Receiver<(usize, Done)>,
     out: Output<'_>,
-) -> anyhow::Result<(usize, usize)> {
-    let (mut planned, mut failed) = (0, 0);
+) -> anyhow::Result<Written> {
+    let (mut planned, mut failed, mut overlays_failed) = (0, 0, 0);
+    let newline = if progress.enabled { "\n" } else { "" };
     for (i, done) in rx {
         let e = &entries[i];
         let outcome = match done {
-            Done::Planned(plan, frame) => match &a.overlay {
-                Some(dir) => write_overlay(dir, &e.id, planner, &plan, &frame, &e.dir)
-                    .map(|()| plan)
-                    .map_err(|err| format!("{err:#}")),
-                None => Ok(plan),
-            },
+            // The plan is the product: an overlay that cannot be written is reported beside it.
+            Done::Planned(plan, frame) => {
+                if let Some(dir) = &a.overlay {
+                    if let Err(err) = write_overlay(dir, &e.id, planner, &plan, &frame, &e.dir) {
+                        overlays_failed += 1;
+                        eprintln!(
+                            "{newline}{}",
+                            super::printable(&format!(
+                                "{}: planned, but its overlay was not written: {err:#}",
+                                e.id
+                            ))
+                        );
+                    }
+                }
+                Ok(plan)
+            }
             Done::Failed(err) => Err(err),
         };
         match &outcome {
             Ok(_) => planned += 1,
             Err(err) => {
                 failed += 1;
-                let newline = if progress.enabled { "\n" } else { "" };
                 eprintln!("{newline}{}", super::printable(&format!("{}: {err}", e.id)));
             }
         }
@@ -302,7 +321,19 @@ fn write_results(
             break;
         }
     }
-    Ok((planned, failed))
+    Ok(Written {
+        planned,
+        failed,
+        overlays_failed,
+    })
+}
+
+/// What the writer thread wrote.
+struct Written {
+    planned: usize,
+    failed: usize,
+    /// Planned frames whose overlay could not be written (their records were).
+    overlays_failed: usize,
 }
 
 fn write_overlay(

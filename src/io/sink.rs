@@ -115,6 +115,7 @@ impl Sink {
             _ => {}
         }
         let mut out = AtomicFile::create(&resolved)?;
+        out.keep_on_failure();
         let mut resumed = Resumed::default();
         let mut leftovers = Vec::new();
         if let Some(shape) = resume {
@@ -157,7 +158,10 @@ impl Sink {
             .and_then(|()| w.flush())
             .map_err(|e| match path {
                 Some(p) => error(p, format!("cannot write: {e}")),
-                None => Error::Input(format!("cannot write the output: {e}")),
+                None => Error::Io {
+                    doing: "write the output".into(),
+                    source: e,
+                },
             })
     }
 
