@@ -202,3 +202,117 @@ fn mutated_frames_give_a_named_error_or_a_frame() {
     // Some mutations are harmless (a flipped bit in the entropy data).
     assert!(loaded > 0 && loaded < 1500, "{loaded} loaded");
 }
+
+/// The demo file with its header rebuilt from `header` (a JSON object), the data unchanged.
+fn with_header(bytes: &[u8], header: &str) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut out = (header.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
+/// One mutation of the config and dimensions a file declares: a `dsup_config` key set to an
+/// extreme value (huge, zero, negative, non-finite, fractional), or a tensor's header entry
+/// written twice.
+fn mutate_config(rng: &mut Rng, bytes: &[u8]) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap().trim_end();
+    let mut parsed: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(header).unwrap();
+    if rng.below(5) == 0 {
+        let names: Vec<String> = parsed
+            .keys()
+            .filter(|k| *k != "__metadata__")
+            .cloned()
+            .collect();
+        let name = &names[rng.below(names.len())];
+        let entry = parsed[name].to_string();
+        let doubled = format!(
+            "{},{}:{entry}}}",
+            header.strip_suffix('}').unwrap(),
+            serde_json::Value::from(name.as_str())
+        );
+        return with_header(bytes, &doubled);
+    }
+    let keys = [
+        "image_width",
+        "image_height",
+        "anchor_rows",
+        "anchor_cols",
+        "heads",
+        "top_k",
+        "layer_norm_eps",
+        "score.imi",
+        "score.dac",
+        "score.group",
+        "score.ttc",
+        "d_model",
+    ];
+    let values = [
+        serde_json::json!(0),
+        serde_json::json!(1),
+        serde_json::json!(-1),
+        serde_json::json!(3),
+        serde_json::json!(1u64 << 32),
+        serde_json::json!(1u64 << 62),
+        serde_json::json!(u64::MAX),
+        serde_json::json!(-10.0),
+        serde_json::json!(1e30),
+        serde_json::json!(1e-30),
+        serde_json::json!(0.5),
+        serde_json::json!("NaN"),
+    ];
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(parsed["__metadata__"]["dsup_config"].as_str().unwrap()).unwrap();
+    for _ in 0..1 + rng.below(3) {
+        let key = keys[rng.below(keys.len())];
+        let value = values[rng.below(values.len())].clone();
+        match key.split_once('.') {
+            Some((outer, inner)) => cfg[outer][inner] = value,
+            None => cfg[key] = value,
+        }
+    }
+    parsed["__metadata__"]["dsup_config"] = cfg.to_string().into();
+    with_header(bytes, &serde_json::Value::Object(parsed).to_string())
+}
+
+#[test]
+fn config_and_dimension_mutations_are_refused_or_stay_bounded() {
+    let bytes = std::fs::read(root().join("weights/demo.safetensors")).unwrap();
+    let mut rng = Rng::new(7);
+    let (mut loaded, mut refused) = (0, 0);
+    let mut sample = Vec::new();
+    within(Duration::from_secs(120), "config fuzz", || {
+        for case in 0..2000 {
+            let m = mutate_config(&mut rng, &bytes);
+            match read_weights(m.clone()) {
+                Ok(_) => loaded += 1,
+                Err(e) => {
+                    refused += 1;
+                    let message = e.to_string();
+                    assert!(message.contains("fuzzed.safetensors"), "{message}");
+                }
+            }
+            if case % 125 == 0 {
+                sample.push(m);
+            }
+        }
+    });
+    eprintln!("config mutations: {loaded} of 2000 loaded, {refused} refused");
+    assert!(refused > 1000, "most must be refused: {loaded} loaded");
+    // A sample all the way through the binary's load, under an address-space cap: each loads
+    // or is refused with exit 2, none is killed by an allocation.
+    let dir = scratch("fuzz-config");
+    for (i, m) in sample.iter().enumerate() {
+        let path = dir.join(format!("{i}.safetensors"));
+        std::fs::write(&path, m).unwrap();
+        let o = common::cli::dsup_capped(&["info", "--weights", path.to_str().unwrap()], 8 << 30);
+        assert!(
+            matches!(o.status.code(), Some(0 | 2)),
+            "case {i}: {:?}\n{}",
+            o.status,
+            common::cli::text(&o.stderr)
+        );
+    }
+}

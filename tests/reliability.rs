@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use common::cli::{
-    command, copy_frame, demo_frames, dsup, dsup_with, error_lines, root, scratch, text, HANG_LIMIT,
+    command, copy_frame, demo_frames, dsup, dsup_capped, dsup_with, error_lines, root, scratch,
+    text, HANG_LIMIT,
 };
 use common::{edit_safetensors, set_f32};
 
@@ -1103,4 +1104,79 @@ fn io_failures_are_not_called_invalid_input_and_replacing_keeps_the_owner() {
     let meta = std::fs::metadata(&out).unwrap();
     assert_eq!((meta.uid(), meta.gid()), (nobody, nobody));
     assert_eq!(lines(&out).len(), 3);
+}
+
+/// The demo model with its `dsup_config` changed by `edit` (a JSON object).
+fn demo_with_config(dir: &Path, name: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf {
+    let out = dir.join(format!("{name}.safetensors"));
+    edit_safetensors(&demo_weights(), &out, |_, m| {
+        let mut cfg: serde_json::Value = serde_json::from_str(&m["dsup_config"]).unwrap();
+        edit(&mut cfg);
+        m.insert("dsup_config".into(), cfg.to_string());
+    });
+    out
+}
+
+#[test]
+fn one_huge_number_is_refused_before_anything_is_allocated() {
+    let dir = scratch("huge-numbers");
+    // lavapipe maps its own heap and the JIT's; 8 GiB of address space is far more than the
+    // demo model needs and far less than any of these sizes would take.
+    let cap = 8 << 30;
+    for size in [
+        "4294967296x32",
+        "268435456x32",
+        "100000x100000",
+        "32x18446744073709551615",
+    ] {
+        let o = dsup_capped(&["infer", "examples/frames", "--image-size", size], cap);
+        assert_eq!(o.status.code(), Some(2), "{size}: {}", text(&o.stderr));
+        let err = error_lines(&o).join("\n");
+        assert!(
+            err.contains("beyond the supported") || err.contains("invalid value"),
+            "{size}: {err}"
+        );
+    }
+    for (key, value) in [
+        ("image_width", serde_json::json!(4294967296u64)),
+        ("anchor_rows", serde_json::json!(1u64 << 40)),
+    ] {
+        let weights = demo_with_config(&dir, key, |c| c[key] = value.clone());
+        for command in ["info", "bench"] {
+            let o = dsup_capped(&[command, "--weights", weights.to_str().unwrap()], cap);
+            assert_eq!(
+                o.status.code(),
+                Some(2),
+                "{key} {command}: {}",
+                text(&o.stderr)
+            );
+            let err = error_lines(&o).join("\n");
+            assert!(err.contains(key), "{key} {command}: {err}");
+        }
+    }
+}
+
+#[test]
+fn absurd_config_values_are_refused_naming_the_key() {
+    let dir = scratch("config-ranges");
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit); 6] = [
+        ("layer_norm_eps", |c| c["layer_norm_eps"] = (-10.0).into()),
+        ("layer_norm_eps", |c| c["layer_norm_eps"] = 1e30.into()),
+        ("layer_norm_eps", |c| c["layer_norm_eps"] = 0.0.into()),
+        ("score.dac", |c| c["score"]["dac"] = (-0.5).into()),
+        ("score.imi", |c| c["score"]["imi"] = 1e39.into()),
+        ("score", |c| {
+            for k in ["ttc", "ep", "lk", "hc"] {
+                c["score"][k] = 0.0.into();
+            }
+        }),
+    ];
+    for (i, (key, edit)) in cases.into_iter().enumerate() {
+        let weights = demo_with_config(&dir, &format!("case{i}"), edit);
+        let o = dsup(&["info", "--weights", weights.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{key}: {}", text(&o.stderr));
+        let err = error_lines(&o).join("\n");
+        assert!(err.contains(&format!("'{key}'")), "{key}: {err}");
+    }
 }

@@ -235,6 +235,14 @@ pub struct Overrides {
     pub stable_scores: Option<bool>,
 }
 
+/// The longest side of a backbone input any configuration may ask for.
+pub const MAX_INPUT_SIDE: usize = 16384;
+/// The most backbone input pixels any configuration may ask for (a 4096 x 4096 image; the
+/// paper's inputs have a million). Larger sizes are refused before anything is allocated.
+pub const MAX_INPUT_PIXELS: usize = 4096 * 4096;
+/// The most image tokens (anchor rows x columns) a configuration may ask for.
+pub const MAX_TOKENS: usize = 1 << 16;
+
 const TRAJ: &str = "_trajectory_head";
 const REFINE: &str = "_trajectory_offset_head";
 
@@ -242,6 +250,44 @@ fn count_layers(wf: &WeightFile, prefix: &str) -> usize {
     (0..)
         .take_while(|i| wf.contains(&format!("{prefix}.layers.{i}.norm1.weight")))
         .count()
+}
+
+/// The ranges of the real-valued settings, each error naming its key: LayerNorm's epsilon in
+/// (0, 0.1] (the official 1e-5; a negative one takes the square root of a negative variance, a
+/// huge one flattens every token to the same value) and the score weights finite and not
+/// negative (a negative weight rewards what the metric penalises), the group's not all zero.
+fn check_values(cfg: &ModelConfig) -> std::result::Result<(), String> {
+    let eps = cfg.layer_norm_eps;
+    if !(eps.is_finite() && eps > 0.0 && eps <= 0.1) {
+        return Err(format!(
+            "dsup_config 'layer_norm_eps' is {eps}; it must be in (0, 0.1] (the official value is 1e-5)"
+        ));
+    }
+    let s = &cfg.score;
+    let named = [
+        ("imi", s.imi),
+        ("tl", s.tl),
+        ("nc", s.nc),
+        ("dac", s.dac),
+        ("ddc", s.ddc),
+        ("group", s.group),
+        ("ttc", s.ttc),
+        ("ep", s.ep),
+        ("lk", s.lk),
+        ("hc", s.hc),
+    ];
+    if let Some((key, v)) = named.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+        return Err(format!(
+            "dsup_config 'score.{key}' is {v}; score weights must be finite and not negative"
+        ));
+    }
+    if s.ttc + s.ep + s.lk + s.hc <= 0.0 {
+        return Err(
+            "dsup_config 'score': ttc, ep, lk and hc are all 0; the group's weighted sum needs one"
+                .into(),
+        );
+    }
+    Ok(())
 }
 
 /// The configuration: defaults, then the file's `dsup_config` metadata, then tensor shapes for
@@ -326,6 +372,28 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
     if let Some(s) = overrides.stable_scores {
         cfg.stable_scores = s;
     }
+    // Sizes from the metadata or the caller, bounded (with checked products) before anything
+    // is sized from them.
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    if w > MAX_INPUT_SIDE
+        || h > MAX_INPUT_SIDE
+        || w.checked_mul(h).is_none_or(|p| p > MAX_INPUT_PIXELS)
+    {
+        return Err(bad(format!(
+            "image size {w}x{h} (dsup_config image_width and image_height, or the image size asked for) is beyond the supported {MAX_INPUT_SIDE} pixels a side and {MAX_INPUT_PIXELS} pixels"
+        )));
+    }
+    if cfg
+        .anchor_rows
+        .checked_mul(cfg.anchor_cols)
+        .is_none_or(|t| t == 0 || t > MAX_TOKENS)
+    {
+        return Err(bad(format!(
+            "anchor grid {}x{} must hold 1 to {MAX_TOKENS} tokens (anchor_rows, anchor_cols)",
+            cfg.anchor_rows, cfg.anchor_cols
+        )));
+    }
+    check_values(&cfg).map_err(bad)?;
     if cfg.tokens() != kv[0] {
         return Err(bad(format!(
             "anchor grid {}x{} = {} tokens, but _keyval_embedding.weight has {} rows",

@@ -102,3 +102,24 @@ pub fn error_lines(o: &Output) -> Vec<String> {
         .map(str::to_string)
         .collect()
 }
+
+/// Runs `args` under an address-space cap, so that a size which makes the process try to
+/// allocate without bound fails the test instead of the machine.
+pub fn dsup_capped(args: &[&str], cap_bytes: u64) -> std::process::Output {
+    use std::os::unix::process::CommandExt;
+    let mut cmd = command(args);
+    // SAFETY: setrlimit only, between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            let limit = libc::rlimit {
+                rlim_cur: cap_bytes,
+                rlim_max: cap_bytes,
+            };
+            if libc::setrlimit(libc::RLIMIT_AS, &limit) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.output().unwrap()
+}
