@@ -463,7 +463,13 @@ fn the_embedding_example_prints_what_infer_prints() {
         .find(|l| l.contains("\"0001\""))
         .map(str::to_owned)
         .unwrap();
-    assert_eq!(text(&o.stdout).trim_end(), line);
+    // The same record, but for `made_by`: what made infer's run (for --resume), which an
+    // application writing its own records has no use for.
+    let mut want: serde_json::Value = serde_json::from_str(&line).unwrap();
+    assert!(want["made_by"].is_object(), "{line}");
+    want.as_object_mut().unwrap().remove("made_by");
+    let got: serde_json::Value = serde_json::from_str(text(&o.stdout).trim_end()).unwrap();
+    assert_eq!(got, want);
 }
 
 #[test]

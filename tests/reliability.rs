@@ -1180,3 +1180,68 @@ fn absurd_config_values_are_refused_naming_the_key() {
         assert!(err.contains(&format!("'{key}'")), "{key}: {err}");
     }
 }
+
+#[test]
+fn resume_refuses_records_of_another_model_or_other_options() {
+    let dir = scratch("resume-mixed");
+    let many = demo_frames(&dir.join("many"), 2);
+    let full = dir.join("full.jsonl");
+    let o = dsup(&[
+        "infer",
+        many.to_str().unwrap(),
+        "--output",
+        full.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let records = lines(&full);
+    assert!(records.iter().all(|r| r["made_by"]["weights"].is_string()));
+    let head: String = std::fs::read_to_string(&full)
+        .unwrap()
+        .lines()
+        .take(3)
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let other = dir.join("other.safetensors");
+    edit_safetensors(&demo_weights(), &other, |l, _| {
+        set_f32(
+            l,
+            "_trajectory_offset_head.multi_stage_heads.0.imi.4.bias",
+            0,
+            0.25,
+        )
+    });
+    let resumed = dir.join("r.jsonl");
+    for (extra, named) in [
+        (vec!["--weights", other.to_str().unwrap()], "weights"),
+        (vec!["--rotate", "15"], "input"),
+        (vec!["--with-topk"], "with_top_k"),
+        (vec!["--precision", "f16"], "precision"),
+    ] {
+        std::fs::write(&resumed, &head).unwrap();
+        let mut args = vec![
+            "infer",
+            many.to_str().unwrap(),
+            "--output",
+            resumed.to_str().unwrap(),
+            "--resume",
+        ];
+        args.extend(extra.iter().copied());
+        let o = dsup(&args);
+        assert_eq!(o.status.code(), Some(2), "{named}: {}", text(&o.stderr));
+        let err = error_lines(&o).join("\n");
+        assert!(
+            err.contains(&format!("made with {named}")) && err.contains("r.jsonl"),
+            "{named}: {err}"
+        );
+        assert_eq!(
+            std::fs::read_to_string(&resumed).unwrap(),
+            head,
+            "{named}: the output changed"
+        );
+    }
+    // The same model and options resume as before.
+    std::fs::write(&resumed, &head).unwrap();
+    let o = resume_into(&many, &resumed);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert_eq!(lines(&resumed), records);
+}

@@ -5,7 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use dsup_wgpu::io::frames::{frame_id, list_frames, load_frame, FrameEntry};
-use dsup_wgpu::io::output::{record, Format, FrameResult};
+use dsup_wgpu::io::output::{content_hash, record, Format, FrameResult, MadeBy};
+use dsup_wgpu::model::weights::WeightFile;
 use dsup_wgpu::model::Overrides;
 use dsup_wgpu::{
     AdapterClass, BackendChoice, EgoStatus, Engine, EngineOptions, Error, Frame, FrameImages, Plan,
@@ -47,6 +48,8 @@ type PyPlan = (usize, f32, Vec<f32>, Vec<usize>, Vec<f32>, Vec<f32>);
 #[pyclass(frozen)]
 struct NativePlanner {
     planner: Planner,
+    /// What made this planner's plans, as `infer` writes it into records.
+    made_by: MadeBy,
 }
 
 fn frame_of(images: &[(Bound<'_, PyBytes>, usize, usize)], status: [f32; 8]) -> PyResult<Frame> {
@@ -108,6 +111,7 @@ impl NativePlanner {
             .map(|t| t.parse::<AdapterClass>())
             .transpose()
             .map_err(to_py)?;
+        let precision_name = precision.to_string();
         let precision = match precision {
             "f32" => Precision::F32,
             "f16" => Precision::F16,
@@ -129,7 +133,7 @@ impl NativePlanner {
             },
             ..Default::default()
         };
-        let planner = py.allow_threads(|| {
+        let loaded = py.allow_threads(|| {
             let engine = Engine::new(&EngineOptions {
                 backend,
                 adapter_name: adapter,
@@ -137,13 +141,25 @@ impl NativePlanner {
                 ..Default::default()
             })?;
             match &weights {
-                Some(path) => Planner::load(&engine, path, &opts),
-                None => Planner::load_bytes(&engine, "demo model (built in)", DEMO.to_vec(), &opts),
+                Some(path) => {
+                    let hash = WeightFile::open(path)?.content_hash();
+                    Planner::load(&engine, path, &opts).map(|p| (p, hash))
+                }
+                None => Planner::load_bytes(&engine, "demo model (built in)", DEMO.to_vec(), &opts)
+                    .map(|p| (p, content_hash(DEMO))),
             }
         });
-        Ok(Self {
-            planner: planner.map_err(to_py)?,
-        })
+        let (planner, weights_hash) = loaded.map_err(to_py)?;
+        let config = planner.config();
+        let made_by = MadeBy {
+            weights: weights_hash,
+            image_size: config.image_size(),
+            top_k: config.top_k,
+            precision: precision_name,
+            input: "cameras".into(),
+            with_top_k: false,
+        };
+        Ok(Self { planner, made_by })
     }
 
     /// The model configuration as JSON (the `dsup_config` schema).
@@ -232,8 +248,15 @@ impl NativePlanner {
                             None => Err("no plan came back".to_string()),
                         },
                     };
+                    let made_by = MadeBy {
+                        with_top_k: with_topk,
+                        ..self.made_by.clone()
+                    };
                     record(
-                        &FrameResult::new(e.id.clone(), outcome),
+                        &FrameResult {
+                            made_by: Some(made_by),
+                            ..FrameResult::new(e.id.clone(), outcome)
+                        },
                         Format::Jsonl,
                         with_topk,
                     )

@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 use dsup_wgpu::gpu::{default_cache_dir, AutotuneMode};
+use dsup_wgpu::io::output::MadeBy;
 use dsup_wgpu::io::sink::RecordShape;
 use dsup_wgpu::model::config::resolve_config;
 use dsup_wgpu::model::weights::WeightFile;
@@ -155,14 +156,22 @@ impl ModelArgs {
         }
     }
 
-    /// What this model's planned records look like, from the weight file's header alone (no
-    /// device needed): what a resumed output's records must match.
-    pub fn record_shape(&self) -> anyhow::Result<RecordShape> {
+    /// What this model's planned records look like and what made them, from the weight file
+    /// alone (no device needed): what a resumed output's records must match.
+    pub fn record_shape(&self, input: String, with_top_k: bool) -> anyhow::Result<RecordShape> {
         let file = WeightFile::open(&self.weights_path())?;
         let config = resolve_config(&file, &self.overrides())?;
         Ok(RecordShape {
             poses: config.poses,
             vocabulary: config.vocab_size,
+            made_by: MadeBy {
+                weights: file.content_hash(),
+                image_size: config.image_size(),
+                top_k: config.top_k,
+                precision: self.precision_name().into(),
+                input,
+                with_top_k,
+            },
         })
     }
 

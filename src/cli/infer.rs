@@ -17,8 +17,8 @@ use dsup_wgpu::augment::rotation::window_start;
 use dsup_wgpu::io::frames::{
     find_image, list_frames, load_frame, load_panorama, read_rgb, FrameEntry,
 };
-use dsup_wgpu::io::output::{record, Format, FrameResult, CSV_HEADER};
-use dsup_wgpu::io::sink::Sink;
+use dsup_wgpu::io::output::{record, Format, FrameResult, MadeBy, CSV_HEADER};
+use dsup_wgpu::io::sink::{Resumed, Sink};
 use dsup_wgpu::io::{overlay, prefetch};
 use dsup_wgpu::model::Planner;
 use dsup_wgpu::{Frame, Plan, Size};
@@ -152,15 +152,21 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
         bail!("--resume continues JSON Lines output; it cannot be combined with --format csv");
     }
     // Every output is checked (and a file's temporary created) before anything is loaded.
-    let shape = if a.resume {
-        Some(a.model.record_shape()?)
-    } else {
-        None
-    };
-    let (mut sink, resumed) = Sink::open(a.output.as_deref(), shape)?;
+    let mut sink = Sink::open(a.output.as_deref(), a.resume)?;
     if let Some(dir) = &a.overlay {
         prepare_folder(dir)?;
     }
+    let input = match (a.rotate, a.stitched) {
+        (Some(theta), _) => format!("rotated {theta} degrees"),
+        (None, true) => "stitched".to_string(),
+        (None, false) => "cameras".to_string(),
+    };
+    let shape = a.model.record_shape(input, a.with_topk)?;
+    let resumed = if a.resume {
+        sink.resume(&shape)?
+    } else {
+        Resumed::default()
+    };
     let todo: Vec<FrameEntry> = entries
         .into_iter()
         .filter(|e| !resumed.planned.contains(&e.id))
@@ -197,7 +203,8 @@ pub fn run(a: InferArgs) -> anyhow::Result<ExitCode> {
             sink: &mut sink,
             format,
         };
-        let writer = s.spawn(|| write_results(&a, &todo, &planner, &progress, rx, out));
+        let writer =
+            s.spawn(|| write_results(&a, &todo, &planner, &progress, rx, out, &shape.made_by));
         let mut batcher = Batcher::new(&planner, tx, &signal);
         // Decoded frames held at once: the batch being filled, the one in flight, and what the
         // pool decodes ahead.
@@ -279,6 +286,7 @@ fn write_results(
     progress: &Progress,
     rx: mpsc::Receiver<(usize, Done)>,
     out: Output<'_>,
+    made_by: &MadeBy,
 ) -> anyhow::Result<Written> {
     let (mut planned, mut failed, mut overlays_failed) = (0, 0, 0);
     let newline = if progress.enabled { "\n" } else { "" };
@@ -313,6 +321,7 @@ fn write_results(
         let stop = outcome.is_err() && a.fail_fast;
         let result = FrameResult {
             rotation_deg: a.rotate,
+            made_by: Some(made_by.clone()),
             ..FrameResult::new(e.id.clone(), outcome)
         };
         out.sink.write(&record(&result, out.format, a.with_topk))?;

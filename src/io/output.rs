@@ -27,6 +27,8 @@ pub struct FrameResult {
     /// The view rotation the plan was made on, if any: the trajectory is then in the rotated
     /// frame, and JSON adds it rotated back as `trajectory_original`.
     pub rotation_deg: Option<f64>,
+    /// What made the plan, written into a planned JSON record as `made_by`.
+    pub made_by: Option<MadeBy>,
 }
 
 impl FrameResult {
@@ -36,8 +38,87 @@ impl FrameResult {
             frame,
             outcome,
             rotation_deg: None,
+            made_by: None,
         }
     }
+}
+
+/// What made a run's plans: the weight file's content and every option that changes a plan or
+/// its record's fields. Planned JSON Lines records carry it as `made_by`, and `--resume` keeps
+/// only records made the same way (see [`MadeBy::mismatch`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MadeBy {
+    /// [`content_hash`] of the weight file's bytes.
+    pub weights: u64,
+    /// The backbone input size.
+    pub image_size: crate::Size,
+    /// Candidates refined.
+    pub top_k: usize,
+    /// `f32`, `f16` or `f16-arithmetic`.
+    pub precision: String,
+    /// How frames became the model input: `cameras`, `stitched`, or `rotated N degrees` (the
+    /// crop-and-shift view).
+    pub input: String,
+    /// Whether records list the top-k candidates.
+    pub with_top_k: bool,
+}
+
+impl MadeBy {
+    /// As written in records.
+    pub fn to_json(&self) -> Value {
+        json!({
+            "weights": format!("fnv64:{:016x}", self.weights),
+            "image_size": self.image_size.to_string(),
+            "top_k": self.top_k,
+            "precision": self.precision,
+            "input": self.input,
+            "with_top_k": self.with_top_k,
+        })
+    }
+
+    /// How a record's `made_by` (`None`: the record has none) differs from this run's, naming
+    /// the first setting that does; `None` when they agree.
+    pub fn mismatch(&self, theirs: Option<&Value>) -> Option<String> {
+        let Some(Value::Object(theirs)) = theirs else {
+            return Some(
+                "records without 'made_by' (written by an earlier version, or edited)".into(),
+            );
+        };
+        let ours = match self.to_json() {
+            Value::Object(m) => m,
+            _ => unreachable!("made_by is an object"),
+        };
+        let keys = ours
+            .keys()
+            .chain(theirs.keys().filter(|k| !ours.contains_key(*k)));
+        keys.map(String::as_str).find_map(|key| {
+            let (mine, other) = (ours.get(key), theirs.get(key));
+            let spell = |v: Option<&Value>| v.map_or("nothing".to_string(), Value::to_string);
+            (mine != other).then(|| {
+                format!(
+                    "records made with {key} {}, this run's is {}",
+                    spell(other),
+                    spell(mine)
+                )
+            })
+        })
+    }
+}
+
+/// A 64-bit FNV-style hash of `bytes`, taken over little-endian 64-bit words (the tail byte by
+/// byte) with FNV-1a's constants: stable across builds and platforms, unlike std's hasher, and
+/// about as fast as the file can be read.
+pub fn content_hash(bytes: &[u8]) -> u64 {
+    let mut chunks = bytes.chunks_exact(8);
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for c in &mut chunks {
+        let word = u64::from_le_bytes(c.try_into().unwrap_or([0; 8]));
+        h = (h ^ word).wrapping_mul(0x0100_0000_01b3);
+    }
+    for &b in chunks.remainder() {
+        h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    h ^ bytes.len() as u64
 }
 
 /// Seconds between poses of the official trajectory sampling.
@@ -60,6 +141,9 @@ pub fn to_json(r: &FrameResult, with_top_k: bool) -> Value {
                     &p.trajectory,
                     theta
                 ));
+            }
+            if let Some(made_by) = &r.made_by {
+                v["made_by"] = made_by.to_json();
             }
             if with_top_k {
                 v["top_k"] = p

@@ -24,7 +24,11 @@ enum Kind {
     /// A device or FIFO, written in place.
     Direct(File, PathBuf),
     /// A regular file, replaced at the end; and the leftovers of interrupted runs it absorbed.
-    Atomic(AtomicFile, Vec<Adopted>),
+    Atomic {
+        out: AtomicFile,
+        target: PathBuf,
+        adopted: Vec<Adopted>,
+    },
 }
 
 /// The output of a run: standard output, a special file written in place, or a regular file
@@ -44,24 +48,41 @@ pub struct Resumed {
     pub recovered: usize,
 }
 
-/// What a planned record of this run's model looks like: resumed records must match it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// What a planned record of this run looks like: resumed records must match it.
+#[derive(Clone, Debug, PartialEq)]
 pub struct RecordShape {
     /// Poses per trajectory (the vocabulary's).
     pub poses: usize,
     /// Vocabulary entries: a record's index must be one of them.
     pub vocabulary: usize,
+    /// The model and options this run plans with: a record made otherwise stops the resume.
+    pub made_by: crate::io::output::MadeBy,
 }
 
 /// The frame a JSON Lines record is about, if it is a complete, planned one: a frame id, a
-/// vocabulary index in range, a finite score and a trajectory of `shape.poses` poses of 3 finite numbers (the
-/// optional top-k candidates are not looked into). A record with an error, or anything else, is
-/// dropped on resume, so the frame is planned again.
-fn planned_frame(line: &[u8], shape: &RecordShape) -> Option<String> {
-    let v: serde_json::Value = serde_json::from_slice(line).ok()?;
+/// vocabulary index in range, a finite score and a trajectory of `shape.poses` poses of 3
+/// finite numbers (the optional top-k candidates are not looked into). A record with an error,
+/// or malformed, is dropped on resume, so the frame is planned again; a whole record made by
+/// another model or other options is an error (`Err` says how it differs): merging it would mix
+/// two runs in one output.
+fn planned_frame(line: &[u8], shape: &RecordShape) -> std::result::Result<Option<String>, String> {
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(line) else {
+        return Ok(None);
+    };
     if v.get("error").is_some() {
-        return None;
+        return Ok(None);
     }
+    let Some(frame) = whole_record(&v, shape) else {
+        return Ok(None);
+    };
+    match shape.made_by.mismatch(v.get("made_by")) {
+        Some(why) => Err(why),
+        None => Ok(Some(frame)),
+    }
+}
+
+/// The frame of a planned record whose fields are all there and well-formed.
+fn whole_record(v: &serde_json::Value, shape: &RecordShape) -> Option<String> {
     v.get("vocab_index")?
         .as_u64()
         .filter(|&i| i < shape.vocabulary as u64)?;
@@ -79,18 +100,18 @@ fn planned_frame(line: &[u8], shape: &RecordShape) -> Option<String> {
 }
 
 impl Sink {
-    /// The sink for `target` (`None` or `-`: standard output). With `resume`, a regular file's
-    /// planned records of that shape (and those of interrupted runs' temporaries beside it) are
-    /// carried into the new output first, and reported.
-    pub fn open(target: Option<&Path>, resume: Option<RecordShape>) -> Result<(Sink, Resumed)> {
+    /// The sink for `target` (`None` or `-`: standard output), checked and (for a regular file)
+    /// its temporary created before anything else runs. With `resume`, only a regular file may
+    /// be the target; [`Sink::resume`] then carries the records over.
+    pub fn open(target: Option<&Path>, resume: bool) -> Result<Sink> {
         let Some(target) = target.filter(|t| t.as_os_str() != "-") else {
-            if resume.is_some() {
+            if resume {
                 return Err(Error::Input(
                     "--resume needs an output file to continue".into(),
                 ));
             }
             let kind = Kind::Stdout(std::io::stdout());
-            return Ok((Sink { kind }, Resumed::default()));
+            return Ok(Sink { kind });
         };
         let link = std::fs::symlink_metadata(target).ok();
         let resolved = match &link {
@@ -101,50 +122,54 @@ impl Sink {
         match std::fs::metadata(&resolved) {
             Ok(m) if m.is_dir() => return Err(error(target, "is a directory")),
             Ok(m) if !m.is_file() => {
-                if resume.is_some() {
+                if resume {
                     return Err(error(target, "--resume needs a regular output file"));
                 }
                 let file = open_special(&resolved)?;
-                return Ok((
-                    Sink {
-                        kind: Kind::Direct(file, resolved),
-                    },
-                    Resumed::default(),
-                ));
+                return Ok(Sink {
+                    kind: Kind::Direct(file, resolved),
+                });
             }
             _ => {}
         }
         let mut out = AtomicFile::create(&resolved)?;
         out.keep_on_failure();
-        let mut resumed = Resumed::default();
-        let mut leftovers = Vec::new();
-        if let Some(shape) = resume {
-            if resolved.is_file() {
-                let existing = crate::files::open_regular(&resolved, |d| error(target, d))?;
-                resumed.kept =
-                    carry_over(&resolved, existing, &shape, &mut out, &mut resumed.planned)?;
-            }
-            for partial in interrupted_runs(&resolved, out.temp_path())? {
-                let reader = partial
-                    .file
-                    .try_clone()
-                    .map_err(|e| error(&partial.path, format!("cannot read: {e}")))?;
-                resumed.recovered += carry_over(
-                    &partial.path,
-                    reader,
-                    &shape,
-                    &mut out,
-                    &mut resumed.planned,
-                )?;
-                leftovers.push(partial);
-            }
-        }
-        Ok((
-            Sink {
-                kind: Kind::Atomic(out, leftovers),
+        Ok(Sink {
+            kind: Kind::Atomic {
+                out,
+                target: resolved,
+                adopted: Vec::new(),
             },
-            resumed,
-        ))
+        })
+    }
+
+    /// Carries the planned records of `shape` from the existing output and from interrupted
+    /// runs' temporaries beside it into the new output (before anything else is written), and
+    /// reports them. Only a regular file's sink resumes ([`Sink::open`] refuses the others).
+    pub fn resume(&mut self, shape: &RecordShape) -> Result<Resumed> {
+        let mut resumed = Resumed::default();
+        let Kind::Atomic {
+            out,
+            target,
+            adopted,
+        } = &mut self.kind
+        else {
+            return Ok(resumed);
+        };
+        if target.is_file() {
+            let existing = crate::files::open_regular(target, |d| error(target, d))?;
+            resumed.kept = carry_over(target, existing, shape, out, &mut resumed.planned)?;
+        }
+        for partial in interrupted_runs(target, out.temp_path())? {
+            let reader = partial
+                .file
+                .try_clone()
+                .map_err(|e| error(&partial.path, format!("cannot read: {e}")))?;
+            resumed.recovered +=
+                carry_over(&partial.path, reader, shape, out, &mut resumed.planned)?;
+            adopted.push(partial);
+        }
+        Ok(resumed)
     }
 
     /// Writes one record (whole lines) and flushes it.
@@ -152,7 +177,7 @@ impl Sink {
         let (w, path): (&mut dyn Write, Option<&Path>) = match &mut self.kind {
             Kind::Stdout(s) => (s, None),
             Kind::Direct(f, p) => (f, Some(p.as_path())),
-            Kind::Atomic(f, _) => (f.file(), None),
+            Kind::Atomic { out, .. } => (out.file(), None),
         };
         w.write_all(record.as_bytes())
             .and_then(|()| w.flush())
@@ -168,7 +193,7 @@ impl Sink {
     /// Where the records are until [`Sink::finish`] (the temporary of a regular file).
     pub fn pending_path(&self) -> Option<&Path> {
         match &self.kind {
-            Kind::Atomic(f, _) => Some(f.temp_path()),
+            Kind::Atomic { out, .. } => Some(out.temp_path()),
             _ => None,
         }
     }
@@ -177,15 +202,20 @@ impl Sink {
     /// written, for `--resume`) and returned; the target is left as it was.
     pub fn abandon(self) -> Option<PathBuf> {
         match self.kind {
-            Kind::Atomic(f, _) => f.keep(),
+            Kind::Atomic { out, .. } => out.keep(),
             _ => None,
         }
     }
 
     /// Renames a regular file's records into place and removes the temporaries it absorbed.
     pub fn finish(self) -> Result<()> {
-        if let Kind::Atomic(f, leftovers) = self.kind {
-            f.commit()?;
+        if let Kind::Atomic {
+            out,
+            adopted: leftovers,
+            ..
+        } = self.kind
+        {
+            out.commit()?;
             // Removed while their locks are still held, so no other run adopts them meanwhile.
             for p in leftovers {
                 let _ = std::fs::remove_file(&p.path);
@@ -313,7 +343,15 @@ fn carry_over(
         if n == 0 || !line.ends_with(b"\n") {
             break;
         }
-        if let Some(frame) = planned_frame(&line, shape) {
+        let frame = planned_frame(&line, shape).map_err(|why| {
+            error(
+                from,
+                format!(
+                    "--resume continues a run of the same model and options, but this file holds {why}; write to another output"
+                ),
+            )
+        })?;
+        if let Some(frame) = frame {
             if planned.insert(frame) {
                 out.file()
                     .write_all(&line)
