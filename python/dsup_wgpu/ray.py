@@ -18,6 +18,24 @@ import numpy as np
 from . import InputError, Planner
 
 
+def _made_by_mismatch(kept_made_by, record_line: str, output: str):
+    """An InputError when the earlier records were made by another model or other options
+    than this run's first record (what ``infer --resume`` refuses too), else None."""
+    try:
+        ours = json.loads(record_line).get("made_by")
+    except ValueError:
+        return None
+    if ours is None or kept_made_by is None or kept_made_by == ours:
+        return None
+    for key in sorted(set(ours) | set(kept_made_by)):
+        if ours.get(key) != kept_made_by.get(key):
+            return InputError(
+                f"{output}: resuming needs the same model and options, but its records were made "
+                f"with {key} {kept_made_by.get(key)!r}, this run's is {ours.get(key)!r}"
+            )
+    return None
+
+
 def _kept_lines(output: str) -> Tuple[list, Set[str]]:
     """The complete, successful records of an earlier run and their frame ids; a line cut off
     by an interrupted run, or a failed frame's record, is not kept."""
@@ -77,6 +95,7 @@ def plan_dataset(
     weights = None if weights is None else os.path.abspath(os.fspath(weights))
     entries = Planner.frame_entries(input_dir)
     done: Set[str] = set()
+    kept: list = []
     if resume and os.path.exists(output):
         kept, done = _kept_lines(output)
         # Rewrite what is kept (drops a cut-off last line and failed frames) before appending.
@@ -107,10 +126,23 @@ def plan_dataset(
         num_gpus=gpus_per_actor,
         num_cpus=1,
     )
+    kept_made_by = None
+    if done:
+        made = {json.dumps(json.loads(l).get("made_by"), sort_keys=True) for l in kept}
+        if len(made) > 1:
+            raise InputError(f"{output}: its records were made by different models or options")
+        kept_made_by = json.loads(made.pop())
     count = 0
     with open(output, "a", encoding="utf-8") as f:
         for row in planned.iter_rows():
-            f.write(str(row["line"]) + "\n")
+            line = str(row["line"])
+            if count == 0 and "error" not in json.loads(line):
+                # Checked on the first new plan, before anything is appended: two models'
+                # plans never share the file.
+                mismatch = _made_by_mismatch(kept_made_by, line, output)
+                if mismatch is not None:
+                    raise mismatch
+            f.write(line + "\n")
             f.flush()
             count += 1
     return count

@@ -27,3 +27,11 @@ def test_the_cluster_writes_what_infer_writes(cluster, frames_copy, tmp_path, in
     assert dray.plan_dataset(frames_copy, out, num_actors=1) == 2
     assert sorted(out.read_text().splitlines()) == sorted(infer_lines)
     assert dray.plan_dataset(frames_copy, out) == 0
+
+
+def test_resuming_with_other_options_refuses_to_mix(cluster, frames_copy, tmp_path, infer_lines):
+    out = tmp_path / "plans.jsonl"
+    out.write_text("".join(l + "\n" for l in sorted(infer_lines)[:1]))
+    with pytest.raises(dray.InputError, match="made with precision"):
+        dray.plan_dataset(frames_copy, out, num_actors=1, precision="f16")
+    assert out.read_text().splitlines() == sorted(infer_lines)[:1]
