@@ -1137,6 +1137,21 @@ fn one_huge_number_is_refused_before_anything_is_allocated() {
             "{size}: {err}"
         );
     }
+    // A batch's products overflow long before memory runs out: bounded first.
+    for batch in ["18446744073709551615", "4611686018427387904", "1000000"] {
+        let o = dsup_capped(&["infer", "examples/frames", "--batch", batch], cap);
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "batch {batch}: {}",
+            text(&o.stderr)
+        );
+        let err = error_lines(&o).join("\n");
+        assert!(
+            err.contains(&format!("batch of {batch}")),
+            "batch {batch}: {err}"
+        );
+    }
     for (key, value) in [
         ("image_width", serde_json::json!(4294967296u64)),
         ("anchor_rows", serde_json::json!(1u64 << 40)),

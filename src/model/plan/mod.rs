@@ -38,6 +38,10 @@ pub use output::PlanLayout;
 pub use readback::IN_FLIGHT;
 pub use run::{PendingPlans, RecordedPlans, TextureFrame};
 
+/// The most frames one submit may plan; the adapter's binding limits usually allow far fewer
+/// (lavapipe: 63 demo frames), and the load says how many.
+pub const MAX_BATCH: usize = 4096;
+
 /// How to load a [`Planner`].
 #[derive(Clone, Debug)]
 pub struct PlannerOptions {
@@ -173,6 +177,12 @@ impl Planner {
     }
 
     fn from_weights(engine: &Engine, file: &WeightFile, opts: &PlannerOptions) -> Result<Self> {
+        let batch = opts.batch;
+        if batch == 0 || batch > MAX_BATCH {
+            return Err(Error::Input(format!(
+                "a batch of {batch} frames: use 1 to {MAX_BATCH} (the adapter's limits may allow fewer)"
+            )));
+        }
         let config = resolve_config(file, &opts.overrides)?;
         let allocated_before = engine.bytes_allocated();
         let mut step = engine.load_step(LoadStep::Weights);
@@ -182,12 +192,6 @@ impl Planner {
             precision: opts.precision,
         };
         let graph = Graph::load(&loader, &config)?;
-        let batch = opts.batch;
-        if batch == 0 {
-            return Err(Error::Input(
-                "a batch of 0 frames plans nothing; use 1 or more".into(),
-            ));
-        }
         if engine.autotune().map(|t| t.mode()) == Some(AutotuneMode::Measure) {
             drop(step);
             step = engine.load_step(LoadStep::Tiles);
