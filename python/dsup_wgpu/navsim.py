@@ -1,46 +1,50 @@
-"""A NAVSIM agent planning with dsup_wgpu.
+"""NAVSIM support that needs no navsim: reading an ``AgentInput``'s current frame and
+resampling a plan to the trajectory sampling an evaluation asks for.
 
-``DsupWgpuAgent`` subclasses NAVSIM's ``AbstractAgent`` and is only built when first asked
-for, so ``dsup_wgpu`` works without navsim installed. Register it in a NAVSIM evaluation the
-way any agent is registered: an agent config (e.g. ``navsim/planning/script/config/common/
-agent/dsup_wgpu_agent.yaml``) holding
-
-    _target_: dsup_wgpu.navsim.DsupWgpuAgent
-    _convert_: all
-    weights: /path/to/drivesuprim_r34.safetensors
-
-and ``agent=dsup_wgpu_agent`` on the ``run_pdm_score`` command line.
+The agent itself, ``dsup_wgpu.navsim_agent.DsupWgpuAgent``, subclasses NAVSIM's
+``AbstractAgent`` and so imports navsim; ``dsup_wgpu.navsim.DsupWgpuAgent`` still names it
+(imported when first asked for). Its config ships in the package
+(``dsup_wgpu/navsim_config/agent/dsup_wgpu.yaml``); the README's "Running in NAVSIM" has the
+command line.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, List
+from typing import Any, Dict
 
 import numpy as np
 
-#: The history frame NAVSIM puts last: the current one (4 frames of history).
-CURRENT_FRAME = 3
-#: The planned horizon, as NAVSIM's ``TrajectorySampling`` takes it.
+#: The planner's own sampling: 40 poses, 0.1 s apart (4 s).
 TIME_HORIZON_S = 4.0
 INTERVAL_S = 0.1
 
 
 def frame_from_agent_input(agent_input: Any) -> Dict[str, Any]:
-    """The cameras and status of the current frame of a NAVSIM ``AgentInput``.
+    """The cameras and status of the current frame of a NAVSIM ``AgentInput``: the last of its
+    history, whatever the history's length (NAVSIM appends frames oldest first).
 
     Reads ``agent_input.cameras[-1].cam_l0 / cam_f0 / cam_r0 .image`` (uint8, 1080x1920x3 RGB)
     and ``agent_input.ego_statuses[-1]`` (``driving_command`` one-hot of 4, ``ego_velocity`` and
     ``ego_acceleration`` of 2, in the ego frame). Returns ``{"cameras": {...}, "status":
-    {...}}`` for :meth:`dsup_wgpu.Planner.plan`.
+    {...}}`` for :meth:`dsup_wgpu.Planner.plan`. A camera NAVSIM did not load (the agent's
+    sensor config asked for another frame) is an error that says so.
     """
+    if not agent_input.cameras or not agent_input.ego_statuses:
+        raise ValueError("the AgentInput holds no frames")
     cameras = agent_input.cameras[-1]
     status = agent_input.ego_statuses[-1]
+    images = {}
+    for name in ("CAM_L0", "CAM_F0", "CAM_R0"):
+        camera = getattr(cameras, name.lower(), None)
+        image = None if camera is None else getattr(camera, "image", None)
+        if image is None:
+            raise ValueError(
+                f"{name} of the current frame was not loaded: the agent's num_history_frames must "
+                f"equal the scene filter's (the sensor config asks for the current frame only)"
+            )
+        images[name] = np.asarray(image)
     return {
-        "cameras": {
-            "CAM_L0": np.asarray(cameras.cam_l0.image),
-            "CAM_F0": np.asarray(cameras.cam_f0.image),
-            "CAM_R0": np.asarray(cameras.cam_r0.image),
-        },
+        "cameras": images,
         "status": {
             "driving_command": np.asarray(status.driving_command, dtype=np.float64),
             "velocity": np.asarray(status.ego_velocity, dtype=np.float64),
@@ -49,61 +53,44 @@ def frame_from_agent_input(agent_input: Any) -> Dict[str, Any]:
     }
 
 
-def _build_agent_class():
-    from navsim.agents.abstract_agent import AbstractAgent
-    from navsim.common.dataclasses import SensorConfig, Trajectory
-    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+def check_sampling(num_poses: int, interval_s: float) -> None:
+    """Refuses a sampling the plan cannot be resampled to: it must end within the plan's 4 s."""
+    if num_poses < 1 or not interval_s > 0:
+        raise ValueError(f"trajectory sampling of {num_poses} poses every {interval_s} s")
+    if num_poses * interval_s > TIME_HORIZON_S + 1e-6:
+        raise ValueError(
+            f"trajectory sampling of {num_poses} poses every {interval_s} s reaches "
+            f"{num_poses * interval_s:g} s; DriveSuprim plans {TIME_HORIZON_S:g} s"
+        )
 
-    from . import Planner
 
-    sampling = TrajectorySampling(time_horizon=TIME_HORIZON_S, interval_length=INTERVAL_S)
-
-    class DsupWgpuAgent(AbstractAgent):
-        """DriveSuprim through dsup_wgpu: the three front cameras of the current frame and
-        the ego status in, a 4 s trajectory at 0.1 s out."""
-
-        def __init__(self, weights: str = None, backend: str = "auto", precision: str = "f32"):
-            try:
-                super().__init__(trajectory_sampling=sampling, requires_scene=False)
-            except TypeError:  # navsim v1: no trajectory_sampling argument
-                super().__init__(requires_scene=False)
-            self._options = {"weights": weights, "backend": backend, "precision": precision}
-            self._planner = None
-
-        def name(self) -> str:
-            return "dsup_wgpu"
-
-        def initialize(self) -> None:
-            o = self._options
-            self._planner = Planner(o["weights"], backend=o["backend"], precision=o["precision"])
-
-        def get_sensor_config(self) -> SensorConfig:
-            frame: List[int] = [CURRENT_FRAME]
-            return SensorConfig(
-                cam_f0=frame,
-                cam_l0=frame,
-                cam_l1=False,
-                cam_l2=False,
-                cam_r0=frame,
-                cam_r1=False,
-                cam_r2=False,
-                cam_b0=False,
-                lidar_pc=False,
-            )
-
-        def compute_trajectory(self, agent_input) -> Trajectory:
-            if self._planner is None:
-                self.initialize()
-            frame = frame_from_agent_input(agent_input)
-            plan = self._planner.plan(frame["cameras"], frame["status"])
-            return Trajectory(plan["trajectory"].astype(np.float32), sampling)
-
-    return DsupWgpuAgent
+def resample_trajectory(poses: np.ndarray, num_poses: int, interval_s: float) -> np.ndarray:
+    """The planned ``poses`` ((40, 3): x, y, heading at 0.1 s, 0.2 s, ...) at ``num_poses`` times
+    ``interval_s`` apart, from the ego pose (0, 0, 0) at 0 s: x and y interpolated linearly
+    between the planned poses around each time, the heading likewise after unwrapping (a turn
+    through +-pi interpolates through pi, not through 0), then wrapped back to (-pi, pi].
+    The planner's own sampling returns the poses unchanged."""
+    poses = np.asarray(poses, dtype=np.float64)
+    check_sampling(num_poses, interval_s)
+    if num_poses == poses.shape[0] and abs(interval_s - INTERVAL_S) < 1e-9:
+        return poses.astype(np.float32)
+    times = np.arange(poses.shape[0] + 1) * INTERVAL_S
+    path = np.vstack([np.zeros((1, 3)), poses])
+    heading = np.unwrap(path[:, 2])
+    wanted = (np.arange(num_poses) + 1) * interval_s
+    out = np.stack(
+        [np.interp(wanted, times, path[:, 0]), np.interp(wanted, times, path[:, 1]),
+         np.interp(wanted, times, heading)],
+        axis=1,
+    )
+    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    out[:, 2] = np.where(out[:, 2] == -np.pi, np.pi, out[:, 2])
+    return out.astype(np.float32)
 
 
 def __getattr__(name: str):
     if name == "DsupWgpuAgent":
-        cls = _build_agent_class()
-        globals()[name] = cls
-        return cls
+        from .navsim_agent import DsupWgpuAgent
+
+        return DsupWgpuAgent
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
