@@ -216,3 +216,19 @@ def test_a_bad_frame_in_a_split_is_its_own_error_record(tmp_path):
     assert stats["tokens"] == 3 and [r["token"] for r in records] == ["tok0001", "tok0002", "tok0003"]
     assert "error" in records[1] and "missing.jpg" in records[1]["error"]
     assert len(records[0]["trajectory"]) == 40 and len(records[2]["trajectory"]) == 40
+
+
+def test_dsup_wgpu_imports_without_navsim_and_the_agent_needs_it():
+    import importlib.util
+    import subprocess
+    import sys
+
+    if importlib.util.find_spec("navsim") is not None:
+        pytest.skip("navsim is installed here")
+    code = (
+        "import dsup_wgpu, dsup_wgpu.navsim, sys\n"
+        "assert 'navsim' not in sys.modules\n"
+        "try:\n    dsup_wgpu.navsim.DsupWgpuAgent\nexcept ImportError as e:\n    print('needs', e.name)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "needs navsim", out
