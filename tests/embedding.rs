@@ -594,3 +594,23 @@ fn a_load_reports_its_steps_and_pipelines_while_it_runs() {
     assert!(after.pipelines > 0 && after.pipelines == engine.pipeline_count());
     drop(planner);
 }
+
+#[test]
+fn planners_loading_at_once_on_one_engine_share_their_pipelines() {
+    // A fresh device: every pipeline is new, prepared by both loads and compiled by either
+    // (a load compiles its pipelines together on several threads, after recording them).
+    let engine = app_device().expect("a wgpu adapter (install lavapipe)");
+    let frames = demo_frames();
+    let plans: Vec<Vec<Plan>> = std::thread::scope(|s| {
+        let loads: Vec<_> = (0..3)
+            .map(|_| s.spawn(|| planner(&engine, 1).plan(&frames[..1]).unwrap()))
+            .collect();
+        loads.into_iter().map(|l| l.join().unwrap()).collect()
+    });
+    for p in &plans[1..] {
+        assert_eq!(p[0].vocab_index, plans[0][0].vocab_index);
+        assert_eq!(p[0].score.to_bits(), plans[0][0].score.to_bits());
+    }
+    let alone = planner(app_engine(), 1).plan(&frames[..1]).unwrap();
+    assert_eq!(alone[0].vocab_index, plans[0][0].vocab_index);
+}

@@ -226,7 +226,7 @@ impl TextureInputs {
             label: Some("camera textures"),
             timestamp_writes: None,
         });
-        pass.set_pipeline(&self.pipeline.pipeline);
+        pass.set_pipeline(self.pipeline.compute());
         for (frame, group) in frames.iter().zip(&groups) {
             let [x, y, z] = self.kinds[frame.kind().index()].grid()?;
             pass.set_bind_group(0, group, &[]);

@@ -484,7 +484,7 @@ fn record(pass: &mut wgpu::ComputePass<'_>, d: &Dispatch, bound: &Bound) {
     if d.groups.contains(&0) {
         return;
     }
-    pass.set_pipeline(&d.pipeline.pipeline);
+    pass.set_pipeline(d.pipeline.compute());
     pass.set_bind_group(0, &bound.bind_group, &[]);
     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
 }

@@ -20,10 +20,37 @@ use crate::gpu::GpuTensor;
 #[derive(Debug)]
 pub struct Pipeline {
     pub(crate) name: String,
-    pub(crate) pipeline: wgpu::ComputePipeline,
+    /// Set once, by whichever thread compiles it first (others wait for it): the pipeline, or
+    /// the compiler's message.
+    compiled: std::sync::OnceLock<std::result::Result<wgpu::ComputePipeline, String>>,
+    /// What compiling takes, until it is done (see [`Engine::defer_compiles`]).
+    pending: Mutex<Option<Compile>>,
     pub(crate) layout: wgpu::BindGroupLayout,
     /// How the kernel reads its mirrors, which their formats must match.
     pub(crate) reads: MirrorReads,
+}
+
+/// A pipeline's shader source and layout, not compiled yet.
+#[derive(Debug)]
+struct Compile {
+    source: String,
+    entry: &'static str,
+    layout: wgpu::PipelineLayout,
+    dumped: Option<PathBuf>,
+}
+
+impl Pipeline {
+    /// The compiled pipeline. Loads compile every deferred pipeline (reporting errors) before
+    /// the first dispatch, so one missing here is an engine bug, not bad input.
+    pub(crate) fn compute(&self) -> &wgpu::ComputePipeline {
+        match self.compiled.get() {
+            Some(Ok(p)) => p,
+            _ => panic!(
+                "pipeline {} was dispatched without a compiled pipeline (Engine::compile_pending)",
+                self.name
+            ),
+        }
+    }
 }
 
 type PipelineKey = (&'static str, &'static str, Spec, MirrorReads);
@@ -53,6 +80,8 @@ struct Inner {
     /// so a compiler message's line number can be read against it.
     dump_dir: Option<PathBuf>,
     load_step: super::progress::StepCell,
+    /// Pipelines threads asked for under `defer_compiles` and not compiled yet, by thread.
+    deferred: Mutex<Vec<(std::thread::ThreadId, Arc<Pipeline>)>>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -160,6 +189,7 @@ impl Engine {
                     .filter(|d| !d.is_empty())
                     .map(PathBuf::from),
                 load_step: Default::default(),
+                deferred: Default::default(),
             }),
         }
     }
@@ -308,12 +338,148 @@ impl Engine {
         reads: MirrorReads,
     ) -> Result<Arc<Pipeline>> {
         let key = (kernel.name, kernel.entry, spec.clone(), reads);
-        if let Some(p) = self.lock_pipelines().get(&key) {
-            return Ok(p.clone());
+        let deferring = DEFERRING.with(|d| d.get() > 0);
+        let cached = self.lock_pipelines().get(&key).cloned();
+        if let Some(p) = cached {
+            // Another thread's deferred pipeline: compiled for this one now, or with this
+            // thread's own.
+            if !deferring {
+                self.compile(&p)?;
+            } else if p.compiled.get().is_none() {
+                self.defer(&p);
+            }
+            return Ok(p);
         }
         let built = Arc::new(self.build_pipeline(kernel, spec, reads)?);
+        if deferring {
+            self.defer(&built);
+        } else {
+            self.compile(&built)?;
+        }
         self.lock_pipelines().insert(key, built.clone());
         Ok(built)
+    }
+
+    /// Until the guard drops, pipelines this thread asks for are prepared (source, layouts)
+    /// but not compiled; [`Engine::compile_pending`] then compiles them on several threads at
+    /// once (drivers compile at pipeline creation: a load's pipelines are much of its cold
+    /// start). Other threads' pipelines are compiled as they ask, and a pipeline this thread
+    /// deferred is compiled for another thread that asks for it meanwhile.
+    pub fn defer_compiles(&self) -> DeferGuard<'_> {
+        DEFERRING.with(|d| d.set(d.get() + 1));
+        DeferGuard(self)
+    }
+
+    fn defer(&self, p: &Arc<Pipeline>) {
+        lock(&self.inner.deferred).push((std::thread::current().id(), p.clone()));
+    }
+
+    /// Compiles every pipeline this thread asked for under [`Engine::defer_compiles`], on up to
+    /// one thread per CPU (at most 8; one another thread is compiling is waited for); the first
+    /// compiler error is returned, naming its kernel.
+    pub fn compile_pending(&self) -> Result<()> {
+        let me = std::thread::current().id();
+        let pending: Vec<Arc<Pipeline>> = {
+            let mut all = lock(&self.inner.deferred);
+            let (mine, others) = std::mem::take(&mut *all)
+                .into_iter()
+                .partition(|(t, _)| *t == me);
+            *all = others;
+            mine.into_iter().map(|(_, p)| p).collect()
+        };
+        if pending.is_empty() {
+            return Ok(());
+        }
+        let threads = std::thread::available_parallelism()
+            .map_or(2, |n| n.get())
+            .clamp(1, 8)
+            .min(pending.len());
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let errors: Vec<Error> = std::thread::scope(|s| {
+            let workers: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        let mut errors = Vec::new();
+                        loop {
+                            let i = next.fetch_add(1, Ordering::Relaxed);
+                            let Some(p) = pending.get(i) else { break };
+                            if let Err(e) = self.compile(p) {
+                                errors.push(e);
+                            }
+                        }
+                        errors
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .flat_map(|w| w.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                .collect()
+        });
+        match errors.into_iter().next() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Compiles `p` unless it is (a thread that finds another compiling it waits for it).
+    fn compile(&self, p: &Pipeline) -> Result<()> {
+        let result = p.compiled.get_or_init(|| match lock(&p.pending).take() {
+            Some(c) => self.compile_now(&p.name, c),
+            None => Err("its source was already taken by a compile that did not finish".into()),
+        });
+        match result {
+            Ok(_) => Ok(()),
+            Err(message) => Err(Error::Shader {
+                kernel: p.name.clone(),
+                message: message.clone(),
+            }),
+        }
+    }
+
+    /// The shader module and compute pipeline of `c`, inside this thread's error scope.
+    fn compile_now(
+        &self,
+        name: &str,
+        c: Compile,
+    ) -> std::result::Result<wgpu::ComputePipeline, String> {
+        let device = &self.inner.device;
+        // No scope on WebGPU (see `checked`): a compile error reaches the uncaptured-error handler.
+        let scope = (!cfg!(target_arch = "wasm32"))
+            .then(|| device.push_error_scope(wgpu::ErrorFilter::Validation));
+        // Loop bounding (a hidden counter naga adds to every loop) cost the register-tiled
+        // matmul a fifth of its speed on lavapipe. Every loop in shaders/ has a uniform, finite
+        // bound, so it is off; bounds checks stay on (turning them off measured no difference).
+        let checks = wgpu::ShaderRuntimeChecks {
+            bounds_checks: true,
+            force_loop_bounding: false,
+            ..wgpu::ShaderRuntimeChecks::checked()
+        };
+        // SAFETY: the only check disabled is loop bounding; see above.
+        let module = unsafe {
+            device.create_shader_module_trusted(
+                wgpu::ShaderModuleDescriptor {
+                    label: Some(name),
+                    source: wgpu::ShaderSource::Wgsl(c.source.into()),
+                },
+                checks,
+            )
+        };
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(name),
+            layout: Some(&c.layout),
+            module: &module,
+            entry_point: Some(c.entry),
+            compilation_options: Default::default(),
+            cache: self.inner.disk_cache.as_ref().map(|d| &d.cache),
+        });
+        match scope.and_then(|s| pollster::block_on(s.pop())) {
+            None => Ok(pipeline),
+            Some(err) => Err(match c.dumped {
+                Some(path) => format!("{err} (expanded source: {})", path.display()),
+                None => format!("{err} (set DSUP_DUMP_SHADERS=DIR to keep the expanded source)"),
+            }),
+        }
     }
 
     /// Transient buffers (readback staging) reused across calls.
@@ -456,28 +622,6 @@ impl Engine {
             None => None,
         };
         let device = &self.inner.device;
-        // No scope on WebGPU (see `checked`): a compile error reaches the uncaptured-error handler.
-        let scope = (!cfg!(target_arch = "wasm32"))
-            .then(|| device.push_error_scope(wgpu::ErrorFilter::Validation));
-        // Loop bounding (a hidden counter naga adds to every loop) cost the register-tiled
-        // matmul a fifth of its speed on lavapipe (0.69 -> 0.87 GFLOP/s at 1024^3, 4x4 tiles).
-        // Every loop in shaders/ has a uniform, finite bound, so it is off; bounds checks stay
-        // on (turning them off measured no difference).
-        let checks = wgpu::ShaderRuntimeChecks {
-            bounds_checks: true,
-            force_loop_bounding: false,
-            ..wgpu::ShaderRuntimeChecks::checked()
-        };
-        // SAFETY: the only check disabled is loop bounding; see above.
-        let module = unsafe {
-            device.create_shader_module_trusted(
-                wgpu::ShaderModuleDescriptor {
-                    label: Some(&name),
-                    source: wgpu::ShaderSource::Wgsl(source.into()),
-                },
-                checks,
-            )
-        };
         let entries: Vec<wgpu::BindGroupLayoutEntry> = kernel
             .bindings
             .iter()
@@ -532,31 +676,38 @@ impl Engine {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(&name),
-            layout: Some(&pipeline_layout),
-            module: &module,
-            entry_point: Some(kernel.entry),
-            compilation_options: Default::default(),
-            cache: self.inner.disk_cache.as_ref().map(|c| &c.cache),
-        });
-        if let Some(err) = scope.and_then(|s| pollster::block_on(s.pop())) {
-            let message = match dumped {
-                Some(path) => format!("{err} (expanded source: {})", path.display()),
-                None => format!("{err} (set DSUP_DUMP_SHADERS=DIR to keep the expanded source)"),
-            };
-            return Err(Error::Shader {
-                kernel: name,
-                message,
-            });
-        }
         Ok(Pipeline {
             name,
-            pipeline,
+            compiled: Default::default(),
+            pending: Mutex::new(Some(Compile {
+                source,
+                entry: kernel.entry,
+                layout: pipeline_layout,
+                dumped,
+            })),
             layout,
             reads,
         })
     }
+}
+
+/// Ends [`Engine::defer_compiles`]: pipelines asked for later are compiled at once again.
+pub struct DeferGuard<'e>(&'e Engine);
+
+impl Drop for DeferGuard<'_> {
+    fn drop(&mut self) {
+        let _ = self.0;
+        DEFERRING.with(|d| d.set(d.get().saturating_sub(1)));
+    }
+}
+
+thread_local! {
+    /// How many [`DeferGuard`]s this thread holds.
+    static DEFERRING: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// Writes `source` to `dir/<name>.wgsl`, the variant's name made file-safe.

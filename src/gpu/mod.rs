@@ -22,7 +22,7 @@ pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
 pub use autotune::{AttentionShape, AutotuneMode, GemmShape, TileChoice, TuneShape, TuneTable};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
-pub use engine::{Engine, Pipeline};
+pub use engine::{DeferGuard, Engine, Pipeline};
 pub use label::Label;
 pub(crate) use map_state::MapState;
 pub use pipeline_cache::default_cache_dir;

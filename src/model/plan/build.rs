@@ -212,8 +212,12 @@ pub(super) fn build(
     opts: &PlannerOptions,
 ) -> Result<Built> {
     let mut ctx = context(engine, cfg, graph, batch);
-    let (inputs, mut vocab, mut feats, mut stage1, mut sel, mut refine, output) =
-        record(&mut ctx, opts)?;
+    // The plan's pipelines are compiled together, on several threads, once all are known.
+    let deferred = engine.defer_compiles();
+    let recorded = record(&mut ctx, opts);
+    drop(deferred);
+    engine.compile_pending()?;
+    let (inputs, mut vocab, mut feats, mut stage1, mut sel, mut refine, output) = recorded?;
     let (output_dispatch, plans, layout) = output;
     let readback = Readback::new(engine, plans, layout);
     let vocab_work = std::mem::take(&mut vocab.work);
