@@ -125,7 +125,12 @@ impl AtomicFile {
                 file_error(target, format!("cannot write in {}: {why}", dir.display()))
             })?;
         // Held for the run's life: a --resume beside it sees a live run and leaves it alone.
-        try_lock(tmp.as_file());
+        if !try_lock(tmp.as_file()) {
+            return Err(file_error(
+                target,
+                "another process locked this run's new temporary; try again",
+            ));
+        }
         Ok(Self {
             tmp,
             target: target.to_path_buf(),

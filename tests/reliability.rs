@@ -1260,3 +1260,43 @@ fn resume_refuses_records_of_another_model_or_other_options() {
     assert!(o.status.success(), "{}", text(&o.stderr));
     assert_eq!(lines(&resumed), records);
 }
+
+#[test]
+fn resume_to_a_relative_output_recognises_its_own_temporary() {
+    // Relative to the run's folder (the repository root): tempfile names its temporary by an
+    // absolute path, the folder listing by a relative one.
+    let rel = format!("target/dsup-relative-resume-{}.jsonl", std::process::id());
+    let input = scratch("relative-resume").join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("0001"));
+    for _ in 0..2 {
+        let o = dsup(&[
+            "infer",
+            input.to_str().unwrap(),
+            "--output",
+            &rel,
+            "--resume",
+        ]);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+    }
+    let out = root().join(&rel);
+    assert_eq!(lines(&out).len(), 1);
+    let _ = std::fs::remove_file(out);
+}
+
+#[test]
+fn resume_does_not_follow_a_link_named_like_a_temporary() {
+    let dir = scratch("resume-link");
+    let input = dir.join("frames");
+    copy_frame(&root().join("examples/frames/0001"), &input.join("0001"));
+    let elsewhere = dir.join("elsewhere.jsonl");
+    std::fs::write(&elsewhere, planned_record_0001()).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, dir.join(".p.jsonl.LinkLink.partial")).unwrap();
+    let o = resume_into(&input, &dir.join("p.jsonl"));
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("0 recovered"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert!(elsewhere.exists() && dir.join(".p.jsonl.LinkLink.partial").exists());
+}

@@ -71,6 +71,8 @@ def resample_trajectory(poses: np.ndarray, num_poses: int, interval_s: float) ->
     through +-pi interpolates through pi, not through 0), then wrapped back to (-pi, pi].
     The planner's own sampling returns the poses unchanged."""
     poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] * INTERVAL_S < TIME_HORIZON_S - 1e-6:
+        raise ValueError(f"a plan of shape {poses.shape}: expected (40, 3) poses at 0.1 s")
     check_sampling(num_poses, interval_s)
     if num_poses == poses.shape[0] and abs(interval_s - INTERVAL_S) < 1e-9:
         return poses.astype(np.float32)

@@ -58,16 +58,23 @@ def frame_inputs(frame: Dict, sensor_blobs: PathLike) -> Tuple[Dict[str, np.ndar
 
 
 def _planned_tokens(output: pathlib.Path) -> Set[str]:
+    """The tokens planned in an earlier run's ``output``; a last line an interrupted run cut
+    short is cut off the file first, so that the next record starts on a line of its own."""
     done = set()
-    if output.exists():
-        with open(output, "rb") as f:
-            for line in f:
-                try:
-                    record = json.loads(line)
-                except ValueError:
-                    continue
-                if isinstance(record, dict) and "trajectory" in record:
-                    done.add(record["token"])
+    if not output.exists():
+        return done
+    data = output.read_bytes()
+    whole = data[: data.rfind(b"\n") + 1]
+    if len(whole) != len(data):
+        with open(output, "r+b") as f:
+            f.truncate(len(whole))
+    for line in whole.splitlines():
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and "trajectory" in record and "token" in record:
+            done.add(record["token"])
     return done
 
 
@@ -115,13 +122,23 @@ def plan_split(
         def flush():
             nonlocal count
             good = [(t, x) for t, x in pending if not isinstance(x, Exception)]
-            plans = planner.plan_batch([x for _, x in good]) if good else []
-            by_token = {t: p for (t, _), p in zip(good, plans)}
+            by_token = {}
+            try:
+                plans = planner.plan_batch([x for _, x in good]) if good else []
+                by_token = {t: p for (t, _), p in zip(good, plans)}
+            except InputError:
+                # One frame the planner refuses: the others planned one by one, it an error.
+                for t, x in good:
+                    try:
+                        by_token[t] = planner.plan(*x)
+                    except InputError as e:
+                        by_token[t] = e
             for token, x in pending:
+                x = by_token.get(token, x)
                 if isinstance(x, Exception):
                     record = {"token": token, "error": str(x)}
                 else:
-                    record = {"token": token, "trajectory": by_token[token]["trajectory"].tolist()}
+                    record = {"token": token, "trajectory": x["trajectory"].tolist()}
                 out.write(json.dumps(record) + "\n")
                 count += 1
             out.flush()
@@ -164,8 +181,10 @@ def load_trajectories(path: PathLike) -> Dict[str, np.ndarray]:
             try:
                 record = json.loads(line)
             except ValueError:
+                if not line.endswith(b"\n"):
+                    break  # cut short by an interrupted run
                 raise InputError(f"{path}: line {n} is not JSON") from None
-            if "trajectory" in record:
+            if isinstance(record, dict) and "trajectory" in record and "token" in record:
                 poses = np.asarray(record["trajectory"], dtype=np.float32)
                 if poses.ndim != 2 or poses.shape[1] != 3 or not np.isfinite(poses).all():
                     raise InputError(f"{path}: line {n}: a trajectory of (x, y, heading) poses")

@@ -40,11 +40,13 @@ def _kept_lines(output: str) -> Tuple[list, Set[str]]:
     """The complete, successful records of an earlier run and their frame ids; a line cut off
     by an interrupted run, or a failed frame's record, is not kept."""
     kept, ids = [], set()
-    with open(output, "r", encoding="utf-8") as f:
-        for line in f:
-            if not line.endswith("\n"):
+    # Bytes first: an interrupted run's last line may end inside a character.
+    with open(output, "rb") as f:
+        for raw in f:
+            if not raw.endswith(b"\n"):
                 break
             try:
+                line = raw.decode("utf-8")
                 record = json.loads(line)
             except ValueError:
                 continue
@@ -132,11 +134,12 @@ def plan_dataset(
         if len(made) > 1:
             raise InputError(f"{output}: its records were made by different models or options")
         kept_made_by = json.loads(made.pop())
-    count = 0
+    count, checked = 0, False
     with open(output, "a", encoding="utf-8") as f:
         for row in planned.iter_rows():
             line = str(row["line"])
-            if count == 0 and "error" not in json.loads(line):
+            if not checked and "error" not in json.loads(line):
+                checked = True
                 # Checked on the first new plan, before anything is appended: two models'
                 # plans never share the file.
                 mismatch = _made_by_mismatch(kept_made_by, line, output)

@@ -232,3 +232,18 @@ def test_dsup_wgpu_imports_without_navsim_and_the_agent_needs_it():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "needs navsim", out
+
+
+def test_an_interrupted_split_resumes_on_a_line_of_its_own(tmp_path):
+    import json
+    from dsup_wgpu import navsim_split
+
+    logs = navsim_logs_like(tmp_path)
+    out = tmp_path / "plans.jsonl"
+    navsim_split.plan_split(logs, FRAMES, out, weights="demo", tokens=["tok0001", "tok0002"])
+    cut = out.read_bytes()
+    out.write_bytes(cut[: len(cut) - 40])  # the second record cut short, as a kill leaves it
+    assert navsim_split.plan_split(logs, FRAMES, out, weights="demo")["tokens"] == 2
+    records = [json.loads(l) for l in out.read_text().splitlines()]
+    assert sorted(r["token"] for r in records) == ["tok0001", "tok0002", "tok0003"]
+    assert set(navsim_split.load_trajectories(out)) == {"tok0001", "tok0002", "tok0003"}

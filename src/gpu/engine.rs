@@ -343,9 +343,10 @@ impl Engine {
         if let Some(p) = cached {
             // Another thread's deferred pipeline: compiled for this one now, or with this
             // thread's own.
-            if !deferring {
+            if !deferring || p.compiled.get().is_some() {
+                // Compiled (or failed: its error again), or compiled now for this thread.
                 self.compile(&p)?;
-            } else if p.compiled.get().is_none() {
+            } else {
                 self.defer(&p);
             }
             return Ok(p);

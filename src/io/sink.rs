@@ -72,6 +72,13 @@ fn planned_frame(line: &[u8], shape: &RecordShape) -> std::result::Result<Option
     if v.get("error").is_some() {
         return Ok(None);
     }
+    // A record that says what made it is held to that first: another model's records may
+    // have another pose count or vocabulary, and must stop the resume, not vanish from it.
+    if v.get("made_by").is_some() {
+        if let Some(why) = shape.made_by.mismatch(v.get("made_by")) {
+            return Err(why);
+        }
+    }
     let Some(frame) = whole_record(&v, shape) else {
         return Ok(None);
     };
@@ -293,11 +300,15 @@ fn interrupted_runs(target: &Path, own: &Path) -> Result<Vec<Adopted>> {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return Ok(Vec::new());
     };
+    // By name, not path: the folder is spelled differently (relative, absolute) in `own`.
+    let own_name = own.file_name();
     let mut candidates: Vec<PathBuf> = entries
         .filter_map(|e| e.ok())
         .filter(|e| is_temporary_name(&e.file_name().to_string_lossy(), &prefix))
+        .filter(|e| Some(e.file_name().as_os_str()) != own_name)
+        // Not followed: a link of that name is not a temporary this program wrote.
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
         .map(|e| e.path())
-        .filter(|p| p != own)
         .collect();
     candidates.sort();
     let mut adopted = Vec::new();

@@ -216,8 +216,11 @@ pub(super) fn build(
     let deferred = engine.defer_compiles();
     let recorded = record(&mut ctx, opts);
     drop(deferred);
-    engine.compile_pending()?;
+    // Compiled even when recording failed, so that no pipeline stays deferred; the recording's
+    // error (a binding too large, with its largest-batch hint) comes first.
+    let compiled = engine.compile_pending();
     let (inputs, mut vocab, mut feats, mut stage1, mut sel, mut refine, output) = recorded?;
+    compiled?;
     let (output_dispatch, plans, layout) = output;
     let readback = Readback::new(engine, plans, layout);
     let vocab_work = std::mem::take(&mut vocab.work);
