@@ -286,6 +286,22 @@ pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// A 64-bit FNV-style hash of `bytes`, taken over little-endian 64-bit words (the tail byte by
+/// byte) with FNV-1a's constants: stable across builds and platforms, unlike std's hasher, and
+/// about as fast as the file can be read.
+pub fn content_hash(bytes: &[u8]) -> u64 {
+    let mut chunks = bytes.chunks_exact(8);
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for c in &mut chunks {
+        let word = u64::from_le_bytes(c.try_into().unwrap_or([0; 8]));
+        h = (h ^ word).wrapping_mul(0x0100_0000_01b3);
+    }
+    for &b in chunks.remainder() {
+        h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    h ^ bytes.len() as u64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -14,7 +14,7 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::gpu::Tuning;
+use crate::gpu::{lock, Tuning};
 
 /// When an engine measures kernel choices.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
@@ -164,7 +164,12 @@ impl TuneTable {
             info.driver_info,
             tuning
         );
-        let path = dir.map(|d| d.join(format!("autotune-{:016x}.json", fnv1a(stamp.as_bytes()))));
+        let path = dir.map(|d| {
+            d.join(format!(
+                "autotune-{:016x}.json",
+                crate::files::content_hash(stamp.as_bytes())
+            ))
+        });
         let choices = path
             .as_deref()
             .and_then(|p| crate::files::read_regular(p, MAX_TABLE_BYTES).ok())
@@ -270,17 +275,6 @@ impl TuneTable {
         crate::files::write_atomically(path, &json)?;
         Ok(Some(path))
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
-}
-
-/// FNV-1a: a stable file name for a stamp (std's hasher may change between releases).
-fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-    })
 }
 
 #[cfg(test)]

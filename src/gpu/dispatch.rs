@@ -10,8 +10,8 @@
 use std::sync::{Arc, OnceLock};
 
 use crate::error::{Error, Result};
-use crate::gpu::engine::Pipeline;
 use crate::gpu::label::Label;
+use crate::gpu::pipeline::Pipeline;
 use crate::gpu::profiler::Profiler;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::{Engine, GpuTensor, Precision};

@@ -8,6 +8,7 @@ mod dispatch;
 mod engine;
 mod label;
 mod map_state;
+mod pipeline;
 mod pipeline_cache;
 mod pool;
 mod profile_table;
@@ -22,9 +23,10 @@ pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
 pub use autotune::{AttentionShape, AutotuneMode, GemmShape, TileChoice, TuneShape, TuneTable};
 pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
-pub use engine::{DeferGuard, Engine, Pipeline};
+pub use engine::Engine;
 pub use label::Label;
 pub(crate) use map_state::MapState;
+pub use pipeline::{DeferGuard, Pipeline};
 pub use pipeline_cache::default_cache_dir;
 pub use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
@@ -32,3 +34,8 @@ pub use profiler::{Profiler, Timing};
 pub use progress::{LoadProgress, LoadStep};
 pub use tensor::{GpuTensor, Precision, TensorId, MIRROR_SHIFT, MIRROR_WIDTH};
 pub use tuning::{AdapterClass, Tuning};
+
+/// Locks `m`; a panic while it was held leaves data that is still consistent here.
+pub(crate) fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
