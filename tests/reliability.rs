@@ -34,23 +34,29 @@ fn partials(dir: &Path) -> Vec<PathBuf> {
         .collect()
 }
 
-/// Starts `infer` over `input` into `output`, waits until `at_least` records were written
-/// (to the output's temporary), then sends `signal` and waits for the process.
-fn interrupted(input: &Path, output: &Path, signal: i32, at_least: usize) -> std::process::Output {
-    let mut child = command(&[
+/// `infer INPUT --output OUTPUT` and `extra`, started with its output piped.
+fn infer_running(input: &Path, output: &Path, extra: &[&str]) -> std::process::Child {
+    let mut args = vec![
         "infer",
         input.to_str().unwrap(),
         "--output",
         output.to_str().unwrap(),
-    ])
-    .stdout(std::process::Stdio::piped())
-    .stderr(std::process::Stdio::piped())
-    .spawn()
-    .unwrap();
-    let dir = output.parent().unwrap();
+    ];
+    args.extend_from_slice(extra);
+    command(&args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits until a temporary under `dir` exists and the temporaries hold `at_least` records;
+/// past the hang limit `child` is killed and the test fails.
+fn wait_for_records(dir: &Path, at_least: usize, child: &mut std::process::Child) {
     let start = Instant::now();
     loop {
-        let written: usize = partials(dir)
+        let temporaries = partials(dir);
+        let written: usize = temporaries
             .iter()
             .map(|p| {
                 std::fs::read_to_string(p)
@@ -59,15 +65,22 @@ fn interrupted(input: &Path, output: &Path, signal: i32, at_least: usize) -> std
                     .count()
             })
             .sum();
-        if written >= at_least {
-            break;
+        if !temporaries.is_empty() && written >= at_least {
+            return;
         }
         if start.elapsed() > HANG_LIMIT {
             let _ = child.kill();
-            panic!("no records after {HANG_LIMIT:?}");
+            panic!("{written} of {at_least} records after {HANG_LIMIT:?}");
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Starts `infer` over `input` into `output`, waits until `at_least` records were written
+/// (to the output's temporary), then sends `signal` and waits for the process.
+fn interrupted(input: &Path, output: &Path, signal: i32, at_least: usize) -> std::process::Output {
+    let mut child = infer_running(input, output, &[]);
+    wait_for_records(output.parent().unwrap(), at_least, &mut child);
     // SAFETY: sends a signal to the child this test started.
     assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
     child.wait_with_output().unwrap()
@@ -968,32 +981,8 @@ fn resume_beside_a_live_run_is_refused_and_the_live_run_loses_nothing() {
     let one = dir.join("one");
     copy_frame(&root().join("examples/frames/0001"), &one.join("0001"));
     let out = dir.join("out.jsonl");
-    let a = command(&[
-        "infer",
-        many.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--resume",
-    ])
-    .stdout(std::process::Stdio::piped())
-    .stderr(std::process::Stdio::piped())
-    .spawn()
-    .unwrap();
-    let start = Instant::now();
-    while partials(&dir)
-        .iter()
-        .map(|p| {
-            std::fs::read_to_string(p)
-                .unwrap_or_default()
-                .lines()
-                .count()
-        })
-        .sum::<usize>()
-        < 2
-    {
-        assert!(start.elapsed() < HANG_LIMIT, "run A wrote nothing");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut a = infer_running(&many, &out, &["--resume"]);
+    wait_for_records(&dir, 2, &mut a);
     let b = resume_into(&one, &out);
     assert_eq!(b.status.code(), Some(2), "{}", text(&b.stderr));
     assert!(
@@ -1025,21 +1014,8 @@ fn a_folder_as_output_fails_before_planning_or_keeps_every_record() {
     );
     // A folder appearing at the output path mid-run: the rename fails, the records stay.
     let out = dir.join("out.jsonl");
-    let run = command(&[
-        "infer",
-        many.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-    ])
-    .stdout(std::process::Stdio::piped())
-    .stderr(std::process::Stdio::piped())
-    .spawn()
-    .unwrap();
-    let start = Instant::now();
-    while partials(&dir).is_empty() {
-        assert!(start.elapsed() < HANG_LIMIT);
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut run = infer_running(&many, &out, &[]);
+    wait_for_records(&dir, 0, &mut run);
     std::fs::create_dir(&out).unwrap();
     std::fs::write(out.join("occupied"), "x").unwrap();
     let o = run.wait_with_output().unwrap();
