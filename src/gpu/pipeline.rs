@@ -3,7 +3,6 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
@@ -129,6 +128,17 @@ impl Engine {
         if pending.is_empty() {
             return Ok(());
         }
+        self.compile_all(&pending)
+    }
+
+    /// The browser has no threads to spare (and its wgpu handles are not `Send`): one by one.
+    #[cfg(target_arch = "wasm32")]
+    fn compile_all(&self, pending: &[Arc<Pipeline>]) -> Result<()> {
+        pending.iter().try_for_each(|p| self.compile(p))
+    }
+
+    #[cfg(not(target_arch = "wasm32"))]
+    fn compile_all(&self, pending: &[Arc<Pipeline>]) -> Result<()> {
         let threads = std::thread::available_parallelism()
             .map_or(2, |n| n.get())
             .clamp(1, 8)
@@ -140,7 +150,7 @@ impl Engine {
                     s.spawn(|| {
                         let mut errors = Vec::new();
                         loop {
-                            let i = next.fetch_add(1, Ordering::Relaxed);
+                            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             let Some(p) = pending.get(i) else { break };
                             if let Err(e) = self.compile(p) {
                                 errors.push(e);
