@@ -10,13 +10,13 @@
 // src/gpu/tensor.rs). They are separate bindings with their own row strides and offsets (in vec4), so the same
 // kernel reads self-attention from one packed QKV buffer and cross-attention from two.
 //
-// With SHARED = 1 (llvmpipe with subgroups; TK is the subgroup size) lane l of a subgroup fetches
+// With SHARED (llvmpipe with subgroups; TK is the subgroup size) lane l of a subgroup fetches
 // key (and value) j0 + l of each tile and subgroupBroadcast hands every key to every lane: one
 // fetch per key and channel group per subgroup instead of one per lane. All invocations of a
 // workgroup stream the same keys of one head, so none may leave early: those past the queries
 // compute clamped copies and store nothing.
 //
-// With STAGED = 1 (GPUs) Q, K and V are storage buffers instead (no buffer-to-texture copies)
+// With STAGED (GPUs) Q, K and V are storage buffers instead (no buffer-to-texture copies)
 // and the workgroup, whose queries all belong to one head, loads KV_TILE keys and values of that
 // head into workgroup memory once per tile, each element by one invocation, for all of its
 // WG * TQ queries to read from there; the stream over the keys is otherwise the same.
@@ -44,11 +44,9 @@ const TQ: u32 = 4u; // spec
 const TK: u32 = 8u; // spec
 const HD4: u32 = 8u; // spec
 const WG: u32 = 64u; // spec
-const STAGED: u32 = 0u; // spec
-const REGISTERS: u32 = 1u; // spec
+const STAGED: bool = false; // spec
 const KV_TILE: u32 = 32u; // spec
-const SHARED: u32 = 0u; // spec
-const UNSHARED: u32 = 1u; // spec
+const SHARED: bool = false; // spec
 // 1: the keys fill whole tiles of TK, so no tile has keys past the end to mask (compiled in on
 // llvmpipe, `Tuning::compiled_flags`, whose masked selects cost even where nothing is masked).
 const WHOLE_KEY_TILES: u32 = 0u; // spec
@@ -62,7 +60,7 @@ const MIRROR_SHIFT: u32 = host;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(4) var<storage, read_write> o_out: array<vec4<f32>>;
 
-// unroll s < REGISTERS
+// if !STAGED
 // mirror 1 q_in texel_q
 // mirror 2 k_in texel_k
 // mirror 3 v_in texel_v
@@ -79,9 +77,9 @@ fn load_k(base: u32, j: u32, d: u32) -> vec4<f32> {
 fn load_v(base: u32, j: u32, d: u32) -> vec4<f32> {
     return texel_v(base + j * p.v_stride + d);
 }
-// end unroll
+// end if
 
-// unroll s < STAGED
+// if STAGED
 @group(0) @binding(1) var<storage, read> q_in: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> k_in: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> v_in: array<vec4<f32>>;
@@ -111,25 +109,25 @@ fn stage_tile(k_base: u32, v_base: u32, tile0: u32, lid: u32) {
         v_tile[t] = v_in[v_base + j * p.v_stride + d];
     }
 }
-// end unroll
+// end if
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
-    // unroll s < SHARED
+    // if SHARED
     @builtin(subgroup_invocation_id) lane: u32,
-    // end unroll
+    // end if
 ) {
     let q0 = gid.x * TQ;
     // The staged kernel's invocations past the queries still help load the tiles.
-    // unroll s < REGISTERS
-    // unroll u < UNSHARED
+    // if !STAGED
+    // if !SHARED
     if (q0 >= p.nq) {
         return;
     }
-    // end unroll
-    // end unroll
+    // end if
+    // end if
     let h = gid.y;
     let bz = gid.z;
     // unroll t < TQ
@@ -144,30 +142,29 @@ fn main(
     let k_base = p.k_offset + bz * p.kv_batch + h * HD4;
     let v_base = p.v_offset + bz * p.kv_batch + h * HD4;
     for (var j0 = 0u; j0 < p.nk; j0 += TK) {
-        // unroll s < STAGED
+        // if STAGED
         if (j0 % KV_TILE == 0u) {
             workgroupBarrier();
             stage_tile(k_base, v_base, j0, lid);
             workgroupBarrier();
         }
-        // end unroll
-        // unroll s < SHARED
+        // end if
+        // if SHARED
         let js = min(j0 + lane, p.nk - 1u);
         // unroll d < HD4
         let ks{d} = load_k(k_base, js, {d}u);
         let vs{d} = load_v(v_base, js, {d}u);
         // end unroll
-        // end unroll
+        // end if
         // unroll jj < TK
         let j{jj} = min(j0 + {jj}u, p.nk - 1u);
         let ok{jj} = (WHOLE_KEY_TILES == 1u) | (j0 + {jj}u < p.nk);
         // unroll d < HD4
-        // unroll u < UNSHARED
+        // if !SHARED
         let k{jj}_{d} = load_k(k_base, j{jj}, {d}u);
-        // end unroll
-        // unroll s < SHARED
+        // else
         let k{jj}_{d} = subgroupBroadcast(ks{d}, {jj}u);
-        // end unroll
+        // end if
         // end unroll
         // end unroll
         // Query-major: each query vec4 is loaded once for all TK keys.
@@ -199,12 +196,11 @@ fn main(
         // end unroll
         // unroll jj < TK
         // unroll d < HD4
-        // unroll u < UNSHARED
+        // if !SHARED
         let v{jj}_{d} = load_v(v_base, j{jj}, {d}u);
-        // end unroll
-        // unroll s < SHARED
+        // else
         let v{jj}_{d} = subgroupBroadcast(vs{d}, {jj}u);
-        // end unroll
+        // end if
         // end unroll
         // end unroll
         // Accumulator-major: each accumulator is rescaled and takes all TK keys while it sits in

@@ -12,7 +12,7 @@
 // The uniform, the weight's binding and the epilogue are in conv2d_epilogue.wgsl.
 //
 // The lanes of a subgroup own different output channels of the same pixels, so they all need
-// the same input texels. With SHARED = 1 (llvmpipe with subgroups, kernel `conv2d_sg`) lane l
+// the same input texels. With SHARED (llvmpipe with subgroups, kernel `conv2d_sg`) lane l
 // of a subgroup of SG owns the taps of pixels l, l + SG, ... of the invocation's TM, fetches
 // them (zero outside the image) and subgroupBroadcast hands each to every lane: TMS = TM / SG
 // fetches per group of 4 input channels instead of TM. All invocations of such a workgroup
@@ -25,31 +25,30 @@ const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
 const SG: u32 = 1u; // spec
 const TMS: u32 = 16u; // spec
-const SHARED: u32 = 0u; // spec
-const UNSHARED: u32 = 1u; // spec
+const SHARED: bool = false; // spec
 
 // mirror 1 src texel_src
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(
     @builtin(global_invocation_id) gid: vec3<u32>,
-    // unroll s < SHARED
+    // if SHARED
     @builtin(subgroup_invocation_id) lane: u32,
-    // end unroll
+    // end if
 ) {
-    // unroll u < UNSHARED
+    // if !SHARED
     let lane = 0u;
-    // end unroll
+    // end if
     let plane = p.out_h * p.out_w;
     let npix = p.batch * plane;
     let out_c4 = (p.out_c + 3u) / 4u;
     let first_pix = gid.y * TM;
     let co40 = gid.x * TN4;
-    // unroll u < UNSHARED
+    // if !SHARED
     if ((first_pix >= npix) | (co40 >= out_c4)) {
         return;
     }
-    // end unroll
+    // end if
     // unroll i < TMS
     let pix{i} = min(first_pix + {i}u * SG + lane, npix - 1u);
     let r{i} = pix{i} % plane;
@@ -87,12 +86,11 @@ fn main(
                 // unroll i < TMS
                 let xs{i} = select(vec4<f32>(0.0), texel_src(base{i} + ci), inside{i});
                 // unroll l < SG
-                // unroll s < SHARED
+                // if SHARED
                 let x{i}_{l} = subgroupBroadcast(xs{i}, {l}u);
-                // end unroll
-                // unroll u < UNSHARED
+                // else
                 let x{i}_{l} = xs{i};
-                // end unroll
+                // end if
                 // unroll j < TN4
                 acc{i}_{l}_{j} += x{i}_{l}.x * w0_{j};
                 acc{i}_{l}_{j} += x{i}_{l}.y * w1_{j};

@@ -5,7 +5,7 @@
 // them, in separate variables), and the mean and the two-pass variance are summed over the
 // lanes pairwise in workgroup memory, a fixed order. Keeping a whole 1024-wide row in one
 // invocation's registers would spill on every GPU, so GPUs run every LayerNorm here. With
-// SUBGROUPS = 1 (the device has SUBGROUP) each subgroup adds its lanes with subgroupAdd and one
+// SUBGROUPS (the device has SUBGROUP) each subgroup adds its lanes with subgroupAdd and one
 // barrier combines the subgroups' totals, instead of log2(WG) barrier steps; the subgroups'
 // layout within the workgroup does not matter (every lane but each subgroup's first writes 0).
 
@@ -22,10 +22,8 @@ struct Params {
 
 const WG: u32 = 64u; // spec
 const PER: u32 = 4u; // spec
-const SUBGROUPS: u32 = 0u; // spec
-const NO_SUBGROUPS: u32 = 1u; // spec
-const STORAGE: u32 = 0u; // spec
-const MIRROR: u32 = 1u; // spec
+const SUBGROUPS: bool = false; // spec
+const STORAGE: bool = false; // spec
 
 const FLAG_ADD_Y: u32 = host;
 
@@ -39,13 +37,12 @@ const MIRROR_SHIFT: u32 = host;
 
 var<workgroup> lanes: array<f32, WG>;
 
-// With STORAGE = 1 (GPUs) x and y are read from their storage buffers instead of texture
+// With STORAGE (GPUs) x and y are read from their storage buffers instead of texture
 // mirrors (gamma and beta are frozen weight textures either way).
-// unroll q < MIRROR
+// if !STORAGE
 // mirror 1 x load_x
 // mirror 2 y load_y
-// end unroll
-// unroll q < STORAGE
+// else
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> y: array<vec4<f32>>;
 
@@ -56,9 +53,9 @@ fn load_x(i: u32) -> vec4<f32> {
 fn load_y(i: u32) -> vec4<f32> {
     return y[i];
 }
-// end unroll
+// end if
 
-// unroll q < SUBGROUPS
+// if SUBGROUPS
 var<private> subgroup_lane: u32;
 
 // The sum of every lane's `v`, seen by all lanes: per subgroup, then the subgroups' totals in
@@ -74,9 +71,9 @@ fn workgroup_sum(v: f32, lid: u32) -> f32 {
     workgroupBarrier();
     return total;
 }
-// end unroll
+// end if
 
-// unroll q < NO_SUBGROUPS
+// if !SUBGROUPS
 // The sum of every lane's `v`, seen by all lanes.
 fn workgroup_sum(v: f32, lid: u32) -> f32 {
     lanes[lid] = v;
@@ -91,20 +88,20 @@ fn workgroup_sum(v: f32, lid: u32) -> f32 {
     workgroupBarrier();
     return total;
 }
-// end unroll
+// end if
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
-    // unroll q < SUBGROUPS
+    // if SUBGROUPS
     @builtin(subgroup_invocation_id) lane: u32,
-    // end unroll
+    // end if
 ) {
-    // unroll q < SUBGROUPS
+    // if SUBGROUPS
     subgroup_lane = lane;
-    // end unroll
+    // end if
     // Uniform per workgroup, so every lane reaches the barriers or none does.
     let row = wid.x + wid.y * nwg.x;
     if (row >= p.rows) {

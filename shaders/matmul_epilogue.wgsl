@@ -21,8 +21,7 @@ struct Params {
     _pad: u32,
 }
 
-const C_BUFFER: u32 = 1u; // spec
-const C_TEXTURE: u32 = 0u; // spec
+const C_TEXTURE: bool = false; // spec
 
 const FLAG_BIAS: u32 = host;
 const FLAG_RELU: u32 = host;
@@ -40,25 +39,24 @@ const MIRROR_SHIFT: u32 = host;
 // C and R are float arrays viewed as vec4s: a vec4 store is one per-lane loop on lavapipe where
 // four scalar stores are four. Unaligned outputs index single components.
 @group(0) @binding(4) var<storage, read> addend: array<vec4<f32>>;
-// With C_TEXTURE = 1 (llvmpipe's Winograd products) C exists only as its texture mirror, which
+// With C_TEXTURE (llvmpipe's Winograd products) C exists only as its texture mirror, which
 // the next kernel reads; its rows are whole vec4s (the host checks), stored as texels.
-// unroll q < C_BUFFER
+// if !C_TEXTURE
 @group(0) @binding(5) var<storage, read_write> c: array<vec4<f32>>;
 
 fn store_c(i: u32, value: vec4<f32>) {
     c[i] = value;
 }
-// end unroll
-// unroll q < C_TEXTURE
+// else
 // mirror_store 5 c_tex store_c
-// end unroll
+// end if
 
-// With ROW_PARTIALS = 1 (an `// unroll` of one, so the bindings exist only then), each
+// With ROW_PARTIALS (whose bindings exist only then), each
 // invocation also dots its finished outputs of every row with `head_weight` (one weight per
 // column of C) and stores the sum: partials[row, gid.x] for problem gid.z. A following N -> 1
 // layer per column group then only has to add the partials of its columns (partial_sums.wgsl)
 // instead of reading C back.
-// unroll q < ROW_PARTIALS
+// if ROW_PARTIALS
 @group(0) @binding(6) var<storage, read> head_weight: array<f32>;
 @group(0) @binding(7) var<storage, read_write> partials: array<f32>;
 
@@ -69,7 +67,7 @@ fn head_weight4(col4: u32) -> vec4<f32> {
                       head_weight[min(col + 2u, last)], head_weight[min(col + 3u, last)]);
     return select(vec4<f32>(0.0), w, vec4<u32>(col, col + 1u, col + 2u, col + 3u) < vec4<u32>(p.n));
 }
-// end unroll
+// end if
 
 // erfc(z) for z >= 0 by the Chebyshev fit of Numerical Recipes (`erfcc`): relative error below
 // 1.2e-7 everywhere, so the exact-erf GELU keeps its precision for large negative inputs, where
@@ -129,11 +127,11 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
     }
     let ca = p.c_offset + z * p.c_batch + at;
     // A texture C always has whole-vec4 rows (the host refuses others): never left unstored.
-    if (vec4_rows || C_TEXTURE == 1u) {
+    if (vec4_rows || C_TEXTURE) {
         store_c(ca >> 2u, r);
         return r;
     }
-    // unroll q < C_BUFFER
+    // if !C_TEXTURE
     c[ca >> 2u][ca & 3u] = r.x;
     if (col + 1u < p.n) {
         c[(ca + 1u) >> 2u][(ca + 1u) & 3u] = r.y;
@@ -144,7 +142,7 @@ fn put4(v: vec4<f32>, b: vec4<f32>, row: u32, col4: u32, z: u32) -> vec4<f32> {
     if (col + 3u < p.n) {
         c[(ca + 3u) >> 2u][(ca + 3u) & 3u] = r.w;
     }
-    // end unroll
+    // end if
     return r;
 }
 

@@ -1,6 +1,6 @@
-// unroll q < STAGE_F16
+// if STAGE_F16
 enable f16;
-// end unroll
+// end if
 // C = A·B for GPUs, with operand tiles staged through workgroup memory:
 //
 //   C[m, n] = sum_k A[m, k] * B[k, n]  (+ bias[n]) (+ R[m, n]) (ReLU or GELU)   -- B is [K, N]
@@ -17,7 +17,7 @@ enable f16;
 // invocation then multiplies from there: a B vec4 serves TM rows and an A value 4 * TN4 columns.
 // K past its end and rows past M load as zeros or clamped copies whose outputs are not stored.
 //
-// With STAGE_F16 = 1 (SHADER_F16, f16 weights) the tiles are held as f16 (half the workgroup
+// With STAGE_F16 (SHADER_F16, f16 weights) the tiles are held as f16 (half the workgroup
 // memory and traffic) and each group of four products is summed in f16, the running sums in f32.
 // Inputs beyond f16's range are clamped to +-65504 on staging.
 
@@ -26,9 +26,8 @@ const TN4: u32 = 1u; // spec
 const WG_X: u32 = 16u; // spec
 const WG_Y: u32 = 16u; // spec
 const BK4: u32 = 4u; // spec
-const ROW_PARTIALS: u32 = 0u; // spec
-const STAGE_F16: u32 = 0u; // spec
-const STAGE_F32: u32 = 1u; // spec
+const ROW_PARTIALS: bool = false; // spec
+const STAGE_F16: bool = false; // spec
 
 const THREADS: u32 = WG_X * WG_Y;
 const TILE_N4: u32 = WG_X * TN4;
@@ -37,7 +36,7 @@ const B_TILE: u32 = 4u * BK4 * TILE_N4;
 
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 
-// unroll q < STAGE_F32
+// if !STAGE_F16
 alias stage4 = vec4<f32>;
 
 fn staged(v: vec4<f32>) -> vec4<f32> {
@@ -48,8 +47,7 @@ fn staged(v: vec4<f32>) -> vec4<f32> {
 fn step4(acc: vec4<f32>, x: vec4<f32>, w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32>) -> vec4<f32> {
     return (((acc + x.x * w0) + x.y * w1) + x.z * w2) + x.w * w3;
 }
-// end unroll
-// unroll q < STAGE_F16
+// else
 alias stage4 = vec4<f16>;
 
 fn staged(v: vec4<f32>) -> vec4<f16> {
@@ -59,7 +57,7 @@ fn staged(v: vec4<f32>) -> vec4<f16> {
 fn step4(acc: vec4<f32>, x: vec4<f16>, w0: vec4<f16>, w1: vec4<f16>, w2: vec4<f16>, w3: vec4<f16>) -> vec4<f32> {
     return acc + vec4<f32>((x.x * w0 + x.y * w1) + (x.z * w2 + x.w * w3));
 }
-// end unroll
+// end if
 
 var<workgroup> a_tile: array<stage4, A_TILE>;
 var<workgroup> b_tile: array<stage4, B_TILE>;
@@ -127,7 +125,7 @@ fn main(
     let out{i}_{j} = put4(acc{i}_{j}, bias{j}, row0 + {i}u, col40 + {j}u, z);
     // end unroll
     // end unroll
-    // unroll q < ROW_PARTIALS
+    // if ROW_PARTIALS
     let partial_col = wid.x * WG_X + lid.x;
     // unroll j < TN4
     let hw{j} = head_weight4(col40 + {j}u);
@@ -141,5 +139,5 @@ fn main(
         partials[(z * p.m + row0 + {i}u) * p.partial_stride + partial_col] = part{i};
     }
     // end unroll
-    // end unroll
+    // end if
 }

@@ -15,7 +15,7 @@
 // matmul_epilogue.wgsl, which follows this file in the kernel's source.
 //
 // The lanes of a subgroup own different columns of C, so they all need the same rows of A.
-// With SHARED = 1 (llvmpipe with subgroups, kernel `matmul_tex_sg`) lane l of a subgroup of SG
+// With SHARED (llvmpipe with subgroups, kernel `matmul_tex_sg`) lane l of a subgroup of SG
 // fetches rows l, l + SG, ... of the invocation's TM and subgroupBroadcast hands each to every
 // lane: TMS = TM / SG fetches of A per group of 4 k instead of TM (on llvmpipe a broadcast from
 // a constant lane is a register shuffle, a texel fetch an address computation, a bounds check
@@ -27,34 +27,33 @@ const TM: u32 = 16u; // spec
 const TN4: u32 = 2u; // spec
 const WG_X: u32 = 8u; // spec
 const WG_Y: u32 = 4u; // spec
-const ROW_PARTIALS: u32 = 0u; // spec
+const ROW_PARTIALS: bool = false; // spec
 const SG: u32 = 1u; // spec
 const TMS: u32 = 16u; // spec
-const SHARED: u32 = 0u; // spec
-const UNSHARED: u32 = 1u; // spec
+const SHARED: bool = false; // spec
 
 // mirror 1 a_tex texel_a
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(
     @builtin(global_invocation_id) gid: vec3<u32>,
-    // unroll s < SHARED
+    // if SHARED
     @builtin(subgroup_invocation_id) lane: u32,
-    // end unroll
+    // end if
 ) {
-    // unroll u < UNSHARED
+    // if !SHARED
     let lane = 0u;
-    // end unroll
+    // end if
     let row0 = gid.y * TM;
     let col40 = gid.x * TN4;
     let k4 = p.k / 4u;
     let n4 = (p.n + 3u) / 4u;
     let bs = p.b_stride4;
-    // unroll u < UNSHARED
+    // if !SHARED
     if ((row0 >= p.m) | (col40 >= n4)) {
         return;
     }
-    // end unroll
+    // end if
     let a0 = p.a_offset + gid.z * p.a_batch;
     let b0 = gid.z * p.b_batch;
     // unroll r < TMS
@@ -79,12 +78,11 @@ fn main(
         // unroll r < TMS
         let xs{r} = texel_a(a_row{r} + kk);
         // unroll l < SG
-        // unroll s < SHARED
+        // if SHARED
         let x{r}_{l} = subgroupBroadcast(xs{r}, {l}u);
-        // end unroll
-        // unroll u < UNSHARED
+        // else
         let x{r}_{l} = xs{r};
-        // end unroll
+        // end if
         // unroll j < TN4
         acc{r}_{l}_{j} += x{r}_{l}.x * w0_{j};
         acc{r}_{l}_{j} += x{r}_{l}.y * w1_{j};
@@ -104,7 +102,7 @@ fn main(
     // end unroll
     // end unroll
     // end unroll
-    // unroll q < ROW_PARTIALS
+    // if ROW_PARTIALS
     // unroll j < TN4
     let hw{j} = head_weight4(col40 + {j}u);
     // end unroll
@@ -119,5 +117,5 @@ fn main(
     }
     // end unroll
     // end unroll
-    // end unroll
+    // end if
 }

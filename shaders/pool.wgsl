@@ -24,8 +24,7 @@ struct Params {
 
 const WG: u32 = 64u; // spec
 
-const STORAGE: u32 = 0u; // spec
-const MIRROR: u32 = 1u; // spec
+const STORAGE: bool = false; // spec
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
@@ -33,18 +32,17 @@ const MIRROR_SHIFT: u32 = host;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
 
-// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// With STORAGE (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
-// unroll q < MIRROR
+// if !STORAGE
 // mirror 1 src_tex src
-// end unroll
-// unroll q < STORAGE
+// else
 @group(0) @binding(1) var<storage, read> src_buf: array<vec4<f32>>;
 
 fn src(i: u32) -> vec4<f32> {
     return src_buf[i];
 }
-// end unroll
+// end if
 
 fn linear_id(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.x + wid.y * nwg.x) * WG + lid;

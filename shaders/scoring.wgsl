@@ -13,7 +13,7 @@
 // A grid of (parts, batch rows) workgroups. Each workgroup reduces the whole row's imitation
 // logits (max, then the sum of exp: 2n cheap reads, in the same order in every workgroup, so
 // the result is identical across parts) and then scores only its part of the candidates, the
-// expensive pass, so a single frame spreads over `parts` workgroups. With SUBGROUPS = 1 (GPUs
+// expensive pass, so a single frame spreads over `parts` workgroups. With SUBGROUPS (GPUs
 // with SUBGROUP) the two reductions go through subgroupMax / subgroupAdd and one barrier each.
 
 struct Params {
@@ -40,8 +40,7 @@ struct Params {
 }
 
 const WG: u32 = 256u;
-const SUBGROUPS: u32 = 0u; // spec
-const NO_SUBGROUPS: u32 = 1u; // spec
+const SUBGROUPS: bool = false; // spec
 const NC: u32 = 0u;
 const DAC: u32 = 1u;
 const TTC: u32 = 2u;
@@ -93,7 +92,7 @@ fn log_group(b: u32, i: u32) -> f32 {
     return m + log((e.x + e.y) + (e.z + e.w));
 }
 
-// unroll q < SUBGROUPS
+// if SUBGROUPS
 var<private> subgroup_lane: u32;
 
 // The max / sum over the workgroup of every lane's `v`, seen by all lanes: per subgroup, then
@@ -122,9 +121,9 @@ fn workgroup_sum(v: f32, lid: u32) -> f32 {
     workgroupBarrier();
     return total;
 }
-// end unroll
+// end if
 
-// unroll q < NO_SUBGROUPS
+// if !SUBGROUPS
 // The max / sum over the workgroup of every lane's `v`, seen by all lanes: pairwise in
 // workgroup memory, a fixed order.
 fn workgroup_max(v: f32, lid: u32) -> f32 {
@@ -154,19 +153,19 @@ fn workgroup_sum(v: f32, lid: u32) -> f32 {
     workgroupBarrier();
     return total;
 }
-// end unroll
+// end if
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
-    // unroll q < SUBGROUPS
+    // if SUBGROUPS
     @builtin(subgroup_invocation_id) lane: u32,
-    // end unroll
+    // end if
 ) {
-    // unroll q < SUBGROUPS
+    // if SUBGROUPS
     subgroup_lane = lane;
-    // end unroll
+    // end if
     let b = wid.y;
     var mx = -3.402823e38;
     for (var i = lid; i < p.n; i += WG) {

@@ -24,8 +24,7 @@ const C: u32 = 3u; // spec
 const OUT_C4: u32 = 3u; // spec
 const WG: u32 = 64u; // spec
 
-const STORAGE: u32 = 0u; // spec
-const MIRROR: u32 = 1u; // spec
+const STORAGE: bool = false; // spec
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
@@ -33,18 +32,17 @@ const MIRROR_SHIFT: u32 = host;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
 
-// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// With STORAGE (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
-// unroll q < MIRROR
+// if !STORAGE
 // mirror 1 src load_src
-// end unroll
-// unroll q < STORAGE
+// else
 @group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
 
 fn load_src(i: u32) -> vec4<f32> {
     return src[i];
 }
-// end unroll
+// end if
 
 fn pixel(img: u32, y: i32, x: i32) -> vec4<f32> {
     if (y < 0 || x < 0 || y >= i32(p.in_h) || x >= i32(p.in_w)) {

@@ -14,7 +14,7 @@
 // ties between equal keys still go to the lower row index.
 //
 // The radix digit search and the compaction's prefix sums are serial loops in one invocation
-// (cheapest on a CPU, where a workgroup is one thread) or, with PARALLEL_SCAN = 1 (GPUs),
+// (cheapest on a CPU, where a workgroup is one thread) or, with PARALLEL_SCAN (GPUs),
 // log2(WG)-step prefix sums over all invocations: the same results.
 
 struct Params {
@@ -29,8 +29,7 @@ struct Params {
 }
 
 const WG: u32 = 256u;
-const PARALLEL_SCAN: u32 = 0u; // spec
-const SERIAL_SCAN: u32 = 1u; // spec
+const PARALLEL_SCAN: bool = false; // spec
 const KMAX: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -62,7 +61,7 @@ fn order_key(v: f32) -> u32 {
     return u | 0x80000000u;
 }
 
-// unroll q < PARALLEL_SCAN
+// if PARALLEL_SCAN
 // Inclusive prefix sums of scan_gt and scan_eq over the invocations, in place (Hillis-Steele),
 // for every invocation to read when it returns. The values must be stored and behind a barrier.
 fn inclusive_scan(lid: u32) {
@@ -79,7 +78,7 @@ fn inclusive_scan(lid: u32) {
         workgroupBarrier();
     }
 }
-// end unroll
+// end if
 
 fn comes_first(ka: u32, ia: u32, kb: u32, ib: u32) -> bool {
     return ka > kb || (ka == kb && ia < ib);
@@ -108,7 +107,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         workgroupBarrier();
         // The highest digit whose count, with every higher digit's, reaches `need`.
-        // unroll q < SERIAL_SCAN
+        // if !PARALLEL_SCAN
         if (lid == 0u) {
             var above = 0u;
             var digit = 255u;
@@ -123,8 +122,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             sh_prefix = prefix | (digit << shift);
             sh_need = need - above;
         }
-        // end unroll
-        // unroll q < PARALLEL_SCAN
+        // else
         // Invocation i holds digit 255 - i: after the scan, scan_gt[i] counts the keys at or
         // above that digit and scan_gt[i - 1] those above it; one invocation sees the crossing.
         scan_gt[lid] = atomicLoad(&hist[255u - lid]);
@@ -138,7 +136,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             sh_prefix = prefix | (digit << shift);
             sh_need = need - above;
         }
-        // end unroll
+        // end if
         workgroupBarrier();
         prefix = sh_prefix;
         need = sh_need;
@@ -161,7 +159,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     scan_gt[lid] = gt;
     scan_eq[lid] = eq;
     workgroupBarrier();
-    // unroll q < SERIAL_SCAN
+    // if !PARALLEL_SCAN
     if (lid == 0u) {
         var run_gt = 0u;
         var run_eq = 0u;
@@ -179,13 +177,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     let total_gt = sh_prefix;
     var slot_gt = scan_gt[lid];
     var slot_eq = scan_eq[lid];
-    // end unroll
-    // unroll q < PARALLEL_SCAN
+    // else
     inclusive_scan(lid);
     let total_gt = scan_gt[WG - 1u];
     var slot_gt = scan_gt[lid] - gt;
     var slot_eq = scan_eq[lid] - eq;
-    // end unroll
+    // end if
     for (var i = start; i < end; i++) {
         let key = order_key(values[base + i]);
         if (key > threshold) {

@@ -8,7 +8,7 @@
 // (i % MIRROR_WIDTH, i / MIRROR_WIDTH), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
 // Output: V as XI = (m + 2)^2 matrices [tiles, C], element xi = (m + 2) * row + col of the
 // transformed patch, so that the product with the transformed weights is XI independent GEMMs.
-// With V_TEXTURE = 1 V exists only as its texture mirror, which the GEMM reads: stored there
+// With V_TEXTURE V exists only as its texture mirror, which the GEMM reads: stored there
 // directly, nothing is copied from a buffer into it (not used by the ResNet: on llvmpipe these
 // stores cost more than the copy).
 
@@ -23,25 +23,22 @@ struct Params {
     _pad1: u32,
 }
 
-const STORAGE: u32 = 0u; // spec
-const MIRROR: u32 = 1u; // spec
-const V_BUFFER: u32 = 1u; // spec
-const V_TEXTURE: u32 = 0u; // spec
+const STORAGE: bool = false; // spec
+const V_TEXTURE: bool = false; // spec
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-// unroll q < V_BUFFER
+// if !V_TEXTURE
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
 
 fn store_v(i: u32, value: vec4<f32>) {
     v[i] = value;
 }
-// end unroll
-// unroll q < V_TEXTURE
+// else
 // mirror_store 2 v_tex store_v
-// end unroll
+// end if
 
 fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
     let inside = y >= 0 && y < i32(p.h) && x >= 0 && x < i32(p.w);
@@ -51,18 +48,17 @@ fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
     return select(vec4<f32>(0.0), load_src(i), inside);
 }
 
-// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// With STORAGE (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
-// unroll q < MIRROR
+// if !STORAGE
 // mirror 1 src load_src
-// end unroll
-// unroll q < STORAGE
+// else
 @group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
 
 fn load_src(i: u32) -> vec4<f32> {
     return src[i];
 }
-// end unroll
+// end if
 
 @compute @workgroup_size(64, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -27,8 +27,7 @@ struct Params {
 const FLAG_RESIDUAL: u32 = host;
 const FLAG_RELU: u32 = host;
 
-const STORAGE: u32 = 0u; // spec
-const MIRROR: u32 = 1u; // spec
+const STORAGE: bool = false; // spec
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
@@ -37,13 +36,12 @@ const MIRROR_SHIFT: u32 = host;
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> dst: array<vec4<f32>>;
 
-// With STORAGE = 1 (GPUs) the activations are read from their storage buffers instead of
+// With STORAGE (GPUs) the activations are read from their storage buffers instead of
 // texture mirrors, so nothing is copied into a texture before this kernel runs.
-// unroll q < MIRROR
+// if !STORAGE
 // mirror 1 m load_m
 // mirror 3 residual load_residual
-// end unroll
-// unroll q < STORAGE
+// else
 @group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> residual: array<vec4<f32>>;
 
@@ -54,7 +52,7 @@ fn load_m(i: u32) -> vec4<f32> {
 fn load_residual(i: u32) -> vec4<f32> {
     return residual[i];
 }
-// end unroll
+// end if
 
 fn product(xi: u32, at: u32) -> vec4<f32> {
     return load_m(xi * p.tiles * p.out_c4 + at);

@@ -185,7 +185,7 @@ fn f16_arithmetic_plans_the_native_entries() {
     let f16_gemms = compiled.get("matmul_staged").map_or(0, |specs| {
         specs
             .iter()
-            .filter(|s| s.entries().any(|(n, v)| n == "STAGE_F16" && v == "1u"))
+            .filter(|s| s.entries().any(|(n, v)| n == "STAGE_F16" && v == "true"))
             .count()
     });
     assert!(f16_gemms > 0, "no GEMM multiplied in f16: {compiled:?}");

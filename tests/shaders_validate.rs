@@ -2,7 +2,8 @@
 //! declares a uniform the size of its wrapper's Rust `Params`. Needs no GPU.
 
 use dsup_wgpu::gpu::shader::{
-    fill_host_constants, specialise, Access, Kernel, MirrorReads, Spec, MAX_MIRRORS_PER_KERNEL,
+    conditions, fill_host_constants, specialise, Access, Kernel, Literal, MirrorReads, Spec,
+    MAX_MIRRORS_PER_KERNEL,
 };
 use dsup_wgpu::gpu::WORKGROUP_STORAGE_BYTES;
 use dsup_wgpu::kernels::attention::KvStaging;
@@ -42,29 +43,7 @@ fn validate(name: &str, source: &str) -> naga::Module {
 }
 
 fn expand(k: &Kernel, spec: &Spec) -> String {
-    let spec = if spec.is_empty() {
-        own_variant(k)
-    } else {
-        spec.clone()
-    };
-    specialise(k, &spec, MirrorReads::Sampled).unwrap_or_else(|e| panic!("{}: {e}", k.name))
-}
-
-/// The specialisation a kernel's bindings describe: the shader's defaults, except for the
-/// kernels that read storage buffers where their shader's defaults read mirrors, and those
-/// storing into a texture where the defaults store into a buffer.
-fn own_variant(k: &Kernel) -> Spec {
-    if k.name.ends_with("_storage") {
-        Spec::new().with("STORAGE", 1u32).with("MIRROR", 0u32)
-    } else if k.name.starts_with("winograd") && k.name.ends_with("_in_to_texture") {
-        Spec::new().with("V_BUFFER", 0u32).with("V_TEXTURE", 1u32)
-    } else if k.name.ends_with("_to_texture") {
-        Spec::new().with("C_BUFFER", 0u32).with("C_TEXTURE", 1u32)
-    } else if k.name == "attention_staged" {
-        Spec::new().with("STAGED", 1u32).with("REGISTERS", 0u32)
-    } else {
-        Spec::new()
-    }
+    specialise(k, spec, MirrorReads::Sampled).unwrap_or_else(|e| panic!("{}: {e}", k.name))
 }
 
 /// Sampled reads, storage reads of f32 mirrors, and of f16 mirrors at every binding.
@@ -82,7 +61,7 @@ fn every_kernel_validates_with_its_defaults() {
     for k in ALL {
         for reads in READS {
             let source =
-                specialise(k, &own_variant(k), reads).unwrap_or_else(|e| panic!("{}: {e}", k.name));
+                specialise(k, &Spec::new(), reads).unwrap_or_else(|e| panic!("{}: {e}", k.name));
             let module = validate(&format!("{}::{} {reads:?}", k.name, k.entry), &source);
             assert!(
                 module.entry_points.iter().any(|e| e.name == k.entry),
@@ -92,6 +71,69 @@ fn every_kernel_validates_with_its_defaults() {
             );
         }
     }
+}
+
+/// Every combination of the constants a shader's `// if` lines test expands and validates, with
+/// every kind of mirror read: a branch no wrapper builds today still cannot rot.
+#[test]
+fn every_kernel_validates_under_every_combination_of_its_conditions() {
+    let mut combinations = 0;
+    for k in ALL {
+        // A condition the variant fixes decides its bindings: not free to vary.
+        let names: Vec<&str> = conditions(k.source)
+            .into_iter()
+            .filter(|n| k.spec.iter().all(|(f, _)| f != n))
+            .collect();
+        assert!(names.len() <= 4, "{}: {names:?}", k.name);
+        for bits in 0..1u32 << names.len() {
+            let spec = names
+                .iter()
+                .enumerate()
+                .fold(Spec::new(), |spec, (i, name)| {
+                    spec.with(name, bits >> i & 1 == 1)
+                });
+            for reads in READS {
+                let source = specialise(k, &spec, reads)
+                    .unwrap_or_else(|e| panic!("{} {spec:?}: {e}", k.name));
+                validate(&format!("{} {spec:?} {reads:?}", k.name), &source);
+            }
+            combinations += 1;
+        }
+    }
+    assert!(combinations >= ALL.len() + 8, "{combinations}");
+}
+
+/// Every kernel variant has its own name (with its entry point): profiles, errors and the
+/// specialisations per kernel never mix two variants. Its own constants are what its shader
+/// declares, and a caller contradicting one is refused.
+#[test]
+fn kernel_variants_describe_themselves() {
+    let mut names: Vec<(&str, &str)> = ALL.iter().map(|k| (k.name, k.entry)).collect();
+    names.sort();
+    let before = names.len();
+    names.dedup();
+    assert_eq!(
+        names.len(),
+        before,
+        "two kernels share a name and entry point"
+    );
+    for k in ALL {
+        for (name, value) in k.spec {
+            assert!(
+                conditions(k.source).contains(name)
+                    || k.source.contains(&format!("const {name}: u32")),
+                "{}: own constant {name} is not one of its shader's",
+                k.name
+            );
+            let other = match value {
+                Literal::Bool(b) => Spec::new().with(name, !b),
+                Literal::U32(v) => Spec::new().with(name, v + 1),
+            };
+            assert!(k.specialisation(&other).is_err(), "{}: {name}", k.name);
+            assert!(k.specialisation(&Spec::new().with(name, *value)).is_ok());
+        }
+    }
+    assert!(ALL.iter().filter(|k| !k.spec.is_empty()).count() >= 14);
 }
 
 /// A device with `MAX_MIRRORS_PER_KERNEL` storage textures per stage can run every kernel with
@@ -123,7 +165,7 @@ fn mirror_bindings_follow_the_reads() {
     for k in ALL {
         for reads in READS {
             let source =
-                specialise(k, &own_variant(k), reads).unwrap_or_else(|e| panic!("{}: {e}", k.name));
+                specialise(k, &Spec::new(), reads).unwrap_or_else(|e| panic!("{}: {e}", k.name));
             let module = validate(k.name, &source);
             for (_, var) in module.global_variables.iter() {
                 let Some(binding) = &var.binding else {
@@ -227,9 +269,6 @@ fn specialised_variants_validate() {
                 // Every invocation fetches its own rows of A (input pixels).
                 spec = spec.with("SG", 1u32).with("TMS", tm);
             }
-            if k.name == "matmul_tex" && k.bindings.len() == 8 {
-                spec = spec.with("ROW_PARTIALS", 1u32);
-            }
             validate(
                 &format!("{}[{tm}x{tn},{wx}x{wy}]", k.name),
                 &expand(k, &spec),
@@ -260,7 +299,7 @@ fn specialised_variants_validate() {
             );
         }
     }
-    for k in ALL.iter().filter(|k| k.name == "matmul_staged") {
+    for k in ALL.iter().filter(|k| k.name.starts_with("matmul_staged")) {
         for (tm, tn4, wx, wy) in [(4u32, 1u32, 16u32, 16u32), (8, 2, 16, 16), (3, 1, 8, 4)] {
             let tiles = Tiles {
                 tm,
@@ -276,9 +315,7 @@ fn specialised_variants_validate() {
                     .with("WG_X", wx)
                     .with("WG_Y", wy)
                     .with("BK4", bk4)
-                    .with("ROW_PARTIALS", u32::from(k.bindings.len() == 8))
-                    .with("STAGE_F16", u32::from(f16))
-                    .with("STAGE_F32", u32::from(!f16));
+                    .with("STAGE_F16", f16);
                 let source = expand(k, &spec);
                 assert_eq!(source.contains("enable f16;"), f16);
                 validate(
@@ -295,16 +332,13 @@ fn specialised_variants_validate() {
         .collect();
     assert!(storage.len() >= 6, "{}", storage.len());
     for k in storage {
-        let spec = Spec::new().with("STORAGE", 1u32).with("MIRROR", 0u32);
-        let source = expand(k, &spec);
+        let source = expand(k, &Spec::new());
         assert!(source.contains("var<storage, read>"), "{}", k.name);
         validate(&format!("{}::{}[storage]", k.name, k.entry), &source);
     }
     // Top-k's parallel prefix sums (GPUs).
     for k in ALL.iter().filter(|k| k.name == "topk") {
-        let spec = Spec::new()
-            .with("PARALLEL_SCAN", 1u32)
-            .with("SERIAL_SCAN", 0u32);
+        let spec = Spec::new().with("PARALLEL_SCAN", true);
         let source = expand(k, &spec);
         assert!(source.contains("fn inclusive_scan"));
         validate("topk[parallel scans]", &source);
@@ -314,9 +348,7 @@ fn specialised_variants_validate() {
         .iter()
         .filter(|k| ["layernorm_wide", "scoring"].contains(&k.name))
     {
-        let spec = Spec::new()
-            .with("SUBGROUPS", 1u32)
-            .with("NO_SUBGROUPS", 0u32);
+        let spec = Spec::new().with("SUBGROUPS", true);
         let source = expand(k, &spec);
         assert!(source.contains("subgroupAdd"), "{}", k.name);
         validate(&format!("{}[subgroups]", k.name), &source);
@@ -330,8 +362,6 @@ fn specialised_variants_validate() {
                 .with("TK", tk)
                 .with("HD4", hd4)
                 .with("WG", wg)
-                .with("STAGED", 1u32)
-                .with("REGISTERS", 0u32)
                 .with("KV_TILE", kv_tile);
             let source = expand(k, &spec);
             assert!(source.contains("var<workgroup> k_tile"));
@@ -352,8 +382,7 @@ fn specialised_variants_validate() {
                 .with("TQ", tq)
                 .with("TK", lanes)
                 .with("HD4", hd4)
-                .with("SHARED", 1u32)
-                .with("UNSHARED", 0u32);
+                .with("SHARED", true);
             let source = expand(k, &spec);
             assert!(source.contains("subgroupBroadcast"));
             validate(
@@ -366,7 +395,7 @@ fn specialised_variants_validate() {
     // gives subgroups of 8 and 16 and a wider one; the GEMM with and without row partials.
     for k in ALL
         .iter()
-        .filter(|k| ["conv2d_sg", "matmul_tex_sg"].contains(&k.name))
+        .filter(|k| k.name.starts_with("conv2d_sg") || k.name.starts_with("matmul_tex_sg"))
     {
         for (tm, tn4, lanes) in [
             (8u32, 2u32, 8u32),
@@ -375,18 +404,13 @@ fn specialised_variants_validate() {
             (16, 4, 8),
             (32, 2, 16),
         ] {
-            let mut spec = Spec::new()
+            let spec = Spec::new()
                 .with("TM", tm)
                 .with("TN4", tn4)
                 .with("WG_X", lanes)
                 .with("WG_Y", 1u32)
                 .with("SG", lanes)
-                .with("TMS", tm / lanes)
-                .with("SHARED", 1u32)
-                .with("UNSHARED", 0u32);
-            if k.bindings.len() == 8 {
-                spec = spec.with("ROW_PARTIALS", 1u32);
-            }
+                .with("TMS", tm / lanes);
             let source = expand(k, &spec);
             assert!(source.contains("subgroupBroadcast"), "{}", k.name);
             validate(&format!("{}[{tm}x{tn4},{lanes} lanes]", k.name), &source);
@@ -411,7 +435,7 @@ fn compiled_flag_variants_validate() {
             k.name
         );
         for flags in [0u32, u32::MAX] {
-            let spec = own_variant(k)
+            let spec = Spec::new()
                 .with("FLAGS_COMPILED", 1u32)
                 .with("FLAGS", flags);
             validate(&format!("{}[FLAGS {flags:#x}]", k.name), &expand(k, &spec));
@@ -420,7 +444,7 @@ fn compiled_flag_variants_validate() {
     }
     assert!(flagged >= 8, "{flagged} kernels with flags");
     for k in ALL.iter().filter(|k| k.name.starts_with("attention")) {
-        let spec = own_variant(k).with("WHOLE_KEY_TILES", 1u32);
+        let spec = Spec::new().with("WHOLE_KEY_TILES", 1u32);
         validate(&format!("{}[whole key tiles]", k.name), &expand(k, &spec));
     }
 }

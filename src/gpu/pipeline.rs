@@ -47,7 +47,9 @@ impl Pipeline {
     }
 }
 
-pub(super) type PipelineKey = (&'static str, &'static str, Spec, MirrorReads);
+/// A pipeline is its kernel variant (source, entry, bindings, own constants: all of it), the
+/// caller's constants and the mirror reads; two variants differing anywhere never share one.
+pub(super) type PipelineKey = (Kernel, Spec, MirrorReads);
 
 impl Engine {
     /// The compiled pipeline for `kernel` specialised by `spec`, built on first request, reading
@@ -74,7 +76,7 @@ impl Engine {
         spec: &Spec,
         reads: MirrorReads,
     ) -> Result<Arc<Pipeline>> {
-        let key = (kernel.name, kernel.entry, spec.clone(), reads);
+        let key = (*kernel, spec.clone(), reads);
         let deferring = DEFERRING.with(|d| d.get() > 0);
         let cached = self.lock_pipelines().get(&key).cloned();
         if let Some(p) = cached {
@@ -240,8 +242,8 @@ impl Engine {
     /// tuning picked, e.g. `matmul_staged` on GPUs).
     pub fn pipelines_per_kernel(&self) -> std::collections::BTreeMap<&'static str, Vec<Spec>> {
         let mut out = std::collections::BTreeMap::<&'static str, Vec<Spec>>::new();
-        for (name, _, spec, _) in self.lock_pipelines().keys() {
-            out.entry(*name).or_default().push(spec.clone());
+        for (kernel, spec, _) in self.lock_pipelines().keys() {
+            out.entry(kernel.name).or_default().push(spec.clone());
         }
         // One specialisation may have been built for several mirror formats.
         for specs in out.values_mut() {

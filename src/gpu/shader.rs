@@ -20,8 +20,24 @@
 //! ```
 //!
 //! repeats its lines for `i = 0, 1, .., TM - 1` (TM a constant of the shader, after
-//! specialisation), writing the number in place of `{i}`; blocks nest. The naga test validates
-//! every shader expanded with its defaults and the variants the wrappers build.
+//! specialisation), writing the number in place of `{i}`; blocks nest.
+//!
+//! A variant that needs other bindings or builtins (not just other values) chooses its lines
+//! with a `bool` spec constant (a nonzero `u32` counts as true):
+//!
+//! ```text
+//! // if STORAGE
+//! @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+//! // else
+//! // mirror 1 x_tex texel_x
+//! // end if
+//! ```
+//!
+//! keeps the lines before `// else` when `STORAGE` holds and those after it otherwise (`// if
+//! !STORAGE` negates; `// else` is optional; blocks nest with each other and with unrolls). One
+//! constant decides both halves, so no two halves can be on at once. The naga test validates
+//! every shader under every combination of the constants its `// if` lines name, and the
+//! variants the wrappers build.
 //!
 //! Values the Rust side owns (flag bits of a uniform, the texture-mirror layout, array bounds a
 //! wrapper checks against) are declared in the shader without a value,
@@ -61,7 +77,7 @@ pub use mirrors::{MirrorReads, MAX_MIRRORS_PER_KERNEL};
 
 /// How a kernel uses one binding of bind group 0; the index in [`Kernel::bindings`] is the
 /// `@binding` number.
-#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
 pub enum Access {
     /// The kernel's uniform parameters; only ever binding 0, filled from
     /// [`DispatchDesc::params`](crate::gpu::DispatchDesc::params).
@@ -111,10 +127,14 @@ impl Access {
     }
 }
 
-/// A compute entry point in one of the `.wgsl` files under `shaders/`.
-#[derive(Copy, Clone, Debug)]
+/// A compute entry point in one of the `.wgsl` files under `shaders/`, as one variant: the
+/// whole value (source, entry, bindings, own constants) identifies its pipelines, so two
+/// variants that differ anywhere never share one.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
 pub struct Kernel {
-    /// The shader's name (its file's stem), used in pipeline names, profiles and errors.
+    /// The variant's name: its shader's file stem, then what sets the variant apart
+    /// (`matmul_tex_sg_partials`); with the entry point, unique among the kernels. Used in
+    /// pipeline names, profiles and errors.
     pub name: &'static str,
     /// The WGSL source before host constants and specialisation are applied.
     pub source: &'static str,
@@ -126,6 +146,49 @@ pub struct Kernel {
     pub params_bytes: usize,
     /// The shader's `= host;` constants that are particular to it.
     pub host: &'static [(&'static str, u32)],
+    /// The variant's own `// spec` values, under every caller's [`Spec`]: what makes its
+    /// bindings, builtins or workgroup shape differ from the shader's defaults. A caller may
+    /// repeat one but not give it another value.
+    pub spec: &'static [(&'static str, Literal)],
+}
+
+impl Kernel {
+    /// The constants a pipeline of this kernel is specialised with: its own, then the
+    /// caller's. Fails where the caller contradicts one of its own.
+    pub fn specialisation(&self, caller: &Spec) -> Result<Spec, String> {
+        let mut spec = caller.clone();
+        for (name, value) in self.spec {
+            match caller.entries().find(|(n, _)| n == name) {
+                Some((_, given)) if given != value.wgsl() => {
+                    return Err(format!(
+                        "kernel '{}' is the variant with {name} = {}; a caller asked for {given}",
+                        self.name,
+                        value.wgsl()
+                    ))
+                }
+                _ => spec = spec.with(name, *value),
+            }
+        }
+        Ok(spec)
+    }
+}
+
+/// A `// spec` value a [`Kernel`] fixes for its variant.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
+pub enum Literal {
+    /// A `bool` constant (`// if` conditions).
+    Bool(bool),
+    /// A `u32` constant.
+    U32(u32),
+}
+
+impl SpecValue for Literal {
+    fn wgsl(&self) -> String {
+        match self {
+            Literal::Bool(b) => b.wgsl(),
+            Literal::U32(v) => v.wgsl(),
+        }
+    }
 }
 
 /// `= host;` constants any shader may declare: the texture-mirror layout of `gpu::tensor`.
@@ -183,12 +246,27 @@ impl SpecValue for bool {
     }
 }
 
-/// The kernel's source with its host constants filled in, `spec` applied and its mirrors read
-/// as `reads` says.
+/// The kernel's source with its host constants filled in, its own constants and `spec` applied
+/// ([`Kernel::specialisation`]) and its mirrors read as `reads` says.
 pub fn specialise(kernel: &Kernel, spec: &Spec, reads: MirrorReads) -> Result<String, String> {
+    let spec = kernel.specialisation(spec)?;
     let filled = fill_host_constants(kernel.name, kernel.source, kernel.host)?;
-    let unrolled = specialise_source(kernel.name, &filled, spec)?;
+    let unrolled = specialise_source(kernel.name, &filled, &spec)?;
     expand_mirrors(kernel, &unrolled, reads)
+}
+
+/// The constants a shader's `// if` lines test, each once, in order of first use.
+pub fn conditions(source: &'static str) -> Vec<&'static str> {
+    let mut names = Vec::new();
+    for line in source.lines() {
+        if let Some(c) = line.trim().strip_prefix("// if ") {
+            let name = c.trim().trim_start_matches('!').trim();
+            if !names.contains(&name) {
+                names.push(name);
+            }
+        }
+    }
+    names
 }
 
 /// Replaces every `const NAME: u32 = host;` with the value from `own` or [`GLOBAL_HOST`].
@@ -276,8 +354,9 @@ pub fn specialise_source(kernel: &str, source: &str, spec: &Spec) -> Result<Stri
     expand_unrolls(kernel, &out)
 }
 
-/// Integer constants declared as `const NAME: u32 = <value>;`, where the value is a literal
-/// (`8u`) or one binary operation on literals and earlier constants (`TN / 4u`).
+/// Integer and bool (as 1 and 0) constants declared as `const NAME: u32 = <value>;` (or `bool`),
+/// where the value is a literal (`8u`, `true`) or one binary operation on literals and earlier
+/// constants (`TN / 4u`).
 fn constants(source: &str) -> Vec<(String, usize)> {
     let mut known: Vec<(String, usize)> = Vec::new();
     for line in source.lines() {
@@ -293,10 +372,15 @@ fn constants(source: &str) -> Vec<(String, usize)> {
         let expr = value.split(';').next().unwrap_or("").trim();
         let term = |t: &str| -> Option<usize> {
             let t = t.trim();
-            t.trim_end_matches('u')
-                .parse()
-                .ok()
-                .or_else(|| known.iter().find(|(n, _)| n == t).map(|(_, v)| *v))
+            match t {
+                "true" => Some(1),
+                "false" => Some(0),
+                _ => t
+                    .trim_end_matches('u')
+                    .parse()
+                    .ok()
+                    .or_else(|| known.iter().find(|(n, _)| n == t).map(|(_, v)| *v)),
+            }
         };
         let parts: Vec<&str> = expr.split_whitespace().collect();
         let v = match parts[..] {
@@ -318,11 +402,37 @@ fn expand_unrolls(kernel: &str, source: &str) -> Result<String, String> {
     let lines: Vec<&str> = source.lines().collect();
     let mut out = String::with_capacity(source.len() * 2);
     let mut at = 0;
-    expand_block(kernel, &lines, &mut at, &consts, &[], &mut out, false)?;
-    Ok(out)
+    match expand_block(kernel, &lines, &mut at, &consts, &[], &mut out)? {
+        Closer::End => Ok(out),
+        closer => Err(format!(
+            "kernel '{kernel}': {} without its opening line",
+            closer.line()
+        )),
+    }
 }
 
-/// Expands lines from `*at` until the matching `// end unroll` (when `nested`) or the end.
+/// The line that ended a block.
+#[derive(Copy, Clone, PartialEq, Eq, Debug)]
+enum Closer {
+    End,
+    EndUnroll,
+    Else,
+    EndIf,
+}
+
+impl Closer {
+    fn line(self) -> &'static str {
+        match self {
+            Closer::End => "the end of the shader",
+            Closer::EndUnroll => "`// end unroll`",
+            Closer::Else => "`// else`",
+            Closer::EndIf => "`// end if`",
+        }
+    }
+}
+
+/// Expands lines from `*at` until a closing line (`// end unroll`, `// else`, `// end if`) or
+/// the end of the source, and says which it was; the caller checks it is the one it opened.
 fn expand_block(
     kernel: &str,
     lines: &[&str],
@@ -330,20 +440,27 @@ fn expand_block(
     consts: &[(String, usize)],
     bound: &[(String, usize)],
     out: &mut String,
-    nested: bool,
-) -> Result<(), String> {
+) -> Result<Closer, String> {
+    let expect = |got: Closer, want: Closer, opening: &str| {
+        if got == want {
+            Ok(())
+        } else {
+            Err(format!(
+                "kernel '{kernel}': `{opening}` is closed by {}, not {}",
+                got.line(),
+                want.line()
+            ))
+        }
+    };
     while *at < lines.len() {
         let line = lines[*at];
         let t = line.trim();
         *at += 1;
-        if t == "// end unroll" {
-            return if nested {
-                Ok(())
-            } else {
-                Err(format!(
-                    "kernel '{kernel}': `// end unroll` without `// unroll`"
-                ))
-            };
+        match t {
+            "// end unroll" => return Ok(Closer::EndUnroll),
+            "// else" => return Ok(Closer::Else),
+            "// end if" => return Ok(Closer::EndIf),
+            _ => {}
         }
         if let Some(head) = t.strip_prefix("// unroll ") {
             let (var, limit) = head
@@ -354,27 +471,52 @@ fn expand_block(
                 })?;
             let n = match limit.parse::<usize>() {
                 Ok(n) => n,
-                Err(_) => consts
-                    .iter()
-                    .find(|(c, _)| c == limit)
-                    .map(|(_, v)| *v)
-                    .ok_or_else(|| {
-                        format!("kernel '{kernel}': unroll bound `{limit}` is not a u32 constant")
-                    })?,
+                Err(_) => constant(consts, limit).ok_or_else(|| {
+                    format!("kernel '{kernel}': unroll bound `{limit}` is not a u32 constant")
+                })?,
             };
             let start = *at;
-            if n == 0 {
-                // Skip the body, still checking it is closed.
-                let mut sink = String::new();
-                let mut inner = bound.to_vec();
-                inner.push((var.clone(), 0));
-                expand_block(kernel, lines, at, consts, &inner, &mut sink, true)?;
-            }
-            for v in 0..n {
+            // With no repetition the body is still read, to find (and check) its end.
+            for v in 0..n.max(1) {
                 *at = start;
                 let mut inner = bound.to_vec();
                 inner.push((var.clone(), v));
-                expand_block(kernel, lines, at, consts, &inner, out, true)?;
+                let mut sink = String::new();
+                let target = if n == 0 { &mut sink } else { &mut *out };
+                let closer = expand_block(kernel, lines, at, consts, &inner, target)?;
+                expect(closer, Closer::EndUnroll, t)?;
+            }
+            continue;
+        }
+        if let Some(condition) = t.strip_prefix("// if ") {
+            let (negated, name) = match condition.trim().strip_prefix('!') {
+                Some(name) => (true, name.trim()),
+                None => (false, condition.trim()),
+            };
+            let value = constant(consts, name)
+                .ok_or_else(|| format!("kernel '{kernel}': `{t}` names no bool or u32 constant"))?;
+            let holds = (value != 0) != negated;
+            let mut sink = String::new();
+            let closer = expand_block(
+                kernel,
+                lines,
+                at,
+                consts,
+                bound,
+                if holds { &mut *out } else { &mut sink },
+            )?;
+            if closer == Closer::Else {
+                let closer = expand_block(
+                    kernel,
+                    lines,
+                    at,
+                    consts,
+                    bound,
+                    if holds { &mut sink } else { &mut *out },
+                )?;
+                expect(closer, Closer::EndIf, "// else")?;
+            } else {
+                expect(closer, Closer::EndIf, t)?;
             }
             continue;
         }
@@ -385,13 +527,11 @@ fn expand_block(
         out.push_str(&text);
         out.push('\n');
     }
-    if nested {
-        Err(format!(
-            "kernel '{kernel}': `// unroll` without `// end unroll`"
-        ))
-    } else {
-        Ok(())
-    }
+    Ok(Closer::End)
+}
+
+fn constant(consts: &[(String, usize)], name: &str) -> Option<usize> {
+    consts.iter().find(|(c, _)| c == name).map(|(_, v)| *v)
 }
 
 fn parse_spec_line(line: &str) -> Option<(&str, &str, &str)> {
@@ -438,6 +578,34 @@ mod tests {
         assert!(
             specialise_source("t", "// unroll i < NOPE\n// end unroll\n", &Spec::new()).is_err()
         );
+    }
+
+    #[test]
+    fn conditionals_keep_one_branch() {
+        let src = "const A: bool = false; // spec\nconst N: u32 = 2u;\n// if A\na;\n// else\nnot_a;\n// end if\n// unroll i < N\n// if !A\nx{i};\n// end if\n// end unroll\n";
+        let body = |spec: &Spec| -> Vec<String> {
+            let out = specialise_source("t", src, spec).unwrap();
+            out.lines().skip(2).map(str::to_string).collect()
+        };
+        assert_eq!(body(&Spec::new()), ["not_a;", "x0;", "x1;"]);
+        assert_eq!(body(&Spec::new().with("A", true)), ["a;"]);
+        let nested = "const A: bool = true;\nconst B: u32 = 0u;\n// if A\n// if B\nab;\n// else\nanb;\n// end if\n// end if\n";
+        let out = specialise_source("t", nested, &Spec::new()).unwrap();
+        assert_eq!(out.lines().skip(2).collect::<Vec<_>>(), ["anb;"]);
+        for broken in [
+            "// if A\nx;\n",
+            "const A: bool = true;\n// if A\nx;\n",
+            "const A: bool = true;\n// if A\n// end unroll\n",
+            "const A: bool = true;\n// unroll i < 2\n// end if\n",
+            "const A: bool = true;\n// if A\n// else\n// else\n// end if\n",
+            "const A: bool = true;\n// end if\n",
+            "const A: bool = true;\n// else\n",
+        ] {
+            assert!(
+                specialise_source("t", broken, &Spec::new()).is_err(),
+                "{broken:?}"
+            );
+        }
     }
 
     #[test]

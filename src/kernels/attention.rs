@@ -4,7 +4,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::{groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel, Literal, Spec};
 use crate::gpu::{AttentionShape, Dispatch, DispatchDesc, Engine, GpuTensor, TuneShape};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -20,6 +20,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STAGED", Literal::Bool(false))],
 };
 /// The same shader with STAGED = 1 (GPUs): Q, K and V from storage buffers, key and value
 /// tiles through workgroup memory.
@@ -36,6 +37,7 @@ pub(crate) const STAGED: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STAGED", Literal::Bool(true))],
 };
 
 /// Whether keys and values stream from texture mirrors into registers or through
@@ -380,15 +382,12 @@ impl Attention {
         }
         let kernel = match self.effective_staging(engine, &io, tiles)? {
             KvStaging::Workgroup { kv_tile } => {
-                spec = spec
-                    .with("STAGED", 1u32)
-                    .with("REGISTERS", 0u32)
-                    .with("KV_TILE", kv_tile);
+                spec = spec.with("KV_TILE", kv_tile);
                 &STAGED
             }
             // One key per lane: tiles whose key tile is the sharing subgroup.
             _ if tiles.tk > 0 && engine.tuning().subgroup_operands == tiles.tk => {
-                spec = spec.with("SHARED", 1u32).with("UNSHARED", 0u32);
+                spec = spec.with("SHARED", true);
                 &KERNEL
             }
             _ => &KERNEL,

@@ -6,7 +6,7 @@ use bytemuck::{Pod, Zeroable};
 use super::matmul::{BLayout, Staging, Tiles};
 use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel};
+use crate::gpu::shader::{Access, Kernel, Literal};
 use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -36,12 +36,14 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: EPILOGUE_HOST,
+    spec: &[("SHARED", Literal::Bool(false))],
 };
 
 /// The register-tile kernel with input pixels fetched once per subgroup and broadcast (SHARED = 1;
 /// llvmpipe with SUBGROUP, tiles for which [`Tiles::subgroup_rows`] holds).
 pub(crate) const SUBGROUP: Kernel = Kernel {
     name: "conv2d_sg",
+    spec: &[("SHARED", Literal::Bool(true)), ("WG_Y", Literal::U32(1))],
     ..KERNEL
 };
 
@@ -65,6 +67,7 @@ pub(crate) const STAGED: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: EPILOGUE_HOST,
+    spec: &[],
 };
 
 /// Geometry of one convolution. Input `[batch, input.height, input.width, in_c]`, weight

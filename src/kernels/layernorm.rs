@@ -2,9 +2,9 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags, with_storage};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel, Literal, Spec};
 use crate::gpu::{grid_2d, AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const BINDINGS: &[Access] = &[
@@ -25,6 +25,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
+    spec: &[],
 };
 /// The workgroup-per-row kernel reading x and y from storage buffers (GPUs).
 pub(crate) const WIDE_STORAGE: Kernel = Kernel {
@@ -44,6 +45,7 @@ pub(crate) const WIDE_STORAGE: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
+    spec: &[("STORAGE", Literal::Bool(true))],
 };
 /// A workgroup per row, for rows too wide for one invocation's registers.
 pub(crate) const WIDE: Kernel = Kernel {
@@ -56,6 +58,7 @@ pub(crate) const WIDE: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 const FLAG_ADD_Y: u32 = 1;
 const WG: usize = 64;
@@ -152,14 +155,9 @@ impl LayerNorm {
             let storage = reads_storage(engine, &[io.x, io.y.unwrap_or(io.x)]);
             let spec = Spec::new()
                 .with("PER", per)
-                .with("SUBGROUPS", u32::from(tuning.subgroups))
-                .with("NO_SUBGROUPS", u32::from(!tuning.subgroups));
+                .with("SUBGROUPS", tuning.subgroups);
             let kernel = if storage { &WIDE_STORAGE } else { &WIDE };
-            (
-                kernel,
-                with_storage(spec, storage),
-                grid_2d(to_u32(what, rows)?),
-            )
+            (kernel, spec, grid_2d(to_u32(what, rows)?))
         };
         engine.dispatch(DispatchDesc {
             kernel,

@@ -90,12 +90,6 @@ pub(crate) fn reads_storage(engine: &Engine, tensors: &[&GpuTensor]) -> bool {
     engine.tuning().storage_activations && storage_bindable(engine, tensors)
 }
 
-/// `spec` with the STORAGE / MIRROR switch of the shaders that have both variants.
-pub(crate) fn with_storage(spec: Spec, storage: bool) -> Spec {
-    spec.with("STORAGE", u32::from(storage))
-        .with("MIRROR", u32::from(!storage))
-}
-
 /// `spec` with `kernel`'s epilogue `flags` compiled in where the tuning asks for it
 /// (`Tuning::compiled_flags`, llvmpipe: its masked `if`s pay for branches a flag switches
 /// off); the uniform carries them too, which is where the kernel reads them otherwise. Only

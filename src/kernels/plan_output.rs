@@ -24,6 +24,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[],
 };
 
 /// `batch` frames of `k` candidates and `pose_floats` trajectory floats, `stride` words each.

@@ -3,9 +3,9 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{groups, reads_storage, require, require_len, to_u32, with_storage};
+use super::{groups, reads_storage, require, require_len, to_u32};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel, Literal, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -18,6 +18,7 @@ pub(crate) const MAX: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 pub(crate) const ADAPTIVE: Kernel = Kernel {
     name: "pool",
@@ -26,6 +27,7 @@ pub(crate) const ADAPTIVE: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 const STORAGE_BINDINGS: &[Access] = &[Access::Uniform, Access::Read, Access::ReadWrite];
 /// The pools reading their input from its storage buffer (GPUs).
@@ -36,6 +38,7 @@ pub(crate) const MAX_STORAGE: Kernel = Kernel {
     bindings: STORAGE_BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STORAGE", Literal::Bool(true))],
 };
 pub(crate) const ADAPTIVE_STORAGE: Kernel = Kernel {
     name: "pool_storage",
@@ -44,6 +47,7 @@ pub(crate) const ADAPTIVE_STORAGE: Kernel = Kernel {
     bindings: STORAGE_BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STORAGE", Literal::Bool(true))],
 };
 const WG: usize = 64;
 
@@ -247,7 +251,7 @@ impl Pool {
         let k = variants[usize::from(storage)];
         engine.dispatch(DispatchDesc {
             kernel: k,
-            spec: with_storage(Spec::new(), storage),
+            spec: Spec::new(),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.input, io.output],
             groups: grid_2d(groups(what, total, WG)?),

@@ -24,6 +24,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[],
 };
 
 /// The same crop, stitch and resize reading an application's textures (one per segment). Its
@@ -49,6 +50,7 @@ pub(crate) const TEXTURES: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[],
 };
 const WG: usize = 64;
 /// Most cameras one layout can stitch (the uniform holds a fixed array of segments).

@@ -17,6 +17,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("FLAG_STABLE", FLAG_STABLE)],
+    spec: &[],
 };
 const FLAG_STABLE: u32 = 1;
 
@@ -100,9 +101,7 @@ impl Score {
             spec: with_flags(
                 engine,
                 &KERNEL,
-                Spec::new()
-                    .with("SUBGROUPS", u32::from(subgroups))
-                    .with("NO_SUBGROUPS", u32::from(!subgroups)),
+                Spec::new().with("SUBGROUPS", subgroups),
                 params.flags,
             ),
             params: bytemuck::bytes_of(&params),

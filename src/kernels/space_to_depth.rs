@@ -10,9 +10,9 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::{groups, reads_storage, require, require_len, to_u32, with_storage};
+use super::{groups, reads_storage, require, require_len, to_u32};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel, Literal, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -23,6 +23,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 const WG: usize = 64;
 
@@ -34,6 +35,7 @@ pub(crate) const STORAGE: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[("STORAGE", Literal::Bool(true))],
 };
 
 /// The rewrite of one stride-2 convolution; `channels` (1 to 4) are the input's real channels,
@@ -168,7 +170,7 @@ impl SpaceToDepth {
             .with("OUT_C4", to_u32(what, b.channels)?);
         engine.dispatch(DispatchDesc {
             kernel: if storage { &STORAGE } else { &KERNEL },
-            spec: with_storage(spec, storage),
+            spec,
             params: bytemuck::bytes_of(&params),
             tensors: &[io.input, io.output],
             groups: grid_2d(groups(what, blocks, WG)?),

@@ -28,6 +28,7 @@ pub(crate) const MEAN: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: HOST,
+    spec: &[],
 };
 pub(crate) const EXCITE: Kernel = Kernel {
     name: "squeeze_excite",
@@ -36,6 +37,7 @@ pub(crate) const EXCITE: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: std::mem::size_of::<Params>(),
     host: HOST,
+    spec: &[],
 };
 const WG: usize = 64;
 

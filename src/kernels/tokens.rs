@@ -20,6 +20,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[],
+    spec: &[],
 };
 const WG: usize = 64;
 

@@ -22,6 +22,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<Params>(),
     host: &[("KMAX", MAX_K as u32)],
+    spec: &[],
 };
 
 /// Largest k the kernel sorts in workgroup memory.
@@ -96,9 +97,7 @@ impl TopK {
         let parallel = engine.tuning().parallel_scans;
         engine.dispatch(DispatchDesc {
             kernel: &KERNEL,
-            spec: Spec::new()
-                .with("PARALLEL_SCAN", u32::from(parallel))
-                .with("SERIAL_SCAN", u32::from(!parallel)),
+            spec: Spec::new().with("PARALLEL_SCAN", parallel),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.values, io.indices, io.top_values, index_map],
             groups: [to_u32(what, groups)?, 1, 1],

@@ -10,9 +10,9 @@ use bytemuck::{Pod, Zeroable};
 
 use super::conv2d::{flag, ConvIo, EPILOGUE_HOST};
 use super::matmul::{BLayout, Matmul, MatmulIo};
-use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags, with_storage};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel, Literal, Spec};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -99,6 +99,10 @@ pub(crate) const INPUT: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
     params_bytes: std::mem::size_of::<InputParams>(),
     host: &[],
+    spec: &[
+        ("STORAGE", Literal::Bool(false)),
+        ("V_TEXTURE", Literal::Bool(false)),
+    ],
 };
 
 /// The input transform storing V into its texture-only mirror (V_TEXTURE = 1), which the GEMM
@@ -107,6 +111,10 @@ pub(crate) const INPUT: Kernel = Kernel {
 pub(crate) const INPUT_TO_TEXTURE: Kernel = Kernel {
     name: "winograd_in_to_texture",
     bindings: &[Access::Uniform, Access::Texture, Access::TextureStore],
+    spec: &[
+        ("STORAGE", Literal::Bool(false)),
+        ("V_TEXTURE", Literal::Bool(true)),
+    ],
     ..INPUT
 };
 
@@ -114,6 +122,10 @@ pub(crate) const INPUT_TO_TEXTURE: Kernel = Kernel {
 pub(crate) const INPUT_STORAGE: Kernel = Kernel {
     name: "winograd_in_storage",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    spec: &[
+        ("STORAGE", Literal::Bool(true)),
+        ("V_TEXTURE", Literal::Bool(false)),
+    ],
     ..INPUT
 };
 
@@ -130,6 +142,7 @@ pub(crate) const OUTPUT: Kernel = Kernel {
     ],
     params_bytes: std::mem::size_of::<OutputParams>(),
     host: EPILOGUE_HOST,
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 
 /// The output transform reading the products and the residual from storage buffers (GPUs).
@@ -142,6 +155,7 @@ pub(crate) const OUTPUT_STORAGE: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
+    spec: &[("STORAGE", Literal::Bool(true))],
     ..OUTPUT
 };
 
@@ -318,17 +332,14 @@ impl Winograd3x3 {
                 _pad: 0,
             };
             let storage_in = reads_storage(engine, &[input]);
-            let (kernel, spec) = match (storage_in, v_texture) {
-                (true, _) => (kernels.input_storage, Spec::new()),
-                (false, false) => (kernels.input, Spec::new()),
-                (false, true) => (
-                    kernels.input_to_texture,
-                    Spec::new().with("V_BUFFER", 0u32).with("V_TEXTURE", 1u32),
-                ),
+            let kernel = match (storage_in, v_texture) {
+                (true, _) => kernels.input_storage,
+                (false, false) => kernels.input,
+                (false, true) => kernels.input_to_texture,
             };
             work.push(engine.dispatch(DispatchDesc {
                 kernel,
-                spec: with_storage(spec, storage_in),
+                spec: Spec::new(),
                 params: bytemuck::bytes_of(&input_params),
                 tensors: &[input, &scratch.v],
                 groups: grid_2d(groups(what, tiles * self.in_c / 4, WG)?),
@@ -365,12 +376,7 @@ impl Winograd3x3 {
             };
             work.push(engine.dispatch(DispatchDesc {
                 kernel: output_kernel,
-                spec: with_flags(
-                    engine,
-                    output_kernel,
-                    with_storage(Spec::new(), storage_out),
-                    output_params.flags,
-                ),
+                spec: with_flags(engine, output_kernel, Spec::new(), output_params.flags),
                 params: bytemuck::bytes_of(&output_params),
                 // Without a residual the binding still needs a texture: m's, already fresh.
                 tensors: &[&scratch.m, bias, residual.unwrap_or(&scratch.m), output],

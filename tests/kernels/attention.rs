@@ -91,7 +91,7 @@ fn subgroup_shared_keys_equal_the_reference() {
                 .batched(batch)
                 .with_tiles(t);
             let variant = on_both_mirror_reads(|e| check_on(e, a, packed, 1.0, seed)).0;
-            assert!(variant.contains("SHARED=1u"), "{variant}");
+            assert!(variant.contains("SHARED=true"), "{variant}");
             seed += 1;
         }
     }

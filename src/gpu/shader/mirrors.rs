@@ -121,6 +121,7 @@ mod tests {
         bindings: &[Access::Uniform, Access::Read, Access::Texture],
         params_bytes: 0,
         host: &[],
+        spec: &[],
     };
 
     #[test]
@@ -154,6 +155,7 @@ mod tests {
             bindings: &[Access::Uniform, Access::TextureStore],
             params_bytes: 0,
             host: &[],
+            spec: &[],
         };
         for reads in [
             MirrorReads::Sampled,

@@ -2,7 +2,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use crate::gpu::shader::{Access, Kernel};
+use crate::gpu::shader::{Access, Kernel, Literal};
 
 const SOURCE: &str = concat!(
     include_str!("../../../shaders/matmul.wgsl"),
@@ -64,6 +64,7 @@ pub(crate) const LINEAR: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: PARAMS,
     host: HOST,
+    spec: &[],
 };
 const TEX_BINDINGS: &[Access] = &[
     Access::Uniform,
@@ -82,6 +83,11 @@ pub(crate) const MATMUL_TEX: Kernel = Kernel {
     bindings: TEX_BINDINGS.split_at(6).0,
     params_bytes: PARAMS,
     host: TEX_HOST,
+    spec: &[
+        ("SHARED", Literal::Bool(false)),
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+    ],
 };
 /// The texture kernels storing C into a texture-only tensor's mirror (C_TEXTURE = 1).
 const TEX_TO_TEXTURE_BINDINGS: &[Access] = &[
@@ -95,30 +101,58 @@ const TEX_TO_TEXTURE_BINDINGS: &[Access] = &[
 pub(crate) const MATMUL_TEX_TO_TEXTURE: Kernel = Kernel {
     name: "matmul_tex_to_texture",
     bindings: TEX_TO_TEXTURE_BINDINGS,
+    spec: &[
+        ("SHARED", Literal::Bool(false)),
+        ("C_TEXTURE", Literal::Bool(true)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+    ],
     ..MATMUL_TEX
 };
 pub(crate) const MATMUL_TEX_SG_TO_TEXTURE: Kernel = Kernel {
     name: "matmul_tex_sg_to_texture",
     bindings: TEX_TO_TEXTURE_BINDINGS,
+    spec: &[
+        ("SHARED", Literal::Bool(true)),
+        ("WG_Y", Literal::U32(1)),
+        ("C_TEXTURE", Literal::Bool(true)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+    ],
     ..MATMUL_TEX_SG
 };
 /// The texture kernel with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
 pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
-    name: "matmul_tex",
+    name: "matmul_tex_partials",
     source: TEX_SOURCE,
     entry: "main",
     bindings: TEX_BINDINGS,
     params_bytes: PARAMS,
     host: TEX_HOST,
+    spec: &[
+        ("SHARED", Literal::Bool(false)),
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(true)),
+    ],
 };
 /// The texture kernel with rows of A fetched once per subgroup and broadcast (SHARED = 1).
 pub(crate) const MATMUL_TEX_SG: Kernel = Kernel {
     name: "matmul_tex_sg",
+    spec: &[
+        ("SHARED", Literal::Bool(true)),
+        ("WG_Y", Literal::U32(1)),
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+    ],
     ..MATMUL_TEX
 };
 /// The subgroup kernel with per-row partial dot products (ROW_PARTIALS = 1).
 pub(crate) const MATMUL_TEX_SG_PARTIALS: Kernel = Kernel {
-    name: "matmul_tex_sg",
+    name: "matmul_tex_sg_partials",
+    spec: &[
+        ("SHARED", Literal::Bool(true)),
+        ("WG_Y", Literal::U32(1)),
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(true)),
+    ],
     ..MATMUL_TEX_PARTIALS
 };
 const STAGED_BINDINGS: &[Access] = &[
@@ -139,15 +173,23 @@ pub(crate) const MATMUL_STAGED: Kernel = Kernel {
     bindings: STAGED_BINDINGS.split_at(6).0,
     params_bytes: PARAMS,
     host: TEX_HOST,
+    spec: &[
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+    ],
 };
 /// The staged GEMM with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
 pub(crate) const MATMUL_STAGED_PARTIALS: Kernel = Kernel {
-    name: "matmul_staged",
+    name: "matmul_staged_partials",
     source: STAGED_SOURCE,
     entry: "main",
     bindings: STAGED_BINDINGS,
     params_bytes: PARAMS,
     host: TEX_HOST,
+    spec: &[
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(true)),
+    ],
 };
 pub(crate) const SCALAR: Kernel = Kernel {
     name: "matmul_scalar",
@@ -156,6 +198,7 @@ pub(crate) const SCALAR: Kernel = Kernel {
     bindings: BINDINGS,
     params_bytes: PARAMS,
     host: HOST,
+    spec: &[],
 };
 
 #[repr(C)]

@@ -448,12 +448,7 @@ impl Matmul {
                 } else {
                     &MATMUL_STAGED
                 },
-                tiles
-                    .tex_spec()
-                    .with("BK4", bk4)
-                    .with("ROW_PARTIALS", u32::from(io.row_partials.is_some()))
-                    .with("STAGE_F16", u32::from(f16))
-                    .with("STAGE_F32", u32::from(!f16)),
+                tiles.tex_spec().with("BK4", bk4).with("STAGE_F16", f16),
                 4,
             ),
             (true, BLayout::Transposed, _) => (&LINEAR, tiles.spec(), 4),
@@ -468,18 +463,7 @@ impl Matmul {
                     (None, false, true) => &MATMUL_TEX_TO_TEXTURE,
                     (None, false, false) => &MATMUL_TEX,
                 };
-                let spec = tiles.register_spec(lanes.unwrap_or(1));
-                let spec = if c_texture {
-                    spec.with("C_BUFFER", 0u32).with("C_TEXTURE", 1u32)
-                } else {
-                    spec
-                };
-                let spec = if partials {
-                    spec.with("ROW_PARTIALS", 1u32)
-                } else {
-                    spec
-                };
-                (kernel, spec, 4)
+                (kernel, tiles.register_spec(lanes.unwrap_or(1)), 4)
             }
             (false, layout, _) => (
                 &SCALAR,

@@ -122,8 +122,6 @@ impl Tiles {
         self.tex_spec()
             .with("SG", lanes)
             .with("TMS", self.tm / lanes)
-            .with("SHARED", u32::from(lanes > 1))
-            .with("UNSHARED", u32::from(lanes == 1))
     }
 
     pub(crate) fn tex_spec(self) -> Spec {
