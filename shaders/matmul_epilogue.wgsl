@@ -16,7 +16,7 @@ struct Params {
     b_batch: u32,     // B stride between problems, in vec4
     c_batch: u32,     // C stride between problems, in floats
     r_batch: u32,     // R stride between problems, in floats
-    b_stride4: u32,   // B row stride, in vec4 (ceil(N / 4), or more)
+    b_stride: u32,   // B row stride, in vec4 (ceil(N / 4), or more)
     partial_stride: u32, // with ROW_PARTIALS: partials per row (grid width in invocations)
     _pad: u32,
 }

@@ -70,7 +70,7 @@ fn main(
 ) {
     let k4 = p.k / 4u;
     let n4 = (p.n + 3u) / 4u;
-    let bs = p.b_stride4;
+    let bs = p.b_stride;
     let z = wid.z;
     let tile_row0 = wid.y * WG_Y * TM;
     let tile_col40 = wid.x * TILE_N4;

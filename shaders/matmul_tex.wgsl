@@ -48,7 +48,7 @@ fn main(
     let col40 = gid.x * TN4;
     let k4 = p.k / 4u;
     let n4 = (p.n + 3u) / 4u;
-    let bs = p.b_stride4;
+    let bs = p.b_stride;
     // if !SHARED
     if ((row0 >= p.m) | (col40 >= n4)) {
         return;

@@ -182,7 +182,7 @@ impl TextureInputs {
         input: &GpuTensor,
     ) -> Result<()> {
         let align = u64::from(engine.limits().min_uniform_buffer_offset_alignment);
-        let params_bytes = TEXTURES.params_bytes as u64;
+        let params_bytes = TEXTURES.params.size as u64;
         let stride = params_bytes.next_multiple_of(align);
         let mut uniforms = vec![0u8; (stride * frames.len() as u64) as usize];
         for (slot, frame) in frames.iter().enumerate() {
@@ -262,7 +262,7 @@ impl TextureInputs {
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: uniform,
                     offset,
-                    size: std::num::NonZeroU64::new(TEXTURES.params_bytes as u64),
+                    size: std::num::NonZeroU64::new(TEXTURES.params.size as u64),
                 }),
             },
             wgpu::BindGroupEntry {

@@ -264,13 +264,13 @@ impl Engine {
                 ),
             ));
         }
-        if with_uniform && desc.params.len() != desc.kernel.params_bytes {
+        if with_uniform && desc.params.len() != desc.kernel.params.size {
             return Err(Error::shape(
                 name.clone(),
                 format!(
                     "{} parameter bytes; the kernel's uniform has {}",
                     desc.params.len(),
-                    desc.kernel.params_bytes
+                    desc.kernel.params.size
                 ),
             ));
         }

@@ -18,6 +18,7 @@ pub mod shader;
 mod tensor;
 mod transfer;
 pub mod tuning;
+pub mod uniform;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};

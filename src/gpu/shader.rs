@@ -73,6 +73,8 @@ mod mirrors;
 use std::fmt::Write as _;
 
 use mirrors::expand_mirrors;
+
+use crate::gpu::uniform::UniformLayout;
 pub use mirrors::{MirrorReads, MAX_MIRRORS_PER_KERNEL};
 
 /// How a kernel uses one binding of bind group 0; the index in [`Kernel::bindings`] is the
@@ -142,8 +144,8 @@ pub struct Kernel {
     pub entry: &'static str,
     /// How the entry point uses each binding of bind group 0, in `@binding` order.
     pub bindings: &'static [Access],
-    /// Size of the Rust twin of the shader's uniform struct (0 without a uniform).
-    pub params_bytes: usize,
+    /// The Rust twin of the shader's uniform struct ([`UniformLayout::NONE`] without one).
+    pub params: UniformLayout,
     /// The shader's `= host;` constants that are particular to it.
     pub host: &'static [(&'static str, u32)],
     /// The variant's own `// spec` values, under every caller's [`Spec`]: what makes its

@@ -1,10 +1,9 @@
 //! Flash-style multi-head attention with separate Q, K and V views.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, require, require_len, storage_bindable, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Literal, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{AttentionShape, Dispatch, DispatchDesc, Engine, GpuTensor, TuneShape};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -18,7 +17,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::Texture,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STAGED", Literal::Bool(false))],
 };
@@ -35,7 +34,7 @@ pub(crate) const STAGED: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STAGED", Literal::Bool(true))],
 };
@@ -407,23 +406,23 @@ impl Attention {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    nq: u32,
-    nk: u32,
-    heads: u32,
-    scale: f32,
-    q_stride: u32,
-    q_offset: u32,
-    k_stride: u32,
-    k_offset: u32,
-    v_stride: u32,
-    v_offset: u32,
-    o_stride: u32,
-    o_offset: u32,
-    q_batch: u32,
-    kv_batch: u32,
-    o_batch: u32,
-    _pad: u32,
+uniform! {
+    struct Params {
+        nq: u32,
+        nk: u32,
+        heads: u32,
+        scale: f32,
+        q_stride: u32,
+        q_offset: u32,
+        k_stride: u32,
+        k_offset: u32,
+        v_stride: u32,
+        v_offset: u32,
+        o_stride: u32,
+        o_offset: u32,
+        q_batch: u32,
+        kv_batch: u32,
+        o_batch: u32,
+        _pad: u32,
+    }
 }

@@ -1,12 +1,11 @@
 //! Convolution over channels-last tensors with BatchNorm folded in and a fused
 //! bias + residual + ReLU epilogue.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::matmul::{BLayout, Staging, Tiles};
 use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Literal};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -34,7 +33,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: EPILOGUE_HOST,
     spec: &[("SHARED", Literal::Bool(false))],
 };
@@ -65,7 +64,7 @@ pub(crate) const STAGED: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: EPILOGUE_HOST,
     spec: &[],
 };
@@ -308,21 +307,21 @@ impl Conv2d {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    in_h: u32,
-    in_w: u32,
-    in_c4: u32,
-    out_h: u32,
-    out_w: u32,
-    out_c: u32,
-    kh: u32,
-    kw: u32,
-    stride: u32,
-    pad: u32,
-    batch: u32,
-    flags: u32,
+uniform! {
+    struct Params {
+        in_h: u32,
+        in_w: u32,
+        in_c4: u32,
+        out_h: u32,
+        out_w: u32,
+        out_c: u32,
+        kh: u32,
+        kw: u32,
+        stride: u32,
+        pad: u32,
+        batch: u32,
+        flags: u32,
+    }
 }
 
 /// Folds an eval-mode BatchNorm into the preceding bias-free conv: returns the scaled weight (in

@@ -1,10 +1,9 @@
 //! Row gather by index: the top-k queries and trajectories.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -17,7 +16,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[],
 };
@@ -109,14 +108,14 @@ impl Gather {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    row4: u32,
-    src_rows: u32,
-    idx_batch: u32,
-    src_batch: u32,
-    dst_batch: u32,
-    _pad: [u32; 2],
+uniform! {
+    struct Params {
+        rows: u32,
+        row4: u32,
+        src_rows: u32,
+        idx_batch: u32,
+        src_batch: u32,
+        dst_batch: u32,
+        _pad: [u32; 2],
+    }
 }

@@ -1,10 +1,9 @@
 //! `LN(x + y)` over rows: the post-norm residual step of the decoders, and a ViT's pre-norms.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Literal, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, AdapterClass, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const BINDINGS: &[Access] = &[
@@ -23,7 +22,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ),
     entry: "main",
     bindings: BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
     spec: &[],
 };
@@ -43,7 +42,7 @@ pub(crate) const WIDE_STORAGE: Kernel = Kernel {
         Access::Texture,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
     spec: &[("STORAGE", Literal::Bool(true))],
 };
@@ -56,7 +55,7 @@ pub(crate) const WIDE: Kernel = Kernel {
     ),
     entry: "main",
     bindings: BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[("FLAG_ADD_Y", FLAG_ADD_Y)],
     spec: &[("STORAGE", Literal::Bool(false))],
 };
@@ -171,14 +170,14 @@ impl LayerNorm {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    c4: u32,
-    flags: u32,
-    eps: f32,
-    x_period: u32,
-    beta_period: u32,
-    _pad: [u32; 2],
+uniform! {
+    struct Params {
+        rows: u32,
+        c4: u32,
+        flags: u32,
+        eps: f32,
+        x_period: u32,
+        beta_period: u32,
+        _pad: [u32; 2],
+    }
 }

@@ -1,11 +1,10 @@
 //! The last step of N -> 1 layers fused into the GEMM before them (see `Matmul::row_partials`):
 //! adds each row's partial dot products per group of columns, plus the layer's bias.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -18,7 +17,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[],
 };
@@ -99,13 +98,13 @@ impl PartialSums {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    stride: u32,
-    group: u32,
-    out_stride: u32,
-    out_offset: u32,
-    _pad: [u32; 3],
+uniform! {
+    struct Params {
+        rows: u32,
+        stride: u32,
+        group: u32,
+        out_stride: u32,
+        out_offset: u32,
+        _pad: [u32; 3],
+    }
 }

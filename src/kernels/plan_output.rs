@@ -1,11 +1,10 @@
 //! The plans an application binds and the host reads back: one fixed-layout record per frame
 //! (see `model::PlanLayout`), assembled from the selection and refinement outputs.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -22,7 +21,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[],
 };
@@ -110,11 +109,11 @@ impl PlanOutput {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    k: u32,
-    pose_floats: u32,
-    stride: u32,
-    batch: u32,
+uniform! {
+    struct Params {
+        k: u32,
+        pose_floats: u32,
+        stride: u32,
+        batch: u32,
+    }
 }

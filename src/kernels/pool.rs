@@ -1,11 +1,10 @@
 //! Max pooling (the ResNet stem, VoVNet's ceil-mode stage pools) and adaptive average pooling
 //! (to the anchor grid).
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, reads_storage, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Literal, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -16,7 +15,7 @@ pub(crate) const MAX: Kernel = Kernel {
     source: SOURCE,
     entry: "max_pool",
     bindings: BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STORAGE", Literal::Bool(false))],
 };
@@ -25,7 +24,7 @@ pub(crate) const ADAPTIVE: Kernel = Kernel {
     source: SOURCE,
     entry: "adaptive_avg",
     bindings: BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STORAGE", Literal::Bool(false))],
 };
@@ -36,7 +35,7 @@ pub(crate) const MAX_STORAGE: Kernel = Kernel {
     source: SOURCE,
     entry: "max_pool",
     bindings: STORAGE_BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STORAGE", Literal::Bool(true))],
 };
@@ -45,7 +44,7 @@ pub(crate) const ADAPTIVE_STORAGE: Kernel = Kernel {
     source: SOURCE,
     entry: "adaptive_avg",
     bindings: STORAGE_BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STORAGE", Literal::Bool(true))],
 };
@@ -260,19 +259,19 @@ impl Pool {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    in_h: u32,
-    in_w: u32,
-    c4: u32,
-    out_h: u32,
-    out_w: u32,
-    batch: u32,
-    kernel: u32,
-    stride: u32,
-    pad: u32,
-    in_offset4: u32,
-    in_image4: u32,
-    _pad: u32,
+uniform! {
+    struct Params {
+        in_h: u32,
+        in_w: u32,
+        c4: u32,
+        out_h: u32,
+        out_w: u32,
+        batch: u32,
+        kernel: u32,
+        stride: u32,
+        pad: u32,
+        in_offset4: u32,
+        in_image4: u32,
+        _pad: u32,
+    }
 }

@@ -1,10 +1,9 @@
 //! Camera bytes to the backbone input: crop, stitch, OpenCV INTER_LINEAR resize, /255.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -22,7 +21,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::ReadWrite,
         Access::Read,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[],
 };
@@ -48,7 +47,7 @@ pub(crate) const TEXTURES: Kernel = Kernel {
         Access::Sampled,
         Access::Sampled,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[],
 };
@@ -300,7 +299,7 @@ impl Preprocess {
     /// pixel `out_offset`.
     fn params_for(&self, l: &StitchLayout, out_offset: usize) -> Result<Params> {
         let what = "preprocess";
-        let mut seg = [SegmentParams::zeroed(); MAX_SEGMENTS];
+        let mut seg = [bytemuck::Zeroable::zeroed(); MAX_SEGMENTS];
         for (dst, s) in seg.iter_mut().zip(&l.segments) {
             *dst = SegmentParams {
                 source: to_u32(what, s.byte_offset)?,
@@ -323,27 +322,27 @@ impl Preprocess {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct SegmentParams {
-    source: u32,
-    image_width: u32,
-    crop_x0: u32,
-    width: u32,
+uniform! {
+    struct SegmentParams {
+        source: u32,
+        image_width: u32,
+        crop_x0: u32,
+        width: u32,
+    }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    out_w: u32,
-    out_h: u32,
-    src_w: u32,
-    src_h: u32,
-    segments: u32,
-    crop_y0: u32,
-    x_origin: u32,
-    out_offset: u32,
-    seg: [SegmentParams; MAX_SEGMENTS],
+uniform! {
+    struct Params {
+        out_w: u32,
+        out_h: u32,
+        src_w: u32,
+        src_h: u32,
+        segments: u32,
+        crop_y0: u32,
+        x_origin: u32,
+        out_offset: u32,
+        seg: [SegmentParams; MAX_SEGMENTS],
+    }
 }
 
 /// Packs RGB bytes into little-endian words, zero-padding the last one.

@@ -1,10 +1,9 @@
 //! The combined DriveSuprim score from the nine head logits of every candidate.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{bit, require, require_len, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -15,7 +14,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     ),
     entry: "main",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[("FLAG_STABLE", FLAG_STABLE)],
     spec: &[],
 };
@@ -83,8 +82,7 @@ impl Score {
         require_len("scoring output", io.scores, (batch - 1) * out_batch + n)?;
         let parts = self.parts();
         let part_len = n.div_ceil(parts);
-        let mut w = [0.0; 12];
-        w[..10].copy_from_slice(&self.coefficients);
+        let [w_imi, w_tl, w_nc, w_dac, w_ddc, w_group, c_ttc, c_ep, c_lk, c_hc] = self.coefficients;
         let params = Params {
             n: to_u32(what, n)?,
             in_batch: to_u32(what, in_batch)?,
@@ -93,7 +91,17 @@ impl Score {
             neg_inf_bits: f32::NEG_INFINITY.to_bits(),
             part_len: to_u32(what, part_len)?,
             _pad: [0; 2],
-            w,
+            w_imi,
+            w_tl,
+            w_nc,
+            w_dac,
+            w_ddc,
+            w_group,
+            c_ttc,
+            c_ep,
+            c_lk,
+            c_hc,
+            _pad_end: [0.0; 2],
         };
         let subgroups = engine.tuning().subgroups;
         engine.dispatch(DispatchDesc {
@@ -112,15 +120,25 @@ impl Score {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    n: u32,
-    in_batch: u32,
-    out_batch: u32,
-    flags: u32,
-    neg_inf_bits: u32,
-    part_len: u32,
-    _pad: [u32; 2],
-    w: [f32; 12],
+uniform! {
+    struct Params {
+        n: u32,
+        in_batch: u32,
+        out_batch: u32,
+        flags: u32,
+        neg_inf_bits: u32,
+        part_len: u32,
+        _pad: [u32; 2],
+        w_imi: f32,
+        w_tl: f32,
+        w_nc: f32,
+        w_dac: f32,
+        w_ddc: f32,
+        w_group: f32,
+        c_ttc: f32,
+        c_ep: f32,
+        c_lk: f32,
+        c_hc: f32,
+        _pad_end: [f32; 2],
+    }
 }

@@ -8,11 +8,10 @@
 //! then a `ceil(k / 2)`-square conv with padding `pad / 2` and weight
 //! `W'[co, (ry * 2 + rx) * C + c, ty, tx] = W[co, c, 2 ty + ry, 2 tx + rx]` (zero past `k`).
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, reads_storage, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Literal, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -21,7 +20,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
     source: include_str!("../../shaders/space_to_depth.wgsl"),
     entry: "main",
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STORAGE", Literal::Bool(false))],
 };
@@ -33,7 +32,7 @@ pub(crate) const STORAGE: Kernel = Kernel {
     source: include_str!("../../shaders/space_to_depth.wgsl"),
     entry: "main",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[("STORAGE", Literal::Bool(true))],
 };
@@ -179,14 +178,14 @@ impl SpaceToDepth {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    in_h: u32,
-    in_w: u32,
-    out_h: u32,
-    out_w: u32,
-    batch: u32,
-    shift: u32,
-    _pad: [u32; 2],
+uniform! {
+    struct Params {
+        in_h: u32,
+        in_w: u32,
+        out_h: u32,
+        out_w: u32,
+        batch: u32,
+        shift: u32,
+        _pad: [u32; 2],
+    }
 }

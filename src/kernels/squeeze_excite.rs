@@ -1,11 +1,10 @@
 //! VoVNet's effective squeeze-excitation: the global average pool before its 1x1 conv, and the
 //! hard-sigmoid gating (with the OSA block's residual) after it.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{bit, groups, require, require_len, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 const FLAG_RESIDUAL: u32 = 1;
@@ -26,7 +25,7 @@ pub(crate) const MEAN: Kernel = Kernel {
     source: SOURCE,
     entry: "channel_mean",
     bindings: BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: HOST,
     spec: &[],
 };
@@ -35,7 +34,7 @@ pub(crate) const EXCITE: Kernel = Kernel {
     source: SOURCE,
     entry: "excite",
     bindings: BINDINGS,
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: HOST,
     spec: &[],
 };
@@ -151,11 +150,11 @@ impl SqueezeExcite {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    pixels: u32,
-    c4: u32,
-    batch: u32,
-    flags: u32,
+uniform! {
+    struct Params {
+        pixels: u32,
+        c4: u32,
+        batch: u32,
+        flags: u32,
+    }
 }

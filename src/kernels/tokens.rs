@@ -1,10 +1,9 @@
 //! A ViT's token rows: the class token and the patch embeddings, plus the positional table.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -18,7 +17,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::Read,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[],
     spec: &[],
 };
@@ -87,11 +86,11 @@ impl Tokens {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    c4: u32,
-    batch: u32,
-    _pad: u32,
+uniform! {
+    struct Params {
+        rows: u32,
+        c4: u32,
+        batch: u32,
+        _pad: u32,
+    }
 }

@@ -2,11 +2,10 @@
 //! per row, or split over parts of each row and merged, so a single frame's selection spreads
 //! over the GPU.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::{require, require_len, to_u32};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
 
 pub(crate) const KERNEL: Kernel = Kernel {
@@ -20,7 +19,7 @@ pub(crate) const KERNEL: Kernel = Kernel {
         Access::ReadWrite,
         Access::Read,
     ],
-    params_bytes: std::mem::size_of::<Params>(),
+    params: UniformLayout::of::<Params>(),
     host: &[("KMAX", MAX_K as u32)],
     spec: &[],
 };
@@ -181,15 +180,15 @@ impl TopK {
     }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct Params {
-    n: u32,
-    k: u32,
-    in_batch: u32,
-    out_batch: u32,
-    chunks: u32,
-    chunk_len: u32,
-    map_k: u32,
-    map_chunk_len: u32,
+uniform! {
+    struct Params {
+        n: u32,
+        k: u32,
+        in_batch: u32,
+        out_batch: u32,
+        chunks: u32,
+        chunk_len: u32,
+        map_k: u32,
+        map_chunk_len: u32,
+    }
 }

@@ -6,13 +6,12 @@
 //! stays close to the direct convolution's where F(4x4)'s multiples of up to 8 and weight
 //! fractions of 1/24 do not.
 
-use bytemuck::{Pod, Zeroable};
-
 use super::conv2d::{flag, ConvIo, EPILOGUE_HOST};
 use super::matmul::{BLayout, Matmul, MatmulIo};
 use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags};
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Literal, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 use crate::Size;
 
@@ -97,7 +96,7 @@ pub(crate) const INPUT: Kernel = Kernel {
     source: input_source!("f4"),
     entry: "main",
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
-    params_bytes: std::mem::size_of::<InputParams>(),
+    params: UniformLayout::of::<InputParams>(),
     host: &[],
     spec: &[
         ("STORAGE", Literal::Bool(false)),
@@ -140,7 +139,7 @@ pub(crate) const OUTPUT: Kernel = Kernel {
         Access::Texture,
         Access::ReadWrite,
     ],
-    params_bytes: std::mem::size_of::<OutputParams>(),
+    params: UniformLayout::of::<OutputParams>(),
     host: EPILOGUE_HOST,
     spec: &[("STORAGE", Literal::Bool(false))],
 };
@@ -436,30 +435,30 @@ pub fn transform_weights(
     u
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct InputParams {
-    h: u32,
-    w: u32,
-    c4: u32,
-    tiles_w: u32,
-    tiles_per_image: u32,
-    tiles: u32,
-    first_image: u32,
-    _pad: u32,
+uniform! {
+    struct InputParams {
+        h: u32,
+        w: u32,
+        c4: u32,
+        tiles_w: u32,
+        tiles_per_image: u32,
+        tiles: u32,
+        first_image: u32,
+        _pad: u32,
+    }
 }
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-struct OutputParams {
-    h: u32,
-    w: u32,
-    out_c: u32,
-    out_c4: u32,
-    tiles_w: u32,
-    tiles_per_image: u32,
-    tiles: u32,
-    flags: u32,
-    first_image: u32,
-    _pad: [u32; 3],
+uniform! {
+    struct OutputParams {
+        h: u32,
+        w: u32,
+        out_c: u32,
+        out_c4: u32,
+        tiles_w: u32,
+        tiles_per_image: u32,
+        tiles: u32,
+        flags: u32,
+        first_image: u32,
+        _pad: [u32; 3],
+    }
 }

@@ -119,7 +119,7 @@ mod tests {
         source: "// unroll q < 1\n// mirror 2 w texel_w\n// end unroll\n",
         entry: "main",
         bindings: &[Access::Uniform, Access::Read, Access::Texture],
-        params_bytes: 0,
+        params: crate::gpu::uniform::UniformLayout::NONE,
         host: &[],
         spec: &[],
     };
@@ -153,7 +153,7 @@ mod tests {
             source: "// mirror_store 1 v_tex store_v\n",
             entry: "main",
             bindings: &[Access::Uniform, Access::TextureStore],
-            params_bytes: 0,
+            params: crate::gpu::uniform::UniformLayout::NONE,
             host: &[],
             spec: &[],
         };

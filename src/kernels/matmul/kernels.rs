@@ -1,8 +1,7 @@
 //! The GEMM shaders as kernels: sources, bindings, flag bits and the uniform they share.
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::shader::{Access, Kernel, Literal};
+use crate::gpu::uniform::{uniform, UniformLayout};
 
 const SOURCE: &str = concat!(
     include_str!("../../../shaders/matmul.wgsl"),
@@ -48,7 +47,6 @@ const TEX_HOST: &[(&str, u32)] = &[
     ("FLAG_VEC4_ROWS", flag::VEC4_ROWS),
     ("FLAG_DISCARD", flag::DISCARD),
 ];
-const PARAMS: usize = std::mem::size_of::<Params>();
 const BINDINGS: &[Access] = &[
     Access::Uniform,
     Access::Read,
@@ -62,7 +60,7 @@ pub(crate) const LINEAR: Kernel = Kernel {
     source: SOURCE,
     entry: "linear",
     bindings: BINDINGS,
-    params_bytes: PARAMS,
+    params: UniformLayout::of::<Params>(),
     host: HOST,
     spec: &[],
 };
@@ -81,7 +79,7 @@ pub(crate) const MATMUL_TEX: Kernel = Kernel {
     source: TEX_SOURCE,
     entry: "main",
     bindings: TEX_BINDINGS.split_at(6).0,
-    params_bytes: PARAMS,
+    params: UniformLayout::of::<Params>(),
     host: TEX_HOST,
     spec: &[
         ("SHARED", Literal::Bool(false)),
@@ -125,7 +123,7 @@ pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
     source: TEX_SOURCE,
     entry: "main",
     bindings: TEX_BINDINGS,
-    params_bytes: PARAMS,
+    params: UniformLayout::of::<Params>(),
     host: TEX_HOST,
     spec: &[
         ("SHARED", Literal::Bool(false)),
@@ -171,7 +169,7 @@ pub(crate) const MATMUL_STAGED: Kernel = Kernel {
     source: STAGED_SOURCE,
     entry: "main",
     bindings: STAGED_BINDINGS.split_at(6).0,
-    params_bytes: PARAMS,
+    params: UniformLayout::of::<Params>(),
     host: TEX_HOST,
     spec: &[
         ("C_TEXTURE", Literal::Bool(false)),
@@ -184,7 +182,7 @@ pub(crate) const MATMUL_STAGED_PARTIALS: Kernel = Kernel {
     source: STAGED_SOURCE,
     entry: "main",
     bindings: STAGED_BINDINGS,
-    params_bytes: PARAMS,
+    params: UniformLayout::of::<Params>(),
     host: TEX_HOST,
     spec: &[
         ("C_TEXTURE", Literal::Bool(false)),
@@ -196,28 +194,28 @@ pub(crate) const SCALAR: Kernel = Kernel {
     source: SCALAR_SOURCE,
     entry: "main",
     bindings: BINDINGS,
-    params_bytes: PARAMS,
+    params: UniformLayout::of::<Params>(),
     host: HOST,
     spec: &[],
 };
 
-#[repr(C)]
-#[derive(Copy, Clone, Pod, Zeroable)]
-pub(super) struct Params {
-    pub(super) m: u32,
-    pub(super) n: u32,
-    pub(super) k: u32,
-    pub(super) flags: u32,
-    pub(super) a_stride: u32,
-    pub(super) a_offset: u32,
-    pub(super) c_stride: u32,
-    pub(super) c_offset: u32,
-    pub(super) batch: u32,
-    pub(super) a_batch: u32,
-    pub(super) b_batch: u32,
-    pub(super) c_batch: u32,
-    pub(super) r_batch: u32,
-    pub(super) b_stride: u32,
-    pub(super) partial_stride: u32,
-    pub(super) _pad: u32,
+uniform! {
+    pub(super) struct Params {
+        pub(super) m: u32,
+        pub(super) n: u32,
+        pub(super) k: u32,
+        pub(super) flags: u32,
+        pub(super) a_stride: u32,
+        pub(super) a_offset: u32,
+        pub(super) c_stride: u32,
+        pub(super) c_offset: u32,
+        pub(super) batch: u32,
+        pub(super) a_batch: u32,
+        pub(super) b_batch: u32,
+        pub(super) c_batch: u32,
+        pub(super) r_batch: u32,
+        pub(super) b_stride: u32,
+        pub(super) partial_stride: u32,
+        pub(super) _pad: u32,
+    }
 }
