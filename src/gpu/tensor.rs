@@ -2,11 +2,10 @@
 //! plan's memory planner (see `gpu::arena`), and the texture mirrors that the compute-heavy
 //! kernels read. Allocation, uploads and readback are in `gpu::transfer`.
 //!
-//! Why mirrors: lavapipe (Mesa 22.3) loads from a storage buffer one lane and one component at a
-//! time, with a branch per element, while a `textureLoad` of an `rgba32float` texel is fetched
-//! for all eight lanes at once. Reading the GEMM operands through textures made a 1024^3 matmul
-//! 6.6-7.5x faster on the development machine at equal tiles (0.6-1.3 -> 4.4-8.8 GFLOP/s, one
-//! core). GPUs serve both paths from the same caches, so the kernels use textures everywhere.
+//! Why mirrors: llvmpipe loads from a storage buffer one lane and one component at a time,
+//! while a texel fetch serves all eight lanes at once, so its compute-heavy kernels read their
+//! operands through textures; GPUs read storage buffers (`Tuning::storage_activations`) and
+//! make no mirror copies. Measurements: docs/PERFORMANCE.md, "Why the tile policies".
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};

@@ -12,7 +12,8 @@ use crate::gpu::shader::MAX_MIRRORS_PER_KERNEL;
 pub enum AdapterClass {
     /// llvmpipe (lavapipe, Mesa): each workgroup runs on one CPU thread, 8 lanes wide, and
     /// large unrolled register tiles over texture mirrors are fastest; workgroup memory and
-    /// barriers only add work there (measured, `shared/reference/lavapipe.md`).
+    /// barriers only add work there (a GEMM tiled through workgroup memory ran at the naive
+    /// kernel's speed on lavapipe, docs/PERFORMANCE.md).
     Llvmpipe,
     /// Other software rasterisers (SwiftShader natively and as the browsers' fallback
     /// adapter): register tiles as on llvmpipe but at most 8 rows per invocation, because their
@@ -104,9 +105,9 @@ pub struct Tuning {
 
 impl Tuning {
     /// The choices for `class` on a device with `features`: subgroups and f16 arithmetic only
-    /// where the device has them, and only on GPUs (f16 arithmetic was measured slower than f32
-    /// on llvmpipe, `shared/reference/lavapipe.md`; software adapters keep the kernels measured
-    /// fastest there).
+    /// where the device has them, and only on GPUs (the vec4 GEMMs in f16 ran 1.6-2.2x slower
+    /// than in f32 on llvmpipe, docs/PERFORMANCE.md; software adapters keep the kernels
+    /// measured fastest there).
     ///
     /// `subgroup_size` is the device's when it is fixed (wgpu's `subgroup_min_size` equals its
     /// `subgroup_max_size`): llvmpipe's register tiles share operand fetches across a subgroup

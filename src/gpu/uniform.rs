@@ -1,4 +1,4 @@
-//! The Rust twins of the shaders' `Params` uniforms. Each is declared through [`uniform!`],
+//! The Rust twins of the shaders' `Params` uniforms. Each is declared through `uniform!`,
 //! which also records its layout word by word, so the naga test can hold it against the WGSL
 //! struct member by member (names, scalar types, offsets), not only by size.
 

@@ -113,23 +113,11 @@ pub struct AttentionTiles {
 }
 
 impl AttentionTiles {
-    /// Each K/V fetch serves TQ queries. On lavapipe (two cores, 2048 x 2048 x 8 heads x 32,
-    /// texture reads): TQ 4 / TK 8 ran 10.2 GFLOP/s after 0.6 s of JIT, 8/8 13-15 after 1.4 s,
-    /// 16/8 17-20 after 4 s, 32/4 21.8 after 8.6 s. The 8192-query sets of a full-size model take
-    /// 32/4 (the JIT is paid once; Mesa's shader cache keeps it); short ones (refinement, tests)
-    /// compile fast and get smaller workgroups so both cores still have work. Heads of 64 (the
-    /// ViT's; 1025 x 1025 x 16 heads): 1/4 6.4 GFLOP/s, 2/4 11.7, 4/4 20.0, 8/4 26.4 after 2.3 s
-    /// of JIT, 16/4 24.6 after 8.5 s, 8/8 (workgroup 16) 22.0. On GPUs every query's head lives
-    /// in registers, with its accumulators and a key tile: wide heads get one query and two keys
-    /// (not measured on a GPU).
-    ///
-    /// Where the tuning shares operand fetches across subgroups
-    /// ([`Tuning::subgroup_operands`](crate::gpu::Tuning::subgroup_operands), llvmpipe), a key
-    /// tile is one key per lane, fetched once and broadcast, so fetches no longer dictate many
-    /// queries per invocation: on two cores, alternating runs, 8192 x 8192 x 8 heads of 32
-    /// 8/8 ran 25.7-26.2 GFLOP/s against 20.2-23.7 for 32/4, 1024 x 1024 8/8 (workgroup 16)
-    /// 20.1-32.4 against 13.8-16.8, and the ViT's 1025 x 1025 x 16 heads of 64 4/8 14.3-18.9
-    /// against 12.0-15.7 for 8/4.
+    /// Each K/V fetch serves TQ queries: on software adapters long query sets take many
+    /// queries per invocation (the JIT is paid once) and short ones small workgroups so every
+    /// core has work; where subgroups share the fetches a key tile is one key per lane; on GPUs
+    /// a query's head and a key tile live in registers, so wide heads take one query and two
+    /// keys (not measured on a GPU). Measurements: docs/PERFORMANCE.md, "Why the tile policies".
     pub fn for_engine(engine: &Engine, nq: usize, head_dim: usize) -> Self {
         let tiles = |tq, tk, wg| Self { tq, tk, wg };
         let lanes = engine.tuning().subgroup_operands;

@@ -169,24 +169,10 @@ impl Conv2d {
         }
     }
 
-    /// Large convs on a software adapter, measured on lavapipe (examples/tile_sweep.rs, GFLOP/s
-    /// for 16x16 / 32x8 / 16x8): stride-2 3x3 at 256x64 out, 64->128: 16.6 / 15.1 / 13.4, and at
-    /// 64x16 out, 256->512: 17.6 / 16.3 / 14.4; 1x1 stride 2: 11.0 / 10.1 / 9.2; stride-1 3x3
-    /// 128->128: 13.4 / 16.2 / 14.3; the 4x4 block stem (12->64): 6.0 / 10.6 / 9.6, where
-    /// 16-wide tiles leave half the lanes of an 8-wide workgroup without output channels.
-    /// With subgroups sharing the input fetches (llvmpipe with SUBGROUP) large convs with taps
-    /// take 32 pixels (a multiple of the subgroup) by 8 channels per invocation over one
-    /// subgroup (3x3 stride 1, 128->128 at 32x128: 19.9 against 10.6 for 32x8 without sharing;
-    /// stride 2 at 256x64 out, 64->128: 18.1 against 13.7 for 16x16); 1x1 ones keep their
-    /// tiles (6.5 shared against 8.0). With mirrors read as storage textures
-    /// (`Tuning::storage_mirrors`) every large conv, 1x1 ones too, takes 16 pixels by 8
-    /// channels over one subgroup (GFLOP/s, two runs each, against 32 x 8 shared: 3x3 s1
-    /// 128->128 at 32x128 55.6 / 52.7 vs 49.0 / 51.1, 64->64 at 64x256 52.0 / 39.3 vs 45.9 /
-    /// 40.8, 256->256 at 16x64 58.0 / 57.8 vs 47.2 / 48.3, 3x3 s2 64->128 from 128x512 48.2 /
-    /// 52.6 vs 44.5 / 44.3; 1x1 s2 64->128 from 128x512 14.0 / 15.1 vs 10.9 / 10.7 for the
-    /// plain 16 x 16, 256->512 from 32x128 26.0 / 25.1 vs 17.1 / 18.1). Everything else
-    /// follows the GEMM policy (also on software adapters other than llvmpipe, whose
-    /// compilers are slow on large tiles; see [`Tiles::for_problem`]).
+    /// Large convs on llvmpipe: with subgroups sharing the input fetches, convs with taps
+    /// (and, with storage-texture mirror reads, 1x1 ones too) take 32 or 16 pixels by 8
+    /// channels over one subgroup; everything else follows the GEMM policy
+    /// ([`Tiles::for_problem`]). Measurements: docs/PERFORMANCE.md, "Why the tile policies".
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
         if engine.tuning().class != AdapterClass::Llvmpipe || pixels * self.out_c < 1 << 19 {

@@ -59,7 +59,7 @@ impl Score {
     /// Fewest candidates a workgroup scores.
     const MIN_PART: usize = 1024;
 
-    /// How many workgroups score each batch row: one per [`Score::MIN_PART`] candidates, at
+    /// How many workgroups score each batch row: one per `Score::MIN_PART` candidates, at
     /// most [`Score::MAX_PARTS`].
     pub fn parts(&self) -> usize {
         (self.n / Self::MIN_PART).clamp(1, Self::MAX_PARTS)

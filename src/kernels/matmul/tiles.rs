@@ -19,39 +19,12 @@ pub struct Tiles {
 }
 
 impl Tiles {
-    /// Tiles for an `m x n` output. Software rasterisers reward many outputs per invocation,
-    /// but LLVM's compile time grows faster than the tile: on lavapipe (one core, the texture
-    /// kernel at 2048x1024x256) 8x8 ran 5.2 GFLOP/s after 1.3 s of JIT, 16x8 6.4 after 3.2 s,
-    /// 16x16 7.7 after 8.9 s. On two cores 16x16 beat 16x8 at every full-size shape (GFLOP/s:
-    /// heads 2048x9216x256 15.2 vs 13.0, imitation 2730x1024x1024 17.7 vs 14.6, FFN
-    /// 8192x1024x256 15.1 vs 13.4 and 8192x256x1024 18.2 vs 14.8), and so did the batched
-    /// Winograd GEMMs of the backbone's later stages (as one 9216x256x256 product 16.0 vs 13.5,
-    /// 2304x512x512 17.3 vs 14.4; 8x8 gave 11.2 and 11.6), so
-    /// outputs of 2^20 elements or more, all problems of a batch counted, take it (the JIT is
-    /// paid once; Mesa's shader cache keeps it) when N fills the workgroup's 8 x 16 columns (at
-    /// N = 64, 16x16 ran 5.0 against 9.5 for 16x8); small outputs (tests, the demo model) get
-    /// 8x8, which compiles fastest. On GPUs the tiles are the staged kernel's (see
-    /// [`Staging`]). `m` counts the rows of every problem.
-    /// Software adapters other than llvmpipe keep at most 8 rows per invocation: on SwiftShader
-    /// (Chromium's, through Vulkan) the demo model loaded in 8.8-9.1 s with that cap against
-    /// 15.4-16.2 s without, most of it compiling the 16-row variants, at the same time per
-    /// frame (1.09-1.28 s against 1.24-1.25 s).
-    ///
-    /// Where the tuning shares operand fetches across subgroups of `s` lanes
-    /// ([`Tuning::subgroup_operands`](crate::gpu::Tuning::subgroup_operands), llvmpipe), a
-    /// workgroup is one subgroup over 8 columns per invocation and 32, 16 or 8 rows (for the
-    /// same three output sizes; at least one row per lane, a multiple of the subgroup). On two
-    /// cores 32 rows by 8 so beat the plain 16 x 16 tile at the full-size shapes tried (GFLOP/s:
-    /// 8192x1024x256 15.6-15.9 vs 12.5-12.9 in alternating runs, 8192x256x1024 28.7 vs 14.5,
-    /// 9216x256x256 15.8 vs 13.3, 2304x512x512 18.6 vs 14.5) and the plain 16 x 8 at the
-    /// narrower Winograd GEMMs (36864x128x128 19.1-24.4 vs 16.6, 9216x256x256 16.7-27.8 vs
-    /// 14.1-19.2), and tied at K = 64 (8.9-9.6 vs 8.9-12.8). Those rows amortised sampled
-    /// texel fetches; with mirrors read as storage textures (`Tuning::storage_mirrors`), whose
-    /// loads cost a quarter as much, 16 rows beat 32 at every one of those shapes (GFLOP/s,
-    /// two runs each: 8192x1024x256 42.3 / 42.9 vs 35.4 / 35.0, 8192x256x1024 51.8 / 53.3 vs
-    /// 48.0 / 48.2, 9216x256x256 45.7 / 45.3 vs 34.1 / 36.6, 36864x128x128 34.0 / 33.2 vs
-    /// 30.3 / 30.3, 2304x512x512 54.0 / 53.9 vs 42.8 / 44.7, 147456x64x64 22.9 / 23.5 vs
-    /// 19.1 / 20.6; 8 rows: 39.3, 48.9, 39.7, 30.0, 46.0, 22.7).
+    /// Tiles for an `m x n` output (`m` counts the rows of every problem of a batch). Software
+    /// adapters reward many outputs per invocation, up to where the JIT's compile time grows
+    /// faster than the tile pays back: large outputs take 16x16 (32 or 16 rows by 8 over one
+    /// subgroup where subgroups share the fetches of A), small ones 8x8, other software
+    /// adapters at most 8 rows; GPUs take the staged kernel's tiles ([`Staging`]). The
+    /// measurements behind each threshold: docs/PERFORMANCE.md, "Why the tile policies".
     pub fn for_problem(engine: &Engine, layout: BLayout, m: usize, n: usize) -> Self {
         let tuning = engine.tuning();
         let class = tuning.class;

@@ -1,4 +1,4 @@
-//! Kernel choices measured on the adapter: for every shape the engine's [`TuneTable`] was asked
+//! Kernel choices measured on the adapter: for every shape the engine's [`TuneTable`](crate::gpu::autotune::TuneTable) was asked
 //! about and had no answer for, a handful of candidates chosen by rules for the engine's adapter
 //! class (`gemm`, `attention`), each timed on the shape itself; the fastest goes into the table,
 //! which is then saved. Every candidate computes the same result (the tests check each against
