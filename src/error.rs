@@ -110,9 +110,94 @@ pub enum Error {
         detail: String,
     },
 
-    /// A frame, option or call the planner cannot take, with the reason.
-    #[error("invalid input: {0}")]
-    Input(String),
+    /// A batch larger than the planner or this adapter can take.
+    #[error(
+        "a batch of {requested} frames does not fit: {reason}; the largest that does is {largest}"
+    )]
+    BatchTooLarge {
+        /// The batch asked for.
+        requested: usize,
+        /// The largest batch that fits (its memory not counted).
+        largest: usize,
+        /// Which limit it exceeds.
+        reason: String,
+    },
+
+    /// More frames (or none) handed to one batch than the planner was built for.
+    #[error("{given} frames given; this planner's batch takes 1 to {batch}")]
+    FrameCount {
+        /// Frames handed over.
+        given: usize,
+        /// The planner's batch.
+        batch: usize,
+    },
+
+    /// One frame of several cannot be planned.
+    #[error("frame {index}: {source}")]
+    Frame {
+        /// Its position among the frames handed over.
+        index: usize,
+        /// Why.
+        #[source]
+        source: Box<Error>,
+    },
+
+    /// A frame's batch failed as a whole (the GPU, not the frame): every frame of it gets this.
+    #[error("{0}")]
+    Batch(#[source] std::sync::Arc<Error>),
+
+    /// An ego status the planner refuses.
+    #[error(transparent)]
+    Status(#[from] StatusError),
+
+    /// A camera image of the wrong size or byte count.
+    #[error("{camera}: {detail}")]
+    Image {
+        /// The camera (`CAM_F0`, ...) or `image`.
+        camera: String,
+        /// Its size and what was expected.
+        detail: String,
+    },
+
+    /// A frame with another number of camera images than its input takes.
+    #[error("{given} camera images given; the {input} input takes {expected}")]
+    CameraCount {
+        /// The input kind (`three cameras`, `panorama`, ...).
+        input: String,
+        /// Images handed over.
+        given: usize,
+        /// Images it takes.
+        expected: usize,
+    },
+
+    /// A panoramic rotation beyond the panorama.
+    #[error("rotation {angle_deg} deg moves the window outside the panorama; |angle| must be at most {max_deg:.2} deg")]
+    RotationOutOfRange {
+        /// The angle asked for.
+        angle_deg: f64,
+        /// The largest the panorama allows.
+        max_deg: f64,
+    },
+
+    /// A name (backend, adapter class, size) that is not one of those accepted.
+    #[error("'{value}' is not a valid {what}: expected {expected}")]
+    UnknownName {
+        /// What was being named.
+        what: &'static str,
+        /// What was given.
+        value: String,
+        /// What is accepted.
+        expected: &'static str,
+    },
+
+    /// The adapter lacks a feature the call needs.
+    #[error("the adapter has no {0}")]
+    MissingFeature(&'static str),
+
+    /// A call the planner or engine cannot take in its state or configuration (the caller's
+    /// mistake, not the input's), with the reason.
+    #[error("{0}")]
+    Usage(String),
 
     /// Reading or writing a stream that has no path (standard output, a pipe) failed: the
     /// system's error, not the input's fault.
@@ -122,6 +207,40 @@ pub enum Error {
         doing: String,
         /// The system's error.
         source: std::io::Error,
+    },
+}
+
+/// Why an ego status is refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StatusError {
+    /// A value is NaN or infinite.
+    #[error("ego status has a non-finite value: {0}")]
+    NonFinite(String),
+    /// The driving command is not one-hot.
+    #[error("driving command {command:?} is not one-hot (one of [left, straight, right, unknown] is 1, the rest 0); --allow-any-command plans it anyway")]
+    CommandNotOneHot {
+        /// The command given.
+        command: [f32; 4],
+    },
+    /// The speed is beyond the plausible.
+    #[error("velocity {velocity:?} is {speed:.1} m/s, beyond {max} m/s; --no-status-check plans it anyway")]
+    Speed {
+        /// The velocity given.
+        velocity: [f32; 2],
+        /// Its norm.
+        speed: f32,
+        /// The largest accepted.
+        max: f32,
+    },
+    /// The acceleration is beyond the plausible.
+    #[error("acceleration {acceleration:?} is {norm:.1} m/s², beyond {max} m/s²; --no-status-check plans it anyway")]
+    Acceleration {
+        /// The acceleration given.
+        acceleration: [f32; 2],
+        /// Its norm.
+        norm: f32,
+        /// The largest accepted.
+        max: f32,
     },
 }
 

@@ -87,7 +87,7 @@ pub mod model;
 mod size;
 
 pub use camera::CameraTextures;
-pub use error::{Error, Result};
+pub use error::{Error, Result, StatusError};
 pub use gpu::{AdapterClass, BackendChoice, Engine, EngineOptions, GpuTensor, Precision};
 pub use model::{
     EgoStatus, Frame, FrameImages, PendingPlans, Plan, PlanLayout, Planner, PlannerOptions,

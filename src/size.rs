@@ -38,7 +38,11 @@ impl FromStr for Size {
     type Err = Error;
 
     fn from_str(s: &str) -> Result<Self, Error> {
-        let bad = || Error::Input(format!("'{s}' is not WxH (for example 2048x512)"));
+        let bad = || Error::UnknownName {
+            what: "size",
+            value: s.to_string(),
+            expected: "WxH (for example 2048x512)",
+        };
         let lower = s.to_ascii_lowercase();
         let (w, h) = lower.split_once('x').ok_or_else(bad)?;
         match (w.trim().parse(), h.trim().parse()) {

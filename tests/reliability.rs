@@ -603,11 +603,12 @@ fn clear_errors_for_wrong_settings() {
     assert_eq!(o.status.code(), Some(2));
     let err = &error_lines(&o)[0];
     assert!(
-        err.contains("the largest batch its binding limits allow is"),
+        err.contains("batch of 1000 frames does not fit")
+            && err.contains("the largest that does is"),
         "{err}"
     );
     let fits: usize = err
-        .rsplit("allow is ")
+        .rsplit("that does is ")
         .next()
         .and_then(|s| s.split_whitespace().next())
         .and_then(|n| n.parse().ok())

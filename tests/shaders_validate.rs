@@ -339,13 +339,7 @@ fn the_uniform_comparison_catches_swaps() {
             "    out_batch: u32,",
             "    in_batch: u32,",
         ),
-        (
-            "retyped",
-            "    _pad1: u32,",
-            "    _pad1: f32,",
-            "",
-            "",
-        ),
+        ("retyped", "    _pad1: u32,", "    _pad1: f32,", "", ""),
         ("read padding", "    _pad0: u32,", "    pad0: u32,", "", ""),
     ];
     for (what, a, a2, b, b2) in mutants {

@@ -24,13 +24,28 @@ const DEMO: &[u8] = include_bytes!("../../weights/demo.safetensors");
 
 /// The error's kind (which Python exception it becomes) and its message, as the CLI prints it.
 fn to_py(e: Error) -> PyErr {
-    let kind = match &e {
-        Error::Input(_) | Error::Shape { .. } | Error::Texture { .. } => "input",
+    NativeError::new_err((kind_of(&e), e.to_string()))
+}
+
+/// Which Python exception an error becomes: a frame's or a batch's error is its cause's kind.
+fn kind_of(e: &Error) -> &'static str {
+    match e {
+        Error::Frame { source, .. } => kind_of(source),
+        Error::Batch(cause) => kind_of(cause),
+        Error::Shape { .. }
+        | Error::Texture { .. }
+        | Error::Status(_)
+        | Error::Image { .. }
+        | Error::CameraCount { .. }
+        | Error::FrameCount { .. }
+        | Error::BatchTooLarge { .. }
+        | Error::RotationOutOfRange { .. }
+        | Error::UnknownName { .. }
+        | Error::Usage(_) => "input",
         Error::File { .. } | Error::Io { .. } => "file",
         Error::Weights { .. } | Error::Tensor { .. } => "weights",
         _ => "gpu",
-    };
-    NativeError::new_err((kind, e.to_string()))
+    }
 }
 
 fn input_error(message: String) -> PyErr {

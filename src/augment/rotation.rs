@@ -27,11 +27,10 @@ pub fn max_angle_deg() -> f64 {
 pub fn window_start(theta_deg: f64) -> Result<usize> {
     let start = CENTRED_WINDOW as i64 - window_offset(theta_deg);
     if !theta_deg.is_finite() || start < 0 || start as usize + WINDOW_WIDTH > PANORAMA_WIDTH {
-        return Err(Error::Input(format!(
-            "rotation {theta_deg} deg moves the {WINDOW_WIDTH}-pixel window outside the \
-             {PANORAMA_WIDTH}-pixel panorama; |angle| must be at most {:.2} deg",
-            max_angle_deg()
-        )));
+        return Err(Error::RotationOutOfRange {
+            angle_deg: theta_deg,
+            max_deg: max_angle_deg(),
+        });
     }
     Ok(start as usize)
 }

@@ -44,6 +44,6 @@ impl RotatedViews {
             .flat_map(|p| p[..3].iter().map(|v| (v * 255.0).round() as u8))
             .collect();
         RgbImage::new(self.size.width, self.size.height, rgb)
-            .map_err(|e| Error::Input(format!("rotated view: {e}")))
+            .map_err(|e| Error::Usage(format!("rotated view: {e}")))
     }
 }

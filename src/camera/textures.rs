@@ -186,8 +186,10 @@ impl TextureInputs {
         let stride = params_bytes.next_multiple_of(align);
         let mut uniforms = vec![0u8; (stride * frames.len() as u64) as usize];
         for (slot, frame) in frames.iter().enumerate() {
-            self.validate(frame)
-                .map_err(|e| Error::Input(format!("frame {slot}: {e}")))?;
+            self.validate(frame).map_err(|e| Error::Frame {
+                index: slot,
+                source: Box::new(e),
+            })?;
             let srgb: Vec<bool> = frame
                 .textures()
                 .iter()

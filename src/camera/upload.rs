@@ -135,21 +135,19 @@ impl CameraUpload {
     pub fn upload(&self, engine: &Engine, images: &[&[u8]]) -> Result<()> {
         let names = self.kind.names();
         if images.len() != names.len() {
-            return Err(Error::Input(format!(
-                "{} images given; the {} input takes {}",
-                images.len(),
-                self.kind.label(),
-                names.len()
-            )));
+            return Err(Error::CameraCount {
+                input: self.kind.label().to_string(),
+                given: images.len(),
+                expected: names.len(),
+            });
         }
         let each = self.image.pixels() * 3;
         for (i, (name, img)) in names.iter().zip(images).enumerate() {
             if img.len() != each {
-                return Err(Error::Input(format!(
-                    "{name} has {} bytes; a {} RGB image has {each}",
-                    img.len(),
-                    self.image
-                )));
+                return Err(Error::Image {
+                    camera: name.to_string(),
+                    detail: format!("{} bytes; a {} RGB image has {each}", img.len(), self.image),
+                });
             }
             let offset = (i * each) as u64;
             if img.len().is_multiple_of(4) {
@@ -167,7 +165,7 @@ impl CameraUpload {
     /// Moves a panorama's window to start at panorama column `window_start`.
     pub fn shift(&mut self, engine: &Engine, window_start: usize) -> Result<()> {
         if self.kind != InputKind::Panorama {
-            return Err(Error::Input(format!(
+            return Err(Error::Usage(format!(
                 "only a panorama input has a window to shift, not the {} input",
                 self.kind.label()
             )));

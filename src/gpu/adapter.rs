@@ -28,9 +28,11 @@ impl std::str::FromStr for BackendChoice {
             "dx12" | "d3d12" => Self::Dx12,
             "gl" | "gles" | "opengl" => Self::Gl,
             other => {
-                return Err(Error::Input(format!(
-                    "unknown backend '{other}': expected auto, vulkan, metal, dx12 or gl"
-                )))
+                return Err(Error::UnknownName {
+                    what: "backend",
+                    value: other.to_string(),
+                    expected: "auto, vulkan, metal, dx12 or gl",
+                })
             }
         })
     }

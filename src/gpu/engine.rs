@@ -194,7 +194,7 @@ impl Engine {
     /// Choices the device lacks the features or limits for fail when a kernel needs them.
     pub fn with_tuning(mut self, tuning: Tuning) -> Result<Self> {
         if self.bytes_allocated() != 0 || self.pipeline_count() != 0 {
-            return Err(Error::Input(
+            return Err(Error::Usage(
                 "the engine's tuning can only change before any tensor or pipeline is made on it"
                     .into(),
             ));
@@ -213,7 +213,7 @@ impl Engine {
                 });
                 Ok(self)
             }
-            None => Err(Error::Input(
+            None => Err(Error::Usage(
                 "the engine's tuning can only change before it is cloned".into(),
             )),
         }
@@ -224,7 +224,7 @@ impl Engine {
     /// them.
     pub fn with_autotune(mut self, mode: AutotuneMode, dir: Option<&Path>) -> Result<Self> {
         if self.pipeline_count() != 0 {
-            return Err(Error::Input(
+            return Err(Error::Usage(
                 "measured kernel choices can only be set before any pipeline is made".into(),
             ));
         }
@@ -235,7 +235,7 @@ impl Engine {
                 inner.autotune = table;
                 Ok(self)
             }
-            None => Err(Error::Input(
+            None => Err(Error::Usage(
                 "measured kernel choices can only be set before the engine is cloned".into(),
             )),
         }

@@ -50,9 +50,11 @@ impl std::str::FromStr for AdapterClass {
             "software" | "swiftshader" => Self::Software,
             "gpu" => Self::Gpu,
             other => {
-                return Err(Error::Input(format!(
-                    "unknown adapter class '{other}': expected llvmpipe, software or gpu"
-                )))
+                return Err(Error::UnknownName {
+                    what: "adapter class",
+                    value: other.to_string(),
+                    expected: "llvmpipe, software or gpu",
+                })
             }
         })
     }

@@ -267,10 +267,14 @@ pub fn load_panorama(entry: &FrameEntry, angle_deg: f64) -> Result<Frame> {
         )?;
         cams.push(img);
     }
-    let cameras: Box<[RgbImage; 5]> = cams
-        .into_boxed_slice()
-        .try_into()
-        .map_err(|_| Error::Input("five cameras expected".into()))?;
+    let cameras: Box<[RgbImage; 5]> =
+        cams.into_boxed_slice()
+            .try_into()
+            .map_err(|c: Box<[RgbImage]>| Error::CameraCount {
+                input: "panorama".into(),
+                given: c.len(),
+                expected: 5,
+            })?;
     Ok(Frame {
         images: FrameImages::Panorama { cameras, angle_deg },
         status,

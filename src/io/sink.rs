@@ -113,7 +113,7 @@ impl Sink {
     pub fn open(target: Option<&Path>, resume: bool) -> Result<Sink> {
         let Some(target) = target.filter(|t| t.as_os_str() != "-") else {
             if resume {
-                return Err(Error::Input(
+                return Err(Error::Usage(
                     "--resume needs an output file to continue".into(),
                 ));
             }

@@ -2,7 +2,7 @@
 #![deny(missing_docs)]
 
 use crate::camera::InputKind;
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, StatusError};
 
 /// An 8-bit RGB image, rows packed.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -19,11 +19,14 @@ impl RgbImage {
     /// An image of `width x height` over `data`, which must hold exactly its bytes.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
         if data.len() != width * height * 3 {
-            return Err(Error::Input(format!(
-                "image of {width}x{height} needs {} bytes of RGB, got {}",
-                width * height * 3,
-                data.len()
-            )));
+            return Err(Error::Image {
+                camera: "image".into(),
+                detail: format!(
+                    "{width}x{height} needs {} bytes of RGB, got {}",
+                    width * height * 3,
+                    data.len()
+                ),
+            });
         }
         Ok(Self {
             width,
@@ -118,35 +121,30 @@ impl EgoStatus {
     /// Checks the values are finite, and what `check` asks for.
     pub fn validate(&self, check: StatusCheck) -> Result<()> {
         if self.to_features().iter().any(|v| !v.is_finite()) {
-            return Err(Error::Input(format!(
-                "ego status has a non-finite value: {self:?}"
-            )));
+            return Err(StatusError::NonFinite(format!("{self:?}")).into());
         }
         let c = self.driving_command;
         let one_hot =
             c.iter().filter(|&&v| v == 1.0).count() == 1 && c.iter().all(|&v| v == 0.0 || v == 1.0);
         if check.one_hot && !one_hot {
-            return Err(Error::Input(format!(
-                "driving command {c:?} is not one-hot (one of [left, straight, right, unknown] \
-                 is 1, the rest 0); --allow-any-command plans it anyway"
-            )));
+            return Err(StatusError::CommandNotOneHot { command: c }.into());
         }
         let norm = |v: [f32; 2]| v[0].hypot(v[1]);
         if check.physical && norm(self.velocity) > Self::MAX_SPEED {
-            return Err(Error::Input(format!(
-                "velocity {:?} is {:.1} m/s, beyond {} m/s; --no-status-check plans it anyway",
-                self.velocity,
-                norm(self.velocity),
-                Self::MAX_SPEED
-            )));
+            return Err(StatusError::Speed {
+                velocity: self.velocity,
+                speed: norm(self.velocity),
+                max: Self::MAX_SPEED,
+            }
+            .into());
         }
         if check.physical && norm(self.acceleration) > Self::MAX_ACCELERATION {
-            return Err(Error::Input(format!(
-                "acceleration {:?} is {:.1} m/s², beyond {} m/s²; --no-status-check plans it anyway",
-                self.acceleration,
-                norm(self.acceleration),
-                Self::MAX_ACCELERATION
-            )));
+            return Err(StatusError::Acceleration {
+                acceleration: self.acceleration,
+                norm: norm(self.acceleration),
+                max: Self::MAX_ACCELERATION,
+            }
+            .into());
         }
         Ok(())
     }

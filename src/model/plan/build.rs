@@ -90,7 +90,7 @@ type Stages = (
 
 fn record(ctx: &mut Ctx<'_>, opts: &PlannerOptions) -> Result<Stages> {
     if !opts.cache_vocabulary && ctx.batch != 1 {
-        return Err(Error::Input(
+        return Err(Error::Usage(
             "an uncached vocabulary branch needs batch 1".into(),
         ));
     }

@@ -79,7 +79,7 @@ impl Inputs {
     pub fn textures(&self) -> Result<&TextureInputs> {
         self.textures
             .as_ref()
-            .ok_or_else(|| Error::Input("a plan sized without memory reads no textures".into()))
+            .ok_or_else(|| Error::Usage("a plan sized without memory reads no textures".into()))
     }
 
     /// Checks one frame of textures against what the planner can take.
@@ -106,10 +106,10 @@ impl Inputs {
                     InputKind::Stitched => "the model takes",
                     InputKind::Panorama => "the panorama needs",
                 };
-                return Err(Error::Input(format!(
-                    "{name} is {}x{}; {needs} {want} RGB",
-                    img.width, img.height
-                )));
+                return Err(Error::Image {
+                    camera: name.to_string(),
+                    detail: format!("{}x{}; {needs} {want} RGB", img.width, img.height),
+                });
             }
         }
         if let FrameImages::Panorama { angle_deg, .. } = &frame.images {
@@ -132,7 +132,7 @@ impl Locked<'_> {
             .slots
             .get_mut(slot)
             .and_then(|s| s.get_mut(kind.index()))
-            .ok_or_else(|| Error::Input(format!("no input slot {slot}")))?;
+            .ok_or_else(|| Error::Usage(format!("no input slot {slot}")))?;
         let bytes: Vec<&[u8]> = frame
             .images
             .images()

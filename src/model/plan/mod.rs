@@ -178,10 +178,19 @@ impl Planner {
 
     fn from_weights(engine: &Engine, file: &WeightFile, opts: &PlannerOptions) -> Result<Self> {
         let batch = opts.batch;
-        if batch == 0 || batch > MAX_BATCH {
-            return Err(Error::Input(format!(
-                "a batch of {batch} frames: use 1 to {MAX_BATCH} (the adapter's limits may allow fewer)"
+        if batch == 0 {
+            return Err(Error::Usage(format!(
+                "a batch of 0 frames: use 1 to {MAX_BATCH}"
             )));
+        }
+        if batch > MAX_BATCH {
+            return Err(Error::BatchTooLarge {
+                requested: batch,
+                largest: MAX_BATCH,
+                reason: format!(
+                    "a planner batches 1 to {MAX_BATCH} frames (the adapter's limits may allow fewer)"
+                ),
+            });
         }
         let config = resolve_config(file, &opts.overrides)?;
         let allocated_before = engine.bytes_allocated();
@@ -202,9 +211,11 @@ impl Planner {
         let plan = match build::build(engine, &config, &graph, batch, opts) {
             Err(e @ Error::BindingTooLarge { .. }) if batch > 1 => {
                 let fits = build::largest_batch(engine, &config, &graph, batch, opts);
-                return Err(Error::Input(format!(
-                    "batch {batch} does not fit this adapter ({e}); the largest batch its binding limits allow is {fits} (its memory not counted)"
-                )));
+                return Err(Error::BatchTooLarge {
+                    requested: batch,
+                    largest: fits,
+                    reason: format!("{e} (the adapter's memory not counted)"),
+                });
             }
             plan => plan?,
         };
@@ -285,8 +296,10 @@ impl Planner {
 
     fn validate_all(&self, frames: &[Frame]) -> Result<()> {
         for (i, f) in frames.iter().enumerate() {
-            self.validate(f)
-                .map_err(|e| Error::Input(format!("frame {i}: {e}")))?;
+            self.validate(f).map_err(|e| Error::Frame {
+                index: i,
+                source: Box::new(e),
+            })?;
         }
         Ok(())
     }
@@ -315,9 +328,9 @@ impl Planner {
         let mut plans = match self.plan(&valid) {
             Ok(p) => p.into_iter().map(Ok).collect::<Vec<_>>().into_iter(),
             Err(e) => {
-                let msg = e.to_string();
+                let cause = std::sync::Arc::new(e);
                 (0..valid.len())
-                    .map(|_| Err(Error::Input(msg.clone())))
+                    .map(|_| Err(Error::Batch(cause.clone())))
                     .collect::<Vec<_>>()
                     .into_iter()
             }
@@ -325,9 +338,11 @@ impl Planner {
         checked
             .into_iter()
             .map(|c| match c {
-                Ok(()) => plans
-                    .next()
-                    .unwrap_or_else(|| Err(Error::Input("missing plan".into()))),
+                Ok(()) => plans.next().unwrap_or_else(|| {
+                    Err(Error::Readback(
+                        "a batch returned fewer plans than it had frames".into(),
+                    ))
+                }),
                 Err(e) => Err(e),
             })
             .collect()
@@ -339,7 +354,7 @@ impl Planner {
         self.validate_all(frames)?;
         let mut prof =
             Profiler::with_copies(&self.engine, (self.dispatch_count() + self.batch) as u32)
-                .ok_or_else(|| Error::Input("the adapter has no timestamp queries".into()))?;
+                .ok_or(Error::MissingFeature("timestamp queries"))?;
         let (mut plans, mut timings) = (Vec::new(), Vec::new());
         for chunk in frames.chunks(self.batch) {
             let source = Source::Frames(chunk);
@@ -390,7 +405,7 @@ impl Planner {
         let n = statuses.len();
         let shape = [n, size.height, size.width, 4];
         if input.shape() != shape {
-            return Err(Error::Input(format!(
+            return Err(Error::Usage(format!(
                 "GPU input has shape {:?}; expected {shape:?} for {n} status entries",
                 input.shape()
             )));
@@ -400,7 +415,7 @@ impl Planner {
         }
         let buffer = input.buffer()?;
         if !buffer.usage().contains(wgpu::BufferUsages::COPY_SRC) {
-            return Err(Error::Input(format!(
+            return Err(Error::Usage(format!(
                 "the GPU input buffer has usage {:?}; copying it into the planner needs COPY_SRC",
                 buffer.usage()
             )));
@@ -428,7 +443,7 @@ impl Planner {
         // Not between another host batch's uploads and its submit.
         let _run = self.plan.inputs.lock();
         let t = self.plan.intermediate(what).ok_or_else(|| {
-            Error::Input(format!(
+            Error::Usage(format!(
                 "{what:?} needs PlannerOptions::refine_all_layers (and a layer below {})",
                 self.config.refinement_layers
             ))

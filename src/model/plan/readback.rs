@@ -45,7 +45,7 @@ impl Readback {
                 return Ok(slot);
             }
             if !block {
-                return Err(Error::Input(format!(
+                return Err(Error::Usage(format!(
                     "{IN_FLIGHT} batches are already recorded and not read back; read one first"
                 )));
             }

@@ -265,10 +265,10 @@ impl Planner {
 
     pub(super) fn check_count(&self, frames: usize) -> Result<()> {
         if frames == 0 || frames > self.batch {
-            return Err(Error::Input(format!(
-                "{frames} frames given; a batch takes 1 to {}",
-                self.batch
-            )));
+            return Err(Error::FrameCount {
+                given: frames,
+                batch: self.batch,
+            });
         }
         Ok(())
     }
@@ -279,7 +279,10 @@ impl Planner {
             self.plan
                 .inputs
                 .validate_textures(&f.images, self.status_check, &f.status)
-                .map_err(|e| Error::Input(format!("frame {i}: {e}")))?;
+                .map_err(|e| Error::Frame {
+                    index: i,
+                    source: Box::new(e),
+                })?;
         }
         Ok(())
     }
