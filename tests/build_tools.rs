@@ -40,20 +40,27 @@ fn default_build_needs_no_cmake() {
     );
 }
 
-/// The lock files list the packages of every target (cargo tree above sees this host's only):
-/// none of them may be the cmake crate, for the library, the Python package or the web page.
+/// The workspace's one lock file lists the packages of every member and target (cargo tree
+/// above sees this host's only): none may be the cmake crate, for the library, the Python
+/// package, the web page or the fuzz targets. No member keeps a lock file of its own.
 #[test]
 fn no_lock_file_holds_the_cmake_crate() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    for lock in ["Cargo.lock", "python/Cargo.lock", "web/Cargo.lock"] {
-        let text = std::fs::read_to_string(root.join(lock)).expect("a committed lock file");
+    for member in ["python", "web", "fuzz"] {
         assert!(
-            text.contains("[[package]]"),
-            "{lock} is not a Cargo lock file"
-        );
-        assert!(
-            !text.lines().any(|l| l.trim() == r#"name = "cmake""#),
-            "{lock} holds the cmake crate: a build step needs cmake again"
+            !root.join(member).join("Cargo.lock").exists(),
+            "{member}/Cargo.lock: the members share the workspace's lock file"
         );
     }
+    let text = std::fs::read_to_string(root.join("Cargo.lock")).expect("a committed lock file");
+    for member in ["dsup-wgpu-python", "dsup-wgpu-web", "dsup-wgpu-fuzz"] {
+        assert!(
+            text.contains(&format!("name = \"{member}\"")),
+            "Cargo.lock does not lock {member}: is it still a workspace member?"
+        );
+    }
+    assert!(
+        !text.lines().any(|l| l.trim() == r#"name = "cmake""#),
+        "Cargo.lock holds the cmake crate: a build step needs cmake again"
+    );
 }

@@ -15,10 +15,11 @@ if [ "$have" != "$pinned" ]; then
     echo "tools/build_web.sh: needs wasm-bindgen $pinned (found '${have:-none}'): cargo install wasm-bindgen-cli --version $pinned" >&2
     exit 1
 fi
-(cd web && cargo build --release --target wasm32-unknown-unknown --lib)
+# The workspace's target folder; the wasm-release profile leaves out debug information.
+(cd web && cargo build --profile wasm-release --target wasm32-unknown-unknown --lib)
 rm -rf web/pkg
 wasm-bindgen --target web --no-typescript --out-dir web/pkg \
-    web/target/wasm32-unknown-unknown/release/dsup_wgpu_web.wasm
+    target/wasm32-unknown-unknown/wasm-release/dsup_wgpu_web.wasm
 mkdir -p web/pkg/sample
 cp examples/frames/0002/CAM_L0.jpg examples/frames/0002/CAM_F0.jpg \
     examples/frames/0002/CAM_R0.jpg examples/frames/0002/ego.json web/pkg/sample/

@@ -10,6 +10,6 @@ venv="${DSUP_PYTHON_VENV:-target/python-venv}"
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
 "$venv/bin/pip" install -q --upgrade pip
 "$venv/bin/pip" install -q maturin pytest numpy pillow "ray[data]" hydra-core
-# The bindings' own target folder: the same crate graph, built once more as a Python module.
-CARGO_TARGET_DIR="$PWD/target/python" "$venv/bin/pip" install -q ./python
+# The workspace's target folder: the dependencies `cargo test --release` built are reused.
+"$venv/bin/pip" install -q ./python
 "$venv/bin/python" -m pytest -q python/tests

@@ -26,5 +26,5 @@ tools/build_web.sh
 # The runner reads web/webdriver.json (Chromium's flags: headless, WebGPU on) from the
 # working directory.
 (cd web && CHROMEDRIVER="$chromedriver" WASM_BINDGEN_TEST_TIMEOUT=900 \
-    cargo test --release --target wasm32-unknown-unknown)
+    cargo test --profile wasm-release --target wasm32-unknown-unknown)
 python3 tools/web_page_test.py --chromedriver "$chromedriver"
