@@ -8,9 +8,6 @@
 // (i % MIRROR_WIDTH, i / MIRROR_WIDTH), src/gpu/tensor.rs); pixels outside the image are zero (padding 1).
 // Output: V as XI = (m + 2)^2 matrices [tiles, C], element xi = (m + 2) * row + col of the
 // transformed patch, so that the product with the transformed weights is XI independent GEMMs.
-// With V_TEXTURE V exists only as its texture mirror, which the GEMM reads: stored there
-// directly, nothing is copied from a buffer into it (not used by the ResNet: on llvmpipe these
-// stores cost more than the copy).
 
 struct Params {
     h: u32,
@@ -24,21 +21,18 @@ struct Params {
 }
 
 const STORAGE: bool = false; // spec
-const V_TEXTURE: bool = false; // spec
 
 const MIRROR_MASK: u32 = host;
 const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
-// if !V_TEXTURE
+// V keeps a buffer even where the GEMM reads it through its mirror: storing it as texels made
+// this transform 40% slower on llvmpipe, more than the mirror's copy costs.
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
 
 fn store_v(i: u32, value: vec4<f32>) {
     v[i] = value;
 }
-// else
-// mirror_store 2 v_tex store_v
-// end if
 
 fn pixel(base: u32, y: i32, x: i32, c: u32) -> vec4<f32> {
     let inside = y >= 0 && y < i32(p.h) && x >= 0 && x < i32(p.w);

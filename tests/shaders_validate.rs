@@ -219,9 +219,8 @@ fn mirror_bindings_follow_the_reads() {
     // GEMM (2 bindings), conv (2), attention (3), LayerNorm (4 + 2), pooling, the stem and the
     // Winograd transforms, each for two storage modes.
     assert!(storage_bindings >= 2 * 16, "{storage_bindings}");
-    // The two GEMMs storing C and the two input transforms (F(4x4), F(2x2)) storing V, in all
-    // three read modes.
-    assert_eq!(stored_bindings, 4 * 3);
+    // The two GEMMs storing C, in all three read modes.
+    assert_eq!(stored_bindings, 2 * 3);
 }
 
 /// The words of a WGSL struct in order: (byte offset, scalar, member name); vector and array

@@ -66,12 +66,10 @@ pub const ALL: &[&Kernel] = &[
     &winograd::INPUT,
     &winograd::OUTPUT,
     &winograd::INPUT_STORAGE,
-    &winograd::INPUT_TO_TEXTURE,
     &winograd::OUTPUT_STORAGE,
     &winograd::INPUT_F2,
     &winograd::OUTPUT_F2,
     &winograd::INPUT_STORAGE_F2,
-    &winograd::INPUT_TO_TEXTURE_F2,
     &winograd::OUTPUT_STORAGE_F2,
 ];
 

@@ -46,11 +46,9 @@ impl WinogradTile {
     }
 }
 
-/// One tile's transforms: the input side reading mirrors, storing V as a texture, reading
-/// storage buffers; the output side reading mirrors and storage buffers.
+/// One tile's transforms: each side reading mirrors or storage buffers.
 struct TileKernels {
     input: &'static Kernel,
-    input_to_texture: &'static Kernel,
     input_storage: &'static Kernel,
     output: &'static Kernel,
     output_storage: &'static Kernel,
@@ -58,7 +56,6 @@ struct TileKernels {
 
 const F4X4: TileKernels = TileKernels {
     input: &INPUT,
-    input_to_texture: &INPUT_TO_TEXTURE,
     input_storage: &INPUT_STORAGE,
     output: &OUTPUT,
     output_storage: &OUTPUT_STORAGE,
@@ -66,7 +63,6 @@ const F4X4: TileKernels = TileKernels {
 
 const F2X2: TileKernels = TileKernels {
     input: &INPUT_F2,
-    input_to_texture: &INPUT_TO_TEXTURE_F2,
     input_storage: &INPUT_STORAGE_F2,
     output: &OUTPUT_F2,
     output_storage: &OUTPUT_STORAGE_F2,
@@ -98,33 +94,14 @@ pub(crate) const INPUT: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Texture, Access::ReadWrite],
     params: UniformLayout::of::<InputParams>(),
     host: &[],
-    spec: &[
-        ("STORAGE", Literal::Bool(false)),
-        ("V_TEXTURE", Literal::Bool(false)),
-    ],
-};
-
-/// The input transform storing V into its texture-only mirror (V_TEXTURE = 1), which the GEMM
-/// reads: no copy from a buffer. The ResNet keeps V in a buffer (on llvmpipe these texel
-/// stores cost more than the copy); tests run this variant.
-pub(crate) const INPUT_TO_TEXTURE: Kernel = Kernel {
-    name: "winograd_in_to_texture",
-    bindings: &[Access::Uniform, Access::Texture, Access::TextureStore],
-    spec: &[
-        ("STORAGE", Literal::Bool(false)),
-        ("V_TEXTURE", Literal::Bool(true)),
-    ],
-    ..INPUT
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 
 /// The input transform reading its input from its storage buffer (GPUs).
 pub(crate) const INPUT_STORAGE: Kernel = Kernel {
     name: "winograd_in_storage",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
-    spec: &[
-        ("STORAGE", Literal::Bool(true)),
-        ("V_TEXTURE", Literal::Bool(false)),
-    ],
+    spec: &[("STORAGE", Literal::Bool(true))],
     ..INPUT
 };
 
@@ -162,12 +139,6 @@ pub(crate) const INPUT_F2: Kernel = Kernel {
     name: "winograd2_in",
     source: input_source!("f2"),
     ..INPUT
-};
-
-pub(crate) const INPUT_TO_TEXTURE_F2: Kernel = Kernel {
-    name: "winograd2_in_to_texture",
-    source: input_source!("f2"),
-    ..INPUT_TO_TEXTURE
 };
 
 pub(crate) const INPUT_STORAGE_F2: Kernel = Kernel {
@@ -298,14 +269,17 @@ impl Winograd3x3 {
         if let Some(r) = residual {
             require_len("winograd residual", r, pixels * self.out_c)?;
         }
-        // Scratch that exists only as textures (llvmpipe) is stored into and read as textures:
-        // the GEMM and both transforms must then read through mirrors.
-        let v_texture = scratch.v.is_texture_only();
+        // Products that exist only as textures (llvmpipe) are stored into and read as textures:
+        // the GEMM and the output transform must then read through mirrors. The transformed
+        // input always has a buffer, which its transform stores into.
+        require(!scratch.v.is_texture_only(), what, || {
+            "the transformed input needs a buffer (a texture-only V is not stored into)".into()
+        })?;
         require(
-            !(v_texture || scratch.m.is_texture_only()) || !reads_storage(engine, &[input]),
+            !scratch.m.is_texture_only() || !reads_storage(engine, &[input]),
             what,
             || {
-                "texture-only scratch needs the transforms reading mirrors (not this tuning's storage reads)".into()
+                "texture-only products need the transforms reading mirrors (not this tuning's storage reads)".into()
             },
         )?;
         let tiles_w = w.div_ceil(self.tile.side());
@@ -331,10 +305,10 @@ impl Winograd3x3 {
                 _pad: 0,
             };
             let storage_in = reads_storage(engine, &[input]);
-            let kernel = match (storage_in, v_texture) {
-                (true, _) => kernels.input_storage,
-                (false, false) => kernels.input,
-                (false, true) => kernels.input_to_texture,
+            let kernel = if storage_in {
+                kernels.input_storage
+            } else {
+                kernels.input
             };
             work.push(engine.dispatch(DispatchDesc {
                 kernel,

@@ -145,20 +145,36 @@ fn matches_direct_convolution_on_odd_and_even_sizes() {
     check((1, None), (6, 37), (12, 20), true, 5);
 }
 
-/// The scratch as texture-only tensors, stored into as textures by the input transform (V)
-/// and the GEMM (M) and read as mirrors: the same convolution on both mirror reads, and a
-/// typed error where the tuning reads activations from storage buffers.
+/// The products (M) as a texture-only tensor, stored into as textures by the GEMM and read as
+/// mirrors by the output transform (llvmpipe's ResNet): the same convolution on both mirror
+/// reads; a typed error where the tuning reads activations from storage buffers, and for a
+/// texture-only transformed input (V), which its transform does not store into.
 #[test]
 fn texture_only_scratch_is_stored_into_and_read_as_textures() {
     for e in [crate::common::engine(), crate::common::sampled_engine()] {
-        for (tile, textures) in TILES.into_iter().flat_map(|tile| {
-            [(false, true), (true, false), (true, true)].map(|textures| (tile, textures))
-        }) {
-            check_on(e, tile, (1, None), (7, 9), (8, 12), true, 8, textures);
-            check_on(e, tile, (3, Some(2)), (5, 6), (4, 8), false, 9, textures);
+        for tile in TILES {
+            check_on(e, tile, (1, None), (7, 9), (8, 12), true, 8, (false, true));
+            check_on(
+                e,
+                tile,
+                (3, Some(2)),
+                (5, 6),
+                (4, 8),
+                false,
+                9,
+                (false, true),
+            );
         }
     }
-    let e = crate::common::gpu_tuned_engine();
+    // Storage reads cannot feed texture-only products; a texture-only V is never stored into.
+    let err = texture_scratch_error(crate::common::gpu_tuned_engine(), (false, true));
+    assert!(err.contains("texture-only products"), "{err}");
+    let err = texture_scratch_error(crate::common::engine(), (true, false));
+    assert!(err.contains("transformed input needs a buffer"), "{err}");
+}
+
+/// The error of a 4x4 convolution whose scratch V and M are texture-only as `textures` says.
+fn texture_scratch_error(e: &Engine, (v_texture, m_texture): (bool, bool)) -> String {
     let wino = Winograd3x3 {
         tile: WinogradTile::F4x4,
         batch: 1,
@@ -169,13 +185,20 @@ fn texture_only_scratch_is_stored_into_and_read_as_textures() {
         max_images_per_pass: None,
     };
     let (v_len, m_len) = wino.scratch_len(e);
+    let scratch_tensor = |label, len, texture| {
+        if texture {
+            e.texture_tensor(label, &[len]).unwrap()
+        } else {
+            e.tensor(label, &[len]).unwrap()
+        }
+    };
     let x = e.tensor("x", &[64]).unwrap();
     let u = e.tensor("u", &[36 * 16]).unwrap();
     let b = e.tensor("b", &[4]).unwrap();
     let o = e.tensor("o", &[64]).unwrap();
     let scratch = WinogradScratch {
-        v: e.tensor("v", &[v_len]).unwrap(),
-        m: e.texture_tensor("m", &[m_len]).unwrap(),
+        v: scratch_tensor("v", v_len, v_texture),
+        m: scratch_tensor("m", m_len, m_texture),
     };
     let io = WinogradIo {
         conv: ConvIo {
@@ -187,10 +210,10 @@ fn texture_only_scratch_is_stored_into_and_read_as_textures() {
         },
         scratch: &scratch,
     };
-    let err = wino
-        .build(e, io)
-        .expect_err("storage reads cannot feed texture-only scratch");
-    assert!(err.to_string().contains("texture-only scratch"), "{err}");
+    wino.build(e, io)
+        .map(|_| ())
+        .expect_err("texture-only scratch the kernels cannot use")
+        .to_string()
 }
 
 #[test]
