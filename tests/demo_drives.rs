@@ -104,7 +104,7 @@ fn the_demo_model_follows_held_out_roads() {
         kinds.insert(expected);
         total += ade;
     }
-    // Held out, the model turns the road's way in 73% of 300 scenes (README), so one miss in
+    // Held out, the model turns the road's way in 80% of 1500 scenes (README), so one miss in
     // six is allowed; an untrained file gets about a third right.
     assert!(
         right_turns + 1 >= plans.len(),

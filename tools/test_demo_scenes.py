@@ -7,7 +7,9 @@
   1920x1080 renders, byte for byte (noise off, so both see the same pixel values);
 - the ground truth ends on the lane centre and starts at the ego, for straight roads and both
   curve directions, and its turn and the driving command agree with the road;
-- the labels and the imitation target single out candidates near the truth.
+- the labels and the imitation target single out candidates near the truth;
+- the demo vocabulary is mirror-paired: every entry's mirror image follows it, so left and right
+  roads have the same candidates.
 """
 import math
 
@@ -68,6 +70,16 @@ def check_labels_prefer_the_truth():
         assert labels[far][:, [1, 3, 5, 7]].min(1).mean() < 0.2
 
 
+def check_the_demo_vocabulary_is_mirror_paired():
+    from demo_vocabulary import demo_vocabulary, mirror_permutation, mirrored
+    vocab = demo_vocabulary(np.load(scenes_vocab()))
+    assert vocab.shape == (1024, 40, 3) and vocab.dtype == np.float32
+    assert np.array_equal(mirrored(vocab), vocab[mirror_permutation(len(vocab))])
+    heading = np.degrees(vocab[:, -1, 2])
+    assert (heading > 5).sum() == (heading < -5).sum() == 270, ((heading > 5).sum(), (heading < -5).sum())
+    assert len(np.unique(vocab.reshape(len(vocab), -1), axis=0)) == len(vocab)
+
+
 def scenes_vocab():
     import pathlib
     return pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "vocab" / "test_8192_kmeans.npy"
@@ -77,4 +89,5 @@ if __name__ == "__main__":
     check_network_input_is_the_resized_cameras()
     check_truth_follows_the_lane()
     check_labels_prefer_the_truth()
+    check_the_demo_vocabulary_is_mirror_paired()
     print("demo scenes: all checks passed")

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 import demo_scenes as scenes
+from demo_vocabulary import demo_vocabulary
 from make_demo_frames import held_out_scenes
 from make_golden import DECODER_SMALL, DriveSuprim, HEADS, metadata, save_safetensors, state_dict
 
@@ -37,9 +38,6 @@ DEMO = dict(DECODER_SMALL, widths=[8, 16, 32, 64], anchor_rows=4, anchor_cols=16
 TRAIN_SEED, HELD_OUT_SEED = 2026, 777
 
 
-def demo_vocabulary(path):
-    full = np.load(path).astype(np.float32)
-    return np.ascontiguousarray(full[:: full.shape[0] // 1024][:1024])
 
 
 def status_vector(scene):
@@ -203,7 +201,7 @@ def main():
     torch.set_num_threads(2)
     torch.manual_seed(0)
     torch.use_deterministic_algorithms(True)
-    vocab = demo_vocabulary(args.vocab)
+    vocab = demo_vocabulary(np.load(args.vocab))
 
     start = time.time()
     train = make_set(training_scenes(TRAIN_SEED, args.scenes), vocab)
@@ -250,8 +248,8 @@ def main():
     out = pathlib.Path(args.out)
     summary = dict(generator="tools/demo_scenes.py", train_seed=TRAIN_SEED, train_scenes=args.scenes,
                    held_out_seed=HELD_OUT_SEED, held_out_scenes=args.held_out, steps=args.steps, batch=args.batch,
-                   lr=args.lr, train_seconds=round(train_seconds), final_losses=history[-1], held_out=final,
-                   heads=HEADS)
+                   lr=args.lr, vocabulary="tools/demo_vocabulary.py", train_seconds=round(train_seconds),
+                   final_losses=history[-1], held_out=final, heads=HEADS)
     provenance = (f"TRAINED on synthetic road scenes by tools/train_demo.py: {args.scenes} scenes from "
                   f"tools/demo_scenes.py (seed {TRAIN_SEED}), {args.steps} steps of batch {args.batch}; "
                   f"held-out ADE {final['ade']:.2f} m, turn direction {final['turn']:.3f} on {args.held_out} "

@@ -202,8 +202,8 @@ async fn the_gpu_kernels_plan_as_the_native_build() {
 }
 
 /// f16 weight textures (no `shader-f16` on SwiftShader): the same entries; the scores move by
-/// the rounding of the weights (native f16 on lavapipe: 14.0584 / 11.2099 / 13.2997 against
-/// f32's 14.0626 / 11.2269 / 13.2993).
+/// the rounding of the weights (native f16 on lavapipe: 12.7557 / 12.8364 / 12.9014 against
+/// f32's 12.7586 / 12.8335 / 12.9012).
 #[wasm_bindgen_test]
 async fn the_demo_model_with_f16_weights_plans_as_the_native_build() {
     plans_as_the_native_build("f16", None, 5e-3).await;
