@@ -299,7 +299,9 @@ impl Planner {
     }
 
     /// A buffer holding the batch's status rows (zeros past its frames), copied into the
-    /// status tensor by the batch's own commands.
+    /// status tensor by the batch's own commands. Not a `wgpu::util::StagingBelt`: a belt must be
+    /// finished before the submit that reads it and recalled after, and a batch recorded into
+    /// an application's encoder is submitted when the application says, not the planner.
     fn status_rows(&self, statuses: &[EgoStatus]) -> Result<wgpu::Buffer> {
         let mut rows = vec![0.0f32; self.batch * EgoStatus::FEATURES];
         for (row, s) in rows.chunks_mut(EgoStatus::FEATURES).zip(statuses) {
