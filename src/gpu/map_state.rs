@@ -1,8 +1,8 @@
 //! How an asynchronous buffer map stands: the map callback fills it in (on whichever thread polls
 //! the device, or the browser's event loop) and wakes the future or thread waiting on it.
-//! Not a `futures` oneshot channel: a reader also blocks on it with a timeout (between device
-//! polls) and asks again after a timeout, which a oneshot receiver, consumed by its first
-//! completed wait, does not offer.
+//! Not a `futures` oneshot channel: a thread blocks on it with a timeout (between device polls)
+//! and the outcome stays readable by every waiter, while a oneshot hands its value to one
+//! receiver, once, and has no timed blocking wait.
 
 use std::sync::{Arc, Condvar, Mutex};
 use std::task::Waker;
