@@ -78,7 +78,7 @@
 
 pub mod augment;
 pub mod camera;
-pub mod error;
+pub(crate) mod error;
 pub mod files;
 pub mod gpu;
 pub mod io;

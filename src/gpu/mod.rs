@@ -2,7 +2,7 @@
 //! recorded dispatches and timestamp profiling. Nothing here knows about DriveSuprim.
 
 mod adapter;
-pub mod arena;
+pub(crate) mod arena;
 pub mod autotune;
 mod dispatch;
 mod engine;
@@ -17,7 +17,7 @@ mod progress;
 pub mod shader;
 mod tensor;
 mod transfer;
-pub mod tuning;
+pub(crate) mod tuning;
 pub mod uniform;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};

@@ -1,7 +1,7 @@
 //! Files in and out: frame folders, ego status, plan writers, overlays.
 
 pub mod frames;
-pub mod glyphs;
+pub(crate) mod glyphs;
 pub mod jpeg;
 pub mod output;
 pub mod overlay;

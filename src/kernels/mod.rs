@@ -12,7 +12,7 @@ pub mod gather;
 pub mod layernorm;
 pub mod matmul;
 pub mod partial_sums;
-pub mod plan_output;
+pub(crate) mod plan_output;
 pub mod pool;
 pub mod preprocess;
 pub mod scoring;

@@ -3,11 +3,11 @@
 
 pub mod backbone;
 pub mod config;
-pub mod frame;
-pub mod graph;
-pub mod heads;
-pub mod layers;
-pub mod plan;
+pub(crate) mod frame;
+pub(crate) mod graph;
+pub(crate) mod heads;
+pub(crate) mod layers;
+pub(crate) mod plan;
 pub mod weights;
 
 pub use config::{ModelConfig, Overrides, ScoreWeights};
