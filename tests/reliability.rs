@@ -26,6 +26,18 @@ fn lines(path: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// `dsup-wgpu infer INPUT --output OUT EXTRA...`.
+fn infer_into(input: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "infer",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    dsup(&args)
+}
+
 fn partials(dir: &Path) -> Vec<PathBuf> {
     std::fs::read_dir(dir)
         .unwrap()
@@ -91,12 +103,7 @@ fn an_interrupted_run_keeps_every_planned_frame_and_resumes() {
     let dir = scratch("interrupt");
     let input = demo_frames(&dir.join("frames"), 12);
     let reference = dir.join("reference.jsonl");
-    let o = dsup(&[
-        "infer",
-        input.to_str().unwrap(),
-        "--output",
-        reference.to_str().unwrap(),
-    ]);
+    let o = infer_into(&input, &reference, &[]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let want = lines(&reference);
     assert_eq!(want.len(), 36);
@@ -116,13 +123,7 @@ fn an_interrupted_run_keeps_every_planned_frame_and_resumes() {
         assert!(got.len() >= 3 && got.len() < 36, "{} records", got.len());
         assert_eq!(got[..], want[..got.len()], "the records so far, in order");
         assert!(partials(&dir).is_empty(), "the output was put in place");
-        let o = dsup(&[
-            "infer",
-            input.to_str().unwrap(),
-            "--output",
-            out.to_str().unwrap(),
-            "--resume",
-        ]);
+        let o = resume_into(&input, &out);
         assert!(o.status.success(), "{}", text(&o.stderr));
         assert_eq!(lines(&out), want, "resumed");
     }
@@ -132,13 +133,7 @@ fn an_interrupted_run_keeps_every_planned_frame_and_resumes() {
     assert_eq!(o.status.code(), None);
     assert!(!out.exists());
     assert_eq!(partials(&dir).len(), 1);
-    let o = dsup(&[
-        "infer",
-        input.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--resume",
-    ]);
+    let o = resume_into(&input, &out);
     let stderr = text(&o.stderr);
     assert!(
         o.status.success() && stderr.contains("recovered"),
@@ -165,14 +160,11 @@ fn bad_outputs_fail_before_anything_is_planned() {
     ] {
         // A weight file that does not exist: the output's error comes first, so the output was
         // checked before the model (or the adapter) was touched.
-        let o = dsup(&[
-            "infer",
-            "examples/frames",
-            "--output",
-            out.to_str().unwrap(),
-            "--weights",
-            "/no/such/weights.safetensors",
-        ]);
+        let o = infer_into(
+            Path::new("examples/frames"),
+            out,
+            &["--weights", "/no/such/weights.safetensors"],
+        );
         assert_eq!(o.status.code(), Some(2));
         let errors = error_lines(&o);
         assert_eq!(errors.len(), 1, "{}", text(&o.stderr));
@@ -208,14 +200,7 @@ fn long_names_work_and_an_overlay_that_cannot_be_written_keeps_its_plan() {
     copy_frame(&root().join("examples/frames/0002"), &input.join(&long));
     copy_frame(&root().join("examples/frames/0003"), &input.join("c"));
     let overlays = dir.join("overlays");
-    let o = dsup(&[
-        "infer",
-        input.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--overlay",
-        overlays.to_str().unwrap(),
-    ]);
+    let o = infer_into(&input, &out, &["--overlay", overlays.to_str().unwrap()]);
     // The plan is written; the overlay's failure is reported beside it and in the exit status.
     assert_eq!(o.status.code(), Some(1), "{}", text(&o.stderr));
     let got = lines(&out);
@@ -239,12 +224,7 @@ fn special_and_linked_outputs_are_written_in_place() {
     std::fs::write(&real, "old\n").unwrap();
     let link = dir.join("link.jsonl");
     std::os::unix::fs::symlink(&real, &link).unwrap();
-    let o = dsup(&[
-        "infer",
-        "examples/frames",
-        "--output",
-        link.to_str().unwrap(),
-    ]);
+    let o = infer_into(Path::new("examples/frames"), &link, &[]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     assert!(std::fs::symlink_metadata(&link)
         .unwrap()
@@ -269,12 +249,7 @@ fn special_and_linked_outputs_are_written_in_place() {
         std::thread::spawn(move || std::fs::read_to_string(fifo).unwrap())
     };
     std::thread::sleep(Duration::from_millis(100));
-    let o = dsup(&[
-        "infer",
-        "examples/frames",
-        "--output",
-        fifo.to_str().unwrap(),
-    ]);
+    let o = infer_into(Path::new("examples/frames"), &fifo, &[]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     assert_eq!(reader.join().unwrap().lines().count(), 3);
     assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
@@ -295,12 +270,7 @@ fn special_and_linked_outputs_are_written_in_place() {
         let planted = dir.join(format!(".private.jsonl.{pid}.tmp"));
         std::os::unix::fs::symlink(&victim, &planted).unwrap();
     }
-    let o = dsup(&[
-        "infer",
-        "examples/frames",
-        "--output",
-        private.to_str().unwrap(),
-    ]);
+    let o = infer_into(Path::new("examples/frames"), &private, &[]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let meta = std::fs::symlink_metadata(&private).unwrap();
     assert!(meta.is_file());
@@ -860,13 +830,7 @@ fn planned_record_0001() -> String {
 }
 
 fn resume_into(input: &Path, out: &Path) -> std::process::Output {
-    dsup(&[
-        "infer",
-        input.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--resume",
-    ])
+    infer_into(input, out, &["--resume"])
 }
 
 #[test]
@@ -1071,12 +1035,7 @@ fn io_failures_are_not_called_invalid_input_and_replacing_keeps_the_owner() {
         eprintln!("not root: owners cannot be given away; the owner case is skipped");
         return;
     }
-    let o = dsup(&[
-        "infer",
-        "examples/frames",
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let o = infer_into(Path::new("examples/frames"), &out, &[]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let meta = std::fs::metadata(&out).unwrap();
     assert_eq!((meta.uid(), meta.gid()), (nobody, nobody));
@@ -1178,12 +1137,7 @@ fn resume_refuses_records_of_another_model_or_other_options() {
     let dir = scratch("resume-mixed");
     let many = demo_frames(&dir.join("many"), 2);
     let full = dir.join("full.jsonl");
-    let o = dsup(&[
-        "infer",
-        many.to_str().unwrap(),
-        "--output",
-        full.to_str().unwrap(),
-    ]);
+    let o = infer_into(&many, &full, &[]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let records = lines(&full);
     assert!(records.iter().all(|r| r["made_by"]["weights"].is_string()));
