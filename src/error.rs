@@ -132,19 +132,20 @@ pub enum Error {
         batch: usize,
     },
 
-    /// One frame of several cannot be planned.
-    #[error("frame {index}: {source}")]
+    /// One frame of several cannot be planned. The message holds the cause's, so the cause
+    /// is not also its `source()` (a report walking the chain would print it twice).
+    #[error("frame {index}: {cause}")]
     Frame {
         /// Its position among the frames handed over.
         index: usize,
         /// Why.
-        #[source]
-        source: Box<Error>,
+        cause: Box<Error>,
     },
 
-    /// A frame's batch failed as a whole (the GPU, not the frame): every frame of it gets this.
-    #[error("{0}")]
-    Batch(#[source] std::sync::Arc<Error>),
+    /// A frame's batch failed as a whole (the GPU, not the frame): every frame of it gets this,
+    /// shown as the cause itself.
+    #[error(transparent)]
+    Batch(std::sync::Arc<Error>),
 
     /// An ego status the planner refuses.
     #[error(transparent)]

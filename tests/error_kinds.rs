@@ -54,10 +54,21 @@ fn a_bad_frame_is_named_with_its_cause() {
     let engine = engine();
     let planner = load(&engine, 2).expect("the demo model");
     let frames = [frame([5.0, 0.0]), frame([500.0, 0.0])];
-    match planner.plan(&frames) {
-        Err(Error::Frame { index, source }) => {
+    let result = planner.plan(&frames);
+    // A report that walks the error's sources says the cause once.
+    if let Err(e) = &result {
+        let mut report = e.to_string();
+        let mut next = std::error::Error::source(e);
+        while let Some(s) = next {
+            report = format!("{report}: {s}");
+            next = s.source();
+        }
+        assert_eq!(report.matches("velocity").count(), 1, "{report}");
+    }
+    match result {
+        Err(Error::Frame { index, cause }) => {
             assert_eq!(index, 1);
-            match *source {
+            match *cause {
                 Error::Status(StatusError::Speed { speed, max, .. }) => {
                     assert_eq!((speed, max), (500.0, EgoStatus::MAX_SPEED))
                 }

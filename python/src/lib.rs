@@ -30,7 +30,7 @@ fn to_py(e: Error) -> PyErr {
 /// Which Python exception an error becomes: a frame's or a batch's error is its cause's kind.
 fn kind_of(e: &Error) -> &'static str {
     match e {
-        Error::Frame { source, .. } => kind_of(source),
+        Error::Frame { cause, .. } => kind_of(cause),
         Error::Batch(cause) => kind_of(cause),
         Error::Shape { .. }
         | Error::Texture { .. }

@@ -188,7 +188,7 @@ impl TextureInputs {
         for (slot, frame) in frames.iter().enumerate() {
             self.validate(frame).map_err(|e| Error::Frame {
                 index: slot,
-                source: Box::new(e),
+                cause: Box::new(e),
             })?;
             let srgb: Vec<bool> = frame
                 .textures()

@@ -298,7 +298,7 @@ impl Planner {
         for (i, f) in frames.iter().enumerate() {
             self.validate(f).map_err(|e| Error::Frame {
                 index: i,
-                source: Box::new(e),
+                cause: Box::new(e),
             })?;
         }
         Ok(())

@@ -281,7 +281,7 @@ impl Planner {
                 .validate_textures(&f.images, self.status_check, &f.status)
                 .map_err(|e| Error::Frame {
                     index: i,
-                    source: Box::new(e),
+                    cause: Box::new(e),
                 })?;
         }
         Ok(())
