@@ -18,10 +18,33 @@ struct Params {
     r_batch: u32,     // R stride between problems, in floats
     b_stride: u32,   // B row stride, in vec4 (ceil(N / 4), or more)
     partial_stride: u32, // with ROW_PARTIALS: partials per row (grid width in invocations)
+    k1_start: u32,    // with A_PARTS = 3: K where A's second part starts
+    k2_start: u32,    // with A_PARTS = 3: K where A's third part starts
+    a1_stride: u32,   // with A_PARTS = 3: the second part's row stride, in vec4
+    a2_stride: u32,   // with A_PARTS = 3: the third part's row stride, in vec4
     _pad: u32,
 }
 
 const C_TEXTURE: bool = false; // spec
+
+// Where part q of a split A (A_PARTS parts along K) starts and ends, in vec4 of K, and how its
+// rows are laid out; with one part, A's view from the uniform. Only the first part has an
+// offset and a batch stride (split products are single problems).
+fn a_part_k4_start(q: u32) -> u32 {
+    return select(select(p.k2_start, p.k1_start, q == 1u), 0u, q == 0u) / 4u;
+}
+
+fn a_part_k4_end(q: u32, k4: u32) -> u32 {
+    return select(a_part_k4_start(q + 1u), k4, q + 1u == A_PARTS);
+}
+
+fn a_part_stride(q: u32) -> u32 {
+    return select(select(p.a2_stride, p.a1_stride, q == 1u), p.a_stride, q == 0u);
+}
+
+fn a_part_base(q: u32, problem: u32) -> u32 {
+    return select(0u, p.a_offset + problem * p.a_batch, q == 0u);
+}
 
 const FLAG_BIAS: u32 = host;
 const FLAG_RELU: u32 = host;

@@ -18,6 +18,10 @@ struct Params {
     b_stride: u32,    // B row stride for [K, N] layouts, in floats (N, or more when padded)
     _pad1: u32,
     _pad2: u32,
+    _pad3: u32,
+    _pad4: u32,
+    _pad5: u32,
+    _pad6: u32,
 }
 
 const TM: u32 = 4u; // spec

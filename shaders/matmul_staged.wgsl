@@ -20,6 +20,9 @@ enable f16;
 // With STAGE_F16 (SHADER_F16, f16 weights) the tiles are held as f16 (half the workgroup
 // memory and traffic) and each group of four products is summed in f16, the running sums in f32.
 // Inputs beyond f16's range are clamped to +-65504 on staging.
+//
+// With A_PARTS = 3 A is split along K into three tensors, as in matmul_tex.wgsl; each element
+// of an A tile is loaded from the part its column falls in.
 
 const TM: u32 = 4u; // spec
 const TN4: u32 = 1u; // spec
@@ -28,6 +31,8 @@ const WG_Y: u32 = 16u; // spec
 const BK4: u32 = 4u; // spec
 const ROW_PARTIALS: bool = false; // spec
 const STAGE_F16: bool = false; // spec
+const A_PARTS: u32 = 1u; // spec
+const EXTRA_A_PARTS: u32 = A_PARTS - 1u;
 
 const THREADS: u32 = WG_X * WG_Y;
 const TILE_N4: u32 = WG_X * TN4;
@@ -35,6 +40,25 @@ const A_TILE: u32 = WG_Y * TM * BK4;
 const B_TILE: u32 = 4u * BK4 * TILE_N4;
 
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+// if EXTRA_A_PARTS
+@group(0) @binding(6) var<storage, read> a1: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> a2: array<vec4<f32>>;
+// end if
+
+// vec4 kq of row `row` of A for problem `problem`, from whichever part holds it.
+fn load_a(row: u32, kq: u32, problem: u32) -> vec4<f32> {
+    // if EXTRA_A_PARTS
+    let start1 = a_part_k4_start(1u);
+    let start2 = a_part_k4_start(2u);
+    if (kq >= start2) {
+        return a2[row * p.a2_stride + kq - start2];
+    }
+    if (kq >= start1) {
+        return a1[row * p.a1_stride + kq - start1];
+    }
+    // end if
+    return a[a_part_base(0u, problem) + row * p.a_stride + kq];
+}
 
 // if !STAGE_F16
 alias stage4 = vec4<f32>;
@@ -74,7 +98,6 @@ fn main(
     let z = wid.z;
     let tile_row0 = wid.y * WG_Y * TM;
     let tile_col40 = wid.x * TILE_N4;
-    let a0 = p.a_offset + z * p.a_batch;
     let b0 = z * p.b_batch;
     let my_row = lid.y * TM;
     let my_col4 = lid.x * TN4;
@@ -88,7 +111,7 @@ fn main(
         for (var t = li; t < A_TILE; t += THREADS) {
             let row = min(tile_row0 + t / BK4, p.m - 1u);
             let kq = k0 + t % BK4;
-            let v = a[a0 + row * p.a_stride + min(kq, k4 - 1u)];
+            let v = load_a(row, min(kq, k4 - 1u), z);
             a_tile[t] = staged(select(vec4<f32>(0.0), v, kq < k4));
         }
         for (var t = li; t < B_TILE; t += THREADS) {

@@ -22,6 +22,13 @@
 // and a gather for every lane). All invocations of such a workgroup share its rows (WG_Y = 1),
 // so the lanes agree on what they broadcast, and none leaves early, because a broadcast reads
 // every lane. Without it (SG = 1, TMS = TM) each invocation fetches its rows itself.
+//
+// With A_PARTS = 3 (the `_split` kernels) A is the concatenation along K of three tensors that
+// are never concatenated in memory (VoVNet's OSA projection over its block input and its convs'
+// outputs): K columns [0, k1_start) come from the first, [k1_start, k2_start) from the second,
+// the rest from the third, each a packed tensor of its own width (a1_stride, a2_stride) after
+// the first's view. Each part has its own K loop, so one product sums all of K once instead of
+// one accumulating product per part reading and rewriting C.
 
 const TM: u32 = 16u; // spec
 const TN4: u32 = 2u; // spec
@@ -31,8 +38,14 @@ const ROW_PARTIALS: bool = false; // spec
 const SG: u32 = 1u; // spec
 const TMS: u32 = 16u; // spec
 const SHARED: bool = false; // spec
+const A_PARTS: u32 = 1u; // spec
+const EXTRA_A_PARTS: u32 = A_PARTS - 1u;
 
-// mirror 1 a_tex texel_a
+// mirror 1 a_tex texel_a0
+// if EXTRA_A_PARTS
+// mirror 6 a1_tex texel_a1
+// mirror 7 a2_tex texel_a2
+// end if
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(
@@ -54,20 +67,26 @@ fn main(
         return;
     }
     // end if
-    let a0 = p.a_offset + gid.z * p.a_batch;
-    let b0 = gid.z * p.b_batch;
     // unroll r < TMS
-    let a_row{r} = a0 + min(row0 + {r}u * SG + lane, p.m - 1u) * p.a_stride;
+    let m_row{r} = min(row0 + {r}u * SG + lane, p.m - 1u);
     // unroll l < SG
     // unroll j < TN4
     var acc{r}_{l}_{j} = vec4<f32>(0.0);
     // end unroll
     // end unroll
     // end unroll
+    let b0 = gid.z * p.b_batch;
     // unroll j < TN4
     let b_col{j} = b0 + min(col40 + {j}u, n4 - 1u);
     // end unroll
-    for (var kk = 0u; kk < k4; kk++) {
+    // unroll q < A_PARTS
+    // Rows of part q are indexed by the global kk: the start is taken off each row's base
+    // (wrapping u32 arithmetic, undone by adding kk).
+    let k4_start{q} = a_part_k4_start({q}u);
+    // unroll r < TMS
+    let a_row{q}_{r} = a_part_base({q}u, gid.z) + m_row{r} * a_part_stride({q}u) - k4_start{q};
+    // end unroll
+    for (var kk = k4_start{q}; kk < a_part_k4_end({q}u, k4); kk++) {
         let b_row = kk * 4u * bs;
         // unroll j < TN4
         let w0_{j} = texel_b(b_row + b_col{j});
@@ -76,7 +95,7 @@ fn main(
         let w3_{j} = texel_b(b_row + 3u * bs + b_col{j});
         // end unroll
         // unroll r < TMS
-        let xs{r} = texel_a(a_row{r} + kk);
+        let xs{r} = texel_a{q}(a_row{q}_{r} + kk);
         // unroll l < SG
         // if SHARED
         let x{r}_{l} = subgroupBroadcast(xs{r}, {l}u);
@@ -92,6 +111,7 @@ fn main(
         // end unroll
         // end unroll
     }
+    // end unroll
     // unroll j < TN4
     let bias{j} = bias4(col40 + {j}u);
     // end unroll

@@ -9,6 +9,7 @@ mod conv2d;
 mod gather;
 mod layernorm;
 mod matmul;
+mod matmul_split;
 mod matmul_staged;
 mod pool;
 mod preprocess;

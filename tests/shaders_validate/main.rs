@@ -81,10 +81,12 @@ fn every_kernel_validates_with_its_defaults() {
 fn every_kernel_validates_under_every_combination_of_its_conditions() {
     let mut combinations = 0;
     for k in ALL {
-        // A condition the variant fixes decides its bindings: not free to vary.
+        // A condition the variant fixes decides its bindings: not free to vary. Nor is one
+        // derived from other constants (no `// spec` on its line).
         let names: Vec<&str> = conditions(k.source)
             .into_iter()
             .filter(|n| k.spec.iter().all(|(f, _)| f != n))
+            .filter(|n| is_spec_constant(k.source, n))
             .collect();
         assert!(names.len() <= 4, "{}: {names:?}", k.name);
         for bits in 0..1u32 << names.len() {
@@ -103,6 +105,13 @@ fn every_kernel_validates_under_every_combination_of_its_conditions() {
         }
     }
     assert!(combinations >= ALL.len() + 8, "{combinations}");
+}
+
+fn is_spec_constant(source: &str, name: &str) -> bool {
+    source.lines().any(|l| {
+        let l = l.trim();
+        l.starts_with(&format!("const {name}:")) && l.ends_with("// spec")
+    })
 }
 
 /// Every kernel variant has its own name (with its entry point): profiles, errors and the

@@ -18,7 +18,7 @@ pub fn conditions(source: &'static str) -> Vec<&'static str> {
 
 /// Integer and bool (as 1 and 0) constants declared as `const NAME: u32 = <value>;` (or `bool`),
 /// where the value is a literal (`8u`, `true`) or one binary operation on literals and earlier
-/// constants (`TN / 4u`).
+/// constants (`TN / 4u`, `PARTS - 1u`).
 fn constants(source: &str) -> Vec<(String, usize)> {
     let mut known: Vec<(String, usize)> = Vec::new();
     for line in source.lines() {
@@ -50,6 +50,7 @@ fn constants(source: &str) -> Vec<(String, usize)> {
             [a, "/", b] => term(a).zip(term(b)).and_then(|(a, b)| a.checked_div(b)),
             [a, "*", b] => term(a).zip(term(b)).map(|(a, b)| a * b),
             [a, "+", b] => term(a).zip(term(b)).map(|(a, b)| a + b),
+            [a, "-", b] => term(a).zip(term(b)).and_then(|(a, b)| a.checked_sub(b)),
             _ => None,
         };
         if let Some(v) = v {

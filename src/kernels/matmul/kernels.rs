@@ -85,6 +85,7 @@ pub(crate) const MATMUL_TEX: Kernel = Kernel {
         ("SHARED", Literal::Bool(false)),
         ("C_TEXTURE", Literal::Bool(false)),
         ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(1)),
     ],
 };
 /// The texture kernels storing C into a texture-only tensor's mirror (C_TEXTURE = 1).
@@ -103,6 +104,7 @@ pub(crate) const MATMUL_TEX_TO_TEXTURE: Kernel = Kernel {
         ("SHARED", Literal::Bool(false)),
         ("C_TEXTURE", Literal::Bool(true)),
         ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(1)),
     ],
     ..MATMUL_TEX
 };
@@ -114,6 +116,7 @@ pub(crate) const MATMUL_TEX_SG_TO_TEXTURE: Kernel = Kernel {
         ("WG_Y", Literal::U32(1)),
         ("C_TEXTURE", Literal::Bool(true)),
         ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(1)),
     ],
     ..MATMUL_TEX_SG
 };
@@ -129,6 +132,7 @@ pub(crate) const MATMUL_TEX_PARTIALS: Kernel = Kernel {
         ("SHARED", Literal::Bool(false)),
         ("C_TEXTURE", Literal::Bool(false)),
         ("ROW_PARTIALS", Literal::Bool(true)),
+        ("A_PARTS", Literal::U32(1)),
     ],
 };
 /// The texture kernel with rows of A fetched once per subgroup and broadcast (SHARED = 1).
@@ -139,6 +143,7 @@ pub(crate) const MATMUL_TEX_SG: Kernel = Kernel {
         ("WG_Y", Literal::U32(1)),
         ("C_TEXTURE", Literal::Bool(false)),
         ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(1)),
     ],
     ..MATMUL_TEX
 };
@@ -150,8 +155,44 @@ pub(crate) const MATMUL_TEX_SG_PARTIALS: Kernel = Kernel {
         ("WG_Y", Literal::U32(1)),
         ("C_TEXTURE", Literal::Bool(false)),
         ("ROW_PARTIALS", Literal::Bool(true)),
+        ("A_PARTS", Literal::U32(1)),
     ],
     ..MATMUL_TEX_PARTIALS
+};
+/// The texture kernels over an A split along K into three tensors (A_PARTS = 3): the second and
+/// third parts' mirrors take the row-partials bindings 6 and 7.
+const TEX_SPLIT_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Texture,
+    Access::Texture,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::Texture,
+    Access::Texture,
+];
+pub(crate) const MATMUL_TEX_SPLIT: Kernel = Kernel {
+    name: "matmul_tex_split",
+    bindings: TEX_SPLIT_BINDINGS,
+    spec: &[
+        ("SHARED", Literal::Bool(false)),
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(3)),
+    ],
+    ..MATMUL_TEX
+};
+pub(crate) const MATMUL_TEX_SG_SPLIT: Kernel = Kernel {
+    name: "matmul_tex_sg_split",
+    bindings: TEX_SPLIT_BINDINGS,
+    spec: &[
+        ("SHARED", Literal::Bool(true)),
+        ("WG_Y", Literal::U32(1)),
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(3)),
+    ],
+    ..MATMUL_TEX
 };
 const STAGED_BINDINGS: &[Access] = &[
     Access::Uniform,
@@ -174,6 +215,7 @@ pub(crate) const MATMUL_STAGED: Kernel = Kernel {
     spec: &[
         ("C_TEXTURE", Literal::Bool(false)),
         ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(1)),
     ],
 };
 /// The staged GEMM with per-row partial dot products (ROW_PARTIALS = 1, bindings 6 and 7).
@@ -187,6 +229,31 @@ pub(crate) const MATMUL_STAGED_PARTIALS: Kernel = Kernel {
     spec: &[
         ("C_TEXTURE", Literal::Bool(false)),
         ("ROW_PARTIALS", Literal::Bool(true)),
+        ("A_PARTS", Literal::U32(1)),
+    ],
+};
+/// The staged GEMM over an A split along K into three storage buffers (A_PARTS = 3, bindings
+/// 1, 6 and 7).
+pub(crate) const MATMUL_STAGED_SPLIT: Kernel = Kernel {
+    name: "matmul_staged_split",
+    source: STAGED_SOURCE,
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Texture,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::Read,
+        Access::Read,
+    ],
+    params: UniformLayout::of::<Params>(),
+    host: TEX_HOST,
+    spec: &[
+        ("C_TEXTURE", Literal::Bool(false)),
+        ("ROW_PARTIALS", Literal::Bool(false)),
+        ("A_PARTS", Literal::U32(3)),
     ],
 };
 pub(crate) const SCALAR: Kernel = Kernel {
@@ -216,6 +283,10 @@ uniform! {
         pub(super) r_batch: u32,
         pub(super) b_stride: u32,
         pub(super) partial_stride: u32,
+        pub(super) k1_start: u32,
+        pub(super) k2_start: u32,
+        pub(super) a1_stride: u32,
+        pub(super) a2_stride: u32,
         pub(super) _pad: u32,
     }
 }

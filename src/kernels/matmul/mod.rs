@@ -5,11 +5,13 @@ use crate::error::Result;
 use crate::gpu::{Dispatch, DispatchDesc, Engine, GemmShape, GpuTensor, TuneShape};
 
 mod kernels;
+mod split;
 mod tiles;
 use kernels::{flag, Params};
 pub(crate) use kernels::{
-    LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_TEX, MATMUL_TEX_PARTIALS, MATMUL_TEX_SG,
-    MATMUL_TEX_SG_PARTIALS, MATMUL_TEX_SG_TO_TEXTURE, MATMUL_TEX_TO_TEXTURE, SCALAR,
+    LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_STAGED_SPLIT, MATMUL_TEX,
+    MATMUL_TEX_PARTIALS, MATMUL_TEX_SG, MATMUL_TEX_SG_PARTIALS, MATMUL_TEX_SG_SPLIT,
+    MATMUL_TEX_SG_TO_TEXTURE, MATMUL_TEX_SPLIT, MATMUL_TEX_TO_TEXTURE, SCALAR,
 };
 pub use tiles::{Staging, Tiles};
 
@@ -74,6 +76,8 @@ pub struct Matmul {
     pub tiles: Option<Tiles>,
     /// Register or workgroup-memory kernel; `Auto` follows the engine's tuning.
     pub staging: Staging,
+    /// Where the second and third parts of an A split along K start (see [`Matmul::split_a`]).
+    pub a_split: Option<[usize; 2]>,
 }
 
 /// The tensors of one product. `addend` (C's row layout) is added before the ReLU;
@@ -95,6 +99,8 @@ pub struct MatmulIo<'a> {
     pub row_partials: Option<RowPartialsIo<'a>>,
     /// Leave C unwritten (see [`MatmulIo::partials_only`]).
     pub discard_c: bool,
+    /// The second and third parts of a split A (see [`Matmul::split_a`]).
+    pub a_rest: Option<[&'a GpuTensor; 2]>,
 }
 
 /// `weight` (`[N]`): the following N -> 1 layer's weight; `out`: `[batch * M, stride]` partials.
@@ -117,6 +123,7 @@ impl<'a> MatmulIo<'a> {
             addend: None,
             row_partials: None,
             discard_c: false,
+            a_rest: None,
         }
     }
 
@@ -169,6 +176,7 @@ impl Matmul {
             addend_batch: 0,
             tiles: None,
             staging: Staging::Auto,
+            a_split: None,
         }
     }
 
@@ -242,9 +250,10 @@ impl Matmul {
     /// which must be possible.
     pub fn effective_staging(&self, engine: &Engine, io: &MatmulIo<'_>) -> Result<Staging> {
         let tuning = engine.tuning();
+        let a_parts = std::iter::once(io.a).chain(io.a_rest.into_iter().flatten());
         let possible = self.vectorised()
             && self.b_layout == BLayout::RowMajor
-            && storage_bindable(engine, &[io.a]);
+            && storage_bindable(engine, &a_parts.collect::<Vec<_>>());
         let tiles = self.effective_tiles(engine);
         match self.staging {
             Staging::Auto if tuning.workgroup_memory && possible => Ok(Staging::Workgroup {
@@ -336,21 +345,23 @@ impl Matmul {
         require(self.m > 0 && self.n > 0 && self.k > 0, what, || {
             format!("empty product {}x{}x{}", self.m, self.n, self.k)
         })?;
+        let a_k = self.first_part_k();
         require(
-            self.a_stride >= self.k && self.c_stride >= self.n,
+            self.a_stride >= a_k && self.c_stride >= self.n,
             what,
             || {
                 format!(
-                    "row strides a={} c={} are shorter than k={} n={}",
-                    self.a_stride, self.c_stride, self.k, self.n
+                    "row strides a={} c={} are shorter than k={a_k} n={}",
+                    self.a_stride, self.c_stride, self.n
                 )
             },
         )?;
+        let split = self.split_words(&io)?;
         let last = self.batch - 1;
         require_len(
             "matmul A",
             io.a,
-            self.a_offset + last * self.a_batch + (self.m - 1) * self.a_stride + self.k,
+            self.a_offset + last * self.a_batch + (self.m - 1) * self.a_stride + a_k,
         )?;
         let b_len = match self.b_layout {
             BLayout::Transposed => self.n * self.k,
@@ -441,10 +452,13 @@ impl Matmul {
                 )
             },
         )?;
+        let split_a = io.a_rest.is_some();
         let (kernel, spec, div) = match (vec, self.b_layout, staging) {
             (true, BLayout::RowMajor, Staging::Workgroup { bk4, f16 }) => (
                 if io.row_partials.is_some() {
                     &MATMUL_STAGED_PARTIALS
+                } else if split_a {
+                    &MATMUL_STAGED_SPLIT
                 } else {
                     &MATMUL_STAGED
                 },
@@ -456,6 +470,8 @@ impl Matmul {
                 let partials = io.row_partials.is_some();
                 let lanes = tiles.subgroup_rows(engine);
                 let kernel = match (lanes, partials, c_texture) {
+                    (Some(_), _, _) if split_a => &MATMUL_TEX_SG_SPLIT,
+                    (None, _, _) if split_a => &MATMUL_TEX_SPLIT,
                     (Some(_), true, _) => &MATMUL_TEX_SG_PARTIALS,
                     (Some(_), false, true) => &MATMUL_TEX_SG_TO_TEXTURE,
                     (Some(_), false, false) => &MATMUL_TEX_SG,
@@ -501,6 +517,10 @@ impl Matmul {
             r_batch: to_u32(what, addend_batch)?,
             b_stride: to_u32(what, self.b_stride / div)?,
             partial_stride: to_u32(what, partial_stride)?,
+            k1_start: split.k1_start,
+            k2_start: split.k2_start,
+            a1_stride: split.a1_stride,
+            a2_stride: split.a2_stride,
             _pad: 0,
         };
         // Bias and addend bindings exist even when the flags leave them unread.
@@ -513,9 +533,12 @@ impl Matmul {
             kernel,
             spec,
             params: bytemuck::bytes_of(&params),
-            tensors: &match io.row_partials {
-                None => vec![io.a, io.b, bias, io.addend.unwrap_or(&unused), io.c],
-                Some(rp) => {
+            tensors: &match (io.row_partials, io.a_rest) {
+                (None, Some([a1, a2])) => {
+                    vec![io.a, io.b, bias, io.addend.unwrap_or(&unused), io.c, a1, a2]
+                }
+                (None, None) => vec![io.a, io.b, bias, io.addend.unwrap_or(&unused), io.c],
+                (Some(rp), _) => {
                     let c = if io.discard_c { &discarded } else { io.c };
                     vec![io.a, io.b, bias, &unused, c, rp.weight, rp.out]
                 }

@@ -5,10 +5,12 @@
 //!
 //! An OSA block concatenates its input with its five 3x3 convs' outputs and projects the
 //! concatenation with a 1x1 conv. The concatenation is never materialised: the 1x1 conv is a
-//! sum of one GEMM per part, each reading its part where it was written (the block input,
-//! each conv's output) and adding the running sum; the first GEMM adds the folded bias, the
-//! last the ReLU. At 2048x512 a stage-2 concatenation would be 201 MB per image, past a 128 MiB
-//! storage binding, where no part is over 34 MB.
+//! sum of GEMMs over groups of three consecutive parts, each GEMM reading its parts where they
+//! were written (the block input, each conv's output) as one A split along K and adding the
+//! running sum; the first GEMM adds the folded bias, the last the ReLU. At 2048x512 a stage-2
+//! concatenation would be 201 MB per image, past a 128 MiB storage binding, where no part is
+//! over 34 MB. One GEMM per part (as parts that are not a multiple of 4 wide still run) reads
+//! and rewrites the running sum six times: 1.5x slower at stage 2 on llvmpipe.
 
 use super::conv_bn::{ConvBn, ConvLowering, FoldedConv};
 use super::FeatureMap;
@@ -30,11 +32,42 @@ const LOWERING: ConvLowering = ConvLowering::Accurate;
 /// DriveSuprim's VoV permutes its RGB input to BGR: new channel i is old `BGR[i]`.
 const BGR: [usize; 3] = [2, 1, 0];
 
-/// One OSA block: the chained 3x3 convs, the 1x1 projection split by concatenated part (the
-/// block input first; the first part carries the bias), the eSE conv.
+/// Consecutive parts of an OSA concatenation projected by one GEMM (one part, or three as a
+/// split A): `parts` indexes the concatenation (0 the block input, `i + 1` conv `i`'s output),
+/// `widths` are their channels.
+struct Projection {
+    parts: std::ops::Range<usize>,
+    widths: Vec<usize>,
+    linear: Linear,
+}
+
+/// Parts per projection GEMM: the split-A kernels take three.
+const PARTS_PER_GEMM: usize = 3;
+
+/// The parts' ranges: runs of [`PARTS_PER_GEMM`] parts whose widths are all multiples of 4 (the
+/// split kernels' rule), every other part alone.
+fn projection_groups(widths: &[usize]) -> Vec<std::ops::Range<usize>> {
+    let mut groups = Vec::new();
+    let mut at = 0;
+    while at < widths.len() {
+        let end = at + PARTS_PER_GEMM;
+        let len = if end <= widths.len() && widths[at..end].iter().all(|w| w % 4 == 0) {
+            PARTS_PER_GEMM
+        } else {
+            1
+        };
+        groups.push(at..at + len);
+        at += len;
+    }
+    groups
+}
+
+/// One OSA block: the chained 3x3 convs, the 1x1 projection split into GEMMs over consecutive
+/// parts of the concatenation (the block input first; the first GEMM carries the bias), the eSE
+/// conv.
 struct OsaBlock {
     layers: Vec<ConvBn>,
-    concat: Vec<Linear>,
+    projections: Vec<Projection>,
     ese: Linear,
     /// The block input is added back (every block of a stage but the first).
     identity: bool,
@@ -103,48 +136,62 @@ impl OsaBlock {
             });
         }
         let out_c = folded.out_c;
-        let mut concat = Vec::with_capacity(parts.len());
-        let mut first = 0;
-        for (j, &width) in parts.iter().enumerate() {
+        let mut projections = Vec::new();
+        for group in projection_groups(&parts) {
+            let first: usize = parts[..group.start].iter().sum();
+            let widths = parts[group.clone()].to_vec();
+            let width: usize = widths.iter().sum();
             let columns: Vec<f32> = folded
                 .weight
                 .chunks_exact(cat)
                 .flat_map(|row| &row[first..first + width])
                 .copied()
                 .collect();
-            let bias = (j == 0).then_some(&folded.bias[..]);
-            concat.push(Linear::from_data(l, &conv, &columns, bias, out_c, width)?);
-            first += width;
+            let bias = (group.start == 0).then_some(&folded.bias[..]);
+            projections.push(Projection {
+                linear: Linear::from_data(l, &conv, &columns, bias, out_c, width)?,
+                parts: group,
+                widths,
+            });
         }
         let fc = format!("{p}.ese.fc");
         let w = l.take(&format!("{fc}.weight"), &[out_c, out_c, 1, 1])?;
         let b = l.take(&format!("{fc}.bias"), &[out_c])?;
         Ok(Self {
             layers,
-            concat,
+            projections,
             ese: Linear::from_data(l, &fc, &w, Some(&b), out_c, out_c)?,
             identity: index > 1,
             out_c,
         })
     }
 
-    /// Part `part` of the projection: `a · W_part (+ sum)`, `[rows, out_c]`, from `arena`.
+    /// Projection `index` over its parts (`parts`, the concatenation so far): `A · W (+ sum)`,
+    /// `[rows, out_c]`, from `arena`.
     fn project(
         &self,
         engine: &Engine,
         arena: &mut Arena,
-        (part, rows): (usize, usize),
-        a: &GpuTensor,
+        (index, rows): (usize, usize),
+        parts: &[GpuTensor],
         sum: Option<&GpuTensor>,
     ) -> Result<(Dispatch, GpuTensor)> {
-        let lin = &self.concat[part];
+        let projection = &self.projections[index];
+        let lin = &projection.linear;
+        let a = &parts[projection.parts.clone()];
         let out = arena.tensor("osa projection", &[rows, self.out_c]);
-        let io = match sum {
-            None => lin.io(a, &out),
-            Some(prev) => lin.io(a, &out).addend(prev),
-        };
-        let last = part + 1 == self.concat.len();
-        Ok((lin.product(rows).relu(last).build(engine, io)?, out))
+        let mut product = lin.product(rows);
+        let mut io = lin.io(&a[0], &out);
+        if let [_, second, third] = a {
+            let w = &projection.widths;
+            product = product.split_a([w[0], w[0] + w[1]]);
+            io = io.rest_of_a([second, third]);
+        }
+        if let Some(prev) = sum {
+            io = io.addend(prev);
+        }
+        let last = index + 1 == self.projections.len();
+        Ok((product.relu(last).build(engine, io)?, out))
     }
 
     /// The block on `x` (`[batch, size, in_c]`); returns its output, from `arena`. Tensors are
@@ -159,23 +206,43 @@ impl OsaBlock {
     ) -> Result<GpuTensor> {
         let rows = batch * size.pixels();
         let c = self.out_c;
-        let (d, mut sum) = self.project(engine, arena, (0, rows), x, None)?;
-        work.push(d);
-        let mut prev = x.clone();
-        for (i, layer) in self.layers.iter().enumerate() {
-            let (conv, out) = layer.run(
-                engine,
-                arena,
-                (batch, size),
-                (&prev, None),
-                ("osa layer", true),
-            )?;
-            work.extend(conv);
-            let (d, next) = self.project(engine, arena, (i + 1, rows), &out, Some(&sum))?;
-            work.push(d);
-            sum = next;
-            prev = out;
+        let mut parts = vec![x.clone()];
+        let mut sum: Option<GpuTensor> = None;
+        let mut next_projection = 0;
+        for i in 0..=self.layers.len() {
+            if i > 0 {
+                let (conv, out) = self.layers[i - 1].run(
+                    engine,
+                    arena,
+                    (batch, size),
+                    (&parts[i - 1], None),
+                    ("osa layer", true),
+                )?;
+                work.extend(conv);
+                parts.push(out);
+            }
+            // Each projection runs as soon as its last part exists.
+            while self
+                .projections
+                .get(next_projection)
+                .is_some_and(|p| p.parts.end == parts.len())
+            {
+                let (d, next) = self.project(
+                    engine,
+                    arena,
+                    (next_projection, rows),
+                    &parts,
+                    sum.as_ref(),
+                )?;
+                work.push(d);
+                sum = Some(next);
+                next_projection += 1;
+            }
         }
+        let sum = sum.ok_or_else(|| Error::Tensor {
+            name: "OSA concat".into(),
+            detail: "no projection".into(),
+        })?;
         let se = SqueezeExcite {
             batch,
             pixels: size.pixels(),
