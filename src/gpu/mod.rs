@@ -21,19 +21,21 @@ pub(crate) mod tuning;
 pub mod uniform;
 
 pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
-pub use arena::{Arena, Liveness, MemoryPlan, Schedule, Step};
+pub use arena::Liveness;
+pub(crate) use arena::{Arena, MemoryPlan, Schedule, Step};
 pub use autotune::{AttentionShape, AutotuneMode, GemmShape, TileChoice, TuneShape, TuneTable};
-pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
+pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc};
 pub use engine::Engine;
-pub use label::Label;
+pub(crate) use label::Label;
 pub(crate) use map_state::MapState;
-pub use pipeline::{DeferGuard, Pipeline};
+pub use pipeline::DeferGuard;
+pub(crate) use pipeline::Pipeline;
 pub use pipeline_cache::default_cache_dir;
-pub use pool::BufferPool;
+pub(crate) use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
 pub use profiler::{Profiler, Timing};
 pub use progress::{LoadProgress, LoadStep};
-pub use tensor::{GpuTensor, Precision, TensorId, MIRROR_SHIFT, MIRROR_WIDTH};
+pub use tensor::{GpuTensor, Precision, TensorId};
 pub use tuning::{AdapterClass, Tuning};
 
 /// Locks `m`; a panic while it was held leaves data that is still consistent here.
