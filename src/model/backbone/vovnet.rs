@@ -227,13 +227,8 @@ impl OsaBlock {
                 .get(next_projection)
                 .is_some_and(|p| p.parts.end == parts.len())
             {
-                let (d, next) = self.project(
-                    engine,
-                    arena,
-                    (next_projection, rows),
-                    &parts,
-                    sum.as_ref(),
-                )?;
+                let (d, next) =
+                    self.project(engine, arena, (next_projection, rows), &parts, sum.as_ref())?;
                 work.push(d);
                 sum = Some(next);
                 next_projection += 1;
