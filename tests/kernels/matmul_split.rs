@@ -216,3 +216,27 @@ fn bad_splits_are_shape_errors() {
     // The same tensors with a valid split build.
     base().split_a([8, 16]).build(e, io()).unwrap();
 }
+
+/// Every tile candidate the tuner may pick for a split product's shape (it measures the shape
+/// unsplit, and the split kernels run its choice), on llvmpipe's kernels and the GPU ones.
+#[test]
+fn every_tuning_candidate_of_a_split_shape_equals_the_reference() {
+    let mut seed = 1400;
+    for e in crate::common::both_engines() {
+        for &((m, n), widths) in &[((300, 40), [32usize, 16, 24]), ((1025, 64), [64, 32, 32])] {
+            let shape = dsup_wgpu::gpu::GemmShape {
+                m,
+                n,
+                k: widths.iter().sum(),
+                batch: 1,
+                row_major_b: true,
+            };
+            let list = dsup_wgpu::kernels::tune::gemm::candidates(e, &shape);
+            assert!(!list.is_empty());
+            for tiles in list {
+                check_split(e, (m, n), widths, Some(tiles), seed);
+                seed += 1;
+            }
+        }
+    }
+}
