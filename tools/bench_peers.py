@@ -15,10 +15,10 @@ loads, so both engines run the same parameters. PyTorch runs twice: as the offic
 does (the input-independent vocabulary branch every frame; that branch's own time is printed
 too), and with the branch computed once and reused, which is what dsup-wgpu does at load. ONNX
 Runtime, when `onnxruntime` imports, runs an export of the same model with every graph
-optimisation enabled. The official code itself (tools/bench_official.py) ran 10-25% faster than
-this eager reference on the same host (R34 4.8-5.4 s against 6.4-7.0 s, V2-99 6.5-7.6 s against
-8.7 s; most of it the vocabulary branch, 1.1 s there against 2.0-2.3 s here): for the ratio a
-user sees, time it too. Peers as measured: `pip install -r tools/requirements-peers.txt`. Nothing
+optimisation enabled. The official code itself (tools/bench_official.py) ran 11-18% faster than
+this eager reference in the same sessions on one host (R34 5.3-6.2 s against 6.5-7.0 s, V2-99
+7.6 s against 8.7 s; most of it the vocabulary branch, 1.1 s there against 2.0-2.3 s here): for
+the ratio a user sees, time it too. Peers as measured: `pip install -r tools/requirements-peers.txt`. Nothing
 here is needed by the tests.
 """
 import argparse
