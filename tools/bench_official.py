@@ -6,9 +6,10 @@ peer tools/bench_peers.py stands in for, on this machine's CPU.
     pip install --no-deps --target /tmp/official-deps timm einops torchvision pyyaml   # beside torch
     PYTHONPATH=/tmp/official-deps python3 tools/bench_official.py --official-src official --backbone resnet34
     PYTHONPATH=/tmp/official-deps python3 tools/bench_official.py --official-src official --backbone vov
+    PYTHONPATH=/tmp/official-deps python3 tools/bench_official.py --official-src official --backbone vit --image-size 1024x256
 
-The official modules run as they are: DriveSuprimModel, its backbone wrapper, timm's ResNet34 or
-the official VoVNet, the memory-efficient vocabulary attention, the stage-1 and refinement
+The official modules run as they are: DriveSuprimModel, its backbone wrapper, timm's ResNet34,
+the official VoVNet or the official DINOv2 ViT-L/16 (built without a checkpoint), the memory-efficient vocabulary attention, the stage-1 and refinement
 decoders and heads, with torch's default random initialisation (timing does not depend on the
 values). What is replaced only has to be importable, never runs in the forward:
 
@@ -22,8 +23,9 @@ values). What is replaced only has to be importable, never runs in the forward:
   the agents' yaml files (normalize_vocab_pos on, one refinement stage of 3 layers over the
   top 256, separate stage heads, the imitation head in refinement).
 
-ViT-L is not offered: its backbone loads a checkpoint at construction. Batch 1, f32, no_grad,
-`--threads` CPU threads; one warm-up forward, then the median of `--frames`.
+Without xFormers (none for a CPU) the ViT's attention is DINOv2's plain one, as the official
+code falls back to. Batch 1, f32, no_grad, `--threads` CPU threads; one warm-up forward, then the median of
+`--frames`. The official input sizes: 2048x512 for R34 and V2-99, 1024x256 for ViT-L.
 """
 import argparse
 import importlib.machinery
@@ -106,7 +108,7 @@ def install_stubs():
 def official_config(backbone, width, height, vocab):
     """The official values (drivesuprim_config.py, drivesuprim_agent_{r34,vov}.yaml)."""
     return SimpleNamespace(
-        backbone_type=backbone, vit_ckpt="", intern_ckpt="", vov_ckpt="", swin_ckpt="", sptr_ckpt="",
+        backbone_type=backbone, vit_ckpt=None, intern_ckpt="", vov_ckpt="", swin_ckpt="", sptr_ckpt="",
         camera_width=width, camera_height=height, img_vert_anchors=height // 32, img_horz_anchors=width // 32,
         n_camera=3, seq_len=2, tf_d_model=256, tf_d_ffn=1024, tf_num_layers=3, tf_num_head=8,
         tf_dropout=0.0, vadv2_head_nhead=8, vadv2_head_nlayers=3, num_ego_status=1, sigma=0.5,
@@ -124,7 +126,7 @@ def official_config(backbone, width, height, vocab):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--official-src", required=True, help="a checkout (or git archive) of the official repository")
-    ap.add_argument("--backbone", choices=["resnet34", "vov"], default="resnet34")
+    ap.add_argument("--backbone", choices=["resnet34", "vov", "vit"], default="resnet34")
     ap.add_argument("--image-size", default="2048x512", help="network input WIDTHxHEIGHT")
     ap.add_argument("--frames", type=int, default=3, help="timed frames, after one warm-up")
     ap.add_argument("--threads", type=int, default=2)
