@@ -208,35 +208,31 @@ impl OsaBlock {
         let c = self.out_c;
         let mut parts = vec![x.clone()];
         let mut sum: Option<GpuTensor> = None;
-        let mut next_projection = 0;
-        for i in 0..=self.layers.len() {
-            if i > 0 {
-                let (conv, out) = self.layers[i - 1].run(
-                    engine,
-                    arena,
-                    (batch, size),
-                    (&parts[i - 1], None),
-                    ("osa layer", true),
-                )?;
-                work.extend(conv);
-                parts.push(out);
-            }
+        let mut projections = self.projections.iter().enumerate().peekable();
+        let mut layers = self.layers.iter();
+        loop {
             // Each projection runs as soon as its last part exists.
-            while self
-                .projections
-                .get(next_projection)
-                .is_some_and(|p| p.parts.end == parts.len())
-            {
-                let (d, next) =
-                    self.project(engine, arena, (next_projection, rows), &parts, sum.as_ref())?;
+            while let Some((index, _)) = projections.next_if(|(_, p)| p.parts.end == parts.len()) {
+                let (d, next) = self.project(engine, arena, (index, rows), &parts, sum.as_ref())?;
                 work.push(d);
                 sum = Some(next);
-                next_projection += 1;
             }
+            let Some(layer) = layers.next() else { break };
+            let input = parts.last().unwrap_or(x);
+            let (conv, out) = layer.run(
+                engine,
+                arena,
+                (batch, size),
+                (input, None),
+                ("osa layer", true),
+            )?;
+            work.extend(conv);
+            parts.push(out);
         }
+        // Every block has an input part, so a projection covered it.
         let sum = sum.ok_or_else(|| Error::Tensor {
             name: "OSA concat".into(),
-            detail: "no projection".into(),
+            detail: "the projection covers none of the concatenated parts".into(),
         })?;
         let se = SqueezeExcite {
             batch,
