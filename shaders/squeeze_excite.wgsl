@@ -7,6 +7,10 @@
 // Channels-last, c a multiple of 4, everything as vec4 of channels. The mean is one workgroup
 // per (image, 4 channels): each lane sums a strided share of the pixels, then the lanes' sums
 // are added pairwise in workgroup memory (a fixed order, so the result is deterministic).
+//
+// The feature maps are read through their texture mirrors (llvmpipe loads a storage buffer one
+// lane and one component at a time; the OSA block's input mirror is current already, for its
+// first projection), or with STORAGE (GPUs) from their storage buffers.
 
 struct Params {
     pixels: u32,
@@ -16,13 +20,29 @@ struct Params {
 }
 
 const WG: u32 = 64u; // spec
+const STORAGE: bool = false; // spec
 
 const FLAG_RESIDUAL: u32 = host;
+const MIRROR_MASK: u32 = host;
+const MIRROR_SHIFT: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
+// if STORAGE
 @group(0) @binding(1) var<storage, read> y: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> s: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> residual: array<vec4<f32>>;
+
+fn y_at(i: u32) -> vec4<f32> {
+    return y[i];
+}
+
+fn residual_at(i: u32) -> vec4<f32> {
+    return residual[i];
+}
+// else
+// mirror 1 y_tex y_at
+// mirror 3 residual_tex residual_at
+// end if
+@group(0) @binding(2) var<storage, read> s: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> dst: array<vec4<f32>>;
 
 var<workgroup> partial: array<vec4<f32>, WG>;
@@ -38,7 +58,7 @@ fn channel_mean(
     let image = b * p.pixels * p.c4;
     var sum = vec4<f32>(0.0);
     for (var px = lid; px < p.pixels; px += WG) {
-        sum += y[image + px * p.c4 + c];
+        sum += y_at(image + px * p.c4 + c);
     }
     partial[lid] = sum;
     workgroupBarrier();
@@ -72,9 +92,9 @@ fn excite(
     let b = i / (p.pixels * p.c4);
     // PyTorch's Hsigmoid: F.relu6(x + 3.0) / 6.0, a division as there.
     let gate = clamp(s[b * p.c4 + c] + 3.0, vec4<f32>(0.0), vec4<f32>(6.0)) / 6.0;
-    var r = y[i] * gate;
+    var r = y_at(i) * gate;
     if (flag(FLAG_RESIDUAL)) {
-        r = r + residual[i];
+        r = r + residual_at(i);
     }
     dst[i] = r;
 }

@@ -64,6 +64,8 @@ pub const ALL: &[&Kernel] = &[
     &space_to_depth::STORAGE,
     &squeeze_excite::MEAN,
     &squeeze_excite::EXCITE,
+    &squeeze_excite::MEAN_STORAGE,
+    &squeeze_excite::EXCITE_STORAGE,
     &tokens::KERNEL,
     &topk::KERNEL,
     &winograd::INPUT,

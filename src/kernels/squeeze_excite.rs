@@ -1,9 +1,9 @@
 //! VoVNet's effective squeeze-excitation: the global average pool before its 1x1 conv, and the
 //! hard-sigmoid gating (with the OSA block's residual) after it.
 
-use super::{bit, groups, require, require_len, to_u32, with_flags};
+use super::{bit, groups, reads_storage, require, require_len, to_u32, with_flags};
 use crate::error::Result;
-use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::shader::{Access, Kernel, Literal, Spec};
 use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
 
@@ -14,9 +14,9 @@ const SOURCE: &str = concat!(
 );
 const BINDINGS: &[Access] = &[
     Access::Uniform,
+    Access::Texture,
     Access::Read,
-    Access::Read,
-    Access::Read,
+    Access::Texture,
     Access::ReadWrite,
 ];
 const HOST: &[(&str, u32)] = &[("FLAG_RESIDUAL", FLAG_RESIDUAL)];
@@ -27,16 +27,29 @@ pub(crate) const MEAN: Kernel = Kernel {
     bindings: BINDINGS,
     params: UniformLayout::of::<Params>(),
     host: HOST,
-    spec: &[],
+    spec: &[("STORAGE", Literal::Bool(false))],
 };
 pub(crate) const EXCITE: Kernel = Kernel {
-    name: "squeeze_excite",
-    source: SOURCE,
     entry: "excite",
-    bindings: BINDINGS,
-    params: UniformLayout::of::<Params>(),
-    host: HOST,
-    spec: &[],
+    ..MEAN
+};
+const STORAGE_BINDINGS: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
+/// The pool and the gating reading the maps from their storage buffers (GPUs).
+pub(crate) const MEAN_STORAGE: Kernel = Kernel {
+    name: "squeeze_excite_storage",
+    bindings: STORAGE_BINDINGS,
+    spec: &[("STORAGE", Literal::Bool(true))],
+    ..MEAN
+};
+pub(crate) const EXCITE_STORAGE: Kernel = Kernel {
+    entry: "excite",
+    ..MEAN_STORAGE
 };
 const WG: usize = 64;
 
@@ -108,10 +121,15 @@ impl SqueezeExcite {
         let params = self.check(what, io.input)?;
         require_len("channel mean output", io.mean, self.batch * self.channels)?;
         let unused = engine.unused_storage()?;
+        let kernel = if reads_storage(engine, &[io.input]) {
+            &MEAN_STORAGE
+        } else {
+            &MEAN
+        };
         engine.dispatch(DispatchDesc {
-            kernel: &MEAN,
+            kernel,
             // It shares the excitation's source, flags included, and reads none of them.
-            spec: with_flags(engine, &MEAN, Spec::new(), params.flags),
+            spec: with_flags(engine, kernel, Spec::new(), params.flags),
             params: bytemuck::bytes_of(&params),
             tensors: &[io.input, &unused, &unused, io.mean],
             groups: [
@@ -134,9 +152,15 @@ impl SqueezeExcite {
         }
         require_len("excite output", io.output, self.len())?;
         let unused = engine.unused_storage()?;
+        let maps: Vec<&GpuTensor> = std::iter::once(io.input).chain(io.residual).collect();
+        let kernel = if reads_storage(engine, &maps) {
+            &EXCITE_STORAGE
+        } else {
+            &EXCITE
+        };
         engine.dispatch(DispatchDesc {
-            kernel: &EXCITE,
-            spec: with_flags(engine, &EXCITE, Spec::new(), params.flags),
+            kernel,
+            spec: with_flags(engine, kernel, Spec::new(), params.flags),
             params: bytemuck::bytes_of(&params),
             tensors: &[
                 io.input,
