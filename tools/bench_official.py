@@ -8,6 +8,11 @@ peer tools/bench_peers.py stands in for, on this machine's CPU.
     PYTHONPATH=/tmp/official-deps python3 tools/bench_official.py --official-src official --backbone vov
     PYTHONPATH=/tmp/official-deps python3 tools/bench_official.py --official-src official --backbone vit --image-size 1024x256
 
+`tools/bench_peers.py --official-src official` runs this script in its own process, with its
+configuration passed through (`--anchors`, `--json`), to put the official code in the same table
+as the other peers; `--json` adds one final stdout line, a JSON object with the result, after
+the lines above.
+
 The official modules run as they are: DriveSuprimModel, its backbone wrapper, timm's ResNet34,
 the official VoVNet or the official DINOv2 ViT-L/16 (built without a checkpoint), the memory-efficient vocabulary attention, the stage-1 and refinement
 decoders and heads, with torch's default random initialisation (timing does not depend on the
@@ -29,8 +34,10 @@ code falls back to. Batch 1, f32, no_grad, `--threads` CPU threads; one warm-up 
 """
 import argparse
 import importlib.machinery
+import json
 import pathlib
 import statistics
+import subprocess
 import sys
 import time
 import types
@@ -105,11 +112,14 @@ def install_stubs():
     stub_module("mmdet.models.builder", BACKBONES=Registry())
 
 
-def official_config(backbone, width, height, vocab):
-    """The official values (drivesuprim_config.py, drivesuprim_agent_{r34,vov}.yaml)."""
+def official_config(backbone, width, height, vocab, anchors=None):
+    """The official values (drivesuprim_config.py, drivesuprim_agent_{r34,vov}.yaml). `anchors`
+    (rows, columns) is the grid the backbone's features are pooled to; by default a cell per 32
+    pixels, which at the official input sizes is the yaml files' grid."""
+    anchor_rows, anchor_cols = anchors or (height // 32, width // 32)
     return SimpleNamespace(
         backbone_type=backbone, vit_ckpt=None, intern_ckpt="", vov_ckpt="", swin_ckpt="", sptr_ckpt="",
-        camera_width=width, camera_height=height, img_vert_anchors=height // 32, img_horz_anchors=width // 32,
+        camera_width=width, camera_height=height, img_vert_anchors=anchor_rows, img_horz_anchors=anchor_cols,
         n_camera=3, seq_len=2, tf_d_model=256, tf_d_ffn=1024, tf_num_layers=3, tf_num_head=8,
         tf_dropout=0.0, vadv2_head_nhead=8, vadv2_head_nlayers=3, num_ego_status=1, sigma=0.5,
         trajectory_sampling=TrajectorySampling(time_horizon=4, interval_length=0.1),
@@ -123,6 +133,21 @@ def official_config(backbone, width, height, vocab):
     )
 
 
+def checkout_commit(src):
+    """The commit `src` has checked out, or None where it is not a git work tree (a `git archive`
+    export records its commit nowhere in its files)."""
+    try:
+        out = subprocess.run(["git", "-C", str(src), "rev-parse", "--verify", "HEAD"],
+                             capture_output=True, text=True)
+    except OSError:  # no git on this machine
+        return None
+    # rev-parse also succeeds inside an enclosing repository; only src's own top level counts.
+    top = subprocess.run(["git", "-C", str(src), "rev-parse", "--show-toplevel"], capture_output=True, text=True)
+    if out.returncode or top.returncode or pathlib.Path(top.stdout.strip()).resolve() != src:
+        return None
+    return out.stdout.strip()
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--official-src", required=True, help="a checkout (or git archive) of the official repository")
@@ -131,20 +156,29 @@ def main():
     ap.add_argument("--frames", type=int, default=3, help="timed frames, after one warm-up")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
+    ap.add_argument("--anchors", help="ROWSxCOLUMNS grid the backbone's features are pooled to "
+                                      "(default: image height/32 x width/32, the official grid at the official sizes)")
+    ap.add_argument("--json", action="store_true",
+                    help="end with one stdout line holding the result as a JSON object (for tools/bench_peers.py)")
     args = ap.parse_args()
     width, height = (int(v) for v in args.image_size.lower().split("x"))
+    anchors = tuple(int(v) for v in args.anchors.lower().split("x")) if args.anchors else None
     torch.set_num_threads(args.threads)
     src = pathlib.Path(args.official_src).resolve()
     if not (src / "navsim" / "agents" / "drivesuprim" / "drivesuprim_model.py").is_file():
         raise SystemExit(f"{src}: not the official repository (no navsim/agents/drivesuprim/drivesuprim_model.py)")
     sys.path.insert(0, str(src))
+    commit = checkout_commit(src)
     install_stubs()
     from navsim.agents.drivesuprim.drivesuprim_model import DriveSuprimModel
 
     torch.manual_seed(0)
-    model = DriveSuprimModel(official_config(args.backbone, width, height, args.vocab)).eval()
+    config = official_config(args.backbone, width, height, args.vocab, anchors)
+    model = DriveSuprimModel(config).eval()
     params = sum(p.numel() for p in model.parameters())
-    print(f"official DriveSuprimModel from {src}: {args.backbone} {width}x{height}, {params / 1e6:.2f} M parameters, "
+    checkout = f"commit {commit[:12]}" if commit else "not a git work tree, commit unchecked"
+    print(f"official DriveSuprimModel from {src} ({checkout}): {args.backbone} {width}x{height}, "
+          f"anchors {config.img_vert_anchors}x{config.img_horz_anchors}, {params / 1e6:.2f} M parameters, "
           f"vocabulary {tuple(model._trajectory_head.vocab.shape)}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads", flush=True)
     g = torch.Generator().manual_seed(1)
@@ -160,8 +194,17 @@ def main():
             print(f"{'warm-up' if i == 0 else f'frame {i}'}: {elapsed:.0f} ms", flush=True)
             if i:
                 times.append(elapsed)
-    print(f"official eager: {statistics.median(times):.0f} ms per frame (median of {len(times)}: "
-          + ", ".join(f"{t:.0f}" for t in times) + ")")
+    median = statistics.median(times)
+    print(f"official eager: {median:.0f} ms per frame (median of {len(times)}: "
+          + ", ".join(f"{t:.0f}" for t in times) + ")", flush=True)
+    if args.json:
+        print(json.dumps({
+            "source": str(src), "commit": commit, "backbone": args.backbone, "image_size": [width, height],
+            "anchors": [config.img_vert_anchors, config.img_horz_anchors],
+            "vocabulary": list(model._trajectory_head.vocab.shape), "parameters": params,
+            "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "frames_ms": times, "median_ms": median,
+        }), flush=True)
 
 
 if __name__ == "__main__":

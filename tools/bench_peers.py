@@ -1,11 +1,14 @@
 #!/usr/bin/env python3
-"""Side-by-side frame times: dsup-wgpu against PyTorch eager (and ONNX Runtime when installed) on
-the same machine, the same full-size configuration of one backbone and the same random weights.
+"""Side-by-side frame times: dsup-wgpu against PyTorch eager (and ONNX Runtime when installed, and
+the official DriveSuprim code when given a checkout of it) on the same machine, the same full-size
+configuration of one backbone and, except for the official code, the same random weights.
 
     cargo build --release
     python3 tools/bench_peers.py --backbone resnet34 --frames 3     # 2048x512
     python3 tools/bench_peers.py --backbone vov --frames 3          # V2-99, 2048x512
     python3 tools/bench_peers.py --backbone vit --frames 3          # ViT-L, 1024x256
+    # and the official code (commit 80fe792) in the same run; its packages as in tools/bench_official.py:
+    PYTHONPATH=/tmp/official-deps python3 tools/bench_peers.py --backbone resnet34 --frames 3 --official-src official
 
 The PyTorch model is the independent reference of tools/make_golden.py (official module order and
 state_dict names), with its vocabulary attention run in memory-bounded blocks as the official code
@@ -18,12 +21,17 @@ Runtime, when `onnxruntime` imports, runs an export of the same model with every
 optimisation enabled. The official code itself (tools/bench_official.py) ran 11-18% faster than
 this eager reference in the same sessions on one host (R34 5.3-6.2 s against 6.5-7.0 s, V2-99
 7.6 s against 8.7 s; most of it the vocabulary branch, 1.1 s there against 2.0-2.3 s here): for
-the ratio a user sees, time it too. Peers as measured: `pip install -r tools/requirements-peers.txt`. Nothing
-here is needed by the tests.
+the ratio a user sees, give `--official-src DIR` (a checkout or `git archive` of the official
+repository), which times the official forward right after PyTorch eager, at the same input
+size, anchor grid, vocabulary, frame count and thread count (its own random weights: the
+timing does not depend on them); if that run fails, its error is printed and the other peers go
+on. Peers as measured: `pip install -r tools/requirements-peers.txt`. Nothing here is needed by
+the tests.
 """
 import argparse
 import contextlib
 import inspect
+import json
 import pathlib
 import re
 import statistics
@@ -270,6 +278,54 @@ def bench_onnx(model, img, status, frames, threads, workdir):
     return median_time(lambda: sess.run(None, feed), frames)
 
 
+# The commit whose forward tools/bench_official.py was written against; the official row's label
+# names the commit the checkout actually has when git can tell.
+OFFICIAL_COMMIT = "80fe792"
+
+
+def bench_official(src, backbone, width, height, anchors, frames, threads, vocab):
+    """Median frame time of the official DriveSuprimModel, and the commit its checkout has (the
+    expected one where git cannot tell); None when its run fails (the error is printed, and the
+    other peers still run).
+
+    tools/bench_official.py runs in a process of its own rather than imported here: it puts
+    import-only stand-ins for sklearn, mmcv, mmdet, nuplan and parts of navsim into sys.modules
+    and the official checkout first on sys.path, which any later import in this process (the
+    ONNX exporter's, onnxruntime's) would then see, and the official model's allocations would
+    share the heap the reference model is timed on. Its own process starts clean, like
+    dsup-wgpu's, and reports through the JSON line its --json flag adds. The environment passes
+    through unchanged: PYTHONPATH has to reach the official code's packages (timm, einops,
+    torchvision, pyyaml)."""
+    cmd = [sys.executable, str(ROOT / "tools" / "bench_official.py"), "--official-src", str(src),
+           "--backbone", backbone, "--image-size", f"{width}x{height}", "--anchors", f"{anchors[0]}x{anchors[1]}",
+           "--frames", str(frames), "--threads", str(threads), "--vocab", str(vocab), "--json"]
+    print("+", " ".join(cmd), flush=True)
+    try:
+        run = subprocess.run(cmd, capture_output=True, text=True)
+    except OSError as e:
+        print(f"official code: could not start ({e}), skipped", flush=True)
+        return None
+    lines = run.stdout.splitlines()
+    result = None
+    if run.returncode == 0 and lines and lines[-1].startswith("{"):
+        try:
+            result = json.loads(lines[-1])
+            lines.pop()
+        except json.JSONDecodeError:
+            result = None
+    if lines:
+        print("\n".join(lines), flush=True)
+    if result is None:
+        tail = run.stderr.strip().splitlines()[-20:]
+        print(f"official code: failed (exit status {run.returncode}), skipped; the end of its stderr:", flush=True)
+        print("\n".join("    " + line for line in tail) or "    (empty)", flush=True)
+        return None
+    commit = result["commit"]
+    if commit and not commit.startswith(OFFICIAL_COMMIT):
+        print(f"official code: {src} has commit {commit[:12]} checked out, not {OFFICIAL_COMMIT}", flush=True)
+    return result["median_ms"] / 1e3, commit[:7] if commit else OFFICIAL_COMMIT
+
+
 def bench_wgpu(binary, weights, frames, extra, tune):
     if tune:
         # Measures this model's GEMM tiles on this adapter into the cache folder; the bench then
@@ -296,6 +352,9 @@ def main():
     ap.add_argument("--vocab", default=str(ROOT.parent / "shared" / "vocab" / "test_8192_kmeans.npy"))
     ap.add_argument("--binary", default=str(ROOT / "target" / "release" / "dsup-wgpu"))
     ap.add_argument("--skip-wgpu", action="store_true", help="time the peers only")
+    ap.add_argument("--official-src", metavar="DIR",
+                    help="also time the official code's eager forward (tools/bench_official.py) from this checkout "
+                         "of the official repository (commit 80fe792); its packages must be on PYTHONPATH")
     ap.add_argument("--unblocked-attention", action="store_true",
                     help="time PyTorch with the vocabulary attention unblocked, as the golden fixtures' reference "
                          "writes it, instead of in the official code's memory-bounded blocks")
@@ -336,6 +395,15 @@ def main():
     print(f"pytorch eager: {total * 1e3:.0f} ms per frame (of which the vocabulary branch {vocab * 1e3:.0f} ms)",
           flush=True)
     print(f"pytorch eager, vocabulary branch computed once: {cached * 1e3:.0f} ms per frame", flush=True)
+    if args.official_src:
+        # Right after the eager reference (no other peer between them), so that the two forwards
+        # compared most often meet the same load on a shared host.
+        official = bench_official(args.official_src, args.backbone, width, height,
+                                  (cfg["anchor_rows"], cfg["anchor_cols"]), args.frames, args.threads, args.vocab)
+        if official:
+            official_time, commit = official
+            results[f"official {commit}, eager"] = official_time
+            print(f"official code ({commit} checkout), eager: {official_time * 1e3:.0f} ms per frame", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         try:
@@ -355,9 +423,10 @@ def main():
             results["dsup-wgpu"] = bench_wgpu(args.binary, weights, args.frames, args.wgpu_args.split(), args.tune)
     print("\nms per frame, and each engine's time over dsup-wgpu's (above 1: dsup-wgpu is faster)")
     ours = results.get("dsup-wgpu")
+    width_of_names = max([20, *map(len, results)])
     for name, t in results.items():
         ratio = f"{t / ours:6.2f}x" if ours else ""
-        print(f"  {name:20s} {t * 1e3:10.0f} {ratio}")
+        print(f"  {name:{width_of_names}s} {t * 1e3:10.0f} {ratio}")
 
 
 if __name__ == "__main__":
