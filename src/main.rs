@@ -4,5 +4,7 @@
 mod cli;
 
 fn main() -> std::process::ExitCode {
+    // Before any thread exists: it may write the environment llvmpipe reads when it loads.
+    dsup_wgpu::gpu::choose_software_vectors();
     cli::main()
 }

@@ -173,6 +173,59 @@ fn info_lists_adapters_and_the_model() {
     assert!(s.contains("parameters") && s.contains("GPU memory"), "{s}");
 }
 
+/// `infer examples/frames` (its records without `made_by`) and `info`, with
+/// `LP_NATIVE_VECTOR_WIDTH` set to `width` or removed.
+fn at_vector_width(width: Option<&str>) -> (Vec<serde_json::Value>, String) {
+    let run = |args: &[&str]| {
+        let mut cmd = common::cli::command(args);
+        match width {
+            Some(w) => cmd.env("LP_NATIVE_VECTOR_WIDTH", w),
+            None => cmd.env_remove("LP_NATIVE_VECTOR_WIDTH"),
+        };
+        let o = cmd.output().expect("run dsup-wgpu");
+        assert!(o.status.success(), "stderr: {}", text(&o.stderr));
+        o
+    };
+    let plans = text(&run(&["infer", "examples/frames"]).stdout)
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("made_by");
+            v
+        })
+        .collect();
+    (plans, text(&run(&["info"]).stdout))
+}
+
+#[test]
+fn llvmpipe_runs_at_the_chosen_vector_width_and_plans_the_same() {
+    let (chosen, info) = at_vector_width(None);
+    let Some(line) = info
+        .lines()
+        .find(|l| l.contains("llvmpipe") && l.contains("Vulkan"))
+    else {
+        return; // another adapter: the width is llvmpipe's only
+    };
+    // An AMD CPU with AVX-512 gets 512-bit code unless the user says otherwise.
+    let wide = dsup_wgpu::gpu::widen_by_default();
+    assert_eq!(line.contains("512 bits"), wide, "{info}");
+    let (narrow, narrow_info) = at_vector_width(Some("256"));
+    assert!(
+        narrow_info.contains("256 bits") && narrow_info.contains("as set"),
+        "{narrow_info}"
+    );
+    assert_eq!(chosen.len(), 3);
+    for (a, b) in chosen.iter().zip(&narrow) {
+        assert_eq!(a["vocab_index"], b["vocab_index"], "{a} against {b}");
+        assert_eq!(a["trajectory"], b["trajectory"]);
+        let (sa, sb) = (a["score"].as_f64().unwrap(), b["score"].as_f64().unwrap());
+        assert!(
+            (sa - sb).abs() <= 1e-5 * sb.abs().max(1.0),
+            "score {sa} against {sb}"
+        );
+    }
+}
+
 #[test]
 fn expanded_shaders_are_dumped_on_request() {
     let dir = scratch("shaders");

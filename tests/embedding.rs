@@ -468,7 +468,21 @@ fn the_embedding_example_prints_what_infer_prints() {
     let mut want: serde_json::Value = serde_json::from_str(&line).unwrap();
     assert!(want["made_by"].is_object(), "{line}");
     want.as_object_mut().unwrap().remove("made_by");
-    let got: serde_json::Value = serde_json::from_str(text(&o.stdout).trim_end()).unwrap();
+    let mut got: serde_json::Value = serde_json::from_str(text(&o.stdout).trim_end()).unwrap();
+    // The app's device has none of the optional features (SUBGROUP among them), so its kernels
+    // may sum in another order than infer's: with 16-lane subgroups (llvmpipe at 512 bits) the
+    // attention's key blocks differ. The plan must be the same; the score to float rounding.
+    let score = |v: &mut serde_json::Value| {
+        v.as_object_mut()
+            .and_then(|o| o.remove("score"))
+            .and_then(|s| s.as_f64())
+            .unwrap()
+    };
+    let (got_score, want_score) = (score(&mut got), score(&mut want));
+    assert!(
+        (got_score - want_score).abs() <= 1e-5 * want_score.abs().max(1.0),
+        "score {got_score} against infer's {want_score}"
+    );
     assert_eq!(got, want);
 }
 

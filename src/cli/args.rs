@@ -89,6 +89,12 @@ impl DeviceArgs {
                 "note: running on the software adapter {} (no hardware GPU found or chosen); expect seconds per frame",
                 engine.adapter_description()
             );
+            if engine.adapter_description().contains("llvmpipe") {
+                eprintln!(
+                    "note: llvmpipe's vector width: {}",
+                    dsup_wgpu::gpu::choose_software_vectors()
+                );
+            }
         }
         Ok(engine)
     }

@@ -19,6 +19,8 @@ pub struct InfoArgs {
 
 pub fn run(a: InfoArgs) -> anyhow::Result<()> {
     let backends = BackendChoice::from(a.device.backend).checked_backends()?;
+    // The adapters listed are the ones `infer` would see, at the width it would run.
+    let vectors = dsup_wgpu::gpu::choose_software_vectors();
     let instance =
         wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let adapters = pollster::block_on(instance.enumerate_adapters(backends));
@@ -51,6 +53,9 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
             has(wgpu::Features::SUBGROUP, "subgroups"),
             has(wgpu::Features::TIMESTAMP_QUERY, "timestamps"),
         );
+        if i.name.contains("llvmpipe") {
+            println!("    vector width: {vectors}");
+        }
     }
     if a.model.weights.is_none() {
         return Ok(());

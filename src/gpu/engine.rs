@@ -56,8 +56,13 @@ impl std::fmt::Debug for Engine {
 impl Engine {
     /// Picks an adapter (see [`EngineOptions`]) and creates a device on it. Blocks while the
     /// device is created: in a browser, use [`Engine::from_adapter`].
+    ///
+    /// Before the process's first instance this may set `LP_NATIVE_VECTOR_WIDTH=512` (llvmpipe's
+    /// vector width, on AMD CPUs with AVX-512, where it is unset): see
+    /// [`crate::gpu::choose_software_vectors`].
     #[cfg(not(target_arch = "wasm32"))]
     pub fn new(opts: &EngineOptions) -> Result<Self> {
+        super::choose_software_vectors();
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
         desc.backends = opts.backend.checked_backends()?;
         let instance = wgpu::Instance::new(desc);

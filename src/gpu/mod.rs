@@ -15,6 +15,7 @@ mod profile_table;
 mod profiler;
 mod progress;
 pub mod shader;
+mod software_vectors;
 mod tensor;
 mod transfer;
 pub(crate) mod tuning;
@@ -35,6 +36,9 @@ pub(crate) use pool::BufferPool;
 pub use profile_table::{format_table, group_by_stage, StageTime};
 pub use profiler::{Profiler, Timing};
 pub use progress::{LoadProgress, LoadStep};
+pub use software_vectors::{
+    choose_software_vectors, widen_by_default, SoftwareVectors, LLVMPIPE_WIDTH_VAR,
+};
 pub use tensor::{GpuTensor, Precision, TensorId};
 pub use tuning::{AdapterClass, Tuning};
 
