@@ -13,7 +13,8 @@ pub fn candidates(engine: &Engine, shape: &GemmShape) -> Vec<Tiles> {
     let tile = |tm, tn, wg_x, wg_y| Tiles { tm, tn, wg_x, wg_y };
     let lanes = tuning.subgroup_operands;
     let others: Vec<Tiles> = match tuning.class {
-        _ if lanes > 0 && layout == BLayout::RowMajor && shape.n > 4 => [8, 16, 32]
+        // Up to four fetches of A per lane: 16-lane subgroups (llvmpipe at 512 bits) get 64 rows.
+        _ if lanes > 0 && layout == BLayout::RowMajor && shape.n > 4 => [8, 16, 32, 4 * lanes]
             .into_iter()
             .map(|rows: u32| tile(rows.next_multiple_of(lanes), 8, lanes, 1))
             .collect(),

@@ -124,11 +124,15 @@ impl ResNet34 {
         // software adapters), the GEMMs store the products straight into a texture-only tensor
         // that the output transform reads: no buffer and no copy. The transformed input keeps
         // its buffer and its copy: storing it as texels made the input transform 40% slower on
-        // llvmpipe (about 110 ms a frame), more than its copy costs (about 50 ms). Products
-        // too large for one texture keep a buffer too, and a sizing-only plan allocates
-        // nothing.
+        // llvmpipe (about 110 ms a frame), more than its copy costs (about 50 ms). With 16-lane
+        // subgroups (llvmpipe at 512 bits) the products keep a buffer too: their texel stores
+        // made the GEMMs 55-65 ms slower than buffer stores, whose copy costs 17-25 ms
+        // (backbone 956-986 against 910-926 ms). Products too large for one texture keep a
+        // buffer, and a sizing-only plan allocates nothing.
         let m_label = "winograd products";
-        let through_mirrors = !engine.tuning().storage_activations && arena.allocates();
+        let through_mirrors = !engine.tuning().storage_activations
+            && engine.tuning().subgroup_operands < 16
+            && arena.allocates();
         let m = match through_mirrors.then(|| engine.texture_tensor(m_label, &[m_len])) {
             Some(Ok(t)) => t,
             _ => arena.tensor(m_label, &[m_len]),
