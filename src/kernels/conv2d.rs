@@ -170,8 +170,8 @@ impl Conv2d {
     }
 
     /// Large convs on llvmpipe: with subgroups sharing the input fetches, convs with taps
-    /// (and, with storage-texture mirror reads, 1x1 ones too) take 32 or 16 pixels by 8
-    /// channels over one subgroup; everything else follows the GEMM policy
+    /// (and, with storage-texture mirror reads, 1x1 ones too) take 32 pixels, or two per lane,
+    /// by 8 channels over one subgroup; everything else follows the GEMM policy
     /// ([`Tiles::for_problem`]). Measurements: docs/PERFORMANCE.md, "Why the tile policies".
     fn default_tiles(&self, engine: &Engine, pixels: usize) -> Tiles {
         let tiles = Tiles::for_problem(engine, BLayout::RowMajor, pixels, self.out_c.max(8));
@@ -181,7 +181,13 @@ impl Conv2d {
         let tuning = engine.tuning();
         let lanes = tuning.subgroup_operands;
         if lanes > 0 && (self.kernel > 1 || tuning.storage_mirrors) {
-            let rows: u32 = if tuning.storage_mirrors { 16 } else { 32 };
+            // Two fetches per lane with storage-texture reads: 16 rows over 8 lanes, 32 over 16
+            // (llvmpipe at 512 bits: V2-99's stem 411-444 -> 346-347 ms against 16 rows).
+            let rows: u32 = if tuning.storage_mirrors {
+                2 * lanes
+            } else {
+                32
+            };
             return Tiles {
                 tm: rows.max(lanes).next_multiple_of(lanes),
                 tn: 8,
