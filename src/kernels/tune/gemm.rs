@@ -14,10 +14,18 @@ pub fn candidates(engine: &Engine, shape: &GemmShape) -> Vec<Tiles> {
     let lanes = tuning.subgroup_operands;
     let others: Vec<Tiles> = match tuning.class {
         // Up to four fetches of A per lane: 16-lane subgroups (llvmpipe at 512 bits) get 64 rows.
-        _ if lanes > 0 && layout == BLayout::RowMajor && shape.n > 4 => [8, 16, 32, 4 * lanes]
-            .into_iter()
-            .map(|rows: u32| tile(rows.next_multiple_of(lanes), 8, lanes, 1))
-            .collect(),
+        _ if lanes > 0 && layout == BLayout::RowMajor && shape.n > 4 => {
+            let mut list: Vec<Tiles> = [8, 16, 32, 4 * lanes]
+                .into_iter()
+                .map(|rows: u32| tile(rows.next_multiple_of(lanes), 8, lanes, 1))
+                .collect();
+            // Where a subgroup's 8 columns per lane would leave part of the last workgroup
+            // idle (V2-99's Winograd products, 160-224 wide), one vec4 per lane.
+            if !shape.n.is_multiple_of(8 * lanes as usize) {
+                list.extend([tile(2 * lanes, 4, lanes, 1), tile(4 * lanes, 4, lanes, 1)]);
+            }
+            list
+        }
         AdapterClass::Gpu => vec![
             tile(4, 4, 16, 16),
             tile(8, 8, 16, 16),
