@@ -34,6 +34,9 @@ fn main() -> anyhow::Result<()> {
     }
     let dir = dir.context("usage: embed FRAME_DIR [--weights FILE]")?;
 
+    // llvmpipe's vector width is fixed when the first instance loads the driver: 512 bits on
+    // AMD CPUs with AVX-512, as `infer` runs (a no-op anywhere else, or once the variable is set).
+    dsup_wgpu::gpu::choose_software_vectors();
     // The application's device, as any wgpu app makes it.
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
         backends: wgpu::Backends::PRIMARY,
