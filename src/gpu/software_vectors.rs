@@ -69,12 +69,12 @@ fn amd_vendor() -> bool {
 /// environment through C (`getenv`), or set the variable yourself.
 pub fn choose_software_vectors() -> &'static SoftwareVectors {
     static CHOICE: OnceLock<SoftwareVectors> = OnceLock::new();
-    CHOICE.get_or_init(|| match std::env::var(LLVMPIPE_WIDTH_VAR) {
-        Ok(v) => SoftwareVectors::SetByUser(v),
-        Err(_) if widen_by_default() => {
+    CHOICE.get_or_init(|| match std::env::var_os(LLVMPIPE_WIDTH_VAR) {
+        Some(v) => SoftwareVectors::SetByUser(v.to_string_lossy().into_owned()),
+        None if widen_by_default() => {
             std::env::set_var(LLVMPIPE_WIDTH_VAR, "512");
             SoftwareVectors::Widened
         }
-        Err(_) => SoftwareVectors::DriverDefault,
+        None => SoftwareVectors::DriverDefault,
     })
 }
