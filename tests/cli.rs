@@ -5,7 +5,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use common::cli::{copy_frame, dsup, root, scratch, text};
+use common::cli::{copy_frame, dsup, root, scores_agree, scratch, text};
 
 fn dsup_with(args: &[&str], env: &[(&str, &Path)]) -> Output {
     let env: Vec<(&str, &std::ffi::OsStr)> = env.iter().map(|(k, v)| (*k, v.as_os_str())).collect();
@@ -219,10 +219,7 @@ fn llvmpipe_runs_at_the_chosen_vector_width_and_plans_the_same() {
         assert_eq!(a["vocab_index"], b["vocab_index"], "{a} against {b}");
         assert_eq!(a["trajectory"], b["trajectory"]);
         let (sa, sb) = (a["score"].as_f64().unwrap(), b["score"].as_f64().unwrap());
-        assert!(
-            (sa - sb).abs() <= 1e-5 * sb.abs().max(1.0),
-            "score {sa} against {sb}"
-        );
+        assert!(scores_agree(sa, sb), "score {sa} against {sb}");
     }
 }
 

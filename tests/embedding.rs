@@ -6,7 +6,7 @@ mod common;
 
 use std::sync::OnceLock;
 
-use common::cli::{dsup, root, text};
+use common::cli::{dsup, root, scores_agree, text};
 use dsup_wgpu::io::frames::{frame_id, load_frame, load_panorama, FrameEntry};
 use dsup_wgpu::model::Intermediate;
 use dsup_wgpu::{
@@ -480,7 +480,7 @@ fn the_embedding_example_prints_what_infer_prints() {
     };
     let (got_score, want_score) = (score(&mut got), score(&mut want));
     assert!(
-        (got_score - want_score).abs() <= 1e-5 * want_score.abs().max(1.0),
+        scores_agree(got_score, want_score),
         "score {got_score} against infer's {want_score}"
     );
     assert_eq!(got, want);

@@ -14,6 +14,12 @@ pub fn command(args: &[&str]) -> Command {
     cmd
 }
 
+/// Whether two plans' scores agree to float rounding: kernels that sum in another order (16-lane
+/// subgroups against none, llvmpipe at 512 against 256 bits) may move the last bits.
+pub fn scores_agree(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-5 * b.abs().max(1.0)
+}
+
 pub fn dsup(args: &[&str]) -> Output {
     dsup_with(args, &[])
 }
