@@ -7,6 +7,7 @@
 //! the caller's business.
 
 pub mod attention;
+pub mod batch_norm;
 pub mod conv2d;
 pub mod gather;
 pub mod layernorm;
@@ -36,9 +37,15 @@ pub const ALL: &[&Kernel] = &[
     &attention::BACKWARD_STATS,
     &attention::BACKWARD_DQ,
     &attention::BACKWARD_DKDV,
+    &batch_norm::PARTIALS,
+    &batch_norm::FINALIZE,
+    &batch_norm::APPLY,
     &conv2d::KERNEL,
     &conv2d::STAGED,
     &conv2d::SUBGROUP,
+    &conv2d::REPACK,
+    &conv2d::DATA_GRAD,
+    &conv2d::WEIGHT_GRAD,
     &gather::KERNEL,
     &gather::BACKWARD,
     &layernorm::KERNEL,

@@ -475,3 +475,176 @@ fn a_metric_heads_gradients_are_its_forwards_derivatives() {
     assert_matches("head dW2", &got[pw2..pw2 + hidden], &want[ow2..ob2], 1e-6);
     assert_matches("head db2", &got[pb2..pb2 + 1], &want[ob2..], 1e-6);
 }
+
+/// A stride-2 convolution with a pad that drops taps (the shape of ResNet's stage openings):
+/// its input and weight gradients against differences of the convolution itself.
+#[test]
+fn conv_gradients_are_the_forwards_derivatives() {
+    use dsup_wgpu::kernels::conv2d::{to_channels_last, Conv2d, ConvDataGrad, ConvWeightGrad};
+    use dsup_wgpu::kernels::matmul::Staging;
+    let e = engine();
+    let mut rng = Rng::new(55);
+    let c = Conv2d {
+        batch: 2,
+        input: Size::new(6, 5),
+        in_c: 4,
+        out_c: 4,
+        kernel: 3,
+        stride: 2,
+        pad: 1,
+        relu: false,
+        tiles: None,
+        staging: Staging::Auto,
+    };
+    let (o, k) = (c.out_size(), c.kernel);
+    let x = rng.vec(c.batch * c.input.pixels() * c.in_c, -1.0, 1.0);
+    let w = rng.vec(c.out_c * c.in_c * k * k, -1.0, 1.0);
+    let d_out = rng.vec(c.batch * o.pixels() * c.out_c, -1.0, 1.0);
+    // L = sum(d_out * conv(x, w)), w in PyTorch's [co, ci, ky, kx].
+    let loss = |x: &[f64], w: &[f64]| -> f64 {
+        let mut total = 0.0;
+        for b in 0..c.batch {
+            for oy in 0..o.height {
+                for ox in 0..o.width {
+                    for co in 0..c.out_c {
+                        let mut acc = 0.0;
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let iy = (oy * 2 + ky) as isize - 1;
+                                let ix = (ox * 2 + kx) as isize - 1;
+                                if iy < 0 || ix < 0 || iy >= 5 || ix >= 6 {
+                                    continue;
+                                }
+                                let at = ((b * 5 + iy as usize) * 6 + ix as usize) * c.in_c;
+                                for ci in 0..c.in_c {
+                                    acc += x[at + ci] * w[((co * c.in_c + ci) * k + ky) * k + kx];
+                                }
+                            }
+                        }
+                        let g = d_out[((b * o.height + oy) * o.width + ox) * c.out_c + co];
+                        total += acc * g as f64;
+                    }
+                }
+            }
+        }
+        total
+    };
+    let w64: Vec<f64> = w.iter().map(|&v| v as f64).collect();
+    let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+    let want_dx = central_differences(&x, |x| loss(x, &w64));
+    let want_dw = central_differences(&w, |w| loss(&x64, w));
+    let (packed, _) = to_channels_last(&w, c.out_c, c.in_c, k);
+    let (tx, tw, td) = (
+        upload("x", &x),
+        upload("w", &packed),
+        upload("d_out", &d_out),
+    );
+    let dx = e.tensor("dx", &[x.len()]).unwrap();
+    let dw = e.tensor("dw", &[w.len()]).unwrap();
+    let mut passes = vec![ConvDataGrad {
+        conv: c,
+        accumulate: false,
+    }
+    .build(e, &td, &tw, &dx)
+    .unwrap()];
+    passes.extend(
+        ConvWeightGrad {
+            conv: c,
+            in_c: c.in_c,
+            offset: 0,
+            accumulate: false,
+        }
+        .build(e, &td, &tx, &dw)
+        .unwrap(),
+    );
+    e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
+    assert_matches("conv dx", &e.read_f32(&dx).unwrap(), &want_dx, 1e-5);
+    assert_matches("conv dw", &e.read_f32(&dw).unwrap(), &want_dw, 1e-5);
+}
+
+/// Training-mode BatchNorm: dx through the batch mean and variance, dgamma and dbeta, against
+/// differences of the normalisation.
+#[test]
+fn batch_norm_gradients_are_the_forwards_derivatives() {
+    use dsup_wgpu::kernels::batch_norm::{
+        BatchNormBackwardIo, BatchNormForwardIo, BatchNormGrads, BatchNormTrain,
+    };
+    let e = engine();
+    let mut rng = Rng::new(56);
+    let (rows, channels) = (9, 4);
+    let bn = BatchNormTrain {
+        beta_offset: channels,
+        ..BatchNormTrain::new(rows, channels)
+    };
+    let x = rng.vec(rows * channels, -2.0, 2.0);
+    let params = rng.vec(2 * channels, -1.5, 1.5);
+    let d_out = rng.vec(rows * channels, -1.0, 1.0);
+    // L = sum(d_out * bn(x; gamma, beta)), params = [gamma, beta].
+    let loss = |x: &[f64], params: &[f64]| -> f64 {
+        let mut total = 0.0;
+        for ch in 0..channels {
+            let col: Vec<f64> = (0..rows).map(|r| x[r * channels + ch]).collect();
+            let mean = col.iter().sum::<f64>() / rows as f64;
+            let var = col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / rows as f64;
+            for (r, v) in col.iter().enumerate() {
+                let y = (v - mean) / (var + 1e-5).sqrt() * params[ch] + params[channels + ch];
+                total += y * d_out[r * channels + ch] as f64;
+            }
+        }
+        total
+    };
+    let p64: Vec<f64> = params.iter().map(|&v| v as f64).collect();
+    let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+    let want_dx = central_differences(&x, |x| loss(x, &p64));
+    let want_dp = central_differences(&params, |p| loss(&x64, p));
+    let (tx, tp, td) = (
+        upload("x", &x),
+        upload("params", &params),
+        upload("d_out", &d_out),
+    );
+    let running = upload("running", &[1.0; 8]);
+    let stats = e.tensor("stats", &[bn.stats_len()]).unwrap();
+    let partials = e.tensor("partials", &[bn.partials_len()]).unwrap();
+    let (y, dx) = (
+        e.tensor("y", &[x.len()]).unwrap(),
+        e.tensor("dx", &[x.len()]).unwrap(),
+    );
+    let dp = e.tensor("dparams", &[params.len()]).unwrap();
+    let mut passes = bn
+        .build_forward(
+            e,
+            BatchNormForwardIo {
+                x: &tx,
+                residual: None,
+                params: &tp,
+                running: &running,
+                stats: &stats,
+                partials: &partials,
+                y: &y,
+            },
+        )
+        .unwrap();
+    let grads = BatchNormGrads {
+        gamma_offset: 0,
+        beta_offset: channels,
+        accumulate: false,
+    };
+    let io = BatchNormBackwardIo {
+        x: &tx,
+        dy: &td,
+        params: &tp,
+        stats: &stats,
+        partials: &partials,
+        grads: &dp,
+        dx: &dx,
+    };
+    passes.extend(bn.build_backward(e, grads, io).unwrap());
+    e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
+    assert_matches("batch norm dx", &e.read_f32(&dx).unwrap(), &want_dx, 1e-5);
+    assert_matches(
+        "batch norm dgamma, dbeta",
+        &e.read_f32(&dp).unwrap(),
+        &want_dp,
+        1e-5,
+    );
+}

@@ -6,7 +6,9 @@ mod common;
 
 mod attention;
 mod attention_backward;
+mod batch_norm;
 mod conv2d;
+mod conv2d_backward;
 mod finite_differences;
 mod gather;
 mod layernorm;

@@ -1,5 +1,10 @@
 //! Convolution over channels-last tensors with BatchNorm folded in and a fused
-//! bias + residual + ReLU epilogue.
+//! bias + residual + ReLU epilogue; its backward passes are in `backward`.
+
+mod backward;
+
+pub use backward::{ConvDataGrad, ConvRepack, ConvWeightGrad};
+pub(crate) use backward::{DATA_GRAD, REPACK, WEIGHT_GRAD};
 
 use super::matmul::{BLayout, Staging, Tiles};
 use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};
@@ -20,9 +25,9 @@ pub(crate) const EPILOGUE_HOST: &[(&str, u32)] =
 pub(crate) const KERNEL: Kernel = Kernel {
     name: "conv2d",
     source: concat!(
-        include_str!("../../shaders/conv2d.wgsl"),
-        include_str!("../../shaders/conv2d_epilogue.wgsl"),
-        include_str!("../../shaders/flags.wgsl")
+        include_str!("../../../shaders/conv2d.wgsl"),
+        include_str!("../../../shaders/conv2d_epilogue.wgsl"),
+        include_str!("../../../shaders/flags.wgsl")
     ),
     entry: "main",
     bindings: &[
@@ -51,9 +56,9 @@ pub(crate) const SUBGROUP: Kernel = Kernel {
 pub(crate) const STAGED: Kernel = Kernel {
     name: "conv2d_staged",
     source: concat!(
-        include_str!("../../shaders/conv2d_staged.wgsl"),
-        include_str!("../../shaders/conv2d_epilogue.wgsl"),
-        include_str!("../../shaders/flags.wgsl")
+        include_str!("../../../shaders/conv2d_staged.wgsl"),
+        include_str!("../../../shaders/conv2d_epilogue.wgsl"),
+        include_str!("../../../shaders/flags.wgsl")
     ),
     entry: "main",
     bindings: &[

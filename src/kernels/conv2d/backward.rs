@@ -1,0 +1,367 @@
+//! A convolution's backward pass beside its forward: the weight repacked from a parameter page
+//! (PyTorch's order) into the kernels' layout, the input gradient, and the weight gradient
+//! written back in PyTorch's order at its place in a gradient page.
+
+use super::Conv2d;
+use crate::error::Result;
+use crate::gpu::shader::{Access, Kernel, Spec};
+use crate::gpu::uniform::{uniform, UniformLayout};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::kernels::{bit, groups, require, require_len, row_chunks, to_u32, with_flags};
+
+pub(crate) const REPACK: Kernel = Kernel {
+    name: "conv2d_repack",
+    source: concat!(
+        include_str!("../../../shaders/conv2d_repack.wgsl"),
+        include_str!("../../../shaders/flags.wgsl")
+    ),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    params: UniformLayout::of::<RepackParams>(),
+    host: &[("FLAG_FLIP", FLAG_FLIP)],
+    spec: &[],
+};
+
+pub(crate) const DATA_GRAD: Kernel = Kernel {
+    name: "conv2d_data_grad",
+    source: concat!(
+        include_str!("../../../shaders/conv2d_data_grad.wgsl"),
+        include_str!("../../../shaders/flags.wgsl")
+    ),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params: UniformLayout::of::<DataGradParams>(),
+    host: &[("FLAG_ACCUMULATE", FLAG_ACCUMULATE)],
+    spec: &[],
+};
+
+pub(crate) const WEIGHT_GRAD: Kernel = Kernel {
+    name: "conv2d_weight_grad",
+    source: concat!(
+        include_str!("../../../shaders/conv2d_weight_grad.wgsl"),
+        include_str!("../../../shaders/flags.wgsl")
+    ),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params: UniformLayout::of::<WeightGradParams>(),
+    host: &[("FLAG_ACCUMULATE", FLAG_ACCUMULATE)],
+    spec: &[],
+};
+
+const FLAG_FLIP: u32 = 1;
+const FLAG_ACCUMULATE: u32 = 1;
+const WG: usize = 64;
+const WG_X: usize = 16;
+const WG_Y: usize = 4;
+const CHANNELS_PER_INVOCATION: usize = 4;
+
+/// Copies one convolution weight from float `offset` of a parameter page, where it is in
+/// PyTorch's `[out_c, in_c, k, k]` order, into the `[k, k, in_c4, out_c4]` layout the
+/// convolution kernels read (what [`super::to_channels_last`] makes on the CPU), or with `flip`
+/// into the layout of the stride-1 convolution computing the input gradient:
+/// `[k, k, out_c4, in_c4]`, taps mirrored.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct ConvRepack {
+    /// Output channels of the convolution.
+    pub out_c: usize,
+    /// Its input channels as PyTorch has them (3 for the stem).
+    pub in_c: usize,
+    /// Side of its square kernel.
+    pub kernel: usize,
+    /// Where the weight starts in the page.
+    pub offset: usize,
+    /// Write the input gradient's flipped weight instead.
+    pub flip: bool,
+}
+
+impl ConvRepack {
+    /// Floats of the repacked weight: `k² · in_c · out_c`, both rounded up to 4.
+    pub fn len(&self) -> usize {
+        self.kernel * self.kernel * self.in_c.next_multiple_of(4) * self.out_c.next_multiple_of(4)
+    }
+
+    /// Whether the weight holds nothing (never, for a valid convolution).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Checks the tensors and records the dispatch.
+    pub fn build(&self, engine: &Engine, page: &GpuTensor, out: &GpuTensor) -> Result<Dispatch> {
+        let what = "conv weight repack";
+        require(
+            self.out_c > 0 && self.in_c > 0 && self.kernel > 0,
+            what,
+            || format!("empty weight {}x{}x{}", self.out_c, self.in_c, self.kernel),
+        )?;
+        require_len(
+            "conv weight in its page",
+            page,
+            self.offset + self.out_c * self.in_c * self.kernel * self.kernel,
+        )?;
+        require_len("repacked conv weight", out, self.len())?;
+        let (in_cp, out_cp) = (
+            self.in_c.next_multiple_of(4),
+            self.out_c.next_multiple_of(4),
+        );
+        let (rows, cols) = if self.flip {
+            (out_cp, in_cp)
+        } else {
+            (in_cp, out_cp)
+        };
+        let flags = bit(self.flip, FLAG_FLIP);
+        let params = RepackParams {
+            out_c: to_u32(what, self.out_c)?,
+            in_c: to_u32(what, self.in_c)?,
+            k: to_u32(what, self.kernel)?,
+            offset: to_u32(what, self.offset)?,
+            rows: to_u32(what, rows)?,
+            cols: to_u32(what, cols)?,
+            total: to_u32(what, self.len())?,
+            flags,
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &REPACK,
+            spec: with_flags(engine, &REPACK, Spec::new(), flags),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[page, out],
+            groups: grid_2d(groups(what, self.len(), WG)?),
+            flops: 0.0,
+        })
+    }
+}
+
+/// The input gradient of a convolution of any stride, `dx (+)= convᵀ(dy)`, from the weight in
+/// the forward layout ([`ConvRepack`] without `flip`). `conv` gives the geometry (its `relu`,
+/// tiles and staging are ignored); dy is `[batch, out_h, out_w, out_c]` with `out_c` a multiple
+/// of 4, dx `[batch, in_h, in_w, in_c]`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct ConvDataGrad {
+    /// The forward convolution.
+    pub conv: Conv2d,
+    /// Add to dx instead of replacing it.
+    pub accumulate: bool,
+}
+
+impl ConvDataGrad {
+    /// Checks the geometry and tensors and records the dispatch.
+    pub fn build(
+        &self,
+        engine: &Engine,
+        dy: &GpuTensor,
+        weight: &GpuTensor,
+        dx: &GpuTensor,
+    ) -> Result<Dispatch> {
+        let what = "conv input gradient";
+        let c = &self.conv;
+        check_geometry(what, c)?;
+        require(c.out_c.is_multiple_of(4), what, || {
+            format!("output channels {} must be a multiple of 4", c.out_c)
+        })?;
+        let out = c.out_size();
+        require_len(
+            "conv input gradient dy",
+            dy,
+            c.batch * out.pixels() * c.out_c,
+        )?;
+        require_len("conv input gradient weight", weight, c.weight_len())?;
+        let elements = c.batch * c.input.pixels() * c.in_c;
+        require_len("conv input gradient dx", dx, elements)?;
+        let flags = bit(self.accumulate, FLAG_ACCUMULATE);
+        let params = DataGradParams {
+            in_h: to_u32(what, c.input.height)?,
+            in_w: to_u32(what, c.input.width)?,
+            in_c4: to_u32(what, c.in_c / 4)?,
+            out_h: to_u32(what, out.height)?,
+            out_w: to_u32(what, out.width)?,
+            out_c4: to_u32(what, c.out_c / 4)?,
+            k: to_u32(what, c.kernel)?,
+            stride: to_u32(what, c.stride)?,
+            pad: to_u32(what, c.pad)?,
+            batch: to_u32(what, c.batch)?,
+            flags,
+            _pad: 0,
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &DATA_GRAD,
+            spec: with_flags(engine, &DATA_GRAD, Spec::new(), flags),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[dy, weight, dx],
+            groups: grid_2d(groups(what, elements / 4, WG)?),
+            flops: c.flops(),
+        })
+    }
+}
+
+/// The weight gradient of a convolution, `dw (+)= dyᵀ · im2col(x)`, written in PyTorch's
+/// `[out_c, in_c, k, k]` order at float `offset` of a gradient buffer. `conv.in_c` is the
+/// input's stored channels (a multiple of 4); `in_c` those the weight has (3 for the stem,
+/// whose input carries a fourth, zero channel).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct ConvWeightGrad {
+    /// The forward convolution.
+    pub conv: Conv2d,
+    /// The weight's input channels, at most `conv.in_c`.
+    pub in_c: usize,
+    /// Where the gradient starts in its buffer.
+    pub offset: usize,
+    /// Add to the buffer instead of replacing.
+    pub accumulate: bool,
+}
+
+impl ConvWeightGrad {
+    /// Checks the geometry and tensors and records the dispatches (one per
+    /// [`ROWS_PER_DISPATCH`](crate::kernels::ROWS_PER_DISPATCH) output pixels).
+    pub fn build(
+        &self,
+        engine: &Engine,
+        dy: &GpuTensor,
+        x: &GpuTensor,
+        grads: &GpuTensor,
+    ) -> Result<Vec<Dispatch>> {
+        let what = "conv weight gradient";
+        let c = &self.conv;
+        check_geometry(what, c)?;
+        require(self.in_c > 0 && self.in_c <= c.in_c, what, || {
+            format!(
+                "weight channels {} outside 1..={} stored",
+                self.in_c, c.in_c
+            )
+        })?;
+        let out = c.out_size();
+        let pixels = c.batch * out.pixels();
+        require_len("conv weight gradient dy", dy, pixels * c.out_c)?;
+        require_len(
+            "conv weight gradient x",
+            x,
+            c.batch * c.input.pixels() * c.in_c,
+        )?;
+        let taps = c.kernel * c.kernel;
+        require_len(
+            "conv weight gradient",
+            grads,
+            self.offset + c.out_c * self.in_c * taps,
+        )?;
+        let grid = [
+            groups(what, taps * c.in_c / 4, WG_X)?,
+            groups(what, c.out_c.div_ceil(CHANNELS_PER_INVOCATION), WG_Y)?,
+            1,
+        ];
+        row_chunks(pixels, self.accumulate)
+            .map(|(start, len, accumulate)| {
+                let flags = bit(accumulate, FLAG_ACCUMULATE);
+                let params = WeightGradParams {
+                    in_h: to_u32(what, c.input.height)?,
+                    in_w: to_u32(what, c.input.width)?,
+                    in_c4: to_u32(what, c.in_c / 4)?,
+                    in_c: to_u32(what, self.in_c)?,
+                    out_h: to_u32(what, out.height)?,
+                    out_w: to_u32(what, out.width)?,
+                    out_c: to_u32(what, c.out_c)?,
+                    k: to_u32(what, c.kernel)?,
+                    stride: to_u32(what, c.stride)?,
+                    pad: to_u32(what, c.pad)?,
+                    q_start: to_u32(what, start)?,
+                    q_len: to_u32(what, len)?,
+                    offset: to_u32(what, self.offset)?,
+                    flags,
+                    _pad: [0; 2],
+                };
+                engine.dispatch(DispatchDesc {
+                    kernel: &WEIGHT_GRAD,
+                    spec: with_flags(engine, &WEIGHT_GRAD, Spec::new(), flags),
+                    params: bytemuck::bytes_of(&params),
+                    tensors: &[dy, x, grads],
+                    groups: grid,
+                    flops: 2.0 * (len * c.out_c * taps * c.in_c) as f64,
+                })
+            })
+            .collect()
+    }
+}
+
+/// The checks the forward makes of a geometry, for its backward passes.
+fn check_geometry(what: &str, c: &Conv2d) -> Result<()> {
+    require(
+        c.batch > 0 && c.out_c > 0 && c.in_c > 0 && c.in_c.is_multiple_of(4),
+        what,
+        || {
+            format!(
+                "batch {}, {} output channels, {} input channels (a positive multiple of 4)",
+                c.batch, c.out_c, c.in_c
+            )
+        },
+    )?;
+    require(
+        c.kernel > 0
+            && c.stride > 0
+            && c.input.height + 2 * c.pad >= c.kernel
+            && c.input.width + 2 * c.pad >= c.kernel,
+        what,
+        || {
+            format!(
+                "kernel {} does not fit input {} with pad {}",
+                c.kernel, c.input, c.pad
+            )
+        },
+    )
+}
+
+uniform! {
+    struct RepackParams {
+        out_c: u32,
+        in_c: u32,
+        k: u32,
+        offset: u32,
+        rows: u32,
+        cols: u32,
+        total: u32,
+        flags: u32,
+    }
+}
+
+uniform! {
+    struct DataGradParams {
+        in_h: u32,
+        in_w: u32,
+        in_c4: u32,
+        out_h: u32,
+        out_w: u32,
+        out_c4: u32,
+        k: u32,
+        stride: u32,
+        pad: u32,
+        batch: u32,
+        flags: u32,
+        _pad: u32,
+    }
+}
+
+uniform! {
+    struct WeightGradParams {
+        in_h: u32,
+        in_w: u32,
+        in_c4: u32,
+        in_c: u32,
+        out_h: u32,
+        out_w: u32,
+        out_c: u32,
+        k: u32,
+        stride: u32,
+        pad: u32,
+        q_start: u32,
+        q_len: u32,
+        offset: u32,
+        flags: u32,
+        _pad: [u32; 2],
+    }
+}
