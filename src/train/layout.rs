@@ -17,6 +17,9 @@ pub enum ParamGroup {
     Head,
     /// Not trained (the trajectory vocabulary), but averaged into the teacher like the rest.
     Frozen,
+    /// Not a parameter: BatchNorm's running statistics, which training-mode forwards move and
+    /// the EMA copies into a ResNet teacher instead of averaging.
+    Buffer,
 }
 
 /// One tensor's place: which page, where in it, how many floats.
@@ -37,7 +40,7 @@ pub struct ParamEntry {
 }
 
 /// One page of the layout: a buffer of `len` floats per role (parameters, gradients, moments,
-/// teacher), its tensors ordered backbone, head, frozen.
+/// teacher), its tensors ordered backbone, head, frozen, buffers.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct Page {
     /// Floats in the page's buffers (a multiple of [`ALIGN`]).
@@ -46,12 +49,16 @@ pub struct Page {
     pub backbone_end: usize,
     /// Where the trained tensors end; the frozen ones follow.
     pub trained_end: usize,
+    /// Where the tensors the EMA averages end; the buffers follow.
+    pub averaged_end: usize,
 }
 
-/// The layout of a run's flat buffers. Tensors are ordered by group (backbone, head, frozen),
-/// then as given, and packed into pages of at most `page_limit` floats (a storage binding's
-/// worth: 128 MiB on lavapipe is less than a full model) without splitting a tensor, each at an
-/// offset aligned to [`ALIGN`].
+/// The layout of a run's flat buffers. Tensors are ordered by group (backbone, head, frozen,
+/// buffers), then as given, and packed into pages of at most `page_limit` floats (a storage
+/// binding's worth: 128 MiB on lavapipe is less than a full model) without splitting a tensor,
+/// each at an offset aligned to [`ALIGN`]. The tensors of one module (one name up to its last
+/// dot, consecutive, one group: a BatchNorm's weight and bias) share a page when they fit one,
+/// so a kernel reaches them all through one binding.
 #[derive(Clone, Debug)]
 pub struct ParamLayout {
     entries: Vec<ParamEntry>,
@@ -79,42 +86,68 @@ impl ParamLayout {
         let mut entries = Vec::with_capacity(tensors.len());
         let mut by_name = HashMap::with_capacity(tensors.len());
         let mut pages: Vec<Page> = Vec::new();
-        let mut used = page_limit; // no page open yet
-        for i in order {
-            let (name, shape, group) = &tensors[i];
-            let len = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-            let len = match len {
-                Some(0) | None => {
-                    return Err(Error::shape(
+        let lens = tensors
+            .iter()
+            .map(|(name, shape, _)| {
+                let len = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+                match len {
+                    Some(0) | None => Err(Error::shape(
                         what,
                         format!("tensor {name} has shape {shape:?}, with no floats or too many"),
-                    ))
+                    )),
+                    Some(n) => Ok(n),
                 }
-                Some(n) => n,
-            };
-            let padded = len.div_ceil(ALIGN) * ALIGN;
-            if padded > page_limit {
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let padded = |i: usize| lens[i].div_ceil(ALIGN) * ALIGN;
+        let module = |i: usize| {
+            let (name, _, group) = &tensors[i];
+            (name.rsplit_once('.').map_or("", |(m, _)| m), *group)
+        };
+        let mut used = page_limit; // no page open yet
+        for (at, &i) in order.iter().enumerate() {
+            let (name, shape, group) = &tensors[i];
+            let len = lens[i];
+            let padded_len = padded(i);
+            if padded_len > page_limit {
                 return Err(Error::shape(
                     what,
                     format!("tensor {name} ({len} floats) is larger than a page ({page_limit})"),
                 ));
             }
-            if used + padded > page_limit {
+            // At a module's first tensor, the room the whole module needs, if one page holds it.
+            let starts_module = at == 0 || module(order[at - 1]) != module(i);
+            let module_len: usize = order[at..]
+                .iter()
+                .take_while(|&&j| module(j) == module(i))
+                .map(|&j| padded(j))
+                .sum();
+            let needed = if starts_module && module_len <= page_limit {
+                module_len
+            } else {
+                padded_len
+            };
+            if used + needed > page_limit {
                 pages.push(Page {
                     len: 0,
                     backbone_end: 0,
                     trained_end: 0,
+                    averaged_end: 0,
                 });
                 used = 0;
             }
+            let padded = padded_len;
             let page = pages.len() - 1;
             let span = &mut pages[page];
             span.len = used + padded;
             if *group == ParamGroup::Backbone {
                 span.backbone_end = span.len;
             }
-            if *group != ParamGroup::Frozen {
+            if matches!(group, ParamGroup::Backbone | ParamGroup::Head) {
                 span.trained_end = span.len;
+            }
+            if *group != ParamGroup::Buffer {
+                span.averaged_end = span.len;
             }
             if by_name.insert(name.clone(), entries.len()).is_some() {
                 return Err(Error::shape(what, format!("tensor {name} is named twice")));
@@ -133,6 +166,7 @@ impl ParamLayout {
         // still has backbone_end 0, and one without trained tensors trained_end 0.
         for page in &mut pages {
             page.trained_end = page.trained_end.max(page.backbone_end);
+            page.averaged_end = page.averaged_end.max(page.trained_end);
         }
         Ok(Self {
             entries,
@@ -160,7 +194,7 @@ impl ParamLayout {
     pub fn trained_floats(&self) -> usize {
         self.entries
             .iter()
-            .filter(|e| e.group != ParamGroup::Frozen)
+            .filter(|e| matches!(e.group, ParamGroup::Backbone | ParamGroup::Head))
             .map(|e| e.len)
             .sum()
     }
@@ -209,7 +243,8 @@ mod tests {
             Page {
                 len: 192,
                 backbone_end: 192,
-                trained_end: 192
+                trained_end: 192,
+                averaged_end: 192,
             }
         );
         assert_eq!(
@@ -217,7 +252,8 @@ mod tests {
             Page {
                 len: 256,
                 backbone_end: 128,
-                trained_end: 256
+                trained_end: 256,
+                averaged_end: 256,
             }
         );
         assert_eq!(
@@ -225,7 +261,8 @@ mod tests {
             Page {
                 len: 128,
                 backbone_end: 0,
-                trained_end: 0
+                trained_end: 0,
+                averaged_end: 128,
             }
         );
         assert_eq!(layout.trained_floats(), 192 + 70 + 15 + 1);
@@ -244,5 +281,44 @@ mod tests {
         assert!(err(&[t("big", &[300], Head)], 256).contains("big (300 floats) is larger"));
         assert!(err(&[t("a", &[4], Head)], 10).contains("at least 64"));
         assert!(err(&[t("huge", &[usize::MAX, 2], Head)], 256).contains("huge"));
+    }
+
+    #[test]
+    fn a_modules_tensors_share_a_page_and_buffers_come_last() {
+        use ParamGroup::*;
+        let layout = ParamLayout::new(
+            &[
+                t("conv.weight", &[100], Backbone),
+                t("bn.weight", &[64], Backbone),
+                t("bn.bias", &[64], Backbone),
+                t("bn.running_mean", &[64], Buffer),
+                t("bn.running_var", &[64], Buffer),
+                t("vocab", &[64], Frozen),
+            ],
+            192,
+        )
+        .unwrap();
+        let place = |n: &str| {
+            let e = layout.get(n).unwrap();
+            (e.page, e.offset)
+        };
+        // bn.weight alone would fit after conv.weight (128 + 64 floats), but not with its bias.
+        assert_eq!(place("conv.weight"), (0, 0));
+        assert_eq!(place("bn.weight"), (1, 0));
+        assert_eq!(place("bn.bias"), (1, 64));
+        assert_eq!(place("vocab"), (1, 128));
+        assert_eq!(place("bn.running_mean"), (2, 0));
+        assert_eq!(place("bn.running_var"), (2, 64));
+        assert_eq!(layout.pages()[1].averaged_end, 192);
+        assert_eq!(
+            layout.pages()[2],
+            Page {
+                len: 128,
+                backbone_end: 0,
+                trained_end: 0,
+                averaged_end: 0,
+            }
+        );
+        assert_eq!(layout.trained_floats(), 100 + 128);
     }
 }
