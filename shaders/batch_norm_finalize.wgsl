@@ -8,7 +8,8 @@
 //   2: dbeta = sum(dy), dgamma = sum(dy * (x - mean)) * invstd, into float offsets of a
 //      gradient buffer (FLAG_ACCUMULATE adds, as autograd sums over the student's views), and
 //      both into stats (at 2 and 3 times `channels`) for the input gradient's pass.
-// `out` is the running statistics' buffer in mode 1, the gradients' in mode 2.
+//   3: evaluation mode (the EMA teacher): stats from the running statistics, no partials.
+// `out` is the running statistics' buffer in modes 1 and 3, the gradients' in mode 2.
 
 struct Params {
     channels: u32,
@@ -39,6 +40,11 @@ const FLAG_ACCUMULATE: u32 = host;
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let c = gid.x;
     if (c >= p.channels) {
+        return;
+    }
+    if (p.mode == 3u) {
+        stats[c] = out[p.offset_a + c];
+        stats[p.channels + c] = 1.0 / sqrt(out[p.offset_b + c] + p.eps);
         return;
     }
     var a = 0.0;

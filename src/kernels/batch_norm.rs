@@ -84,6 +84,7 @@ const MAX_BLOCK_ROWS: usize = 65535;
 const MODE_SUM: u32 = 0;
 const MODE_VARIANCE: u32 = 1;
 const MODE_BACKWARD: u32 = 2;
+const MODE_EVALUATION: u32 = 3;
 
 /// One training-mode BatchNorm over a channels-last view of `rows` pixels (batch · height ·
 /// width) by `channels`, a multiple of 4. Its parameters and running statistics sit at float
@@ -264,6 +265,53 @@ impl BatchNormTrain {
             io.y,
         )?);
         Ok(passes)
+    }
+
+    /// The forward in evaluation mode, as the EMA teacher runs it: normalised by the running
+    /// statistics at `mean_offset` and `var_offset` of `io.running` (left as they are), then
+    /// the residual and the ReLU when `relu`. `io.partials` is not read.
+    pub fn build_evaluation(
+        &self,
+        engine: &Engine,
+        io: BatchNormForwardIo<'_>,
+        relu: bool,
+    ) -> Result<Vec<Dispatch>> {
+        self.check()?;
+        let len = self.rows * self.channels;
+        require_len("batch norm input", io.x, len)?;
+        require_len("batch norm output", io.y, len)?;
+        if let Some(r) = io.residual {
+            require_len("batch norm residual", r, len)?;
+        }
+        self.check_params("batch norm parameters", io.params)?;
+        require_len(
+            "batch norm running statistics",
+            io.running,
+            self.mean_offset.max(self.var_offset) + self.channels,
+        )?;
+        require_len("batch norm statistics", io.stats, self.stats_len())?;
+        let flags = bit(io.residual.is_some(), FLAG_RESIDUAL) | bit(relu, FLAG_RELU);
+        Ok(vec![
+            self.finalize(
+                engine,
+                MODE_EVALUATION,
+                0,
+                (self.mean_offset, self.var_offset),
+                io.partials,
+                io.stats,
+                io.running,
+            )?,
+            self.apply(
+                engine,
+                0,
+                flags,
+                io.x,
+                io.residual.unwrap_or(io.x),
+                io.stats,
+                io.params,
+                io.y,
+            )?,
+        ])
     }
 
     /// [`Self::build_forward`] with a ReLU after the normalisation (and the residual).

@@ -252,3 +252,55 @@ fn training_backward_goes_through_the_batch_statistics() {
         );
     }
 }
+
+#[test]
+fn evaluation_mode_normalises_by_the_running_statistics_and_leaves_them() {
+    let e = engine();
+    let mut rng = Rng::new(73);
+    let (rows, channels) = (301, 12);
+    let v = view(&mut rng, rows, channels);
+    let bn = v.bn;
+    let res = rng.vec(rows * channels, -1.0, 1.0);
+    let (tx, tpage, trun, tres) = (
+        upload("x", &v.x),
+        upload("page", &v.page),
+        upload("running", &v.running),
+        upload("res", &res),
+    );
+    let stats = e.tensor("stats", &[bn.stats_len()]).unwrap();
+    let partials = e.tensor("partials", &[bn.partials_len()]).unwrap();
+    let y = e.tensor("y", &[rows * channels]).unwrap();
+    let io = BatchNormForwardIo {
+        x: &tx,
+        residual: Some(&tres),
+        params: &tpage,
+        running: &trun,
+        stats: &stats,
+        partials: &partials,
+        y: &y,
+    };
+    let passes = bn.build_evaluation(e, io, true).unwrap();
+    e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
+    let mut want = vec![0.0f32; rows * channels];
+    for (i, w) in want.iter_mut().enumerate() {
+        let c = i % channels;
+        let mean = v.running[bn.mean_offset + c] as f64;
+        let var = v.running[bn.var_offset + c] as f64;
+        let o = (v.x[i] as f64 - mean) / (var + 1e-5).sqrt() * v.page[bn.gamma_offset + c] as f64
+            + v.page[bn.beta_offset + c] as f64
+            + res[i] as f64;
+        *w = o.max(0.0) as f32;
+    }
+    assert_close(
+        "batch norm evaluation",
+        &e.read_f32(&y).unwrap(),
+        &want,
+        1e-4,
+        1e-5,
+    );
+    assert_eq!(
+        e.read_f32(&trun).unwrap(),
+        v.running,
+        "running statistics moved"
+    );
+}
