@@ -5,5 +5,8 @@
 //! are each one pass per page, whatever the backbone.
 
 mod layout;
+mod program;
+pub mod resnet;
 
 pub use layout::{Page, ParamEntry, ParamGroup, ParamLayout, ALIGN};
+pub use program::Program;

@@ -1,0 +1,190 @@
+//! Training graphs against the official modules' autograd (tools/make_training_golden.py): the
+//! ResNet backbone in training mode, two views one after the other, every parameter's gradient
+//! and the running statistics after both forwards.
+
+mod common;
+
+use dsup_wgpu::train::resnet::{Pages, ResNetSpec, ResNetTrain};
+use dsup_wgpu::train::{ParamLayout, Program};
+use dsup_wgpu::{Engine, GpuTensor, Size};
+use safetensors::SafeTensors;
+
+use common::engine;
+
+struct Golden {
+    bytes: Vec<u8>,
+}
+
+impl Golden {
+    fn load(name: &str) -> Self {
+        let path = common::golden::fixture("training", name);
+        Self {
+            bytes: std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+        }
+    }
+
+    fn st(&self) -> SafeTensors<'_> {
+        SafeTensors::deserialize(&self.bytes).expect("valid safetensors")
+    }
+
+    fn f32(&self, name: &str) -> (Vec<usize>, Vec<f32>) {
+        let st = self.st();
+        let t = st.tensor(name).unwrap_or_else(|_| panic!("golden {name}"));
+        (t.shape().to_vec(), bytemuck::pod_collect_to_vec(t.data()))
+    }
+
+    fn metadata(&self, key: &str) -> serde_json::Value {
+        let (_, meta) = SafeTensors::read_metadata(&self.bytes).expect("header");
+        let text = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(key).cloned())
+            .unwrap_or_else(|| panic!("metadata {key}"));
+        serde_json::from_str(&text).expect("json metadata")
+    }
+}
+
+/// NCHW to channels-last, the channels padded with zeros to `to`.
+fn to_nhwc(shape: &[usize], v: &[f32], to: usize) -> Vec<f32> {
+    let (n, c, h, w) = (shape[0], shape[1], shape[2], shape[3]);
+    let mut out = vec![0.0; n * h * w * to];
+    for b in 0..n {
+        for ch in 0..c {
+            for y in 0..h {
+                for x in 0..w {
+                    out[((b * h + y) * w + x) * to + ch] = v[((b * c + ch) * h + y) * w + x];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// ||got - want|| / ||want||.
+fn relative_l2(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let diff: f64 = got
+        .iter()
+        .zip(want)
+        .map(|(&g, &w)| (g as f64 - w as f64).powi(2))
+        .sum();
+    let norm: f64 = want.iter().map(|&w| (w as f64).powi(2)).sum();
+    (diff / norm.max(1e-300)).sqrt()
+}
+
+#[test]
+fn resnet_training_gradients_match_timm_autograd() {
+    resnet_matches_timm(engine());
+}
+
+/// The same on the kernels GPUs run (storage-buffer activations, workgroup-memory tiles).
+#[test]
+fn resnet_training_gradients_match_timm_autograd_on_gpu_kernels() {
+    resnet_matches_timm(common::gpu_tuned_engine());
+}
+
+fn resnet_matches_timm(e: &Engine) {
+    let g = Golden::load("resnet.safetensors");
+    let widths: Vec<usize> = serde_json::from_value(g.metadata("widths")).unwrap();
+    let blocks: Vec<usize> = serde_json::from_value(g.metadata("blocks")).unwrap();
+    let spec = ResNetSpec {
+        stem: 64,
+        widths: widths.try_into().unwrap(),
+        blocks: blocks.try_into().unwrap(),
+    };
+    // Small pages: the backbone spreads over several, as a full model does on lavapipe.
+    let layout = ParamLayout::new(&spec.tensors(), 16384).unwrap();
+    assert!(layout.pages().len() >= 3, "{} pages", layout.pages().len());
+    let mut host: Vec<Vec<f32>> = layout.pages().iter().map(|p| vec![0.0; p.len]).collect();
+    for entry in layout.entries() {
+        let (shape, v) = g.f32(&format!("param.{}", entry.name));
+        assert_eq!(shape, entry.shape, "{}", entry.name);
+        host[entry.page][entry.offset..entry.offset + entry.len].copy_from_slice(&v);
+    }
+    let params: Vec<GpuTensor> = host
+        .iter()
+        .enumerate()
+        .map(|(i, p)| e.upload_f32(&format!("params {i}"), p, &[p.len()]).unwrap())
+        .collect();
+    let grads: Vec<GpuTensor> = host
+        .iter()
+        .enumerate()
+        .map(|(i, p)| e.tensor(&format!("grads {i}"), &[p.len()]).unwrap())
+        .collect();
+    let pages = Pages {
+        params: &params,
+        grads: &grads,
+    };
+    let net = ResNetTrain::new(e, &spec, &layout).unwrap();
+    let mut program = Program::new();
+    let mut runs = Vec::new();
+    let mut images = Vec::new();
+    for v in 0..2 {
+        let (shape, image) = g.f32(&format!("image.{v}"));
+        let (batch, h, w) = (shape[0], shape[2], shape[3]);
+        let image = to_nhwc(&shape, &image, 4);
+        let image = e.upload_f32("image", &image, &[batch, h, w, 4]).unwrap();
+        let run = net
+            .record(e, program.arena(), pages, &image, (batch, Size::new(w, h)))
+            .unwrap();
+        images.push(image);
+        runs.push(run);
+    }
+    let d_outputs: Vec<GpuTensor> = runs.iter().map(|r| r.d_output.clone()).collect();
+    let outputs: Vec<GpuTensor> = runs.iter().map(|r| r.output.clone()).collect();
+    // The host writes both views' output gradients before the step (uploads land before the
+    // submit), and reads the outputs after it.
+    program.host_writes("output gradients", &d_outputs.iter().collect::<Vec<_>>());
+    program.push(net.repack(e, &params).unwrap());
+    for run in runs {
+        program.push(run.forward);
+        program.push(run.backward);
+    }
+    program.host_reads("outputs", &outputs.iter().collect::<Vec<_>>());
+    program.place(e).unwrap();
+    for (v, d) in d_outputs.iter().enumerate() {
+        let (shape, d_out) = g.f32(&format!("d_output.{v}"));
+        let d_out = to_nhwc(&shape, &d_out, shape[1]);
+        e.write(d, 0, bytemuck::cast_slice(&d_out)).unwrap();
+    }
+    program.run(e).unwrap();
+
+    for (v, out) in outputs.iter().enumerate() {
+        let (shape, want) = g.f32(&format!("output.{v}"));
+        let want = to_nhwc(&shape, &want, shape[1]);
+        let err = relative_l2(&e.read_f32(out).unwrap(), &want);
+        assert!(err < 1e-5, "view {v} output: relative L2 error {err:.2e}");
+    }
+    let self_check = g.metadata("self_check");
+    let read: Vec<Vec<f32>> = grads.iter().map(|t| e.read_f32(t).unwrap()).collect();
+    let after: Vec<Vec<f32>> = params.iter().map(|t| e.read_f32(t).unwrap()).collect();
+    let mut worst = (0.0f64, String::new());
+    for entry in layout.entries() {
+        let range = entry.offset..entry.offset + entry.len;
+        if entry.name.contains("running_") {
+            let (_, want) = g.f32(&format!("after.{}", entry.name));
+            let err = relative_l2(&after[entry.page][range], &want);
+            assert!(
+                err < 1e-5,
+                "{} after two forwards: relative L2 error {err:.2e}",
+                entry.name
+            );
+            continue;
+        }
+        let (_, want) = g.f32(&format!("grad.{}", entry.name));
+        let err = relative_l2(&read[entry.page][range], &want);
+        // The official code disagrees with itself across thread counts by `own`; allow a
+        // multiple of that beside the f32 floor.
+        let own = self_check[&entry.name].as_f64().unwrap();
+        let tolerance = 1e-4f64.max(20.0 * own);
+        assert!(
+            err < tolerance,
+            "grad {}: relative L2 error {err:.2e} (tolerance {tolerance:.1e})",
+            entry.name
+        );
+        if err > worst.0 {
+            worst = (err, entry.name.clone());
+        }
+    }
+    eprintln!("worst gradient: {} at {:.2e}", worst.1, worst.0);
+}

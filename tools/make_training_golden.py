@@ -1,0 +1,113 @@
+#!/usr/bin/env python3
+"""Golden fixtures for training: the official modules' forward and autograd on small configs.
+
+    PYTHONPATH=<timm 1.0 site> /usr/bin/python3 tools/make_training_golden.py
+
+Needs torch (Debian's python3-torch is enough) and timm (pip install --target DIR --no-deps
+timm; it imports torchvision). Writes tests/fixtures/training/resnet.safetensors: timm's own
+ResNet of BasicBlocks (`create_model('resnet34', features_only=True)`, as the official backbone
+builds it, with narrow stages and fewer blocks) in training mode over two views, one after the
+other as the official step runs the student's views, each view's loss sum(out * d_output) so
+that d_output is the gradient the head would send back. Stored: every parameter and BatchNorm
+statistic before the step (`param.`), the images (NCHW), d_output and the outputs of both views,
+every parameter's gradient summed over the views (`grad.`), the running statistics after both
+forwards (`after.`), and in the metadata each gradient's relative L2 difference between runs on
+one and on two threads: the official code's own disagreement, which the test's tolerance scales.
+"""
+import json
+import pathlib
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from make_golden import save_safetensors  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+PREFIX = "_backbone.image_encoder."
+# Stage widths and blocks the Rust test builds too: layer1's first block has a stride-1
+# downsample (64 -> 8 channels), the others the usual stride-2 one; layer1 also has an identity
+# block.
+WIDTHS = (8, 12, 16, 20)
+BLOCKS = (2, 1, 1, 1)
+BATCH, HEIGHT, WIDTH = 2, 64, 48
+VIEWS = 2
+
+
+def backbone():
+    import timm
+
+    torch.manual_seed(0)
+    model = timm.create_model("resnet34", pretrained=False, features_only=True,
+                              channels=WIDTHS, layers=BLOCKS)
+    gen = torch.Generator().manual_seed(1)
+    # timm zero-initialises each block's last BatchNorm (zero_init_last) and starts the running
+    # statistics at 0 and 1: redraw them so no gradient path is closed and no statistic trivial.
+    with torch.no_grad():
+        for name, t in model.state_dict().items():
+            if name.endswith("num_batches_tracked"):
+                continue
+            if name.endswith("running_var"):
+                t.copy_(torch.rand(t.shape, generator=gen) + 0.5)
+            elif name.endswith("running_mean") or name.endswith(".bias"):
+                t.copy_(torch.rand(t.shape, generator=gen) - 0.5)
+            elif name.startswith("bn") or ".bn" in name or "downsample.1" in name:
+                t.copy_(torch.rand(t.shape, generator=gen) + 0.5)
+    return model
+
+
+def run(model, images, d_outputs, threads):
+    torch.set_num_threads(threads)
+    m = backbone()
+    m.load_state_dict(model.state_dict())
+    m.train()
+    outs = []
+    for image, d_out in zip(images, d_outputs):
+        out = m(image)[-1]
+        (out * d_out).sum().backward()
+        outs.append(out.detach())
+    grads = {n: p.grad.detach().clone() for n, p in m.named_parameters()}
+    return m, outs, grads
+
+
+def main():
+    torch.use_deterministic_algorithms(True)
+    model = backbone()
+    gen = torch.Generator().manual_seed(2)
+    images = [torch.rand((BATCH, 3, HEIGHT, WIDTH), generator=gen) for _ in range(VIEWS)]
+    with torch.no_grad():
+        shape = model(images[0])[-1].shape
+    d_outputs = [torch.rand(shape, generator=gen) * 2 - 1 for _ in range(VIEWS)]
+    before = {n: t.clone() for n, t in model.state_dict().items() if "num_batches" not in n}
+    trained, outs, grads = run(model, images, d_outputs, threads=1)
+    _, _, grads2 = run(model, images, d_outputs, threads=2)
+    self_check = {
+        n: float((g - grads2[n]).norm() / max(g.norm(), 1e-30)) for n, g in grads.items()
+    }
+    tensors = {}
+    for n, t in before.items():
+        tensors[f"param.{PREFIX}{n}"] = t.numpy().astype(np.float32)
+    for n, g in grads.items():
+        tensors[f"grad.{PREFIX}{n}"] = g.numpy().astype(np.float32)
+    for n, t in trained.state_dict().items():
+        if "running" in n:
+            tensors[f"after.{PREFIX}{n}"] = t.numpy().astype(np.float32)
+    for v in range(VIEWS):
+        tensors[f"image.{v}"] = images[v].numpy()
+        tensors[f"d_output.{v}"] = d_outputs[v].numpy()
+        tensors[f"output.{v}"] = outs[v].numpy()
+    meta = {
+        "widths": json.dumps(WIDTHS), "blocks": json.dumps(BLOCKS),
+        "self_check": json.dumps({PREFIX + n: v for n, v in self_check.items()}),
+        "torch": torch.__version__,
+    }
+    out = ROOT / "tests/fixtures/training/resnet.safetensors"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_safetensors(out, tensors, meta)
+    worst = max(self_check.values())
+    print(f"wrote {out} ({out.stat().st_size} bytes); worst self-disagreement {worst:.2e}")
+
+
+if __name__ == "__main__":
+    main()
