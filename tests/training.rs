@@ -4,8 +4,8 @@
 
 mod common;
 
-use dsup_wgpu::train::resnet::{Pages, ResNetSpec, ResNetTrain};
-use dsup_wgpu::train::{ParamLayout, Program};
+use dsup_wgpu::train::resnet::{ResNetSpec, ResNetTrain};
+use dsup_wgpu::train::{Pages, ParamLayout, Program};
 use dsup_wgpu::{Engine, GpuTensor, Size};
 use safetensors::SafeTensors;
 
@@ -95,22 +95,7 @@ fn resnet_matches_timm(e: &Engine) {
     // Small pages: the backbone spreads over several, as a full model does on lavapipe.
     let layout = ParamLayout::new(&spec.tensors(), 16384).unwrap();
     assert!(layout.pages().len() >= 3, "{} pages", layout.pages().len());
-    let mut host: Vec<Vec<f32>> = layout.pages().iter().map(|p| vec![0.0; p.len]).collect();
-    for entry in layout.entries() {
-        let (shape, v) = g.f32(&format!("param.{}", entry.name));
-        assert_eq!(shape, entry.shape, "{}", entry.name);
-        host[entry.page][entry.offset..entry.offset + entry.len].copy_from_slice(&v);
-    }
-    let params: Vec<GpuTensor> = host
-        .iter()
-        .enumerate()
-        .map(|(i, p)| e.upload_f32(&format!("params {i}"), p, &[p.len()]).unwrap())
-        .collect();
-    let grads: Vec<GpuTensor> = host
-        .iter()
-        .enumerate()
-        .map(|(i, p)| e.tensor(&format!("grads {i}"), &[p.len()]).unwrap())
-        .collect();
+    let (params, grads) = upload_pages(e, &g, &layout);
     let pages = Pages {
         params: &params,
         grads: &grads,
@@ -155,28 +140,63 @@ fn resnet_matches_timm(e: &Engine) {
         let err = relative_l2(&e.read_f32(out).unwrap(), &want);
         assert!(err < 1e-5, "view {v} output: relative L2 error {err:.2e}");
     }
+    let after: Vec<Vec<f32>> = params.iter().map(|t| e.read_f32(t).unwrap()).collect();
+    for entry in layout
+        .entries()
+        .iter()
+        .filter(|e| e.name.contains("running_"))
+    {
+        let (_, want) = g.f32(&format!("after.{}", entry.name));
+        let err = relative_l2(
+            &after[entry.page][entry.offset..entry.offset + entry.len],
+            &want,
+        );
+        assert!(
+            err < 1e-5,
+            "{} after two forwards: relative L2 error {err:.2e}",
+            entry.name
+        );
+    }
+    assert_gradients(e, &g, &layout, &grads, 1e-4);
+}
+
+/// The layout's pages filled from the golden's `param.` tensors: (params, zeroed grads).
+fn upload_pages(e: &Engine, g: &Golden, layout: &ParamLayout) -> (Vec<GpuTensor>, Vec<GpuTensor>) {
+    let mut host: Vec<Vec<f32>> = layout.pages().iter().map(|p| vec![0.0; p.len]).collect();
+    for entry in layout.entries() {
+        let (shape, v) = g.f32(&format!("param.{}", entry.name));
+        assert_eq!(shape, entry.shape, "{}", entry.name);
+        host[entry.page][entry.offset..entry.offset + entry.len].copy_from_slice(&v);
+    }
+    let params = host
+        .iter()
+        .enumerate()
+        .map(|(i, p)| e.upload_f32(&format!("params {i}"), p, &[p.len()]).unwrap())
+        .collect();
+    let grads = host
+        .iter()
+        .enumerate()
+        .map(|(i, p)| e.tensor(&format!("grads {i}"), &[p.len()]).unwrap())
+        .collect();
+    (params, grads)
+}
+
+/// Every trained tensor's gradient in `grads` against the golden's: the official code disagrees
+/// with itself across thread counts by its `self_check` metadata; allow a multiple of that
+/// beside the f32 `floor`.
+fn assert_gradients(e: &Engine, g: &Golden, layout: &ParamLayout, grads: &[GpuTensor], floor: f64) {
     let self_check = g.metadata("self_check");
     let read: Vec<Vec<f32>> = grads.iter().map(|t| e.read_f32(t).unwrap()).collect();
-    let after: Vec<Vec<f32>> = params.iter().map(|t| e.read_f32(t).unwrap()).collect();
     let mut worst = (0.0f64, String::new());
     for entry in layout.entries() {
-        let range = entry.offset..entry.offset + entry.len;
         if entry.name.contains("running_") {
-            let (_, want) = g.f32(&format!("after.{}", entry.name));
-            let err = relative_l2(&after[entry.page][range], &want);
-            assert!(
-                err < 1e-5,
-                "{} after two forwards: relative L2 error {err:.2e}",
-                entry.name
-            );
             continue;
         }
         let (_, want) = g.f32(&format!("grad.{}", entry.name));
-        let err = relative_l2(&read[entry.page][range], &want);
-        // The official code disagrees with itself across thread counts by `own`; allow a
-        // multiple of that beside the f32 floor.
+        let got = &read[entry.page][entry.offset..entry.offset + entry.len];
+        let err = relative_l2(got, &want);
         let own = self_check[&entry.name].as_f64().unwrap();
-        let tolerance = 1e-4f64.max(20.0 * own);
+        let tolerance = floor.max(20.0 * own);
         assert!(
             err < tolerance,
             "grad {}: relative L2 error {err:.2e} (tolerance {tolerance:.1e})",
@@ -187,4 +207,81 @@ fn resnet_matches_timm(e: &Engine) {
         }
     }
     eprintln!("worst gradient: {} at {:.2e}", worst.1, worst.0);
+}
+
+#[test]
+fn decoder_layer_gradients_match_torch_autograd() {
+    use dsup_wgpu::train::blocks::{DecoderRows, TrainDecoderLayer};
+    use dsup_wgpu::train::ParamGroup;
+    let e = engine();
+    let g = Golden::load("decoder.safetensors");
+    let meta = |k: &str| g.metadata(k).as_u64().unwrap() as usize;
+    let (d, heads, ffn, layers) = (meta("d_model"), meta("heads"), meta("ffn"), meta("layers"));
+    let st = g.st();
+    let mut names: Vec<(String, Vec<usize>, ParamGroup)> = st
+        .names()
+        .into_iter()
+        .filter_map(|n| n.strip_prefix("param.").map(str::to_owned))
+        .map(|n| {
+            let shape = st.tensor(&format!("param.{n}")).unwrap().shape().to_vec();
+            (n, shape, ParamGroup::Head)
+        })
+        .collect();
+    names.sort();
+    let layout = ParamLayout::new(&names, 4096).unwrap();
+    assert!(layout.pages().len() >= 3, "{} pages", layout.pages().len());
+    let (params, grads) = upload_pages(e, &g, &layout);
+    let (tgt_shape, tgt) = g.f32("tgt");
+    let (mem_shape, memory) = g.f32("memory");
+    let rows = DecoderRows {
+        batch: tgt_shape[0],
+        queries: tgt_shape[1],
+        tokens: mem_shape[1],
+    };
+    let tgt = e.upload_f32("tgt", &tgt, &[tgt.len()]).unwrap();
+    let memory = e.upload_f32("memory", &memory, &[memory.len()]).unwrap();
+    let (_, d_out) = g.f32("d_output");
+    let d_out = e.upload_f32("d_output", &d_out, &[d_out.len()]).unwrap();
+    let decoder: Vec<TrainDecoderLayer> = (0..layers)
+        .map(|i| {
+            TrainDecoderLayer::load(e, &layout, &format!("decoder.layers.{i}"), (d, heads, ffn))
+                .unwrap()
+        })
+        .collect();
+    let mut program = Program::new();
+    for l in &decoder {
+        program.push(l.repack(e, &params).unwrap());
+    }
+    let mut tapes = Vec::new();
+    let mut x = tgt.clone();
+    for l in &decoder {
+        let mut tape = l.forward(e, program.arena(), rows, (&x, &memory)).unwrap();
+        x = tape.output.clone();
+        program.push(std::mem::take(&mut tape.forward));
+        tapes.push(tape);
+    }
+    let output = x;
+    let mut d = d_out.clone();
+    let mut d_memory: Option<GpuTensor> = None;
+    for (l, tape) in decoder.iter().zip(&tapes).rev() {
+        let back = l
+            .backward(e, program.arena(), &grads, tape, &d, d_memory.as_ref())
+            .unwrap();
+        program.push(back.backward);
+        d = back.d_input;
+        d_memory = Some(back.d_memory);
+    }
+    let d_memory = d_memory.unwrap();
+    program.host_reads("results", &[&output, &d, &d_memory]);
+    program.place(e).unwrap();
+    program.run(e).unwrap();
+    let check = |what: &str, t: &GpuTensor, name: &str, tol: f64| {
+        let (_, want) = g.f32(name);
+        let err = relative_l2(&e.read_f32(t).unwrap()[..want.len()], &want);
+        assert!(err < tol, "{what}: relative L2 error {err:.2e}");
+    };
+    check("output", &output, "output", 1e-5);
+    check("d_tgt", &d, "d_tgt", 1e-4);
+    check("d_memory", &d_memory, "d_memory", 1e-4);
+    assert_gradients(e, &g, &layout, &grads, 1e-4);
 }

@@ -4,9 +4,11 @@
 //! gradients, the Adam step, the EMA update and (across processes) the gradients' all-reduce
 //! are each one pass per page, whatever the backbone.
 
+pub mod blocks;
 mod layout;
 mod program;
 pub mod resnet;
 
+pub use blocks::Pages;
 pub use layout::{Page, ParamEntry, ParamGroup, ParamLayout, ALIGN};
 pub use program::Program;

@@ -16,7 +16,8 @@ use crate::kernels::batch_norm::{
 use crate::kernels::conv2d::{Conv2d, ConvDataGrad, ConvIo, ConvRepack, ConvWeightGrad};
 use crate::kernels::matmul::{ReluBackward, Staging};
 use crate::kernels::pool::{MaxPoolBackwardIo, Pool, PoolIo, PoolOp};
-use crate::train::layout::{ParamEntry, ParamGroup, ParamLayout};
+use crate::train::blocks::{page, Pages, Place};
+use crate::train::layout::{ParamGroup, ParamLayout};
 use crate::Size;
 
 /// The official names' prefix: the student's image encoder.
@@ -86,46 +87,6 @@ impl ResNetSpec {
             }
         }
         out
-    }
-}
-
-/// The run's buffers, one tensor per page of the layout.
-#[derive(Copy, Clone)]
-pub struct Pages<'a> {
-    /// The student's parameters (and running statistics).
-    pub params: &'a [GpuTensor],
-    /// Their gradients, which the backward adds to.
-    pub grads: &'a [GpuTensor],
-}
-
-/// Where one tensor sits: its page and offset.
-#[derive(Copy, Clone, Debug)]
-struct Place {
-    page: usize,
-    offset: usize,
-}
-
-impl Place {
-    fn of(layout: &ParamLayout, name: &str, shape: &[usize]) -> Result<Self> {
-        let e: &ParamEntry = layout.get(name).ok_or_else(|| {
-            Error::shape(
-                "resnet training",
-                format!("the layout has no tensor {name}"),
-            )
-        })?;
-        if e.shape != shape {
-            return Err(Error::shape(
-                name,
-                format!(
-                    "shape {:?} in the layout, the backbone needs {shape:?}",
-                    e.shape
-                ),
-            ));
-        }
-        Ok(Self {
-            page: e.page,
-            offset: e.offset,
-        })
     }
 }
 
@@ -421,15 +382,6 @@ impl<'a> Recorder<'a> {
         self.data_grad(&t.conv1, &d_c1, &d_in, true)?;
         Ok(d_in)
     }
-}
-
-fn page(pages: &[GpuTensor], i: usize) -> Result<&GpuTensor> {
-    pages.get(i).ok_or_else(|| {
-        Error::shape(
-            "resnet training",
-            format!("no page {i} among {}", pages.len()),
-        )
-    })
 }
 
 impl ResNetTrain {
