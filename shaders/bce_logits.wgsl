@@ -7,17 +7,19 @@
 // The target is built here: with FLAG_TEACHER the soft label y + clamp(sigmoid(t) - y, -shift,
 // shift) toward the teacher's logit t (the official self-distillation), then with
 // FLAG_THREE_TO_TWO a target of exactly 0.5 becomes 0 (the official `three_to_two_classes`,
-// for the collision and driving-direction heads).
+// for the collision and driving-direction heads). Logit i (and the teacher's) is at
+// logits_offset + (i / row_len) * row_stride + i % row_len: one head's rows of [batch, heads, n]
+// logits; targets and gradient are packed.
 
 struct Params {
     count: u32,
     flags: u32,
     partial_offset: u32,
-    _pad0: u32,
+    logits_offset: u32,
     scale: f32,
     shift: f32,
-    _pad1: f32,
-    _pad2: f32,
+    row_len: u32,
+    row_stride: u32,
 }
 
 const WG: u32 = 256u;
@@ -51,10 +53,11 @@ fn main(
     let i = group * WG + lid;
     var loss = 0.0;
     if (i < p.count) {
-        let x = logits[i];
+        let at = p.logits_offset + (i / p.row_len) * p.row_stride + i % p.row_len;
+        let x = logits[at];
         var y = targets[i];
         if (flag(FLAG_TEACHER)) {
-            y = y + clamp(sigmoid(teacher[i]) - y, -p.shift, p.shift);
+            y = y + clamp(sigmoid(teacher[at]) - y, -p.shift, p.shift);
         }
         if (flag(FLAG_THREE_TO_TWO) && y == 0.5) {
             y = 0.0;

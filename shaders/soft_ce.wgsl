@@ -6,7 +6,8 @@
 // scale = weight / rows (the mean over the batch). With FLAG_INDEXED, candidate j of a row takes
 // its target logit from l[row, indices[row, j]]: the refinement's candidates, a subset of the
 // vocabulary, over which the target softmax is taken anew. Each row writes scale times its
-// loss to partials[partial_offset + row].
+// loss to partials[partial_offset + row]. Row r's logits start at logits_offset + r *
+// logits_stride (one head's row of [batch, heads, n] logits); the gradient is packed.
 
 struct Params {
     n: u32,
@@ -14,9 +15,9 @@ struct Params {
     partial_offset: u32,
     target_n: u32,
     scale: f32,
-    _pad0: f32,
-    _pad1: f32,
-    _pad2: f32,
+    logits_offset: u32,
+    logits_stride: u32,
+    _pad0: u32,
 }
 
 const WG: u32 = 256u;
@@ -62,10 +63,11 @@ fn main(
 ) {
     let row = wid.x + wid.y * nwg.x;
     let base = row * p.n;
+    let zbase = p.logits_offset + row * p.logits_stride;
     var zmax = -3.4028235e38;
     var lmax = -3.4028235e38;
     for (var j = lid; j < p.n; j = j + WG) {
-        zmax = max(zmax, logits[base + j]);
+        zmax = max(zmax, logits[zbase + j]);
         lmax = max(lmax, target_logit(row, j));
     }
     zmax = reduce(lid, zmax, true);
@@ -73,7 +75,7 @@ fn main(
     var zsum = 0.0;
     var lsum = 0.0;
     for (var j = lid; j < p.n; j = j + WG) {
-        zsum = zsum + exp(logits[base + j] - zmax);
+        zsum = zsum + exp(logits[zbase + j] - zmax);
         lsum = lsum + exp(target_logit(row, j) - lmax);
     }
     zsum = reduce(lid, zsum, false);
@@ -84,13 +86,13 @@ fn main(
     for (var j = lid; j < p.n; j = j + WG) {
         let pj = exp(target_logit(row, j) - lmax) / lsum;
         psum = psum + pj;
-        loss = loss - pj * (logits[base + j] - zmax - log_zsum);
+        loss = loss - pj * (logits[zbase + j] - zmax - log_zsum);
     }
     psum = reduce(lid, psum, false);
     loss = reduce(lid, loss, false);
     for (var j = lid; j < p.n; j = j + WG) {
         let pj = exp(target_logit(row, j) - lmax) / lsum;
-        let sj = exp(logits[base + j] - zmax) / zsum;
+        let sj = exp(logits[zbase + j] - zmax) / zsum;
         grad[base + j] = (sj * psum - pj) * p.scale;
     }
     if (lid == 0u) {

@@ -1,5 +1,5 @@
 //! Row gather by index: the top-k queries and trajectories; and its backward, the scatter-add
-//! of the gathered rows' gradient into the source's.
+//! of the gathered rows' gradient into the source's. Also [`Take`], scalars by index.
 
 use super::{groups, require, require_len, to_u32};
 use crate::error::Result;
@@ -168,5 +168,76 @@ uniform! {
         src_batch: u32,
         dst_batch: u32,
         _pad: [u32; 2],
+    }
+}
+
+pub(crate) const TAKE: Kernel = Kernel {
+    name: "take",
+    source: include_str!("../../shaders/take.wgsl"),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params: UniformLayout::of::<TakeParams>(),
+    host: &[],
+    spec: &[],
+};
+
+/// Scalars picked by index for several rows of values at once (the labels of each batch item's
+/// top-k candidates, every metric together): `out[(h * batch + b) * k + i] = src[(h * batch +
+/// b) * n + indices[b * k + i]]`; an index past `n` reads 0. No gradient flows through it.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct Take {
+    /// Values per source row.
+    pub n: usize,
+    /// Indices per batch item.
+    pub k: usize,
+    /// Batch items, each with its own indices.
+    pub batch: usize,
+    /// Rows of values per batch item (the metrics), sharing the indices.
+    pub heads: usize,
+}
+
+impl Take {
+    /// Checks the tensors and records the dispatch.
+    pub fn build(
+        &self,
+        engine: &Engine,
+        src: &GpuTensor,
+        indices: &GpuTensor,
+        out: &GpuTensor,
+    ) -> Result<Dispatch> {
+        let what = "take";
+        let total = self.heads * self.batch * self.k;
+        require(total > 0 && self.n > 0, what, || format!("empty {self:?}"))?;
+        require_len("take source", src, self.heads * self.batch * self.n)?;
+        require_len("take indices", indices, self.batch * self.k)?;
+        require_len("take output", out, total)?;
+        let params = TakeParams {
+            n: to_u32(what, self.n)?,
+            k: to_u32(what, self.k)?,
+            batch: to_u32(what, self.batch)?,
+            heads: to_u32(what, self.heads)?,
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &TAKE,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[src, indices, out],
+            groups: grid_2d(groups(what, total, 64)?),
+            flops: 0.0,
+        })
+    }
+}
+
+uniform! {
+    struct TakeParams {
+        n: u32,
+        k: u32,
+        batch: u32,
+        heads: u32,
     }
 }

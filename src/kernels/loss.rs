@@ -63,6 +63,25 @@ pub(crate) const REDUCE_SUM: Kernel = Kernel {
     spec: &[],
 };
 
+pub(crate) const IMITATION_TARGETS: Kernel = Kernel {
+    name: "imitation_targets",
+    source: concat!(
+        include_str!("../../shaders/imitation_targets.wgsl"),
+        include_str!("../../shaders/flags.wgsl")
+    ),
+    entry: "main",
+    bindings: &[
+        Access::Uniform,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ],
+    params: UniformLayout::of::<TargetParams>(),
+    host: &[("FLAG_TEACHER", FLAG_TEACHER)],
+    spec: &[],
+};
+
 const FLAG_TEACHER: u32 = 1;
 const FLAG_THREE_TO_TWO: u32 = 2;
 const FLAG_INDEXED: u32 = 1;
@@ -84,6 +103,38 @@ pub struct BceLoss {
     pub three_to_two: bool,
     /// Where the head's partial sums go in `partials` ([`BceLoss::partials`] of them).
     pub partial_offset: usize,
+    /// Where logit `i` is in the logits (and the teacher's): rows of the batch apart. The
+    /// targets and the gradient are packed.
+    pub logits: LogitsView,
+}
+
+/// Where the logits of a head sit among others: `row_len` per batch row, rows `row_stride`
+/// floats apart from `offset` on (one head's row of `[batch, heads, n]` logits).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct LogitsView {
+    /// First float of the first row.
+    pub offset: usize,
+    /// Logits per row.
+    pub row_len: usize,
+    /// Floats between rows.
+    pub row_stride: usize,
+}
+
+impl LogitsView {
+    /// `count` packed logits.
+    pub fn packed(count: usize) -> Self {
+        Self {
+            offset: 0,
+            row_len: count,
+            row_stride: count,
+        }
+    }
+
+    /// Floats a tensor needs to hold `count` logits so viewed.
+    pub fn extent(&self, count: usize) -> usize {
+        let rows = count.div_ceil(self.row_len.max(1));
+        self.offset + (rows.max(1) - 1) * self.row_stride + self.row_len
+    }
 }
 
 /// The tensors of a [`BceLoss`].
@@ -114,10 +165,16 @@ impl BceLoss {
         require(self.weight.is_finite() && self.shift >= 0.0, what, || {
             format!("weight {} and shift {}", self.weight, self.shift)
         })?;
-        require_len("bce logits", io.logits, self.count)?;
+        let view = self.logits;
+        require(
+            view.row_len > 0 && view.row_stride >= view.row_len,
+            what,
+            || format!("logits view {view:?}"),
+        )?;
+        require_len("bce logits", io.logits, view.extent(self.count))?;
         require_len("bce targets", io.targets, self.count)?;
         if let Some(t) = io.teacher {
-            require_len("bce teacher logits", t, self.count)?;
+            require_len("bce teacher logits", t, view.extent(self.count))?;
         }
         require_len("bce gradient", io.grad, self.count)?;
         require_len(
@@ -131,10 +188,11 @@ impl BceLoss {
             count: to_u32(what, self.count)?,
             flags,
             partial_offset: to_u32(what, self.partial_offset)?,
-            _pad0: 0,
+            logits_offset: to_u32(what, view.offset)?,
             scale: self.weight / self.count as f32,
             shift: self.shift,
-            _pad1: [0.0; 2],
+            row_len: to_u32(what, view.row_len)?,
+            row_stride: to_u32(what, view.row_stride)?,
         };
         engine.dispatch(DispatchDesc {
             kernel: &BCE,
@@ -168,6 +226,10 @@ pub struct SoftCrossEntropy {
     pub weight: f32,
     /// Where the rows' weighted losses go in `partials` (`rows` of them).
     pub partial_offset: usize,
+    /// Where row 0's logits start in `logits`.
+    pub logits_offset: usize,
+    /// Floats between rows of the logits (`n` when packed); the gradient is packed.
+    pub logits_stride: usize,
 }
 
 /// The tensors of a [`SoftCrossEntropy`].
@@ -194,7 +256,14 @@ impl SoftCrossEntropy {
         require(io.indices.is_some() || self.target_n == n, what, || {
             format!("{} target logits per row for {n} candidates", self.target_n)
         })?;
-        require_len("soft cross-entropy logits", io.logits, rows * n)?;
+        require(self.logits_stride >= n, what, || {
+            format!("logits rows {} apart, shorter than {n}", self.logits_stride)
+        })?;
+        require_len(
+            "soft cross-entropy logits",
+            io.logits,
+            self.logits_offset + (rows - 1) * self.logits_stride + n,
+        )?;
         require_len(
             "soft cross-entropy target logits",
             io.target_logits,
@@ -216,7 +285,9 @@ impl SoftCrossEntropy {
             partial_offset: to_u32(what, self.partial_offset)?,
             target_n: to_u32(what, self.target_n)?,
             scale: self.weight / rows as f32,
-            _pad: [0.0; 3],
+            logits_offset: to_u32(what, self.logits_offset)?,
+            logits_stride: to_u32(what, self.logits_stride)?,
+            _pad: 0,
         };
         engine.dispatch(DispatchDesc {
             kernel: &SOFT_CE,
@@ -232,6 +303,95 @@ impl SoftCrossEntropy {
             ],
             groups: grid_2d(to_u32(what, rows)?),
             flops: (rows * n * 20) as f64,
+        })
+    }
+}
+
+/// The imitation loss's target logits: `-sum over the 8 sampled poses (4, 9, ..., 39) and x,
+/// y, heading of (vocab - g)² / sigma` for every vocabulary entry and batch item, `g` the
+/// item's ground truth, or with a teacher the ground truth moved toward the teacher's plan by
+/// at most `shift` per coordinate (the official soft label).
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct ImitationTargets {
+    /// Vocabulary entries.
+    pub n: usize,
+    /// Poses per vocabulary entry (40: 10 Hz over 4 s), of which every fifth from the fifth
+    /// is compared.
+    pub poses: usize,
+    /// Batch items.
+    pub batch: usize,
+    /// The official sigma (0.5).
+    pub sigma: f32,
+    /// With a teacher: the largest move toward its plan (the official 1.0).
+    pub shift: f32,
+    /// Where the vocabulary `[n, poses, 3]` starts in its buffer (a parameter page).
+    pub vocab_offset: usize,
+}
+
+/// The tensors of [`ImitationTargets`].
+#[derive(Copy, Clone)]
+pub struct ImitationTargetsIo<'a> {
+    /// The buffer holding the vocabulary.
+    pub vocab: &'a GpuTensor,
+    /// `[batch, 8, 3]` ground-truth poses.
+    pub ground_truth: &'a GpuTensor,
+    /// `[batch]` u32: the teacher's chosen vocabulary entry, for soft targets.
+    pub teacher: Option<&'a GpuTensor>,
+    /// Receives `[batch, n]` target logits.
+    pub logits: &'a GpuTensor,
+}
+
+impl ImitationTargets {
+    /// Checks the tensors and records the dispatch.
+    pub fn build(&self, engine: &Engine, io: ImitationTargetsIo<'_>) -> Result<Dispatch> {
+        let what = "imitation targets";
+        require(
+            self.n > 0 && self.batch > 0 && self.poses >= 40,
+            what,
+            || {
+                format!(
+                    "{} entries of {} poses for {} items: 8 sampled poses need 40",
+                    self.n, self.poses, self.batch
+                )
+            },
+        )?;
+        require(self.sigma > 0.0 && self.shift >= 0.0, what, || {
+            format!("sigma {} and shift {}", self.sigma, self.shift)
+        })?;
+        require_len(
+            "imitation vocabulary",
+            io.vocab,
+            self.vocab_offset + self.n * self.poses * 3,
+        )?;
+        require_len("imitation ground truth", io.ground_truth, self.batch * 24)?;
+        if let Some(t) = io.teacher {
+            require_len("imitation teacher plans", t, self.batch)?;
+        }
+        require_len("imitation target logits", io.logits, self.batch * self.n)?;
+        let flags = bit(io.teacher.is_some(), FLAG_TEACHER);
+        let params = TargetParams {
+            n: to_u32(what, self.n)?,
+            batch: to_u32(what, self.batch)?,
+            poses: to_u32(what, self.poses)?,
+            flags,
+            inv_sigma: 1.0 / self.sigma,
+            shift: self.shift,
+            vocab_offset: to_u32(what, self.vocab_offset)?,
+            _pad: 0,
+        };
+        engine.dispatch(DispatchDesc {
+            kernel: &IMITATION_TARGETS,
+            spec: with_flags(engine, &IMITATION_TARGETS, Spec::new(), flags),
+            params: bytemuck::bytes_of(&params),
+            // Without a teacher the binding still needs a buffer: the ground truth.
+            tensors: &[
+                io.vocab,
+                io.ground_truth,
+                io.teacher.unwrap_or(io.ground_truth),
+                io.logits,
+            ],
+            groups: grid_2d(groups(what, self.batch * self.n, 64)?),
+            flops: (self.batch * self.n * 72) as f64,
         })
     }
 }
@@ -272,10 +432,11 @@ uniform! {
         count: u32,
         flags: u32,
         partial_offset: u32,
-        _pad0: u32,
+        logits_offset: u32,
         scale: f32,
         shift: f32,
-        _pad1: [f32; 2],
+        row_len: u32,
+        row_stride: u32,
     }
 }
 
@@ -286,7 +447,9 @@ uniform! {
         partial_offset: u32,
         target_n: u32,
         scale: f32,
-        _pad: [f32; 3],
+        logits_offset: u32,
+        logits_stride: u32,
+        _pad: u32,
     }
 }
 
@@ -295,5 +458,18 @@ uniform! {
         len: u32,
         slot: u32,
         _pad: [u32; 2],
+    }
+}
+
+uniform! {
+    struct TargetParams {
+        n: u32,
+        batch: u32,
+        poses: u32,
+        flags: u32,
+        inv_sigma: f32,
+        shift: f32,
+        vocab_offset: u32,
+        _pad: u32,
     }
 }

@@ -8,6 +8,7 @@
 
 pub mod attention;
 pub mod batch_norm;
+pub mod broadcast;
 pub mod conv2d;
 pub mod gather;
 pub mod layernorm;
@@ -40,6 +41,7 @@ pub const ALL: &[&Kernel] = &[
     &batch_norm::PARTIALS,
     &batch_norm::FINALIZE,
     &batch_norm::APPLY,
+    &broadcast::KERNEL,
     &conv2d::KERNEL,
     &conv2d::STAGED,
     &conv2d::SUBGROUP,
@@ -48,6 +50,7 @@ pub const ALL: &[&Kernel] = &[
     &conv2d::WEIGHT_GRAD,
     &gather::KERNEL,
     &gather::BACKWARD,
+    &gather::TAKE,
     &layernorm::KERNEL,
     &layernorm::WIDE,
     &layernorm::WIDE_STORAGE,
@@ -56,6 +59,7 @@ pub const ALL: &[&Kernel] = &[
     &loss::BCE,
     &loss::SOFT_CE,
     &loss::REDUCE_SUM,
+    &loss::IMITATION_TARGETS,
     &matmul::LINEAR,
     &matmul::MATMUL_TEX,
     &matmul::MATMUL_TEX_PARTIALS,

@@ -6,7 +6,7 @@
 
 use dsup_wgpu::kernels::attention::{AttentionBackward, AttentionBackwardIo};
 use dsup_wgpu::kernels::layernorm::{LayerNormBackward, LayerNormBackwardIo};
-use dsup_wgpu::kernels::loss::{BceIo, BceLoss, SoftCrossEntropy, SoftCrossEntropyIo};
+use dsup_wgpu::kernels::loss::{BceIo, BceLoss, LogitsView, SoftCrossEntropy, SoftCrossEntropyIo};
 use dsup_wgpu::kernels::pool::{MaxPoolBackwardIo, Pool, PoolOp};
 use dsup_wgpu::Size;
 
@@ -228,6 +228,7 @@ fn loss_gradients_are_the_losses_derivatives() {
         shift,
         three_to_two: true,
         partial_offset: 0,
+        logits: LogitsView::packed(count),
     };
     let (tl, ty, tt) = (
         upload("logits", &logits),
@@ -272,6 +273,8 @@ fn loss_gradients_are_the_losses_derivatives() {
         target_n,
         weight: 1.0,
         partial_offset: 0,
+        logits_offset: 0,
+        logits_stride: n,
     };
     let (tz, tt, ti) = (
         upload("z", &z),
@@ -407,6 +410,7 @@ fn a_metric_heads_gradients_are_its_forwards_derivatives() {
         shift: 0.0,
         three_to_two: false,
         partial_offset: 0,
+        logits: LogitsView::packed(m),
     };
     let partials = e.tensor("partials", &[bce.partials()]).unwrap();
     let bce_io = BceIo {

@@ -2,7 +2,7 @@
 //! metric head (Linear, ReLU, Linear to one logit, BCE) differentiated by the kernels against
 //! its gradients written out by hand.
 
-use dsup_wgpu::kernels::loss::{BceIo, BceLoss};
+use dsup_wgpu::kernels::loss::{BceIo, BceLoss, LogitsView};
 use dsup_wgpu::kernels::matmul::{BLayout, BiasGrad, Matmul, MatmulIo, ReluBackward, WeightGrad};
 
 use crate::common::{assert_close, engine, Rng};
@@ -216,6 +216,7 @@ fn a_metric_heads_gradients_match_the_chain_rule() {
         shift: 0.0,
         three_to_two: true,
         partial_offset: 0,
+        logits: LogitsView::packed(m),
     };
     let partials = e.tensor("partials", &[head.partials()]).unwrap();
     let t_h = e.upload_f32("h", &h32, &[m * hidden]).unwrap();

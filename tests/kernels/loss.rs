@@ -3,7 +3,7 @@
 //! autograd gradients written out), on awkward sizes and extreme logits.
 
 use dsup_wgpu::kernels::loss::{
-    BceIo, BceLoss, ReduceSum, SoftCrossEntropy, SoftCrossEntropyIo, LOSS_WG,
+    BceIo, BceLoss, LogitsView, ReduceSum, SoftCrossEntropy, SoftCrossEntropyIo, LOSS_WG,
 };
 
 use crate::common::{assert_close, engine, Rng};
@@ -58,6 +58,7 @@ fn bce_with_logits_gives_pytorchs_loss_and_gradient() {
             shift,
             three_to_two,
             partial_offset: 3,
+            logits: LogitsView::packed(count),
         };
         let tl = e.upload_f32("logits", &logits, &[count]).unwrap();
         let ty = e.upload_f32("targets", &targets, &[count]).unwrap();
@@ -146,6 +147,8 @@ fn soft_cross_entropy_gives_pytorchs_loss_and_gradient() {
             target_n,
             weight,
             partial_offset: 1,
+            logits_offset: 0,
+            logits_stride: n,
         };
         let tl = e.upload_f32("logits", &logits, &[rows * n]).unwrap();
         let tt = e
@@ -255,6 +258,7 @@ fn losses_refuse_mismatched_tensors() {
         shift: 0.15,
         three_to_two: false,
         partial_offset: 0,
+        logits: LogitsView::packed(16),
     };
     let io = BceIo {
         logits: &t,
@@ -271,6 +275,8 @@ fn losses_refuse_mismatched_tensors() {
         target_n: 8,
         weight: 1.0,
         partial_offset: 0,
+        logits_offset: 0,
+        logits_stride: 4,
     };
     let io = SoftCrossEntropyIo {
         logits: &t,
@@ -283,4 +289,142 @@ fn losses_refuse_mismatched_tensors() {
         ce.build(e, io).is_err(),
         "8 target logits for 4 candidates, not indexed"
     );
+}
+
+/// One head's logits read out of `[batch, heads, n]` give what the packed copy gives, for BCE
+/// (teacher logits viewed alike) and for the imitation cross-entropy.
+#[test]
+fn losses_read_one_heads_rows_of_batched_logits() {
+    use dsup_wgpu::kernels::loss::{BceIo, SoftCrossEntropyIo};
+    let e = engine();
+    let mut rng = Rng::new(8);
+    let (batch, heads, n, h) = (3, 9, 301, 4);
+    let all = rng.vec(batch * heads * n, -4.0, 4.0);
+    let teacher_all = rng.vec(batch * heads * n, -4.0, 4.0);
+    let pick = |v: &[f32]| -> Vec<f32> {
+        (0..batch)
+            .flat_map(|b| v[(b * heads + h) * n..(b * heads + h + 1) * n].to_vec())
+            .collect()
+    };
+    let (packed, teacher_packed) = (pick(&all), pick(&teacher_all));
+    let targets = rng.vec(batch * n, 0.0, 1.0);
+    let up = |name: &str, v: &[f32]| e.upload_f32(name, v, &[v.len()]).unwrap();
+    let (t_all, t_teacher_all, t_packed, t_teacher, t_targets) = (
+        up("all", &all),
+        up("teacher all", &teacher_all),
+        up("packed", &packed),
+        up("teacher packed", &teacher_packed),
+        up("targets", &targets),
+    );
+    let run_bce = |logits: &dsup_wgpu::GpuTensor, teacher, view| {
+        let head = BceLoss {
+            count: batch * n,
+            weight: 3.0,
+            shift: 0.15,
+            three_to_two: true,
+            partial_offset: 0,
+            logits: view,
+        };
+        let grad = e.tensor("grad", &[batch * n]).unwrap();
+        let partials = e.tensor("partials", &[head.partials()]).unwrap();
+        let io = BceIo {
+            logits,
+            targets: &t_targets,
+            teacher: Some(teacher),
+            grad: &grad,
+            partials: &partials,
+        };
+        e.run(&[&head.build(e, io).unwrap()]).unwrap();
+        (e.read_f32(&grad).unwrap(), e.read_f32(&partials).unwrap())
+    };
+    let strided = LogitsView {
+        offset: h * n,
+        row_len: n,
+        row_stride: heads * n,
+    };
+    assert_eq!(
+        run_bce(&t_all, &t_teacher_all, strided),
+        run_bce(&t_packed, &t_teacher, LogitsView::packed(batch * n))
+    );
+    let target_logits = up("target logits", &rng.vec(batch * n, -30.0, 0.0));
+    let run_ce = |logits: &dsup_wgpu::GpuTensor, offset, stride| {
+        let ce = SoftCrossEntropy {
+            rows: batch,
+            n,
+            target_n: n,
+            weight: 1.0,
+            partial_offset: 0,
+            logits_offset: offset,
+            logits_stride: stride,
+        };
+        let grad = e.tensor("grad", &[batch * n]).unwrap();
+        let partials = e.tensor("partials", &[batch]).unwrap();
+        let io = SoftCrossEntropyIo {
+            logits,
+            target_logits: &target_logits,
+            indices: None,
+            grad: &grad,
+            partials: &partials,
+        };
+        e.run(&[&ce.build(e, io).unwrap()]).unwrap();
+        (e.read_f32(&grad).unwrap(), e.read_f32(&partials).unwrap())
+    };
+    assert_eq!(run_ce(&t_all, h * n, heads * n), run_ce(&t_packed, 0, n));
+}
+
+#[test]
+fn imitation_targets_are_minus_squared_distances_over_sigma() {
+    use dsup_wgpu::kernels::loss::{ImitationTargets, ImitationTargetsIo};
+    let e = engine();
+    let mut rng = Rng::new(9);
+    let (n, batch, poses, offset) = (53, 3, 40, 64);
+    let mut vocab = rng.vec(offset, 0.0, 0.0);
+    vocab.extend(rng.vec(n * poses * 3, -20.0, 20.0));
+    let gt = rng.vec(batch * 24, -20.0, 20.0);
+    let teacher: Vec<u32> = (0..batch).map(|_| rng.below(n) as u32).collect();
+    let tv = e.upload_f32("vocab", &vocab, &[vocab.len()]).unwrap();
+    let tg = e.upload_f32("gt", &gt, &[gt.len()]).unwrap();
+    let tt = e.upload_u32("teacher", &teacher, &[batch]).unwrap();
+    let v = |j: usize, t: usize, c: usize| vocab[offset + (j * poses + 5 * t + 4) * 3 + c] as f64;
+    for with_teacher in [false, true] {
+        let targets = ImitationTargets {
+            n,
+            poses,
+            batch,
+            sigma: 0.5,
+            shift: 1.0,
+            vocab_offset: offset,
+        };
+        let out = e.tensor("logits", &[batch * n]).unwrap();
+        let io = ImitationTargetsIo {
+            vocab: &tv,
+            ground_truth: &tg,
+            teacher: with_teacher.then_some(&tt),
+            logits: &out,
+        };
+        e.run(&[&targets.build(e, io).unwrap()]).unwrap();
+        let mut want = vec![0.0f32; batch * n];
+        for b in 0..batch {
+            for j in 0..n {
+                let mut sum = 0.0;
+                for t in 0..8 {
+                    for c in 0..3 {
+                        let mut g = gt[(b * 8 + t) * 3 + c] as f64;
+                        if with_teacher {
+                            g += (v(teacher[b] as usize, t, c) - g).clamp(-1.0, 1.0);
+                        }
+                        sum += (v(j, t, c) - g).powi(2);
+                    }
+                }
+                want[b * n + j] = (-sum / 0.5) as f32;
+            }
+        }
+        assert_close(
+            &format!("imitation targets, teacher {with_teacher}"),
+            &e.read_f32(&out).unwrap(),
+            &want,
+            1e-3,
+            1e-5,
+        );
+    }
 }

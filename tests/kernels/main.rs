@@ -7,6 +7,7 @@ mod common;
 mod attention;
 mod attention_backward;
 mod batch_norm;
+mod broadcast;
 mod conv2d;
 mod conv2d_backward;
 mod finite_differences;
