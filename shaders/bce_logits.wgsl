@@ -9,7 +9,8 @@
 // FLAG_THREE_TO_TWO a target of exactly 0.5 becomes 0 (the official `three_to_two_classes`,
 // for the collision and driving-direction heads). Logit i (and the teacher's) is at
 // logits_offset + (i / row_len) * row_stride + i % row_len: one head's rows of [batch, heads, n]
-// logits; targets and gradient are packed.
+// logits; targets (from targets_offset) and gradient are packed. FLAG_ACCUMULATE adds the
+// gradient to what is there (the soft loss's, on top of the hard one's).
 
 struct Params {
     count: u32,
@@ -20,11 +21,16 @@ struct Params {
     shift: f32,
     row_len: u32,
     row_stride: u32,
+    targets_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 const WG: u32 = 256u;
 const FLAG_TEACHER: u32 = host;
 const FLAG_THREE_TO_TWO: u32 = host;
+const FLAG_ACCUMULATE: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> logits: array<f32>;
@@ -55,7 +61,7 @@ fn main(
     if (i < p.count) {
         let at = p.logits_offset + (i / p.row_len) * p.row_stride + i % p.row_len;
         let x = logits[at];
-        var y = targets[i];
+        var y = targets[p.targets_offset + i];
         if (flag(FLAG_TEACHER)) {
             y = y + clamp(sigmoid(teacher[at]) - y, -p.shift, p.shift);
         }
@@ -63,7 +69,12 @@ fn main(
             y = 0.0;
         }
         loss = (1.0 - y) * x - log_sigmoid(x);
-        grad[i] = (sigmoid(x) - y) * p.scale;
+        let g = (sigmoid(x) - y) * p.scale;
+        if (flag(FLAG_ACCUMULATE)) {
+            grad[i] = grad[i] + g;
+        } else {
+            grad[i] = g;
+        }
     }
     sums[lid] = loss;
     workgroupBarrier();

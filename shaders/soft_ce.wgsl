@@ -7,7 +7,8 @@
 // its target logit from l[row, indices[row, j]]: the refinement's candidates, a subset of the
 // vocabulary, over which the target softmax is taken anew. Each row writes scale times its
 // loss to partials[partial_offset + row]. Row r's logits start at logits_offset + r *
-// logits_stride (one head's row of [batch, heads, n] logits); the gradient is packed.
+// logits_stride (one head's row of [batch, heads, n] logits); the gradient is packed, added
+// to what is there with FLAG_ACCUMULATE.
 
 struct Params {
     n: u32,
@@ -22,6 +23,7 @@ struct Params {
 
 const WG: u32 = 256u;
 const FLAG_INDEXED: u32 = host;
+const FLAG_ACCUMULATE: u32 = host;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> logits: array<f32>;
@@ -93,7 +95,12 @@ fn main(
     for (var j = lid; j < p.n; j = j + WG) {
         let pj = exp(target_logit(row, j) - lmax) / lsum;
         let sj = exp(logits[zbase + j] - zmax) / zsum;
-        grad[base + j] = (sj * psum - pj) * p.scale;
+        let g = (sj * psum - pj) * p.scale;
+        if (flag(FLAG_ACCUMULATE)) {
+            grad[base + j] = grad[base + j] + g;
+        } else {
+            grad[base + j] = g;
+        }
     }
     if (lid == 0u) {
         partials[p.partial_offset + row] = loss * p.scale;

@@ -188,10 +188,13 @@ fn assert_gradients(e: &Engine, g: &Golden, layout: &ParamLayout, grads: &[GpuTe
     let self_check = g.metadata("self_check");
     let read: Vec<Vec<f32>> = grads.iter().map(|t| e.read_f32(t).unwrap()).collect();
     let mut worst = (0.0f64, String::new());
-    for entry in layout.entries() {
-        if entry.name.contains("running_") {
-            continue;
-        }
+    let trained = |e: &&dsup_wgpu::train::ParamEntry| {
+        matches!(
+            e.group,
+            dsup_wgpu::train::ParamGroup::Backbone | dsup_wgpu::train::ParamGroup::Head
+        )
+    };
+    for entry in layout.entries().iter().filter(trained) {
         let (_, want) = g.f32(&format!("grad.{}", entry.name));
         let got = &read[entry.page][entry.offset..entry.offset + entry.len];
         let err = relative_l2(got, &want);
@@ -202,11 +205,16 @@ fn assert_gradients(e: &Engine, g: &Golden, layout: &ParamLayout, grads: &[GpuTe
             "grad {}: relative L2 error {err:.2e} (tolerance {tolerance:.1e})",
             entry.name
         );
-        if err > worst.0 {
+        // Gradients that are rounding noise in both codes (zero in exact arithmetic: the last
+        // bias before a softmax) say nothing about agreement.
+        if own < 1e-3 && err > worst.0 {
             worst = (err, entry.name.clone());
         }
     }
-    eprintln!("worst gradient: {} at {:.2e}", worst.1, worst.0);
+    eprintln!(
+        "worst gradient (of those the official code reproduces to 1e-3): {} at {:.2e}",
+        worst.1, worst.0
+    );
 }
 
 #[test]
@@ -283,5 +291,154 @@ fn decoder_layer_gradients_match_torch_autograd() {
     check("output", &output, "output", 1e-5);
     check("d_tgt", &d, "d_tgt", 1e-4);
     check("d_memory", &d_memory, "d_memory", 1e-4);
+    assert_gradients(e, &g, &layout, &grads, 1e-4);
+}
+
+/// The head over four views (the original with the teacher's soft labels, three rotated),
+/// against the official modules and the official agent's loss code (tools/make_head_golden.py):
+/// the five loss terms, every candidate set the refinement takes, every gradient, the features'.
+#[test]
+fn head_training_step_matches_the_official_losses_and_autograd() {
+    use dsup_wgpu::model::config::{BackboneKind, ModelConfig};
+    use dsup_wgpu::train::head::{slot, HeadTrain, TeacherOutputs, ViewTargets, ViewWeights};
+    use dsup_wgpu::train::ParamGroup;
+    let e = engine();
+    let g = Golden::load("head.safetensors");
+    let meta = |k: &str| g.metadata(k).as_u64().unwrap() as usize;
+    let anchors: Vec<usize> = serde_json::from_value(g.metadata("anchors")).unwrap();
+    let mut cfg = ModelConfig::for_backbone(BackboneKind::ResNet34);
+    cfg.d_model = meta("d_model");
+    cfg.heads = meta("heads");
+    cfg.d_ffn = meta("ffn");
+    cfg.vocab_size = meta("vocab");
+    cfg.top_k = meta("top_k");
+    (cfg.anchor_rows, cfg.anchor_cols) = (anchors[0], anchors[1]);
+    let (channels, views) = (meta("channels"), meta("views"));
+    let st = g.st();
+    let mut names: Vec<(String, Vec<usize>, ParamGroup)> = st
+        .names()
+        .into_iter()
+        .filter_map(|n| n.strip_prefix("param.").map(str::to_owned))
+        .map(|n| {
+            let shape = st.tensor(&format!("param.{n}")).unwrap().shape().to_vec();
+            // The vocabulary, and the refinement's encoder the official model builds but never
+            // runs, get no gradient.
+            let frozen = n.ends_with(".vocab") || n.starts_with("_trajectory_offset_head.encoder.");
+            let group = if frozen {
+                ParamGroup::Frozen
+            } else {
+                ParamGroup::Head
+            };
+            (n, shape, group)
+        })
+        .collect();
+    names.sort();
+    let layout = ParamLayout::new(&names, 32768).unwrap();
+    let (params, grads) = upload_pages(e, &g, &layout);
+    let pages = Pages {
+        params: &params,
+        grads: &grads,
+    };
+    let head = HeadTrain::new(e, &layout, &cfg, channels).unwrap();
+    let up = |name: &str| {
+        let (_, v) = g.f32(name);
+        e.upload_f32(name, &v, &[v.len()]).unwrap()
+    };
+    let status = up("status");
+    let teacher_logits = up("teacher.logits");
+    let plan: Vec<u32> =
+        bytemuck::pod_collect_to_vec::<u8, i32>(st.tensor("teacher.plan").unwrap().data())
+            .iter()
+            .map(|&v| v as u32)
+            .collect();
+    let batch = plan.len();
+    let teacher_plan = e.upload_u32("teacher plan", &plan, &[batch]).unwrap();
+    let mut program = Program::new();
+    program.push(head.repack(e, &params).unwrap());
+    let mut runs = Vec::new();
+    for v in 0..views {
+        let features = up(&format!("features.{v}"));
+        let labels = up(&format!("labels.{v}"));
+        let ground_truth = up(&format!("ground_truth.{v}"));
+        let teacher = (v == 0).then_some(TeacherOutputs {
+            logits: &teacher_logits,
+            plan: &teacher_plan,
+        });
+        let scale = if v == 0 {
+            1.0
+        } else {
+            1.0 / (views - 1) as f32
+        };
+        let run = head
+            .record_view(
+                e,
+                program.arena(),
+                pages,
+                batch,
+                (&features, &status),
+                ViewTargets {
+                    labels: &labels,
+                    ground_truth: &ground_truth,
+                },
+                teacher,
+                ViewWeights { scale },
+            )
+            .unwrap();
+        program.push(run.forward);
+        program.push(run.backward);
+        runs.push((
+            run.losses,
+            run.d_features,
+            run.top_k,
+            features,
+            labels,
+            ground_truth,
+        ));
+    }
+    let reads: Vec<&GpuTensor> = runs.iter().flat_map(|r| [&r.0, &r.1, &r.2]).collect();
+    program.host_reads("results", &reads);
+    program.place(e).unwrap();
+    program.run(e).unwrap();
+
+    let losses: Vec<Vec<f32>> = runs.iter().map(|r| e.read_f32(&r.0).unwrap()).collect();
+    let refine = |l: &[f32]| -> f32 { l[slot::REFINE..].iter().sum() };
+    let first_aug: f32 = losses[1..].iter().map(|l| l[slot::FIRST]).sum();
+    let refine_aug: f32 = losses[1..].iter().map(|l| refine(l)).sum();
+    let terms = [
+        ("first_ori", losses[0][slot::FIRST]),
+        ("first_aug", first_aug),
+        ("soft", losses[0][slot::SOFT]),
+        ("refine_ori", refine(&losses[0])),
+        ("refine_aug", refine_aug),
+    ];
+    let total: f32 = terms.iter().map(|t| t.1).sum();
+    for (name, got) in terms.iter().copied().chain([("total", total)]) {
+        let (_, want) = g.f32(&format!("loss.{name}"));
+        let err = ((got - want[0]) / want[0]).abs();
+        assert!(
+            err < 1e-4,
+            "loss.{name}: {got} against the official {} (relative {err:.1e})",
+            want[0]
+        );
+    }
+    for (v, r) in runs.iter().enumerate() {
+        let want: Vec<u32> = bytemuck::pod_collect_to_vec::<u8, i32>(
+            st.tensor(&format!("top_k.{v}")).unwrap().data(),
+        )
+        .iter()
+        .map(|&i| i as u32)
+        .collect();
+        assert_eq!(
+            e.read_u32(&r.2).unwrap(),
+            want,
+            "view {v}: the refinement's candidates"
+        );
+        let (_, want) = g.f32(&format!("d_features.{v}"));
+        let err = relative_l2(&e.read_f32(&r.1).unwrap(), &want);
+        assert!(
+            err < 1e-4,
+            "view {v} feature gradient: relative L2 error {err:.2e}"
+        );
+    }
     assert_gradients(e, &g, &layout, &grads, 1e-4);
 }

@@ -29,6 +29,7 @@ pub(crate) const BCE: Kernel = Kernel {
     host: &[
         ("FLAG_TEACHER", FLAG_TEACHER),
         ("FLAG_THREE_TO_TWO", FLAG_THREE_TO_TWO),
+        ("FLAG_ACCUMULATE", FLAG_ACCUMULATE),
     ],
     spec: &[],
 };
@@ -49,7 +50,10 @@ pub(crate) const SOFT_CE: Kernel = Kernel {
         Access::ReadWrite,
     ],
     params: UniformLayout::of::<SoftCeParams>(),
-    host: &[("FLAG_INDEXED", FLAG_INDEXED)],
+    host: &[
+        ("FLAG_INDEXED", FLAG_INDEXED),
+        ("FLAG_ACCUMULATE", FLAG_ACCUMULATE),
+    ],
     spec: &[],
 };
 
@@ -85,6 +89,7 @@ pub(crate) const IMITATION_TARGETS: Kernel = Kernel {
 const FLAG_TEACHER: u32 = 1;
 const FLAG_THREE_TO_TWO: u32 = 2;
 const FLAG_INDEXED: u32 = 1;
+const FLAG_ACCUMULATE: u32 = 4;
 /// Invocations per workgroup of the loss kernels (their shaders' `WG`).
 pub const LOSS_WG: usize = 256;
 
@@ -106,6 +111,11 @@ pub struct BceLoss {
     /// Where logit `i` is in the logits (and the teacher's): rows of the batch apart. The
     /// targets and the gradient are packed.
     pub logits: LogitsView,
+    /// Where the head's targets start in `targets` (one metric's rows of `[metrics, batch, n]`
+    /// labels).
+    pub targets_offset: usize,
+    /// Add the gradient to `grad` instead of replacing it.
+    pub accumulate: bool,
 }
 
 /// Where the logits of a head sit among others: `row_len` per batch row, rows `row_stride`
@@ -172,7 +182,7 @@ impl BceLoss {
             || format!("logits view {view:?}"),
         )?;
         require_len("bce logits", io.logits, view.extent(self.count))?;
-        require_len("bce targets", io.targets, self.count)?;
+        require_len("bce targets", io.targets, self.targets_offset + self.count)?;
         if let Some(t) = io.teacher {
             require_len("bce teacher logits", t, view.extent(self.count))?;
         }
@@ -182,8 +192,9 @@ impl BceLoss {
             io.partials,
             self.partial_offset + self.partials(),
         )?;
-        let flags =
-            bit(io.teacher.is_some(), FLAG_TEACHER) | bit(self.three_to_two, FLAG_THREE_TO_TWO);
+        let flags = bit(io.teacher.is_some(), FLAG_TEACHER)
+            | bit(self.three_to_two, FLAG_THREE_TO_TWO)
+            | bit(self.accumulate, FLAG_ACCUMULATE);
         let params = BceParams {
             count: to_u32(what, self.count)?,
             flags,
@@ -193,6 +204,8 @@ impl BceLoss {
             shift: self.shift,
             row_len: to_u32(what, view.row_len)?,
             row_stride: to_u32(what, view.row_stride)?,
+            targets_offset: to_u32(what, self.targets_offset)?,
+            _pad: [0; 3],
         };
         engine.dispatch(DispatchDesc {
             kernel: &BCE,
@@ -230,6 +243,8 @@ pub struct SoftCrossEntropy {
     pub logits_offset: usize,
     /// Floats between rows of the logits (`n` when packed); the gradient is packed.
     pub logits_stride: usize,
+    /// Add the gradient to `grad` instead of replacing it.
+    pub accumulate: bool,
 }
 
 /// The tensors of a [`SoftCrossEntropy`].
@@ -278,7 +293,7 @@ impl SoftCrossEntropy {
             io.partials,
             self.partial_offset + rows,
         )?;
-        let flags = bit(io.indices.is_some(), FLAG_INDEXED);
+        let flags = bit(io.indices.is_some(), FLAG_INDEXED) | bit(self.accumulate, FLAG_ACCUMULATE);
         let params = SoftCeParams {
             n: to_u32(what, n)?,
             flags,
@@ -437,6 +452,8 @@ uniform! {
         shift: f32,
         row_len: u32,
         row_stride: u32,
+        targets_offset: u32,
+        _pad: [u32; 3],
     }
 }
 

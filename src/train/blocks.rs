@@ -172,6 +172,42 @@ impl TrainLinear {
         Self::new(engine, prefix, (out_features, in_features), weight, bias)
     }
 
+    /// A 1x1 convolution `{prefix}` (`[out, in, 1, 1]` weight and a bias) as the Linear
+    /// layer it is over channels-last pixels.
+    pub fn conv1x1(
+        engine: &Engine,
+        layout: &ParamLayout,
+        prefix: &str,
+        (out_features, in_features): (usize, usize),
+    ) -> Result<Self> {
+        let weight = Place::of(
+            layout,
+            &format!("{prefix}.weight"),
+            &[out_features, in_features, 1, 1],
+        )?;
+        let bias = Place::of(layout, &format!("{prefix}.bias"), &[out_features])?;
+        Self::new(
+            engine,
+            prefix,
+            (out_features, in_features),
+            weight,
+            Some(bias),
+        )
+    }
+
+    /// The forward's product over `rows` rows, for callers to batch or view before building
+    /// it with [`TrainLinear::io`].
+    pub fn matmul(&self, rows: usize) -> Matmul {
+        Matmul::new(rows, self.out_features, self.in_features)
+            .b_layout(BLayout::RowMajor)
+            .b_stride(self.out_features.next_multiple_of(4))
+    }
+
+    /// The forward's tensors: `y = x Wᵀ + b`.
+    pub fn io<'a>(&'a self, x: &'a GpuTensor, y: &'a GpuTensor) -> MatmulIo<'a> {
+        MatmulIo::new(x, &self.forward_weight, y).bias(self.bias_copy.as_ref())
+    }
+
     /// The copies out of the parameter pages; run once per step, after the optimiser.
     pub fn repack(&self, engine: &Engine, params: &[GpuTensor]) -> Result<Vec<Dispatch>> {
         let packed = |flip| ConvRepack {
@@ -200,14 +236,7 @@ impl TrainLinear {
         (x, y): (&GpuTensor, &GpuTensor),
         relu: bool,
     ) -> Result<Dispatch> {
-        Matmul::new(rows, self.out_features, self.in_features)
-            .b_layout(BLayout::RowMajor)
-            .b_stride(self.out_features.next_multiple_of(4))
-            .relu(relu)
-            .build(
-                engine,
-                MatmulIo::new(x, &self.forward_weight, y).bias(self.bias_copy.as_ref()),
-            )
+        self.matmul(rows).relu(relu).build(engine, self.io(x, y))
     }
 
     /// The backward over `rows` rows: adds dW = dyᵀ x and db = sum(dy) to the gradient pages,

@@ -5,6 +5,7 @@
 //! are each one pass per page, whatever the backbone.
 
 pub mod blocks;
+pub mod head;
 mod layout;
 mod program;
 pub mod resnet;

@@ -229,6 +229,8 @@ fn loss_gradients_are_the_losses_derivatives() {
         three_to_two: true,
         partial_offset: 0,
         logits: LogitsView::packed(count),
+        targets_offset: 0,
+        accumulate: false,
     };
     let (tl, ty, tt) = (
         upload("logits", &logits),
@@ -275,6 +277,7 @@ fn loss_gradients_are_the_losses_derivatives() {
         partial_offset: 0,
         logits_offset: 0,
         logits_stride: n,
+        accumulate: false,
     };
     let (tz, tt, ti) = (
         upload("z", &z),
@@ -411,6 +414,8 @@ fn a_metric_heads_gradients_are_its_forwards_derivatives() {
         three_to_two: false,
         partial_offset: 0,
         logits: LogitsView::packed(m),
+        targets_offset: 0,
+        accumulate: false,
     };
     let partials = e.tensor("partials", &[bce.partials()]).unwrap();
     let bce_io = BceIo {

@@ -217,6 +217,8 @@ fn a_metric_heads_gradients_match_the_chain_rule() {
         three_to_two: true,
         partial_offset: 0,
         logits: LogitsView::packed(m),
+        targets_offset: 0,
+        accumulate: false,
     };
     let partials = e.tensor("partials", &[head.partials()]).unwrap();
     let t_h = e.upload_f32("h", &h32, &[m * hidden]).unwrap();

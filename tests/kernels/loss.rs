@@ -59,6 +59,8 @@ fn bce_with_logits_gives_pytorchs_loss_and_gradient() {
             three_to_two,
             partial_offset: 3,
             logits: LogitsView::packed(count),
+            targets_offset: 0,
+            accumulate: false,
         };
         let tl = e.upload_f32("logits", &logits, &[count]).unwrap();
         let ty = e.upload_f32("targets", &targets, &[count]).unwrap();
@@ -149,6 +151,7 @@ fn soft_cross_entropy_gives_pytorchs_loss_and_gradient() {
             partial_offset: 1,
             logits_offset: 0,
             logits_stride: n,
+            accumulate: false,
         };
         let tl = e.upload_f32("logits", &logits, &[rows * n]).unwrap();
         let tt = e
@@ -259,6 +262,8 @@ fn losses_refuse_mismatched_tensors() {
         three_to_two: false,
         partial_offset: 0,
         logits: LogitsView::packed(16),
+        targets_offset: 0,
+        accumulate: false,
     };
     let io = BceIo {
         logits: &t,
@@ -277,6 +282,7 @@ fn losses_refuse_mismatched_tensors() {
         partial_offset: 0,
         logits_offset: 0,
         logits_stride: 4,
+        accumulate: false,
     };
     let io = SoftCrossEntropyIo {
         logits: &t,
@@ -324,6 +330,8 @@ fn losses_read_one_heads_rows_of_batched_logits() {
             three_to_two: true,
             partial_offset: 0,
             logits: view,
+            targets_offset: 0,
+            accumulate: false,
         };
         let grad = e.tensor("grad", &[batch * n]).unwrap();
         let partials = e.tensor("partials", &[head.partials()]).unwrap();
@@ -356,6 +364,7 @@ fn losses_read_one_heads_rows_of_batched_logits() {
             partial_offset: 0,
             logits_offset: offset,
             logits_stride: stride,
+            accumulate: false,
         };
         let grad = e.tensor("grad", &[batch * n]).unwrap();
         let partials = e.tensor("partials", &[batch]).unwrap();

@@ -1,0 +1,1071 @@
+//! Everything after the backbone in training mode, for one view: the keyval memory, the status
+//! encoding, the vocabulary encoder, the stage-1 decoder over the whole vocabulary and its nine
+//! heads, the top-k of the view's own stage-1 score, the refinement decoder with its heads
+//! after every layer, and the official losses with their gradients: the first stage's (BCE per
+//! metric and the imitation cross-entropy), the soft labels' toward the teacher, and the
+//! refinement's summed over its layers. The backward ends at the gradient of the backbone's
+//! features.
+
+use crate::error::{Error, Result};
+use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
+use crate::kernels::attention::{Attention, AttentionBackward, AttentionBackwardIo, AttentionIo};
+use crate::kernels::broadcast::Broadcast;
+use crate::kernels::gather::{Gather, GatherBackwardIo, GatherIo, Take};
+use crate::kernels::loss::{
+    BceIo, BceLoss, ImitationTargets, ImitationTargetsIo, LogitsView, ReduceSum, SoftCrossEntropy,
+    SoftCrossEntropyIo,
+};
+use crate::kernels::matmul::{BiasGrad, ReluBackward};
+use crate::kernels::scoring::{Score, ScoreIo, LOGIT_ROWS};
+use crate::kernels::topk::{TopK, TopKIo};
+use crate::model::config::ModelConfig;
+use crate::train::blocks::{
+    page, DecoderRows, DecoderTape, Pages, Place, TrainDecoderLayer, TrainLinear, TrainNorm,
+};
+use crate::train::layout::ParamLayout;
+
+/// The heads in the official ModuleDict order, which is also the logits' row order.
+pub const HEADS: [&str; LOGIT_ROWS] = [
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "time_to_collision_within_bound",
+    "ego_progress",
+    "driving_direction_compliance",
+    "lane_keeping",
+    "traffic_light_compliance",
+    "history_comfort",
+    "imi",
+];
+/// The labelled metrics: the heads but the imitation one.
+pub const METRICS: usize = 8;
+/// The official loss weight of each metric's BCE (`trajectory_pdm_weight`).
+const METRIC_WEIGHTS: [f32; METRICS] = [3.0, 3.0, 4.0, 2.0, 1.0, 2.0, 3.0, 1.0];
+/// The metrics whose labels of 0.5 count as 0 (`three_to_two_classes`): collisions and
+/// driving direction.
+const THREE_TO_TWO: [bool; METRICS] = [true, false, false, false, true, false, false, false];
+/// The imitation loss's weight (`trajectory_imi_weight`) and sigma.
+const IMI_WEIGHT: f32 = 1.0;
+const SIGMA: f32 = 0.5;
+/// The soft labels' largest moves toward the teacher: per trajectory coordinate, per score.
+pub const TRAJECTORY_SHIFT: f32 = 1.0;
+/// See [`TRAJECTORY_SHIFT`].
+pub const SCORE_SHIFT: f32 = 0.15;
+
+/// One metric head: Linear, ReLU, Linear to one logit (the imitation head has a second hidden
+/// layer).
+struct MetricHead {
+    layers: Vec<TrainLinear>,
+}
+
+/// The nine heads of a stage.
+pub struct HeadSet {
+    heads: Vec<MetricHead>,
+}
+
+/// A head set's hidden activations, kept for its backward.
+pub struct HeadSetTape {
+    input: GpuTensor,
+    hidden: Vec<Vec<GpuTensor>>,
+    batch: usize,
+    n: usize,
+}
+
+impl HeadSet {
+    /// The heads at `prefix` (`_trajectory_head.heads`), `d` wide with `ffn` hidden units.
+    pub fn load(
+        engine: &Engine,
+        layout: &ParamLayout,
+        prefix: &str,
+        d: usize,
+        ffn: usize,
+    ) -> Result<Self> {
+        let heads = HEADS
+            .iter()
+            .map(|name| {
+                let shapes: &[(usize, usize)] = if *name == "imi" {
+                    &[(ffn, d), (ffn, ffn), (1, ffn)]
+                } else {
+                    &[(ffn, d), (1, ffn)]
+                };
+                let layers = shapes
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &shape)| {
+                        TrainLinear::load(
+                            engine,
+                            layout,
+                            &format!("{prefix}.{name}.{}", 2 * i),
+                            shape,
+                            true,
+                        )
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Ok(MetricHead { layers })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { heads })
+    }
+
+    fn linears(&self) -> impl Iterator<Item = &TrainLinear> {
+        self.heads.iter().flat_map(|h| h.layers.iter())
+    }
+
+    /// The copies out of the parameter pages.
+    pub fn repack(&self, engine: &Engine, params: &[GpuTensor]) -> Result<Vec<Dispatch>> {
+        let mut work = Vec::new();
+        for l in self.linears() {
+            work.extend(l.repack(engine, params)?);
+        }
+        Ok(work)
+    }
+
+    /// The logits of `x` (`[batch * n, d]`) into `logits`, `[batch, 9, n]` (the scoring
+    /// kernel's layout).
+    pub fn forward(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        x: &GpuTensor,
+        (batch, n): (usize, usize),
+        logits: &GpuTensor,
+    ) -> Result<(Vec<Dispatch>, HeadSetTape)> {
+        let rows = batch * n;
+        let mut work = Vec::new();
+        let mut hidden = Vec::new();
+        for (h, head) in self.heads.iter().enumerate() {
+            let mut input = x.clone();
+            let mut kept = Vec::new();
+            let (last, inner) = head
+                .layers
+                .split_last()
+                .ok_or_else(|| Error::shape("training heads", "a head without layers"))?;
+            for layer in inner {
+                let out = arena.tensor("head hidden", &[rows, layer.out_features]);
+                work.push(layer.forward(engine, rows, (&input, &out), true)?);
+                kept.push(out.clone());
+                input = out;
+            }
+            let ffn = last.in_features;
+            work.push(
+                last.matmul(n)
+                    .batched(batch, n * ffn, 0, LOGIT_ROWS * n)
+                    .c_view(1, h * n)
+                    .build(engine, last.io(&input, logits))?,
+            );
+            hidden.push(kept);
+        }
+        Ok((
+            work,
+            HeadSetTape {
+                input: x.clone(),
+                hidden,
+                batch,
+                n,
+            },
+        ))
+    }
+
+    /// The backward from each head's logit gradient (`d_logits[h]`, `[batch * n]`): adds every
+    /// parameter's gradient and returns the gradient of the heads' input, plus `addend`.
+    pub fn backward(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        grads: &[GpuTensor],
+        tape: &HeadSetTape,
+        d_logits: &[GpuTensor],
+        addend: Option<&GpuTensor>,
+    ) -> Result<(Vec<Dispatch>, GpuTensor)> {
+        let rows = tape.batch * tape.n;
+        let mut work = Vec::new();
+        let mut d_input: Option<GpuTensor> = addend.cloned();
+        for ((head, hidden), d_logit) in self.heads.iter().zip(&tape.hidden).zip(d_logits) {
+            let mut d = d_logit.clone();
+            for (i, layer) in head.layers.iter().enumerate().rev() {
+                let x = if i == 0 { &tape.input } else { &hidden[i - 1] };
+                let d_x = arena.tensor("head d input", &[rows, layer.in_features]);
+                let addend = if i == 0 { d_input.as_ref() } else { None };
+                work.extend(layer.backward(engine, grads, rows, (x, &d), Some((&d_x, addend)))?);
+                if i > 0 {
+                    work.push(
+                        ReluBackward {
+                            len: rows * layer.in_features,
+                        }
+                        .build(engine, x, &d_x)?,
+                    );
+                } else {
+                    d_input = Some(d_x.clone());
+                }
+                d = d_x;
+            }
+        }
+        let d_input = d_input.ok_or_else(|| Error::shape("training heads", "no heads"))?;
+        Ok((work, d_input))
+    }
+}
+
+/// `MemoryEffTransformer`: bias-free attention projections, post-norm, a ReLU feed-forward.
+struct VocabEncoder {
+    to_q: TrainLinear,
+    to_k: TrainLinear,
+    to_v: TrainLinear,
+    to_out: TrainLinear,
+    linear1: TrainLinear,
+    linear2: TrainLinear,
+    norm1: TrainNorm,
+    norm3: TrainNorm,
+    heads: usize,
+}
+
+impl VocabEncoder {
+    fn load(
+        engine: &Engine,
+        layout: &ParamLayout,
+        prefix: &str,
+        d: usize,
+        heads: usize,
+    ) -> Result<Self> {
+        let ffn = layout
+            .get(&format!("{prefix}.linear1.weight"))
+            .map(|e| e.shape[0])
+            .ok_or_else(|| {
+                Error::shape(
+                    "training graph",
+                    format!("the layout has no {prefix}.linear1"),
+                )
+            })?;
+        let lin = |name: &str, shape, bias| {
+            TrainLinear::load(engine, layout, &format!("{prefix}.{name}"), shape, bias)
+        };
+        let norm =
+            |name: &str| TrainNorm::load(engine, layout, &format!("{prefix}.{name}"), d, 1e-5);
+        Ok(Self {
+            to_q: lin("self_attn.to_q", (d, d), false)?,
+            to_k: lin("self_attn.to_k", (d, d), false)?,
+            to_v: lin("self_attn.to_v", (d, d), false)?,
+            to_out: lin("self_attn.to_out", (d, d), false)?,
+            linear1: lin("linear1", (ffn, d), true)?,
+            linear2: lin("linear2", (d, ffn), true)?,
+            norm1: norm("norm1")?,
+            norm3: norm("norm3")?,
+            heads,
+        })
+    }
+
+    fn repack(&self, engine: &Engine, params: &[GpuTensor]) -> Result<Vec<Dispatch>> {
+        let mut work = Vec::new();
+        for l in [
+            &self.to_q,
+            &self.to_k,
+            &self.to_v,
+            &self.to_out,
+            &self.linear1,
+            &self.linear2,
+        ] {
+            work.extend(l.repack(engine, params)?);
+        }
+        work.extend(self.norm1.repack(engine, params)?);
+        work.extend(self.norm3.repack(engine, params)?);
+        Ok(work)
+    }
+}
+
+/// The vocabulary encoder's activations.
+struct EncoderTape {
+    x: GpuTensor,
+    q: GpuTensor,
+    k: GpuTensor,
+    v: GpuTensor,
+    attn: GpuTensor,
+    proj: GpuTensor,
+    x1: GpuTensor,
+    hidden: GpuTensor,
+    ff: GpuTensor,
+}
+
+impl VocabEncoder {
+    fn forward(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        x: &GpuTensor,
+        n: usize,
+    ) -> Result<(Vec<Dispatch>, EncoderTape, GpuTensor)> {
+        let d = self.to_q.out_features;
+        let ffn = self.linear1.out_features;
+        let mut t = |label: &str, w: usize| arena.tensor(label, &[n, w]);
+        let (q, k, v) = (t("encoder q", d), t("encoder k", d), t("encoder v", d));
+        let (attn, proj, x1) = (
+            t("encoder attention", d),
+            t("encoder projection", d),
+            t("encoder x1", d),
+        );
+        let (hidden, ff, out) = (
+            t("encoder hidden", ffn),
+            t("encoder ffn out", d),
+            t("encoder output", d),
+        );
+        // The official chunked softmax adds 1e-8 to each sum of exponentials, which are at
+        // least 1 after the running maximum is taken out: below f32's resolution there.
+        let attention = Attention::new(n, n, self.heads, d / self.heads);
+        let work = vec![
+            self.to_q.forward(engine, n, (x, &q), false)?,
+            self.to_k.forward(engine, n, (x, &k), false)?,
+            self.to_v.forward(engine, n, (x, &v), false)?,
+            attention.build(
+                engine,
+                AttentionIo {
+                    q: &q,
+                    k: &k,
+                    v: &v,
+                    o: &attn,
+                },
+            )?,
+            self.to_out.forward(engine, n, (&attn, &proj), false)?,
+            self.norm1.forward(engine, n, (x, &proj, &x1))?,
+            self.linear1.forward(engine, n, (&x1, &hidden), true)?,
+            self.linear2.forward(engine, n, (&hidden, &ff), false)?,
+            self.norm3.forward(engine, n, (&x1, &ff, &out))?,
+        ];
+        let tape = EncoderTape {
+            x: x.clone(),
+            q,
+            k,
+            v,
+            attn,
+            proj,
+            x1,
+            hidden,
+            ff,
+        };
+        Ok((work, tape, out))
+    }
+
+    fn backward(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        grads: &[GpuTensor],
+        t: &EncoderTape,
+        d_out: &GpuTensor,
+        n: usize,
+    ) -> Result<(Vec<Dispatch>, GpuTensor)> {
+        let d = self.to_q.out_features;
+        let ffn = self.linear1.out_features;
+        let mut work = Vec::new();
+        let d_s3 = arena.tensor("encoder d ffn sum", &[n, d]);
+        work.extend(
+            self.norm3
+                .backward(engine, arena, grads, n, (&t.x1, &t.ff, d_out, &d_s3))?,
+        );
+        let d_hidden = arena.tensor("encoder d hidden", &[n, ffn]);
+        work.extend(self.linear2.backward(
+            engine,
+            grads,
+            n,
+            (&t.hidden, &d_s3),
+            Some((&d_hidden, None)),
+        )?);
+        work.push(ReluBackward { len: n * ffn }.build(engine, &t.hidden, &d_hidden)?);
+        let d_x1 = arena.tensor("encoder d x1", &[n, d]);
+        work.extend(self.linear1.backward(
+            engine,
+            grads,
+            n,
+            (&t.x1, &d_hidden),
+            Some((&d_x1, Some(&d_s3))),
+        )?);
+        let d_s1 = arena.tensor("encoder d attention sum", &[n, d]);
+        work.extend(
+            self.norm1
+                .backward(engine, arena, grads, n, (&t.x, &t.proj, &d_x1, &d_s1))?,
+        );
+        let d_attn = arena.tensor("encoder d attention", &[n, d]);
+        work.extend(self.to_out.backward(
+            engine,
+            grads,
+            n,
+            (&t.attn, &d_s1),
+            Some((&d_attn, None)),
+        )?);
+        let (d_q, d_k, d_v) = (
+            arena.tensor("encoder d q", &[n, d]),
+            arena.tensor("encoder d k", &[n, d]),
+            arena.tensor("encoder d v", &[n, d]),
+        );
+        let stats = arena.tensor("encoder attention stats", &[self.heads * n * 2]);
+        work.extend(
+            AttentionBackward::packed(n, n, self.heads, d / self.heads, 1).build(
+                engine,
+                AttentionBackwardIo {
+                    q: &t.q,
+                    k: &t.k,
+                    v: &t.v,
+                    o: &t.attn,
+                    d_o: &d_attn,
+                    stats: &stats,
+                    d_q: &d_q,
+                    d_k: &d_k,
+                    d_v: &d_v,
+                },
+            )?,
+        );
+        // dx = dq Wq + dk Wk + dv Wv + the residual's.
+        let d_a = arena.tensor("encoder d x (q)", &[n, d]);
+        work.extend(self.to_q.backward(
+            engine,
+            grads,
+            n,
+            (&t.x, &d_q),
+            Some((&d_a, Some(&d_s1))),
+        )?);
+        let d_b = arena.tensor("encoder d x (k)", &[n, d]);
+        work.extend(self.to_k.backward(
+            engine,
+            grads,
+            n,
+            (&t.x, &d_k),
+            Some((&d_b, Some(&d_a))),
+        )?);
+        let d_x = arena.tensor("encoder d x", &[n, d]);
+        work.extend(self.to_v.backward(
+            engine,
+            grads,
+            n,
+            (&t.x, &d_v),
+            Some((&d_x, Some(&d_b))),
+        )?);
+        Ok((work, d_x))
+    }
+}
+
+/// One view's targets: the labels of every vocabulary entry and the ground-truth plan.
+#[derive(Copy, Clone)]
+pub struct ViewTargets<'a> {
+    /// `[8, batch, n]`: each metric's label for every candidate, in [`HEADS`] order.
+    pub labels: &'a GpuTensor,
+    /// `[batch, 8, 3]`: the ground truth's 8 poses (x, y, heading).
+    pub ground_truth: &'a GpuTensor,
+}
+
+/// The teacher's stage-1 outputs for the original view's soft labels.
+#[derive(Copy, Clone)]
+pub struct TeacherOutputs<'a> {
+    /// `[batch, 9, n]` logits.
+    pub logits: &'a GpuTensor,
+    /// `[batch]` u32: the vocabulary entry the teacher's stage-1 score picks.
+    pub plan: &'a GpuTensor,
+}
+
+/// How one view's losses count in the step's total.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct ViewWeights {
+    /// Scales the first stage's and the refinement's terms (1 for the original view, 1/3 for
+    /// each of the three rotated ones, whose terms are averaged).
+    pub scale: f32,
+}
+
+/// Slots of a view's loss vector.
+pub mod slot {
+    /// The first stage's loss (scaled by the view's weight).
+    pub const FIRST: usize = 0;
+    /// The soft labels' loss (the original view only; unwritten for the others).
+    pub const SOFT: usize = 1;
+    /// Refinement layer `l`'s loss (scaled by the view's weight) is at `REFINE + l`; the
+    /// official term sums them in layer order.
+    pub const REFINE: usize = 2;
+}
+
+/// The head over a layout: every block and where its tensors are.
+pub struct HeadTrain {
+    cfg: ModelConfig,
+    downscale: TrainLinear,
+    keyval: Place,
+    status: TrainLinear,
+    vocab: Place,
+    pos_embed0: TrainLinear,
+    pos_embed2: TrainLinear,
+    encoder: VocabEncoder,
+    decoder: Vec<TrainDecoderLayer>,
+    heads: HeadSet,
+    refine_downscale: TrainLinear,
+    refine_decoder: Vec<TrainDecoderLayer>,
+    refine_heads: HeadSet,
+    /// Per-step copies of the keyval embedding and the vocabulary.
+    keyval_copy: GpuTensor,
+    vocab_copy: GpuTensor,
+}
+
+/// One view's head, recorded.
+pub struct HeadRun {
+    /// Forward, losses and their gradients.
+    pub forward: Vec<Dispatch>,
+    /// The backward: parameter gradients, then `d_features`.
+    pub backward: Vec<Dispatch>,
+    /// `[batch * tokens, channels]`: the gradient of the backbone's features.
+    pub d_features: GpuTensor,
+    /// The view's loss terms (see [`slot`]).
+    pub losses: GpuTensor,
+    /// `[batch, 9, n]`: the stage-1 logits.
+    pub logits: GpuTensor,
+    /// `[batch, top_k]` u32: the candidates the refinement took.
+    pub top_k: GpuTensor,
+}
+
+impl HeadTrain {
+    /// The head of `cfg` over `layout`, whose backbone gives `channels` per token.
+    pub fn new(
+        engine: &Engine,
+        layout: &ParamLayout,
+        cfg: &ModelConfig,
+        channels: usize,
+    ) -> Result<Self> {
+        let (d, ffn, heads) = (cfg.d_model, cfg.d_ffn, cfg.heads);
+        let tokens = cfg.tokens();
+        let place = |n: &str, shape: &[usize]| Place::of(layout, n, shape);
+        let layers = |prefix: &str, count: usize| -> Result<Vec<TrainDecoderLayer>> {
+            (0..count)
+                .map(|i| {
+                    TrainDecoderLayer::load(
+                        engine,
+                        layout,
+                        &format!("{prefix}.layers.{i}"),
+                        (d, heads, ffn),
+                    )
+                })
+                .collect()
+        };
+        let vocab_floats = cfg.vocab_size * cfg.pose_floats();
+        Ok(Self {
+            cfg: cfg.clone(),
+            downscale: TrainLinear::conv1x1(engine, layout, "downscale_layer", (d, channels))?,
+            keyval: place("_keyval_embedding.weight", &[tokens, d])?,
+            status: TrainLinear::load(engine, layout, "_status_encoding", (d, 8), true)?,
+            vocab: place("_trajectory_head.vocab", &[cfg.vocab_size, cfg.poses, 3])?,
+            pos_embed0: TrainLinear::load(
+                engine,
+                layout,
+                "_trajectory_head.pos_embed.0",
+                (ffn, cfg.pose_floats()),
+                true,
+            )?,
+            pos_embed2: TrainLinear::load(
+                engine,
+                layout,
+                "_trajectory_head.pos_embed.2",
+                (d, ffn),
+                true,
+            )?,
+            encoder: VocabEncoder::load(engine, layout, "_trajectory_head.encoder", d, heads)?,
+            decoder: layers("_trajectory_head.transformer", cfg.decoder_layers)?,
+            heads: HeadSet::load(engine, layout, "_trajectory_head.heads", d, ffn)?,
+            refine_downscale: TrainLinear::conv1x1(
+                engine,
+                layout,
+                "_trajectory_offset_head.downscale_layers.0",
+                (d, channels),
+            )?,
+            refine_decoder: layers(
+                "_trajectory_offset_head.transformer_blocks.0",
+                cfg.refinement_layers,
+            )?,
+            refine_heads: HeadSet::load(
+                engine,
+                layout,
+                "_trajectory_offset_head.multi_stage_heads.0",
+                d,
+                ffn,
+            )?,
+            keyval_copy: engine.tensor("keyval embedding", &[tokens * d])?,
+            vocab_copy: engine.tensor("vocabulary", &[vocab_floats])?,
+        })
+    }
+
+    /// The copies out of the parameter pages; run once per step, after the optimiser.
+    pub fn repack(&self, engine: &Engine, params: &[GpuTensor]) -> Result<Vec<Dispatch>> {
+        let mut work = Vec::new();
+        for l in [
+            &self.downscale,
+            &self.status,
+            &self.pos_embed0,
+            &self.pos_embed2,
+            &self.refine_downscale,
+        ] {
+            work.extend(l.repack(engine, params)?);
+        }
+        work.extend(self.encoder.repack(engine, params)?);
+        for l in self.decoder.iter().chain(&self.refine_decoder) {
+            work.extend(l.repack(engine, params)?);
+        }
+        work.extend(self.heads.repack(engine, params)?);
+        work.extend(self.refine_heads.repack(engine, params)?);
+        let tokens = self.cfg.tokens() * self.cfg.d_model;
+        work.push(Broadcast::copy(tokens, self.keyval.offset).build(
+            engine,
+            page(params, self.keyval.page)?,
+            &self.keyval_copy,
+        )?);
+        let vocab = self.cfg.vocab_size * self.cfg.pose_floats();
+        work.push(Broadcast::copy(vocab, self.vocab.offset).build(
+            engine,
+            page(params, self.vocab.page)?,
+            &self.vocab_copy,
+        )?);
+        Ok(work)
+    }
+
+    /// Records one student view: `features` (`[batch * tokens, channels]`, the backbone's
+    /// last stage channels-last), `status` (`[batch, 8]`), its targets, the teacher's outputs
+    /// for the soft labels (the original view only), and how its terms count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_view(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        pages: Pages<'_>,
+        batch: usize,
+        (features, status): (&GpuTensor, &GpuTensor),
+        targets: ViewTargets<'_>,
+        teacher: Option<TeacherOutputs<'_>>,
+        weights: ViewWeights,
+    ) -> Result<HeadRun> {
+        let cfg = &self.cfg;
+        let (d, n, t, k) = (cfg.d_model, cfg.vocab_size, cfg.tokens(), cfg.top_k);
+        let channels = self.downscale.in_features;
+        let grads = pages.grads;
+        let mut fwd = Vec::new();
+        // Memory: downscale + keyval embedding (repeated per item).
+        let keyval_rep = arena.tensor("keyval embedding per item", &[batch * t, d]);
+        fwd.push(Broadcast::repeat(t * d, batch).build(engine, &self.keyval_copy, &keyval_rep)?);
+        let memory = arena.tensor("stage-1 memory", &[batch * t, d]);
+        fwd.push(self.downscale.matmul(batch * t).build(
+            engine,
+            self.downscale.io(features, &memory).addend(&keyval_rep),
+        )?);
+        // The vocabulary encoding, shared by the batch.
+        let e1 = arena.tensor(
+            "vocabulary embedding hidden",
+            &[n, self.pos_embed0.out_features],
+        );
+        fwd.push(
+            self.pos_embed0
+                .forward(engine, n, (&self.vocab_copy, &e1), true)?,
+        );
+        let e2 = arena.tensor("vocabulary embedding", &[n, d]);
+        fwd.push(self.pos_embed2.forward(engine, n, (&e1, &e2), false)?);
+        let (enc_work, enc_tape, encoded) = self.encoder.forward(engine, arena, &e2, n)?;
+        fwd.extend(enc_work);
+        let tgt = arena.tensor("stage-1 queries", &[batch * n, d]);
+        fwd.push(Broadcast::repeat(n * d, batch).build(engine, &encoded, &tgt)?);
+        // Stage-1 decoder.
+        let rows = DecoderRows {
+            batch,
+            queries: n,
+            tokens: t,
+        };
+        let mut tapes: Vec<DecoderTape> = Vec::new();
+        let mut x = tgt.clone();
+        for l in &self.decoder {
+            let mut tape = l.forward(engine, arena, rows, (&x, &memory))?;
+            fwd.append(&mut tape.forward);
+            x = tape.output.clone();
+            tapes.push(tape);
+        }
+        // dist_status = decoder output + status encoding (per item, over every candidate).
+        let status_rep = arena.tensor("status per candidate", &[batch * n, 8]);
+        fwd.push(Broadcast::repeat_rows(batch, 8, n).build(engine, status, &status_rep)?);
+        let dist = arena.tensor("stage-1 queries with status", &[batch * n, d]);
+        fwd.push(
+            self.status
+                .matmul(batch * n)
+                .build(engine, self.status.io(&status_rep, &dist).addend(&x))?,
+        );
+        let logits = arena.tensor("stage-1 logits", &[batch, LOGIT_ROWS, n]);
+        let (head_work, head_tape) =
+            self.heads
+                .forward(engine, arena, &dist, (batch, n), &logits)?;
+        fwd.extend(head_work);
+
+        // Losses of the first stage (and the soft labels'), with the logits' gradients.
+        let losses = arena.tensor("view losses", &[slot::REFINE + cfg.refinement_layers]);
+        let target_logits = arena.tensor("imitation target logits", &[batch, n]);
+        fwd.push(self.imitation_targets(
+            engine,
+            batch,
+            targets.ground_truth,
+            None,
+            &target_logits,
+        )?);
+        let d_logits: Vec<GpuTensor> = (0..LOGIT_ROWS)
+            .map(|_| arena.tensor("stage-1 d logit", &[batch * n]))
+            .collect();
+        let first = LossSet {
+            batch,
+            n,
+            logits: &logits,
+            labels: targets.labels,
+            target_logits: &target_logits,
+            indices: None,
+            teacher: None,
+            scale: weights.scale,
+            accumulate: false,
+        };
+        fwd.extend(first.record(engine, arena, &d_logits, (&losses, slot::FIRST))?);
+        if let Some(teacher) = teacher {
+            let soft_targets = arena.tensor("soft imitation target logits", &[batch, n]);
+            fwd.push(self.imitation_targets(
+                engine,
+                batch,
+                targets.ground_truth,
+                Some(teacher.plan),
+                &soft_targets,
+            )?);
+            let soft = LossSet {
+                target_logits: &soft_targets,
+                teacher: Some(teacher.logits),
+                scale: 1.0,
+                accumulate: true,
+                ..first
+            };
+            fwd.extend(soft.record(engine, arena, &d_logits, (&losses, slot::SOFT))?);
+        }
+
+        // Top-k of the view's own stage-1 score, and what the refinement takes from it.
+        let scores = arena.tensor("stage-1 scores", &[batch, n]);
+        let score = Score {
+            n,
+            batch,
+            in_batch: LOGIT_ROWS * n,
+            out_batch: n,
+            coefficients: cfg.score.coefficients(),
+            stable: cfg.stable_scores,
+        };
+        fwd.push(score.build(
+            engine,
+            ScoreIo {
+                logits: &logits,
+                scores: &scores,
+            },
+        )?);
+        let top_k = arena.tensor("top-k candidates", &[batch, k]);
+        let top_values = arena.tensor("top-k scores", &[batch, k]);
+        let topk = TopK {
+            n,
+            k,
+            batch,
+            in_batch: n,
+        };
+        fwd.push(topk.build(
+            engine,
+            TopKIo {
+                values: &scores,
+                indices: &top_k,
+                top_values: &top_values,
+            },
+        )?);
+        let gather = Gather {
+            rows: k,
+            row_len: d,
+            src_rows: n,
+            batch,
+            src_batch: n * d,
+        };
+        let refine_in = arena.tensor("refinement queries", &[batch * k, d]);
+        fwd.push(gather.build(
+            engine,
+            GatherIo {
+                src: &dist,
+                indices: &top_k,
+                dst: &refine_in,
+            },
+        )?);
+        let refine_labels = arena.tensor("refinement labels", &[METRICS, batch, k]);
+        fwd.push(
+            Take {
+                n,
+                k,
+                batch,
+                heads: METRICS,
+            }
+            .build(engine, targets.labels, &top_k, &refine_labels)?,
+        );
+        // Refinement: its own memory, three layers, the heads after each.
+        let memory2 = arena.tensor("refinement memory", &[batch * t, d]);
+        fwd.push(
+            self.refine_downscale
+                .forward(engine, batch * t, (features, &memory2), false)?,
+        );
+        let rrows = DecoderRows {
+            batch,
+            queries: k,
+            tokens: t,
+        };
+        let mut rtapes = Vec::new();
+        let mut x = refine_in.clone();
+        for (layer, l) in self.refine_decoder.iter().enumerate() {
+            let mut tape = l.forward(engine, arena, rrows, (&x, &memory2))?;
+            fwd.append(&mut tape.forward);
+            x = tape.output.clone();
+            let layer_logits = arena.tensor("refinement logits", &[batch, LOGIT_ROWS, k]);
+            let (work, head_tape) =
+                self.refine_heads
+                    .forward(engine, arena, &x, (batch, k), &layer_logits)?;
+            fwd.extend(work);
+            let d_layer: Vec<GpuTensor> = (0..LOGIT_ROWS)
+                .map(|_| arena.tensor("refinement d logit", &[batch * k]))
+                .collect();
+            let set = LossSet {
+                batch,
+                n: k,
+                logits: &layer_logits,
+                labels: &refine_labels,
+                target_logits: &target_logits,
+                indices: Some((&top_k, n)),
+                teacher: None,
+                scale: weights.scale,
+                accumulate: false,
+            };
+            fwd.extend(set.record(engine, arena, &d_layer, (&losses, slot::REFINE + layer))?);
+            rtapes.push((tape, head_tape, d_layer));
+        }
+
+        // The backward, refinement first.
+        let mut bwd = Vec::new();
+        let mut d_next: Option<GpuTensor> = None;
+        let mut d_memory2: Option<GpuTensor> = None;
+        for (l, (tape, head_tape, d_layer)) in self.refine_decoder.iter().zip(&rtapes).rev() {
+            let (work, d_out) = self.refine_heads.backward(
+                engine,
+                arena,
+                grads,
+                head_tape,
+                d_layer,
+                d_next.as_ref(),
+            )?;
+            bwd.extend(work);
+            let back = l.backward(engine, arena, grads, tape, &d_out, d_memory2.as_ref())?;
+            bwd.extend(back.backward);
+            d_next = Some(back.d_input);
+            d_memory2 = Some(back.d_memory);
+        }
+        let d_refine_in =
+            d_next.ok_or_else(|| Error::shape("training head", "no refinement layers"))?;
+        let d_memory2 =
+            d_memory2.ok_or_else(|| Error::shape("training head", "no refinement layers"))?;
+        // Stage-1 heads, then the refinement's gradient scattered back onto its candidates.
+        let (work, d_dist) = self
+            .heads
+            .backward(engine, arena, grads, &head_tape, &d_logits, None)?;
+        bwd.extend(work);
+        bwd.push(gather.build_backward(
+            engine,
+            GatherBackwardIo {
+                d_dst: &d_refine_in,
+                indices: &top_k,
+                d_src: &d_dist,
+            },
+        )?);
+        // The status encoding: its weights see every candidate's gradient; its input none.
+        bwd.extend(
+            self.status
+                .backward(engine, grads, batch * n, (&status_rep, &d_dist), None)?,
+        );
+        // Stage-1 decoder.
+        let mut d_queries = d_dist.clone();
+        let mut d_memory: Option<GpuTensor> = None;
+        for (l, tape) in self.decoder.iter().zip(&tapes).rev() {
+            let back = l.backward(engine, arena, grads, tape, &d_queries, d_memory.as_ref())?;
+            bwd.extend(back.backward);
+            d_queries = back.d_input;
+            d_memory = Some(back.d_memory);
+        }
+        let d_memory =
+            d_memory.ok_or_else(|| Error::shape("training head", "no stage-1 layers"))?;
+        // The vocabulary encoding was repeated per item: its gradient sums over them.
+        let d_encoded = arena.tensor("d vocabulary encoding", &[n, d]);
+        bwd.extend(
+            BiasGrad {
+                lda: n * d,
+                ..BiasGrad::new(batch, n * d)
+            }
+            .build(engine, &d_queries, &d_encoded)?,
+        );
+        let (work, d_e2) = self
+            .encoder
+            .backward(engine, arena, grads, &enc_tape, &d_encoded, n)?;
+        bwd.extend(work);
+        let d_e1 = arena.tensor(
+            "d vocabulary embedding hidden",
+            &[n, self.pos_embed0.out_features],
+        );
+        bwd.extend(self.pos_embed2.backward(
+            engine,
+            grads,
+            n,
+            (&e1, &d_e2),
+            Some((&d_e1, None)),
+        )?);
+        bwd.push(
+            ReluBackward {
+                len: n * self.pos_embed0.out_features,
+            }
+            .build(engine, &e1, &d_e1)?,
+        );
+        bwd.extend(
+            self.pos_embed0
+                .backward(engine, grads, n, (&self.vocab_copy, &d_e1), None)?,
+        );
+        // The keyval embedding (repeated per item) and both 1x1 convolutions of the features.
+        bwd.extend(
+            BiasGrad {
+                lda: t * d,
+                c_offset: self.keyval.offset,
+                accumulate: true,
+                ..BiasGrad::new(batch, t * d)
+            }
+            .build(engine, &d_memory, page(grads, self.keyval.page)?)?,
+        );
+        let d_features2 = arena.tensor("d features (refinement)", &[batch * t, channels]);
+        bwd.extend(self.refine_downscale.backward(
+            engine,
+            grads,
+            batch * t,
+            (features, &d_memory2),
+            Some((&d_features2, None)),
+        )?);
+        let d_features = arena.tensor("d features", &[batch * t, channels]);
+        bwd.extend(self.downscale.backward(
+            engine,
+            grads,
+            batch * t,
+            (features, &d_memory),
+            Some((&d_features, Some(&d_features2))),
+        )?);
+        Ok(HeadRun {
+            forward: fwd,
+            backward: bwd,
+            d_features,
+            losses,
+            logits,
+            top_k,
+        })
+    }
+
+    fn imitation_targets(
+        &self,
+        engine: &Engine,
+        batch: usize,
+        ground_truth: &GpuTensor,
+        teacher: Option<&GpuTensor>,
+        out: &GpuTensor,
+    ) -> Result<Dispatch> {
+        ImitationTargets {
+            n: self.cfg.vocab_size,
+            poses: self.cfg.poses,
+            batch,
+            sigma: SIGMA,
+            shift: TRAJECTORY_SHIFT,
+            vocab_offset: 0,
+        }
+        .build(
+            engine,
+            ImitationTargetsIo {
+                vocab: &self.vocab_copy,
+                ground_truth,
+                teacher,
+                logits: out,
+            },
+        )
+    }
+}
+
+/// One evaluation of the nine heads' losses: eight weighted BCEs and the imitation
+/// cross-entropy, the gradients into `d_logits` (one `[batch * n]` tensor per head).
+#[derive(Copy, Clone)]
+struct LossSet<'a> {
+    batch: usize,
+    n: usize,
+    /// `[batch, 9, n]`.
+    logits: &'a GpuTensor,
+    /// `[8, batch, n]`.
+    labels: &'a GpuTensor,
+    /// `[batch, target_n]` imitation target logits.
+    target_logits: &'a GpuTensor,
+    /// The candidates' places among the target logits, and how many those are.
+    indices: Option<(&'a GpuTensor, usize)>,
+    /// The teacher's `[batch, 9, n]` logits, for soft labels.
+    teacher: Option<&'a GpuTensor>,
+    scale: f32,
+    accumulate: bool,
+}
+
+impl LossSet<'_> {
+    /// The dispatches, their weighted loss summed into `out[slot]` in a fixed order.
+    fn record(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        d_logits: &[GpuTensor],
+        (out, slot): (&GpuTensor, usize),
+    ) -> Result<Vec<Dispatch>> {
+        let (batch, n) = (self.batch, self.n);
+        let count = batch * n;
+        let per_metric = count.div_ceil(crate::kernels::loss::LOSS_WG);
+        let partials = arena.tensor("loss partials", &[METRICS * per_metric + batch]);
+        let mut work = Vec::new();
+        for m in 0..METRICS {
+            let bce = BceLoss {
+                count,
+                weight: METRIC_WEIGHTS[m] * self.scale,
+                shift: SCORE_SHIFT,
+                three_to_two: THREE_TO_TWO[m],
+                partial_offset: m * per_metric,
+                logits: LogitsView {
+                    offset: m * n,
+                    row_len: n,
+                    row_stride: LOGIT_ROWS * n,
+                },
+                targets_offset: m * count,
+                accumulate: self.accumulate,
+            };
+            work.push(bce.build(
+                engine,
+                BceIo {
+                    logits: self.logits,
+                    targets: self.labels,
+                    teacher: self.teacher,
+                    grad: &d_logits[m],
+                    partials: &partials,
+                },
+            )?);
+        }
+        let ce = SoftCrossEntropy {
+            rows: batch,
+            n,
+            target_n: self.indices.map_or(n, |(_, target_n)| target_n),
+            weight: IMI_WEIGHT * self.scale,
+            partial_offset: METRICS * per_metric,
+            logits_offset: METRICS * n,
+            logits_stride: LOGIT_ROWS * n,
+            accumulate: self.accumulate,
+        };
+        work.push(ce.build(
+            engine,
+            SoftCrossEntropyIo {
+                logits: self.logits,
+                target_logits: self.target_logits,
+                indices: self.indices.map(|(idx, _)| idx),
+                grad: &d_logits[METRICS],
+                partials: &partials,
+            },
+        )?);
+        work.push(
+            ReduceSum {
+                len: METRICS * per_metric + batch,
+                slot,
+            }
+            .build(engine, &partials, out)?,
+        );
+        Ok(work)
+    }
+}
