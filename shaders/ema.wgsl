@@ -2,12 +2,14 @@
 // official update's arithmetic (`teacher.mul_(m).add_(student, alpha=1 - m)`), every tensor of
 // the page (frozen ones included, as the official loop over all parameters does):
 //   teacher = teacher * m + student * (1 - m)
+// over the vec4s [start4, start4 + len4). With m = 0 it is the copy the official update makes of
+// a ResNet's BatchNorm statistics.
 
 struct Params {
     len4: u32,
     momentum: f32,
     one_minus_momentum: f32,
-    _pad: u32,
+    start4: u32,
 }
 
 const WG: u32 = 64u; // spec
@@ -22,9 +24,10 @@ fn main(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let i = (wid.x + wid.y * nwg.x) * WG + lid;
-    if (i >= p.len4) {
+    let at = (wid.x + wid.y * nwg.x) * WG + lid;
+    if (at >= p.len4) {
         return;
     }
+    let i = p.start4 + at;
     teacher[i] = teacher[i] * p.momentum + student[i] * p.one_minus_momentum;
 }

@@ -442,3 +442,48 @@ fn head_training_step_matches_the_official_losses_and_autograd() {
     }
     assert_gradients(e, &g, &layout, &grads, 1e-4);
 }
+
+/// The backbone's and the head's tensor lists, at the official R34 configuration, are the
+/// official state_dict's names and shapes (the BatchNorm step counters aside): what a training
+/// run reads and writes.
+#[test]
+fn the_training_layout_names_every_official_tensor() {
+    use dsup_wgpu::model::config::{BackboneKind, ModelConfig};
+    use dsup_wgpu::train::head::head_tensors;
+    let cfg = ModelConfig::for_backbone(BackboneKind::ResNet34);
+    let mut ours: Vec<(String, Vec<usize>)> = ResNetSpec::R34
+        .tensors()
+        .into_iter()
+        .chain(head_tensors(&cfg, 512))
+        .map(|(n, s, _)| (n, s))
+        .collect();
+    let path = common::golden::fixture("training", "r34_state_dict.tsv");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut official: Vec<(String, Vec<usize>)> = text
+        .lines()
+        .map(|line| {
+            let (name, shape) = line.split_once('\t').unwrap();
+            let dims = shape
+                .trim_matches(|c| c == '(' || c == ')')
+                .split(',')
+                .filter(|d| !d.trim().is_empty())
+                .map(|d| d.trim().parse().unwrap())
+                .collect();
+            (name.to_owned(), dims)
+        })
+        .collect();
+    ours.sort();
+    official.sort();
+    assert_eq!(ours.len(), official.len());
+    for (a, b) in ours.iter().zip(&official) {
+        assert_eq!(a, b);
+    }
+    // And the layout takes them all (a full model spreads over lavapipe's 128 MiB pages).
+    let tensors: Vec<_> = ResNetSpec::R34
+        .tensors()
+        .into_iter()
+        .chain(head_tensors(&cfg, 512))
+        .collect();
+    let layout = ParamLayout::new(&tensors, 32 << 20).unwrap();
+    assert!(layout.pages().len() >= 2);
+}

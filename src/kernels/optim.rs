@@ -142,10 +142,12 @@ impl AdamStep {
     }
 }
 
-/// The teacher's EMA over the first `len` floats of a page: `teacher = teacher * m + student *
-/// (1 - m)`.
+/// The teacher's EMA over `len` floats of a page from `start` on: `teacher = teacher * m +
+/// student * (1 - m)`; with m = 0 a copy (a ResNet teacher's BatchNorm statistics).
 #[derive(Copy, Clone, Debug)]
 pub struct Ema {
+    /// Where the span starts, a multiple of 4.
+    pub start: usize,
     /// Floats updated, a multiple of 4.
     pub len: usize,
     /// The momentum m (0 copies the student).
@@ -161,19 +163,26 @@ impl Ema {
         student: &GpuTensor,
     ) -> Result<Dispatch> {
         let what = "ema";
-        require(self.len.is_multiple_of(4), what, || {
-            format!("length {} must be a multiple of 4", self.len)
-        })?;
+        require(
+            self.len.is_multiple_of(4) && self.start.is_multiple_of(4),
+            what,
+            || {
+                format!(
+                    "start {} and length {} must be multiples of 4",
+                    self.start, self.len
+                )
+            },
+        )?;
         require((0.0..=1.0).contains(&self.momentum), what, || {
             format!("momentum {} must be in [0, 1]", self.momentum)
         })?;
-        require_len("ema teacher", teacher, self.len)?;
-        require_len("ema student", student, self.len)?;
+        require_len("ema teacher", teacher, self.start + self.len)?;
+        require_len("ema student", student, self.start + self.len)?;
         let params = EmaParams {
             len4: to_u32(what, self.len / 4)?,
             momentum: self.momentum as f32,
             one_minus_momentum: (1.0 - self.momentum) as f32,
-            _pad: 0,
+            start4: to_u32(what, self.start / 4)?,
         };
         engine.dispatch(DispatchDesc {
             kernel: &EMA,
@@ -225,6 +234,6 @@ uniform! {
         len4: u32,
         momentum: f32,
         one_minus_momentum: f32,
-        _pad: u32,
+        start4: u32,
     }
 }

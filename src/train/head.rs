@@ -22,7 +22,7 @@ use crate::model::config::ModelConfig;
 use crate::train::blocks::{
     page, DecoderRows, DecoderTape, Pages, Place, TrainDecoderLayer, TrainLinear, TrainNorm,
 };
-use crate::train::layout::ParamLayout;
+use crate::train::layout::{ParamGroup, ParamLayout};
 
 /// The heads in the official ModuleDict order, which is also the logits' row order.
 pub const HEADS: [&str; LOGIT_ROWS] = [
@@ -512,6 +512,18 @@ pub struct HeadRun {
     pub top_k: GpuTensor,
 }
 
+/// The first stage's forward and what its backward reads.
+struct Stage1 {
+    forward: Vec<Dispatch>,
+    e1: GpuTensor,
+    enc_tape: EncoderTape,
+    tapes: Vec<DecoderTape>,
+    status_rep: GpuTensor,
+    dist: GpuTensor,
+    logits: GpuTensor,
+    head_tape: HeadSetTape,
+}
+
 impl HeadTrain {
     /// The head of `cfg` over `layout`, whose backbone gives `channels` per token.
     pub fn new(
@@ -614,26 +626,17 @@ impl HeadTrain {
         Ok(work)
     }
 
-    /// Records one student view: `features` (`[batch * tokens, channels]`, the backbone's
-    /// last stage channels-last), `status` (`[batch, 8]`), its targets, the teacher's outputs
-    /// for the soft labels (the original view only), and how its terms count.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record_view(
+    /// The first stage's forward over `features` and `status`: the logits and what the
+    /// backward reads.
+    fn stage1(
         &self,
         engine: &Engine,
         arena: &mut Arena,
-        pages: Pages<'_>,
         batch: usize,
         (features, status): (&GpuTensor, &GpuTensor),
-        targets: ViewTargets<'_>,
-        teacher: Option<TeacherOutputs<'_>>,
-        weights: ViewWeights,
-    ) -> Result<HeadRun> {
-        let cfg = &self.cfg;
-        let (d, n, t, k) = (cfg.d_model, cfg.vocab_size, cfg.tokens(), cfg.top_k);
-        let channels = self.downscale.in_features;
-        let grads = pages.grads;
+    ) -> Result<Stage1> {
         let mut fwd = Vec::new();
+        let (d, n, t) = (self.cfg.d_model, self.cfg.vocab_size, self.cfg.tokens());
         // Memory: downscale + keyval embedding (repeated per item).
         let keyval_rep = arena.tensor("keyval embedding per item", &[batch * t, d]);
         fwd.push(Broadcast::repeat(t * d, batch).build(engine, &self.keyval_copy, &keyval_rep)?);
@@ -686,6 +689,100 @@ impl HeadTrain {
                 .forward(engine, arena, &dist, (batch, n), &logits)?;
         fwd.extend(head_work);
 
+        Ok(Stage1 {
+            forward: fwd,
+            e1,
+            enc_tape,
+            tapes,
+            status_rep,
+            dist,
+            logits,
+            head_tape,
+        })
+    }
+
+    /// Records the teacher's forward of the original view (evaluation mode, first stage only:
+    /// the soft labels need its logits and its plan): the dispatches, `[batch, 9, n]` logits and
+    /// `[batch]` u32 plans. `params` are the teacher's pages.
+    pub fn record_teacher(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        batch: usize,
+        (features, status): (&GpuTensor, &GpuTensor),
+    ) -> Result<(Vec<Dispatch>, GpuTensor, GpuTensor)> {
+        let n = self.cfg.vocab_size;
+        let s = self.stage1(engine, arena, batch, (features, status))?;
+        let mut work = s.forward;
+        let scores = arena.tensor("teacher scores", &[batch, n]);
+        work.push(self.score(batch).build(
+            engine,
+            ScoreIo {
+                logits: &s.logits,
+                scores: &scores,
+            },
+        )?);
+        let plan = arena.tensor("teacher plan", &[batch]);
+        let best = arena.tensor("teacher best score", &[batch]);
+        let top1 = TopK {
+            n,
+            k: 1,
+            batch,
+            in_batch: n,
+        };
+        work.push(top1.build(
+            engine,
+            TopKIo {
+                values: &scores,
+                indices: &plan,
+                top_values: &best,
+            },
+        )?);
+        Ok((work, s.logits, plan))
+    }
+
+    fn score(&self, batch: usize) -> Score {
+        let n = self.cfg.vocab_size;
+        Score {
+            n,
+            batch,
+            in_batch: LOGIT_ROWS * n,
+            out_batch: n,
+            coefficients: self.cfg.score.coefficients(),
+            stable: self.cfg.stable_scores,
+        }
+    }
+
+    /// Records one student view: `features` (`[batch * tokens, channels]`, the backbone's
+    /// last stage channels-last), `status` (`[batch, 8]`), its targets, the teacher's outputs
+    /// for the soft labels (the original view only), and how its terms count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_view(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        pages: Pages<'_>,
+        batch: usize,
+        (features, status): (&GpuTensor, &GpuTensor),
+        targets: ViewTargets<'_>,
+        teacher: Option<TeacherOutputs<'_>>,
+        weights: ViewWeights,
+    ) -> Result<HeadRun> {
+        let cfg = &self.cfg;
+        let (d, n, t, k) = (cfg.d_model, cfg.vocab_size, cfg.tokens(), cfg.top_k);
+        let channels = self.downscale.in_features;
+        let grads = pages.grads;
+        let Stage1 {
+            forward: mut fwd,
+            e1,
+            enc_tape,
+            tapes,
+            status_rep,
+            dist,
+            logits,
+            head_tape,
+        } = self.stage1(engine, arena, batch, (features, status))?;
+
         // Losses of the first stage (and the soft labels'), with the logits' gradients.
         let losses = arena.tensor("view losses", &[slot::REFINE + cfg.refinement_layers]);
         let target_logits = arena.tensor("imitation target logits", &[batch, n]);
@@ -732,14 +829,7 @@ impl HeadTrain {
 
         // Top-k of the view's own stage-1 score, and what the refinement takes from it.
         let scores = arena.tensor("stage-1 scores", &[batch, n]);
-        let score = Score {
-            n,
-            batch,
-            in_batch: LOGIT_ROWS * n,
-            out_batch: n,
-            coefficients: cfg.score.coefficients(),
-            stable: cfg.stable_scores,
-        };
+        let score = self.score(batch);
         fwd.push(score.build(
             engine,
             ScoreIo {
@@ -1068,4 +1158,118 @@ impl LossSet<'_> {
         );
         Ok(work)
     }
+}
+
+/// Every tensor of the head with its official name, shape and group, in module order: the
+/// vocabulary and the refinement's encoder (built by the official model, never run) frozen,
+/// the rest trained at the base learning rate.
+pub fn head_tensors(cfg: &ModelConfig, channels: usize) -> Vec<(String, Vec<usize>, ParamGroup)> {
+    let (d, ffn) = (cfg.d_model, cfg.d_ffn);
+    let mut out: Vec<(String, Vec<usize>, ParamGroup)> = Vec::new();
+    let mut add =
+        |name: String, shape: Vec<usize>, group: ParamGroup| out.push((name, shape, group));
+    let linear = |add: &mut dyn FnMut(String, Vec<usize>, ParamGroup),
+                  p: &str,
+                  o: usize,
+                  i: usize,
+                  bias: bool,
+                  g: ParamGroup| {
+        add(format!("{p}.weight"), vec![o, i], g);
+        if bias {
+            add(format!("{p}.bias"), vec![o], g);
+        }
+    };
+    let norm = |add: &mut dyn FnMut(String, Vec<usize>, ParamGroup), p: &str, g: ParamGroup| {
+        add(format!("{p}.weight"), vec![d], g);
+        add(format!("{p}.bias"), vec![d], g);
+    };
+    let head = ParamGroup::Head;
+    add(
+        "_keyval_embedding.weight".into(),
+        vec![cfg.tokens(), d],
+        head,
+    );
+    add(
+        "downscale_layer.weight".into(),
+        vec![d, channels, 1, 1],
+        head,
+    );
+    add("downscale_layer.bias".into(), vec![d], head);
+    linear(&mut add, "_status_encoding", d, 8, true, head);
+    add(
+        "_trajectory_head.vocab".into(),
+        vec![cfg.vocab_size, cfg.poses, 3],
+        ParamGroup::Frozen,
+    );
+    let decoder =
+        |add: &mut dyn FnMut(String, Vec<usize>, ParamGroup), prefix: &str, layers: usize| {
+            for l in 0..layers {
+                let p = format!("{prefix}.layers.{l}");
+                for attn in ["self_attn", "multihead_attn"] {
+                    add(format!("{p}.{attn}.in_proj_weight"), vec![3 * d, d], head);
+                    add(format!("{p}.{attn}.in_proj_bias"), vec![3 * d], head);
+                    linear(add, &format!("{p}.{attn}.out_proj"), d, d, true, head);
+                }
+                linear(add, &format!("{p}.linear1"), ffn, d, true, head);
+                linear(add, &format!("{p}.linear2"), d, ffn, true, head);
+                for n in ["norm1", "norm2", "norm3"] {
+                    norm(add, &format!("{p}.{n}"), head);
+                }
+            }
+        };
+    let heads = |add: &mut dyn FnMut(String, Vec<usize>, ParamGroup), prefix: &str| {
+        for name in HEADS {
+            let p = format!("{prefix}.{name}");
+            linear(add, &format!("{p}.0"), ffn, d, true, head);
+            if name == "imi" {
+                linear(add, &format!("{p}.2"), ffn, ffn, true, head);
+                linear(add, &format!("{p}.4"), 1, ffn, true, head);
+            } else {
+                linear(add, &format!("{p}.2"), 1, ffn, true, head);
+            }
+        }
+    };
+    let encoder = |add: &mut dyn FnMut(String, Vec<usize>, ParamGroup), p: &str, g: ParamGroup| {
+        for proj in ["to_q", "to_k", "to_v", "to_out"] {
+            linear(add, &format!("{p}.self_attn.{proj}"), d, d, false, g);
+        }
+        linear(add, &format!("{p}.linear1"), 4 * d, d, true, g);
+        linear(add, &format!("{p}.linear2"), d, 4 * d, true, g);
+        norm(add, &format!("{p}.norm1"), g);
+        norm(add, &format!("{p}.norm3"), g);
+    };
+    decoder(&mut add, "_trajectory_head.transformer", cfg.decoder_layers);
+    heads(&mut add, "_trajectory_head.heads");
+    encoder(&mut add, "_trajectory_head.encoder", head);
+    linear(
+        &mut add,
+        "_trajectory_head.pos_embed.0",
+        ffn,
+        cfg.pose_floats(),
+        true,
+        head,
+    );
+    linear(&mut add, "_trajectory_head.pos_embed.2", d, ffn, true, head);
+    add(
+        "_trajectory_offset_head.downscale_layers.0.weight".into(),
+        vec![d, channels, 1, 1],
+        head,
+    );
+    add(
+        "_trajectory_offset_head.downscale_layers.0.bias".into(),
+        vec![d],
+        head,
+    );
+    decoder(
+        &mut add,
+        "_trajectory_offset_head.transformer_blocks.0",
+        cfg.refinement_layers,
+    );
+    heads(&mut add, "_trajectory_offset_head.multi_stage_heads.0");
+    encoder(
+        &mut add,
+        "_trajectory_offset_head.encoder",
+        ParamGroup::Frozen,
+    );
+    out
 }

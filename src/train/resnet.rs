@@ -230,6 +230,8 @@ struct Recorder<'a> {
     pages: Pages<'a>,
     zero_bias: &'a GpuTensor,
     batch: usize,
+    /// Evaluation mode (the EMA teacher): BatchNorm by its running statistics, left unmoved.
+    evaluation: bool,
     forward: Vec<Dispatch>,
     backward: Vec<Dispatch>,
 }
@@ -274,7 +276,9 @@ impl<'a> Recorder<'a> {
             partials: &partials,
             y: &y,
         };
-        self.forward.extend(if relu {
+        self.forward.extend(if self.evaluation {
+            bn.build_evaluation(self.engine, io, relu)?
+        } else if relu {
             bn.build_forward_relu(self.engine, io)?
         } else {
             bn.build_forward(self.engine, io)?
@@ -478,26 +482,40 @@ impl ResNetTrain {
         size
     }
 
-    /// Records one view's training-mode forward of `image` (`[batch, h, w, 4]`, the fourth
-    /// channel zero) and its backward, on tensors from `arena`. The forward moves the running
-    /// statistics (momentum 0.1), as each of PyTorch's training-mode forwards does.
-    pub fn record(
+    /// Records the forward of `image` in evaluation mode, as the EMA teacher runs it (no
+    /// backward, the running statistics unmoved): its dispatches and the last stage's output.
+    pub fn record_evaluation(
         &self,
         engine: &Engine,
         arena: &mut Arena,
-        pages: Pages<'_>,
+        params: &[GpuTensor],
         image: &GpuTensor,
         (batch, input): (usize, Size),
-    ) -> Result<ResNetRun> {
+    ) -> Result<(Vec<Dispatch>, GpuTensor)> {
         let mut r = Recorder {
             engine,
             arena,
-            pages,
+            pages: Pages { params, grads: &[] },
             zero_bias: &self.zero_bias,
             batch,
+            evaluation: true,
             forward: Vec::new(),
             backward: Vec::new(),
         };
+        let (_, _, _, _, output) = self.forward(&mut r, image, input)?;
+        Ok((r.forward, output))
+    }
+
+    /// The forward through `r`: the stem's output, its pool, the pool's geometry, every
+    /// block's tape and the last stage's output.
+    #[allow(clippy::type_complexity)]
+    fn forward<'s>(
+        &'s self,
+        r: &mut Recorder<'_>,
+        image: &GpuTensor,
+        input: Size,
+    ) -> Result<(UnitTape<'s>, GpuTensor, Pool, Vec<BlockTape<'s>>, GpuTensor)> {
+        let batch = r.batch;
         let (stem_out, stem_size, stem_tape) = r.unit(&self.stem, image, input, None, true)?;
         let pool = Pool::new(PoolOp::STEM, batch, stem_size, self.stem.out_c);
         let mut size = pool.out_size();
@@ -506,7 +524,7 @@ impl ResNetTrain {
             &[batch, size.height, size.width, self.stem.out_c],
         );
         r.forward.push(pool.build(
-            engine,
+            r.engine,
             PoolIo {
                 input: &stem_out,
                 output: &pooled,
@@ -536,6 +554,31 @@ impl ResNetTrain {
             x = output;
             size = out_size;
         }
+        Ok((stem_tape, stem_out, pool, blocks, x))
+    }
+
+    /// Records one view's training-mode forward of `image` (`[batch, h, w, 4]`, the fourth
+    /// channel zero) and its backward, on tensors from `arena`. The forward moves the running
+    /// statistics (momentum 0.1), as each of PyTorch's training-mode forwards does.
+    pub fn record(
+        &self,
+        engine: &Engine,
+        arena: &mut Arena,
+        pages: Pages<'_>,
+        image: &GpuTensor,
+        (batch, input): (usize, Size),
+    ) -> Result<ResNetRun> {
+        let mut r = Recorder {
+            engine,
+            arena,
+            pages,
+            zero_bias: &self.zero_bias,
+            batch,
+            evaluation: false,
+            forward: Vec::new(),
+            backward: Vec::new(),
+        };
+        let (stem_tape, stem_out, pool, blocks, x) = self.forward(&mut r, image, input)?;
         let output = x;
         let d_output = r.arena.tensor("resnet d output", output.shape());
         let mut g = d_output.clone();

@@ -156,14 +156,26 @@ fn adam_refuses_unaligned_spans_and_step_zero() {
 fn ema_follows_the_official_update() {
     let e = engine();
     let mut rng = Rng::new(7);
-    for &(len, momentum) in &[(4, 0.0), (260, 0.992), (1024, 0.998), (64, 1.0)] {
-        let teacher = rng.vec(len + 8, -3.0, 3.0);
-        let student = rng.vec(len + 8, -3.0, 3.0);
-        let tt = e.upload_f32("teacher", &teacher, &[len + 8]).unwrap();
-        let ts = e.upload_f32("student", &student, &[len + 8]).unwrap();
-        let ema = Ema { len, momentum };
+    // (start, len, momentum): a span inside the page too (a ResNet teacher's statistics).
+    for &(start, len, momentum) in &[(0, 4, 0.0), (8, 260, 0.992), (0, 1024, 0.998), (4, 64, 1.0)] {
+        let teacher = rng.vec(start + len + 8, -3.0, 3.0);
+        let student = rng.vec(start + len + 8, -3.0, 3.0);
+        let tt = e.upload_f32("teacher", &teacher, &[teacher.len()]).unwrap();
+        let ts = e.upload_f32("student", &student, &[student.len()]).unwrap();
+        let ema = Ema {
+            start,
+            len,
+            momentum,
+        };
         e.run(&[&ema.build(e, &tt, &ts).unwrap()]).unwrap();
-        let got = e.read_f32(&tt).unwrap();
+        let all = e.read_f32(&tt).unwrap();
+        assert_eq!(
+            &all[..start],
+            &teacher[..start],
+            "before the span: untouched"
+        );
+        let got = &all[start..];
+        let (teacher, student) = (&teacher[start..], &student[start..]);
         let (m, a) = (momentum as f32, (1.0 - momentum) as f32);
         let want: Vec<f32> = (0..len).map(|i| teacher[i] * m + student[i] * a).collect();
         assert_close(&format!("ema {momentum}"), &got[..len], &want, 1e-7, 1e-6);
@@ -178,12 +190,14 @@ fn ema_follows_the_official_update() {
     }
     let t = e.tensor("t", &[8]).unwrap();
     assert!(Ema {
+        start: 0,
         len: 6,
         momentum: 0.5
     }
     .build(e, &t, &t)
     .is_err());
     assert!(Ema {
+        start: 0,
         len: 8,
         momentum: 1.5
     }
