@@ -487,3 +487,101 @@ fn the_training_layout_names_every_official_tensor() {
     let layout = ParamLayout::new(&tensors, 32 << 20).unwrap();
     assert!(layout.pages().len() >= 2);
 }
+
+/// One whole step (teacher forward, four student views, backward, Adam, EMA) against the
+/// official model, loss code, optimiser and EMA (tools/make_step_golden.py).
+#[test]
+fn a_training_step_matches_the_official_step() {
+    use dsup_wgpu::kernels::optim::AdamConfig;
+    use dsup_wgpu::model::config::{BackboneKind, ModelConfig};
+    use dsup_wgpu::train::step::{TrainConfig, Trainer, VIEWS};
+    let e = engine();
+    let g = Golden::load("step.safetensors");
+    let meta = |k: &str| g.metadata(k).as_u64().unwrap() as usize;
+    let widths: Vec<usize> = serde_json::from_value(g.metadata("widths")).unwrap();
+    let blocks: Vec<usize> = serde_json::from_value(g.metadata("blocks")).unwrap();
+    let image: Vec<usize> = serde_json::from_value(g.metadata("image")).unwrap();
+    let lr = g.metadata("lr").as_f64().unwrap();
+    let momentum = g.metadata("momentum").as_f64().unwrap();
+    let mut model = ModelConfig::for_backbone(BackboneKind::ResNet34);
+    (model.d_model, model.heads, model.d_ffn) = (32, 8, 64);
+    (model.vocab_size, model.top_k) = (meta("vocab"), meta("top_k"));
+    (model.image_width, model.image_height) = (image[0], image[1]);
+    (model.anchor_rows, model.anchor_cols) = (image[1] / 32, image[0] / 32);
+    let cfg = TrainConfig {
+        model,
+        resnet: ResNetSpec {
+            stem: 64,
+            widths: widths.try_into().unwrap(),
+            blocks: blocks.try_into().unwrap(),
+        },
+        batch: meta("batch"),
+        adam: AdamConfig::new(lr),
+        page_limit: 1 << 16,
+    };
+    let trainer = Trainer::new(e, cfg).unwrap();
+    for (pages, prefix) in [(&trainer.params, "param"), (&trainer.teacher, "teacher")] {
+        trainer
+            .upload(e, pages, |entry| {
+                Ok(g.f32(&format!("{prefix}.{}", entry.name)).1)
+            })
+            .unwrap();
+    }
+    let inputs = trainer.inputs();
+    let write = |t: &GpuTensor, name: &str| {
+        e.write(t, 0, bytemuck::cast_slice(&g.f32(name).1)).unwrap();
+    };
+    write(&inputs.teacher_image, "image.0");
+    write(&inputs.status, "status");
+    for v in 0..VIEWS {
+        write(&inputs.images[v], &format!("image.{v}"));
+        write(&inputs.labels[v], &format!("labels.{v}"));
+        write(&inputs.ground_truth[v], &format!("ground_truth.{v}"));
+    }
+    let terms = trainer.step(e, 1, momentum).unwrap();
+    for (name, got) in [
+        ("total", terms.total),
+        ("first_ori", terms.first_ori),
+        ("first_aug", terms.first_aug),
+        ("soft", terms.soft),
+        ("refine_ori", terms.refine_ori),
+        ("refine_aug", terms.refine_aug),
+    ] {
+        let want = g.f32(&format!("loss.{name}")).1[0];
+        let err = ((got - want) / want).abs();
+        assert!(
+            err < 1e-4,
+            "loss.{name}: {got} against the official {want} (relative {err:.1e})"
+        );
+    }
+    assert_gradients(e, &g, trainer.layout(), &trainer.grads, 1e-4);
+    // After Adam: a first step moves each element by lr times the sign of its gradient
+    // (|g| / (|g| + eps) of it), so an element whose gradient is rounding noise in both codes
+    // (zero in exact arithmetic: an attention's key bias) may move either way; every other must
+    // land where the official step puts it. The teacher gets 1 - momentum of that.
+    let lr = lr as f32;
+    for (role, pages, prefix, share) in [
+        ("student", &trainer.params, "after", 1.0),
+        (
+            "teacher",
+            &trainer.teacher,
+            "teacher_after",
+            1.0 - momentum as f32,
+        ),
+    ] {
+        for (entry, got) in trainer.download(e, pages).unwrap() {
+            let (_, want) = g.f32(&format!("{prefix}.{}", entry.name));
+            let grad =
+                Trainer::is_trained(&entry).then(|| g.f32(&format!("grad.{}", entry.name)).1);
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                let noise = grad.as_ref().is_some_and(|gr| gr[i].abs() < 1e-6);
+                let allowed = if noise { 2.0 * lr * share } else { 0.0 } + 1e-6 + 1e-5 * b.abs();
+                assert!(
+                    (a - b).abs() <= allowed,
+                    "{role} {}[{i}] after the step: {a} against the official {b}",
+                    entry.name
+                );
+            }
+        }
+    }
+}

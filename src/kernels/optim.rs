@@ -90,6 +90,35 @@ pub struct AdamIo<'a> {
 }
 
 impl AdamStep {
+    /// The uniform of this step (its bias corrections depend on the step's number): what
+    /// [`Engine::update_params`] takes to move a recorded step on.
+    pub fn uniform_bytes(&self) -> Result<Vec<u8>> {
+        Ok(bytemuck::bytes_of(&self.uniform()?).to_vec())
+    }
+
+    fn uniform(&self) -> Result<AdamParams> {
+        let what = "adam";
+        let (beta1, beta2) = self.config.betas;
+        let trained = self.trained_end;
+        // As PyTorch computes them: Python floats (f64), used by f32 kernels.
+        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
+        let bias_correction1 = 1.0 - beta1.powi(t);
+        let bias_correction2 = 1.0 - beta2.powi(t);
+        Ok(AdamParams {
+            trained4: to_u32(what, trained / 4)?,
+            backbone4: to_u32(what, self.backbone_end / 4)?,
+            _pad: [0; 2],
+            one_minus_beta1: (1.0 - beta1) as f32,
+            beta2: beta2 as f32,
+            one_minus_beta2: (1.0 - beta2) as f32,
+            eps: self.config.eps as f32,
+            step_size: (self.config.lr / bias_correction1) as f32,
+            backbone_step_size: (self.config.backbone_lr / bias_correction1) as f32,
+            bias_correction2_sqrt: bias_correction2.sqrt() as f32,
+            _pad2: 0.0,
+        })
+    }
+
     /// Checks the spans and the buffers and records the step's dispatch.
     pub fn build(&self, engine: &Engine, io: AdamIo<'_>) -> Result<Dispatch> {
         let what = "adam";
@@ -114,23 +143,7 @@ impl AdamStep {
         ] {
             require_len(name, t, trained)?;
         }
-        // As PyTorch computes them: Python floats (f64), used by f32 kernels.
-        let t = i32::try_from(self.step).unwrap_or(i32::MAX);
-        let bias_correction1 = 1.0 - beta1.powi(t);
-        let bias_correction2 = 1.0 - beta2.powi(t);
-        let params = AdamParams {
-            trained4: to_u32(what, trained / 4)?,
-            backbone4: to_u32(what, backbone / 4)?,
-            _pad: [0; 2],
-            one_minus_beta1: (1.0 - beta1) as f32,
-            beta2: beta2 as f32,
-            one_minus_beta2: (1.0 - beta2) as f32,
-            eps: self.config.eps as f32,
-            step_size: (self.config.lr / bias_correction1) as f32,
-            backbone_step_size: (self.config.backbone_lr / bias_correction1) as f32,
-            bias_correction2_sqrt: bias_correction2.sqrt() as f32,
-            _pad2: 0.0,
-        };
+        let params = self.uniform()?;
         engine.dispatch(DispatchDesc {
             kernel: &ADAM,
             spec: Spec::new(),
@@ -155,6 +168,21 @@ pub struct Ema {
 }
 
 impl Ema {
+    /// The uniform of this update (its momentum), for [`Engine::update_params`].
+    pub fn uniform_bytes(&self) -> Result<Vec<u8>> {
+        Ok(bytemuck::bytes_of(&self.uniform()?).to_vec())
+    }
+
+    fn uniform(&self) -> Result<EmaParams> {
+        let what = "ema";
+        Ok(EmaParams {
+            len4: to_u32(what, self.len / 4)?,
+            momentum: self.momentum as f32,
+            one_minus_momentum: (1.0 - self.momentum) as f32,
+            start4: to_u32(what, self.start / 4)?,
+        })
+    }
+
     /// Checks the length and the buffers and records the update's dispatch.
     pub fn build(
         &self,
@@ -178,12 +206,7 @@ impl Ema {
         })?;
         require_len("ema teacher", teacher, self.start + self.len)?;
         require_len("ema student", student, self.start + self.len)?;
-        let params = EmaParams {
-            len4: to_u32(what, self.len / 4)?,
-            momentum: self.momentum as f32,
-            one_minus_momentum: (1.0 - self.momentum) as f32,
-            start4: to_u32(what, self.start / 4)?,
-        };
+        let params = self.uniform()?;
         engine.dispatch(DispatchDesc {
             kernel: &EMA,
             spec: Spec::new(),

@@ -9,6 +9,7 @@ pub mod head;
 mod layout;
 mod program;
 pub mod resnet;
+pub mod step;
 
 pub use blocks::Pages;
 pub use layout::{Page, ParamEntry, ParamGroup, ParamLayout, ALIGN};
