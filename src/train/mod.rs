@@ -6,6 +6,7 @@
 
 pub mod blocks;
 pub mod head;
+pub mod init;
 mod layout;
 mod program;
 pub mod resnet;
