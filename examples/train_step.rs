@@ -1,16 +1,17 @@
 //! Full-size training steps of DriveSuprim R34 on the engine's kernels, timed.
 //!
-//!     cargo run --release --example train_step -- [--batch B] [--steps N] [--size WxH] [--vocab N]
+//!     cargo run --release --example train_step -- [--batch B] [--steps N] [--size WxH] [--vocab N] [--profile]
 //!
 //! A fresh model (timm's initialisation for the backbone, PyTorch's module defaults for the
 //! head, seed 0, a random vocabulary) and random inputs: the teacher's forward, the student's
 //! four views with their losses and backward, Adam and the EMA per step. Prints the adapter,
 //! the arena's size, the time to record the step, and ms per step after the first (which
 //! compiles the pipelines). Speed only: the step's arithmetic is checked against the official
-//! code by tests/training.rs.
+//! code by tests/training.rs. `--profile` adds one step with every dispatch timed, by kernel.
 
 use std::time::Instant;
 
+use dsup_wgpu::gpu::{format_table, group_by_stage};
 use dsup_wgpu::kernels::optim::AdamConfig;
 use dsup_wgpu::model::config::{BackboneKind, ModelConfig};
 use dsup_wgpu::train::init::{initial_values, InitRng};
@@ -20,12 +21,18 @@ use dsup_wgpu::{Engine, EngineOptions, GpuTensor};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let flag = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1));
+    let flag = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+    };
     let batch: usize = flag("--batch").map_or(Ok(1), |v| v.parse())?;
     let steps: usize = flag("--steps").map_or(Ok(3), |v| v.parse())?;
     let (width, height) = match flag("--size") {
         Some(s) => {
-            let (w, h) = s.split_once('x').ok_or_else(|| anyhow::anyhow!("--size WxH"))?;
+            let (w, h) = s
+                .split_once('x')
+                .ok_or_else(|| anyhow::anyhow!("--size WxH"))?;
             (w.parse()?, h.parse()?)
         }
         None => (2048usize, 512usize),
@@ -61,7 +68,9 @@ fn main() -> anyhow::Result<()> {
     }
     let inputs = trainer.inputs();
     let mut fill = |t: &GpuTensor, lo: f64, hi: f64| -> anyhow::Result<()> {
-        let v: Vec<f32> = (0..t.len()).map(|_| (lo + (hi - lo) * rng.unit()) as f32).collect();
+        let v: Vec<f32> = (0..t.len())
+            .map(|_| (lo + (hi - lo) * rng.unit()) as f32)
+            .collect();
         engine.write(t, 0, bytemuck::cast_slice(&v))?;
         Ok(())
     };
@@ -77,10 +86,18 @@ fn main() -> anyhow::Result<()> {
         let t = Instant::now();
         let terms = trainer.step(&engine, step, 0.0)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        println!("step {step}: {ms:.0} ms, loss {:.4} ({terms:?})", terms.total);
+        println!(
+            "step {step}: {ms:.0} ms, loss {:.4} ({terms:?})",
+            terms.total
+        );
         if step > 1 {
             times.push(ms);
         }
+    }
+    if args.iter().any(|a| a == "--profile") {
+        let (_, timings) = trainer.step_profiled(&engine, steps as u64 + 1, 0.0)?;
+        let stages = group_by_stage(&timings, 1);
+        println!("{}", format_table(&stages, None));
     }
     if !times.is_empty() {
         times.sort_by(f64::total_cmp);

@@ -4,8 +4,9 @@
 //! run one after the other share buffers, and an activation lives exactly from the forward that
 //! writes it to the backward that last reads it.
 
+use crate::error::Error;
 use crate::error::Result;
-use crate::gpu::{Arena, Dispatch, Engine, GpuTensor, Schedule, Step};
+use crate::gpu::{encode, Arena, Dispatch, Engine, GpuTensor, Profiler, Schedule, Step, Timing};
 
 /// A step's work, recorded before any intermediate has memory.
 #[derive(Default)]
@@ -76,5 +77,24 @@ impl Program {
     /// Runs the whole program once (uploads queued before it land first).
     pub fn run(&self, engine: &Engine) -> Result<()> {
         engine.run(&self.dispatches.iter().collect::<Vec<_>>())
+    }
+
+    /// Runs the program once with a timestamp around every dispatch: the dispatches' GPU
+    /// times, in order. A query set holds at most 4096 timestamps, so the program runs as
+    /// consecutive submissions of at most 2000 dispatches. Fails on an adapter without
+    /// timestamp queries.
+    pub fn run_profiled(&self, engine: &Engine) -> Result<Vec<Timing>> {
+        const PER_SUBMIT: usize = 2000;
+        let mut profiler = Profiler::new(engine, PER_SUBMIT as u32)
+            .ok_or_else(|| Error::shape("profile", "the adapter has no timestamp queries"))?;
+        let mut timings = Vec::with_capacity(self.dispatches.len());
+        for chunk in self.dispatches.chunks(PER_SUBMIT) {
+            let mut encoder = engine.device().create_command_encoder(&Default::default());
+            encode(engine, &mut encoder, chunk, Some(&mut profiler))?;
+            profiler.resolve(&mut encoder);
+            engine.queue().submit([encoder.finish()]);
+            timings.extend(profiler.finish(engine)?);
+        }
+        Ok(timings)
     }
 }

@@ -6,7 +6,7 @@
 //! the inputs and two uniforms (Adam's step number, the EMA's momentum) change.
 
 use crate::error::{Error, Result};
-use crate::gpu::{Dispatch, Engine, GpuTensor};
+use crate::gpu::{Dispatch, Engine, GpuTensor, Timing};
 use crate::kernels::broadcast::Broadcast;
 use crate::kernels::optim::{AdamConfig, AdamIo, AdamStep, Ema};
 use crate::model::config::ModelConfig;
@@ -359,6 +359,25 @@ impl Trainer {
     /// Runs one step as the `step`-th (from 1: Adam's bias corrections) with the EMA's
     /// `momentum`, on the inputs written since the last; returns its loss terms.
     pub fn step(&self, engine: &Engine, step: u64, momentum: f64) -> Result<LossTerms> {
+        self.prepare(engine, step, momentum)?;
+        self.program.run(engine)?;
+        self.loss_terms(engine)
+    }
+
+    /// [`Trainer::step`] with every dispatch timed: the terms and the dispatches' GPU times.
+    pub fn step_profiled(
+        &self,
+        engine: &Engine,
+        step: u64,
+        momentum: f64,
+    ) -> Result<(LossTerms, Vec<Timing>)> {
+        self.prepare(engine, step, momentum)?;
+        let timings = self.program.run_profiled(engine)?;
+        Ok((self.loss_terms(engine)?, timings))
+    }
+
+    /// Moves Adam's and the EMA's uniforms on to this step.
+    fn prepare(&self, engine: &Engine, step: u64, momentum: f64) -> Result<()> {
         let dispatches = self.program.dispatches();
         for (at, adam) in &self.adam_at {
             let moved = AdamStep { step, ..*adam };
@@ -368,7 +387,10 @@ impl Trainer {
             let moved = Ema { momentum, ..*ema };
             engine.update_params(&dispatches[*at], &moved.uniform_bytes()?)?;
         }
-        self.program.run(engine)?;
+        Ok(())
+    }
+
+    fn loss_terms(&self, engine: &Engine) -> Result<LossTerms> {
         let views = self
             .losses
             .iter()
