@@ -76,6 +76,8 @@ pub const ALL: &[&Kernel] = &[
     &matmul::WEIGHT_GRAD,
     &matmul::BIAS_GRAD,
     &matmul::RELU_BACKWARD,
+    &matmul::TRANSPOSE,
+    &matmul::ADD_INTO,
     &optim::ADAM,
     &optim::EMA,
     &partial_sums::KERNEL,

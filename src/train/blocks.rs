@@ -12,7 +12,9 @@ use crate::kernels::attention::{
 };
 use crate::kernels::conv2d::ConvRepack;
 use crate::kernels::layernorm::{LayerNorm, LayerNormBackward, LayerNormBackwardIo, LayerNormIo};
-use crate::kernels::matmul::{BLayout, BiasGrad, Matmul, MatmulIo, ReluBackward, WeightGrad};
+use crate::kernels::matmul::{
+    BLayout, BiasGrad, Matmul, MatmulIo, ReluBackward, WeightGrad, WeightGradScratch,
+};
 use crate::train::layout::ParamLayout;
 
 /// Where one tensor (or a run of rows of it) sits: its page and first float.
@@ -244,18 +246,31 @@ impl TrainLinear {
     pub fn backward(
         &self,
         engine: &Engine,
+        arena: &mut Arena,
         grads: &[GpuTensor],
         rows: usize,
         (x, dy): (&GpuTensor, &GpuTensor),
         dx: Option<(&GpuTensor, Option<&GpuTensor>)>,
     ) -> Result<Vec<Dispatch>> {
         let (n, k) = (self.out_features, self.in_features);
-        let mut work = WeightGrad {
+        let grad = WeightGrad {
             c_offset: self.weight.offset,
             accumulate: true,
             ..WeightGrad::new(rows, n, k)
-        }
-        .build(engine, dy, x, page(grads, self.weight.page)?)?;
+        };
+        let weights = page(grads, self.weight.page)?;
+        // Large products run on the forward's GEMM tiles, through dY turned into columns.
+        let mut work = if grad.gemm_suits() {
+            let transposed = arena.tensor("weight gradient dY columns", &[n, rows]);
+            let product = arena.tensor("weight gradient product", &[n, k]);
+            let scratch = WeightGradScratch {
+                transposed: &transposed,
+                product: &product,
+            };
+            grad.build_as_gemm(engine, scratch, dy, x, weights)?
+        } else {
+            grad.build(engine, dy, x, weights)?
+        };
         if let Some(at) = self.bias {
             work.extend(
                 BiasGrad {
@@ -665,6 +680,7 @@ impl TrainDecoderLayer {
         let d_hidden = g(arena, "decoder d hidden", ffn, m);
         backward.extend(self.linear2.backward(
             engine,
+            arena,
             grads,
             m,
             (hidden, &d_s3),
@@ -674,6 +690,7 @@ impl TrainDecoderLayer {
         let d_x2 = g(arena, "decoder d x2", d, m);
         backward.extend(self.linear1.backward(
             engine,
+            arena,
             grads,
             m,
             (x2, &d_hidden),
@@ -688,6 +705,7 @@ impl TrainDecoderLayer {
         let d_cross = g(arena, "decoder d cross attention", d, m);
         backward.extend(self.cross_out.backward(
             engine,
+            arena,
             grads,
             m,
             (cross, &d_s2),
@@ -726,6 +744,7 @@ impl TrainDecoderLayer {
         let d_memory = g(arena, "decoder d memory", d, mt);
         backward.extend(self.cross_kv.backward(
             engine,
+            arena,
             grads,
             mt,
             (memory, &d_kv),
@@ -734,6 +753,7 @@ impl TrainDecoderLayer {
         let d_x1 = g(arena, "decoder d x1", d, m);
         backward.extend(self.cross_q.backward(
             engine,
+            arena,
             grads,
             m,
             (x1, &d_q2),
@@ -751,6 +771,7 @@ impl TrainDecoderLayer {
         let d_attn = g(arena, "decoder d self attention", d, m);
         backward.extend(self.self_out.backward(
             engine,
+            arena,
             grads,
             m,
             (attn, &d_s1),
@@ -784,6 +805,7 @@ impl TrainDecoderLayer {
         let d_input = g(arena, "decoder d input", d, m);
         backward.extend(self.self_qkv.backward(
             engine,
+            arena,
             grads,
             m,
             (input, &d_qkv),

@@ -185,7 +185,14 @@ impl HeadSet {
                 let x = if i == 0 { &tape.input } else { &hidden[i - 1] };
                 let d_x = arena.tensor("head d input", &[rows, layer.in_features]);
                 let addend = if i == 0 { d_input.as_ref() } else { None };
-                work.extend(layer.backward(engine, grads, rows, (x, &d), Some((&d_x, addend)))?);
+                work.extend(layer.backward(
+                    engine,
+                    arena,
+                    grads,
+                    rows,
+                    (x, &d),
+                    Some((&d_x, addend)),
+                )?);
                 if i > 0 {
                     work.push(
                         ReluBackward {
@@ -361,6 +368,7 @@ impl VocabEncoder {
         let d_hidden = arena.tensor("encoder d hidden", &[n, ffn]);
         work.extend(self.linear2.backward(
             engine,
+            arena,
             grads,
             n,
             (&t.hidden, &d_s3),
@@ -370,6 +378,7 @@ impl VocabEncoder {
         let d_x1 = arena.tensor("encoder d x1", &[n, d]);
         work.extend(self.linear1.backward(
             engine,
+            arena,
             grads,
             n,
             (&t.x1, &d_hidden),
@@ -383,6 +392,7 @@ impl VocabEncoder {
         let d_attn = arena.tensor("encoder d attention", &[n, d]);
         work.extend(self.to_out.backward(
             engine,
+            arena,
             grads,
             n,
             (&t.attn, &d_s1),
@@ -414,6 +424,7 @@ impl VocabEncoder {
         let d_a = arena.tensor("encoder d x (q)", &[n, d]);
         work.extend(self.to_q.backward(
             engine,
+            arena,
             grads,
             n,
             (&t.x, &d_q),
@@ -422,6 +433,7 @@ impl VocabEncoder {
         let d_b = arena.tensor("encoder d x (k)", &[n, d]);
         work.extend(self.to_k.backward(
             engine,
+            arena,
             grads,
             n,
             (&t.x, &d_k),
@@ -430,6 +442,7 @@ impl VocabEncoder {
         let d_x = arena.tensor("encoder d x", &[n, d]);
         work.extend(self.to_v.backward(
             engine,
+            arena,
             grads,
             n,
             (&t.x, &d_v),
@@ -956,10 +969,14 @@ impl HeadTrain {
             },
         )?);
         // The status encoding: its weights see every candidate's gradient; its input none.
-        bwd.extend(
-            self.status
-                .backward(engine, grads, batch * n, (&status_rep, &d_dist), None)?,
-        );
+        bwd.extend(self.status.backward(
+            engine,
+            arena,
+            grads,
+            batch * n,
+            (&status_rep, &d_dist),
+            None,
+        )?);
         // Stage-1 decoder.
         let mut d_queries = d_dist.clone();
         let mut d_memory: Option<GpuTensor> = None;
@@ -990,6 +1007,7 @@ impl HeadTrain {
         );
         bwd.extend(self.pos_embed2.backward(
             engine,
+            arena,
             grads,
             n,
             (&e1, &d_e2),
@@ -1001,10 +1019,14 @@ impl HeadTrain {
             }
             .build(engine, &e1, &d_e1)?,
         );
-        bwd.extend(
-            self.pos_embed0
-                .backward(engine, grads, n, (&self.vocab_copy, &d_e1), None)?,
-        );
+        bwd.extend(self.pos_embed0.backward(
+            engine,
+            arena,
+            grads,
+            n,
+            (&self.vocab_copy, &d_e1),
+            None,
+        )?);
         // The keyval embedding (repeated per item) and both 1x1 convolutions of the features.
         bwd.extend(
             BiasGrad {
@@ -1018,6 +1040,7 @@ impl HeadTrain {
         let d_features2 = arena.tensor("d features (refinement)", &[batch * t, channels]);
         bwd.extend(self.refine_downscale.backward(
             engine,
+            arena,
             grads,
             batch * t,
             (features, &d_memory2),
@@ -1026,6 +1049,7 @@ impl HeadTrain {
         let d_features = arena.tensor("d features", &[batch * t, channels]);
         bwd.extend(self.downscale.backward(
             engine,
+            arena,
             grads,
             batch * t,
             (features, &d_memory),

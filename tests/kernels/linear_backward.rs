@@ -305,3 +305,60 @@ fn a_metric_heads_gradients_match_the_chain_rule() {
         1e-4,
     );
 }
+
+/// The weight gradient through the forward's GEMM (dY turned into columns, the product apart,
+/// added into the page) gives what the direct kernel gives, replacing and adding.
+#[test]
+fn weight_gradients_through_the_gemm_match_the_reference() {
+    use dsup_wgpu::kernels::matmul::WeightGradScratch;
+    let e = engine();
+    let mut rng = Rng::new(24);
+    for &(m, n, k, c_offset, accumulate) in &[
+        (1024, 37, 128, 64, true),
+        (65536, 4, 4, 0, false),
+        (2048, 256, 1024, 128, true),
+    ] {
+        let grad = WeightGrad {
+            c_offset,
+            accumulate,
+            ..WeightGrad::new(m, n, k)
+        };
+        assert!(grad.gemm_suits(), "{grad:?}");
+        let dy = rng.vec(m * n, -1.0, 1.0);
+        let x = rng.vec(m * k, -1.0, 1.0);
+        let c0 = rng.vec(c_offset + n * k + 8, -1.0, 1.0);
+        let tdy = e.upload_f32("dy", &dy, &[dy.len()]).unwrap();
+        let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
+        let tc = e.upload_f32("c", &c0, &[c0.len()]).unwrap();
+        let transposed = e.tensor("dy columns", &[n * m]).unwrap();
+        let product = e.tensor("product", &[n * k]).unwrap();
+        let scratch = WeightGradScratch {
+            transposed: &transposed,
+            product: &product,
+        };
+        let passes = grad.build_as_gemm(e, scratch, &tdy, &tx, &tc).unwrap();
+        e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
+        let got = e.read_f32(&tc).unwrap();
+        let mut want = c0.clone();
+        for row in 0..n {
+            for col in 0..k {
+                let s: f64 = (0..m)
+                    .map(|i| dy[i * n + row] as f64 * x[i * k + col] as f64)
+                    .sum();
+                let base = if accumulate {
+                    c0[c_offset + row * k + col] as f64
+                } else {
+                    0.0
+                };
+                want[c_offset + row * k + col] = (base + s) as f32;
+            }
+        }
+        let what = format!("weight grad as a GEMM {m}x{n}x{k}");
+        assert_close(&what, &got, &want, 1e-5 * (m as f32).sqrt(), 1e-5);
+    }
+    let unaligned = WeightGrad::new(1023, 64, 64);
+    assert!(
+        !unaligned.gemm_suits(),
+        "rows not whole vec4s take the direct kernel"
+    );
+}

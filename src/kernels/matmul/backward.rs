@@ -8,6 +8,7 @@ use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::kernels::matmul::{Matmul, MatmulIo};
 use crate::kernels::{bit, groups, require, require_len, row_chunks, to_u32, with_flags};
 
 pub(crate) const WEIGHT_GRAD: Kernel = Kernel {
@@ -47,6 +48,26 @@ pub(crate) const RELU_BACKWARD: Kernel = Kernel {
     entry: "main",
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
     params: UniformLayout::of::<ReluParams>(),
+    host: &[],
+    spec: &[],
+};
+
+pub(crate) const TRANSPOSE: Kernel = Kernel {
+    name: "transpose",
+    source: include_str!("../../../shaders/transpose.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    params: UniformLayout::of::<TransposeParams>(),
+    host: &[],
+    spec: &[],
+};
+
+pub(crate) const ADD_INTO: Kernel = Kernel {
+    name: "add_into",
+    source: include_str!("../../../shaders/add_into.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    params: UniformLayout::of::<AddIntoParams>(),
     host: &[],
     spec: &[],
 };
@@ -152,6 +173,100 @@ impl WeightGrad {
                 })
             })
             .collect()
+    }
+}
+
+/// Scratch of [`WeightGrad::build_as_gemm`]: `transposed` holds `n * m` floats (dY turned into
+/// columns), `product` `n * k`.
+#[derive(Copy, Clone)]
+pub struct WeightGradScratch<'a> {
+    /// dYᵀ of one chunk of rows.
+    pub transposed: &'a GpuTensor,
+    /// The chunk's product, added into C.
+    pub product: &'a GpuTensor,
+}
+
+/// Most rows of dY and X [`WeightGrad::build_as_gemm`] reduces over: the GEMM's inner
+/// dimension, whose vec4 loop llvmpipe ends after 65535 iterations.
+pub const GEMM_ROWS: usize = 131072;
+
+impl WeightGrad {
+    /// Whether [`WeightGrad::build_as_gemm`] takes this product: rows a multiple of 4 (the
+    /// GEMM's inner dimension in vec4s), packed operands, enough work to pay for the transpose.
+    pub fn gemm_suits(&self) -> bool {
+        self.m.is_multiple_of(4)
+            && self.m <= GEMM_ROWS
+            && self.lda == self.n
+            && self.ldb == self.k
+            && self.m * self.n * self.k >= 1 << 20
+    }
+
+    /// The same product through the forward's GEMM: dY's rows turned into columns
+    /// (`transpose`), `dYᵀ · X` on the forward tiles, then added into C at `c_offset` (or
+    /// written there when not accumulating). Needs [`WeightGrad::gemm_suits`].
+    pub fn build_as_gemm(
+        &self,
+        engine: &Engine,
+        scratch: WeightGradScratch<'_>,
+        dy: &GpuTensor,
+        x: &GpuTensor,
+        c: &GpuTensor,
+    ) -> Result<Vec<Dispatch>> {
+        let what = "weight gradient";
+        require(self.gemm_suits(), what, || {
+            format!("{self:?} does not suit the GEMM path")
+        })?;
+        let (m, n, k) = (self.m, self.n, self.k);
+        require(
+            k.is_multiple_of(4) && self.c_offset.is_multiple_of(4),
+            what,
+            || format!("k {k} and offset {} must be multiples of 4", self.c_offset),
+        )?;
+        require_len("weight gradient dY", dy, m * n)?;
+        require_len("weight gradient X", x, m * k)?;
+        require_len("weight gradient C", c, self.c_offset + n * k)?;
+        require_len("weight gradient product", scratch.product, n * k)?;
+        require(m <= GEMM_ROWS, what, || {
+            format!("{m} rows: the GEMM path reduces over at most {GEMM_ROWS}")
+        })?;
+        require_len("weight gradient transposed dY", scratch.transposed, n * m)?;
+        let params = TransposeParams {
+            rows: to_u32(what, m)?,
+            cols: to_u32(what, n)?,
+            stride: to_u32(what, n)?,
+            _pad: 0,
+        };
+        let transpose = engine.dispatch(DispatchDesc {
+            kernel: &TRANSPOSE,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[dy, scratch.transposed],
+            groups: [groups(what, m, 16)?, groups(what, n, 16)?, 1],
+            flops: 0.0,
+        })?;
+        let gemm = Matmul::new(n, k, m)
+            .b_layout(super::BLayout::RowMajor)
+            .b_stride(k)
+            .build(
+                engine,
+                MatmulIo::new(scratch.transposed, x, scratch.product),
+            )?;
+        let add = AddIntoParams {
+            len4: to_u32(what, n * k / 4)?,
+            offset4: to_u32(what, self.c_offset / 4)?,
+            replace: u32::from(!self.accumulate),
+            _pad: 0,
+        };
+        let add = engine.dispatch(DispatchDesc {
+            kernel: &ADD_INTO,
+            spec: Spec::new(),
+            params: bytemuck::bytes_of(&add),
+            tensors: &[scratch.product, c],
+            groups: grid_2d(groups(what, n * k / 4, WG)?),
+            flops: (n * k) as f64,
+        })?;
+        let work = vec![transpose, gemm, add];
+        Ok(work)
     }
 }
 
@@ -271,6 +386,24 @@ uniform! {
         flags: u32,
         m_start: u32,
         _pad: [u32; 2],
+    }
+}
+
+uniform! {
+    struct TransposeParams {
+        rows: u32,
+        cols: u32,
+        stride: u32,
+        _pad: u32,
+    }
+}
+
+uniform! {
+    struct AddIntoParams {
+        len4: u32,
+        offset4: u32,
+        replace: u32,
+        _pad: u32,
     }
 }
 
