@@ -106,6 +106,9 @@ struct ConvBnUnit {
     var: Place,
     /// The weight in the convolution kernels' layout, refreshed by [`ResNetTrain::repack`].
     packed: GpuTensor,
+    /// For stride-1 convolutions, the flipped weight whose forward convolution is the input
+    /// gradient (the fast kernels; stride 2 takes the general input-gradient kernel).
+    flipped: Option<GpuTensor>,
 }
 
 impl ConvBnUnit {
@@ -136,6 +139,9 @@ impl ConvBnUnit {
             mean: place(&format!("{bn}.running_mean"), &[out_c])?,
             var: place(&format!("{bn}.running_var"), &[out_c])?,
             packed: engine.tensor(&format!("{conv} packed"), &[repack.len()])?,
+            flipped: (stride == 1 && in_c.is_multiple_of(4))
+                .then(|| engine.tensor(&format!("{conv} flipped"), &[repack.len()]))
+                .transpose()?,
         })
     }
 
@@ -198,11 +204,10 @@ struct UnitTape<'u> {
     bn: BatchNormTrain,
 }
 
-/// What a basic block's forward saved: its input, conv1's output after the ReLU, its output,
-/// and each unit's tape.
+/// What a basic block's forward saved: conv1's output after the ReLU, its output, and each
+/// unit's tape.
 struct BlockTape<'u> {
     block: &'u Block,
-    input: GpuTensor,
     hidden: GpuTensor,
     output: GpuTensor,
     conv1: UnitTape<'u>,
@@ -337,22 +342,54 @@ impl<'a> Recorder<'a> {
         Ok(d_conv)
     }
 
-    /// The gradient of a unit's input from that of its convolution's output, into `d_in`.
+    /// The gradient of a unit's input from that of its convolution's output, plus `onto` when
+    /// given (the shortcut's share): the tensor holding it.
     fn data_grad(
         &mut self,
         t: &UnitTape<'_>,
         d_conv: &GpuTensor,
-        d_in: &GpuTensor,
-        accumulate: bool,
-    ) -> Result<()> {
-        self.backward.push(
-            ConvDataGrad {
-                conv: t.conv,
-                accumulate,
+        onto: Option<&GpuTensor>,
+    ) -> Result<GpuTensor> {
+        let c = t.conv;
+        match &t.unit.flipped {
+            // Stride 1: the forward convolution of the flipped weight, padded k - 1 - pad, on
+            // the fast kernels; the shortcut's share comes in as its residual.
+            Some(flipped) => {
+                let d_in = self.arena.tensor("resnet d conv in", t.input.shape());
+                let transposed = Conv2d {
+                    input: c.out_size(),
+                    in_c: c.out_c,
+                    out_c: c.in_c,
+                    pad: c.kernel - 1 - c.pad,
+                    ..c
+                };
+                self.backward.push(transposed.build(
+                    self.engine,
+                    ConvIo {
+                        input: d_conv,
+                        weight: flipped,
+                        bias: self.zero_bias,
+                        residual: onto,
+                        output: &d_in,
+                    },
+                )?);
+                Ok(d_in)
             }
-            .build(self.engine, d_conv, &t.unit.packed, d_in)?,
-        );
-        Ok(())
+            None => {
+                let d_in = match onto {
+                    Some(t) => t.clone(),
+                    None => self.arena.tensor("resnet d conv in", t.input.shape()),
+                };
+                self.backward.push(
+                    ConvDataGrad {
+                        conv: c,
+                        accumulate: onto.is_some(),
+                    }
+                    .build(self.engine, d_conv, &t.unit.packed, &d_in)?,
+                );
+                Ok(d_in)
+            }
+        }
     }
 
     /// ReLU's backward through its saved output `y`, in place on `g`.
@@ -367,23 +404,20 @@ impl<'a> Recorder<'a> {
     fn block_backward(&mut self, t: &BlockTape<'_>, g: GpuTensor) -> Result<GpuTensor> {
         self.relu_backward(&t.output, &g)?;
         let d_c2 = self.unit_backward(&t.conv2, &g)?;
-        let d_hidden = self.arena.tensor("resnet d hidden", t.hidden.shape());
-        self.data_grad(&t.conv2, &d_c2, &d_hidden, false)?;
+        let d_hidden = self.data_grad(&t.conv2, &d_c2, None)?;
         self.relu_backward(&t.hidden, &d_hidden)?;
         let d_c1 = self.unit_backward(&t.conv1, &d_hidden)?;
-        let d_in = match &t.downsample {
+        let shortcut = match &t.downsample {
             Some(td) => {
                 let d_cd = self.unit_backward(td, &g)?;
-                let d_in = self.arena.tensor("resnet d block in", t.input.shape());
-                self.data_grad(td, &d_cd, &d_in, false)?;
-                d_in
+                self.data_grad(td, &d_cd, None)?
             }
             // The identity shortcut passes the output's gradient to the input unchanged; the
             // main path adds to it.
             None => g,
         };
         debug_assert!(t.block.downsample.is_some() == t.downsample.is_some());
-        self.data_grad(&t.conv1, &d_c1, &d_in, true)?;
+        let d_in = self.data_grad(&t.conv1, &d_c1, Some(&shortcut))?;
         Ok(d_in)
     }
 }
@@ -457,20 +491,25 @@ impl ResNetTrain {
     }
 
     /// The dispatches copying every convolution weight from the parameter pages into the
-    /// kernels' layout: run once per step, after the optimiser.
+    /// kernels' layout (and for stride-1 ones its flip, the input gradient's weight): run once
+    /// per step, after the optimiser.
     pub fn repack(&self, engine: &Engine, params: &[GpuTensor]) -> Result<Vec<Dispatch>> {
-        self.units()
-            .map(|u| {
-                ConvRepack {
-                    out_c: u.out_c,
-                    in_c: u.in_c,
-                    kernel: u.kernel,
-                    offset: u.weight.offset,
-                    flip: false,
-                }
-                .build(engine, page(params, u.weight.page)?, &u.packed)
-            })
-            .collect()
+        let mut work = Vec::new();
+        for u in self.units() {
+            let repack = |flip| ConvRepack {
+                out_c: u.out_c,
+                in_c: u.in_c,
+                kernel: u.kernel,
+                offset: u.weight.offset,
+                flip,
+            };
+            let weights = page(params, u.weight.page)?;
+            work.push(repack(false).build(engine, weights, &u.packed)?);
+            if let Some(flipped) = &u.flipped {
+                work.push(repack(true).build(engine, weights, flipped)?);
+            }
+        }
+        Ok(work)
     }
 
     /// Size of the last stage's output for `input`-sized images.
@@ -544,7 +583,6 @@ impl ResNetTrain {
             let (output, _, conv2) = r.unit(&b.conv2, &hidden, out_size, Some(&shortcut), true)?;
             blocks.push(BlockTape {
                 block: b,
-                input: x,
                 hidden,
                 output: output.clone(),
                 conv1,
