@@ -492,52 +492,12 @@ fn the_training_layout_names_every_official_tensor() {
 /// official model, loss code, optimiser and EMA (tools/make_step_golden.py).
 #[test]
 fn a_training_step_matches_the_official_step() {
-    use dsup_wgpu::kernels::optim::AdamConfig;
-    use dsup_wgpu::model::config::{BackboneKind, ModelConfig};
-    use dsup_wgpu::train::step::{TrainConfig, Trainer, VIEWS};
+    use dsup_wgpu::train::step::Trainer;
     let e = engine();
     let g = Golden::load("step.safetensors");
-    let meta = |k: &str| g.metadata(k).as_u64().unwrap() as usize;
-    let widths: Vec<usize> = serde_json::from_value(g.metadata("widths")).unwrap();
-    let blocks: Vec<usize> = serde_json::from_value(g.metadata("blocks")).unwrap();
-    let image: Vec<usize> = serde_json::from_value(g.metadata("image")).unwrap();
     let lr = g.metadata("lr").as_f64().unwrap();
     let momentum = g.metadata("momentum").as_f64().unwrap();
-    let mut model = ModelConfig::for_backbone(BackboneKind::ResNet34);
-    (model.d_model, model.heads, model.d_ffn) = (32, 8, 64);
-    (model.vocab_size, model.top_k) = (meta("vocab"), meta("top_k"));
-    (model.image_width, model.image_height) = (image[0], image[1]);
-    (model.anchor_rows, model.anchor_cols) = (image[1] / 32, image[0] / 32);
-    let cfg = TrainConfig {
-        model,
-        resnet: ResNetSpec {
-            stem: 64,
-            widths: widths.try_into().unwrap(),
-            blocks: blocks.try_into().unwrap(),
-        },
-        batch: meta("batch"),
-        adam: AdamConfig::new(lr),
-        page_limit: 1 << 16,
-    };
-    let trainer = Trainer::new(e, cfg).unwrap();
-    for (pages, prefix) in [(&trainer.params, "param"), (&trainer.teacher, "teacher")] {
-        trainer
-            .upload(e, pages, |entry| {
-                Ok(g.f32(&format!("{prefix}.{}", entry.name)).1)
-            })
-            .unwrap();
-    }
-    let inputs = trainer.inputs();
-    let write = |t: &GpuTensor, name: &str| {
-        e.write(t, 0, bytemuck::cast_slice(&g.f32(name).1)).unwrap();
-    };
-    write(&inputs.teacher_image, "image.0");
-    write(&inputs.status, "status");
-    for v in 0..VIEWS {
-        write(&inputs.images[v], &format!("image.{v}"));
-        write(&inputs.labels[v], &format!("labels.{v}"));
-        write(&inputs.ground_truth[v], &format!("ground_truth.{v}"));
-    }
+    let trainer = step_trainer(e, &g);
     let terms = trainer.step(e, 1, momentum).unwrap();
     for (name, got) in [
         ("total", terms.total),
@@ -584,4 +544,119 @@ fn a_training_step_matches_the_official_step() {
             }
         }
     }
+}
+
+/// The trainer of the step fixture's configuration, its student and teacher uploaded and its
+/// inputs written.
+fn step_trainer(e: &Engine, g: &Golden) -> dsup_wgpu::train::step::Trainer {
+    use dsup_wgpu::kernels::optim::AdamConfig;
+    use dsup_wgpu::model::config::{BackboneKind, ModelConfig};
+    use dsup_wgpu::train::step::{TrainConfig, Trainer, VIEWS};
+    let meta = |k: &str| g.metadata(k).as_u64().unwrap() as usize;
+    let widths: Vec<usize> = serde_json::from_value(g.metadata("widths")).unwrap();
+    let blocks: Vec<usize> = serde_json::from_value(g.metadata("blocks")).unwrap();
+    let image: Vec<usize> = serde_json::from_value(g.metadata("image")).unwrap();
+    let mut model = ModelConfig::for_backbone(BackboneKind::ResNet34);
+    (model.d_model, model.heads, model.d_ffn) = (32, 8, 64);
+    (model.vocab_size, model.top_k) = (meta("vocab"), meta("top_k"));
+    (model.image_width, model.image_height) = (image[0], image[1]);
+    (model.anchor_rows, model.anchor_cols) = (image[1] / 32, image[0] / 32);
+    let cfg = TrainConfig {
+        model,
+        resnet: ResNetSpec {
+            stem: 64,
+            widths: widths.try_into().unwrap(),
+            blocks: blocks.try_into().unwrap(),
+        },
+        batch: meta("batch"),
+        adam: AdamConfig::new(g.metadata("lr").as_f64().unwrap()),
+        page_limit: 1 << 16,
+    };
+    let trainer = Trainer::new(e, cfg).unwrap();
+    for (pages, prefix) in [(&trainer.params, "param"), (&trainer.teacher, "teacher")] {
+        trainer
+            .upload(e, pages, |entry| {
+                Ok(g.f32(&format!("{prefix}.{}", entry.name)).1)
+            })
+            .unwrap();
+    }
+    let inputs = trainer.inputs();
+    let write = |t: &GpuTensor, name: &str| {
+        e.write(t, 0, bytemuck::cast_slice(&g.f32(name).1)).unwrap();
+    };
+    write(&inputs.teacher_image, "image.0");
+    write(&inputs.status, "status");
+    for v in 0..VIEWS {
+        write(&inputs.images[v], &format!("image.{v}"));
+        write(&inputs.labels[v], &format!("labels.{v}"));
+        write(&inputs.ground_truth[v], &format!("ground_truth.{v}"));
+    }
+    trainer
+}
+
+/// A run saved after its first step and resumed in a fresh trainer gives, after its second,
+/// the bytes of the run that went on uninterrupted: student, teacher and both moments. The
+/// saved teacher is a weight file with the official names and step counters; files from two
+/// different steps are refused.
+#[test]
+fn a_resumed_run_gives_the_same_bytes_as_an_uninterrupted_one() {
+    use dsup_wgpu::train::checkpoint::{load, save, RunState, OPTIMIZER_FILE, TEACHER_FILE};
+    let e = engine();
+    let g = Golden::load("step.safetensors");
+    let momentum = g.metadata("momentum").as_f64().unwrap();
+    let dir = common::cli::scratch("resume");
+    let state = RunState {
+        step: 1,
+        extra: serde_json::json!({"epoch": 0, "order": [1, 0]}),
+    };
+    let first = step_trainer(e, &g);
+    first.step(e, 1, momentum).unwrap();
+    save(e, &first, &dir, &state).unwrap();
+    first.step(e, 2, momentum).unwrap();
+    let resumed = step_trainer(e, &g);
+    assert_eq!(load(e, &resumed, &dir).unwrap(), state);
+    resumed.step(e, 2, momentum).unwrap();
+    let all = |t: &dsup_wgpu::train::step::Trainer| -> Vec<Vec<f32>> {
+        [&t.params, &t.teacher, &t.moment1, &t.moment2]
+            .iter()
+            .flat_map(|pages| pages.iter().map(|p| e.read_f32(p).unwrap()))
+            .collect()
+    };
+    let (a, b) = (all(&first), all(&resumed));
+    assert!(
+        a.iter()
+            .zip(&b)
+            .all(|(x, y)| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits())),
+        "the resumed run differs from the uninterrupted one"
+    );
+    // The teacher as a weight file: official names and shapes, the step counters as int64.
+    let bytes = std::fs::read(dir.join(TEACHER_FILE)).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let counter = st
+        .tensor("_backbone.image_encoder.bn1.num_batches_tracked")
+        .unwrap();
+    assert_eq!(counter.dtype(), safetensors::Dtype::I64);
+    assert_eq!(i64::from_le_bytes(counter.data().try_into().unwrap()), 4);
+    let weight = st.tensor("_trajectory_head.heads.imi.4.weight").unwrap();
+    assert_eq!(weight.shape(), [1, 64]);
+    // A save cut between its files leaves two steps' files: refused, naming them.
+    save(
+        e,
+        &first,
+        &dir,
+        &RunState {
+            step: 2,
+            ..state.clone()
+        },
+    )
+    .unwrap();
+    let older = step_trainer(e, &g);
+    older.step(e, 1, momentum).unwrap();
+    let elsewhere = common::cli::scratch("resume-older");
+    save(e, &older, &elsewhere, &state).unwrap();
+    std::fs::copy(elsewhere.join(OPTIMIZER_FILE), dir.join(OPTIMIZER_FILE)).unwrap();
+    let err = load(e, &resumed, &dir).unwrap_err().to_string();
+    assert!(err.contains("different steps"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&elsewhere);
 }

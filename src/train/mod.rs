@@ -5,6 +5,7 @@
 //! are each one pass per page, whatever the backbone.
 
 pub mod blocks;
+pub mod checkpoint;
 pub mod head;
 pub mod init;
 mod layout;

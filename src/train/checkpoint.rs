@@ -1,0 +1,235 @@
+//! A run's state on disk, in its run folder: the student and the EMA teacher as weight files
+//! with the official names (BatchNorm's running statistics and step counters included, so the
+//! teacher is what `infer` loads), and Adam's moments with the run's counters. Each file is
+//! written through an exclusive temporary renamed into place, and each carries the step it was
+//! written after; loading refuses files from different steps.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+
+use crate::error::{Error, Result};
+use crate::files::{read_regular, write_atomically};
+use crate::gpu::Engine;
+use crate::train::layout::{ParamEntry, ParamGroup};
+use crate::train::step::Trainer;
+
+/// The student's weights in a run folder.
+pub const STUDENT_FILE: &str = "student.safetensors";
+/// The EMA teacher's weights, what `infer` loads.
+pub const TEACHER_FILE: &str = "teacher.safetensors";
+/// Adam's moments and the run's counters.
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+/// Metadata key of the step a file was written after.
+const STEP_KEY: &str = "dsup_wgpu.step";
+/// Metadata key of the caller's state (JSON), in the optimiser file.
+const STATE_KEY: &str = "dsup_wgpu.state";
+/// Largest checkpoint file read back (a full model's moments are a few hundred MB).
+const MAX_FILE_BYTES: u64 = 8 << 30;
+
+/// What a run needs beyond the buffers to go on: the steps done, and whatever the caller keeps
+/// (the data order, the epoch), as JSON.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunState {
+    /// Steps finished.
+    pub step: u64,
+    /// The caller's own state.
+    pub extra: serde_json::Value,
+}
+
+/// Writes the run's three files into `dir` (which must exist): the optimiser's first, the
+/// student's last, each atomically.
+pub fn save(engine: &Engine, trainer: &Trainer, dir: &Path, state: &RunState) -> Result<()> {
+    let step = state.step.to_string();
+    let mut meta = HashMap::from([(STEP_KEY.to_owned(), step.clone())]);
+    meta.insert(STATE_KEY.to_owned(), state.extra.to_string());
+    let moments = moments(engine, trainer)?;
+    write_atomically(&dir.join(OPTIMIZER_FILE), &serialize(&moments, meta)?)?;
+    // A training-mode forward counts itself in each BatchNorm: four student views a step. The
+    // teacher's copy of the buffers carries the same count.
+    let tracked = (state.step * 4) as i64;
+    for (file, pages) in [
+        (TEACHER_FILE, &trainer.teacher),
+        (STUDENT_FILE, &trainer.params),
+    ] {
+        let values = trainer.download(engine, pages)?;
+        let meta = HashMap::from([(STEP_KEY.to_owned(), step.clone())]);
+        write_atomically(&dir.join(file), &weights_bytes(&values, tracked, meta)?)?;
+    }
+    Ok(())
+}
+
+/// Loads the run in `dir` into `trainer`'s buffers (student, teacher, Adam's moments) and
+/// returns its state. Every tensor of the layout must be there with its shape, and the three
+/// files must come from one step.
+pub fn load(engine: &Engine, trainer: &Trainer, dir: &Path) -> Result<RunState> {
+    let read = |name: &str| -> Result<(PathBuf, Vec<u8>)> {
+        let path = dir.join(name);
+        let bytes = read_regular(&path, MAX_FILE_BYTES)?;
+        Ok((path, bytes))
+    };
+    let files = [
+        read(STUDENT_FILE)?,
+        read(TEACHER_FILE)?,
+        read(OPTIMIZER_FILE)?,
+    ];
+    let parsed = files
+        .iter()
+        .map(|(path, bytes)| {
+            let (_, meta) = SafeTensors::read_metadata(bytes)
+                .map_err(|e| weights_error(path, e.to_string()))?;
+            let meta = meta.metadata().clone().unwrap_or_default();
+            let st =
+                SafeTensors::deserialize(bytes).map_err(|e| weights_error(path, e.to_string()))?;
+            Ok((path, st, meta))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let steps: Vec<Option<&String>> = parsed.iter().map(|(_, _, m)| m.get(STEP_KEY)).collect();
+    let step = steps[0]
+        .and_then(|s| s.parse::<u64>().ok())
+        .ok_or_else(|| {
+            weights_error(
+                parsed[0].0,
+                format!("no {STEP_KEY} in its metadata: not a checkpoint of a run"),
+            )
+        })?;
+    if steps
+        .iter()
+        .any(|s| s.and_then(|s| s.parse::<u64>().ok()) != Some(step))
+    {
+        return Err(Error::File {
+            path: dir.to_path_buf(),
+            detail: format!(
+                "the checkpoint's files come from different steps ({}): a save was interrupted; keep the folder and restore one step's three files",
+                parsed
+                    .iter()
+                    .zip(&steps)
+                    .map(|((p, _, _), s)| format!("{} at {}", p.display(), s.map_or("?", |s| s.as_str())))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        });
+    }
+    let take = |(path, st, _): &(&PathBuf, SafeTensors<'_>, HashMap<String, String>),
+                name: &str,
+                entry: &ParamEntry|
+     -> Result<Vec<f32>> {
+        let t = st
+            .tensor(name)
+            .map_err(|_| weights_error(path, format!("no tensor {name}")))?;
+        if t.dtype() != Dtype::F32 || t.shape() != entry.shape.as_slice() {
+            return Err(weights_error(
+                path,
+                format!(
+                    "{name} is {:?} {:?}, the run needs F32 {:?}",
+                    t.dtype(),
+                    t.shape(),
+                    entry.shape
+                ),
+            ));
+        }
+        Ok(bytemuck::pod_collect_to_vec(t.data()))
+    };
+    trainer.upload(engine, &trainer.params, |e| take(&parsed[0], &e.name, e))?;
+    trainer.upload(engine, &trainer.teacher, |e| take(&parsed[1], &e.name, e))?;
+    for (prefix, pages) in [
+        ("exp_avg", &trainer.moment1),
+        ("exp_avg_sq", &trainer.moment2),
+    ] {
+        trainer.upload(engine, pages, |e| {
+            if trained(e) {
+                take(&parsed[2], &format!("{prefix}.{}", e.name), e)
+            } else {
+                Ok(vec![0.0; e.len])
+            }
+        })?;
+    }
+    let extra = parsed[2]
+        .2
+        .get(STATE_KEY)
+        .map(|s| serde_json::from_str(s))
+        .transpose()
+        .map_err(|e| weights_error(parsed[2].0, format!("{STATE_KEY} is not JSON: {e}")))?
+        .unwrap_or(serde_json::Value::Null);
+    Ok(RunState { step, extra })
+}
+
+fn trained(e: &ParamEntry) -> bool {
+    matches!(e.group, ParamGroup::Backbone | ParamGroup::Head)
+}
+
+fn weights_error(path: &Path, detail: impl Into<String>) -> Error {
+    Error::Weights {
+        path: path.to_path_buf(),
+        detail: detail.into(),
+    }
+}
+
+/// Adam's moments of every trained tensor, as `exp_avg.<name>` and `exp_avg_sq.<name>`.
+fn moments(engine: &Engine, trainer: &Trainer) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+    let mut out = Vec::new();
+    for (prefix, pages) in [
+        ("exp_avg", &trainer.moment1),
+        ("exp_avg_sq", &trainer.moment2),
+    ] {
+        for (e, v) in trainer.download(engine, pages)? {
+            if trained(&e) {
+                out.push((format!("{prefix}.{}", e.name), e.shape.clone(), v));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A weights file of `values` with the official names, each BatchNorm's `num_batches_tracked`
+/// (int64, as PyTorch keeps it) set to `tracked`.
+pub fn weights_bytes(
+    values: &[(ParamEntry, Vec<f32>)],
+    tracked: i64,
+    meta: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = values
+        .iter()
+        .map(|(e, v)| (e.name.clone(), e.shape.clone(), v.clone()))
+        .collect();
+    let counters: Vec<String> = values
+        .iter()
+        .filter_map(|(e, _)| e.name.strip_suffix(".running_mean"))
+        .map(|module| format!("{module}.num_batches_tracked"))
+        .collect();
+    let tracked_bytes = tracked.to_le_bytes();
+    let mut views: Vec<(String, TensorView<'_>)> = Vec::new();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, shape, data) in &tensors {
+        views.push((
+            name.clone(),
+            view(Dtype::F32, shape.clone(), bytemuck::cast_slice(data))?,
+        ));
+    }
+    for name in &counters {
+        views.push((name.clone(), view(Dtype::I64, Vec::new(), &tracked_bytes)?));
+    }
+    safetensors::serialize(views, Some(meta)).map_err(|e| Error::shape("checkpoint", e.to_string()))
+}
+
+fn serialize(
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    meta: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let views = tensors
+        .iter()
+        .map(|(name, shape, data)| {
+            Ok((
+                name.clone(),
+                view(Dtype::F32, shape.clone(), bytemuck::cast_slice(data))?,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    safetensors::serialize(views, Some(meta)).map_err(|e| Error::shape("checkpoint", e.to_string()))
+}
+
+fn view(dtype: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>> {
+    TensorView::new(dtype, shape, data).map_err(|e| Error::shape("checkpoint", e.to_string()))
+}
