@@ -29,6 +29,9 @@ const STATE_KEY: &str = "dsup_wgpu.state";
 /// Largest checkpoint file read back (a full model's moments are a few hundred MB).
 const MAX_FILE_BYTES: u64 = 8 << 30;
 
+/// A tensor to write: its name, shape and floats.
+type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// What a run needs beyond the buffers to go on: the steps done, and whatever the caller keeps
 /// (the data order, the epoch), as JSON.
 #[derive(Clone, Debug, PartialEq)]
@@ -168,7 +171,7 @@ fn weights_error(path: &Path, detail: impl Into<String>) -> Error {
 }
 
 /// Adam's moments of every trained tensor, as `exp_avg.<name>` and `exp_avg_sq.<name>`.
-fn moments(engine: &Engine, trainer: &Trainer) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+fn moments(engine: &Engine, trainer: &Trainer) -> Result<Vec<NamedTensor>> {
     let mut out = Vec::new();
     for (prefix, pages) in [
         ("exp_avg", &trainer.moment1),
@@ -190,7 +193,7 @@ pub fn weights_bytes(
     tracked: i64,
     meta: HashMap<String, String>,
 ) -> Result<Vec<u8>> {
-    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = values
+    let mut tensors: Vec<NamedTensor> = values
         .iter()
         .map(|(e, v)| (e.name.clone(), e.shape.clone(), v.clone()))
         .collect();
@@ -214,10 +217,7 @@ pub fn weights_bytes(
     safetensors::serialize(views, Some(meta)).map_err(|e| Error::shape("checkpoint", e.to_string()))
 }
 
-fn serialize(
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
-    meta: HashMap<String, String>,
-) -> Result<Vec<u8>> {
+fn serialize(tensors: &[NamedTensor], meta: HashMap<String, String>) -> Result<Vec<u8>> {
     let views = tensors
         .iter()
         .map(|(name, shape, data)| {
