@@ -660,3 +660,121 @@ fn a_resumed_run_gives_the_same_bytes_as_an_uninterrupted_one() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&elsewhere);
 }
+
+/// The training data's checks, before any step: a good folder passes with its rotations and
+/// rotated ground truths; a missing camera, a label tensor of the wrong length, a missing
+/// label key, a rotation outside the panorama and a rotation list of the wrong length are
+/// each refused, every bad sample named in one error.
+#[test]
+fn training_data_is_validated_whole_before_a_run() {
+    use dsup_wgpu::train::data::{validate, CAMERAS};
+    use std::collections::HashMap;
+    const N: usize = 12;
+    let root = common::cli::scratch("train-data");
+    let metrics = [
+        "no_at_fault_collisions",
+        "drivable_area_compliance",
+        "time_to_collision_within_bound",
+        "ego_progress",
+        "driving_direction_compliance",
+        "lane_keeping",
+        "traffic_light_compliance",
+        "history_comfort",
+    ];
+    let scores = |len: usize, skip: Option<&str>| -> Vec<u8> {
+        let data: Vec<Vec<u8>> = metrics
+            .iter()
+            .map(|_| half::f16::from_f32(0.5).to_le_bytes().repeat(len))
+            .collect();
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = metrics
+            .iter()
+            .zip(&data)
+            .filter(|(m, _)| Some(**m) != skip)
+            .map(|(m, d)| {
+                let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F16, vec![len], d)
+                    .unwrap();
+                (m.to_string(), v)
+            })
+            .collect();
+        safetensors::serialize(views, None::<HashMap<String, String>>).unwrap()
+    };
+    let sample = |name: &str, fault: &str| {
+        let d = root.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        for cam in CAMERAS {
+            if !(fault == "camera" && cam == "CAM_R1") {
+                std::fs::write(d.join(format!("{cam}.jpg")), b"").unwrap();
+            }
+        }
+        std::fs::write(
+            d.join("ego.json"),
+            r#"{"driving_command": [0, 1, 0, 0], "velocity": [8.0, 0.0], "acceleration": [0.2, 0.0]}"#,
+        )
+        .unwrap();
+        let poses: Vec<[f32; 3]> = (1..=8)
+            .map(|i| [2.0 * i as f32, 0.1 * i as f32, 0.05])
+            .collect();
+        std::fs::write(
+            d.join("gt_trajectory.json"),
+            serde_json::json!({ "trajectory": poses }).to_string(),
+        )
+        .unwrap();
+        let main = match fault {
+            "length" => scores(N + 1, None),
+            "key" => scores(N, Some("lane_keeping")),
+            _ => scores(N, None),
+        };
+        std::fs::write(d.join("scores.safetensors"), main).unwrap();
+        for r in 0..3 {
+            std::fs::write(d.join(format!("rot{r}.safetensors")), scores(N, None)).unwrap();
+        }
+        let angles: Vec<f64> = match fault {
+            "angle" => vec![10.0, 95.0, 0.0],
+            "count" => vec![10.0, 0.0],
+            _ => vec![20.0, -12.5, 0.0],
+        };
+        let list: Vec<serde_json::Value> = angles
+            .iter()
+            .enumerate()
+            .map(|(r, a)| serde_json::json!({"rot": a, "scores": format!("rot{r}.safetensors")}))
+            .collect();
+        std::fs::write(
+            d.join("rotations.json"),
+            serde_json::Value::from(list).to_string(),
+        )
+        .unwrap();
+    };
+    sample("a_good", "");
+    let samples = validate(&root, N, 3).unwrap();
+    assert_eq!(samples.len(), 1);
+    assert_eq!(samples[0].rotations[1].degrees, -12.5);
+    let gt = samples[0].ground_truth().unwrap();
+    let rotated = samples[0].rotated_ground_truth(0).unwrap();
+    let theta = -(20.0f32).to_radians();
+    let (x, y) = (gt[3][0], gt[3][1]);
+    assert!((rotated[3][0] - (x * theta.cos() - y * theta.sin())).abs() < 1e-5);
+    assert!((rotated[3][2] - (gt[3][2] + theta)).abs() < 1e-5);
+    assert_eq!(
+        samples[0].rotated_ground_truth(2).unwrap(),
+        gt,
+        "no rotation: the original"
+    );
+    for fault in ["camera", "length", "key", "angle", "count"] {
+        sample(&format!("bad_{fault}"), fault);
+    }
+    let err = validate(&root, N, 3).unwrap_err().to_string();
+    for (fault, says) in [
+        ("camera", "no CAM_R1 image"),
+        ("length", "expected [12]"),
+        ("key", "no lane_keeping labels"),
+        ("angle", "outside the panorama"),
+        ("count", "2 rotated views listed, training takes 3"),
+    ] {
+        assert!(
+            err.contains(&format!("bad_{fault}")) && err.contains(says),
+            "{fault}: {err}"
+        );
+    }
+    assert!(err.contains("5 of 6 samples are unusable"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}

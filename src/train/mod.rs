@@ -6,6 +6,7 @@
 
 pub mod blocks;
 pub mod checkpoint;
+pub mod data;
 pub mod head;
 pub mod init;
 mod layout;
