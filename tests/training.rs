@@ -639,24 +639,55 @@ fn a_resumed_run_gives_the_same_bytes_as_an_uninterrupted_one() {
     assert_eq!(i64::from_le_bytes(counter.data().try_into().unwrap()), 4);
     let weight = st.tensor("_trajectory_head.heads.imi.4.weight").unwrap();
     assert_eq!(weight.shape(), [1, 64]);
-    // A save cut between its files leaves two steps' files: refused, naming them.
+    // A save killed before its pointer moved leaves the previous checkpoint current and whole.
+    std::fs::create_dir_all(dir.join("checkpoints/step-000000002")).unwrap();
+    std::fs::write(
+        dir.join("checkpoints/step-000000002").join(OPTIMIZER_FILE),
+        b"half",
+    )
+    .unwrap();
+    assert_eq!(load(e, &resumed, &dir).unwrap(), state);
+    // Files from two steps in one checkpoint (changed after the save) are refused, named.
+    let older = step_trainer(e, &g);
+    let elsewhere = common::cli::scratch("resume-older");
     save(
         e,
-        &first,
-        &dir,
+        &older,
+        &elsewhere,
         &RunState {
-            step: 2,
+            step: 7,
             ..state.clone()
         },
     )
     .unwrap();
-    let older = step_trainer(e, &g);
-    older.step(e, 1, momentum).unwrap();
-    let elsewhere = common::cli::scratch("resume-older");
-    save(e, &older, &elsewhere, &state).unwrap();
-    std::fs::copy(elsewhere.join(OPTIMIZER_FILE), dir.join(OPTIMIZER_FILE)).unwrap();
+    std::fs::copy(
+        elsewhere
+            .join("checkpoints/step-000000007")
+            .join(OPTIMIZER_FILE),
+        dir.join("checkpoints/step-000000001").join(OPTIMIZER_FILE),
+    )
+    .unwrap();
     let err = load(e, &resumed, &dir).unwrap_err().to_string();
     assert!(err.contains("different steps"), "{err}");
+    // Saves keep the newest two checkpoints.
+    for step in 2..=4 {
+        save(
+            e,
+            &first,
+            &dir,
+            &RunState {
+                step,
+                ..state.clone()
+            },
+        )
+        .unwrap();
+    }
+    let mut kept: Vec<String> = std::fs::read_dir(dir.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    kept.sort();
+    assert_eq!(kept, ["step-000000003", "step-000000004"]);
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&elsewhere);
 }

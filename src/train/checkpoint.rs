@@ -1,8 +1,10 @@
 //! A run's state on disk, in its run folder: the student and the EMA teacher as weight files
 //! with the official names (BatchNorm's running statistics and step counters included, so the
-//! teacher is what `infer` loads), and Adam's moments with the run's counters. Each file is
-//! written through an exclusive temporary renamed into place, and each carries the step it was
-//! written after; loading refuses files from different steps.
+//! teacher is what `infer` loads), and Adam's moments with the run's counters. Each save goes
+//! into its own `checkpoints/step-N` folder, and `checkpoint.json` moves to it in one rename,
+//! so an interrupted save never damages the checkpoint before it. Each file is written
+//! through an exclusive temporary renamed into place and carries its step; loading refuses
+//! files from different steps.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -42,34 +44,104 @@ pub struct RunState {
     pub extra: serde_json::Value,
 }
 
-/// Writes the run's three files into `dir` (which must exist): the optimiser's first, the
-/// student's last, each atomically.
+/// The file naming the run's current checkpoint folder.
+pub const POINTER_FILE: &str = "checkpoint.json";
+/// The folder of the run's checkpoints, one per saved step.
+pub const CHECKPOINTS_DIR: &str = "checkpoints";
+
+/// Saves the run into `dir` (which must exist). The three files go into a new folder
+/// `checkpoints/step-N`; then `checkpoint.json` moves to it in one rename; then the student and
+/// the teacher are copied to the top of `dir`, where `infer` finds them; then checkpoints older
+/// than the previous one are removed. A kill or a full disk before the pointer moves leaves the
+/// previous checkpoint the current one, whole.
 pub fn save(engine: &Engine, trainer: &Trainer, dir: &Path, state: &RunState) -> Result<()> {
     let step = state.step.to_string();
+    let folder_name = format!("step-{:09}", state.step);
+    let folder = dir.join(CHECKPOINTS_DIR).join(&folder_name);
+    std::fs::create_dir_all(&folder).map_err(|e| Error::File {
+        path: folder.clone(),
+        detail: format!("cannot create the checkpoint folder: {e}"),
+    })?;
     let mut meta = HashMap::from([(STEP_KEY.to_owned(), step.clone())]);
     meta.insert(STATE_KEY.to_owned(), state.extra.to_string());
     let moments = moments(engine, trainer)?;
-    write_atomically(&dir.join(OPTIMIZER_FILE), &serialize(&moments, meta)?)?;
+    write_atomically(&folder.join(OPTIMIZER_FILE), &serialize(&moments, meta)?)?;
     // A training-mode forward counts itself in each BatchNorm: four student views a step. The
     // teacher's copy of the buffers carries the same count.
     let tracked = (state.step * 4) as i64;
+    let mut weights = Vec::with_capacity(2);
     for (file, pages) in [
         (TEACHER_FILE, &trainer.teacher),
         (STUDENT_FILE, &trainer.params),
     ] {
         let values = trainer.download(engine, pages)?;
         let meta = HashMap::from([(STEP_KEY.to_owned(), step.clone())]);
-        write_atomically(&dir.join(file), &weights_bytes(&values, tracked, meta)?)?;
+        let bytes = weights_bytes(&values, tracked, meta)?;
+        write_atomically(&folder.join(file), &bytes)?;
+        weights.push((file, bytes));
+    }
+    let pointer = serde_json::json!({
+        "step": state.step,
+        "folder": format!("{CHECKPOINTS_DIR}/{folder_name}"),
+    });
+    write_atomically(&dir.join(POINTER_FILE), pointer.to_string().as_bytes())?;
+    for (file, bytes) in &weights {
+        write_atomically(&dir.join(file), bytes)?;
+    }
+    remove_old_checkpoints(&dir.join(CHECKPOINTS_DIR), state.step)
+}
+
+/// Removes every `step-N` folder but the newest two (this step's and the one before): only
+/// folders this module names, never anything else in the run folder.
+fn remove_old_checkpoints(checkpoints: &Path, newest: u64) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(checkpoints) else {
+        return Ok(());
+    };
+    let mut steps: Vec<u64> = entries
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+        .filter_map(|e| e.file_name().to_str()?.strip_prefix("step-")?.parse().ok())
+        .filter(|&s| s <= newest)
+        .collect();
+    steps.sort_unstable();
+    let keep = steps.len().saturating_sub(2);
+    for s in &steps[..keep] {
+        let old = checkpoints.join(format!("step-{s:09}"));
+        for file in [STUDENT_FILE, TEACHER_FILE, OPTIMIZER_FILE] {
+            let _ = std::fs::remove_file(old.join(file));
+        }
+        // Only an emptied folder goes: anything else left in it stays.
+        let _ = std::fs::remove_dir(&old);
     }
     Ok(())
 }
 
-/// Loads the run in `dir` into `trainer`'s buffers (student, teacher, Adam's moments) and
-/// returns its state. Every tensor of the layout must be there with its shape, and the three
-/// files must come from one step.
+/// The current checkpoint folder of the run in `dir`, from its `checkpoint.json`.
+fn current_folder(dir: &Path) -> Result<PathBuf> {
+    let path = dir.join(POINTER_FILE);
+    let bytes = read_regular(&path, 1 << 16)?;
+    let v: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| Error::File {
+        path: path.clone(),
+        detail: format!("not the pointer a save writes: {e}"),
+    })?;
+    let folder = v
+        .get("folder")
+        .and_then(serde_json::Value::as_str)
+        .filter(|f| f.starts_with(&format!("{CHECKPOINTS_DIR}/step-")) && !f.contains(".."))
+        .ok_or_else(|| Error::File {
+            path: path.clone(),
+            detail: format!("expected {{\"step\": N, \"folder\": \"{CHECKPOINTS_DIR}/step-N\"}}"),
+        })?;
+    Ok(dir.join(folder))
+}
+
+/// Loads the run in `dir` (its current checkpoint) into `trainer`'s buffers (student, teacher,
+/// Adam's moments) and returns its state. Every tensor of the layout must be there with its
+/// shape, and the three files must come from one step.
 pub fn load(engine: &Engine, trainer: &Trainer, dir: &Path) -> Result<RunState> {
+    let folder = current_folder(dir)?;
     let read = |name: &str| -> Result<(PathBuf, Vec<u8>)> {
-        let path = dir.join(name);
+        let path = folder.join(name);
         let bytes = read_regular(&path, MAX_FILE_BYTES)?;
         Ok((path, bytes))
     };
@@ -103,9 +175,9 @@ pub fn load(engine: &Engine, trainer: &Trainer, dir: &Path) -> Result<RunState> 
         .any(|s| s.and_then(|s| s.parse::<u64>().ok()) != Some(step))
     {
         return Err(Error::File {
-            path: dir.to_path_buf(),
+            path: folder.clone(),
             detail: format!(
-                "the checkpoint's files come from different steps ({}): a save was interrupted; keep the folder and restore one step's three files",
+                "the checkpoint's files come from different steps ({}): they were changed after the save",
                 parsed
                     .iter()
                     .zip(&steps)
