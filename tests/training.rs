@@ -219,7 +219,7 @@ fn assert_gradients(e: &Engine, g: &Golden, layout: &ParamLayout, grads: &[GpuTe
 
 #[test]
 fn decoder_layer_gradients_match_torch_autograd() {
-    use dsup_wgpu::train::blocks::{DecoderRows, TrainDecoderLayer};
+    use dsup_wgpu::train::decoder::{DecoderRows, TrainDecoderLayer};
     use dsup_wgpu::train::ParamGroup;
     let e = engine();
     let g = Golden::load("decoder.safetensors");

@@ -7,6 +7,7 @@
 pub mod blocks;
 pub mod checkpoint;
 pub mod data;
+pub mod decoder;
 pub mod head;
 pub mod init;
 mod layout;
