@@ -8,15 +8,17 @@
 //! statistics, the block outputs for the ReLU masks) live from the forward to the backward, so
 //! views run one after the other share their memory.
 
+mod recorder;
+mod unit;
+
+use recorder::{BlockTape, Recorder, UnitTape};
+use unit::{Block, ConvBnUnit};
+
 use crate::error::{Error, Result};
 use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
-use crate::kernels::batch_norm::{
-    BatchNormBackwardIo, BatchNormForwardIo, BatchNormGrads, BatchNormTrain,
-};
-use crate::kernels::conv2d::{Conv2d, ConvDataGrad, ConvIo, ConvRepack, ConvWeightGrad};
-use crate::kernels::matmul::{ReluBackward, Staging};
+use crate::kernels::conv2d::ConvRepack;
 use crate::kernels::pool::{MaxPoolBackwardIo, Pool, PoolIo, PoolOp};
-use crate::train::blocks::{page, Pages, Place};
+use crate::train::blocks::{page, Pages};
 use crate::train::layout::{ParamGroup, ParamLayout};
 use crate::Size;
 
@@ -90,99 +92,6 @@ impl ResNetSpec {
     }
 }
 
-/// A convolution and the BatchNorm after it.
-struct ConvBnUnit {
-    /// The weight's input channels (3 for the stem, whose input stores 4).
-    in_c: usize,
-    out_c: usize,
-    kernel: usize,
-    stride: usize,
-    pad: usize,
-    weight: Place,
-    /// gamma; beta follows on the same page.
-    gamma: Place,
-    beta: Place,
-    mean: Place,
-    var: Place,
-    /// The weight in the convolution kernels' layout, refreshed by [`ResNetTrain::repack`].
-    packed: GpuTensor,
-    /// For stride-1 convolutions, the flipped weight whose forward convolution is the input
-    /// gradient (the fast kernels; stride 2 takes the general input-gradient kernel).
-    flipped: Option<GpuTensor>,
-}
-
-impl ConvBnUnit {
-    fn new(
-        engine: &Engine,
-        layout: &ParamLayout,
-        (conv, bn): (&str, &str),
-        (out_c, in_c, kernel): (usize, usize, usize),
-        (stride, pad): (usize, usize),
-    ) -> Result<Self> {
-        let place = |n: &str, shape: &[usize]| Place::of(layout, n, shape);
-        let repack = ConvRepack {
-            out_c,
-            in_c,
-            kernel,
-            offset: 0,
-            flip: false,
-        };
-        Ok(Self {
-            in_c,
-            out_c,
-            kernel,
-            stride,
-            pad,
-            weight: place(&format!("{conv}.weight"), &[out_c, in_c, kernel, kernel])?,
-            gamma: place(&format!("{bn}.weight"), &[out_c])?,
-            beta: place(&format!("{bn}.bias"), &[out_c])?,
-            mean: place(&format!("{bn}.running_mean"), &[out_c])?,
-            var: place(&format!("{bn}.running_var"), &[out_c])?,
-            packed: engine.tensor(&format!("{conv} packed"), &[repack.len()])?,
-            flipped: (stride == 1 && in_c.is_multiple_of(4))
-                .then(|| engine.tensor(&format!("{conv} flipped"), &[repack.len()]))
-                .transpose()?,
-        })
-    }
-
-    fn conv(&self, batch: usize, input: Size) -> Conv2d {
-        Conv2d {
-            batch,
-            input,
-            in_c: self.in_c.next_multiple_of(4),
-            out_c: self.out_c,
-            kernel: self.kernel,
-            stride: self.stride,
-            pad: self.pad,
-            relu: false,
-            tiles: None,
-            staging: Staging::Auto,
-        }
-    }
-
-    fn batch_norm(&self, rows: usize) -> Result<BatchNormTrain> {
-        if self.gamma.page != self.beta.page || self.mean.page != self.var.page {
-            return Err(Error::shape(
-                "resnet training",
-                "a BatchNorm's weight and bias (or its statistics) sit on different pages",
-            ));
-        }
-        Ok(BatchNormTrain {
-            gamma_offset: self.gamma.offset,
-            beta_offset: self.beta.offset,
-            mean_offset: self.mean.offset,
-            var_offset: self.var.offset,
-            ..BatchNormTrain::new(rows, self.out_c)
-        })
-    }
-}
-
-struct Block {
-    conv1: ConvBnUnit,
-    conv2: ConvBnUnit,
-    downsample: Option<ConvBnUnit>,
-}
-
 /// The backbone's training-mode structure over a run's layout: which convolutions, where their
 /// tensors are, and their repacked weights.
 pub struct ResNetTrain {
@@ -192,27 +101,6 @@ pub struct ResNetTrain {
     zero_bias: GpuTensor,
     /// Channels of the last stage.
     pub out_channels: usize,
-}
-
-/// What a convolution unit's forward saved for its backward.
-struct UnitTape<'u> {
-    unit: &'u ConvBnUnit,
-    input: GpuTensor,
-    conv: Conv2d,
-    conv_out: GpuTensor,
-    stats: GpuTensor,
-    bn: BatchNormTrain,
-}
-
-/// What a basic block's forward saved: conv1's output after the ReLU, its output, and each
-/// unit's tape.
-struct BlockTape<'u> {
-    block: &'u Block,
-    hidden: GpuTensor,
-    output: GpuTensor,
-    conv1: UnitTape<'u>,
-    conv2: UnitTape<'u>,
-    downsample: Option<UnitTape<'u>>,
 }
 
 /// One view's forward and backward through the backbone.
@@ -226,200 +114,6 @@ pub struct ResNetRun {
     pub d_output: GpuTensor,
     /// The backward: adds every parameter's gradient to the gradient pages.
     pub backward: Vec<Dispatch>,
-}
-
-/// Records one view: the engine, the pages, the arena and the dispatches so far.
-struct Recorder<'a> {
-    engine: &'a Engine,
-    arena: &'a mut Arena,
-    pages: Pages<'a>,
-    zero_bias: &'a GpuTensor,
-    batch: usize,
-    /// Evaluation mode (the EMA teacher): BatchNorm by its running statistics, left unmoved.
-    evaluation: bool,
-    forward: Vec<Dispatch>,
-    backward: Vec<Dispatch>,
-}
-
-impl<'a> Recorder<'a> {
-    /// Convolution, BatchNorm in training mode, the residual and the ReLU: the unit's output
-    /// and size, and its tape.
-    fn unit<'u>(
-        &mut self,
-        u: &'u ConvBnUnit,
-        x: &GpuTensor,
-        size: Size,
-        residual: Option<&GpuTensor>,
-        relu: bool,
-    ) -> Result<(GpuTensor, Size, UnitTape<'u>)> {
-        let conv = u.conv(self.batch, size);
-        let shape = conv.output_shape();
-        let out = conv.out_size();
-        let conv_out = self.arena.tensor("resnet conv out", &shape);
-        self.forward.push(conv.build(
-            self.engine,
-            ConvIo {
-                input: x,
-                weight: &u.packed,
-                bias: self.zero_bias,
-                residual: None,
-                output: &conv_out,
-            },
-        )?);
-        let bn = u.batch_norm(self.batch * out.pixels())?;
-        let stats = self.arena.tensor("resnet bn stats", &[bn.stats_len()]);
-        let partials = self
-            .arena
-            .tensor("resnet bn partials", &[bn.partials_len()]);
-        let y = self.arena.tensor("resnet bn out", &shape);
-        let io = BatchNormForwardIo {
-            x: &conv_out,
-            residual,
-            params: page(self.pages.params, u.gamma.page)?,
-            running: page(self.pages.params, u.mean.page)?,
-            stats: &stats,
-            partials: &partials,
-            y: &y,
-        };
-        self.forward.extend(if self.evaluation {
-            bn.build_evaluation(self.engine, io, relu)?
-        } else if relu {
-            bn.build_forward_relu(self.engine, io)?
-        } else {
-            bn.build_forward(self.engine, io)?
-        });
-        let tape = UnitTape {
-            unit: u,
-            input: x.clone(),
-            conv,
-            conv_out,
-            stats,
-            bn,
-        };
-        Ok((y, out, tape))
-    }
-
-    /// The gradient of a unit's convolution output from that of its BatchNorm's output
-    /// (`d_y`), adding the unit's parameter gradients.
-    fn unit_backward(&mut self, t: &UnitTape<'_>, d_y: &GpuTensor) -> Result<GpuTensor> {
-        let u = t.unit;
-        let d_conv = self.arena.tensor("resnet d conv out", t.conv_out.shape());
-        let partials = self
-            .arena
-            .tensor("resnet bn partials", &[t.bn.partials_len()]);
-        let grads = BatchNormGrads {
-            gamma_offset: u.gamma.offset,
-            beta_offset: u.beta.offset,
-            accumulate: true,
-        };
-        self.backward.extend(t.bn.build_backward(
-            self.engine,
-            grads,
-            BatchNormBackwardIo {
-                x: &t.conv_out,
-                dy: d_y,
-                params: page(self.pages.params, u.gamma.page)?,
-                stats: &t.stats,
-                partials: &partials,
-                grads: page(self.pages.grads, u.gamma.page)?,
-                dx: &d_conv,
-            },
-        )?);
-        self.backward.extend(
-            ConvWeightGrad {
-                conv: t.conv,
-                in_c: u.in_c,
-                offset: u.weight.offset,
-                accumulate: true,
-            }
-            .build(
-                self.engine,
-                &d_conv,
-                &t.input,
-                page(self.pages.grads, u.weight.page)?,
-            )?,
-        );
-        Ok(d_conv)
-    }
-
-    /// The gradient of a unit's input from that of its convolution's output, plus `onto` when
-    /// given (the shortcut's share): the tensor holding it.
-    fn data_grad(
-        &mut self,
-        t: &UnitTape<'_>,
-        d_conv: &GpuTensor,
-        onto: Option<&GpuTensor>,
-    ) -> Result<GpuTensor> {
-        let c = t.conv;
-        match &t.unit.flipped {
-            // Stride 1: the forward convolution of the flipped weight, padded k - 1 - pad, on
-            // the fast kernels; the shortcut's share comes in as its residual.
-            Some(flipped) => {
-                let d_in = self.arena.tensor("resnet d conv in", t.input.shape());
-                let transposed = Conv2d {
-                    input: c.out_size(),
-                    in_c: c.out_c,
-                    out_c: c.in_c,
-                    pad: c.kernel - 1 - c.pad,
-                    ..c
-                };
-                self.backward.push(transposed.build(
-                    self.engine,
-                    ConvIo {
-                        input: d_conv,
-                        weight: flipped,
-                        bias: self.zero_bias,
-                        residual: onto,
-                        output: &d_in,
-                    },
-                )?);
-                Ok(d_in)
-            }
-            None => {
-                let d_in = match onto {
-                    Some(t) => t.clone(),
-                    None => self.arena.tensor("resnet d conv in", t.input.shape()),
-                };
-                self.backward.push(
-                    ConvDataGrad {
-                        conv: c,
-                        accumulate: onto.is_some(),
-                    }
-                    .build(self.engine, d_conv, &t.unit.packed, &d_in)?,
-                );
-                Ok(d_in)
-            }
-        }
-    }
-
-    /// ReLU's backward through its saved output `y`, in place on `g`.
-    fn relu_backward(&mut self, y: &GpuTensor, g: &GpuTensor) -> Result<()> {
-        self.backward
-            .push(ReluBackward { len: y.len() }.build(self.engine, y, g)?);
-        Ok(())
-    }
-
-    /// A block's backward: `g`, the gradient of its output (overwritten), gives that of its
-    /// input.
-    fn block_backward(&mut self, t: &BlockTape<'_>, g: GpuTensor) -> Result<GpuTensor> {
-        self.relu_backward(&t.output, &g)?;
-        let d_c2 = self.unit_backward(&t.conv2, &g)?;
-        let d_hidden = self.data_grad(&t.conv2, &d_c2, None)?;
-        self.relu_backward(&t.hidden, &d_hidden)?;
-        let d_c1 = self.unit_backward(&t.conv1, &d_hidden)?;
-        let shortcut = match &t.downsample {
-            Some(td) => {
-                let d_cd = self.unit_backward(td, &g)?;
-                self.data_grad(td, &d_cd, None)?
-            }
-            // The identity shortcut passes the output's gradient to the input unchanged; the
-            // main path adds to it.
-            None => g,
-        };
-        debug_assert!(t.block.downsample.is_some() == t.downsample.is_some());
-        let d_in = self.data_grad(&t.conv1, &d_c1, Some(&shortcut))?;
-        Ok(d_in)
-    }
 }
 
 impl ResNetTrain {
