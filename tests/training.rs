@@ -188,13 +188,7 @@ fn assert_gradients(e: &Engine, g: &Golden, layout: &ParamLayout, grads: &[GpuTe
     let self_check = g.metadata("self_check");
     let read: Vec<Vec<f32>> = grads.iter().map(|t| e.read_f32(t).unwrap()).collect();
     let mut worst = (0.0f64, String::new());
-    let trained = |e: &&dsup_wgpu::train::ParamEntry| {
-        matches!(
-            e.group,
-            dsup_wgpu::train::ParamGroup::Backbone | dsup_wgpu::train::ParamGroup::Head
-        )
-    };
-    for entry in layout.entries().iter().filter(trained) {
+    for entry in layout.entries().iter().filter(|e| e.group.is_trained()) {
         let (_, want) = g.f32(&format!("grad.{}", entry.name));
         let got = &read[entry.page][entry.offset..entry.offset + entry.len];
         let err = relative_l2(got, &want);
@@ -492,7 +486,6 @@ fn the_training_layout_names_every_official_tensor() {
 /// official model, loss code, optimiser and EMA (tools/make_step_golden.py).
 #[test]
 fn a_training_step_matches_the_official_step() {
-    use dsup_wgpu::train::step::Trainer;
     let e = engine();
     let g = Golden::load("step.safetensors");
     let lr = g.metadata("lr").as_f64().unwrap();
@@ -531,8 +524,10 @@ fn a_training_step_matches_the_official_step() {
     ] {
         for (entry, got) in trainer.download(e, pages).unwrap() {
             let (_, want) = g.f32(&format!("{prefix}.{}", entry.name));
-            let grad =
-                Trainer::is_trained(&entry).then(|| g.f32(&format!("grad.{}", entry.name)).1);
+            let grad = entry
+                .group
+                .is_trained()
+                .then(|| g.f32(&format!("grad.{}", entry.name)).1);
             for (i, (a, b)) in got.iter().zip(&want).enumerate() {
                 let noise = grad.as_ref().is_some_and(|gr| gr[i].abs() < 1e-6);
                 let allowed = if noise { 2.0 * lr * share } else { 0.0 } + 1e-6 + 1e-5 * b.abs();

@@ -219,22 +219,49 @@ impl BatchNormTrain {
         engine: &Engine,
         io: BatchNormForwardIo<'_>,
     ) -> Result<Vec<Dispatch>> {
-        self.check()?;
-        let len = self.rows * self.channels;
-        require_len("batch norm input", io.x, len)?;
-        require_len("batch norm output", io.y, len)?;
-        if let Some(r) = io.residual {
-            require_len("batch norm residual", r, len)?;
-        }
-        self.check_params("batch norm parameters", io.params)?;
-        if self.momentum.is_some() {
-            require_len(
-                "batch norm running statistics",
+        self.training_forward(engine, io, false)
+    }
+
+    /// [`Self::build_forward`] with a ReLU after the normalisation (and the residual).
+    pub fn build_forward_relu(
+        &self,
+        engine: &Engine,
+        io: BatchNormForwardIo<'_>,
+    ) -> Result<Vec<Dispatch>> {
+        self.training_forward(engine, io, true)
+    }
+
+    /// The forward in evaluation mode, as the EMA teacher runs it: normalised by the running
+    /// statistics at `mean_offset` and `var_offset` of `io.running` (left as they are), then
+    /// the residual and the ReLU when `relu`. `io.partials` is not read.
+    pub fn build_evaluation(
+        &self,
+        engine: &Engine,
+        io: BatchNormForwardIo<'_>,
+        relu: bool,
+    ) -> Result<Vec<Dispatch>> {
+        self.check_forward(&io, true)?;
+        Ok(vec![
+            self.finalize(
+                engine,
+                MODE_EVALUATION,
+                0,
+                (self.mean_offset, self.var_offset),
+                io.partials,
+                io.stats,
                 io.running,
-                self.mean_offset.max(self.var_offset) + self.channels,
-            )?;
-        }
-        require_len("batch norm statistics", io.stats, self.stats_len())?;
+            )?,
+            self.normalise(engine, &io, relu)?,
+        ])
+    }
+
+    fn training_forward(
+        &self,
+        engine: &Engine,
+        io: BatchNormForwardIo<'_>,
+        relu: bool,
+    ) -> Result<Vec<Dispatch>> {
+        self.check_forward(&io, self.momentum.is_some())?;
         require_len("batch norm partials", io.partials, self.partials_len())?;
         let mut passes = Vec::with_capacity(5);
         for mode in [MODE_SUM, MODE_VARIANCE] {
@@ -253,29 +280,12 @@ impl BatchNormTrain {
                 io.running,
             )?);
         }
-        let flags = bit(io.residual.is_some(), FLAG_RESIDUAL);
-        passes.push(self.apply(
-            engine,
-            0,
-            flags,
-            io.x,
-            io.residual.unwrap_or(io.x),
-            io.stats,
-            io.params,
-            io.y,
-        )?);
+        passes.push(self.normalise(engine, &io, relu)?);
         Ok(passes)
     }
 
-    /// The forward in evaluation mode, as the EMA teacher runs it: normalised by the running
-    /// statistics at `mean_offset` and `var_offset` of `io.running` (left as they are), then
-    /// the residual and the ReLU when `relu`. `io.partials` is not read.
-    pub fn build_evaluation(
-        &self,
-        engine: &Engine,
-        io: BatchNormForwardIo<'_>,
-        relu: bool,
-    ) -> Result<Vec<Dispatch>> {
+    /// The forward's checks; the running statistics' buffer only when `running` is read.
+    fn check_forward(&self, io: &BatchNormForwardIo<'_>, running: bool) -> Result<()> {
         self.check()?;
         let len = self.rows * self.channels;
         require_len("batch norm input", io.x, len)?;
@@ -284,46 +294,25 @@ impl BatchNormTrain {
             require_len("batch norm residual", r, len)?;
         }
         self.check_params("batch norm parameters", io.params)?;
-        require_len(
-            "batch norm running statistics",
-            io.running,
-            self.mean_offset.max(self.var_offset) + self.channels,
-        )?;
-        require_len("batch norm statistics", io.stats, self.stats_len())?;
-        let flags = bit(io.residual.is_some(), FLAG_RESIDUAL) | bit(relu, FLAG_RELU);
-        Ok(vec![
-            self.finalize(
-                engine,
-                MODE_EVALUATION,
-                0,
-                (self.mean_offset, self.var_offset),
-                io.partials,
-                io.stats,
+        if running {
+            require_len(
+                "batch norm running statistics",
                 io.running,
-            )?,
-            self.apply(
-                engine,
-                0,
-                flags,
-                io.x,
-                io.residual.unwrap_or(io.x),
-                io.stats,
-                io.params,
-                io.y,
-            )?,
-        ])
+                self.mean_offset.max(self.var_offset) + self.channels,
+            )?;
+        }
+        require_len("batch norm statistics", io.stats, self.stats_len())
     }
 
-    /// [`Self::build_forward`] with a ReLU after the normalisation (and the residual).
-    pub fn build_forward_relu(
+    /// `y = (x - mean) * invstd * gamma + beta (+ residual) (ReLU)` from the statistics.
+    fn normalise(
         &self,
         engine: &Engine,
-        io: BatchNormForwardIo<'_>,
-    ) -> Result<Vec<Dispatch>> {
-        let mut passes = self.build_forward(engine, io)?;
-        passes.pop();
-        let flags = bit(io.residual.is_some(), FLAG_RESIDUAL) | FLAG_RELU;
-        passes.push(self.apply(
+        io: &BatchNormForwardIo<'_>,
+        relu: bool,
+    ) -> Result<Dispatch> {
+        let flags = bit(io.residual.is_some(), FLAG_RESIDUAL) | bit(relu, FLAG_RELU);
+        self.apply(
             engine,
             0,
             flags,
@@ -332,8 +321,7 @@ impl BatchNormTrain {
             io.stats,
             io.params,
             io.y,
-        )?);
-        Ok(passes)
+        )
     }
 
     /// Checks the tensors and records the backward: the two sums, dgamma and dbeta, then the

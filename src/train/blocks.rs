@@ -6,6 +6,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
+use crate::kernels::broadcast::Broadcast;
 use crate::kernels::conv2d::ConvRepack;
 use crate::kernels::layernorm::{LayerNorm, LayerNormBackward, LayerNormBackwardIo, LayerNormIo};
 use crate::kernels::matmul::{BLayout, BiasGrad, Matmul, MatmulIo, WeightGrad, WeightGradScratch};
@@ -69,8 +70,8 @@ pub struct Pages<'a> {
     pub grads: &'a [GpuTensor],
 }
 
-/// Copies `len` floats at `at` of a page into `out` (a 1x1 "weight" with one input channel
-/// is the floats themselves, then three zero rows).
+/// Copies `len` floats at `at` of a page into `out`, rounded up to whole vec4s (a tensor's slot
+/// in a page is padded to 64 floats, so the rounding reads its own padding).
 fn copy_floats(
     engine: &Engine,
     pages: &[GpuTensor],
@@ -78,14 +79,7 @@ fn copy_floats(
     len: usize,
     out: &GpuTensor,
 ) -> Result<Dispatch> {
-    ConvRepack {
-        out_c: len,
-        in_c: 1,
-        kernel: 1,
-        offset: at.offset,
-        flip: false,
-    }
-    .build(engine, page(pages, at.page)?, out)
+    Broadcast::copy(len.next_multiple_of(4), at.offset).build(engine, page(pages, at.page)?, out)
 }
 
 /// A Linear layer `y = x Wᵀ (+ b)` whose `[out, in]` weight (`in` a multiple of 4) and bias sit
@@ -142,7 +136,7 @@ impl TrainLinear {
                 .map(|_| {
                     engine.tensor(
                         &format!("{label} bias"),
-                        &[4 * out_features.next_multiple_of(4)],
+                        &[out_features.next_multiple_of(4)],
                     )
                 })
                 .transpose()?,
@@ -310,12 +304,8 @@ impl TrainNorm {
         width: usize,
         eps: f32,
     ) -> Result<Self> {
-        let copy = |what: &str| {
-            engine.tensor(
-                &format!("{prefix} {what}"),
-                &[4 * width.next_multiple_of(4)],
-            )
-        };
+        let copy =
+            |what: &str| engine.tensor(&format!("{prefix} {what}"), &[width.next_multiple_of(4)]);
         Ok(Self {
             width,
             eps,

@@ -15,7 +15,7 @@ use safetensors::{Dtype, SafeTensors};
 use crate::error::{Error, Result};
 use crate::files::{read_regular, write_atomically};
 use crate::gpu::Engine;
-use crate::train::layout::{ParamEntry, ParamGroup};
+use crate::train::layout::ParamEntry;
 use crate::train::step::Trainer;
 
 /// The student's weights in a run folder.
@@ -214,7 +214,7 @@ pub fn load(engine: &Engine, trainer: &Trainer, dir: &Path) -> Result<RunState> 
         ("exp_avg_sq", &trainer.moment2),
     ] {
         trainer.upload(engine, pages, |e| {
-            if trained(e) {
+            if e.group.is_trained() {
                 take(&parsed[2], &format!("{prefix}.{}", e.name), e)
             } else {
                 Ok(vec![0.0; e.len])
@@ -229,10 +229,6 @@ pub fn load(engine: &Engine, trainer: &Trainer, dir: &Path) -> Result<RunState> 
         .map_err(|e| weights_error(parsed[2].0, format!("{STATE_KEY} is not JSON: {e}")))?
         .unwrap_or(serde_json::Value::Null);
     Ok(RunState { step, extra })
-}
-
-fn trained(e: &ParamEntry) -> bool {
-    matches!(e.group, ParamGroup::Backbone | ParamGroup::Head)
 }
 
 fn weights_error(path: &Path, detail: impl Into<String>) -> Error {
@@ -250,7 +246,7 @@ fn moments(engine: &Engine, trainer: &Trainer) -> Result<Vec<NamedTensor>> {
         ("exp_avg_sq", &trainer.moment2),
     ] {
         for (e, v) in trainer.download(engine, pages)? {
-            if trained(&e) {
+            if e.group.is_trained() {
                 out.push((format!("{prefix}.{}", e.name), e.shape.clone(), v));
             }
         }

@@ -22,6 +22,13 @@ pub enum ParamGroup {
     Buffer,
 }
 
+impl ParamGroup {
+    /// Whether the optimiser trains the group's tensors (they have gradients).
+    pub fn is_trained(self) -> bool {
+        matches!(self, ParamGroup::Backbone | ParamGroup::Head)
+    }
+}
+
 /// One tensor's place: which page, where in it, how many floats.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ParamEntry {
@@ -143,7 +150,7 @@ impl ParamLayout {
             if *group == ParamGroup::Backbone {
                 span.backbone_end = span.len;
             }
-            if matches!(group, ParamGroup::Backbone | ParamGroup::Head) {
+            if group.is_trained() {
                 span.trained_end = span.len;
             }
             if *group != ParamGroup::Buffer {
@@ -194,7 +201,7 @@ impl ParamLayout {
     pub fn trained_floats(&self) -> usize {
         self.entries
             .iter()
-            .filter(|e| matches!(e.group, ParamGroup::Backbone | ParamGroup::Head))
+            .filter(|e| e.group.is_trained())
             .map(|e| e.len)
             .sum()
     }

@@ -14,7 +14,7 @@ use crate::train::blocks::Pages;
 use crate::train::head::{
     head_tensors, slot, HeadTrain, TeacherOutputs, ViewTargets, ViewWeights, METRICS,
 };
-use crate::train::layout::{ParamEntry, ParamGroup, ParamLayout};
+use crate::train::layout::{ParamEntry, ParamLayout};
 use crate::train::program::Program;
 use crate::train::resnet::{ResNetSpec, ResNetTrain};
 use crate::Size;
@@ -413,11 +413,6 @@ impl Trainer {
             refine_ori,
             refine_aug,
         })
-    }
-
-    /// Whether a layout entry is trained (has a gradient).
-    pub fn is_trained(entry: &ParamEntry) -> bool {
-        matches!(entry.group, ParamGroup::Backbone | ParamGroup::Head)
     }
 
     /// The size of the images a step reads.
