@@ -16,6 +16,7 @@ pub mod loss;
 pub mod matmul;
 pub mod optim;
 pub mod partial_sums;
+pub mod photometric;
 pub(crate) mod plan_output;
 pub mod pool;
 pub mod preprocess;
@@ -56,6 +57,9 @@ pub const ALL: &[&Kernel] = &[
     &layernorm::WIDE_STORAGE,
     &layernorm::BACKWARD_ROWS,
     &layernorm::BACKWARD_PARAMS,
+    &photometric::MEAN,
+    &photometric::COLOUR,
+    &photometric::BLUR,
     &loss::BCE,
     &loss::SOFT_CE,
     &loss::REDUCE_SUM,

@@ -19,6 +19,7 @@ mod matmul;
 mod matmul_split;
 mod matmul_staged;
 mod optim;
+mod photometric;
 mod pool;
 mod preprocess;
 mod scoring;
