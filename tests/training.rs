@@ -566,6 +566,7 @@ fn step_trainer(e: &Engine, g: &Golden) -> dsup_wgpu::train::step::Trainer {
         batch: meta("batch"),
         adam: AdamConfig::new(g.metadata("lr").as_f64().unwrap()),
         page_limit: 1 << 16,
+        photometric: false,
     };
     let trainer = Trainer::new(e, cfg).unwrap();
     for (pages, prefix) in [(&trainer.params, "param"), (&trainer.teacher, "teacher")] {
@@ -727,9 +728,22 @@ fn training_data_is_validated_whole_before_a_run() {
     let sample = |name: &str, fault: &str| {
         let d = root.join(name);
         std::fs::create_dir_all(&d).unwrap();
+        // A PNG's signature and IHDR: all the checks read of a camera.
+        let png_header = |w: u32, h: u32| -> Vec<u8> {
+            let mut b = b"\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR".to_vec();
+            b.extend(w.to_be_bytes());
+            b.extend(h.to_be_bytes());
+            b.extend([8, 2, 0, 0, 0]);
+            b
+        };
         for cam in CAMERAS {
             if !(fault == "camera" && cam == "CAM_R1") {
-                std::fs::write(d.join(format!("{cam}.jpg")), b"").unwrap();
+                let (w, h) = if fault == "size" && cam == "CAM_F0" {
+                    (1280, 720)
+                } else {
+                    (1920, 1080)
+                };
+                std::fs::write(d.join(format!("{cam}.png")), png_header(w, h)).unwrap();
             }
         }
         std::fs::write(
@@ -785,12 +799,16 @@ fn training_data_is_validated_whole_before_a_run() {
         gt,
         "no rotation: the original"
     );
-    for fault in ["camera", "length", "key", "angle", "count"] {
+    for fault in ["camera", "size", "length", "key", "angle", "count"] {
         sample(&format!("bad_{fault}"), fault);
     }
     let err = validate(&root, N, 3).unwrap_err().to_string();
     for (fault, says) in [
         ("camera", "no CAM_R1 image"),
+        (
+            "size",
+            "a 1280x720 image; the panorama is defined for 1920x1080",
+        ),
         ("length", "expected [12]"),
         ("key", "no lane_keeping labels"),
         ("angle", "outside the panorama"),
@@ -801,6 +819,6 @@ fn training_data_is_validated_whole_before_a_run() {
             "{fault}: {err}"
         );
     }
-    assert!(err.contains("5 of 6 samples are unusable"), "{err}");
+    assert!(err.contains("6 of 7 samples are unusable"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }

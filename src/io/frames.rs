@@ -298,3 +298,48 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<[f32; 3]>> {
     serde_json::from_value::<Vec<[f32; 3]>>(poses.clone())
         .map_err(|e| err(format!("expected [[x, y, heading], ...]: {e}")))
 }
+
+/// The size an image file's header gives (JPEG's frame header, PNG's IHDR), reading no more
+/// than the header: how a whole training folder's cameras are checked before a run.
+pub fn image_size(path: &Path) -> Result<Size> {
+    use std::io::Read;
+    let err = |detail: String| Error::File {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let file = files::open_regular(path, err)?;
+    let mut head = Vec::new();
+    file.take(1 << 20)
+        .read_to_end(&mut head)
+        .map_err(|e| err(format!("cannot read: {e}")))?;
+    if head.len() >= 24 && head.starts_with(b"\x89PNG\r\n\x1a\n") && &head[12..16] == b"IHDR" {
+        let word =
+            |at: usize| u32::from_be_bytes([head[at], head[at + 1], head[at + 2], head[at + 3]]);
+        return Ok(Size::new(word(16) as usize, word(20) as usize));
+    }
+    if jpeg::is_jpeg(&head) {
+        // Markers after SOI: each FFxx with a 2-byte length, until a start-of-frame (C0-CF but
+        // C4 DHT, C8 JPG and CC DAC) gives the height and width.
+        let mut at = 2;
+        while at + 4 <= head.len() {
+            if head[at] != 0xFF {
+                break;
+            }
+            let marker = head[at + 1];
+            if marker == 0xFF {
+                at += 1;
+                continue;
+            }
+            let len = u16::from_be_bytes([head[at + 2], head[at + 3]]) as usize;
+            let frame = (0xC0..=0xCF).contains(&marker) && ![0xC4, 0xC8, 0xCC].contains(&marker);
+            if frame && at + 9 <= head.len() {
+                let h = u16::from_be_bytes([head[at + 5], head[at + 6]]) as usize;
+                let w = u16::from_be_bytes([head[at + 7], head[at + 8]]) as usize;
+                return Ok(Size::new(w, h));
+            }
+            at += 2 + len;
+        }
+        return Err(err("a JPEG without a readable frame header".into()));
+    }
+    Err(err("not a JPEG or PNG image".into()))
+}

@@ -3,6 +3,7 @@
 pub mod frames;
 pub(crate) mod glyphs;
 pub mod jpeg;
+pub mod npy;
 pub mod output;
 pub mod overlay;
 pub mod prefetch;

@@ -11,9 +11,10 @@ use std::path::{Path, PathBuf};
 use safetensors::{Dtype, SafeTensors};
 
 use crate::augment::rotation::{into_rotated_frame, max_angle_deg};
+use crate::camera::CAMERA_SIZE;
 use crate::error::{Error, Result};
 use crate::files::{is_temporary_name, read_regular};
-use crate::io::frames::{find_image, read_ego, read_trajectory};
+use crate::io::frames::{find_image, image_size, read_ego, read_trajectory};
 use crate::train::head::HEADS;
 
 /// The five cameras of the panorama, left to right.
@@ -134,6 +135,16 @@ fn check_sample(dir: &Path, vocab_size: usize, rotations: usize) -> Result<Sampl
                 missing.join(", ")
             ),
         ));
+    }
+    for camera in CAMERAS {
+        let path = find_image(dir, camera).unwrap_or_else(|| dir.join(camera));
+        let size = image_size(&path)?;
+        if size != CAMERA_SIZE {
+            return Err(sample_error(
+                &path,
+                format!("a {size} image; the panorama is defined for {CAMERA_SIZE} cameras"),
+            ));
+        }
     }
     read_ego(&dir.join("ego.json"))?;
     let gt = read_trajectory(&dir.join("gt_trajectory.json"))?;
