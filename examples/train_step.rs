@@ -52,6 +52,7 @@ fn main() -> anyhow::Result<()> {
         batch,
         adam: AdamConfig::new(7.5e-5),
         page_limit: limit.min(1 << 28),
+        photometric: !args.iter().any(|a| a == "--no-photometric"),
     };
     let t0 = Instant::now();
     let trainer = Trainer::new(&engine, cfg)?;

@@ -11,6 +11,8 @@ mod info;
 mod loading;
 mod robustness;
 mod signal;
+mod train;
+mod train_report;
 mod tune;
 
 use std::path::Path;
@@ -45,6 +47,9 @@ enum Command {
     /// Measure the GEMM and attention tile candidates for a model's shapes on this adapter and
     /// keep the fastest for later loads.
     Tune(tune::TuneArgs),
+    /// Train DriveSuprim (the official step: EMA teacher, four views, coarse-to-fine losses)
+    /// on a folder of samples, with checkpoints a later run resumes from.
+    Train(train::TrainArgs),
 }
 
 /// Mesa's device-select Vulkan layer probes for a Wayland display and, without
@@ -68,6 +73,7 @@ pub fn main() -> ExitCode {
         Command::Augment(a) => augment::run(a),
         Command::Robustness(a) => robustness::run(a),
         Command::Tune(a) => tune::run(a).map(|_| ExitCode::SUCCESS),
+        Command::Train(a) => train::run(a),
     };
     match result {
         Ok(code) => code,

@@ -28,6 +28,8 @@ pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 const STEP_KEY: &str = "dsup_wgpu.step";
 /// Metadata key of the caller's state (JSON), in the optimiser file.
 const STATE_KEY: &str = "dsup_wgpu.state";
+/// Metadata key of the model's configuration, as `infer` reads it.
+const CONFIG_KEY: &str = "dsup_config";
 /// Largest checkpoint file read back (a full model's moments are a few hundred MB).
 const MAX_FILE_BYTES: u64 = 8 << 30;
 
@@ -69,13 +71,19 @@ pub fn save(engine: &Engine, trainer: &Trainer, dir: &Path, state: &RunState) ->
     // A training-mode forward counts itself in each BatchNorm: four student views a step. The
     // teacher's copy of the buffers carries the same count.
     let tracked = (state.step * 4) as i64;
+    // What `infer` needs beyond the tensors (image size, grid, heads, top-k, score weights).
+    let config = serde_json::to_string(&trainer.config().model)
+        .map_err(|e| Error::shape("checkpoint", e.to_string()))?;
     let mut weights = Vec::with_capacity(2);
     for (file, pages) in [
         (TEACHER_FILE, &trainer.teacher),
         (STUDENT_FILE, &trainer.params),
     ] {
         let values = trainer.download(engine, pages)?;
-        let meta = HashMap::from([(STEP_KEY.to_owned(), step.clone())]);
+        let meta = HashMap::from([
+            (STEP_KEY.to_owned(), step.clone()),
+            (CONFIG_KEY.to_owned(), config.clone()),
+        ]);
         let bytes = weights_bytes(&values, tracked, meta)?;
         write_atomically(&folder.join(file), &bytes)?;
         weights.push((file, bytes));
@@ -282,7 +290,9 @@ pub fn weights_bytes(
     for name in &counters {
         views.push((name.clone(), view(Dtype::I64, Vec::new(), &tracked_bytes)?));
     }
-    safetensors::serialize(views, Some(meta)).map_err(|e| Error::shape("checkpoint", e.to_string()))
+    let bytes = safetensors::serialize(views, Some(meta))
+        .map_err(|e| Error::shape("checkpoint", e.to_string()))?;
+    sorted_metadata(bytes)
 }
 
 fn serialize(tensors: &[NamedTensor], meta: HashMap<String, String>) -> Result<Vec<u8>> {
@@ -295,7 +305,37 @@ fn serialize(tensors: &[NamedTensor], meta: HashMap<String, String>) -> Result<V
             ))
         })
         .collect::<Result<Vec<_>>>()?;
-    safetensors::serialize(views, Some(meta)).map_err(|e| Error::shape("checkpoint", e.to_string()))
+    let bytes = safetensors::serialize(views, Some(meta))
+        .map_err(|e| Error::shape("checkpoint", e.to_string()))?;
+    sorted_metadata(bytes)
+}
+
+/// `bytes` (a safetensors file) with its metadata's keys in sorted order: the serializer writes
+/// them in a hash map's order, which differs between processes, and a resumed run must write
+/// the uninterrupted run's bytes.
+fn sorted_metadata(bytes: Vec<u8>) -> Result<Vec<u8>> {
+    let bad = |detail: &str| Error::shape("checkpoint", detail.to_string());
+    let len = bytes
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .map(u64::from_le_bytes)
+        .ok_or_else(|| bad("a file without its header"))? as usize;
+    let header = bytes.get(8..8 + len).ok_or_else(|| bad("a short header"))?;
+    let mut json: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(header).map_err(|e| bad(&e.to_string()))?;
+    if let Some(serde_json::Value::Object(meta)) = json.get_mut("__metadata__") {
+        let mut entries: Vec<_> = std::mem::take(meta).into_iter().collect();
+        entries.sort_by(|a, b| a.0.cmp(&b.0));
+        meta.extend(entries);
+    }
+    let mut text = serde_json::to_vec(&json).map_err(|e| bad(&e.to_string()))?;
+    // The data stays aligned: the header is padded with spaces to a multiple of 8 bytes.
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - len);
+    out.extend((text.len() as u64).to_le_bytes());
+    out.extend(&text);
+    out.extend(&bytes[8 + len..]);
+    Ok(out)
 }
 
 fn view(dtype: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>> {

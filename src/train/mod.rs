@@ -6,13 +6,17 @@
 
 pub mod blocks;
 pub mod checkpoint;
+pub mod config;
+pub mod curve;
 pub mod data;
 pub mod decoder;
+pub mod feed;
 pub mod head;
 pub mod init;
 mod layout;
 mod program;
 pub mod resnet;
+pub mod schedule;
 pub mod step;
 
 pub use blocks::Pages;

@@ -9,11 +9,13 @@ use crate::error::{Error, Result};
 use crate::gpu::{Dispatch, Engine, GpuTensor, Timing};
 use crate::kernels::broadcast::Broadcast;
 use crate::kernels::optim::{AdamConfig, AdamIo, AdamStep, Ema};
+use crate::kernels::photometric::{PhotoDraw, Photometric, PhotometricIo, DRAW_WORDS, MEAN_CHUNKS};
 use crate::model::config::ModelConfig;
 use crate::train::blocks::Pages;
 use crate::train::head::{
     head_tensors, slot, HeadTrain, TeacherOutputs, ViewTargets, ViewWeights, METRICS,
 };
+use crate::train::init::InitRng;
 use crate::train::layout::{ParamEntry, ParamLayout};
 use crate::train::program::Program;
 use crate::train::resnet::{ResNetSpec, ResNetTrain};
@@ -35,6 +37,9 @@ pub struct TrainConfig {
     pub adam: AdamConfig,
     /// Floats per page of the layout (a storage binding's worth).
     pub page_limit: usize,
+    /// The student's views get the official photometric augmentation (drawn before each step
+    /// by [`Trainer::draw_photometric`]).
+    pub photometric: bool,
 }
 
 /// The inputs of one step, which the caller writes before each run (see [`Trainer::inputs`]).
@@ -49,6 +54,8 @@ pub struct StepInputs {
     pub labels: Vec<GpuTensor>,
     /// `[batch, 8, 3]` per view: the ground truth's poses (rotated for the rotated views).
     pub ground_truth: Vec<GpuTensor>,
+    /// The photometric draws, [`DRAW_WORDS`] per view and batch item (view-major).
+    pub photometric: GpuTensor,
 }
 
 /// The step's loss terms, as the official step names and adds them.
@@ -147,6 +154,7 @@ impl Trainer {
             status: engine.tensor("status", &[b, 8])?,
             labels: per_view("labels", &[METRICS, b, model.vocab_size])?,
             ground_truth: per_view("ground truth", &[b, 8, 3])?,
+            photometric: engine.tensor("photometric draws", &[VIEWS * b * DRAW_WORDS])?,
         };
         let zero = engine.tensor("zeros", &[4])?;
 
@@ -160,8 +168,36 @@ impl Trainer {
             .chain(std::iter::once(&inputs.status))
             .chain(&inputs.labels)
             .chain(&inputs.ground_truth)
+            .chain(std::iter::once(&inputs.photometric))
             .collect();
         program.host_writes("step inputs", &inputs_list);
+        if cfg.photometric {
+            let augment = Photometric {
+                width: input.width,
+                height: input.height,
+                images: b,
+            };
+            for (v, image) in inputs.images.iter().enumerate() {
+                let shape = [augment.floats()];
+                let arena = program.arena();
+                let scratch = [
+                    arena.tensor("photometric scratch", &shape),
+                    arena.tensor("photometric scratch", &shape),
+                ];
+                let partials = arena.tensor("photometric means", &[b * MEAN_CHUNKS]);
+                let work = augment.build(
+                    engine,
+                    PhotometricIo {
+                        draws: &inputs.photometric,
+                        draw_offset: v * b,
+                        images: image,
+                        scratch: [&scratch[0], &scratch[1]],
+                        partials: &partials,
+                    },
+                )?;
+                program.push(work);
+            }
+        }
         for (g, page) in grads.iter().zip(layout.pages()) {
             program.push([Broadcast::repeat(4, page.len / 4).build(engine, &zero, g)?]);
         }
@@ -374,6 +410,25 @@ impl Trainer {
         self.prepare(engine, step, momentum)?;
         let timings = self.program.run_profiled(engine)?;
         Ok((self.loss_terms(engine)?, timings))
+    }
+
+    /// Draws and writes the photometric augmentation of `step` for every view and batch item:
+    /// the original view's with its probabilities, the rotated views' with theirs. The draws
+    /// depend only on the seed, the step, the view and the item, so a resumed run draws what
+    /// the uninterrupted one did.
+    pub fn draw_photometric(&self, engine: &Engine, seed: u64, step: u64) -> Result<()> {
+        let b = self.cfg.batch;
+        let mut words = Vec::with_capacity(VIEWS * b * DRAW_WORDS);
+        for v in 0..VIEWS {
+            for item in 0..b {
+                let stream = seed
+                    ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                    ^ ((v * b + item) as u64 + 1).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+                let mut rng = InitRng::new(stream);
+                words.extend(PhotoDraw::sample(&mut rng, v == 0).words());
+            }
+        }
+        engine.write(&self.inputs.photometric, 0, bytemuck::cast_slice(&words))
     }
 
     /// Moves Adam's and the EMA's uniforms on to this step.

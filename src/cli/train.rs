@@ -1,0 +1,345 @@
+//! `dsup-wgpu train`: the official DriveSuprim training step over a folder of samples, on the
+//! engine's own kernels, with checkpoints a later run resumes from bit for bit.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context};
+use clap::Args;
+use dsup_wgpu::io::npy;
+use dsup_wgpu::kernels::optim::AdamConfig;
+use dsup_wgpu::model::weights::WeightFile;
+use dsup_wgpu::train::checkpoint::{self, RunState, STUDENT_FILE};
+use dsup_wgpu::train::config::{fresh, from_weights};
+use dsup_wgpu::train::data::validate;
+use dsup_wgpu::train::feed::{read_sample, HostSample, StepFeed};
+use dsup_wgpu::train::init::{initial_values, InitRng};
+use dsup_wgpu::train::schedule::Schedule;
+use dsup_wgpu::train::step::{TrainConfig, Trainer, VIEWS};
+use dsup_wgpu::{Engine, Size};
+
+use super::args::{parse_size, DeviceArgs};
+use super::signal::Signal;
+use super::train_report::{dump_step, Report};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Folder of sample folders: five cameras, ego.json, gt_trajectory.json (8 poses),
+    /// scores.safetensors and rotations.json each.
+    #[arg(long, value_name = "DIR")]
+    data: PathBuf,
+    /// The student's starting weights (official names); without it a fresh model (timm's and
+    /// PyTorch's initialisation) of --vocab.
+    #[arg(long, value_name = "S.safetensors")]
+    student: Option<PathBuf>,
+    /// The EMA teacher's starting weights; default: a fresh model as the official code draws
+    /// one (a copy of --student when given).
+    #[arg(long, value_name = "T.safetensors")]
+    teacher: Option<PathBuf>,
+    /// The run folder: student.safetensors and teacher.safetensors (which `infer` loads),
+    /// checkpoints/, checkpoint.json, log.jsonl and loss.png.
+    #[arg(long, value_name = "RUN")]
+    out: Option<PathBuf>,
+    /// Continue the run in RUN from its last checkpoint, to --steps steps in all.
+    #[arg(long, value_name = "RUN")]
+    resume: Option<PathBuf>,
+    /// Samples per step.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Steps of the whole run (a resumed run goes on to this many).
+    #[arg(long)]
+    steps: u64,
+    /// The 0-based epoch of the first step (it sets the EMA momentum).
+    #[arg(long, default_value_t = 0)]
+    start_epoch: u64,
+    /// Adam's learning rate (the official 7.5e-5; the backbone's multiplier is 1 for ResNet).
+    #[arg(long, default_value_t = 7.5e-5)]
+    lr: f64,
+    /// Skip the student's colour jitter, greyscale, blur and solarize.
+    #[arg(long)]
+    no_photometric: bool,
+    /// After the first step, write its loss terms and every trained parameter's gradient
+    /// (`loss.*`, `grad.<official name>`, f32) to FILE.
+    #[arg(long, value_name = "FILE.safetensors")]
+    dump_step: Option<PathBuf>,
+    /// Save a checkpoint every N steps (and always after the last).
+    #[arg(long, default_value_t = 500, value_name = "N")]
+    checkpoint_every: u64,
+    /// Seed of the data order, the augmentation and a fresh model.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The trajectory vocabulary (.npy, [n, 40, 3] f32) of a fresh model.
+    #[arg(long, value_name = "VOCAB.npy")]
+    vocab: Option<PathBuf>,
+    /// A fresh model's configuration (JSON: the dsup_config keys, and "resnet": {"stem",
+    /// "widths", "blocks"}); default: the official ResNet34 DriveSuprim.
+    #[arg(long, value_name = "CONFIG.json")]
+    model_config: Option<PathBuf>,
+    /// Backbone input size, WxH, when the weight file does not name it.
+    #[arg(long, value_parser = parse_size)]
+    image_size: Option<Size>,
+    /// Candidates the refinement sees, when the weight file does not name it (official 256).
+    #[arg(long, value_name = "K")]
+    topk: Option<usize>,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+/// What a checkpoint keeps of the run beyond its buffers; a resumed run must agree.
+fn run_state(a: &TrainArgs, step: u64, samples: usize, schedule: &Schedule) -> RunState {
+    RunState {
+        step,
+        extra: serde_json::json!({
+            "epoch": schedule.epoch(step + 1),
+            "samples": samples,
+            "batch": a.batch,
+            "start_epoch": a.start_epoch,
+            "seed": a.seed,
+            "lr": a.lr,
+            "photometric": !a.no_photometric,
+            "next_samples": schedule.batch_of(step + 1),
+        }),
+    }
+}
+
+pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
+    let signal = Signal::watch()?;
+    let out = match (&a.resume, &a.out) {
+        (Some(r), Some(o)) if r != o => bail!(
+            "--resume {} and --out {} name different run folders",
+            r.display(),
+            o.display()
+        ),
+        (Some(dir), _) | (None, Some(dir)) => dir.clone(),
+        (None, None) => bail!("give the run folder: --out RUN (or --resume RUN)"),
+    };
+    if a.resume.is_none() && out.join(checkpoint::POINTER_FILE).exists() {
+        bail!(
+            "{} already holds a run: continue it with --resume {0}, or choose another --out",
+            out.display()
+        );
+    }
+    if a.checkpoint_every == 0 {
+        bail!("--checkpoint-every must be at least 1");
+    }
+    // The configuration: the run's own student when resuming, else the starting weights, else
+    // the fresh model's description.
+    let start = a
+        .resume
+        .as_ref()
+        .map(|r| r.join(STUDENT_FILE))
+        .or(a.student.clone());
+    let (model, resnet, student) = match &start {
+        Some(path) => {
+            let wf = WeightFile::open(path)?;
+            let (model, resnet) = from_weights(&wf, a.image_size, a.topk).with_context(|| {
+                format!(
+                    "the model of {} (--image-size and --topk set what the file does not)",
+                    path.display()
+                )
+            })?;
+            (model, resnet, Some(wf))
+        }
+        None => {
+            let vocab = a
+                .vocab
+                .as_ref()
+                .context("a fresh model needs its trajectory vocabulary: --vocab VOCAB.npy (or start from --student S.safetensors)")?;
+            let text = match &a.model_config {
+                Some(p) => Some(
+                    std::fs::read_to_string(p)
+                        .with_context(|| format!("cannot read {}", p.display()))?,
+                ),
+                None => None,
+            };
+            let (shape, _) = npy::read_f32(vocab)?;
+            let (mut model, resnet) = fresh(text.as_deref(), &shape, a.image_size)
+                .with_context(|| format!("the fresh model of {}", vocab.display()))?;
+            if let Some(k) = a.topk {
+                if k == 0 || k > model.vocab_size {
+                    bail!(
+                        "--topk {k}: must be 1 to the vocabulary's {}",
+                        model.vocab_size
+                    );
+                }
+                model.top_k = k;
+            }
+            (model, resnet, None)
+        }
+    };
+    let samples = validate(&a.data, model.vocab_size, VIEWS - 1)?;
+    let schedule = Schedule::new(samples.len(), a.batch, a.start_epoch, a.seed)?;
+    super::prepare_folder(&out)?;
+    let engine = a.device.engine()?;
+    let page_limit = engine.limits().max_storage_buffer_binding_size as usize / 4;
+    let cfg = TrainConfig {
+        model,
+        resnet,
+        batch: a.batch,
+        adam: AdamConfig::new(a.lr),
+        page_limit: page_limit.min(1 << 28),
+        photometric: !a.no_photometric,
+    };
+    let trainer = Trainer::new(&engine, cfg)?;
+    let done = if a.resume.is_some() {
+        let state = checkpoint::load(&engine, &trainer, &out)?;
+        let want = run_state(&a, state.step, samples.len(), &schedule);
+        for key in [
+            "samples",
+            "batch",
+            "start_epoch",
+            "seed",
+            "lr",
+            "photometric",
+        ] {
+            if state.extra.get(key) != want.extra.get(key) {
+                bail!(
+                    "the run in {} has {key} {}, this command {}: resume with the run's own settings",
+                    out.display(),
+                    state.extra.get(key).unwrap_or(&serde_json::Value::Null),
+                    want.extra[key]
+                );
+            }
+        }
+        state.step
+    } else {
+        start_values(&engine, &trainer, &a, student.as_ref())?;
+        0
+    };
+    if done >= a.steps {
+        eprintln!(
+            "the run in {} has done {done} of {} steps already",
+            out.display(),
+            a.steps
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut feed = StepFeed::new(&engine, &trainer)?;
+    let mut report = Report::open(&out, done, a.steps, schedule.steps_per_epoch(), a.batch)?;
+    let n = trainer.config().model.vocab_size;
+    let read = |step: u64| -> anyhow::Result<Vec<HostSample>> {
+        schedule
+            .batch_of(step)
+            .into_iter()
+            .map(|i| read_sample(&samples[i], n).map_err(anyhow::Error::from))
+            .collect()
+    };
+    let mut saved = done;
+    let result = std::thread::scope(|s| -> anyhow::Result<()> {
+        // The next step's samples decode while this one runs.
+        let mut next = Some(s.spawn(move || read(done + 1)));
+        for step in done + 1..=a.steps {
+            let batch = next
+                .take()
+                .context("no batch read")?
+                .join()
+                .map_err(|_| anyhow::anyhow!("the sample reader panicked"))??;
+            if step < a.steps {
+                next = Some(s.spawn(move || read(step + 1)));
+            }
+            feed.write(&engine, &trainer, &batch)?;
+            if !a.no_photometric {
+                trainer.draw_photometric(&engine, a.seed, step)?;
+            }
+            let terms = trainer.step(&engine, step, schedule.momentum(step, true))?;
+            if !terms.total.is_finite() {
+                bail!(
+                    "step {step}: the loss is {} ({terms:?}); the run stops, its last checkpoint (step {saved}) is left as it was",
+                    terms.total
+                );
+            }
+            if step == done + 1 {
+                if let Some(path) = &a.dump_step {
+                    dump_step(&engine, &trainer, &terms, path)?;
+                }
+            }
+            report.step(step, schedule.epoch(step), &terms)?;
+            let stop = signal.is_set();
+            if step % a.checkpoint_every == 0 || step == a.steps || stop {
+                let state = run_state(&a, step, samples.len(), &schedule);
+                checkpoint::save(&engine, &trainer, &out, &state)?;
+                saved = step;
+            }
+            if stop {
+                eprintln!(
+                    "\n{}: stopped after step {step}, saved; continue with --resume {}",
+                    signal.received().unwrap_or("signal"),
+                    out.display()
+                );
+                break;
+            }
+        }
+        Ok(())
+    });
+    report.finish()?;
+    result?;
+    Ok(if signal.is_set() {
+        ExitCode::from(signal.exit_code())
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+/// The student and teacher of a new run: the given files, else fresh models (the teacher its
+/// own draw, as the official code builds two models; with a student file and no teacher file,
+/// a copy of the student).
+fn start_values(
+    engine: &Engine,
+    trainer: &Trainer,
+    a: &TrainArgs,
+    student: Option<&WeightFile>,
+) -> anyhow::Result<()> {
+    let layout = trainer.layout();
+    let vocab = match &a.vocab {
+        Some(p) if student.is_none() => Some(npy::read_f32(p)?.1),
+        _ => None,
+    };
+    let fresh = |seed: u64| {
+        let mut rng = InitRng::new(seed);
+        let vocab = vocab.clone();
+        move |e: &dsup_wgpu::train::ParamEntry| -> dsup_wgpu::Result<Vec<f32>> {
+            if e.name.ends_with(".vocab") {
+                if let Some(v) = &vocab {
+                    return Ok(v.clone());
+                }
+            }
+            Ok(initial_values(e, layout, &mut rng))
+        }
+    };
+    fn from_file(
+        wf: &WeightFile,
+    ) -> impl FnMut(&dsup_wgpu::train::ParamEntry) -> dsup_wgpu::Result<Vec<f32>> + '_ {
+        move |e| wf.take(&e.name, &e.shape)
+    }
+    match student {
+        Some(wf) => trainer.upload(engine, &trainer.params, from_file(wf))?,
+        None => trainer.upload(engine, &trainer.params, fresh(a.seed))?,
+    }
+    match (&a.teacher, student) {
+        (Some(path), _) => {
+            let wf = WeightFile::open(path)?;
+            let cfg = trainer.config();
+            let (model, resnet) =
+                from_weights(&wf, Some(trainer.image_size()), Some(cfg.model.top_k))?;
+            if model.vocab_size != cfg.model.vocab_size
+                || model.d_model != cfg.model.d_model
+                || resnet != cfg.resnet
+            {
+                bail!(
+                    "the teacher {} is not the student's model (vocabulary {}, width {}, backbone {:?}; the student's {}, {}, {:?})",
+                    path.display(),
+                    model.vocab_size,
+                    model.d_model,
+                    resnet,
+                    cfg.model.vocab_size,
+                    cfg.model.d_model,
+                    cfg.resnet
+                );
+            }
+            trainer.upload(engine, &trainer.teacher, from_file(&wf))?;
+        }
+        (None, Some(wf)) => trainer.upload(engine, &trainer.teacher, from_file(wf))?,
+        (None, None) => trainer.upload(engine, &trainer.teacher, fresh(a.seed ^ 0x7EAC_4E12))?,
+    }
+    Ok(())
+}
