@@ -5,10 +5,12 @@
 //   stats: lse_i = log sum_j exp(s_ij),  D_i = dO_i . O_i,          s_ij = scale * Q_i . K_j
 //   dq:    dQ_i = scale * sum_j P_ij (dO_i . V_j - D_i) K_j,         P_ij = exp(s_ij - lse_i)
 //   dkdv:  dV_j = sum_i P_ij dO_i,   dK_j = scale * sum_i P_ij (dO_i . V_j - D_i) Q_i
+// Each workgroup owns WG queries (dq, stats) or keys (dkdv) of one head, and streams the other
+// side through workgroup memory WG rows at a time.
 // Every tensor is a view: element (batch b, row r, head h, channel c) of X lives at vec4
 // x.offset + b * x.batch + r * x.row + h * HD4 + c / 4, so packed QKV buffers and per-batch
 // key sets are read where the forward wrote them. One invocation owns one query (dq, stats)
-// or one key (dkdv) of one head and keeps its rows in registers, as separate variables
+// or one key (dkdv) and keeps its rows in registers, as separate variables
 // (`// unroll`): llvmpipe counts every iteration of a loop statement against a limit of 65535
 // per invocation, so a per-channel loop inside the stream over 8192 keys would be cut short.
 
@@ -35,7 +37,10 @@ struct Params {
 }
 
 const HD4: u32 = 8u; // spec
-const WG: u32 = 64u; // spec
+const WG: u32 = 32u; // spec
+// Keys (queries) a step of the inner loop takes from the tile, unrolled: llvmpipe pays for
+// every loop iteration, and WG is a multiple of it.
+const TK: u32 = 8u;
 
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;

@@ -1,4 +1,5 @@
-// Attention backward, pass 2: each query's gradient, streaming the keys and values.
+// Attention backward, pass 2: each query's gradient, the keys and values streaming through
+// workgroup memory a tile at a time.
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
@@ -8,36 +9,54 @@
 @group(0) @binding(5) var<storage, read> stats: array<vec2<f32>>;
 @group(0) @binding(6) var<storage, read_write> d_q: array<vec4<f32>>;
 
+var<workgroup> tile_k: array<vec4<f32>, WG * HD4>;
+var<workgroup> tile_v: array<vec4<f32>, WG * HD4>;
+
 @compute @workgroup_size(WG, 1, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = gid.x;
-    let h = gid.y;
-    let b = gid.z;
-    if (i >= p.nq) {
-        return;
-    }
-    let qa = at(p.q, b, i, h);
-    let da = at(p.d_o, b, i, h);
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let i = wid.x * WG + lid;
+    let h = wid.y;
+    let b = wid.z;
+    let row = min(i, p.nq - 1u);
+    let qa = at(p.q, b, row, h);
+    let da = at(p.d_o, b, row, h);
     // unroll c < HD4
     let q{c} = q[qa + {c}u];
     let g{c} = d_o[da + {c}u];
     var acc{c} = vec4<f32>(0.0);
     // end unroll
-    let st = stats[stat_index(b, h, i)];
-    for (var j = 0u; j < p.nk; j = j + 1u) {
-        let ka = at(p.k, b, j, h);
-        let va = at(p.v, b, j, h);
-        var s = 0.0;
-        var dp = 0.0;
+    let st = stats[stat_index(b, h, row)];
+    for (var j0 = 0u; j0 < p.nk; j0 = j0 + WG) {
+        let n = min(WG, p.nk - j0);
+        let key = min(j0 + lid, p.nk - 1u);
+        let ka = at(p.k, b, key, h);
+        let va = at(p.v, b, key, h);
         // unroll c < HD4
-        let k{c} = k[ka + {c}u];
-        s = s + dot(q{c}, k{c});
-        dp = dp + dot(g{c}, v[va + {c}u]);
+        tile_k[lid * HD4 + {c}u] = k[ka + {c}u];
+        tile_v[lid * HD4 + {c}u] = v[va + {c}u];
         // end unroll
-        let ds = exp(s * p.scale - st.x) * (dp - st.y);
-        // unroll c < HD4
-        acc{c} = acc{c} + ds * k{c};
-        // end unroll
+        workgroupBarrier();
+        for (var t = 0u; t < n; t = t + TK) {
+            // unroll jj < TK
+            var s{jj} = 0.0;
+            var dp{jj} = 0.0;
+            // unroll c < HD4
+            s{jj} = s{jj} + dot(q{c}, tile_k[(t + {jj}u) * HD4 + {c}u]);
+            dp{jj} = dp{jj} + dot(g{c}, tile_v[(t + {jj}u) * HD4 + {c}u]);
+            // end unroll
+            let ds{jj} = select(0.0, exp(s{jj} * p.scale - st.x) * (dp{jj} - st.y), t + {jj}u < n);
+            // unroll c < HD4
+            acc{c} = acc{c} + ds{jj} * tile_k[(t + {jj}u) * HD4 + {c}u];
+            // end unroll
+            // end unroll
+        }
+        workgroupBarrier();
+    }
+    if (i >= p.nq) {
+        return;
     }
     let oa = at(p.d_q, b, i, h);
     // unroll c < HD4

@@ -1,4 +1,6 @@
 // Attention backward, pass 1: each query's log-sum-exp of its scaled scores and D = dO . O.
+// The keys stream through workgroup memory a tile at a time, every invocation of the
+// workgroup reading each key once from there.
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
@@ -7,30 +9,51 @@
 @group(0) @binding(4) var<storage, read> d_o: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> stats: array<vec2<f32>>;
 
+var<workgroup> tile_k: array<vec4<f32>, WG * HD4>;
+
 @compute @workgroup_size(WG, 1, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = gid.x;
-    let h = gid.y;
-    let b = gid.z;
-    if (i >= p.nq) {
-        return;
-    }
-    let qa = at(p.q, b, i, h);
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let i = wid.x * WG + lid;
+    let h = wid.y;
+    let b = wid.z;
+    // Invocations past the last query load tiles with the others and write nothing.
+    let qa = at(p.q, b, min(i, p.nq - 1u), h);
     // unroll c < HD4
     let q{c} = q[qa + {c}u];
     // end unroll
     var m = NEG_BIG;
     var l = 0.0;
-    for (var j = 0u; j < p.nk; j = j + 1u) {
-        let ka = at(p.k, b, j, h);
-        var s = 0.0;
+    for (var j0 = 0u; j0 < p.nk; j0 = j0 + WG) {
+        let n = min(WG, p.nk - j0);
+        let ka = at(p.k, b, min(j0 + lid, p.nk - 1u), h);
         // unroll c < HD4
-        s = s + dot(q{c}, k[ka + {c}u]);
+        tile_k[lid * HD4 + {c}u] = k[ka + {c}u];
         // end unroll
-        s = s * p.scale;
-        let m_new = max(m, s);
-        l = l * exp(m - m_new) + exp(s - m_new);
-        m = m_new;
+        workgroupBarrier();
+        // TK keys a step, their maximum first: one rescale of the running sum per step.
+        for (var t = 0u; t < n; t = t + TK) {
+            var mx = m;
+            // unroll jj < TK
+            var s{jj} = 0.0;
+            // unroll c < HD4
+            s{jj} = s{jj} + dot(q{c}, tile_k[(t + {jj}u) * HD4 + {c}u]);
+            // end unroll
+            s{jj} = select(NEG_BIG, s{jj} * p.scale, t + {jj}u < n);
+            mx = max(mx, s{jj});
+            // end unroll
+            l = l * exp(m - mx);
+            // unroll jj < TK
+            l = l + exp(s{jj} - mx);
+            // end unroll
+            m = mx;
+        }
+        workgroupBarrier();
+    }
+    if (i >= p.nq) {
+        return;
     }
     let oa = at(p.o, b, i, h);
     let da = at(p.d_o, b, i, h);

@@ -81,6 +81,9 @@ pub struct TrainArgs {
     /// Candidates the refinement sees, when the weight file does not name it (official 256).
     #[arg(long, value_name = "K")]
     topk: Option<usize>,
+    /// Time every dispatch of the last step and print where its GPU time went.
+    #[arg(long)]
+    profile: bool,
     #[command(flatten)]
     device: DeviceArgs,
 }
@@ -241,7 +244,19 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             if !a.no_photometric {
                 trainer.draw_photometric(&engine, a.seed, step)?;
             }
-            let terms = trainer.step(&engine, step, schedule.momentum(step, true))?;
+            let momentum = schedule.momentum(step, true);
+            let terms = if a.profile && step == a.steps {
+                let (terms, timings) = trainer.step_profiled(&engine, step, momentum)?;
+                let kernels = dsup_wgpu::gpu::group_by_stage(&timings, 1);
+                eprintln!(
+                    "\nstep {step}, every dispatch timed on {}:\n{}",
+                    engine.adapter_description(),
+                    dsup_wgpu::gpu::format_table(&kernels, None)
+                );
+                terms
+            } else {
+                trainer.step(&engine, step, momentum)?
+            };
             if !terms.total.is_finite() {
                 bail!(
                     "step {step}: the loss is {} ({terms:?}); the run stops, its last checkpoint (step {saved}) is left as it was",

@@ -227,9 +227,16 @@ impl AttentionBackward {
             d_v: params[7],
         };
         let hd4 = to_u32(what, hd / 4)?;
+        // A workgroup's two tiles of rows (HD4 vec4s a row) and their statistics stay within
+        // the portable 16 KB of workgroup memory: 64 rows up to 16-wide heads, then 32, then 16.
+        let wg = match hd {
+            0..=16 => WG,
+            17..=32 => WG / 2,
+            _ => WG / 4,
+        };
         let grid = |rows: usize| -> Result<[u32; 3]> {
             Ok([
-                groups(what, rows, WG)?,
+                groups(what, rows, wg)?,
                 to_u32(what, heads)?,
                 to_u32(what, batch)?,
             ])
@@ -238,7 +245,7 @@ impl AttentionBackward {
         let pass = |kernel: &'static Kernel, tensors: &[&GpuTensor], rows, flops| {
             engine.dispatch(DispatchDesc {
                 kernel,
-                spec: Spec::new().with("HD4", hd4),
+                spec: Spec::new().with("HD4", hd4).with("WG", wg as u32),
                 params: bytemuck::bytes_of(&p),
                 tensors,
                 groups: grid(rows)?,
