@@ -38,9 +38,13 @@ struct Params {
 
 const HD4: u32 = 8u; // spec
 const WG: u32 = 32u; // spec
-// Keys (queries) a step of the inner loop takes from the tile, unrolled: llvmpipe pays for
-// every loop iteration, and WG is a multiple of it.
-const TK: u32 = 8u;
+// Keys (queries) a step of the inner loop takes, unrolled: llvmpipe pays for every loop
+// iteration. From a workgroup tile WG is a multiple of it; with SHARED it is the subgroup's
+// size, each lane fetching one of the step's rows and subgroup broadcasts handing it to the
+// others (llvmpipe: a workgroup-memory read at an address every lane shares is still a
+// gather there).
+const TK: u32 = 8u; // spec
+const SHARED: bool = false; // spec
 
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;

@@ -1,5 +1,6 @@
 // Attention backward, pass 3: each key's and value's gradient, the queries, their output
-// gradients and statistics streaming through workgroup memory a tile at a time.
+// gradients and statistics streaming through workgroup memory a tile at a time (with SHARED,
+// through the subgroup's lanes).
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
@@ -18,6 +19,9 @@ var<workgroup> tile_stats: array<vec2<f32>, WG>;
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
+    // if SHARED
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end if
 ) {
     let j = wid.x * WG + lid;
     let h = wid.y;
@@ -31,6 +35,35 @@ fn main(
     var dk{c} = vec4<f32>(0.0);
     var dv{c} = vec4<f32>(0.0);
     // end unroll
+    // if SHARED
+    for (var i0 = 0u; i0 < p.nq; i0 = i0 + TK) {
+        let row = min(i0 + lane, p.nq - 1u);
+        let qa = at(p.q, b, row, h);
+        let da = at(p.d_o, b, row, h);
+        // unroll c < HD4
+        let qs{c} = q[qa + {c}u];
+        let gs{c} = d_o[da + {c}u];
+        // end unroll
+        let sts = stats[stat_index(b, h, row)];
+        // unroll jj < TK
+        let st{jj} = subgroupBroadcast(sts, {jj}u);
+        var s{jj} = 0.0;
+        var dp{jj} = 0.0;
+        // unroll c < HD4
+        let q{jj}_{c} = subgroupBroadcast(qs{c}, {jj}u);
+        let g{jj}_{c} = subgroupBroadcast(gs{c}, {jj}u);
+        s{jj} = s{jj} + dot(q{jj}_{c}, k{c});
+        dp{jj} = dp{jj} + dot(g{jj}_{c}, v{c});
+        // end unroll
+        let prob{jj} = select(0.0, exp(s{jj} * p.scale - st{jj}.x), i0 + {jj}u < p.nq);
+        let ds{jj} = prob{jj} * (dp{jj} - st{jj}.y);
+        // unroll c < HD4
+        dv{c} = dv{c} + prob{jj} * g{jj}_{c};
+        dk{c} = dk{c} + ds{jj} * q{jj}_{c};
+        // end unroll
+        // end unroll
+    }
+    // else
     for (var i0 = 0u; i0 < p.nq; i0 = i0 + WG) {
         let n = min(WG, p.nq - i0);
         let row = min(i0 + lid, p.nq - 1u);
@@ -62,6 +95,7 @@ fn main(
         }
         workgroupBarrier();
     }
+    // end if
     if (j >= p.nk) {
         return;
     }

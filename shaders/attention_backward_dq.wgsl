@@ -1,5 +1,5 @@
 // Attention backward, pass 2: each query's gradient, the keys and values streaming through
-// workgroup memory a tile at a time.
+// workgroup memory a tile at a time (with SHARED, through the subgroup's lanes).
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
@@ -16,6 +16,9 @@ var<workgroup> tile_v: array<vec4<f32>, WG * HD4>;
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
+    // if SHARED
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end if
 ) {
     let i = wid.x * WG + lid;
     let h = wid.y;
@@ -29,6 +32,30 @@ fn main(
     var acc{c} = vec4<f32>(0.0);
     // end unroll
     let st = stats[stat_index(b, h, row)];
+    // if SHARED
+    for (var j0 = 0u; j0 < p.nk; j0 = j0 + TK) {
+        let key = min(j0 + lane, p.nk - 1u);
+        let ka = at(p.k, b, key, h);
+        let va = at(p.v, b, key, h);
+        // unroll c < HD4
+        let ks{c} = k[ka + {c}u];
+        let vs{c} = v[va + {c}u];
+        // end unroll
+        // unroll jj < TK
+        var s{jj} = 0.0;
+        var dp{jj} = 0.0;
+        // unroll c < HD4
+        let k{jj}_{c} = subgroupBroadcast(ks{c}, {jj}u);
+        s{jj} = s{jj} + dot(q{c}, k{jj}_{c});
+        dp{jj} = dp{jj} + dot(g{c}, subgroupBroadcast(vs{c}, {jj}u));
+        // end unroll
+        let ds{jj} = select(0.0, exp(s{jj} * p.scale - st.x) * (dp{jj} - st.y), j0 + {jj}u < p.nk);
+        // unroll c < HD4
+        acc{c} = acc{c} + ds{jj} * k{jj}_{c};
+        // end unroll
+        // end unroll
+    }
+    // else
     for (var j0 = 0u; j0 < p.nk; j0 = j0 + WG) {
         let n = min(WG, p.nk - j0);
         let key = min(j0 + lid, p.nk - 1u);
@@ -55,6 +82,7 @@ fn main(
         }
         workgroupBarrier();
     }
+    // end if
     if (i >= p.nq) {
         return;
     }

@@ -1,6 +1,6 @@
 // Attention backward, pass 1: each query's log-sum-exp of its scaled scores and D = dO . O.
 // The keys stream through workgroup memory a tile at a time, every invocation of the
-// workgroup reading each key once from there.
+// workgroup reading each key once from there; with SHARED, through the subgroup's lanes.
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
@@ -15,6 +15,9 @@ var<workgroup> tile_k: array<vec4<f32>, WG * HD4>;
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
+    // if SHARED
+    @builtin(subgroup_invocation_id) lane: u32,
+    // end if
 ) {
     let i = wid.x * WG + lid;
     let h = wid.y;
@@ -26,6 +29,28 @@ fn main(
     // end unroll
     var m = NEG_BIG;
     var l = 0.0;
+    // if SHARED
+    for (var j0 = 0u; j0 < p.nk; j0 = j0 + TK) {
+        let ka = at(p.k, b, min(j0 + lane, p.nk - 1u), h);
+        // unroll c < HD4
+        let ks{c} = k[ka + {c}u];
+        // end unroll
+        var mx = m;
+        // unroll jj < TK
+        var s{jj} = 0.0;
+        // unroll c < HD4
+        s{jj} = s{jj} + dot(q{c}, subgroupBroadcast(ks{c}, {jj}u));
+        // end unroll
+        s{jj} = select(NEG_BIG, s{jj} * p.scale, j0 + {jj}u < p.nk);
+        mx = max(mx, s{jj});
+        // end unroll
+        l = l * exp(m - mx);
+        // unroll jj < TK
+        l = l + exp(s{jj} - mx);
+        // end unroll
+        m = mx;
+    }
+    // else
     for (var j0 = 0u; j0 < p.nk; j0 = j0 + WG) {
         let n = min(WG, p.nk - j0);
         let ka = at(p.k, b, min(j0 + lid, p.nk - 1u), h);
@@ -52,6 +77,7 @@ fn main(
         }
         workgroupBarrier();
     }
+    // end if
     if (i >= p.nq) {
         return;
     }

@@ -4,7 +4,9 @@
 
 use dsup_wgpu::kernels::attention::{AttentionBackward, AttentionBackwardIo, View};
 
-use crate::common::{assert_close, engine, Rng};
+use dsup_wgpu::Engine;
+
+use crate::common::{assert_close, both_engines, engine, Rng};
 
 /// Element (b, r, h, c) of a view.
 fn at(v: View, b: usize, r: usize, h: usize, hd: usize, c: usize) -> usize {
@@ -74,9 +76,16 @@ fn f32s(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
 
+/// Both streaming variants: the lanes' broadcasts (llvmpipe's tuning) and workgroup tiles (a
+/// GPU's), on the same shapes.
 #[test]
 fn packed_operands_any_lengths() {
-    let e = engine();
+    for e in both_engines() {
+        packed_operands_on(e);
+    }
+}
+
+fn packed_operands_on(e: &Engine) {
     let mut rng = Rng::new(31);
     // (nq, nk, heads, head_dim, batch, score scale): one key, ragged lengths, the decoders'
     // 8 heads of 32, ViT-L's heads of 64, peaked softmaxes.
@@ -125,7 +134,10 @@ fn packed_operands_any_lengths() {
         };
         let passes = a.build(e, io).unwrap();
         e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
-        let what = format!("attention backward {batch}x{heads}x{nq}x{nk}x{hd}");
+        let what = format!(
+            "attention backward {batch}x{heads}x{nq}x{nk}x{hd} ({:?})",
+            e.tuning().class
+        );
         let tol = 2e-5 * spread * spread;
         assert_close(
             &format!("{what} dQ"),

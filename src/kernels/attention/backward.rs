@@ -1,7 +1,8 @@
 //! Attention's backward beside its forward, flash-style: three passes that recompute the
 //! scores from Q and K instead of storing the Nq x Nk probabilities (8192 x 8192 per head in
 //! the stage-1 decoder). The first finds each query's log-sum-exp and `dO . O`, the second
-//! streams the keys for dQ, the third streams the queries for dK and dV.
+//! streams the keys for dQ, the third streams the queries for dK and dV; the streamed rows go
+//! through workgroup memory (GPUs) or, on llvmpipe with subgroups, through the lanes.
 
 use super::View;
 use crate::error::Result;
@@ -242,10 +243,17 @@ impl AttentionBackward {
             ])
         };
         let flops = (batch * heads * nq * nk * hd) as f64;
+        // llvmpipe with subgroups: the rows stream through the subgroup's lanes instead of
+        // workgroup memory, a subgroup's worth per step.
+        let lanes = engine.tuning().subgroup_operands;
+        let mut spec = Spec::new().with("HD4", hd4).with("WG", wg as u32);
+        if lanes > 0 && (wg as u32).is_multiple_of(lanes) {
+            spec = spec.with("SHARED", true).with("TK", lanes);
+        }
         let pass = |kernel: &'static Kernel, tensors: &[&GpuTensor], rows, flops| {
             engine.dispatch(DispatchDesc {
                 kernel,
-                spec: Spec::new().with("HD4", hd4).with("WG", wg as u32),
+                spec: spec.clone(),
                 params: bytemuck::bytes_of(&p),
                 tensors,
                 groups: grid(rows)?,
