@@ -1,6 +1,6 @@
 //! Full-size training steps of DriveSuprim R34 on the engine's kernels, timed.
 //!
-//!     cargo run --release --example train_step -- [--batch B] [--steps N] [--size WxH] [--vocab N] [--profile]
+//!     cargo run --release --example train_step -- [--batch B] [--steps N] [--size WxH] [--vocab N] [--profile] [--no-photometric]
 //!
 //! A fresh model (timm's initialisation for the backbone, PyTorch's module defaults for the
 //! head, seed 0, a random vocabulary) and random inputs: the teacher's forward, the student's
@@ -85,6 +85,9 @@ fn main() -> anyhow::Result<()> {
     let mut times = Vec::new();
     for step in 1..=steps as u64 {
         let t = Instant::now();
+        if trainer.config().photometric {
+            trainer.draw_photometric(&engine, 0, step)?;
+        }
         let terms = trainer.step(&engine, step, 0.0)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         println!(

@@ -1,6 +1,7 @@
 //! `dsup-wgpu train` end to end on a data folder made here (five PNG cameras, ego status,
 //! ground truth, labels and three rotations per sample), with the step fixture's small R34
-//! student and teacher as weight files without metadata:
+//! student and teacher as weight files without metadata (the image size given, or implied by
+//! the image tokens):
 //! - `--dump-step` gives the loss terms and gradients of the library's trainer fed with an
 //!   independent CPU cut of each view (the panorama window and OpenCV's resize), the data's
 //!   labels and the rotated ground truths; the teacher after the step is the EMA of the
@@ -207,15 +208,8 @@ fn relative(got: &[f32], want: &[f32]) -> f64 {
 }
 
 fn train(args: &[&str]) -> std::process::Output {
-    let mut all = vec![
-        "train",
-        "--image-size",
-        "128x64",
-        "--topk",
-        "16",
-        "--batch",
-        "2",
-    ];
+    // No image size: the files' 8 image tokens imply 128x64 (a 2:1 grid of 2x4).
+    let mut all = vec!["train", "--topk", "16", "--batch", "2"];
     all.extend_from_slice(args);
     dsup(&all)
 }
@@ -250,6 +244,8 @@ fn train_dumps_the_step_of_the_library_trainer_on_the_data_folder() {
         "--lr",
         "7.5e-5",
         "--no-photometric",
+        "--image-size",
+        "128x64",
         "--dump-step",
         &s(&dump),
     ]);

@@ -8,12 +8,14 @@ use anyhow::{bail, Context};
 use clap::Args;
 use dsup_wgpu::io::npy;
 use dsup_wgpu::kernels::optim::AdamConfig;
+use dsup_wgpu::model::config::ModelConfig;
 use dsup_wgpu::model::weights::WeightFile;
 use dsup_wgpu::train::checkpoint::{self, RunState, STUDENT_FILE};
 use dsup_wgpu::train::config::{fresh, from_weights};
 use dsup_wgpu::train::data::validate;
 use dsup_wgpu::train::feed::{read_sample, HostSample, StepFeed};
 use dsup_wgpu::train::init::{initial_values, InitRng};
+use dsup_wgpu::train::resnet::ResNetSpec;
 use dsup_wgpu::train::schedule::Schedule;
 use dsup_wgpu::train::step::{TrainConfig, Trainer, VIEWS};
 use dsup_wgpu::{Engine, Size};
@@ -58,8 +60,8 @@ pub struct TrainArgs {
     /// Skip the student's colour jitter, greyscale, blur and solarize.
     #[arg(long)]
     no_photometric: bool,
-    /// After the first step, write its loss terms and every trained parameter's gradient
-    /// (`loss.*`, `grad.<official name>`, f32) to FILE.
+    /// After the first step this command runs (step 1 of a new run), write its loss terms and
+    /// every trained parameter's gradient (`loss.*`, `grad.<official name>`, f32) to FILE.
     #[arg(long, value_name = "FILE.safetensors")]
     dump_step: Option<PathBuf>,
     /// Save a checkpoint every N steps (and always after the last).
@@ -88,21 +90,72 @@ pub struct TrainArgs {
     device: DeviceArgs,
 }
 
-/// What a checkpoint keeps of the run beyond its buffers; a resumed run must agree.
-fn run_state(a: &TrainArgs, step: u64, samples: usize, schedule: &Schedule) -> RunState {
+/// What a checkpoint keeps of the run beyond its buffers; a resumed run must agree on all of
+/// it but the position.
+fn run_state(a: &TrainArgs, step: u64, cfg: &TrainConfig, schedule: &Schedule) -> RunState {
     RunState {
         step,
         extra: serde_json::json!({
             "epoch": schedule.epoch(step + 1),
-            "samples": samples,
+            "samples": schedule.samples,
             "batch": a.batch,
             "start_epoch": a.start_epoch,
             "seed": a.seed,
-            "lr": a.lr,
+            // As text: the shortest form that reads back to the same bits.
+            "lr": a.lr.to_string(),
             "photometric": !a.no_photometric,
+            "image_size": cfg.model.image_size().to_string(),
+            "top_k": cfg.model.top_k,
             "next_samples": schedule.batch_of(step + 1),
         }),
     }
+}
+
+/// The settings a resumed run must share with the run it continues.
+const RESUMED_KEYS: [&str; 8] = [
+    "samples",
+    "batch",
+    "start_epoch",
+    "seed",
+    "lr",
+    "photometric",
+    "image_size",
+    "top_k",
+];
+
+/// The model to train: the run's own (its current checkpoint's student) when resuming, else
+/// the starting weights, else a fresh model's description; with the file the weights come from.
+fn model_of(
+    a: &TrainArgs,
+    out: &std::path::Path,
+) -> anyhow::Result<(ModelConfig, ResNetSpec, Option<WeightFile>)> {
+    let start = match &a.resume {
+        Some(_) => Some(checkpoint::current_folder(out)?.join(STUDENT_FILE)),
+        None => a.student.clone(),
+    };
+    if let Some(path) = start {
+        let wf = WeightFile::open(&path)?;
+        let (model, resnet) = from_weights(&wf, a.image_size, a.topk).with_context(|| {
+            format!(
+                "the model of {} (--image-size and --topk set what the file does not)",
+                path.display()
+            )
+        })?;
+        return Ok((model, resnet, Some(wf)));
+    }
+    let vocab = a.vocab.as_ref().context(
+        "a fresh model needs its trajectory vocabulary: --vocab VOCAB.npy (or start from --student S.safetensors)",
+    )?;
+    let text = match &a.model_config {
+        Some(p) => Some(
+            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let (shape, _) = npy::read_f32(vocab)?;
+    let (model, resnet) = fresh(text.as_deref(), &shape, a.image_size, a.topk)
+        .with_context(|| format!("the fresh model of {}", vocab.display()))?;
+    Ok((model, resnet, None))
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
@@ -125,51 +178,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
     if a.checkpoint_every == 0 {
         bail!("--checkpoint-every must be at least 1");
     }
-    // The configuration: the run's own student when resuming, else the starting weights, else
-    // the fresh model's description.
-    let start = a
-        .resume
-        .as_ref()
-        .map(|r| r.join(STUDENT_FILE))
-        .or(a.student.clone());
-    let (model, resnet, student) = match &start {
-        Some(path) => {
-            let wf = WeightFile::open(path)?;
-            let (model, resnet) = from_weights(&wf, a.image_size, a.topk).with_context(|| {
-                format!(
-                    "the model of {} (--image-size and --topk set what the file does not)",
-                    path.display()
-                )
-            })?;
-            (model, resnet, Some(wf))
-        }
-        None => {
-            let vocab = a
-                .vocab
-                .as_ref()
-                .context("a fresh model needs its trajectory vocabulary: --vocab VOCAB.npy (or start from --student S.safetensors)")?;
-            let text = match &a.model_config {
-                Some(p) => Some(
-                    std::fs::read_to_string(p)
-                        .with_context(|| format!("cannot read {}", p.display()))?,
-                ),
-                None => None,
-            };
-            let (shape, _) = npy::read_f32(vocab)?;
-            let (mut model, resnet) = fresh(text.as_deref(), &shape, a.image_size)
-                .with_context(|| format!("the fresh model of {}", vocab.display()))?;
-            if let Some(k) = a.topk {
-                if k == 0 || k > model.vocab_size {
-                    bail!(
-                        "--topk {k}: must be 1 to the vocabulary's {}",
-                        model.vocab_size
-                    );
-                }
-                model.top_k = k;
-            }
-            (model, resnet, None)
-        }
-    };
+    let (model, resnet, student) = model_of(&a, &out)?;
     let samples = validate(&a.data, model.vocab_size, VIEWS - 1)?;
     let schedule = Schedule::new(samples.len(), a.batch, a.start_epoch, a.seed)?;
     super::prepare_folder(&out)?;
@@ -186,15 +195,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let trainer = Trainer::new(&engine, cfg)?;
     let done = if a.resume.is_some() {
         let state = checkpoint::load(&engine, &trainer, &out)?;
-        let want = run_state(&a, state.step, samples.len(), &schedule);
-        for key in [
-            "samples",
-            "batch",
-            "start_epoch",
-            "seed",
-            "lr",
-            "photometric",
-        ] {
+        let want = run_state(&a, state.step, trainer.config(), &schedule);
+        for key in RESUMED_KEYS {
             if state.extra.get(key) != want.extra.get(key) {
                 bail!(
                     "the run in {} has {key} {}, this command {}: resume with the run's own settings",
@@ -217,82 +219,152 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         );
         return Ok(ExitCode::SUCCESS);
     }
-    let mut feed = StepFeed::new(&engine, &trainer)?;
-    let mut report = Report::open(&out, done, a.steps, schedule.steps_per_epoch(), a.batch)?;
-    let n = trainer.config().model.vocab_size;
-    let read = |step: u64| -> anyhow::Result<Vec<HostSample>> {
-        schedule
-            .batch_of(step)
-            .into_iter()
-            .map(|i| read_sample(&samples[i], n).map_err(anyhow::Error::from))
-            .collect()
+    if signal.is_set() {
+        eprintln!(
+            "{}: stopped before the first step",
+            signal.received().unwrap_or("signal")
+        );
+        return Ok(ExitCode::from(signal.exit_code()));
+    }
+    let run = Run {
+        a: &a,
+        out: &out,
+        engine: &engine,
+        trainer: &trainer,
+        schedule: &schedule,
+        samples: &samples,
+        signal: &signal,
     };
-    let mut saved = done;
-    let result = std::thread::scope(|s| -> anyhow::Result<()> {
-        // The next step's samples decode while this one runs.
-        let mut next = Some(s.spawn(move || read(done + 1)));
-        for step in done + 1..=a.steps {
-            let batch = next
-                .take()
-                .context("no batch read")?
-                .join()
-                .map_err(|_| anyhow::anyhow!("the sample reader panicked"))??;
-            if step < a.steps {
-                next = Some(s.spawn(move || read(step + 1)));
-            }
-            feed.write(&engine, &trainer, &batch)?;
-            if !a.no_photometric {
-                trainer.draw_photometric(&engine, a.seed, step)?;
-            }
-            let momentum = schedule.momentum(step, true);
-            let terms = if a.profile && step == a.steps {
-                let (terms, timings) = trainer.step_profiled(&engine, step, momentum)?;
-                let kernels = dsup_wgpu::gpu::group_by_stage(&timings, 1);
-                eprintln!(
-                    "\nstep {step}, every dispatch timed on {}:\n{}",
-                    engine.adapter_description(),
-                    dsup_wgpu::gpu::format_table(&kernels, None)
-                );
-                terms
-            } else {
-                trainer.step(&engine, step, momentum)?
-            };
-            if !terms.total.is_finite() {
-                bail!(
-                    "step {step}: the loss is {} ({terms:?}); the run stops, its last checkpoint (step {saved}) is left as it was",
-                    terms.total
-                );
-            }
-            if step == done + 1 {
-                if let Some(path) = &a.dump_step {
-                    dump_step(&engine, &trainer, &terms, path)?;
-                }
-            }
-            report.step(step, schedule.epoch(step), &terms)?;
-            let stop = signal.is_set();
-            if step % a.checkpoint_every == 0 || step == a.steps || stop {
-                let state = run_state(&a, step, samples.len(), &schedule);
-                checkpoint::save(&engine, &trainer, &out, &state)?;
-                saved = step;
-            }
-            if stop {
-                eprintln!(
-                    "\n{}: stopped after step {step}, saved; continue with --resume {}",
-                    signal.received().unwrap_or("signal"),
-                    out.display()
-                );
-                break;
-            }
-        }
-        Ok(())
-    });
-    report.finish()?;
+    let mut report = Report::open(&out, done, a.steps, schedule.steps_per_epoch(), a.batch)?;
+    let result = run.steps(done, &mut report);
+    // The training's own error comes first; the curve's, if any, after it.
+    let drawn = report.finish();
     result?;
+    drawn?;
     Ok(if signal.is_set() {
         ExitCode::from(signal.exit_code())
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// A run's steps with what they read.
+struct Run<'a> {
+    a: &'a TrainArgs,
+    out: &'a std::path::Path,
+    engine: &'a Engine,
+    trainer: &'a Trainer,
+    schedule: &'a Schedule,
+    samples: &'a [dsup_wgpu::train::data::Sample],
+    signal: &'a Signal,
+}
+
+impl Run<'_> {
+    fn save(&self, step: u64) -> anyhow::Result<()> {
+        let state = run_state(self.a, step, self.trainer.config(), self.schedule);
+        checkpoint::save(self.engine, self.trainer, self.out, &state)?;
+        Ok(())
+    }
+
+    fn read(&self, step: u64) -> anyhow::Result<Vec<HostSample>> {
+        let n = self.trainer.config().model.vocab_size;
+        self.schedule
+            .batch_of(step)
+            .into_iter()
+            .map(|i| read_sample(&self.samples[i], n).map_err(anyhow::Error::from))
+            .collect()
+    }
+
+    /// Steps `done + 1 ..= --steps`. A sample that cannot be read stops the run after saving
+    /// the steps finished since the last checkpoint; a non-finite loss stops it without saving.
+    fn steps(&self, done: u64, report: &mut Report) -> anyhow::Result<()> {
+        let (a, engine, trainer) = (self.a, self.engine, self.trainer);
+        let mut feed = StepFeed::new(engine, trainer)?;
+        let mut saved = done;
+        std::thread::scope(|s| -> anyhow::Result<()> {
+            // The next step's samples decode while this one runs.
+            let mut next = Some(s.spawn(move || self.read(done + 1)));
+            for step in done + 1..=a.steps {
+                let batch = next
+                    .take()
+                    .context("no batch read")?
+                    .join()
+                    .map_err(|_| anyhow::anyhow!("the sample reader panicked"))
+                    .and_then(|b| b)
+                    .and_then(|batch| {
+                        feed.write(engine, trainer, &batch)?;
+                        Ok(batch)
+                    });
+                if let Err(e) = batch {
+                    // The step before is whole: keep it.
+                    if step - 1 > saved {
+                        self.save(step - 1)?;
+                        return Err(e.context(format!(
+                            "step {step}: the run stops; steps to {} are saved, continue with --resume {} once the data is fixed",
+                            step - 1,
+                            self.out.display()
+                        )));
+                    }
+                    return Err(e.context(format!("step {step}: the run stops")));
+                }
+                if step < a.steps {
+                    next = Some(s.spawn(move || self.read(step + 1)));
+                }
+                if !a.no_photometric {
+                    trainer.draw_photometric(engine, a.seed, step)?;
+                }
+                let terms = self.one_step(step)?;
+                if step == done + 1 {
+                    if let Some(path) = &a.dump_step {
+                        dump_step(engine, trainer, &terms, path)?;
+                    }
+                }
+                if !terms.total.is_finite() {
+                    let kept = if saved == 0 {
+                        "no checkpoint was saved yet".to_string()
+                    } else {
+                        format!("its last checkpoint (step {saved}) is left as it was")
+                    };
+                    bail!(
+                        "step {step}: the loss is {} ({terms:?}); the run stops, {kept}",
+                        terms.total
+                    );
+                }
+                report.step(step, self.schedule.epoch(step), &terms)?;
+                let stop = self.signal.is_set();
+                if step % a.checkpoint_every == 0 || step == a.steps || stop {
+                    self.save(step)?;
+                    saved = step;
+                }
+                if stop && step < a.steps {
+                    eprintln!(
+                        "\n{}: stopped after step {step}, saved; continue with --resume {}",
+                        self.signal.received().unwrap_or("signal"),
+                        self.out.display()
+                    );
+                    break;
+                }
+            }
+            Ok(())
+        })
+    }
+
+    /// One step, timed dispatch by dispatch when it is the last and --profile asks.
+    fn one_step(&self, step: u64) -> anyhow::Result<dsup_wgpu::train::step::LossTerms> {
+        let (engine, trainer) = (self.engine, self.trainer);
+        let momentum = self.schedule.momentum(step, true);
+        if !(self.a.profile && step == self.a.steps) {
+            return Ok(trainer.step(engine, step, momentum)?);
+        }
+        let (terms, timings) = trainer.step_profiled(engine, step, momentum)?;
+        let kernels = dsup_wgpu::gpu::group_by_stage(&timings, 1);
+        eprintln!(
+            "\nstep {step}, every dispatch timed on {}:\n{}",
+            engine.adapter_description(),
+            dsup_wgpu::gpu::format_table(&kernels, None)
+        );
+        Ok(terms)
+    }
 }
 
 /// The student and teacher of a new run: the given files, else fresh models (the teacher its

@@ -38,6 +38,7 @@ pub struct Report {
     terminal: bool,
     started: Instant,
     first: u64,
+    ran: u64,
     steps: u64,
     steps_per_epoch: u64,
     batch: usize,
@@ -89,6 +90,7 @@ impl Report {
             terminal: std::io::stderr().is_terminal(),
             started: Instant::now(),
             first: done,
+            ran: 0,
             steps,
             steps_per_epoch,
             batch,
@@ -105,7 +107,8 @@ impl Report {
         line["seconds"] = serde_json::json!((secs * 1e3).round() / 1e3);
         writeln!(self.log, "{line}").context("cannot write the training log")?;
         self.history.push((step, as_row(t)));
-        let ran = (step - self.first) as f64;
+        self.ran += 1;
+        let ran = self.ran as f64;
         let rate = ran * self.batch as f64 / secs.max(1e-9);
         let left = (self.steps - step) as f64 * secs / ran.max(1.0);
         let text = format!(
@@ -147,7 +150,7 @@ impl Report {
         super::save_png(&img, &self.dir.join(CURVE_FILE))?;
         eprintln!(
             "{} steps in {:.1} s; log {}, curve {}",
-            self.history.len() as u64 - self.first.min(self.history.len() as u64),
+            self.ran,
             self.started.elapsed().as_secs_f64(),
             self.dir.join(LOG_FILE).display(),
             self.dir.join(CURVE_FILE).display()
@@ -172,7 +175,7 @@ pub fn dump_step(
     let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = curve::SERIES
         .iter()
         .zip(as_row(terms))
-        .map(|((name, _), v)| (format!("loss.{name}"), Vec::new(), vec![v]))
+        .map(|((name, _), v)| (format!("loss.{name}"), vec![1], vec![v]))
         .collect();
     for (e, v) in trainer.download(engine, &trainer.grads)? {
         if e.group.is_trained() {

@@ -12,7 +12,6 @@ use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::uniform::{uniform, UniformLayout};
 use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
-use crate::train::init::InitRng;
 
 pub(crate) const MEAN: Kernel = Kernel {
     name: "photometric_mean",
@@ -105,21 +104,21 @@ impl PhotoDraw {
         solarize: false,
     };
 
-    /// A draw with the official probabilities: the original view's (blur 0.9, solarize 0.2)
-    /// or a rotated view's (blur 0.5, no solarize).
-    pub fn sample(rng: &mut InitRng, original: bool) -> Self {
-        let jitter = rng.unit() < 0.8;
+    /// A draw with the official probabilities, from `unit` (uniform in [0, 1)): the original
+    /// view's (blur 0.9, solarize 0.2) or a rotated view's (blur 0.5, no solarize).
+    pub fn sample(mut unit: impl FnMut() -> f64, original: bool) -> Self {
+        let jitter = unit() < 0.8;
         let mut order = [0u32, 1, 2, 3];
         for i in (1..4).rev() {
-            let j = ((rng.unit() * (i + 1) as f64) as usize).min(i);
+            let j = ((unit() * (i + 1) as f64) as usize).min(i);
             order.swap(i, j);
         }
         let ranges = [(0.6, 1.4), (0.6, 1.4), (0.8, 1.2), (-0.1, 0.1)];
-        let factors = ranges.map(|(lo, hi): (f64, f64)| (lo + (hi - lo) * rng.unit()) as f32);
-        let grey = rng.unit() < 0.2;
-        let blur = rng.unit() < if original { 0.9 } else { 0.5 };
-        let sigma = (0.1 + 1.9 * rng.unit()) as f32;
-        let solarize = original && rng.unit() < 0.2;
+        let factors = ranges.map(|(lo, hi): (f64, f64)| (lo + (hi - lo) * unit()) as f32);
+        let grey = unit() < 0.2;
+        let blur = unit() < if original { 0.9 } else { 0.5 };
+        let sigma = (0.1 + 1.9 * unit()) as f32;
+        let solarize = original && unit() < 0.2;
         Self {
             jitter,
             order,

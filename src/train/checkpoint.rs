@@ -125,7 +125,7 @@ fn remove_old_checkpoints(checkpoints: &Path, newest: u64) -> Result<()> {
 }
 
 /// The current checkpoint folder of the run in `dir`, from its `checkpoint.json`.
-fn current_folder(dir: &Path) -> Result<PathBuf> {
+pub fn current_folder(dir: &Path) -> Result<PathBuf> {
     let path = dir.join(POINTER_FILE);
     let bytes = read_regular(&path, 1 << 16)?;
     let v: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| Error::File {

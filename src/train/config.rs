@@ -4,6 +4,7 @@
 //! pool trains).
 
 use crate::error::{Error, Result};
+use crate::kernels::topk::MAX_K;
 use crate::model::config::{resolve_config, BackboneKind, ModelConfig, Overrides};
 use crate::model::weights::WeightFile;
 use crate::train::resnet::{ResNetSpec, PREFIX};
@@ -12,9 +13,9 @@ use crate::Size;
 /// The backbone's overall stride: the feature grid is the image's size over this.
 pub const FEATURE_STRIDE: usize = 32;
 
-/// The model and backbone of a weight file (official names), with `image_size` (or the file's
-/// image size) and the anchor grid set to that image's feature grid, and `top_k` (or the
-/// file's) candidates refined.
+/// The model and backbone of a weight file (official names), with `image_size` (else the file's
+/// image size, else the one its image tokens imply: [`image_for_tokens`]) and the anchor grid
+/// set to that image's feature grid, and `top_k` (or the file's) candidates refined.
 pub fn from_weights(
     wf: &WeightFile,
     image_size: Option<Size>,
@@ -25,15 +26,20 @@ pub fn from_weights(
         detail,
     };
     let kv = wf.shape("_keyval_embedding.weight")?;
+    let tokens = kv.first().copied().unwrap_or(0);
     let image = match image_size {
         Some(size) => size,
-        None => configured_image(wf)?.unwrap_or_else(|| {
-            let default = ModelConfig::for_backbone(BackboneKind::ResNet34);
-            default.image_size()
-        }),
+        None => match configured_image(wf)? {
+            Some(size) => size,
+            None => image_for_tokens(tokens).ok_or_else(|| {
+                bad(format!(
+                    "no image size in the file's dsup_config, and its {tokens} image tokens make no grid of 4:1, 2:1 or 1:1; give the model's image size (--image-size WxH)"
+                ))
+            })?,
+        },
     };
     let grid = Size::new(image.width / FEATURE_STRIDE, image.height / FEATURE_STRIDE);
-    if grid.pixels() != kv.first().copied().unwrap_or(0) {
+    if grid.pixels() != tokens {
         return Err(bad(format!(
             "a {image} image gives a {grid} feature grid ({} tokens), but _keyval_embedding.weight has shape {kv:?}; give the image size the model was made for (--image-size WxH)",
             grid.pixels()
@@ -53,6 +59,17 @@ pub fn from_weights(
         )));
     }
     Ok((model, resnet_spec(wf)?))
+}
+
+/// The image size of a model with `tokens` image tokens whose file does not say: the
+/// feature grid with four times as many columns as rows (the official 2048x512's 16x64), else
+/// twice, else square, at the backbone's stride.
+pub fn image_for_tokens(tokens: usize) -> Option<Size> {
+    [4, 2, 1].into_iter().find_map(|aspect| {
+        let rows = (tokens / aspect).isqrt();
+        (rows > 0 && rows * rows * aspect == tokens)
+            .then(|| Size::new(rows * aspect * FEATURE_STRIDE, rows * FEATURE_STRIDE))
+    })
 }
 
 /// The image size a file's `dsup_config` names, if it names one.
@@ -100,11 +117,13 @@ pub fn resnet_spec(wf: &WeightFile) -> Result<ResNetSpec> {
 
 /// A fresh model's configuration: `json` (the `dsup_config` keys, and `"resnet": {"stem",
 /// "widths", "blocks"}`; default the official ResNet34 DriveSuprim) for the vocabulary of
-/// `vocab_shape` (`[n, poses, 3]`), the anchor grid the image's feature grid.
+/// `vocab_shape` (`[n, poses, 3]`), then `image_size` and `top_k` where given; the anchor grid
+/// is the image's feature grid.
 pub fn fresh(
     json: Option<&str>,
     vocab_shape: &[usize],
     image_size: Option<Size>,
+    top_k: Option<usize>,
 ) -> Result<(ModelConfig, ResNetSpec)> {
     let what = "model configuration";
     let mut map = match json {
@@ -155,6 +174,9 @@ pub fn fresh(
         model.image_height / FEATURE_STRIDE,
         model.image_width / FEATURE_STRIDE,
     );
+    if let Some(k) = top_k {
+        model.top_k = k;
+    }
     let bad = |detail: String| Err(Error::shape(what, detail));
     if model.anchor_rows == 0 || model.anchor_cols == 0 {
         return bad(format!(
@@ -171,9 +193,9 @@ pub fn fresh(
             model.d_model, model.heads
         ));
     }
-    if model.top_k == 0 || model.top_k > model.vocab_size {
+    if model.top_k == 0 || model.top_k > model.vocab_size || model.top_k > MAX_K {
         return bad(format!(
-            "top_k {} of a vocabulary of {}",
+            "top_k {} must be in 1..=min(vocabulary {}, {MAX_K})",
             model.top_k, model.vocab_size
         ));
     }
@@ -181,4 +203,18 @@ pub fn fresh(
         return bad(format!("resnet {resnet:?} has an empty stage"));
     }
     Ok((model, resnet))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_counts_give_the_official_grids() {
+        assert_eq!(image_for_tokens(1024), Some(Size::new(2048, 512)));
+        assert_eq!(image_for_tokens(16), Some(Size::new(256, 64)));
+        assert_eq!(image_for_tokens(8), Some(Size::new(128, 64)));
+        assert_eq!(image_for_tokens(9), Some(Size::new(96, 96)));
+        assert_eq!(image_for_tokens(6), None);
+    }
 }

@@ -19,9 +19,12 @@ const WIDTH: u32 = 960;
 const HEIGHT_PX: u32 = 540;
 const MARGIN: u32 = 60;
 
-/// The curve of `history` (step, the six terms in [`SERIES`] order); non-finite values are
-/// left out.
+/// The curve of `history` (step, the six terms in [`SERIES`] order), drawn in step order;
+/// non-finite values are left out.
 pub fn render(history: &[(u64, [f32; 6])]) -> RgbImage {
+    let mut sorted = history.to_vec();
+    sorted.sort_by_key(|h| h.0);
+    let history = sorted.as_slice();
     let mut img = RgbImage::from_pixel(WIDTH, HEIGHT_PX, Rgb([255, 255, 255]));
     let (x0, y0) = (MARGIN as i64, (HEIGHT_PX - MARGIN) as i64);
     let (x1, y1) = ((WIDTH - 20) as i64, 30i64);
@@ -31,10 +34,13 @@ pub fn render(history: &[(u64, [f32; 6])]) -> RgbImage {
         .filter(|v| v.is_finite())
         .fold(0f32, f32::max)
         .max(1e-6);
-    let (first, last) = match (history.first(), history.last()) {
-        (Some(a), Some(b)) => (a.0, b.0.max(a.0 + 1)),
-        _ => (0, 1),
-    };
+    let first = history.iter().map(|h| h.0).min().unwrap_or(0);
+    let last = history
+        .iter()
+        .map(|h| h.0)
+        .max()
+        .unwrap_or(0)
+        .max(first + 1);
     let grey = [190, 190, 190];
     line(&mut img, (x0, y0), (x1, y0), grey);
     line(&mut img, (x0, y0), (x0, y1), grey);

@@ -425,7 +425,7 @@ impl Trainer {
                     ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)
                     ^ ((v * b + item) as u64 + 1).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
                 let mut rng = InitRng::new(stream);
-                words.extend(PhotoDraw::sample(&mut rng, v == 0).words());
+                words.extend(PhotoDraw::sample(|| rng.unit(), v == 0).words());
             }
         }
         engine.write(&self.inputs.photometric, 0, bytemuck::cast_slice(&words))

@@ -116,7 +116,7 @@ fn draws_follow_the_official_probabilities() {
     let mut rng = InitRng::new(3);
     let (n, mut jitter, mut grey, mut blur_ori, mut solar) = (4000, 0, 0, 0, 0);
     for _ in 0..n {
-        let d = PhotoDraw::sample(&mut rng, true);
+        let d = PhotoDraw::sample(|| rng.unit(), true);
         jitter += usize::from(d.jitter);
         grey += usize::from(d.grey);
         blur_ori += usize::from(d.blur_sigma.is_some());
@@ -137,7 +137,7 @@ fn draws_follow_the_official_probabilities() {
     );
     assert!((rate(solar) - 0.2).abs() < 0.03, "solarize {}", rate(solar));
     let rotated: usize = (0..n)
-        .map(|_| PhotoDraw::sample(&mut rng, false))
+        .map(|_| PhotoDraw::sample(|| rng.unit(), false))
         .map(|d| {
             assert!(!d.solarize);
             usize::from(d.blur_sigma.is_some())
