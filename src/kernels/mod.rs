@@ -49,6 +49,8 @@ pub const ALL: &[&Kernel] = &[
     &conv2d::REPACK,
     &conv2d::DATA_GRAD,
     &conv2d::WEIGHT_GRAD,
+    &conv2d::IM2COL,
+    &conv2d::WEIGHT_SCATTER,
     &gather::KERNEL,
     &gather::BACKWARD,
     &gather::TAKE,

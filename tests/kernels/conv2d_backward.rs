@@ -1,9 +1,11 @@
 //! A convolution's backward kernels against f64 CPU references on awkward shapes (the stem's
 //! 7x7/s2 over three colours stored as four, 3x3 at strides 1 and 2, the 1x1/s2 shortcut, odd
-//! sizes, a walk of more than one dispatch), and the weight repack against the CPU's layout.
+//! sizes, a walk of more than one dispatch; the weight gradient on its direct kernel and as
+//! GEMMs over im2col chunks), and the weight repack against the CPU's layout.
 
 use dsup_wgpu::kernels::conv2d::{
     to_channels_last, Conv2d, ConvDataGrad, ConvIo, ConvRepack, ConvWeightGrad,
+    ConvWeightGradScratch,
 };
 use dsup_wgpu::kernels::matmul::Staging;
 use dsup_wgpu::Size;
@@ -262,9 +264,18 @@ fn input_gradients_match_the_scattered_reference_at_every_stride() {
 fn weight_gradients_match_the_reference_in_pytorch_order() {
     let e = engine();
     let mut rng = Rng::new(63);
-    // The last walks 34 000 output pixels: two dispatches, the second adding to the first.
+    // The last but one walks 34 000 output pixels: two dispatches, the second adding to the
+    // first. The last is two chunks of the GEMM path (7280 pixels of a 576-wide im2col, then
+    // 400, whose last rows are padding).
     let mut cases = shapes();
     cases.push((conv([1, 200, 170], [4, 4], [1, 1, 0]), 4));
+    cases.push((conv([2, 64, 60], [64, 64], [3, 1, 1]), 64));
+    // Shapes large enough for the GEMM path: the stem over three colours stored as four,
+    // 3x3/s2 and the 1x1/s2 shortcut at odd sizes.
+    cases.push((conv([2, 64, 50], [4, 16], [7, 2, 3]), 3));
+    cases.push((conv([1, 45, 37], [16, 24], [3, 2, 1]), 16));
+    cases.push((conv([3, 41, 30], [32, 48], [1, 2, 0]), 32));
+    let mut gemm_cases = 0;
     for (c, wc) in cases {
         let out_len: usize = c.output_shape().iter().product();
         let dy = rng.vec(out_len, -1.0, 1.0);
@@ -284,14 +295,38 @@ fn weight_gradients_match_the_reference_in_pytorch_order() {
         let tx = e.upload_f32("x", &x, &[x.len()]).unwrap();
         let tg = e.upload_f32("grads", &prior, &[prior.len()]).unwrap();
         let pixels = c.batch * c.out_size().pixels();
-        for accumulate in [false, true] {
+        // The direct kernel, then the GEMM path where it takes the shape.
+        for (gemm, accumulate) in [(false, false), (false, true), (true, false), (true, true)] {
             let g = ConvWeightGrad {
                 conv: c,
                 in_c: wc,
                 offset,
                 accumulate,
             };
-            let passes = g.build(e, &tdy, &tx, &tg).unwrap();
+            if gemm && !g.gemm_suits() {
+                continue;
+            }
+            if !accumulate {
+                e.write(&tg, 0, bytemuck::cast_slice(&prior)).unwrap();
+            }
+            let passes = if gemm {
+                gemm_cases += 1;
+                let (cols, transposed, product) = g.scratch_floats();
+                let scratch = |name, n| e.tensor(name, &[n]).unwrap();
+                let (cols, transposed, product) = (
+                    scratch("cols", cols),
+                    scratch("transposed", transposed),
+                    scratch("product", product),
+                );
+                let scratch = ConvWeightGradScratch {
+                    cols: &cols,
+                    transposed: &transposed,
+                    product: &product,
+                };
+                g.build_as_gemm(e, scratch, &tdy, &tx, &tg).unwrap()
+            } else {
+                g.build(e, &tdy, &tx, &tg).unwrap()
+            };
             e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
             let got = e.read_f32(&tg).unwrap();
             let times = if accumulate { 2.0 } else { 1.0 };
@@ -300,14 +335,17 @@ fn weight_gradients_match_the_reference_in_pytorch_order() {
                 expect[offset + i] = (times * v) as f32;
             }
             assert_close(
-                &format!("dw {c:?} accumulate {accumulate}"),
+                &format!("dw {c:?} accumulate {accumulate} gemm {gemm}"),
                 &got,
                 &expect,
-                2e-6 * (pixels as f32).sqrt(),
+                // A sum over many pixels in f32 drifts with their count beyond the
+                // random walk's square root (7680 pixels: 3.0e-4 seen on the direct kernel).
+                (2e-6 * (pixels as f32).sqrt()).max(6e-8 * pixels as f32),
                 1e-5,
             );
         }
     }
+    assert!(gemm_cases >= 8, "{gemm_cases} runs took the GEMM path");
     let t = e.tensor("t", &[4096]).unwrap();
     let err = ConvWeightGrad {
         conv: conv([1, 4, 4], [4, 4], [3, 1, 1]),

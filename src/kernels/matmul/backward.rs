@@ -230,20 +230,7 @@ impl WeightGrad {
             format!("{m} rows: the GEMM path reduces over at most {GEMM_ROWS}")
         })?;
         require_len("weight gradient transposed dY", scratch.transposed, n * m)?;
-        let params = TransposeParams {
-            rows: to_u32(what, m)?,
-            cols: to_u32(what, n)?,
-            stride: to_u32(what, n)?,
-            _pad: 0,
-        };
-        let transpose = engine.dispatch(DispatchDesc {
-            kernel: &TRANSPOSE,
-            spec: Spec::new(),
-            params: bytemuck::bytes_of(&params),
-            tensors: &[dy, scratch.transposed],
-            groups: [groups(what, m, 16)?, groups(what, n, 16)?, 1],
-            flops: 0.0,
-        })?;
+        let transpose = transpose(engine, (dy, scratch.transposed), (m, n, n), 0, m)?;
         let gemm = Matmul::new(n, k, m)
             .b_layout(super::BLayout::RowMajor)
             .b_stride(k)
@@ -268,6 +255,41 @@ impl WeightGrad {
         let work = vec![transpose, gemm, add];
         Ok(work)
     }
+}
+
+/// `out[c * out_rows + r] = src[offset + r * stride + c]` for the `rows` x `cols` block (zero
+/// for `rows <= r < out_rows`): the transpose of a gradient before a weight-gradient GEMM.
+pub(crate) fn transpose(
+    engine: &Engine,
+    (src, out): (&GpuTensor, &GpuTensor),
+    (rows, cols, stride): (usize, usize, usize),
+    offset: usize,
+    out_rows: usize,
+) -> Result<Dispatch> {
+    let what = "transpose";
+    require(rows <= out_rows && cols <= stride, what, || {
+        format!("{rows} rows into {out_rows}, {cols} columns of a {stride}-float row")
+    })?;
+    if rows > 0 {
+        require_len("transpose source", src, offset + (rows - 1) * stride + cols)?;
+    }
+    require_len("transpose output", out, cols * out_rows)?;
+    let params = TransposeParams {
+        rows: to_u32(what, rows)?,
+        cols: to_u32(what, cols)?,
+        stride: to_u32(what, stride)?,
+        offset: to_u32(what, offset)?,
+        out_rows: to_u32(what, out_rows)?,
+        _pad: [0; 3],
+    };
+    engine.dispatch(DispatchDesc {
+        kernel: &TRANSPOSE,
+        spec: Spec::new(),
+        params: bytemuck::bytes_of(&params),
+        tensors: &[src, out],
+        groups: [groups(what, out_rows, 16)?, groups(what, cols, 16)?, 1],
+        flops: 0.0,
+    })
 }
 
 /// `c[n] (+)= sum_m a[m, n]`: a Linear layer's bias gradient from its output gradient.
@@ -394,7 +416,9 @@ uniform! {
         rows: u32,
         cols: u32,
         stride: u32,
-        _pad: u32,
+        offset: u32,
+        out_rows: u32,
+        _pad: [u32; 3],
     }
 }
 

@@ -9,8 +9,8 @@ mod candidates;
 mod kernels;
 mod split;
 mod tiles;
+pub(crate) use backward::{transpose, ADD_INTO, BIAS_GRAD, RELU_BACKWARD, TRANSPOSE, WEIGHT_GRAD};
 pub use backward::{BiasGrad, ReluBackward, WeightGrad, WeightGradScratch, GEMM_ROWS};
-pub(crate) use backward::{ADD_INTO, BIAS_GRAD, RELU_BACKWARD, TRANSPOSE, WEIGHT_GRAD};
 use kernels::{flag, Params};
 pub(crate) use kernels::{
     LINEAR, MATMUL_STAGED, MATMUL_STAGED_PARTIALS, MATMUL_STAGED_SPLIT, MATMUL_TEX,

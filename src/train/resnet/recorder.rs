@@ -7,7 +7,7 @@ use crate::gpu::{Arena, Dispatch, Engine, GpuTensor};
 use crate::kernels::batch_norm::{
     BatchNormBackwardIo, BatchNormForwardIo, BatchNormGrads, BatchNormTrain,
 };
-use crate::kernels::conv2d::{Conv2d, ConvDataGrad, ConvIo, ConvWeightGrad};
+use crate::kernels::conv2d::{Conv2d, ConvDataGrad, ConvIo, ConvWeightGrad, ConvWeightGradScratch};
 use crate::kernels::matmul::ReluBackward;
 use crate::train::blocks::{page, Pages};
 use crate::Size;
@@ -130,20 +130,32 @@ impl<'a> Recorder<'a> {
                 dx: &d_conv,
             },
         )?);
-        self.backward.extend(
-            ConvWeightGrad {
-                conv: t.conv,
-                in_c: u.in_c,
-                offset: u.weight.offset,
-                accumulate: true,
-            }
-            .build(
-                self.engine,
-                &d_conv,
-                &t.input,
-                page(self.pages.grads, u.weight.page)?,
-            )?,
-        );
+        let weight_grad = ConvWeightGrad {
+            conv: t.conv,
+            in_c: u.in_c,
+            offset: u.weight.offset,
+            accumulate: true,
+        };
+        let grads = page(self.pages.grads, u.weight.page)?;
+        // Large gradients run as the forward's GEMM over im2col chunks; the direct kernel
+        // keeps the small ones.
+        let work = if weight_grad.gemm_suits() {
+            let (cols, transposed, product) = weight_grad.scratch_floats();
+            let cols = self.arena.tensor("resnet weight grad im2col", &[cols]);
+            let transposed = self
+                .arena
+                .tensor("resnet weight grad dy columns", &[transposed]);
+            let product = self.arena.tensor("resnet weight grad product", &[product]);
+            let scratch = ConvWeightGradScratch {
+                cols: &cols,
+                transposed: &transposed,
+                product: &product,
+            };
+            weight_grad.build_as_gemm(self.engine, scratch, &d_conv, &t.input, grads)?
+        } else {
+            weight_grad.build(self.engine, &d_conv, &t.input, grads)?
+        };
+        self.backward.extend(work);
         Ok(d_conv)
     }
 
