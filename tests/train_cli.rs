@@ -49,14 +49,28 @@ fn fixture() -> Vec<u8> {
     std::fs::read(common::cli::root().join("tests/fixtures/training/step.safetensors")).unwrap()
 }
 
-/// The fixture's `prefix.*` tensors as a weight file with the official names, no metadata.
+/// The fixture's `prefix.*` tensors as a weight file with the official names, no metadata,
+/// and every BatchNorm's step counter at 7 (int64, as PyTorch saves it).
 fn weights_file(bytes: &[u8], prefix: &str, path: &Path) {
     let st = SafeTensors::deserialize(bytes).unwrap();
-    let views: Vec<(String, TensorView<'_>)> = st
+    let seven = 7i64.to_le_bytes();
+    let mut views: Vec<(String, TensorView<'_>)> = st
         .tensors()
         .into_iter()
         .filter_map(|(name, t)| Some((name.strip_prefix(&format!("{prefix}."))?.to_owned(), t)))
         .collect();
+    let counters: Vec<String> = views
+        .iter()
+        .filter_map(|(n, _)| {
+            Some(format!(
+                "{}.num_batches_tracked",
+                n.strip_suffix(".running_mean")?
+            ))
+        })
+        .collect();
+    for name in counters {
+        views.push((name, TensorView::new(Dtype::I64, vec![], &seven).unwrap()));
+    }
     std::fs::write(
         path,
         safetensors::serialize(views, None::<HashMap<String, String>>).unwrap(),
@@ -359,6 +373,13 @@ fn train_dumps_the_step_of_the_library_trainer_on_the_data_folder() {
         let err = relative(&saved[&entry.name], &want);
         assert!(err <= 1e-6, "teacher {}: {err}", entry.name);
     }
+    // The step counters go on from the starting weights': 7, then four forwards.
+    let saved_bytes = std::fs::read(run.join("student.safetensors")).unwrap();
+    let saved_st = SafeTensors::deserialize(&saved_bytes).unwrap();
+    let counter = saved_st
+        .tensor("_backbone.image_encoder.layer2.0.bn1.num_batches_tracked")
+        .unwrap();
+    assert_eq!(i64::from_le_bytes(counter.data().try_into().unwrap()), 11);
     let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
     let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
     assert_eq!(

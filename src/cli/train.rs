@@ -92,10 +92,17 @@ pub struct TrainArgs {
 
 /// What a checkpoint keeps of the run beyond its buffers; a resumed run must agree on all of
 /// it but the position.
-fn run_state(a: &TrainArgs, step: u64, cfg: &TrainConfig, schedule: &Schedule) -> RunState {
+fn run_state(
+    a: &TrainArgs,
+    step: u64,
+    cfg: &TrainConfig,
+    schedule: &Schedule,
+    tracked_at_start: i64,
+) -> RunState {
     RunState {
         step,
         extra: serde_json::json!({
+            checkpoint::TRACKED_AT_START: tracked_at_start,
             "epoch": schedule.epoch(step + 1),
             "samples": schedule.samples,
             "batch": a.batch,
@@ -193,9 +200,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         photometric: !a.no_photometric,
     };
     let trainer = Trainer::new(&engine, cfg)?;
-    let done = if a.resume.is_some() {
+    let (done, tracked_at_start) = if a.resume.is_some() {
         let state = checkpoint::load(&engine, &trainer, &out)?;
-        let want = run_state(&a, state.step, trainer.config(), &schedule);
+        let want = run_state(&a, state.step, trainer.config(), &schedule, 0);
         for key in RESUMED_KEYS {
             if state.extra.get(key) != want.extra.get(key) {
                 bail!(
@@ -206,10 +213,23 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 );
             }
         }
-        state.step
+        let tracked = state.extra.get(checkpoint::TRACKED_AT_START);
+        (
+            state.step,
+            tracked.and_then(serde_json::Value::as_i64).unwrap_or(0),
+        )
     } else {
         start_values(&engine, &trainer, &a, student.as_ref())?;
-        0
+        // The official counters go on from the starting weights' (4 a step).
+        let tracked = student.as_ref().and_then(|wf| {
+            let mut names = wf.names();
+            names.sort();
+            names
+                .iter()
+                .find(|n| n.ends_with(".num_batches_tracked"))
+                .and_then(|n| wf.int64_scalar(n))
+        });
+        (0, tracked.unwrap_or(0))
     };
     if done >= a.steps {
         eprintln!(
@@ -234,6 +254,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         schedule: &schedule,
         samples: &samples,
         signal: &signal,
+        tracked_at_start,
     };
     let mut report = Report::open(&out, done, a.steps, schedule.steps_per_epoch(), a.batch)?;
     let result = run.steps(done, &mut report);
@@ -257,11 +278,19 @@ struct Run<'a> {
     schedule: &'a Schedule,
     samples: &'a [dsup_wgpu::train::data::Sample],
     signal: &'a Signal,
+    /// The starting weights' BatchNorm step counter.
+    tracked_at_start: i64,
 }
 
 impl Run<'_> {
     fn save(&self, step: u64) -> anyhow::Result<()> {
-        let state = run_state(self.a, step, self.trainer.config(), self.schedule);
+        let state = run_state(
+            self.a,
+            step,
+            self.trainer.config(),
+            self.schedule,
+            self.tracked_at_start,
+        );
         checkpoint::save(self.engine, self.trainer, self.out, &state)?;
         Ok(())
     }

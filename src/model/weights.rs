@@ -171,6 +171,16 @@ impl WeightFile {
             .collect()
     }
 
+    /// The value of `name` when it is an int64 scalar (a BatchNorm's `num_batches_tracked`);
+    /// it is not marked as taken.
+    pub fn int64_scalar(&self, name: &str) -> Option<i64> {
+        let view = self.tensors.tensor(name).ok()?;
+        if view.dtype() != Dtype::I64 || view.shape().iter().product::<usize>() != 1 {
+            return None;
+        }
+        Some(i64::from_le_bytes(view.data().get(..8)?.try_into().ok()?))
+    }
+
     /// Whether the file holds a tensor called `name`; it is not marked as taken.
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.tensor(name).is_ok()

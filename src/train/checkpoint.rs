@@ -46,6 +46,10 @@ pub struct RunState {
     pub extra: serde_json::Value,
 }
 
+/// Key of [`RunState::extra`] holding the starting weights' BatchNorm step counter
+/// (`num_batches_tracked`), which the saved counters continue from (0 when absent).
+pub const TRACKED_AT_START: &str = "batches_tracked_at_start";
+
 /// The file naming the run's current checkpoint folder.
 pub const POINTER_FILE: &str = "checkpoint.json";
 /// The folder of the run's checkpoints, one per saved step.
@@ -68,9 +72,14 @@ pub fn save(engine: &Engine, trainer: &Trainer, dir: &Path, state: &RunState) ->
     meta.insert(STATE_KEY.to_owned(), state.extra.to_string());
     let moments = moments(engine, trainer)?;
     write_atomically(&folder.join(OPTIMIZER_FILE), &serialize(&moments, meta)?)?;
-    // A training-mode forward counts itself in each BatchNorm: four student views a step. The
-    // teacher's copy of the buffers carries the same count.
-    let tracked = (state.step * 4) as i64;
+    // A training-mode forward counts itself in each BatchNorm: four student views a step, on
+    // top of the starting weights' count. The teacher's copy of the buffers carries the same.
+    let start = state
+        .extra
+        .get(TRACKED_AT_START)
+        .and_then(serde_json::Value::as_i64)
+        .unwrap_or(0);
+    let tracked = start + (state.step * 4) as i64;
     // What `infer` needs beyond the tensors (image size, grid, heads, top-k, score weights).
     let config = serde_json::to_string(&trainer.config().model)
         .map_err(|e| Error::shape("checkpoint", e.to_string()))?;
