@@ -9,11 +9,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 use dsup_wgpu::files::write_atomically;
+use dsup_wgpu::train::checkpoint::{serialize, NamedTensor};
 use dsup_wgpu::train::curve;
 use dsup_wgpu::train::step::{LossTerms, Trainer};
 use dsup_wgpu::Engine;
-use safetensors::tensor::TensorView;
-use safetensors::Dtype;
 
 /// Every step's terms, one JSON object per line.
 pub const LOG_FILE: &str = "log.jsonl";
@@ -172,7 +171,7 @@ pub fn dump_step(
     terms: &LossTerms,
     path: &Path,
 ) -> anyhow::Result<()> {
-    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = curve::SERIES
+    let mut tensors: Vec<NamedTensor> = curve::SERIES
         .iter()
         .zip(as_row(terms))
         .map(|((name, _), v)| (format!("loss.{name}"), vec![1], vec![v]))
@@ -182,19 +181,11 @@ pub fn dump_step(
             tensors.push((format!("grad.{}", e.name), e.shape.clone(), v));
         }
     }
-    let views = tensors
-        .iter()
-        .map(|(name, shape, v)| {
-            TensorView::new(Dtype::F32, shape.clone(), bytemuck::cast_slice(v))
-                .map(|t| (name.clone(), t))
-        })
-        .collect::<Result<Vec<_>, _>>()
-        .context("the step's tensors")?;
     let meta = HashMap::from([(
         "dsup_wgpu.dump".to_owned(),
         "the first step's loss terms and gradients".to_owned(),
     )]);
-    let bytes = safetensors::serialize(views, Some(meta)).context("the step's tensors")?;
+    let bytes = serialize(&tensors, meta)?;
     write_atomically(path, &bytes)?;
     Ok(())
 }

@@ -343,3 +343,28 @@ pub fn image_size(path: &Path) -> Result<Size> {
     }
     Err(err("not a JPEG or PNG image".into()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The header-only size of a JPEG and a PNG against what decoding them gives.
+    #[test]
+    fn header_sizes_are_the_decoded_sizes() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+        let jpeg = dir.join("jpeg/cv2_16x16_420.jpg");
+        let camera = dir.join("../../examples/frames/0001/CAM_F0.jpg");
+        let png = dir.join("../../docs/src/images/overlay-0002.png");
+        for path in [jpeg, camera, png] {
+            let decoded = read_rgb(&path).unwrap();
+            assert_eq!(
+                image_size(&path).unwrap(),
+                Size::new(decoded.width, decoded.height),
+                "{}",
+                path.display()
+            );
+        }
+        let not_an_image = dir.join("jpeg/cv2_16x16_420.rgb");
+        assert!(image_size(&not_an_image).is_err());
+    }
+}

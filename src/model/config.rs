@@ -372,28 +372,7 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
     if let Some(s) = overrides.stable_scores {
         cfg.stable_scores = s;
     }
-    // Sizes from the metadata or the caller, bounded (with checked products) before anything
-    // is sized from them.
-    let (w, h) = (cfg.image_width, cfg.image_height);
-    if w > MAX_INPUT_SIDE
-        || h > MAX_INPUT_SIDE
-        || w.checked_mul(h).is_none_or(|p| p > MAX_INPUT_PIXELS)
-    {
-        return Err(bad(format!(
-            "image size {w}x{h} (dsup_config image_width and image_height, or the image size asked for) is beyond the supported {MAX_INPUT_SIDE} pixels a side and {MAX_INPUT_PIXELS} pixels"
-        )));
-    }
-    if cfg
-        .anchor_rows
-        .checked_mul(cfg.anchor_cols)
-        .is_none_or(|t| t == 0 || t > MAX_TOKENS)
-    {
-        return Err(bad(format!(
-            "anchor grid {}x{} must hold 1 to {MAX_TOKENS} tokens (anchor_rows, anchor_cols)",
-            cfg.anchor_rows, cfg.anchor_cols
-        )));
-    }
-    check_values(&cfg).map_err(bad)?;
+    check_config(&cfg).map_err(bad)?;
     if cfg.tokens() != kv[0] {
         return Err(bad(format!(
             "anchor grid {}x{} = {} tokens, but _keyval_embedding.weight has {} rows",
@@ -403,21 +382,51 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
             kv[0]
         )));
     }
+    Ok(cfg)
+}
+
+/// The checks every configuration passes, whether read from a file or described for a fresh
+/// model: sizes bounded (with checked products) before anything is sized from them, the real
+/// values in range, heads that divide the width, a top-k within the vocabulary, decoder layers,
+/// an image size the backbone takes and whole vec4s of poses.
+pub fn check_config(cfg: &ModelConfig) -> std::result::Result<(), String> {
+    // Sizes from the metadata or the caller, bounded (with checked products) before anything
+    // is sized from them.
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    if w > MAX_INPUT_SIDE
+        || h > MAX_INPUT_SIDE
+        || w.checked_mul(h).is_none_or(|p| p > MAX_INPUT_PIXELS)
+    {
+        return Err(format!(
+            "image size {w}x{h} (dsup_config image_width and image_height, or the image size asked for) is beyond the supported {MAX_INPUT_SIDE} pixels a side and {MAX_INPUT_PIXELS} pixels"
+        ));
+    }
+    if cfg
+        .anchor_rows
+        .checked_mul(cfg.anchor_cols)
+        .is_none_or(|t| t == 0 || t > MAX_TOKENS)
+    {
+        return Err(format!(
+            "anchor grid {}x{} must hold 1 to {MAX_TOKENS} tokens (anchor_rows, anchor_cols)",
+            cfg.anchor_rows, cfg.anchor_cols
+        ));
+    }
+    check_values(cfg)?;
     if cfg.heads == 0 || !cfg.d_model.is_multiple_of(cfg.heads) || !cfg.head_dim().is_multiple_of(4)
     {
-        return Err(bad(format!(
+        return Err(format!(
             "d_model {} with {} heads: head_dim must be a multiple of 4",
             cfg.d_model, cfg.heads
-        )));
+        ));
     }
     if cfg.top_k == 0 || cfg.top_k > cfg.vocab_size || cfg.top_k > MAX_K {
-        return Err(bad(format!(
+        return Err(format!(
             "top_k {} must be in 1..=min(vocabulary {}, {MAX_K})",
             cfg.top_k, cfg.vocab_size
-        )));
+        ));
     }
     if cfg.decoder_layers == 0 || cfg.refinement_layers == 0 {
-        return Err(bad("no decoder layers found".into()));
+        return Err("no decoder layers found".into());
     }
     let (w, h) = (cfg.image_width, cfg.image_height);
     let (ok, rule) = match cfg.backbone {
@@ -431,17 +440,14 @@ pub fn resolve_config(wf: &WeightFile, overrides: &Overrides) -> Result<ModelCon
         BackboneKind::Vit => (w >= 16 && h >= 16, "at least 16x16"),
     };
     if !ok {
-        return Err(bad(format!(
+        return Err(format!(
             "image size {} must be {rule} for the {} backbone",
             cfg.image_size(),
             cfg.backbone.title()
-        )));
+        ));
     }
     if !cfg.pose_floats().is_multiple_of(4) {
-        return Err(bad(format!(
-            "{} poses x 3 must be a multiple of 4",
-            cfg.poses
-        )));
+        return Err(format!("{} poses x 3 must be a multiple of 4", cfg.poses));
     }
-    Ok(cfg)
+    Ok(())
 }

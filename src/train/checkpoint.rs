@@ -34,7 +34,7 @@ const CONFIG_KEY: &str = "dsup_config";
 const MAX_FILE_BYTES: u64 = 8 << 30;
 
 /// A tensor to write: its name, shape and floats.
-type NamedTensor = (String, Vec<usize>, Vec<f32>);
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
 
 /// What a run needs beyond the buffers to go on: the steps done, and whatever the caller keeps
 /// (the data order, the epoch), as JSON.
@@ -304,7 +304,8 @@ pub fn weights_bytes(
     sorted_metadata(bytes)
 }
 
-fn serialize(tensors: &[NamedTensor], meta: HashMap<String, String>) -> Result<Vec<u8>> {
+/// A safetensors file of f32 `tensors`, its metadata keys in sorted order.
+pub fn serialize(tensors: &[NamedTensor], meta: HashMap<String, String>) -> Result<Vec<u8>> {
     let views = tensors
         .iter()
         .map(|(name, shape, data)| {

@@ -4,8 +4,7 @@
 //! pool trains).
 
 use crate::error::{Error, Result};
-use crate::kernels::topk::MAX_K;
-use crate::model::config::{resolve_config, BackboneKind, ModelConfig, Overrides};
+use crate::model::config::{check_config, resolve_config, BackboneKind, ModelConfig, Overrides};
 use crate::model::weights::WeightFile;
 use crate::train::resnet::{ResNetSpec, PREFIX};
 use crate::Size;
@@ -177,30 +176,21 @@ pub fn fresh(
     if let Some(k) = top_k {
         model.top_k = k;
     }
-    let bad = |detail: String| Err(Error::shape(what, detail));
     if model.anchor_rows == 0 || model.anchor_cols == 0 {
-        return bad(format!(
-            "a {}x{} image has no {FEATURE_STRIDE}-pixel feature grid",
-            model.image_width, model.image_height
+        return Err(Error::shape(
+            what,
+            format!(
+                "a {}x{} image has no {FEATURE_STRIDE}-pixel feature grid",
+                model.image_width, model.image_height
+            ),
         ));
     }
-    if model.heads == 0
-        || !model.d_model.is_multiple_of(model.heads)
-        || !(model.d_model / model.heads).is_multiple_of(4)
-    {
-        return bad(format!(
-            "d_model {} with {} heads: the head width must be a multiple of 4",
-            model.d_model, model.heads
-        ));
-    }
-    if model.top_k == 0 || model.top_k > model.vocab_size || model.top_k > MAX_K {
-        return bad(format!(
-            "top_k {} must be in 1..=min(vocabulary {}, {MAX_K})",
-            model.top_k, model.vocab_size
-        ));
-    }
+    check_config(&model).map_err(|detail| Error::shape(what, detail))?;
     if resnet.stem == 0 || resnet.widths.contains(&0) || resnet.blocks.contains(&0) {
-        return bad(format!("resnet {resnet:?} has an empty stage"));
+        return Err(Error::shape(
+            what,
+            format!("resnet {resnet:?} has an empty stage"),
+        ));
     }
     Ok((model, resnet))
 }
@@ -216,5 +206,27 @@ mod tests {
         assert_eq!(image_for_tokens(8), Some(Size::new(128, 64)));
         assert_eq!(image_for_tokens(9), Some(Size::new(96, 96)));
         assert_eq!(image_for_tokens(6), None);
+    }
+
+    #[test]
+    fn fresh_models_pass_the_checks_of_a_file() {
+        let vocab = [100, 40, 3];
+        let demo = include_str!("../../tools/demo_model.json");
+        let (model, resnet) = fresh(Some(demo), &[1024, 40, 3], None, None).unwrap();
+        assert_eq!(
+            (model.anchor_rows, model.anchor_cols, model.top_k),
+            (4, 16, 64)
+        );
+        assert_eq!(resnet.widths, [8, 16, 32, 64]);
+        let huge = fresh(Some(r#"{"image_width": 65536}"#), &vocab, None, Some(16));
+        assert!(huge
+            .unwrap_err()
+            .to_string()
+            .contains("beyond the supported"));
+        let eps = fresh(Some(r#"{"layer_norm_eps": -1.0}"#), &vocab, None, Some(16));
+        assert!(eps.unwrap_err().to_string().contains("layer_norm_eps"));
+        let k = fresh(None, &vocab, None, None).unwrap_err().to_string();
+        assert!(k.contains("top_k 256"), "{k}");
+        assert!(fresh(None, &vocab, None, Some(16)).is_ok());
     }
 }

@@ -3,9 +3,7 @@
 //! awkward sizes with flat and saturated pixels), and the identity draw giving its image back
 //! bit for bit beside an augmented one in the same batch.
 
-use dsup_wgpu::kernels::photometric::{
-    PhotoDraw, Photometric, PhotometricIo, DRAW_WORDS, MEAN_CHUNKS,
-};
+use dsup_wgpu::kernels::photometric::{PhotoDraw, Photometric, PhotometricIo, MEAN_CHUNKS};
 use dsup_wgpu::train::init::InitRng;
 use safetensors::SafeTensors;
 
@@ -148,5 +146,4 @@ fn draws_follow_the_official_probabilities() {
         "rotated blur {}",
         rate(rotated)
     );
-    assert_eq!(DRAW_WORDS, PhotoDraw::IDENTITY.words().len());
 }

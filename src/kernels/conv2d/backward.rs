@@ -250,28 +250,11 @@ impl ConvWeightGrad {
         grads: &GpuTensor,
     ) -> Result<Vec<Dispatch>> {
         let what = "conv weight gradient";
+        self.check(what, dy, x, grads)?;
         let c = &self.conv;
-        check_geometry(what, c)?;
-        require(self.in_c > 0 && self.in_c <= c.in_c, what, || {
-            format!(
-                "weight channels {} outside 1..={} stored",
-                self.in_c, c.in_c
-            )
-        })?;
         let out = c.out_size();
         let pixels = c.batch * out.pixels();
-        require_len("conv weight gradient dy", dy, pixels * c.out_c)?;
-        require_len(
-            "conv weight gradient x",
-            x,
-            c.batch * c.input.pixels() * c.in_c,
-        )?;
         let taps = c.kernel * c.kernel;
-        require_len(
-            "conv weight gradient",
-            grads,
-            self.offset + c.out_c * self.in_c * taps,
-        )?;
         let grid = [
             groups(what, taps * c.in_c / 4, WG_X)?,
             groups(what, c.out_c.div_ceil(CHANNELS_PER_INVOCATION), WG_Y)?,
@@ -326,6 +309,30 @@ pub struct ConvWeightGradScratch<'a> {
 }
 
 impl ConvWeightGrad {
+    /// The checks both paths make: the geometry, the weight's channels, the tensors' lengths.
+    fn check(&self, what: &str, dy: &GpuTensor, x: &GpuTensor, grads: &GpuTensor) -> Result<()> {
+        let c = &self.conv;
+        check_geometry(what, c)?;
+        require(self.in_c > 0 && self.in_c <= c.in_c, what, || {
+            format!(
+                "weight channels {} outside 1..={} stored",
+                self.in_c, c.in_c
+            )
+        })?;
+        let pixels = c.batch * c.out_size().pixels();
+        require_len("conv weight gradient dy", dy, pixels * c.out_c)?;
+        require_len(
+            "conv weight gradient x",
+            x,
+            c.batch * c.input.pixels() * c.in_c,
+        )?;
+        require_len(
+            "conv weight gradient",
+            grads,
+            self.offset + c.out_c * self.in_c * c.kernel * c.kernel,
+        )
+    }
+
     /// Output pixels per chunk of the GEMM path: as many as an im2col of [`IM2COL_FLOATS`]
     /// holds, at most the GEMM's inner limit, a whole number of vec4s.
     pub fn gemm_chunk(&self) -> usize {
@@ -367,32 +374,15 @@ impl ConvWeightGrad {
         grads: &GpuTensor,
     ) -> Result<Vec<Dispatch>> {
         let what = "conv weight gradient";
+        self.check(what, dy, x, grads)?;
         let c = &self.conv;
-        check_geometry(what, c)?;
         require(self.gemm_suits(), what, || {
             format!("{c:?} does not suit the GEMM path")
-        })?;
-        require(self.in_c > 0 && self.in_c <= c.in_c, what, || {
-            format!(
-                "weight channels {} outside 1..={} stored",
-                self.in_c, c.in_c
-            )
         })?;
         let out = c.out_size();
         let pixels = c.batch * out.pixels();
         let taps = c.kernel * c.kernel;
         let width = taps * c.in_c;
-        require_len("conv weight gradient dy", dy, pixels * c.out_c)?;
-        require_len(
-            "conv weight gradient x",
-            x,
-            c.batch * c.input.pixels() * c.in_c,
-        )?;
-        require_len(
-            "conv weight gradient",
-            grads,
-            self.offset + c.out_c * self.in_c * taps,
-        )?;
         let (cols_len, transposed_len, product_len) = self.scratch_floats();
         require_len("conv weight gradient im2col", scratch.cols, cols_len)?;
         require_len(
