@@ -1,6 +1,7 @@
 //! Tile sweep for the texture kernels: JIT (first run minus steady) and steady GFLOP/s.
 //!
 //!     cargo run --release --example tile_sweep -- attention [TQxTKxWG,...] [NxHEADSxHEAD_DIM]
+//!     cargo run --release --example tile_sweep -- attention_backward [ROWS,...] [NxHEADSxHEAD_DIM]
 //!     cargo run --release --example tile_sweep -- matmul [MxNxK [TMxTN[xWG_XxWG_Y],...]]
 //!     cargo run --release --example tile_sweep -- conv [HxWxCIxCOxKxS [TMxTN[xWG_XxWG_Y],...]]
 //!     cargo run --release --example tile_sweep -- winograd [HxWxCIxCO [f2|f4]]
@@ -13,7 +14,9 @@
 use std::time::Instant;
 
 use dsup_wgpu::gpu::{encode, Dispatch, Profiler};
-use dsup_wgpu::kernels::attention::{Attention, AttentionIo, AttentionTiles, View};
+use dsup_wgpu::kernels::attention::{
+    Attention, AttentionBackward, AttentionBackwardIo, AttentionIo, AttentionTiles, View,
+};
 use dsup_wgpu::kernels::conv2d::{Conv2d, ConvIo};
 use dsup_wgpu::kernels::matmul::{BLayout, Matmul, MatmulIo, Tiles};
 use dsup_wgpu::kernels::winograd::{
@@ -115,6 +118,50 @@ fn main() -> anyhow::Result<()> {
                 };
                 let disp = a.build(&e, io)?;
                 report(&e, &format!("attention tq{tq} tk{tk} wg{wg}"), &disp)?;
+            }
+        }
+        "attention_backward" => {
+            let shape: Vec<usize> = std::env::args()
+                .nth(3)
+                .map(|s| s.split('x').filter_map(|x| x.parse().ok()).collect())
+                .unwrap_or_else(|| vec![2048, 8, 32]);
+            let [n, heads, hd] = shape[..] else {
+                anyhow::bail!("shape is NxHEADSxHEAD_DIM");
+            };
+            let d = heads * hd;
+            // Self-attention as the decoders run it: Q, K and V packed in one buffer, their
+            // gradients packed the same way.
+            let qkv = filled(&e, n * 3 * d)?;
+            let o = filled(&e, n * d)?;
+            let d_o = filled(&e, n * d)?;
+            let stats = e.tensor("stats", &[2 * heads * n])?;
+            let d_qkv = e.tensor("dqkv", &[n * 3 * d])?;
+            let rule = AttentionBackward::rows_per_invocation(&e, hd);
+            let rows: Vec<usize> = match std::env::args().nth(2) {
+                Some(list) => list.split(',').filter_map(|x| x.parse().ok()).collect(),
+                None => vec![1, 2, 4],
+            };
+            let packed = View::rows(3 * d);
+            let mut a = AttentionBackward::packed(n, n, heads, hd, 1);
+            (a.q, a.k, a.v) = (packed, packed.at(d), packed.at(2 * d));
+            (a.d_q, a.d_k, a.d_v) = (packed, packed.at(d), packed.at(2 * d));
+            for r in rows {
+                let io = AttentionBackwardIo {
+                    q: &qkv,
+                    k: &qkv,
+                    v: &qkv,
+                    o: &o,
+                    d_o: &d_o,
+                    stats: &stats,
+                    d_q: &d_qkv,
+                    d_k: &d_qkv,
+                    d_v: &d_qkv,
+                };
+                let passes = a.build_owning(&e, io, r)?;
+                let mark = if r == rule { " (rule)" } else { "" };
+                for (pass, disp) in ["stats", "dq", "dkdv"].iter().zip(&passes) {
+                    report(&e, &format!("backward {pass} rows {r}{mark}"), disp)?;
+                }
             }
         }
         "matmul" => {

@@ -5,12 +5,13 @@
 //   stats: lse_i = log sum_j exp(s_ij),  D_i = dO_i . O_i,          s_ij = scale * Q_i . K_j
 //   dq:    dQ_i = scale * sum_j P_ij (dO_i . V_j - D_i) K_j,         P_ij = exp(s_ij - lse_i)
 //   dkdv:  dV_j = sum_i P_ij dO_i,   dK_j = scale * sum_i P_ij (dO_i . V_j - D_i) Q_i
-// Each workgroup owns WG queries (dq, stats) or keys (dkdv) of one head, and streams the other
-// side through workgroup memory WG rows at a time.
+// Each workgroup owns WG * RB queries (dq, stats) or keys (dkdv) of one head, and streams the
+// other side through workgroup memory WG rows at a time.
 // Every tensor is a view: element (batch b, row r, head h, channel c) of X lives at vec4
 // x.offset + b * x.batch + r * x.row + h * HD4 + c / 4, so packed QKV buffers and per-batch
-// key sets are read where the forward wrote them. One invocation owns one query (dq, stats)
-// or one key (dkdv) and keeps its rows in registers, as separate variables
+// key sets are read where the forward wrote them. One invocation owns RB queries (dq, stats)
+// or RB keys (dkdv), so that each streamed row it fetches serves RB of its own, and keeps
+// their rows in registers, as separate variables
 // (`// unroll`): llvmpipe counts every iteration of a loop statement against a limit of 65535
 // per invocation, so a per-channel loop inside the stream over 8192 keys would be cut short.
 
@@ -45,6 +46,11 @@ const WG: u32 = 32u; // spec
 // gather there).
 const TK: u32 = 8u; // spec
 const SHARED: bool = false; // spec
+// Rows each invocation owns.
+const RB: u32 = 1u; // spec
+// The streamed side fills whole steps of TK rows, so no step masks rows past the end
+// (compiled in on llvmpipe, whose masked selects cost even where nothing is masked).
+const WHOLE: bool = false; // spec
 
 // Finite stand-in for -inf: exp(NEG_BIG - m) is exactly 0 and never produces inf - inf.
 const NEG_BIG: f32 = -3.0e38;

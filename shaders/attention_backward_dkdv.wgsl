@@ -23,17 +23,19 @@ fn main(
     @builtin(subgroup_invocation_id) lane: u32,
     // end if
 ) {
-    let j = wid.x * WG + lid;
+    let j0 = (wid.x * WG + lid) * RB;
     let h = wid.y;
     let b = wid.z;
-    let key = min(j, p.nk - 1u);
-    let ka = at(p.k, b, key, h);
-    let va = at(p.v, b, key, h);
+    // unroll r < RB
+    let key{r} = min(j0 + {r}u, p.nk - 1u);
+    let ka{r} = at(p.k, b, key{r}, h);
+    let va{r} = at(p.v, b, key{r}, h);
     // unroll c < HD4
-    let k{c} = k[ka + {c}u];
-    let v{c} = v[va + {c}u];
-    var dk{c} = vec4<f32>(0.0);
-    var dv{c} = vec4<f32>(0.0);
+    let k{r}_{c} = k[ka{r} + {c}u];
+    let v{r}_{c} = v[va{r} + {c}u];
+    var dk{r}_{c} = vec4<f32>(0.0);
+    var dv{r}_{c} = vec4<f32>(0.0);
+    // end unroll
     // end unroll
     // if SHARED
     for (var i0 = 0u; i0 < p.nq; i0 = i0 + TK) {
@@ -45,21 +47,37 @@ fn main(
         let gs{c} = d_o[da + {c}u];
         // end unroll
         let sts = stats[stat_index(b, h, row)];
-        // unroll jj < TK
-        let st{jj} = subgroupBroadcast(sts, {jj}u);
-        var s{jj} = 0.0;
-        var dp{jj} = 0.0;
-        // unroll c < HD4
-        let q{jj}_{c} = subgroupBroadcast(qs{c}, {jj}u);
-        let g{jj}_{c} = subgroupBroadcast(gs{c}, {jj}u);
-        s{jj} = s{jj} + dot(q{jj}_{c}, k{c});
-        dp{jj} = dp{jj} + dot(g{jj}_{c}, v{c});
+        // unroll ii < TK
+        let ok{ii} = WHOLE | (i0 + {ii}u < p.nq);
+        let st{ii} = subgroupBroadcast(sts, {ii}u);
         // end unroll
-        let prob{jj} = select(0.0, exp(s{jj} * p.scale - st{jj}.x), i0 + {jj}u < p.nq);
-        let ds{jj} = prob{jj} * (dp{jj} - st{jj}.y);
+        // unroll r < RB
+        // Score-major: each of the key's channel groups is read once for the step's TK queries.
+        // unroll ii < TK
+        var s{r}_{ii} = 0.0;
+        var dp{r}_{ii} = 0.0;
+        // end unroll
         // unroll c < HD4
-        dv{c} = dv{c} + prob{jj} * g{jj}_{c};
-        dk{c} = dk{c} + ds{jj} * q{jj}_{c};
+        // unroll ii < TK
+        s{r}_{ii} = s{r}_{ii} + dot(subgroupBroadcast(qs{c}, {ii}u), k{r}_{c});
+        dp{r}_{ii} = dp{r}_{ii} + dot(subgroupBroadcast(gs{c}, {ii}u), v{r}_{c});
+        // end unroll
+        // end unroll
+        // unroll ii < TK
+        let prob{r}_{ii} = select(0.0, exp(s{r}_{ii} * p.scale - st{ii}.x), ok{ii});
+        let ds{r}_{ii} = prob{r}_{ii} * (dp{r}_{ii} - st{ii}.y);
+        // end unroll
+        // Accumulator-major: each accumulator takes the step's TK queries while it sits in a
+        // register, instead of a spill round trip per query.
+        // unroll c < HD4
+        var dva{r}_{c} = dv{r}_{c};
+        var dka{r}_{c} = dk{r}_{c};
+        // unroll ii < TK
+        dva{r}_{c} = dva{r}_{c} + prob{r}_{ii} * subgroupBroadcast(gs{c}, {ii}u);
+        dka{r}_{c} = dka{r}_{c} + ds{r}_{ii} * subgroupBroadcast(qs{c}, {ii}u);
+        // end unroll
+        dv{r}_{c} = dva{r}_{c};
+        dk{r}_{c} = dka{r}_{c};
         // end unroll
         // end unroll
     }
@@ -76,33 +94,40 @@ fn main(
         tile_stats[lid] = stats[stat_index(b, h, row)];
         workgroupBarrier();
         for (var t = 0u; t < n; t = t + TK) {
-            // unroll jj < TK
-            let st{jj} = tile_stats[t + {jj}u];
-            var s{jj} = 0.0;
-            var dp{jj} = 0.0;
+            // unroll ii < TK
+            let ok{ii} = t + {ii}u < n;
+            let st{ii} = tile_stats[t + {ii}u];
             // unroll c < HD4
-            s{jj} = s{jj} + dot(tile_q[(t + {jj}u) * HD4 + {c}u], k{c});
-            dp{jj} = dp{jj} + dot(tile_g[(t + {jj}u) * HD4 + {c}u], v{c});
+            let q{ii}_{c} = tile_q[(t + {ii}u) * HD4 + {c}u];
+            let g{ii}_{c} = tile_g[(t + {ii}u) * HD4 + {c}u];
             // end unroll
-            let ok{jj} = t + {jj}u < n;
-            let prob{jj} = select(0.0, exp(s{jj} * p.scale - st{jj}.x), ok{jj});
-            let ds{jj} = prob{jj} * (dp{jj} - st{jj}.y);
+            // unroll r < RB
+            var s{r}_{ii} = 0.0;
+            var dp{r}_{ii} = 0.0;
             // unroll c < HD4
-            dv{c} = dv{c} + prob{jj} * tile_g[(t + {jj}u) * HD4 + {c}u];
-            dk{c} = dk{c} + ds{jj} * tile_q[(t + {jj}u) * HD4 + {c}u];
+            s{r}_{ii} = s{r}_{ii} + dot(q{ii}_{c}, k{r}_{c});
+            dp{r}_{ii} = dp{r}_{ii} + dot(g{ii}_{c}, v{r}_{c});
+            // end unroll
+            let prob{r}_{ii} = select(0.0, exp(s{r}_{ii} * p.scale - st{ii}.x), ok{ii});
+            let ds{r}_{ii} = prob{r}_{ii} * (dp{r}_{ii} - st{ii}.y);
+            // unroll c < HD4
+            dv{r}_{c} = dv{r}_{c} + prob{r}_{ii} * g{ii}_{c};
+            dk{r}_{c} = dk{r}_{c} + ds{r}_{ii} * q{ii}_{c};
+            // end unroll
             // end unroll
             // end unroll
         }
         workgroupBarrier();
     }
     // end if
-    if (j >= p.nk) {
-        return;
+    // unroll r < RB
+    if (j0 + {r}u < p.nk) {
+        let dka{r} = at(p.d_k, b, j0 + {r}u, h);
+        let dva{r} = at(p.d_v, b, j0 + {r}u, h);
+        // unroll c < HD4
+        d_k[dka{r} + {c}u] = dk{r}_{c} * p.scale;
+        d_v[dva{r} + {c}u] = dv{r}_{c};
+        // end unroll
     }
-    let dka = at(p.d_k, b, j, h);
-    let dva = at(p.d_v, b, j, h);
-    // unroll c < HD4
-    d_k[dka + {c}u] = dk{c} * p.scale;
-    d_v[dva + {c}u] = dv{c};
     // end unroll
 }

@@ -20,18 +20,20 @@ fn main(
     @builtin(subgroup_invocation_id) lane: u32,
     // end if
 ) {
-    let i = wid.x * WG + lid;
+    let i0 = (wid.x * WG + lid) * RB;
     let h = wid.y;
     let b = wid.z;
-    let row = min(i, p.nq - 1u);
-    let qa = at(p.q, b, row, h);
-    let da = at(p.d_o, b, row, h);
+    // unroll r < RB
+    let row{r} = min(i0 + {r}u, p.nq - 1u);
+    let qa{r} = at(p.q, b, row{r}, h);
+    let da{r} = at(p.d_o, b, row{r}, h);
     // unroll c < HD4
-    let q{c} = q[qa + {c}u];
-    let g{c} = d_o[da + {c}u];
-    var acc{c} = vec4<f32>(0.0);
+    let q{r}_{c} = q[qa{r} + {c}u];
+    let g{r}_{c} = d_o[da{r} + {c}u];
+    var acc{r}_{c} = vec4<f32>(0.0);
     // end unroll
-    let st = stats[stat_index(b, h, row)];
+    let st{r} = stats[stat_index(b, h, row{r})];
+    // end unroll
     // if SHARED
     for (var j0 = 0u; j0 < p.nk; j0 = j0 + TK) {
         let key = min(j0 + lane, p.nk - 1u);
@@ -42,16 +44,31 @@ fn main(
         let vs{c} = v[va + {c}u];
         // end unroll
         // unroll jj < TK
-        var s{jj} = 0.0;
-        var dp{jj} = 0.0;
-        // unroll c < HD4
-        let k{jj}_{c} = subgroupBroadcast(ks{c}, {jj}u);
-        s{jj} = s{jj} + dot(q{c}, k{jj}_{c});
-        dp{jj} = dp{jj} + dot(g{c}, subgroupBroadcast(vs{c}, {jj}u));
+        let ok{jj} = WHOLE | (j0 + {jj}u < p.nk);
         // end unroll
-        let ds{jj} = select(0.0, exp(s{jj} * p.scale - st.x) * (dp{jj} - st.y), j0 + {jj}u < p.nk);
+        // unroll r < RB
+        // Score-major: each of the query's channel groups is read once for the step's TK keys.
+        // unroll jj < TK
+        var s{r}_{jj} = 0.0;
+        var dp{r}_{jj} = 0.0;
+        // end unroll
         // unroll c < HD4
-        acc{c} = acc{c} + ds{jj} * k{jj}_{c};
+        // unroll jj < TK
+        s{r}_{jj} = s{r}_{jj} + dot(q{r}_{c}, subgroupBroadcast(ks{c}, {jj}u));
+        dp{r}_{jj} = dp{r}_{jj} + dot(g{r}_{c}, subgroupBroadcast(vs{c}, {jj}u));
+        // end unroll
+        // end unroll
+        // unroll jj < TK
+        let ds{r}_{jj} = select(0.0, exp(s{r}_{jj} * p.scale - st{r}.x) * (dp{r}_{jj} - st{r}.y), ok{jj});
+        // end unroll
+        // Accumulator-major: each accumulator takes the step's TK keys while it sits in a
+        // register, instead of a spill round trip per key.
+        // unroll c < HD4
+        var sum{r}_{c} = acc{r}_{c};
+        // unroll jj < TK
+        sum{r}_{c} = sum{r}_{c} + ds{r}_{jj} * subgroupBroadcast(ks{c}, {jj}u);
+        // end unroll
+        acc{r}_{c} = sum{r}_{c};
         // end unroll
         // end unroll
     }
@@ -68,26 +85,34 @@ fn main(
         workgroupBarrier();
         for (var t = 0u; t < n; t = t + TK) {
             // unroll jj < TK
-            var s{jj} = 0.0;
-            var dp{jj} = 0.0;
+            let ok{jj} = t + {jj}u < n;
             // unroll c < HD4
-            s{jj} = s{jj} + dot(q{c}, tile_k[(t + {jj}u) * HD4 + {c}u]);
-            dp{jj} = dp{jj} + dot(g{c}, tile_v[(t + {jj}u) * HD4 + {c}u]);
+            let k{jj}_{c} = tile_k[(t + {jj}u) * HD4 + {c}u];
+            let v{jj}_{c} = tile_v[(t + {jj}u) * HD4 + {c}u];
             // end unroll
-            let ds{jj} = select(0.0, exp(s{jj} * p.scale - st.x) * (dp{jj} - st.y), t + {jj}u < n);
+            // unroll r < RB
+            var s{r}_{jj} = 0.0;
+            var dp{r}_{jj} = 0.0;
             // unroll c < HD4
-            acc{c} = acc{c} + ds{jj} * tile_k[(t + {jj}u) * HD4 + {c}u];
+            s{r}_{jj} = s{r}_{jj} + dot(q{r}_{c}, k{jj}_{c});
+            dp{r}_{jj} = dp{r}_{jj} + dot(g{r}_{c}, v{jj}_{c});
+            // end unroll
+            let ds{r}_{jj} = select(0.0, exp(s{r}_{jj} * p.scale - st{r}.x) * (dp{r}_{jj} - st{r}.y), ok{jj});
+            // unroll c < HD4
+            acc{r}_{c} = acc{r}_{c} + ds{r}_{jj} * k{jj}_{c};
+            // end unroll
             // end unroll
             // end unroll
         }
         workgroupBarrier();
     }
     // end if
-    if (i >= p.nq) {
-        return;
+    // unroll r < RB
+    if (i0 + {r}u < p.nq) {
+        let oa{r} = at(p.d_q, b, i0 + {r}u, h);
+        // unroll c < HD4
+        d_q[oa{r} + {c}u] = acc{r}_{c} * p.scale;
+        // end unroll
     }
-    let oa = at(p.d_q, b, i, h);
-    // unroll c < HD4
-    d_q[oa + {c}u] = acc{c} * p.scale;
     // end unroll
 }

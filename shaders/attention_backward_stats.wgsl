@@ -19,36 +19,48 @@ fn main(
     @builtin(subgroup_invocation_id) lane: u32,
     // end if
 ) {
-    let i = wid.x * WG + lid;
+    let i0 = (wid.x * WG + lid) * RB;
     let h = wid.y;
     let b = wid.z;
     // Invocations past the last query load tiles with the others and write nothing.
-    let qa = at(p.q, b, min(i, p.nq - 1u), h);
+    // unroll r < RB
+    let qa{r} = at(p.q, b, min(i0 + {r}u, p.nq - 1u), h);
     // unroll c < HD4
-    let q{c} = q[qa + {c}u];
+    let q{r}_{c} = q[qa{r} + {c}u];
     // end unroll
-    var m = NEG_BIG;
-    var l = 0.0;
+    var m{r} = NEG_BIG;
+    var l{r} = 0.0;
+    // end unroll
     // if SHARED
     for (var j0 = 0u; j0 < p.nk; j0 = j0 + TK) {
         let ka = at(p.k, b, min(j0 + lane, p.nk - 1u), h);
         // unroll c < HD4
         let ks{c} = k[ka + {c}u];
         // end unroll
-        var mx = m;
         // unroll jj < TK
-        var s{jj} = 0.0;
+        let ok{jj} = WHOLE | (j0 + {jj}u < p.nk);
         // unroll c < HD4
-        s{jj} = s{jj} + dot(q{c}, subgroupBroadcast(ks{c}, {jj}u));
+        let k{jj}_{c} = subgroupBroadcast(ks{c}, {jj}u);
         // end unroll
-        s{jj} = select(NEG_BIG, s{jj} * p.scale, j0 + {jj}u < p.nk);
-        mx = max(mx, s{jj});
+        // unroll r < RB
+        var s{r}_{jj} = 0.0;
+        // unroll c < HD4
+        s{r}_{jj} = s{r}_{jj} + dot(q{r}_{c}, k{jj}_{c});
         // end unroll
-        l = l * exp(m - mx);
+        s{r}_{jj} = select(NEG_BIG, s{r}_{jj} * p.scale, ok{jj});
+        // end unroll
+        // end unroll
+        // unroll r < RB
+        var mx{r} = m{r};
         // unroll jj < TK
-        l = l + exp(s{jj} - mx);
+        mx{r} = max(mx{r}, s{r}_{jj});
         // end unroll
-        m = mx;
+        l{r} = l{r} * exp(m{r} - mx{r});
+        // unroll jj < TK
+        l{r} = l{r} + exp(s{r}_{jj} - mx{r});
+        // end unroll
+        m{r} = mx{r};
+        // end unroll
     }
     // else
     for (var j0 = 0u; j0 < p.nk; j0 = j0 + WG) {
@@ -60,32 +72,40 @@ fn main(
         workgroupBarrier();
         // TK keys a step, their maximum first: one rescale of the running sum per step.
         for (var t = 0u; t < n; t = t + TK) {
-            var mx = m;
             // unroll jj < TK
-            var s{jj} = 0.0;
+            let ok{jj} = t + {jj}u < n;
+            // unroll r < RB
+            var s{r}_{jj} = 0.0;
             // unroll c < HD4
-            s{jj} = s{jj} + dot(q{c}, tile_k[(t + {jj}u) * HD4 + {c}u]);
+            s{r}_{jj} = s{r}_{jj} + dot(q{r}_{c}, tile_k[(t + {jj}u) * HD4 + {c}u]);
             // end unroll
-            s{jj} = select(NEG_BIG, s{jj} * p.scale, t + {jj}u < n);
-            mx = max(mx, s{jj});
+            s{r}_{jj} = select(NEG_BIG, s{r}_{jj} * p.scale, ok{jj});
             // end unroll
-            l = l * exp(m - mx);
+            // end unroll
+            // unroll r < RB
+            var mx{r} = m{r};
             // unroll jj < TK
-            l = l + exp(s{jj} - mx);
+            mx{r} = max(mx{r}, s{r}_{jj});
             // end unroll
-            m = mx;
+            l{r} = l{r} * exp(m{r} - mx{r});
+            // unroll jj < TK
+            l{r} = l{r} + exp(s{r}_{jj} - mx{r});
+            // end unroll
+            m{r} = mx{r};
+            // end unroll
         }
         workgroupBarrier();
     }
     // end if
-    if (i >= p.nq) {
-        return;
+    // unroll r < RB
+    if (i0 + {r}u < p.nq) {
+        let oa{r} = at(p.o, b, i0 + {r}u, h);
+        let da{r} = at(p.d_o, b, i0 + {r}u, h);
+        var d{r} = 0.0;
+        // unroll c < HD4
+        d{r} = d{r} + dot(d_o[da{r} + {c}u], o[oa{r} + {c}u]);
+        // end unroll
+        stats[stat_index(b, h, i0 + {r}u)] = vec2<f32>(m{r} + log(l{r}), d{r});
     }
-    let oa = at(p.o, b, i, h);
-    let da = at(p.d_o, b, i, h);
-    var d = 0.0;
-    // unroll c < HD4
-    d = d + dot(d_o[da + {c}u], o[oa + {c}u]);
     // end unroll
-    stats[stat_index(b, h, i)] = vec2<f32>(m + log(l), d);
 }

@@ -4,7 +4,7 @@
 
 use dsup_wgpu::kernels::attention::{AttentionBackward, AttentionBackwardIo, View};
 
-use dsup_wgpu::Engine;
+use dsup_wgpu::{Engine, GpuTensor};
 
 use crate::common::{assert_close, both_engines, engine, Rng};
 
@@ -94,6 +94,8 @@ fn packed_operands_on(e: &Engine) {
         (37, 29, 3, 8, 2, 1.0),
         (130, 67, 8, 32, 1, 4.0),
         (20, 33, 2, 64, 2, 1.0),
+        // Streams of whole subgroup steps (llvmpipe then compiles the masks out).
+        (48, 64, 2, 16, 1, 1.0),
         // Streams as long as the vocabulary's: a per-channel loop inside them would pass the
         // 65535 iterations llvmpipe allows one loop statement.
         (3, 8200, 1, 32, 1, 1.0),
@@ -117,50 +119,67 @@ fn packed_operands_on(e: &Engine) {
             up("o", &o),
             up("dO", &d_o),
         );
-        let tstats = e.tensor("stats", &[2 * batch * heads * nq]).unwrap();
-        let tdq = e.tensor("dQ", &[q.len()]).unwrap();
-        let tdk = e.tensor("dK", &[k.len()]).unwrap();
-        let tdv = e.tensor("dV", &[v.len()]).unwrap();
-        let io = AttentionBackwardIo {
-            q: &tq,
-            k: &tk,
-            v: &tv,
-            o: &to,
-            d_o: &tdo,
-            stats: &tstats,
-            d_q: &tdq,
-            d_k: &tdk,
-            d_v: &tdv,
+        // The engine's own choice of rows per invocation, and (on the short streams) one row
+        // and an odd count that leaves the last invocation's rows ragged; fresh outputs for
+        // each, so that no variant passes on another's results.
+        let rule = AttentionBackward::rows_per_invocation(e, hd);
+        let mut owned = if nq.max(nk) > 1000 {
+            vec![rule]
+        } else {
+            vec![rule, 1, 3]
         };
-        let passes = a.build(e, io).unwrap();
-        e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
-        let what = format!(
-            "attention backward {batch}x{heads}x{nq}x{nk}x{hd} ({:?})",
-            e.tuning().class
-        );
-        let tol = 2e-5 * spread * spread;
-        assert_close(
-            &format!("{what} dQ"),
-            &e.read_f32(&tdq).unwrap(),
-            &f32s(&want.dq),
-            tol,
-            1e-3,
-        );
-        assert_close(
-            &format!("{what} dK"),
-            &e.read_f32(&tdk).unwrap(),
-            &f32s(&want.dk),
-            tol,
-            1e-3,
-        );
-        assert_close(
-            &format!("{what} dV"),
-            &e.read_f32(&tdv).unwrap(),
-            &f32s(&want.dv),
-            2e-5,
-            1e-3,
-        );
+        owned.dedup();
+        for rows in owned {
+            let nan = |name, len| up(name, &vec![f32::NAN; len]);
+            let tstats = nan("stats", 2 * batch * heads * nq);
+            let (tdq, tdk, tdv) = (nan("dQ", q.len()), nan("dK", k.len()), nan("dV", v.len()));
+            let io = AttentionBackwardIo {
+                q: &tq,
+                k: &tk,
+                v: &tv,
+                o: &to,
+                d_o: &tdo,
+                stats: &tstats,
+                d_q: &tdq,
+                d_k: &tdk,
+                d_v: &tdv,
+            };
+            let passes = a.build_owning(e, io, rows).unwrap();
+            e.run(&passes.iter().collect::<Vec<_>>()).unwrap();
+            let what = format!(
+                "attention backward {batch}x{heads}x{nq}x{nk}x{hd}, {rows} rows ({:?})",
+                e.tuning().class
+            );
+            check(e, &what, [&tdq, &tdk, &tdv], &want, spread);
+        }
     }
+}
+
+/// dQ, dK and dV against the reference, the score gradients' tolerance growing with the
+/// scores' spread.
+fn check(e: &Engine, what: &str, [tdq, tdk, tdv]: [&GpuTensor; 3], want: &Grads, spread: f32) {
+    let tol = 2e-5 * spread * spread;
+    assert_close(
+        &format!("{what} dQ"),
+        &e.read_f32(tdq).unwrap(),
+        &f32s(&want.dq),
+        tol,
+        1e-3,
+    );
+    assert_close(
+        &format!("{what} dK"),
+        &e.read_f32(tdk).unwrap(),
+        &f32s(&want.dk),
+        tol,
+        1e-3,
+    );
+    assert_close(
+        &format!("{what} dV"),
+        &e.read_f32(tdv).unwrap(),
+        &f32s(&want.dv),
+        2e-5,
+        1e-3,
+    );
 }
 
 /// Self-attention read from one packed `[rows, 3 * width]` QKV buffer (the in-projection's

@@ -158,9 +158,35 @@ impl AttentionBackward {
         }
     }
 
+    /// Rows (queries, or keys in the last pass) each invocation owns on `engine`: on llvmpipe,
+    /// where the streamed rows reach every lane through subgroup broadcasts, each broadcast
+    /// then serves several rows, as the forward's queries share a key fetch; elsewhere one
+    /// (not measured on a GPU).
+    pub fn rows_per_invocation(engine: &Engine, head_dim: usize) -> usize {
+        match (engine.tuning().subgroup_operands > 0, head_dim > 32) {
+            (false, _) => 1,
+            (true, false) => 4,
+            (true, true) => 2,
+        }
+    }
+
     /// Checks the views against their tensors and records the three passes.
     pub fn build(&self, engine: &Engine, io: AttentionBackwardIo<'_>) -> Result<[Dispatch; 3]> {
+        let rows = Self::rows_per_invocation(engine, self.head_dim);
+        self.build_owning(engine, io, rows)
+    }
+
+    /// [`AttentionBackward::build`] with `rows` rows (1 to 8) to an invocation.
+    pub fn build_owning(
+        &self,
+        engine: &Engine,
+        io: AttentionBackwardIo<'_>,
+        rows: usize,
+    ) -> Result<[Dispatch; 3]> {
         let what = "attention backward";
+        require((1..=8).contains(&rows), what, || {
+            format!("{rows} rows to an invocation: 1 to 8")
+        })?;
         let (nq, nk, heads, hd, batch) = (self.nq, self.nk, self.heads, self.head_dim, self.batch);
         require(nq > 0 && nk > 0 && heads > 0 && batch > 0, what, || {
             format!("empty problem {batch}x{heads}x{nq}x{nk}")
@@ -235,9 +261,9 @@ impl AttentionBackward {
             17..=32 => WG / 2,
             _ => WG / 4,
         };
-        let grid = |rows: usize| -> Result<[u32; 3]> {
+        let grid = |owned: usize| -> Result<[u32; 3]> {
             Ok([
-                groups(what, rows, wg)?,
+                groups(what, owned, wg * rows)?,
                 to_u32(what, heads)?,
                 to_u32(what, batch)?,
             ])
@@ -246,14 +272,26 @@ impl AttentionBackward {
         // llvmpipe with subgroups: the rows stream through the subgroup's lanes instead of
         // workgroup memory, a subgroup's worth per step.
         let lanes = engine.tuning().subgroup_operands;
-        let mut spec = Spec::new().with("HD4", hd4).with("WG", wg as u32);
-        if lanes > 0 && (wg as u32).is_multiple_of(lanes) {
-            spec = spec.with("SHARED", true).with("TK", lanes);
-        }
-        let pass = |kernel: &'static Kernel, tensors: &[&GpuTensor], rows, flops| {
+        let base = Spec::new()
+            .with("HD4", hd4)
+            .with("WG", wg as u32)
+            .with("RB", to_u32(what, rows)?);
+        let shared = lanes > 0 && (wg as u32).is_multiple_of(lanes);
+        // Whether a pass's stream of `n` rows fills whole steps of the subgroup's lanes.
+        let spec_for = |n: usize| {
+            if !shared {
+                return base.clone();
+            }
+            let whole = engine.tuning().compiled_flags && n.is_multiple_of(lanes as usize);
+            base.clone()
+                .with("SHARED", true)
+                .with("TK", lanes)
+                .with("WHOLE", whole)
+        };
+        let pass = |kernel: &'static Kernel, tensors: &[&GpuTensor], rows, streamed, flops| {
             engine.dispatch(DispatchDesc {
                 kernel,
-                spec: spec.clone(),
+                spec: spec_for(streamed),
                 params: bytemuck::bytes_of(&p),
                 tensors,
                 groups: grid(rows)?,
@@ -265,18 +303,21 @@ impl AttentionBackward {
                 &BACKWARD_STATS,
                 &[io.q, io.k, io.o, io.d_o, io.stats],
                 nq,
+                nk,
                 2.0 * flops,
             )?,
             pass(
                 &BACKWARD_DQ,
                 &[io.q, io.k, io.v, io.d_o, io.stats, io.d_q],
                 nq,
+                nk,
                 6.0 * flops,
             )?,
             pass(
                 &BACKWARD_DKDV,
                 &[io.q, io.k, io.v, io.d_o, io.stats, io.d_k, io.d_v],
                 nk,
+                nq,
                 8.0 * flops,
             )?,
         ])
