@@ -7,6 +7,7 @@ mod common;
 
 use common::golden::{fixture, Cases};
 use dsup_wgpu::gpu::{AutotuneMode, GemmShape, TuneShape};
+use dsup_wgpu::kernels::attention::AttentionBackward;
 use dsup_wgpu::kernels::matmul::{BLayout, Tiles};
 use dsup_wgpu::model::{Planner, PlannerOptions};
 use dsup_wgpu::{AdapterClass, Engine, EngineOptions};
@@ -129,6 +130,16 @@ fn a_choice_outside_the_candidates_is_not_followed() {
         Vec::new(),
     );
     assert_eq!(product.effective_tiles(&e), other);
+
+    // Attention's backward likewise: rows per invocation it does not offer are not taken.
+    let backward = AttentionBackward::packed(40, 24, 2, 16, 1);
+    let shape = TuneShape::AttentionBackward(backward.tune_shape());
+    let rules = AttentionBackward::rows_per_invocation(&e, 16);
+    table.set_choice(&shape, [5, 0, 0, 0], Vec::new());
+    assert_eq!(backward.effective_rows(&e), rules);
+    let other = AttentionBackward::candidates(&e, &backward.tune_shape())[1];
+    table.set_choice(&shape, [other as u32, 0, 0, 0], Vec::new());
+    assert_eq!(backward.effective_rows(&e), other);
 }
 
 /// A product larger than one binding (a head's hidden layer, whose C is never stored) is timed

@@ -486,7 +486,35 @@ fn the_training_layout_names_every_official_tensor() {
 /// official model, loss code, optimiser and EMA (tools/make_step_golden.py).
 #[test]
 fn a_training_step_matches_the_official_step() {
-    let e = engine();
+    official_step_matches(engine());
+}
+
+/// The same step where the engine measures kernel choices: the trainer times the step's
+/// shapes it has no choice for (the backward's among them), records the step again with the
+/// winners, and the step still matches the official one.
+#[test]
+fn a_step_on_measured_kernel_choices_matches_the_official_step() {
+    use dsup_wgpu::gpu::AutotuneMode;
+    let dir = tempfile::tempdir().unwrap();
+    let e = Engine::new(&dsup_wgpu::EngineOptions {
+        pipeline_cache_dir: Some(dir.path().to_path_buf()),
+        autotune: AutotuneMode::Measure,
+        ..Default::default()
+    })
+    .unwrap();
+    official_step_matches(&e);
+    let table = e.autotune().unwrap();
+    let choices = table.choices();
+    let kinds = |prefix: &str| choices.keys().filter(|k| k.starts_with(prefix)).count();
+    assert!(
+        kinds("attention backward ") >= 2 && kinds("gemm ") >= 10,
+        "measured {:?}",
+        choices.keys()
+    );
+    assert!(!table.has_missing(), "every shape of the step has a choice");
+}
+
+fn official_step_matches(e: &Engine) {
     let g = Golden::load("step.safetensors");
     let lr = g.metadata("lr").as_f64().unwrap();
     let momentum = g.metadata("momentum").as_f64().unwrap();

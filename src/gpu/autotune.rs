@@ -88,6 +88,19 @@ pub struct AttentionShape {
     pub batch: usize,
 }
 
+impl AttentionShape {
+    fn key(&self) -> String {
+        format!(
+            "q{} k{} heads{}x{} batch{}",
+            self.nq.next_power_of_two(),
+            self.nk.next_power_of_two(),
+            self.heads,
+            self.head_dim,
+            self.batch
+        )
+    }
+}
+
 /// A shape some kernel asks the table about.
 #[derive(Copy, Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum TuneShape {
@@ -95,6 +108,8 @@ pub enum TuneShape {
     Gemm(GemmShape),
     /// An attention's.
     Attention(AttentionShape),
+    /// An attention backward's (its three passes).
+    AttentionBackward(AttentionShape),
 }
 
 impl TuneShape {
@@ -102,21 +117,16 @@ impl TuneShape {
     pub fn key(&self) -> String {
         match self {
             Self::Gemm(g) => g.key(),
-            Self::Attention(a) => format!(
-                "attention q{} k{} heads{}x{} batch{}",
-                a.nq.next_power_of_two(),
-                a.nk.next_power_of_two(),
-                a.heads,
-                a.head_dim,
-                a.batch
-            ),
+            Self::Attention(a) => format!("attention {}", a.key()),
+            Self::AttentionBackward(a) => format!("attention backward {}", a.key()),
         }
     }
 }
 
 /// One choice, in the fields of the kernel's tiles: a GEMM's rows and columns per invocation and
 /// invocations per workgroup along columns and rows (`kernels::matmul::Tiles`); an attention's
-/// queries and keys per invocation and workgroup size, then 0 (`AttentionTiles`).
+/// queries and keys per invocation and workgroup size, then 0 (`AttentionTiles`); an attention
+/// backward's rows per invocation, then three 0s (`AttentionBackward::rows_per_invocation`).
 pub type TileChoice = [u32; 4];
 
 #[derive(Serialize, Deserialize)]
@@ -207,6 +217,12 @@ impl TuneTable {
             lock(&self.missing).entry(key).or_insert(*shape);
         }
         hit
+    }
+
+    /// Whether some shape was asked for, and had no choice, since the last
+    /// [`TuneTable::take_missing`].
+    pub fn has_missing(&self) -> bool {
+        !lock(&self.missing).is_empty()
     }
 
     /// The shapes asked for since the last call that the table has no choice for.

@@ -6,7 +6,7 @@
 //! the inputs and two uniforms (Adam's step number, the EMA's momentum) change.
 
 use crate::error::{Error, Result};
-use crate::gpu::{Dispatch, Engine, GpuTensor, Timing};
+use crate::gpu::{AutotuneMode, Dispatch, Engine, GpuTensor, Timing};
 use crate::kernels::broadcast::Broadcast;
 use crate::kernels::optim::{AdamConfig, AdamIo, AdamStep, Ema};
 use crate::kernels::photometric::{PhotoDraw, Photometric, PhotometricIo, DRAW_WORDS, MEAN_CHUNKS};
@@ -98,8 +98,24 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    /// The layout of `cfg`'s tensors, its buffers (zeroed), and the recorded step.
+    /// The layout of `cfg`'s tensors, its buffers (zeroed), and the recorded step. Where the
+    /// engine measures kernel choices ([`AutotuneMode::Measure`]) and had none for some of the
+    /// step's shapes, those are timed (with the recorded step dropped, so that the scratch of
+    /// the measurements never sits beside it) and the step is recorded again with the winners.
     pub fn new(engine: &Engine, cfg: TrainConfig) -> Result<Self> {
+        let trainer = Self::record(engine, cfg.clone())?;
+        let measuring = engine
+            .autotune()
+            .is_some_and(|t| t.mode() == AutotuneMode::Measure && t.has_missing());
+        if !measuring {
+            return Ok(trainer);
+        }
+        drop(trainer);
+        crate::kernels::tune::measure_missing(engine)?;
+        Self::record(engine, cfg)
+    }
+
+    fn record(engine: &Engine, cfg: TrainConfig) -> Result<Self> {
         let what = "trainer";
         let model = &cfg.model;
         let input = model.image_size();

@@ -119,16 +119,15 @@ fn packed_operands_on(e: &Engine) {
             up("o", &o),
             up("dO", &d_o),
         );
-        // The engine's own choice of rows per invocation, and (on the short streams) one row
-        // and an odd count that leaves the last invocation's rows ragged; fresh outputs for
-        // each, so that no variant passes on another's results.
-        let rule = AttentionBackward::rows_per_invocation(e, hd);
-        let mut owned = if nq.max(nk) > 1000 {
-            vec![rule]
+        // The engine's own choice of rows per invocation, and on the short streams every
+        // other the tuner may pick and an odd count that leaves the last invocation's rows
+        // ragged; fresh outputs for each, so that no variant passes on another's results.
+        let mut owned = AttentionBackward::candidates(e, &a.tune_shape());
+        if nq.max(nk) > 1000 {
+            owned.truncate(1);
         } else {
-            vec![rule, 1, 3]
-        };
-        owned.dedup();
+            owned.push(3);
+        }
         for rows in owned {
             let nan = |name, len| up(name, &vec![f32::NAN; len]);
             let tstats = nan("stats", 2 * batch * heads * nq);

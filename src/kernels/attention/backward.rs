@@ -8,7 +8,7 @@ use super::View;
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::uniform::{uniform, UniformLayout};
-use crate::gpu::{Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{AttentionShape, Dispatch, DispatchDesc, Engine, GpuTensor, TuneShape};
 use crate::kernels::{groups, require, require_len, to_u32};
 
 pub(crate) const BACKWARD_STATS: Kernel = Kernel {
@@ -170,10 +170,40 @@ impl AttentionBackward {
         }
     }
 
+    /// The row counts the tuner times for `shape` on `engine`: the rules' choice first.
+    pub fn candidates(engine: &Engine, shape: &AttentionShape) -> Vec<usize> {
+        let rules = Self::rows_per_invocation(engine, shape.head_dim);
+        let mut list = vec![rules];
+        list.extend([1, 2, 4].into_iter().filter(|&r| r != rules));
+        list
+    }
+
+    /// The problem's shape as the tuner keys it.
+    pub fn tune_shape(&self) -> AttentionShape {
+        AttentionShape {
+            nq: self.nq,
+            nk: self.nk,
+            heads: self.heads,
+            head_dim: self.head_dim,
+            batch: self.batch,
+        }
+    }
+
+    /// Rows per invocation: the engine's measured choice for this shape where it has one among
+    /// today's candidates, else the rules'.
+    pub fn effective_rows(&self, engine: &Engine) -> usize {
+        let shape = self.tune_shape();
+        engine
+            .autotune()
+            .and_then(|table| table.choice(&TuneShape::AttentionBackward(shape)))
+            .map(|choice| choice[0] as usize)
+            .filter(|rows| Self::candidates(engine, &shape).contains(rows))
+            .unwrap_or_else(|| Self::rows_per_invocation(engine, self.head_dim))
+    }
+
     /// Checks the views against their tensors and records the three passes.
     pub fn build(&self, engine: &Engine, io: AttentionBackwardIo<'_>) -> Result<[Dispatch; 3]> {
-        let rows = Self::rows_per_invocation(engine, self.head_dim);
-        self.build_owning(engine, io, rows)
+        self.build_owning(engine, io, self.effective_rows(engine))
     }
 
     /// [`AttentionBackward::build`] with `rows` rows (1 to 8) to an invocation.

@@ -1,12 +1,14 @@
 //! Kernel choices measured on the adapter: for every shape the engine's [`TuneTable`](crate::gpu::autotune::TuneTable) was asked
 //! about and had no answer for, a handful of candidates chosen by rules for the engine's adapter
 //! class ([`Tiles::candidates`](crate::kernels::matmul::Tiles::candidates),
-//! [`AttentionTiles::candidates`](crate::kernels::attention::AttentionTiles::candidates)), each
+//! [`AttentionTiles::candidates`](crate::kernels::attention::AttentionTiles::candidates),
+//! [`AttentionBackward::candidates`](crate::kernels::attention::AttentionBackward::candidates)), each
 //! timed on the shape itself; the fastest goes into the table,
 //! which is then saved. Every candidate computes the same result (the tests check each against
 //! a CPU reference), so a choice changes speed, not results beyond rounding order.
 
 mod attention;
+mod attention_backward;
 mod gemm;
 
 use std::time::Instant;
@@ -44,6 +46,7 @@ pub fn measure_missing(engine: &Engine) -> Result<Vec<Measured>> {
         let measured = match &shape {
             TuneShape::Gemm(g) => gemm::measure(engine, g),
             TuneShape::Attention(a) => attention::measure(engine, a),
+            TuneShape::AttentionBackward(a) => attention_backward::measure(engine, a),
         };
         let (candidates, times) = match measured {
             Ok(m) => m,
