@@ -48,6 +48,7 @@ pub const ALL: &[&Kernel] = &[
     &conv2d::SUBGROUP,
     &conv2d::REPACK,
     &conv2d::DATA_GRAD,
+    &conv2d::COL2IM,
     &conv2d::WEIGHT_GRAD,
     &conv2d::IM2COL,
     &conv2d::WEIGHT_SCATTER,

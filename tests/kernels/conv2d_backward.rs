@@ -204,6 +204,45 @@ fn input_gradients_match_the_scattered_reference_at_every_stride() {
                 1e-5,
             );
         }
+        // Through the GEMM path (the strided gradients' in training): dY times each tap of the
+        // mirrored weight, then the gather, a chunk of one or two images at a time.
+        let mirrored = ConvRepack {
+            out_c: c.out_c,
+            in_c: wc,
+            kernel: c.kernel,
+            offset: 0,
+            flip: true,
+        };
+        let tpt = e.upload_f32("w pt", &w, &[w.len()]).unwrap();
+        let tflip = e.tensor("flipped", &[mirrored.len()]).unwrap();
+        e.run(&[&mirrored.build(e, &tpt, &tflip).unwrap()]).unwrap();
+        for images in (1..=c.batch.min(2)).rev() {
+            for accumulate in [false, true] {
+                let d = ConvDataGrad {
+                    conv: c,
+                    accumulate,
+                };
+                let cols = e.tensor("cols", &[d.scratch_floats()]).unwrap();
+                let prior = rng.vec(want.len(), -1.0, 1.0);
+                let tdx = e.upload_f32("dx", &prior, &[want.len()]).unwrap();
+                let work = d
+                    .build_as_gemm_chunked(e, images, &cols, &tdy, &tflip, &tdx)
+                    .unwrap();
+                e.run(&work.iter().collect::<Vec<_>>()).unwrap();
+                let want: Vec<f32> = want
+                    .iter()
+                    .zip(&prior)
+                    .map(|(&v, &p)| (v + if accumulate { p as f64 } else { 0.0 }) as f32)
+                    .collect();
+                assert_close(
+                    &format!("dx through the GEMM {c:?}, {images} images a chunk, accumulate {accumulate}"),
+                    &e.read_f32(&tdx).unwrap(),
+                    &want,
+                    2e-6 * taps.sqrt(),
+                    1e-5,
+                );
+            }
+        }
         // Stride 1 also runs as the forward conv of the flipped weight (pad k - 1 - pad).
         if c.stride == 1 {
             let r = ConvRepack {

@@ -4,7 +4,7 @@
 mod backward;
 
 pub use backward::{ConvDataGrad, ConvRepack, ConvWeightGrad, ConvWeightGradScratch};
-pub(crate) use backward::{DATA_GRAD, IM2COL, REPACK, WEIGHT_GRAD, WEIGHT_SCATTER};
+pub(crate) use backward::{COL2IM, DATA_GRAD, IM2COL, REPACK, WEIGHT_GRAD, WEIGHT_SCATTER};
 
 use super::matmul::{BLayout, Staging, Tiles};
 use super::{bit, groups, require, require_len, storage_bindable, to_u32, with_flags};

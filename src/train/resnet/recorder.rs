@@ -168,10 +168,14 @@ impl<'a> Recorder<'a> {
         onto: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
         let c = t.conv;
+        let direct = ConvDataGrad {
+            conv: c,
+            accumulate: onto.is_some(),
+        };
         match &t.unit.flipped {
             // Stride 1: the forward convolution of the flipped weight, padded k - 1 - pad, on
             // the fast kernels; the shortcut's share comes in as its residual.
-            Some(flipped) => {
+            Some(flipped) if c.stride == 1 => {
                 let d_in = self.arena.tensor("resnet d conv in", t.input.shape());
                 let transposed = Conv2d {
                     input: c.out_size(),
@@ -192,18 +196,27 @@ impl<'a> Recorder<'a> {
                 )?);
                 Ok(d_in)
             }
-            None => {
+            // Strided, large enough: dY times each tap of the flipped weight on the forward's
+            // GEMM, then each input pixel gathering its taps.
+            Some(flipped) if direct.gemm_suits() => {
                 let d_in = match onto {
                     Some(t) => t.clone(),
                     None => self.arena.tensor("resnet d conv in", t.input.shape()),
                 };
-                self.backward.push(
-                    ConvDataGrad {
-                        conv: c,
-                        accumulate: onto.is_some(),
-                    }
-                    .build(self.engine, d_conv, &t.unit.packed, &d_in)?,
-                );
+                let cols = self
+                    .arena
+                    .tensor("resnet d conv columns", &[direct.scratch_floats()]);
+                let work = direct.build_as_gemm(self.engine, &cols, d_conv, flipped, &d_in)?;
+                self.backward.extend(work);
+                Ok(d_in)
+            }
+            _ => {
+                let d_in = match onto {
+                    Some(t) => t.clone(),
+                    None => self.arena.tensor("resnet d conv in", t.input.shape()),
+                };
+                self.backward
+                    .push(direct.build(self.engine, d_conv, &t.unit.packed, &d_in)?);
                 Ok(d_in)
             }
         }

@@ -1,5 +1,5 @@
 //! A convolution and its BatchNorm in training mode: where their tensors sit in the pages, the
-//! weight repacked for the kernels (and flipped for a stride-1 input gradient), and a basic
+//! weight repacked for the kernels (and flipped for the input gradient), and a basic
 //! block of them.
 
 use crate::error::{Error, Result};
@@ -27,8 +27,10 @@ pub(super) struct ConvBnUnit {
     pub(super) var: Place,
     /// The weight in the convolution kernels' layout, refreshed by [`ResNetTrain::repack`].
     pub(super) packed: GpuTensor,
-    /// For stride-1 convolutions, the flipped weight whose forward convolution is the input
-    /// gradient (the fast kernels; stride 2 takes the general input-gradient kernel).
+    /// The flipped weight of the input gradient (all but the stem, whose input is the image):
+    /// at stride 1 its forward convolution is the gradient (the fast kernels); a strided one
+    /// multiplies dY by each of its taps on the forward's GEMM where that pays
+    /// (`ConvDataGrad::gemm_suits`), else the general input-gradient kernel runs.
     pub(super) flipped: Option<GpuTensor>,
 }
 
@@ -60,7 +62,8 @@ impl ConvBnUnit {
             mean: place(&format!("{bn}.running_mean"), &[out_c])?,
             var: place(&format!("{bn}.running_var"), &[out_c])?,
             packed: engine.tensor(&format!("{conv} packed"), &[repack.len()])?,
-            flipped: (stride == 1 && in_c.is_multiple_of(4))
+            flipped: in_c
+                .is_multiple_of(4)
                 .then(|| engine.tensor(&format!("{conv} flipped"), &[repack.len()]))
                 .transpose()?,
         })
