@@ -78,7 +78,7 @@ fn bias_gradients_are_column_sums() {
         (65537, 3, 3, 5, true),
         (200_000, 1, 1, 0, false),
         (100, 1024, 1030, 64, false),
-        // More columns than one row of the grid holds (a workgroup per column).
+        // A wide dY: 70 001 columns.
         (3, 70_001, 70_003, 2, true),
     ] {
         let dy = rng.vec((m - 1) * lda + n, -1.0, 1.0);

@@ -346,8 +346,7 @@ impl BiasGrad {
                     spec: with_flags(engine, &BIAS_GRAD, Spec::new(), flags),
                     params: bytemuck::bytes_of(&params),
                     tensors: &[dy, c],
-                    // A workgroup per column.
-                    groups: grid_2d(to_u32(what, n)?),
+                    groups: [groups(what, n, WG)?, 1, 1],
                     flops: (rows * n) as f64,
                 })
             })
