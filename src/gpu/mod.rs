@@ -25,7 +25,7 @@ pub use adapter::{BackendChoice, EngineOptions, WORKGROUP_STORAGE_BYTES};
 pub use arena::Liveness;
 pub(crate) use arena::{Arena, MemoryPlan, Schedule, Step};
 pub use autotune::{AttentionShape, AutotuneMode, GemmShape, TileChoice, TuneShape, TuneTable};
-pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc};
+pub use dispatch::{encode, grid_2d, Dispatch, DispatchDesc, MAX_GROUPS_PER_DIM};
 pub use engine::Engine;
 pub(crate) use label::Label;
 pub(crate) use map_state::MapState;

@@ -82,6 +82,7 @@ pub const ALL: &[&Kernel] = &[
     &matmul::SCALAR,
     &matmul::WEIGHT_GRAD,
     &matmul::BIAS_GRAD,
+    &matmul::BIAS_GRAD_PARTIALS,
     &matmul::RELU_BACKWARD,
     &matmul::TRANSPOSE,
     &matmul::ADD_INTO,

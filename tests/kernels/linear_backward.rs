@@ -78,6 +78,9 @@ fn bias_gradients_are_column_sums() {
         (65537, 3, 3, 5, true),
         (200_000, 1, 1, 0, false),
         (100, 1024, 1030, 64, false),
+        // Many rows of whole vec4 columns: summed in blocks of rows first, the last ragged.
+        (8197, 256, 260, 8, true),
+        (300, 8, 8, 0, false),
         // A wide dY: 70 001 columns.
         (3, 70_001, 70_003, 2, true),
     ] {

@@ -7,7 +7,7 @@
 use crate::error::Result;
 use crate::gpu::shader::{Access, Kernel, Spec};
 use crate::gpu::uniform::{uniform, UniformLayout};
-use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor};
+use crate::gpu::{grid_2d, Dispatch, DispatchDesc, Engine, GpuTensor, MAX_GROUPS_PER_DIM};
 use crate::kernels::matmul::{Matmul, MatmulIo};
 use crate::kernels::{bit, groups, require, require_len, row_chunks, to_u32, with_flags};
 
@@ -39,6 +39,16 @@ pub(crate) const BIAS_GRAD: Kernel = Kernel {
     bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
     params: UniformLayout::of::<BiasGradParams>(),
     host: &[("FLAG_ACCUMULATE", FLAG_ACCUMULATE)],
+    spec: &[],
+};
+
+pub(crate) const BIAS_GRAD_PARTIALS: Kernel = Kernel {
+    name: "bias_grad_partials",
+    source: include_str!("../../../shaders/bias_grad_partials.wgsl"),
+    entry: "main",
+    bindings: &[Access::Uniform, Access::Read, Access::ReadWrite],
+    params: UniformLayout::of::<BiasPartialsParams>(),
+    host: &[],
     spec: &[],
 };
 
@@ -329,6 +339,14 @@ impl BiasGrad {
         })?;
         require_len("bias gradient dY", dy, (m - 1) * self.lda + n)?;
         require_len("bias gradient", c, self.c_offset + n)?;
+        let blocks = m.div_ceil(BIAS_BLOCK_ROWS);
+        if n.is_multiple_of(4) && self.lda.is_multiple_of(4) && m >= 4 * BIAS_BLOCK_ROWS {
+            if let Ok(y) = u32::try_from(blocks) {
+                if y <= MAX_GROUPS_PER_DIM {
+                    return self.build_in_blocks(engine, dy, c, blocks);
+                }
+            }
+        }
         row_chunks(m, self.accumulate)
             .map(|(start, rows, accumulate)| {
                 let flags = bit(accumulate, FLAG_ACCUMULATE);
@@ -351,6 +369,53 @@ impl BiasGrad {
                 })
             })
             .collect()
+    }
+}
+
+/// Rows of dY each partial sum of a wide bias gradient covers.
+const BIAS_BLOCK_ROWS: usize = 64;
+
+impl BiasGrad {
+    /// Whole vec4 columns and many rows: the sums of blocks of rows first (each invocation
+    /// walking a short block for four columns, so every core and lane has work), then those
+    /// partials added up by the column kernel, into a scratch tensor of its own.
+    fn build_in_blocks(
+        &self,
+        engine: &Engine,
+        dy: &GpuTensor,
+        c: &GpuTensor,
+        blocks: usize,
+    ) -> Result<Vec<Dispatch>> {
+        let what = "bias gradient";
+        let n = self.n;
+        let partials = engine.tensor("bias gradient partial sums", &[blocks * n])?;
+        let params = BiasPartialsParams {
+            m: to_u32(what, self.m)?,
+            n4: to_u32(what, n / 4)?,
+            lda4: to_u32(what, self.lda / 4)?,
+            blocks: to_u32(what, blocks)?,
+        };
+        let first = engine.dispatch(DispatchDesc {
+            kernel: &BIAS_GRAD_PARTIALS,
+            spec: Spec::new()
+                .with("WG", WG as u32)
+                .with("BLOCK_ROWS", BIAS_BLOCK_ROWS as u32),
+            params: bytemuck::bytes_of(&params),
+            tensors: &[dy, &partials],
+            groups: [groups(what, n / 4, WG)?, to_u32(what, blocks)?, 1],
+            flops: (self.m * n) as f64,
+        })?;
+        let mut work = vec![first];
+        work.extend(
+            BiasGrad {
+                m: blocks,
+                n,
+                lda: n,
+                ..*self
+            }
+            .build(engine, &partials, c)?,
+        );
+        Ok(work)
     }
 }
 
@@ -408,6 +473,15 @@ uniform! {
         flags: u32,
         m_start: u32,
         _pad: [u32; 2],
+    }
+}
+
+uniform! {
+    struct BiasPartialsParams {
+        m: u32,
+        n4: u32,
+        lda4: u32,
+        blocks: u32,
     }
 }
 

@@ -9,7 +9,9 @@ mod candidates;
 mod kernels;
 mod split;
 mod tiles;
-pub(crate) use backward::{transpose, ADD_INTO, BIAS_GRAD, RELU_BACKWARD, TRANSPOSE, WEIGHT_GRAD};
+pub(crate) use backward::{
+    transpose, ADD_INTO, BIAS_GRAD, BIAS_GRAD_PARTIALS, RELU_BACKWARD, TRANSPOSE, WEIGHT_GRAD,
+};
 pub use backward::{BiasGrad, ReluBackward, WeightGrad, WeightGradScratch, GEMM_ROWS};
 use kernels::{flag, Params};
 pub(crate) use kernels::{
