@@ -199,10 +199,7 @@ impl<'a> Recorder<'a> {
             // Strided, large enough: dY times each tap of the flipped weight on the forward's
             // GEMM, then each input pixel gathering its taps.
             Some(flipped) if direct.gemm_suits() => {
-                let d_in = match onto {
-                    Some(t) => t.clone(),
-                    None => self.arena.tensor("resnet d conv in", t.input.shape()),
-                };
+                let d_in = self.strided_grad_into(onto, t.input.shape());
                 let cols = self
                     .arena
                     .tensor("resnet d conv columns", &[direct.scratch_floats()]);
@@ -211,14 +208,20 @@ impl<'a> Recorder<'a> {
                 Ok(d_in)
             }
             _ => {
-                let d_in = match onto {
-                    Some(t) => t.clone(),
-                    None => self.arena.tensor("resnet d conv in", t.input.shape()),
-                };
+                let d_in = self.strided_grad_into(onto, t.input.shape());
                 self.backward
                     .push(direct.build(self.engine, d_conv, &t.unit.packed, &d_in)?);
                 Ok(d_in)
             }
+        }
+    }
+
+    /// Where a strided input gradient goes: onto the shortcut's share when there is one (the
+    /// gradient adds to it), else a tensor of its own.
+    fn strided_grad_into(&mut self, onto: Option<&GpuTensor>, shape: &[usize]) -> GpuTensor {
+        match onto {
+            Some(t) => t.clone(),
+            None => self.arena.tensor("resnet d conv in", shape),
         }
     }
 
