@@ -50,15 +50,13 @@ fn main(
     let rows = p.images * p.out_h * p.out_w;
     var acc = vec4<f32>(0.0);
     for (var ky = 0u; ky < p.k; ky++) {
-        let ty = i32(iy + p.pad) - i32(ky);
-        let oy = ty / i32(p.stride);
-        if ((ty < 0) | (ty % i32(p.stride) != 0) | (oy >= i32(p.out_h))) {
+        let oy = reaching_output(iy, p.pad, ky, p.stride, p.out_h);
+        if (oy < 0) {
             continue;
         }
         for (var kx = 0u; kx < p.k; kx++) {
-            let tx = i32(ix + p.pad) - i32(kx);
-            let ox = tx / i32(p.stride);
-            if ((tx < 0) | (tx % i32(p.stride) != 0) | (ox >= i32(p.out_w))) {
+            let ox = reaching_output(ix, p.pad, kx, p.stride, p.out_w);
+            if (ox < 0) {
                 continue;
             }
             let mirrored = (p.k - 1u - ky) * p.k + (p.k - 1u - kx);
